@@ -1,0 +1,50 @@
+# One obvious way to run everything. `make demo` and `make test` set up on their own.
+SHELL := /bin/bash
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+SOURCES := $(shell find tdsg_ros tdsg_learning launch config -type f \( -name '*.py' -o -name '*.yaml' -o -name '*.json' \) 2>/dev/null) setup.py setup.cfg package.xml
+export MUJOCO_GL ?= egl
+export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
+
+.PHONY: setup build test test-all lint demo demo-fast bench clean
+
+setup: $(STAMP) install/.built
+
+# Reinstall only when the requirements change: a no-op `make setup` takes well under a second.
+$(STAMP): requirements.txt
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	touch $(VENV)/COLCON_IGNORE
+	$(PY) -m pip install --quiet --upgrade "pip>=24"
+	$(PY) -m pip install --quiet -r requirements.txt
+	$(PY) -m pip install --quiet --no-deps --no-build-isolation -e .
+	touch $@
+
+# colcon puts the node executables where `ros2 run tdsg_ros <exe>` looks: install/tdsg_ros/lib/tdsg_ros/.
+install/.built: $(STAMP) $(SOURCES)
+	PATH=$(abspath $(VENV))/bin:$$PATH colcon build --base-paths . --build-base build --install-base install
+	touch $@
+
+build: install/.built
+
+test: setup
+	$(PY) -m pytest -q -m "not slow" test
+
+test-all: setup
+	$(PY) -m pytest -q test
+
+lint: setup
+	$(VENV)/bin/ruff check .
+
+demo: setup
+	$(VENV)/bin/tdsg demo
+
+demo-fast: setup
+	$(VENV)/bin/tdsg demo --fast
+
+bench: setup
+	for b in bench/*.py; do echo "== $$b"; $(PY) $$b || exit 1; done
+
+clean:
+	rm -rf build install log $(VENV)

@@ -1,0 +1,35 @@
+"""ament_python build for tdsg_ros: ships the `tdsg_ros` nodes and the ROS-free `tdsg_learning` library."""
+
+from glob import glob
+
+from setuptools import find_packages, setup
+
+PACKAGE = "tdsg_ros"
+
+setup(
+    name=PACKAGE,
+    version="0.1.0",
+    packages=find_packages(include=["tdsg_ros", "tdsg_ros.*", "tdsg_learning", "tdsg_learning.*"]),
+    package_data={"tdsg_learning": ["presets/*.json"], "tdsg_ros": ["configs/*.yaml"]},
+    data_files=[
+        ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
+        (f"share/{PACKAGE}", ["package.xml"]),
+        (f"share/{PACKAGE}/launch", glob("launch/*")),
+        (f"share/{PACKAGE}/config", glob("config/*")),
+    ],
+    install_requires=["setuptools"],
+    zip_safe=True,
+    maintainer="tdsg_ros developers",
+    maintainer_email="tdsg-dev@example.com",
+    description="TDSG offline hierarchical RL from rosbag2/MCAP logs, with rclpy nodes",
+    license="Apache-2.0",
+    entry_points={
+        "console_scripts": [
+            "sim_bridge = tdsg_ros.sim_bridge:main",
+            "planner = tdsg_ros.planner:main",
+            "controller = tdsg_ros.controller:main",
+            "recorder = tdsg_ros.recorder:main",
+            "tdsg = tdsg_ros.cli:main",
+        ],
+    },
+)

@@ -1,0 +1,44 @@
+"""The `tdsg` command line: one entry point, one module per subcommand.
+
+Each module in `SUBCOMMANDS` defines `register(subparsers)`, which adds its
+parser and sets `func` (called with the parsed args, returns an exit code).
+Subcommand modules import their heavy dependencies (torch, rclpy, mujoco)
+inside `func`, so `tdsg --help` stays fast and works without ROS.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# Order is the order shown by `tdsg --help`.
+SUBCOMMANDS: list[str] = []
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="tdsg",
+        description="Train and run TDSG hierarchical goal-reaching policies from rosbag2/MCAP logs.",
+    )
+    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in SUBCOMMANDS:
+        importlib.import_module(f"tdsg_ros.cli.{name}").register(subparsers)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
