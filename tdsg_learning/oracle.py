@@ -1,0 +1,75 @@
+"""The BFS + PD waypoint oracle that generates the maze datasets (DESIGN §4).
+
+Each step: BFS (over free cells, from the goal cell) picks the neighbouring
+cell one step closer to the goal; its centre is the waypoint w (the goal
+itself once in the goal cell). PD: a = 10·(w − xy) − 1·v, plus Gaussian noise
+of standard deviation `noise`, clipped to [-1, 1].
+
+The PD law drives a point mass; a legged body would need a learned walking
+controller, so the oracle refuses AntMaze envs rather than produce garbage.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from tdsg_learning.envs import MazeEnv
+from tdsg_learning.maze import Cell
+
+KP = 10.0  # position gain of the PD law
+KD = 1.0  # velocity gain of the PD law
+
+
+class WaypointOracle:
+    """Noisy PD controller toward the next BFS cell on the way to `env.goal_xy`."""
+
+    def __init__(self, env: MazeEnv, noise: float = 0.5, rng: np.random.Generator | None = None) -> None:
+        if env.body != "point":
+            raise ValueError(
+                f"WaypointOracle drives the point mass only; {env.name} has a legged body "
+                "(collect AntMaze data with a walking controller instead)"
+            )
+        if noise < 0 or not np.isfinite(noise):
+            raise ValueError(f"noise must be a finite value >= 0, got {noise}")
+        self.env = env
+        self.noise = float(noise)
+        self.rng = rng if rng is not None else np.random.default_rng()
+
+    def waypoint(self, xy: np.ndarray) -> np.ndarray:
+        """The point the PD law steers toward from world position `xy`."""
+        maze = self.env.maze
+        goal_xy = self.env.goal_xy
+        goal_cell = maze.xy_to_cell(goal_xy[0], goal_xy[1])
+        cell = maze.xy_to_cell(xy[0], xy[1])
+        dist = maze.bfs_distances(goal_cell)
+        if cell == goal_cell:
+            return goal_xy
+        if not maze.is_free(cell) or dist[cell] < 0:
+            # Only reachable by numerical overshoot into a wall cell: head back to the nearest
+            # free cell with a known distance.
+            cell = self._nearest_reachable(xy, dist)
+            if cell == goal_cell:
+                return goal_xy
+        best: Cell = min(
+            (n for n in maze.neighbours(cell) if dist[n] >= 0), key=lambda n: dist[n], default=cell
+        )
+        return np.array(maze.cell_to_xy(*best))
+
+    def _nearest_reachable(self, xy: np.ndarray, dist: np.ndarray) -> Cell:
+        maze = self.env.maze
+        cells = [c for c in maze.free_cells() if dist[c] >= 0]
+        centres = np.array([maze.cell_to_xy(*c) for c in cells])
+        return cells[int(np.argmin(np.sum((centres - xy[:2]) ** 2, axis=1)))]
+
+    def clean_action(self, obs: np.ndarray) -> np.ndarray:
+        """The PD action without noise, clipped to [-1, 1]."""
+        xy, v = obs[0:2], obs[2:4]
+        return np.clip(KP * (self.waypoint(xy) - xy) - KD * v, -1.0, 1.0)
+
+    def action(self, obs: np.ndarray) -> np.ndarray:
+        """PD action plus N(0, noise²) per dimension, clipped to [-1, 1]."""
+        xy, v = obs[0:2], obs[2:4]
+        a = KP * (self.waypoint(xy) - xy) - KD * v
+        if self.noise > 0:
+            a = a + self.rng.normal(0.0, self.noise, size=2)
+        return np.clip(a, -1.0, 1.0)
