@@ -1,0 +1,78 @@
+"""numpy <-> ROS message conversion for the tdsg topics, with the validation the nodes rely on.
+
+Decoders never raise on bad content: they return a `Decoded` with `value=None`
+and a reason the node can log, because a node must keep running on a bad
+message (a zero command is published instead where one is due).
+"""
+
+from __future__ import annotations
+
+import array
+from dataclasses import dataclass
+
+import numpy as np
+from std_msgs.msg import Float32MultiArray, Float64MultiArray, MultiArrayDimension
+
+OBSERVATION_LABEL = "observation"  # layout dim label of /tdsg/observation (DESIGN §3)
+GOAL_LABEL = "goal"  # layout dim label of /tdsg/goal
+SUBGOAL_LABEL = "subgoal"  # layout dim label of /tdsg/subgoal
+COMMAND_LABEL = "command"  # layout dim label of /tdsg/command
+
+
+@dataclass(frozen=True)
+class Decoded:
+    """The result of decoding one message: `value` is None when the message was rejected."""
+
+    value: np.ndarray | None  # float64 vector, or None on error
+    error: str = ""  # why the message was rejected, for a log line
+
+
+def _layout(msg: Float64MultiArray | Float32MultiArray, label: str, n: int) -> None:
+    dim = MultiArrayDimension()
+    dim.label = label
+    dim.size = n
+    dim.stride = n
+    msg.layout.dim = [dim]
+    msg.layout.data_offset = 0
+
+
+def to_float64_array(values: np.ndarray, label: str) -> Float64MultiArray:
+    """A 1-D float64 vector as Float64MultiArray with one layout dim named `label`."""
+    vec = np.ascontiguousarray(values, dtype=np.float64).ravel()
+    msg = Float64MultiArray()
+    _layout(msg, label, vec.size)
+    msg.data = array.array("d", vec.tobytes())
+    return msg
+
+
+def to_float32_array(values: np.ndarray, label: str) -> Float32MultiArray:
+    """A 1-D vector as Float32MultiArray (the subgoal direction) with one layout dim named `label`."""
+    vec = np.ascontiguousarray(values, dtype=np.float32).ravel()
+    msg = Float32MultiArray()
+    _layout(msg, label, vec.size)
+    msg.data = array.array("f", vec.tobytes())
+    return msg
+
+
+def from_array(msg: Float64MultiArray | Float32MultiArray, expected_len: int, what: str) -> Decoded:
+    """Decode a multi-array into a float64 vector of `expected_len` finite values, or say why not."""
+    data = msg.data
+    dtype = np.float32 if isinstance(data, array.array) and data.typecode == "f" else np.float64
+    if isinstance(data, array.array):
+        vec = np.frombuffer(data, dtype=dtype).astype(np.float64)
+    else:
+        vec = np.asarray(data, dtype=np.float64)
+    if vec.size != expected_len:
+        return Decoded(None, f"{what} has {vec.size} values, expected {expected_len}")
+    if not np.all(np.isfinite(vec)):
+        return Decoded(None, f"{what} contains NaN or Inf: {np.array2string(vec, precision=3)}")
+    return Decoded(vec)
+
+
+def pose_xy(pose_msg) -> Decoded:
+    """The (x, y) of a geometry_msgs/PoseStamped, rejecting NaN/Inf."""
+    p = pose_msg.pose.position
+    xy = np.array([p.x, p.y], dtype=np.float64)
+    if not np.all(np.isfinite(xy)):
+        return Decoded(None, f"goal pose position is not finite: ({p.x}, {p.y})")
+    return Decoded(xy)
