@@ -1,0 +1,98 @@
+"""`tdsg eval RUN`: success rate of a trained run on the env's 5-task suite or on random pairs."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "eval",
+        help="evaluate a trained run (success with 95%% intervals, eval.json, videos, Figure-4 plot)",
+        description=(
+            "Roll out the run's deterministic policy on a maze. --tasks suite: the env's 5 tasks "
+            "(OGBench's), --episodes episodes each; --tasks random: --episodes held-out (start, goal) "
+            "cell pairs at least 6 BFS cells apart, one episode each. Writes eval.json (suite) or "
+            "eval-random.json into the run directory, one GIF per task under videos/ and a "
+            "Figure-4-style plot under figures/."
+        ),
+    )
+    p.add_argument("run", help="run directory (runs/NAME) written by `tdsg train`")
+    p.add_argument("--env", default=None, help="env name, e.g. pointmaze-large (default: the run's env)")
+    p.add_argument("--episodes", type=int, default=50, help="suite: episodes per task; random: pairs (50)")
+    p.add_argument("--workers", type=int, default=2, help="worker processes for the episodes (2)")
+    p.add_argument("--tasks", choices=("suite", "random"), default="suite", help="task set (suite)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the random pairs and the reset noise (0)")
+    p.add_argument("--max-steps", type=int, default=None, help="step limit (default: 2000 giant, 1000 else)")
+    p.add_argument("--out", default=None, help="JSON path (default: RUN/eval.json or RUN/eval-random.json)")
+    p.add_argument("--no-render", action="store_true", help="skip the per-task GIFs")
+    p.add_argument("--no-figure", action="store_true", help="skip the Figure-4-style plot")
+    p.add_argument("--device", default="cpu", help="torch device for the policy (cpu)")
+    p.add_argument(
+        "--oracle",
+        action="store_true",
+        help="evaluate the noise-free BFS+PD waypoint controller instead (a reference upper bound; "
+        "RUN is then only the output directory; point mazes)",
+    )
+    p.set_defaults(func=_main)
+
+
+def _main(args: argparse.Namespace) -> int:
+    import functools
+    import json
+    import os
+    import sys
+    from pathlib import Path
+
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from tdsg_learning import evaluate
+
+    run = Path(args.run)
+    if args.oracle:
+        if not args.env:
+            print("tdsg eval: --oracle needs --env", file=sys.stderr)
+            return 2
+        factory = functools.partial(evaluate.OraclePolicy, args.env)
+    elif not (run / "config.json").exists():
+        print(f"tdsg eval: {run}/config.json not found (not a run directory)", file=sys.stderr)
+        return 2
+    else:
+        factory = functools.partial(evaluate.load_policy, str(run), args.device)
+    env_name = args.env or json.loads((run / "config.json").read_text()).get("env")
+    if not env_name:
+        print(f"tdsg eval: {run}/config.json names no env; pass --env", file=sys.stderr)
+        return 2
+    try:
+        import torch
+
+        torch.set_num_threads(int(os.environ.get("TDSG_NUM_THREADS", "1")))
+        report = evaluate.evaluate(
+            run,
+            env_name,
+            task_set=args.tasks,
+            episodes=args.episodes,
+            workers=args.workers,
+            seed=args.seed,
+            render=not args.no_render,
+            figure=not args.no_figure,
+            policy_factory=factory,
+            out=args.out,
+            max_steps=args.max_steps,
+        )
+    except (ValueError, FileNotFoundError, KeyError) as e:
+        print(f"tdsg eval: {e}", file=sys.stderr)
+        return 2
+    lo, hi = report["ci95"]
+    for tid, t in report["per_task"].items():
+        if args.tasks == "suite":
+            print(
+                f"task {tid} {tuple(t['start_cell'])}->{tuple(t['goal_cell'])}: "
+                f"{100 * t['success']:.0f}% ({t['successes']}/{t['episodes']})"
+            )
+    print(
+        f"{env_name} {args.tasks}: success {100 * report['success']:.1f}% "
+        f"[95% CI {100 * lo:.1f}-{100 * hi:.1f}] over {report['episodes']} episodes "
+        f"in {report['wall_s']:.0f} s"
+    )
+    print(f"wrote {report['path']}" + (f", figure {report['figure']}" if report.get("figure") else ""))
+    return 0
