@@ -13,7 +13,7 @@ import importlib
 import sys
 
 # Order is the order shown by `tdsg --help`.
-SUBCOMMANDS: list[str] = ["eval"]
+SUBCOMMANDS: list[str] = ["train", "eval"]
 
 
 def build_parser() -> argparse.ArgumentParser:

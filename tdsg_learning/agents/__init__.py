@@ -1,0 +1,11 @@
+"""Agents: one module per method, each with `Config`, `config_for`, `build_networks`, `stages`, `Policy`.
+
+The contract is written down in docs/INTERFACES.md ("Agents and trainer").
+`tdsg train --method NAME` and `tdsg_learning.policy.load` find a method's
+module as `tdsg_learning.agents.<NAME>`.
+"""
+
+from __future__ import annotations
+
+# Every method `tdsg train --method` accepts; a module tdsg_learning/agents/<name>.py each.
+METHODS: tuple[str, ...] = ("tdsg", "gcbc", "gciql", "gcivl", "hiql", "hilp", "hilp_plan")

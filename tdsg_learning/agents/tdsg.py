@@ -1,0 +1,522 @@
+"""TDSG: Temporal Distance-aware Subgoal Generation (the paper's Alg. 3), one file.
+
+Stages, in order:
+  psi           ψ by Eq. 4 (ensemble, target network, goals 0.625 future / 0.375 random)
+  precompute_h  h = ψ_0(s) for the whole dataset, on the training device
+  subgoals      the TD-aware candidate table of Alg. 1 (or nothing: fixed-step fallback)
+  vae           subgoal encoder/decoder, Eq. 6-7 (skipped when use_subgoal_vae is off)
+  anchors       Alg. 2 on h via tdsg_learning.anchors.select, and each state's nearest anchor
+  policies      high level (Eq. 8-10) and low level (Eq. 11, 13-16), updated together
+
+Ablations (Table 3), each with its fallback:
+  td_aware_sampling=False  → fixed-step subgoals s_{t+c}, c = fixed_subgoal_steps (HIQL's 25)
+  use_anchors=False        → the sampled subgoal itself (all dataset states are candidates)
+  use_subgoal_vae=False    → the high-level actor predicts h_sub directly in TD space
+Direction strategies for the low-level actor (Table 4): "policy" (Eq. 12/18, default),
+"dataset" (Eq. 17, the TD-aware sample), "uniform" (unit sphere).
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from tdsg_learning import presets, rundir
+from tdsg_learning.losses import awr_weights, expectile_loss, intrinsic_reward, unit
+from tdsg_learning.nets import MLP, GaussianHead, gaussian_log_prob, soft_update
+from tdsg_learning.policy import BasePolicy
+from tdsg_learning.sampling import GCDataset, GoalMix, TDSubgoalSampler
+from tdsg_learning.td_repr import build_psi, ensemble_value_loss, precompute, psi_loss
+from tdsg_learning.trainer import Stage
+from tdsg_learning.vae import SubgoalVAE
+
+DIRECTIONS = ("policy", "dataset", "uniform")
+
+
+@dataclass
+class Config:
+    # -- sizes (from the preset) ------------------------------------------------------------------
+    hidden: tuple[int, ...] = (512, 512, 512)  # every MLP: Linear-GELU-LayerNorm blocks (§7.2)
+    batch_size: int = 1024  # Table 5 (numeric)
+    lr: float = 3e-4  # Adam, every network
+    discount: float = 0.99  # γ for ψ, the high-level value and the low-level critics
+    target_tau: float = 0.005  # soft target update coefficient (Table 5)
+    compile: bool = False  # wrap the loss computations in torch.compile
+    # -- ψ: temporal distance representation (Eq. 3-4, §7.1) ----------------------------------------
+    psi_steps: int = 200_000
+    psi_dim: int = 32  # TD representation dimension (Table 5)
+    psi_ensemble: int = 2  # ensemble members (authors' code); h uses member 0
+    psi_expectile: float = 0.9  # τ_td
+    psi_expectile_sign: str = "td_error"  # "td_error" (Eq. 4) | "target_advantage" (authors' code)
+    psi_p_trajectory: float = 0.625  # geometric-future goals
+    psi_p_random: float = 0.375  # uniformly random goals
+    # -- TD-aware subgoal sampling (Alg. 1) ------------------------------------------------------------
+    td_aware_sampling: bool = True  # False: fixed-step subgoals (ablation)
+    subgoal_distance: float = 15.0  # d: target TD distance of a subgoal
+    subgoal_window: float = 5.0  # the window is (d − w, d + w)
+    subgoal_offsets: tuple[int, ...] | None = (
+        None  # None: any later state (paper); e.g. (20,40,60,80,100): code
+    )
+    subgoal_max_offset: int | None = None  # look at most this many steps ahead (None: to the trajectory end)
+    fixed_subgoal_steps: int = 25  # c for the fixed-step fallback
+    # -- subgoal encoder/decoder (Eq. 6-7) --------------------------------------------------------------
+    use_subgoal_vae: bool = True  # False: the high level predicts h_sub directly (ablation)
+    vae_steps: int = 200_000
+    z_dim: int = 10  # subgoal embedding dimension (Table 5)
+    vae_beta: float = 0.1  # KL weight β
+    vae_kappa: float = 0.8  # KL balancing κ (weight of the prior's term)
+    # -- anchors (Alg. 2) ---------------------------------------------------------------------------------
+    use_anchors: bool = True  # False: the TD-aware subgoal itself is the target (ablation)
+    anchor_delta: float = 20.0  # δ in TD units
+    anchor_method: str = "tdsg"  # "tdsg" (Alg. 2) | "kmeans1x" | "kmeans2x" (§6.4 comparison)
+    # -- high level (Eq. 8-10, §7.1) ------------------------------------------------------------------------
+    rl_steps: int = 500_000  # joint high + low steps (Alg. 3)
+    high_expectile: float = 0.7  # τ_high
+    high_beta: float = 5.0  # β_high
+    high_value_ensemble: int = 1  # "a single value function" (§7.2); 2 in the authors' code
+    high_expectile_sign: str = "td_error"  # as psi_expectile_sign
+    high_p_current: float = 0.2  # goal = the state itself
+    high_p_trajectory: float = 0.5  # goal = a Geom(1 − γ) future state
+    high_p_random: float = 0.3  # goal = a random dataset state
+    awr_max_weight: float = 100.0  # clip of exp(β·A)
+    # -- low level (Eq. 11, 13-16) ---------------------------------------------------------------------------
+    low_expectile: float = 0.9  # τ_low
+    low_beta: float = 10.0  # β_low
+    low_q_ensemble: int = 2  # Q members; V regresses on their min (IQL)
+    direction: str = "policy"  # actor's direction vector: "policy" | "dataset" | "uniform" (Table 4)
+    direction_sample: bool = True  # "policy": z ~ π^h (Eq. 12); False: π^h's mean (authors' code)
+
+    def __post_init__(self) -> None:
+        self.hidden = tuple(self.hidden)
+        if self.subgoal_offsets is not None:
+            self.subgoal_offsets = tuple(self.subgoal_offsets)
+        if self.direction not in DIRECTIONS:
+            raise ValueError(f"direction must be one of {DIRECTIONS}, got {self.direction!r}")
+        if self.anchor_method not in ("tdsg", "kmeans1x", "kmeans2x"):
+            raise ValueError(f"anchor_method must be tdsg|kmeans1x|kmeans2x, got {self.anchor_method!r}")
+        if self.subgoal_window <= 0 or self.subgoal_distance <= self.subgoal_window * 0:
+            raise ValueError("subgoal_window must be > 0 and subgoal_distance > 0")
+
+    @property
+    def psi_goals(self) -> GoalMix:
+        return GoalMix(0.0, self.psi_p_trajectory, self.psi_p_random, geometric=True)
+
+    @property
+    def high_goals(self) -> GoalMix:
+        return GoalMix(self.high_p_current, self.high_p_trajectory, self.high_p_random, geometric=True)
+
+
+def config_for(preset: str, env: str, **overrides: Any) -> Config:
+    """The resolved config for a preset and environment; keyword overrides replace fields."""
+    sc = presets.scale(preset)
+    hp = presets.env_hparams(env)
+    cfg = Config(
+        hidden=sc.hidden,
+        batch_size=sc.batch_size,
+        psi_steps=sc.psi_steps,
+        vae_steps=sc.vae_steps,
+        rl_steps=sc.rl_steps,
+        psi_expectile=hp.tau_td,
+        high_expectile=hp.tau_high,
+        low_expectile=hp.tau_low,
+        high_beta=hp.beta_high,
+        low_beta=hp.beta_low,
+        subgoal_distance=hp.subgoal_distance,
+        anchor_delta=hp.anchor_delta,
+    )
+    if preset == "cpu":
+        # Looking 200 steps ahead covers the window (d + w = 20 TD units ≈ 20-40 steps of
+        # motion) with margin; the full trajectory scan costs minutes on 2 cores.
+        cfg = dataclasses.replace(cfg, subgoal_max_offset=200)
+    bad = set(overrides) - {f.name for f in dataclasses.fields(Config)}
+    if bad:
+        raise ValueError(f"unknown TDSG config field(s): {', '.join(sorted(bad))}")
+    return dataclasses.replace(cfg, **overrides)
+
+
+def _high_out_dim(cfg: Config) -> int:
+    return cfg.z_dim if cfg.use_subgoal_vae else cfg.psi_dim
+
+
+def build_networks(cfg: Config, obs_dim: int, act_dim: int) -> dict[str, nn.Module]:
+    """Every network of TDSG, by name (the names key weights.safetensors)."""
+    d = cfg.psi_dim
+    psi = build_psi(obs_dim, cfg.hidden, d, cfg.psi_ensemble)
+    high_value = MLP(2 * d, cfg.hidden, 1, ensemble=cfg.high_value_ensemble)
+    low_q = MLP(obs_dim + act_dim + d, cfg.hidden, 1, ensemble=cfg.low_q_ensemble)
+    nets: dict[str, nn.Module] = {
+        "psi": psi,
+        "psi_target": copy.deepcopy(psi),
+        "high_value": high_value,
+        "high_value_target": copy.deepcopy(high_value),
+        "high_actor": GaussianHead(2 * d, cfg.hidden, _high_out_dim(cfg), state_dependent_std=False),
+        "low_q": low_q,
+        "low_q_target": copy.deepcopy(low_q),
+        "low_v": MLP(obs_dim + d, cfg.hidden, 1),
+        "low_actor": GaussianHead(obs_dim + d, cfg.hidden, act_dim, state_dependent_std=False),
+    }
+    if cfg.use_subgoal_vae:
+        nets["vae"] = SubgoalVAE(d, cfg.z_dim, cfg.hidden)
+    for k in ("psi_target", "high_value_target", "low_q_target"):
+        nets[k].requires_grad_(False)
+    return nets
+
+
+def _adam(cfg: Config, *modules: nn.Module) -> torch.optim.Adam:
+    params = [p for m in modules for p in m.parameters() if p.requires_grad]
+    return torch.optim.Adam(params, lr=cfg.lr)
+
+
+def _maybe_compile(fn, enabled: bool):
+    return torch.compile(fn, dynamic=False) if enabled else fn
+
+
+def _step(opt: torch.optim.Optimizer, loss: torch.Tensor) -> None:
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    opt.step()
+
+
+class _State:
+    """Data derived by the one-shot stages and read by later ones."""
+
+    def __init__(self) -> None:
+        self.sampler: TDSubgoalSampler | None = None
+        self.nearest_anchor: torch.Tensor | None = None  # dataset index of each state's nearest anchor
+        self.anchor_idx: torch.Tensor | None = None  # dataset indices of the anchors
+        self.anchor_result: Any = None
+
+
+def _subgoals(
+    cfg: Config, data: GCDataset, st: _State, idx: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Subgoal indices for states idx (TD-aware or fixed-step) and the in-window mask."""
+    if cfg.td_aware_sampling:
+        assert st.sampler is not None
+        return st.sampler.sample(idx)
+    return data.fixed_step_subgoals(idx, cfg.fixed_subgoal_steps), torch.ones_like(idx, dtype=torch.bool)
+
+
+def nearest_rows(points: torch.Tensor, centres: torch.Tensor, chunk: int = 65536) -> torch.Tensor:
+    """For each row of `points`, the index of the nearest row of `centres` (Euclidean), chunked."""
+    c2 = centres.square().sum(-1)
+    out = []
+    for i in range(0, points.shape[0], chunk):
+        p = points[i : i + chunk]
+        d = c2[None, :] - 2.0 * p @ centres.T  # ‖p‖² is constant per row
+        out.append(d.argmin(-1))
+    return torch.cat(out)
+
+
+def stages(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) -> list[Stage]:
+    st = _State()
+    obs, act = data.observations, data.actions
+    B = cfg.batch_size
+    psi, psi_t = nets["psi"], nets["psi_target"]
+    vae: SubgoalVAE | None = nets.get("vae")  # type: ignore[assignment]
+    hv, hv_t, ha = nets["high_value"], nets["high_value_target"], nets["high_actor"]
+    lq, lq_t, lv, la = nets["low_q"], nets["low_q_target"], nets["low_v"], nets["low_actor"]
+
+    # -- ψ ---------------------------------------------------------------------------------------------
+    psi_opt = _adam(cfg, psi)
+
+    def psi_sample() -> dict[str, torch.Tensor]:
+        idx = data.sample_indices(B)
+        goal = data.sample_goals(idx, cfg.psi_goals, cfg.discount)
+        return {"s": obs[idx], "s_next": obs[idx + 1], "g": obs[goal], "success": (idx == goal).float()}
+
+    psi_loss_fn = _maybe_compile(
+        lambda b: psi_loss(
+            psi,
+            psi_t,
+            b["s"],
+            b["s_next"],
+            b["g"],
+            b["success"],
+            cfg.discount,
+            cfg.psi_expectile,
+            cfg.psi_expectile_sign,
+        ),
+        cfg.compile,
+    )
+
+    def psi_update(b: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        loss, info = psi_loss_fn(b)
+        _step(psi_opt, loss)
+        soft_update(psi_t, psi, cfg.target_tau)
+        return info
+
+    # -- precompute h and the subgoal table -------------------------------------------------------
+    def run_precompute() -> dict[str, Any]:
+        data.h = precompute(psi, obs, member=0)
+        step = (data.h[data.valid + 1] - data.h[data.valid]).norm(dim=-1)
+        return {
+            "states": data.size,
+            "h_dim": int(data.h.shape[1]),
+            "mean_step_distance": float(step.mean()),
+            "max_step_distance": float(step.max()),
+        }
+
+    def run_subgoals() -> dict[str, Any]:
+        if not cfg.td_aware_sampling:
+            return {"mode": f"fixed-step c={cfg.fixed_subgoal_steps}"}
+        assert data.h is not None
+        st.sampler = TDSubgoalSampler(
+            data,
+            data.h,
+            cfg.subgoal_distance - cfg.subgoal_window,
+            cfg.subgoal_distance + cfg.subgoal_window,
+            max_offset=cfg.subgoal_max_offset,
+            offsets=cfg.subgoal_offsets,
+        )
+        s = st.sampler.stats
+        return {
+            "mode": "td-aware" + (f" offsets={list(cfg.subgoal_offsets)}" if cfg.subgoal_offsets else ""),
+            "states_with_candidate": s.states_with_candidate,
+            "mean_candidates": s.mean_candidates,
+            "pairs": s.pairs,
+        }
+
+    # -- VAE ----------------------------------------------------------------------------------------------
+    out: list[Stage] = [
+        Stage("psi", cfg.psi_steps, psi_sample, psi_update, optimizers={"adam": psi_opt}),
+        Stage("precompute_h", run=run_precompute),
+        Stage("subgoals", run=run_subgoals),
+    ]
+    if vae is not None:
+        vae_opt = _adam(cfg, vae)
+
+        def vae_sample() -> dict[str, torch.Tensor]:
+            assert data.h is not None
+            idx = data.sample_indices(B)
+            sub, inside = _subgoals(cfg, data, st, idx)
+            goal = data.sample_goals(idx, cfg.high_goals, cfg.discount)
+            return {"h_t": data.h[idx], "h_sub": data.h[sub], "h_g": data.h[goal], "inside": inside}
+
+        vae_loss_fn = _maybe_compile(
+            lambda b: vae.loss(b["h_t"], b["h_sub"], b["h_g"], cfg.vae_beta, cfg.vae_kappa, data.generator),
+            cfg.compile,
+        )
+
+        def vae_update(b: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+            loss, info = vae_loss_fn(b)
+            _step(vae_opt, loss)
+            info["subgoal_in_window"] = b["inside"].float().mean()
+            return info
+
+        out.append(Stage("vae", cfg.vae_steps, vae_sample, vae_update, optimizers={"adam": vae_opt}))
+
+    # -- anchors ------------------------------------------------------------------------------------------
+    def run_anchors() -> dict[str, Any]:
+        assert data.h is not None
+        if not cfg.use_anchors:
+            st.nearest_anchor = torch.arange(data.size, device=data.device)
+            st.anchor_idx = None
+            return {"mode": "all states (anchors off)"}
+        from tdsg_learning import anchors
+
+        res = anchors.build(
+            data.h.cpu().numpy(),
+            anchors.AnchorConfig(cfg.anchor_method, cfg.anchor_delta),
+            device=str(data.device),
+        )
+        st.anchor_result = res
+        idx = torch.as_tensor(res.indices, dtype=torch.int64, device=data.device)
+        st.anchor_idx = idx
+        st.nearest_anchor = idx[nearest_rows(data.h, data.h[idx])]
+        cover = (data.h - data.h[st.nearest_anchor]).norm(dim=-1)
+        summary = {k: v for k, v in res.summary().items() if isinstance(v, int | float | str)}
+        return {
+            **summary,
+            "max_nearest_distance": float(cover.max()),
+            "mean_nearest_distance": float(cover.mean()),
+        }
+
+    def anchor_artifacts(run_dir: Path) -> None:
+        if st.anchor_idx is None:
+            return
+        assert data.h is not None
+        from tdsg_learning import anchors
+
+        i = st.anchor_idx
+        anchors.save(
+            run_dir / rundir.ANCHORS,
+            st.anchor_result,
+            observations=obs[i].cpu().numpy(),
+            h=data.h[i].cpu().numpy(),
+        )
+
+    out.append(Stage("anchors", run=run_anchors, artifacts=anchor_artifacts))
+
+    # -- high + low level -----------------------------------------------------------------------------------
+    rl_opt = _adam(cfg, hv, ha, lq, lv, la)
+    d = cfg.psi_dim
+
+    def rl_sample() -> dict[str, torch.Tensor]:
+        assert data.h is not None and st.nearest_anchor is not None
+        h = data.h
+        idx = data.sample_indices(B)
+        goal = data.sample_goals(idx, cfg.high_goals, cfg.discount)
+        sub, inside = _subgoals(cfg, data, st, idx)
+        sub_a = st.nearest_anchor[sub]
+        rnd = data.sample_random_states(B)
+        b = {
+            "s": obs[idx],
+            "a": act[idx],
+            "s_next": obs[idx + 1],
+            "h_t": h[idx],
+            "h_next": h[idx + 1],
+            "h_g": h[goal],
+            "h_sub": h[sub],
+            "h_sub_a": h[sub_a],
+            "h_rand": h[rnd],
+            "success": (idx == goal).float(),
+            "inside": inside,
+        }
+        if cfg.direction == "uniform":
+            b["dir_uniform"] = data.uniform_directions(B, d)
+        if cfg.direction == "policy" and cfg.direction_sample:
+            b["eps"] = torch.randn(B, _high_out_dim(cfg), generator=data.generator, device=data.device)
+        return b
+
+    def rl_loss(b: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        h_t, h_g = b["h_t"], b["h_g"]
+        # High-level value, Eq. 10: reward on environment states (the goal is the state itself).
+        hg_in = torch.cat([h_t, h_g], -1)
+        with torch.no_grad():
+            nv_t = hv_t(torch.cat([b["h_next"], h_g], -1)).squeeze(-1)
+            v_t = hv_t(hg_in).squeeze(-1)
+        v = hv(hg_in).squeeze(-1)
+        success = b["success"]
+        loss_hv = ensemble_value_loss(
+            v,
+            nv_t,
+            v_t,
+            success - 1.0,
+            1.0 - success,
+            cfg.discount,
+            cfg.high_expectile,
+            cfg.high_expectile_sign,
+        )
+        # High-level actor, Eq. 8-9: AWR toward the posterior z of the nearest anchor.
+        with torch.no_grad():
+            adv_h = hv(torch.cat([b["h_sub_a"], h_g], -1)).squeeze(-1).mean(0) - v.detach().mean(0)
+            w_h = awr_weights(adv_h, cfg.high_beta, cfg.awr_max_weight)
+            target = vae.encode(h_t, b["h_sub_a"], h_g)[0] if vae is not None else b["h_sub_a"]
+        mean_h, log_std_h = ha(hg_in)
+        loss_ha = -(w_h * gaussian_log_prob(target, mean_h, log_std_h)).mean()
+        # Low-level critics, Eq. 15-16, directions toward random dataset states (§7.1), reward Eq. 11.
+        s, a, s_next = b["s"], b["a"], b["s_next"]
+        dir_c = unit(b["h_rand"] - h_t)
+        r = intrinsic_reward(h_t, b["h_next"], dir_c)
+        sa_in = torch.cat([s, a, dir_c], -1)
+        with torch.no_grad():
+            q_target_v = lq_t(sa_in).squeeze(-1).min(0).values
+            v_next = lv(torch.cat([s_next, dir_c], -1)).squeeze(-1)
+        v_l = lv(torch.cat([s, dir_c], -1)).squeeze(-1)
+        loss_lv = expectile_loss(q_target_v - v_l, cfg.low_expectile).mean()
+        q = lq(sa_in).squeeze(-1)
+        loss_lq = (r + cfg.discount * v_next - q).square().mean(-1).sum()
+        # Low-level actor, Eq. 13-14, with the direction strategy of Table 4.
+        with torch.no_grad():
+            if cfg.direction == "policy":
+                m, ls = mean_h.detach(), log_std_h.detach()
+                out_h = m + torch.exp(ls) * b["eps"] if cfg.direction_sample else m
+                h_hat = vae.decode(out_h, h_t, h_g) if vae is not None else out_h
+                dir_a = unit(h_hat - h_t)
+            elif cfg.direction == "dataset":
+                dir_a = unit(b["h_sub"] - h_t)
+            else:
+                dir_a = b["dir_uniform"]
+            sa_a = torch.cat([s, a, dir_a], -1)
+            adv_l = lq_t(sa_a).squeeze(-1).min(0).values - lv(torch.cat([s, dir_a], -1)).squeeze(-1)
+            w_l = awr_weights(adv_l, cfg.low_beta, cfg.awr_max_weight)
+        mean_l, log_std_l = la(torch.cat([s, dir_a], -1))
+        loss_la = -(w_l * gaussian_log_prob(a, mean_l, log_std_l)).mean()
+        loss = loss_hv + loss_ha + loss_lv + loss_lq + loss_la
+        info = {
+            "high_value_loss": loss_hv.detach(),
+            "high_actor_loss": loss_ha.detach(),
+            "low_v_loss": loss_lv.detach(),
+            "low_q_loss": loss_lq.detach(),
+            "low_actor_loss": loss_la.detach(),
+            "high_adv": adv_h.mean(),
+            "high_v": v.detach().mean(),
+            "low_adv": adv_l.mean(),
+            "intrinsic_reward": r.detach().mean(),
+            "low_actor_mse": (mean_l.detach() - a).square().mean(),
+        }
+        return loss, info
+
+    rl_loss_fn = _maybe_compile(rl_loss, cfg.compile)
+
+    def rl_update(b: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        loss, info = rl_loss_fn(b)
+        _step(rl_opt, loss)
+        soft_update(hv_t, hv, cfg.target_tau)
+        soft_update(lq_t, lq, cfg.target_tau)
+        info["subgoal_in_window"] = b["inside"].float().mean()
+        return info
+
+    out.append(Stage("policies", cfg.rl_steps, rl_sample, rl_update, optimizers={"adam": rl_opt}))
+    return out
+
+
+class Policy(BasePolicy):
+    """A trained TDSG run: subgoal(obs, goal) → unit TD direction (Eq. 12/18, decoder mean), act → action."""
+
+    method = "tdsg"
+
+    def __init__(self, run_dir: str | Path, record: dict[str, Any], device: str = "cpu") -> None:
+        super().__init__(run_dir, record, device)
+        cfg = Config(**record["config"])
+        self.config = cfg
+        nets = build_networks(cfg, self.obs_dim, self.act_dim)
+        keep = ["psi", "high_actor", "low_actor"] + (["vae"] if cfg.use_subgoal_vae else [])
+        nets = {k: nets[k] for k in keep}
+        rundir.load_weights(self.run_dir / rundir.WEIGHTS, nets)
+        self.psi = nets["psi"].member(0).to(self.device).eval()  # type: ignore[union-attr]
+        self.high_actor = nets["high_actor"].to(self.device).eval()
+        self.low_actor = nets["low_actor"].to(self.device).eval()
+        self.vae = nets["vae"].to(self.device).eval() if cfg.use_subgoal_vae else None
+        self.cond_dim = cfg.psi_dim
+        path = self.run_dir / rundir.ANCHORS
+        if path.exists():
+            with np.load(path, allow_pickle=False) as z:
+                self.anchor_observations = z["observations"].astype(np.float32)
+                self._anchor_h = torch.as_tensor(z["h"], device=self.device)
+        else:
+            self.anchor_observations = None
+            self._anchor_h = None
+
+    def _subgoal_h(self, obs: torch.Tensor, goal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        n = obs.shape[0]
+        hh = self.psi(torch.cat([obs, goal], 0))
+        h_t, h_g = hh[:n], hh[n:]
+        out = self.high_actor.trunk(torch.cat([h_t, h_g], -1))  # the deterministic mean
+        h_hat = self.vae.decode(out, h_t, h_g) if self.vae is not None else out
+        return h_t, h_hat
+
+    @torch.inference_mode()
+    def _subgoal(self, obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        h_t, h_hat = self._subgoal_h(obs, goal)
+        return unit(h_hat - h_t)
+
+    @torch.inference_mode()
+    def _act(self, obs: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        return self.low_actor.trunk(torch.cat([obs, cond], -1)).clamp(-1.0, 1.0)
+
+    @torch.inference_mode()
+    def _subgoal_observation(self, obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor | None:
+        if self._anchor_h is None or self.anchor_observations is None:
+            return None
+        _, h_hat = self._subgoal_h(obs, goal)
+        k = nearest_rows(h_hat, self._anchor_h)
+        return torch.as_tensor(self.anchor_observations, device=self.device)[k]

@@ -1,0 +1,152 @@
+"""Networks: MLPs whose ensemble members run as one batched computation.
+
+Every network in TDSG (and the baselines) is the same shape (paper §7.2):
+fully connected layers with GELU and LayerNorm. An ensemble of E members
+keeps its weights stacked as [E, in, out] and evaluates all members with one
+`torch.baddbmm` per layer, so a 2-member value costs one kernel per layer
+instead of two Python-level module calls.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+class MLP(nn.Module):
+    """Linear → GELU → LayerNorm blocks (the final layer is plain linear unless `activate_final`).
+
+    `ensemble=None` gives an ordinary MLP mapping [..., in] → [..., out].
+    `ensemble=E` maps [B, in] (shared input) or [E, B, in] (per-member input)
+    to [E, B, out].
+    """
+
+    def __init__(
+        self,
+        in_dim: int,
+        hidden: tuple[int, ...],
+        out_dim: int,
+        ensemble: int | None = None,
+        layer_norm: bool = True,
+        activate_final: bool = False,
+    ) -> None:
+        super().__init__()
+        self.ensemble = ensemble
+        self.layer_norm = layer_norm
+        self.activate_final = activate_final
+        dims = [in_dim, *hidden, out_dim]
+        e = ensemble or 1
+        self.weights = nn.ParameterList()
+        self.biases = nn.ParameterList()
+        self.ln_weights = nn.ParameterList()
+        self.ln_biases = nn.ParameterList()
+        for i, (d_in, d_out) in enumerate(zip(dims[:-1], dims[1:], strict=True)):
+            # Xavier-uniform weights, zero biases (the usual offline-RL initialisation).
+            bound = math.sqrt(6.0 / (d_in + d_out))
+            self.weights.append(nn.Parameter(torch.empty(e, d_in, d_out).uniform_(-bound, bound)))
+            self.biases.append(nn.Parameter(torch.zeros(e, 1, d_out)))
+            normed = layer_norm and (i < len(dims) - 2 or activate_final)
+            if normed:
+                self.ln_weights.append(nn.Parameter(torch.ones(e, 1, d_out)))
+                self.ln_biases.append(nn.Parameter(torch.zeros(e, 1, d_out)))
+        self.n_layers = len(dims) - 1
+
+    def member(self, i: int) -> MLP:
+        """A plain (non-ensemble) MLP holding a copy of member i's weights."""
+        if self.ensemble is None:
+            raise ValueError("member() needs an ensemble MLP")
+        dims = [self.weights[0].shape[1]] + [w.shape[2] for w in self.weights]
+        net = MLP(dims[0], tuple(dims[1:-1]), dims[-1], None, self.layer_norm, self.activate_final)
+        with torch.no_grad():
+            for src, dst in (
+                (self.weights, net.weights),
+                (self.biases, net.biases),
+                (self.ln_weights, net.ln_weights),
+                (self.ln_biases, net.ln_biases),
+            ):
+                for a, b in zip(src, dst, strict=True):
+                    b.copy_(a[i : i + 1])
+        return net.to(self.weights[0].device)
+
+    def _activated(self, i: int) -> bool:
+        return i < self.n_layers - 1 or self.activate_final
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.ensemble is None:
+            lead = x.shape[:-1]
+            y = x.reshape(-1, x.shape[-1])
+            for i in range(self.n_layers):
+                y = torch.addmm(self.biases[i][0], y, self.weights[i][0])
+                if self._activated(i):
+                    y = F.gelu(y)
+                    if self.layer_norm:
+                        y = F.layer_norm(y, y.shape[-1:], self.ln_weights[i][0, 0], self.ln_biases[i][0, 0])
+            return y.reshape(*lead, y.shape[-1])
+        e = self.ensemble
+        y = x.unsqueeze(0).expand(e, *x.shape) if x.dim() == 2 else x
+        if y.shape[0] != e:
+            raise ValueError(f"ensemble input has {y.shape[0]} members, expected {e}")
+        for i in range(self.n_layers):
+            y = torch.baddbmm(self.biases[i], y, self.weights[i])
+            if self._activated(i):
+                y = F.gelu(y)
+                if self.layer_norm:
+                    y = F.layer_norm(y, y.shape[-1:]) * self.ln_weights[i] + self.ln_biases[i]
+        return y
+
+
+class GaussianHead(nn.Module):
+    """Diagonal Gaussian on top of an MLP trunk.
+
+    `state_dependent_std=False` (the OGBench/HIQL actor default) learns one
+    log-std vector shared by all inputs; True predicts it (VAE encoders).
+    log-std is clipped to [log_std_min, log_std_max].
+    """
+
+    def __init__(
+        self,
+        in_dim: int,
+        hidden: tuple[int, ...],
+        out_dim: int,
+        state_dependent_std: bool,
+        log_std_min: float = -5.0,
+        log_std_max: float = 2.0,
+    ) -> None:
+        super().__init__()
+        self.out_dim = out_dim
+        self.state_dependent_std = state_dependent_std
+        self.log_std_min = log_std_min
+        self.log_std_max = log_std_max
+        self.trunk = MLP(in_dim, hidden, 2 * out_dim if state_dependent_std else out_dim)
+        if not state_dependent_std:
+            self.log_std = nn.Parameter(torch.zeros(out_dim))
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Return (mean, log_std), both [..., out_dim]."""
+        y = self.trunk(x)
+        if self.state_dependent_std:
+            mean, log_std = y.split(self.out_dim, dim=-1)
+        else:
+            mean, log_std = y, self.log_std.expand_as(y)
+        return mean, log_std.clamp(self.log_std_min, self.log_std_max)
+
+
+def gaussian_log_prob(x: torch.Tensor, mean: torch.Tensor, log_std: torch.Tensor) -> torch.Tensor:
+    """log N(x; mean, diag(exp(log_std)²)) summed over the last dimension."""
+    z = (x - mean) * torch.exp(-log_std)
+    return (-0.5 * z.square() - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+
+
+@torch.no_grad()
+def soft_update(target: nn.Module, online: nn.Module, tau: float) -> None:
+    """target ← (1 − tau)·target + tau·online, in place, for every parameter."""
+    t_params = list(target.parameters())
+    o_params = list(online.parameters())
+    torch._foreach_lerp_(t_params, o_params, tau)
+
+
+def count_parameters(module: nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters())

@@ -1,0 +1,94 @@
+"""`tdsg train`: train a method (TDSG or a baseline) on a dataset into a run directory."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from typing import Any
+
+
+def _parse_override(text: str) -> tuple[str, Any]:
+    if "=" not in text:
+        raise argparse.ArgumentTypeError(f"--set expects KEY=VALUE, got {text!r}")
+    key, raw = text.split("=", 1)
+    try:
+        value = json.loads(raw)
+    except json.JSONDecodeError:
+        value = raw  # a bare string such as direction=dataset
+    return key.strip(), value
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "train",
+        help="train TDSG or a baseline offline on a dataset",
+        description=(
+            "Train a goal-reaching policy offline. TDSG runs its stages in order (ψ → h → TD-aware "
+            "subgoal table → subgoal VAE → anchors → high/low policies), each with a progress bar; "
+            "metrics go to OUT/metrics.csv and OUT/tb, checkpoints to OUT/checkpoints. "
+            "--resume continues from the last checkpoint to the same result a straight run gives."
+        ),
+    )
+    p.add_argument(
+        "--dataset", required=True, help="dataset file (.npz, OGBench .npz, D4RL .hdf5, Minari dir)"
+    )
+    p.add_argument("--env", required=True, help="environment name, e.g. pointmaze-medium")
+    p.add_argument(
+        "--preset",
+        default="cpu",
+        choices=["paper", "cpu", "tiny"],
+        help="compute budget: paper (Table 5), cpu (≤ 30 min on 2 cores), tiny (tests)",
+    )
+    p.add_argument("--out", required=True, help="run directory to create (e.g. runs/NAME)")
+    p.add_argument(
+        "--method", default="tdsg", help="tdsg (default), gcbc, gciql, gcivl, hiql, hilp, hilp_plan"
+    )
+    p.add_argument("--device", default="cpu", help="cpu or cuda (the dataset is moved onto it)")
+    p.add_argument("--seed", type=int, default=0, help="seed for initialisation and batch sampling")
+    p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoints/latest.pt")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        type=_parse_override,
+        metavar="KEY=VALUE",
+        help="override a config field (JSON value), e.g. --set use_anchors=false",
+    )
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import torch
+
+    from tdsg_learning import dataset as dataset_lib
+    from tdsg_learning import presets, trainer
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    if args.device.startswith("cuda") and not torch.cuda.is_available():
+        raise SystemExit("--device cuda: no CUDA device available to torch")
+    agent = trainer.agent_module(args.method)
+    config = agent.config_for(args.preset, args.env, **dict(args.overrides))
+    data = dataset_lib.load(args.dataset)
+    sc = presets.scale(args.preset)
+    opts = trainer.TrainOptions(
+        log_every=sc.log_every, checkpoint_every=sc.checkpoint_every, progress=not args.no_progress
+    )
+    out = trainer.train(
+        args.out,
+        args.method,
+        config,
+        data,
+        args.env,
+        args.preset,
+        device=args.device,
+        seed=args.seed,
+        resume=args.resume,
+        options=opts,
+        dataset_path=str(args.dataset),
+    )
+    print(f"run directory: {out}")
+    return 0
