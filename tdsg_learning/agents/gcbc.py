@@ -1,0 +1,110 @@
+"""GCBC: goal-conditioned behavioural cloning (the flat imitation baseline of HIQL/OGBench).
+
+The actor π(a | s, g) maximises log π(a_t | s_t, g) with g a later state of
+the same trajectory (hindsight relabelling), uniform over the rest of the
+trajectory, as OGBench's gcbc.py (actor_p_trajgoal = 1, actor_geom_sample =
+False). OGBench uses the same goals for its stitch datasets.
+
+Defaults follow OGBench's gcbc.py: lr 3e-4, batch 1024, 3×512 MLP,
+state-independent constant std (const_std: log σ = 0, only the mean is fit;
+the policy acts with the mean).
+
+Deviations: the MLP is this project's Linear-GELU-LayerNorm block for every
+network (the TDSG paper §7.2 configures baselines with the same layers);
+OGBench's actor MLP has no LayerNorm. Sizes and step counts come from the
+preset (`cpu` trains smaller networks for fewer steps than OGBench's 1M).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from tdsg_learning import rundir
+from tdsg_learning.agents import _baseline as bl
+from tdsg_learning.nets import GaussianHead, gaussian_log_prob
+from tdsg_learning.policy import BasePolicy
+from tdsg_learning.sampling import GCDataset
+from tdsg_learning.trainer import Stage
+
+
+@dataclass
+class Config:
+    hidden: tuple[int, ...] = (512, 512, 512)  # actor MLP widths
+    batch_size: int = 1024  # transitions per step
+    lr: float = 3e-4  # Adam
+    steps: int = 1_000_000  # gradient steps (OGBench's default; presets set fewer)
+    discount: float = 0.99  # only used by geometric goal sampling
+    const_std: bool = True  # fixed unit std: the loss fits the mean only (OGBench const_std)
+    actor_p_current: float = 0.0  # goal = the state itself
+    actor_p_trajectory: float = 1.0  # goal = a later state of the same trajectory
+    actor_p_random: float = 0.0  # goal = a random dataset state
+    actor_geom_sample: bool = False  # False: uniform over the rest of the trajectory; True: Geom(1 − γ)
+
+    def __post_init__(self) -> None:
+        self.hidden = tuple(self.hidden)
+
+
+def config_for(preset: str, env: str, **overrides: Any) -> Config:
+    return bl.resolve(Config, "gcbc", preset, env, overrides)
+
+
+def build_networks(cfg: Config, obs_dim: int, act_dim: int) -> dict[str, nn.Module]:
+    actor = GaussianHead(2 * obs_dim, cfg.hidden, act_dim, state_dependent_std=False)
+    if cfg.const_std:
+        actor.log_std.requires_grad_(False)
+    return {"actor": actor}
+
+
+def actor_loss(
+    actor: GaussianHead, s: torch.Tensor, a: torch.Tensor, g: torch.Tensor
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """−log π(a | s, g) averaged over the batch."""
+    mean, log_std = actor(torch.cat([s, g], -1))
+    log_prob = gaussian_log_prob(a, mean, log_std)
+    loss = -log_prob.mean()
+    return loss, {"actor_loss": loss.detach(), "mse": (mean.detach() - a).square().mean()}
+
+
+def stages(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) -> list[Stage]:
+    actor = nets["actor"]
+    opt = bl.adam(cfg.lr, actor)
+    mix = bl.goal_mix(cfg.actor_p_current, cfg.actor_p_trajectory, cfg.actor_p_random, cfg.actor_geom_sample)
+    obs, act = data.observations, data.actions
+
+    def sample() -> dict[str, torch.Tensor]:
+        idx = data.sample_indices(cfg.batch_size)
+        goal = data.sample_goals(idx, mix, cfg.discount)
+        return {"s": obs[idx], "a": act[idx], "g": obs[goal]}
+
+    def update(b: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        loss, info = actor_loss(actor, b["s"], b["a"], b["g"])  # type: ignore[arg-type]
+        bl.step(opt, loss)
+        return info
+
+    return [Stage("actor", cfg.steps, sample, update, optimizers={"adam": opt})]
+
+
+class Policy(BasePolicy):
+    """π(a | s, g) with the mean action; the conditioning vector is the goal observation."""
+
+    method = "gcbc"
+
+    def __init__(self, run_dir: str | Path, record: dict[str, Any], device: str = "cpu") -> None:
+        super().__init__(run_dir, record, device)
+        cfg = Config(**record["config"])
+        nets = build_networks(cfg, self.obs_dim, self.act_dim)
+        rundir.load_weights(self.run_dir / rundir.WEIGHTS, nets)
+        self.actor = nets["actor"].to(self.device).eval()
+
+    @torch.inference_mode()
+    def _subgoal(self, obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        return goal
+
+    @torch.inference_mode()
+    def _act(self, obs: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        return self.actor.trunk(torch.cat([obs, cond], -1)).clamp(-1.0, 1.0)

@@ -1,0 +1,189 @@
+"""GC-IQL: goal-conditioned implicit Q-learning (OGBench's gciql.py; IQL, Kostrikov et al. 2022).
+
+Critics: Q(s, a, g) (2-member ensemble, target network) and V(s, g).
+V regresses on min_i Q̄_i(s, a, g) with the expectile loss; Q regresses on
+r + γ·mask·V(s′, g) (r = 0 at the goal, −1 elsewhere, mask 0 at the goal).
+Actor, `actor_loss`:
+  "ddpgbc" (OGBench's default): −Q(s, μ(s, g), g)/mean|Q| − α·log π(a | s, g)
+  "awr": exp(α·(min_i Q̄_i(s, a, g) − V(s, g))) clipped at 100, times log π(a | s, g).
+
+Defaults (OGBench gciql.py + hyperparameters.sh for pointmaze): expectile 0.9,
+actor_loss ddpgbc with α = 0.003 (pointmaze; OGBench uses 0.3 for antmaze),
+γ = 0.99 (0.995 on giant mazes), τ = 0.005, value goals 0.2 current / 0.5
+geometric future / 0.3 random, actor goals uniform future; stitch datasets:
+actor_p_trajectory = actor_p_random = 0.5 (passed by the bench configs).
+
+Deviations: LayerNorm in the actor MLP too (TDSG paper §7.2); preset sizes and
+step counts; the AWR variant is offered because the TDSG paper's GC-IQL
+baseline comes from HIQL's code, whose actors are AWR.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from tdsg_learning import rundir
+from tdsg_learning.agents import _baseline as bl
+from tdsg_learning.losses import awr_weights, expectile_loss
+from tdsg_learning.nets import MLP, GaussianHead, gaussian_log_prob, soft_update
+from tdsg_learning.policy import BasePolicy
+from tdsg_learning.sampling import GCDataset
+from tdsg_learning.trainer import Stage
+
+ACTOR_LOSSES = ("ddpgbc", "awr")
+
+
+@dataclass
+class Config:
+    hidden: tuple[int, ...] = (512, 512, 512)  # every MLP
+    batch_size: int = 1024  # transitions per step
+    lr: float = 3e-4  # Adam, all networks
+    steps: int = 1_000_000  # gradient steps (presets set fewer)
+    discount: float = 0.99  # γ (0.995 on giant mazes; config_for applies it)
+    target_tau: float = 0.005  # soft update of the Q target
+    expectile: float = 0.9  # V expectile τ
+    actor_loss: str = "ddpgbc"  # "ddpgbc" (OGBench default) | "awr"
+    alpha: float = 0.003  # ddpgbc: BC weight α (OGBench pointmaze); awr: inverse temperature
+    awr_max_weight: float = 100.0  # clip of exp(α·A) for "awr"
+    const_std: bool = True  # fixed unit actor std (OGBench const_std)
+    value_p_current: float = 0.2  # critic goals: the state itself
+    value_p_trajectory: float = 0.5  # critic goals: Geom(1 − γ) future state
+    value_p_random: float = 0.3  # critic goals: random dataset state
+    actor_p_current: float = 0.0  # actor goals: the state itself
+    actor_p_trajectory: float = 1.0  # actor goals: later state of the trajectory (stitch: 0.5)
+    actor_p_random: float = 0.0  # actor goals: random state (stitch: 0.5)
+    actor_geom_sample: bool = False  # actor goals uniform over the rest of the trajectory
+
+    def __post_init__(self) -> None:
+        self.hidden = tuple(self.hidden)
+        if self.actor_loss not in ACTOR_LOSSES:
+            raise ValueError(f"actor_loss must be one of {ACTOR_LOSSES}, got {self.actor_loss!r}")
+
+
+def config_for(preset: str, env: str, **overrides: Any) -> Config:
+    return bl.resolve(Config, "gciql", preset, env, overrides)
+
+
+def build_networks(cfg: Config, obs_dim: int, act_dim: int) -> dict[str, nn.Module]:
+    q = MLP(2 * obs_dim + act_dim, cfg.hidden, 1, ensemble=2)
+    actor = GaussianHead(2 * obs_dim, cfg.hidden, act_dim, state_dependent_std=False)
+    if cfg.const_std:
+        actor.log_std.requires_grad_(False)
+    return {
+        "q": q,
+        "q_target": bl.frozen(copy.deepcopy(q)),
+        "v": MLP(2 * obs_dim, cfg.hidden, 1),
+        "actor": actor,
+    }
+
+
+def critic_losses(
+    q: MLP, q_t: MLP, v: MLP, b: dict[str, torch.Tensor], cfg: Config
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """IQL: V ← expectile of min Q̄; Q ← r + γ·mask·V(s′, g)."""
+    s, a, s_next, g = b["s"], b["a"], b["s_next"], b["vg"]
+    sag = torch.cat([s, a, g], -1)
+    with torch.no_grad():
+        q_min_t = q_t(sag).squeeze(-1).min(0).values
+        target = b["reward"] + cfg.discount * b["mask"] * v(torch.cat([s_next, g], -1)).squeeze(-1)
+    v_s = v(torch.cat([s, g], -1)).squeeze(-1)
+    loss_v = expectile_loss(q_min_t - v_s, cfg.expectile).mean()
+    qs = q(sag).squeeze(-1)
+    loss_q = (qs - target).square().mean(-1).sum()
+    return loss_v + loss_q, {
+        "v_loss": loss_v.detach(),
+        "q_loss": loss_q.detach(),
+        "v_mean": v_s.detach().mean(),
+        "q_mean": qs.detach().mean(),
+    }
+
+
+def actor_loss(
+    q: MLP, q_t: MLP, v: MLP, actor: GaussianHead, b: dict[str, torch.Tensor], cfg: Config
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    s, a, g = b["s"], b["a"], b["ag"]
+    mean, log_std = actor(torch.cat([s, g], -1))
+    log_prob = gaussian_log_prob(a, mean, log_std)
+    if cfg.actor_loss == "ddpgbc":
+        # Gradient flows into the actor through Q (whose own parameters this loss does not train:
+        # the shared optimizer step sees their gradient, so it is computed on detached copies).
+        q_pi = _q_frozen(q, torch.cat([s, mean.clamp(-1.0, 1.0), g], -1)).min(0).values.squeeze(-1)
+        lam = 1.0 / q_pi.detach().abs().mean().clamp(min=1e-6)
+        q_term = -(lam * q_pi).mean()
+        bc = -(cfg.alpha * log_prob).mean()
+        loss = q_term + bc
+        info = {"actor_q_loss": q_term.detach(), "actor_bc_loss": bc.detach()}
+    else:
+        with torch.no_grad():
+            adv = q_t(torch.cat([s, a, g], -1)).squeeze(-1).min(0).values - v(torch.cat([s, g], -1)).squeeze(
+                -1
+            )
+            w = awr_weights(adv, cfg.alpha, cfg.awr_max_weight)
+        loss = -(w * log_prob).mean()
+        info = {"adv": adv.mean()}
+    return loss, {"actor_loss": loss.detach(), "mse": (mean.detach() - a).square().mean(), **info}
+
+
+def _q_frozen(q: MLP, x: torch.Tensor) -> torch.Tensor:
+    """Q(x) with Q's parameters treated as constants (gradient only w.r.t. x)."""
+    params = {k: p.detach() for k, p in q.named_parameters()}
+    return torch.func.functional_call(q, params, (x,))
+
+
+def stages(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) -> list[Stage]:
+    q, q_t, v, actor = nets["q"], nets["q_target"], nets["v"], nets["actor"]
+    opt = bl.adam(cfg.lr, q, v, actor)
+    vmix = bl.goal_mix(cfg.value_p_current, cfg.value_p_trajectory, cfg.value_p_random, True)
+    amix = bl.goal_mix(cfg.actor_p_current, cfg.actor_p_trajectory, cfg.actor_p_random, cfg.actor_geom_sample)
+    obs, act = data.observations, data.actions
+
+    def sample() -> dict[str, torch.Tensor]:
+        idx = data.sample_indices(cfg.batch_size)
+        vg = data.sample_goals(idx, vmix, cfg.discount)
+        ag = data.sample_goals(idx, amix, cfg.discount)
+        reward, mask = bl.gc_reward(idx, vg)
+        return {
+            "s": obs[idx],
+            "a": act[idx],
+            "s_next": obs[idx + 1],
+            "vg": obs[vg],
+            "ag": obs[ag],
+            "reward": reward,
+            "mask": mask,
+        }
+
+    def update(b: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        lc, ic = critic_losses(q, q_t, v, b, cfg)  # type: ignore[arg-type]
+        la, ia = actor_loss(q, q_t, v, actor, b, cfg)  # type: ignore[arg-type]
+        bl.step(opt, lc + la)
+        soft_update(q_t, q, cfg.target_tau)
+        return {**ic, **ia}
+
+    return [Stage("gciql", cfg.steps, sample, update, optimizers={"adam": opt})]
+
+
+class Policy(BasePolicy):
+    """π(a | s, g) with the mean action; the conditioning vector is the goal."""
+
+    method = "gciql"
+
+    def __init__(self, run_dir: str | Path, record: dict[str, Any], device: str = "cpu") -> None:
+        super().__init__(run_dir, record, device)
+        cfg = Config(**record["config"])
+        nets = {"actor": build_networks(cfg, self.obs_dim, self.act_dim)["actor"]}
+        rundir.load_weights(self.run_dir / rundir.WEIGHTS, nets)
+        self.actor = nets["actor"].to(self.device).eval()
+
+    @torch.inference_mode()
+    def _subgoal(self, obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        return goal
+
+    @torch.inference_mode()
+    def _act(self, obs: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        return self.actor.trunk(torch.cat([obs, cond], -1)).clamp(-1.0, 1.0)

@@ -1,0 +1,164 @@
+"""GCIVL: goal-conditioned implicit V-learning with an AWR actor (OGBench's gcivl.py).
+
+Value: an action-free IQL value V(s, g) (2-member ensemble with a target
+network), r = 0 at the goal and −1 elsewhere, bootstrap masked at the goal:
+each member regresses with the expectile loss on r + γ·V̄_i(s′, g), the
+asymmetry decided by the target ensemble's advantage
+r + γ·min_j V̄_j(s′, g) − mean_j V̄_j(s, g) (as OGBench/HIQL).
+Actor: AWR, weight exp(α·(V(s′, g) − V(s, g))) clipped at 100, on actor goals.
+
+Defaults (OGBench gcivl.py + hyperparameters.sh for pointmaze): expectile 0.9,
+α = 10, γ = 0.99 (0.995 on giant mazes), τ = 0.005, value goals 0.2 current /
+0.5 geometric future / 0.3 random, actor goals uniform future. For stitch
+datasets OGBench sets actor_p_trajectory = actor_p_random = 0.5 (the bench
+configs pass these as overrides; a dataset file does not say it is "stitch").
+
+Deviations: LayerNorm in the actor MLP too (§7.2 of the TDSG paper: same
+layers for every baseline); preset sizes and step counts.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from tdsg_learning import rundir
+from tdsg_learning.agents import _baseline as bl
+from tdsg_learning.losses import awr_weights
+from tdsg_learning.nets import MLP, GaussianHead, gaussian_log_prob, soft_update
+from tdsg_learning.policy import BasePolicy
+from tdsg_learning.sampling import GCDataset
+from tdsg_learning.td_repr import ensemble_value_loss
+from tdsg_learning.trainer import Stage
+
+
+@dataclass
+class Config:
+    hidden: tuple[int, ...] = (512, 512, 512)  # every MLP
+    batch_size: int = 1024  # transitions per step
+    lr: float = 3e-4  # Adam, all networks
+    steps: int = 1_000_000  # gradient steps (presets set fewer)
+    discount: float = 0.99  # γ (OGBench: 0.995 on giant mazes; config_for applies it)
+    target_tau: float = 0.005  # soft target update
+    expectile: float = 0.9  # value expectile τ
+    alpha: float = 10.0  # AWR inverse temperature (OGBench pointmaze: 10)
+    awr_max_weight: float = 100.0  # clip of exp(α·A)
+    const_std: bool = True  # fixed unit actor std (OGBench const_std)
+    value_p_current: float = 0.2  # value goals: the state itself
+    value_p_trajectory: float = 0.5  # value goals: Geom(1 − γ) future state
+    value_p_random: float = 0.3  # value goals: random dataset state
+    actor_p_current: float = 0.0  # actor goals: the state itself
+    actor_p_trajectory: float = 1.0  # actor goals: later state of the trajectory (stitch: 0.5)
+    actor_p_random: float = 0.0  # actor goals: random state (stitch: 0.5)
+    actor_geom_sample: bool = False  # actor goals uniform over the rest of the trajectory
+
+    def __post_init__(self) -> None:
+        self.hidden = tuple(self.hidden)
+
+
+def config_for(preset: str, env: str, **overrides: Any) -> Config:
+    return bl.resolve(Config, "gcivl", preset, env, overrides)
+
+
+def build_networks(cfg: Config, obs_dim: int, act_dim: int) -> dict[str, nn.Module]:
+    value = MLP(2 * obs_dim, cfg.hidden, 1, ensemble=2)
+    actor = GaussianHead(2 * obs_dim, cfg.hidden, act_dim, state_dependent_std=False)
+    if cfg.const_std:
+        actor.log_std.requires_grad_(False)
+    return {"value": value, "value_target": bl.frozen(copy.deepcopy(value)), "actor": actor}
+
+
+def value_loss(
+    value: MLP,
+    value_t: MLP,
+    s: torch.Tensor,
+    s_next: torch.Tensor,
+    g: torch.Tensor,
+    reward: torch.Tensor,
+    mask: torch.Tensor,
+    cfg: Config,
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    with torch.no_grad():
+        nv_t = value_t(torch.cat([s_next, g], -1)).squeeze(-1)
+        v_t = value_t(torch.cat([s, g], -1)).squeeze(-1)
+    v = value(torch.cat([s, g], -1)).squeeze(-1)
+    loss = ensemble_value_loss(v, nv_t, v_t, reward, mask, cfg.discount, cfg.expectile, "target_advantage")
+    return loss, {"value_loss": loss.detach(), "v_mean": v.detach().mean(), "v_min": v.detach().min()}
+
+
+def actor_loss(
+    value: MLP,
+    actor: GaussianHead,
+    s: torch.Tensor,
+    a: torch.Tensor,
+    s_next: torch.Tensor,
+    g: torch.Tensor,
+    cfg: Config,
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    with torch.no_grad():
+        adv = value(torch.cat([s_next, g], -1)).mean(0).squeeze(-1) - value(torch.cat([s, g], -1)).mean(
+            0
+        ).squeeze(-1)
+        w = awr_weights(adv, cfg.alpha, cfg.awr_max_weight)
+    mean, log_std = actor(torch.cat([s, g], -1))
+    loss = -(w * gaussian_log_prob(a, mean, log_std)).mean()
+    return loss, {"actor_loss": loss.detach(), "adv": adv.mean(), "mse": (mean.detach() - a).square().mean()}
+
+
+def stages(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) -> list[Stage]:
+    value, value_t, actor = nets["value"], nets["value_target"], nets["actor"]
+    opt = bl.adam(cfg.lr, value, actor)
+    vmix = bl.goal_mix(cfg.value_p_current, cfg.value_p_trajectory, cfg.value_p_random, True)
+    amix = bl.goal_mix(cfg.actor_p_current, cfg.actor_p_trajectory, cfg.actor_p_random, cfg.actor_geom_sample)
+    obs, act = data.observations, data.actions
+
+    def sample() -> dict[str, torch.Tensor]:
+        idx = data.sample_indices(cfg.batch_size)
+        vg = data.sample_goals(idx, vmix, cfg.discount)
+        ag = data.sample_goals(idx, amix, cfg.discount)
+        reward, mask = bl.gc_reward(idx, vg)
+        return {
+            "s": obs[idx],
+            "a": act[idx],
+            "s_next": obs[idx + 1],
+            "vg": obs[vg],
+            "ag": obs[ag],
+            "reward": reward,
+            "mask": mask,
+        }
+
+    def update(b: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        lv, iv = value_loss(value, value_t, b["s"], b["s_next"], b["vg"], b["reward"], b["mask"], cfg)  # type: ignore[arg-type]
+        la, ia = actor_loss(value, actor, b["s"], b["a"], b["s_next"], b["ag"], cfg)  # type: ignore[arg-type]
+        bl.step(opt, lv + la)
+        soft_update(value_t, value, cfg.target_tau)
+        return {**iv, **ia}
+
+    return [Stage("gcivl", cfg.steps, sample, update, optimizers={"adam": opt})]
+
+
+class Policy(BasePolicy):
+    """AWR actor π(a | s, g) with the mean action; the conditioning vector is the goal."""
+
+    method = "gcivl"
+
+    def __init__(self, run_dir: str | Path, record: dict[str, Any], device: str = "cpu") -> None:
+        super().__init__(run_dir, record, device)
+        cfg = Config(**record["config"])
+        nets = build_networks(cfg, self.obs_dim, self.act_dim)
+        nets = {"actor": nets["actor"]}
+        rundir.load_weights(self.run_dir / rundir.WEIGHTS, nets)
+        self.actor = nets["actor"].to(self.device).eval()
+
+    @torch.inference_mode()
+    def _subgoal(self, obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        return goal
+
+    @torch.inference_mode()
+    def _act(self, obs: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        return self.actor.trunk(torch.cat([obs, cond], -1)).clamp(-1.0, 1.0)

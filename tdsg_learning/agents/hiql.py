@@ -1,0 +1,239 @@
+"""HIQL: hierarchical implicit Q-learning with latent states as actions (Park et al. 2023; OGBench hiql.py).
+
+One goal-conditioned value V(s, g) = MLP([s, φ(s, g)]) (2-member ensemble over
+a shared goal representation φ, target copy of both), trained as GCIVL:
+action-free expectile regression, r = 0 at the goal / −1 elsewhere, the
+asymmetry decided by the target ensemble's advantage. φ(s, g) = MLP([s, g])
+→ rep_dim, rescaled to length √rep_dim.
+
+High-level actor π^h(z | s, g), z in φ-space: AWR toward z* = φ(s, s_{t+k})
+(k = subgoal_steps, capped at the goal when the goal is a later state of the
+same trajectory, at the trajectory end for random goals), weight
+exp(α_h·(V(s_{t+k}, g) − V(s, g))).
+Low-level actor π^ℓ(a | s, φ(s, w)) toward the waypoint w = s_{t+k}:
+AWR with weight exp(α_ℓ·(V(s′, w) − V(s, w))); φ gets no gradient from the
+actor (low_actor_rep_grad = False, OGBench's default).
+Acting: z = π^h mean, renormalised to length √rep_dim; a = π^ℓ mean.
+
+Defaults = OGBench hiql.py + hyperparameters.sh for pointmaze: subgoal_steps 25,
+rep_dim 10, α_h = α_ℓ = 3, expectile 0.7, γ = 0.99 (0.995 on giant mazes),
+τ = 0.005, value goals 0.2 current / 0.5 geometric future / 0.3 random, actor
+goals uniform future; stitch datasets: actor_p_trajectory = actor_p_random = 0.5
+(passed by the bench configs, since a dataset file does not say it is "stitch").
+
+Deviations: LayerNorm in the actor MLPs too (TDSG paper §7.2: the same layers
+for every baseline); preset sizes and step counts. `subgoal_observation` is
+None: HIQL's subgoal is a point of φ-space, not an observation.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from tdsg_learning import rundir
+from tdsg_learning.agents import _baseline as bl
+from tdsg_learning.losses import awr_weights
+from tdsg_learning.nets import MLP, GaussianHead, gaussian_log_prob, soft_update
+from tdsg_learning.policy import BasePolicy
+from tdsg_learning.sampling import GCDataset
+from tdsg_learning.td_repr import ensemble_value_loss
+from tdsg_learning.trainer import Stage
+
+
+@dataclass
+class Config:
+    hidden: tuple[int, ...] = (512, 512, 512)  # every MLP (value, φ, both actors)
+    batch_size: int = 1024  # transitions per step
+    lr: float = 3e-4  # Adam, all networks
+    steps: int = 1_000_000  # gradient steps (presets set fewer)
+    discount: float = 0.99  # γ (0.995 on giant mazes; config_for applies it)
+    target_tau: float = 0.005  # soft update of the value target (φ included)
+    expectile: float = 0.7  # value expectile τ
+    high_alpha: float = 3.0  # high-level AWR inverse temperature
+    low_alpha: float = 3.0  # low-level AWR inverse temperature
+    awr_max_weight: float = 100.0  # clip of exp(α·A)
+    subgoal_steps: int = 25  # k: the waypoint is k steps ahead
+    rep_dim: int = 10  # φ dimension
+    low_actor_rep_grad: bool = False  # let the low actor's loss train φ too
+    const_std: bool = True  # fixed unit std for both actors (OGBench const_std)
+    value_p_current: float = 0.2  # value goals: the state itself
+    value_p_trajectory: float = 0.5  # value goals: Geom(1 − γ) future state
+    value_p_random: float = 0.3  # value goals: random dataset state
+    actor_p_trajectory: float = 1.0  # high-level goals: later state of the trajectory (stitch: 0.5)
+    actor_p_random: float = 0.0  # high-level goals: random state (stitch: 0.5)
+    actor_geom_sample: bool = False  # trajectory goals uniform over the rest of the trajectory
+
+    def __post_init__(self) -> None:
+        self.hidden = tuple(self.hidden)
+        if abs(self.actor_p_trajectory + self.actor_p_random - 1.0) > 1e-6:
+            raise ValueError(
+                "actor_p_trajectory + actor_p_random must be 1 (HIQL has no current-state actor goals)"
+            )
+
+
+def config_for(preset: str, env: str, **overrides: Any) -> Config:
+    return bl.resolve(Config, "hiql", preset, env, overrides)
+
+
+class GoalRep(nn.Module):
+    """φ(s, g) = MLP([s, g]) scaled to length √rep_dim."""
+
+    def __init__(self, obs_dim: int, hidden: tuple[int, ...], rep_dim: int) -> None:
+        super().__init__()
+        self.net = MLP(2 * obs_dim, hidden, rep_dim)
+        self.scale = math.sqrt(rep_dim)
+
+    def forward(self, s: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+        return length_normalize(self.net(torch.cat([s, g], -1)), self.scale)
+
+
+def length_normalize(x: torch.Tensor, scale: float) -> torch.Tensor:
+    return x / x.norm(dim=-1, keepdim=True).clamp(min=1e-6) * scale
+
+
+class Value(nn.Module):
+    """V(s, g) = MLP([s, φ(s, g)]), 2 members over one shared φ; returns [2, B]."""
+
+    def __init__(self, obs_dim: int, hidden: tuple[int, ...], rep_dim: int) -> None:
+        super().__init__()
+        self.rep = GoalRep(obs_dim, hidden, rep_dim)
+        self.v = MLP(obs_dim + rep_dim, hidden, 1, ensemble=2)
+
+    def forward(self, s: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+        return self.v(torch.cat([s, self.rep(s, g)], -1)).squeeze(-1)
+
+
+def build_networks(cfg: Config, obs_dim: int, act_dim: int) -> dict[str, nn.Module]:
+    value = Value(obs_dim, cfg.hidden, cfg.rep_dim)
+    high = GaussianHead(2 * obs_dim, cfg.hidden, cfg.rep_dim, state_dependent_std=False)
+    low = GaussianHead(obs_dim + cfg.rep_dim, cfg.hidden, act_dim, state_dependent_std=False)
+    if cfg.const_std:
+        high.log_std.requires_grad_(False)
+        low.log_std.requires_grad_(False)
+    return {
+        "value": value,
+        "value_target": bl.frozen(copy.deepcopy(value)),
+        "high_actor": high,
+        "low_actor": low,
+    }
+
+
+def value_loss(value: Value, value_t: Value, b: dict[str, torch.Tensor], cfg: Config):
+    with torch.no_grad():
+        nv_t = value_t(b["s_next"], b["vg"])
+        v_t = value_t(b["s"], b["vg"])
+    v = value(b["s"], b["vg"])
+    loss = ensemble_value_loss(
+        v, nv_t, v_t, b["reward"], b["mask"], cfg.discount, cfg.expectile, "target_advantage"
+    )
+    return loss, {"value_loss": loss.detach(), "v_mean": v.detach().mean(), "v_min": v.detach().min()}
+
+
+def low_actor_loss(value: Value, low: GaussianHead, b: dict[str, torch.Tensor], cfg: Config):
+    s, w = b["s"], b["w"]
+    with torch.no_grad():
+        adv = value(b["s_next"], w).mean(0) - value(s, w).mean(0)
+        weight = awr_weights(adv, cfg.low_alpha, cfg.awr_max_weight)
+    rep = value.rep(s, w)
+    if not cfg.low_actor_rep_grad:
+        rep = rep.detach()
+    mean, log_std = low(torch.cat([s, rep], -1))
+    loss = -(weight * gaussian_log_prob(b["a"], mean, log_std)).mean()
+    return loss, {
+        "low_actor_loss": loss.detach(),
+        "low_adv": adv.mean(),
+        "mse": (mean.detach() - b["a"]).square().mean(),
+    }
+
+
+def high_actor_loss(value: Value, high: GaussianHead, b: dict[str, torch.Tensor], cfg: Config):
+    s, g, t = b["s"], b["hg"], b["ht"]
+    with torch.no_grad():
+        adv = value(t, g).mean(0) - value(s, g).mean(0)
+        weight = awr_weights(adv, cfg.high_alpha, cfg.awr_max_weight)
+        target = value.rep(s, t)
+    mean, log_std = high(torch.cat([s, g], -1))
+    loss = -(weight * gaussian_log_prob(target, mean, log_std)).mean()
+    return loss, {
+        "high_actor_loss": loss.detach(),
+        "high_adv": adv.mean(),
+        "high_mse": (mean.detach() - target).square().mean(),
+    }
+
+
+def stages(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) -> list[Stage]:
+    value, value_t, high, low = nets["value"], nets["value_target"], nets["high_actor"], nets["low_actor"]
+    opt = bl.adam(cfg.lr, value, high, low)
+    vmix = bl.goal_mix(cfg.value_p_current, cfg.value_p_trajectory, cfg.value_p_random, True)
+    traj_only = bl.goal_mix(0.0, 1.0, 0.0, cfg.actor_geom_sample)
+    obs, act = data.observations, data.actions
+    k = cfg.subgoal_steps
+
+    def sample() -> dict[str, torch.Tensor]:
+        n = cfg.batch_size
+        idx = data.sample_indices(n)
+        vg = data.sample_goals(idx, vmix, cfg.discount)
+        reward, mask = bl.gc_reward(idx, vg)
+        end = data.ends[idx]
+        way = torch.minimum(idx + k, end)  # low-level waypoint s_{t+k}
+        # High level: a trajectory goal (target s_{t+k} capped at the goal) or a random goal
+        # (target s_{t+k} capped at the trajectory end), as OGBench's HGCDataset.
+        traj_goal = data.sample_goals(idx, traj_only, cfg.discount)
+        rand_goal = data.sample_random_states(n)
+        pick_random = data._rand(n) < cfg.actor_p_random
+        hg = torch.where(pick_random, rand_goal, traj_goal)
+        ht = torch.where(pick_random, way, torch.minimum(idx + k, traj_goal))
+        return {
+            "s": obs[idx],
+            "a": act[idx],
+            "s_next": obs[idx + 1],
+            "vg": obs[vg],
+            "reward": reward,
+            "mask": mask,
+            "w": obs[way],
+            "hg": obs[hg],
+            "ht": obs[ht],
+        }
+
+    def update(b: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        lv, iv = value_loss(value, value_t, b, cfg)  # type: ignore[arg-type]
+        ll, il = low_actor_loss(value, low, b, cfg)  # type: ignore[arg-type]
+        lh, ih = high_actor_loss(value, high, b, cfg)  # type: ignore[arg-type]
+        bl.step(opt, lv + ll + lh)
+        soft_update(value_t, value, cfg.target_tau)
+        return {**iv, **il, **ih}
+
+    return [Stage("hiql", cfg.steps, sample, update, optimizers={"adam": opt})]
+
+
+class Policy(BasePolicy):
+    """subgoal(obs, goal) → z = π^h mean rescaled to length √rep_dim; act(obs, z) → π^ℓ mean."""
+
+    method = "hiql"
+
+    def __init__(self, run_dir: str | Path, record: dict[str, Any], device: str = "cpu") -> None:
+        super().__init__(run_dir, record, device)
+        cfg = Config(**record["config"])
+        self.config = cfg
+        nets = build_networks(cfg, self.obs_dim, self.act_dim)
+        nets = {k: nets[k] for k in ("high_actor", "low_actor")}
+        rundir.load_weights(self.run_dir / rundir.WEIGHTS, nets)
+        self.high = nets["high_actor"].to(self.device).eval()
+        self.low = nets["low_actor"].to(self.device).eval()
+        self.cond_dim = cfg.rep_dim
+        self._scale = math.sqrt(cfg.rep_dim)
+
+    @torch.inference_mode()
+    def _subgoal(self, obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        return length_normalize(self.high.trunk(torch.cat([obs, goal], -1)), self._scale)
+
+    @torch.inference_mode()
+    def _act(self, obs: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        return self.low.trunk(torch.cat([obs, cond], -1)).clamp(-1.0, 1.0)
