@@ -23,8 +23,10 @@ def _cases(rng: np.random.Generator) -> list[tuple[str, dict]]:
             "nav_msgs/msg/Odometry",
             M.odometry(123, rng.normal(size=3), rng.normal(size=4), rng.normal(size=3), rng.normal(size=3)),
         ),
-        ("sensor_msgs/msg/JointState", M.joint_states(5, ["hip_1", "ankle_10"], rng.normal(size=2),
-                                                      rng.normal(size=2))),
+        (
+            "sensor_msgs/msg/JointState",
+            M.joint_states(5, ["hip_1", "ankle_10"], rng.normal(size=2), rng.normal(size=2)),
+        ),
         ("sensor_msgs/msg/JointState", M.joint_states(5, [], np.zeros(0), np.zeros(0))),
         ("geometry_msgs/msg/PoseStamped", M.goal_pose(9, rng.normal(size=2))),
         ("std_msgs/msg/UInt32", M.episode(int(rng.integers(0, 2**32)))),

@@ -55,9 +55,13 @@ def test_ogbench_npz(tmp_path: Path) -> None:
     rng = np.random.default_rng(1)
     obs, act = _trajectories(rng, [4, 4, 3])
     path = tmp_path / "pointmaze-large-navigate-v0.npz"
-    np.savez(path, observations=np.concatenate(obs).astype(np.float32),
-             actions=np.concatenate(act).astype(np.float32), terminals=_terminals([4, 4, 3]),
-             qpos=np.zeros((11, 2), np.float32))
+    np.savez(
+        path,
+        observations=np.concatenate(obs).astype(np.float32),
+        actions=np.concatenate(act).astype(np.float32),
+        terminals=_terminals([4, 4, 3]),
+        qpos=np.zeros((11, 2), np.float32),
+    )
     d = ds.load(path)
     assert d.metadata["format"] == "ogbench" and d.metadata["env"] == "pointmaze-large"
     assert ds.trajectory_bounds(d.terminals)[1].tolist() == [3, 7, 10]

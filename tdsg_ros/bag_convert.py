@@ -1,0 +1,662 @@
+"""Bag -> dataset `.npz` (OGBench layout + metadata), streaming, with a report of what was dropped.
+
+The topic map (YAML, or the default for bags of `tdsg collect` / the sim bridge):
+
+```yaml
+observation:                 # one or more sources, concatenated in this order
+  - topic: /odom
+    type: nav_msgs/msg/Odometry          # optional: fail if the bag has another type
+    fields: [pose.pose.position.x, pose.pose.position.y, twist.twist.linear.x, twist.twist.linear.y]
+    names: [x, y, vx, vy]                # optional column names
+  - topic: /joint_states
+    fields: [position, velocity]         # numeric sequences contribute all their elements
+action:                      # exactly one source
+  topic: /cmd_vel
+  fields: [linear.x, angular.z]
+episode: /tdsg/episode       # optional: every message on it starts a new trajectory
+gap: 1.0                     # s: a longer pause between observations starts a new trajectory
+staleness: 0.1               # s: max age of a held sample (secondary sources, the command)
+min_length: 2                # trajectories shorter than this are dropped
+env: pointmaze-medium        # optional: recorded in the metadata
+```
+
+Timing uses each message's log time (receive time; sim time in our bags).
+The first observation source is the primary: one dataset row per message on
+it. Other observation sources are sample-and-hold: their latest sample no
+older than `staleness`, else the row is dropped. Each row is paired with the
+first command received at or after it, within `staleness` (in a lockstep bag
+the command carries the observation's own stamp and follows it in the file).
+A dropped row ends the trajectory it was in. Everything dropped is counted
+in the report.
+
+Bad input (missing topic, wrong type, unknown field, non-numeric field, NaN/Inf,
+a vector changing size, empty or unreadable bag) raises `ConvertError` naming
+the file, topic, field and the first offending log time; nothing is written.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tdsg_ros.bag_read import BagError, BagSource, Channel, McapScanner, resolve
+
+DEFAULT_MAP: dict[str, Any] = {
+    "observation": [
+        {"topic": "/tdsg/observation", "type": "std_msgs/msg/Float64MultiArray", "fields": ["data"]}
+    ],
+    "action": {"topic": "/tdsg/command", "type": "std_msgs/msg/Float64MultiArray", "fields": ["data"]},
+    "episode": "/tdsg/episode",
+    "gap": 1.0,
+    "staleness": 0.1,
+    "min_length": 2,
+}
+_MAP_KEYS = {"observation", "action", "episode", "gap", "staleness", "min_length", "env"}
+_SOURCE_KEYS = {"topic", "type", "fields", "field", "names"}
+_NUMERIC = {
+    "bool", "byte", "char", "int8", "uint8", "int16", "uint16", "int32", "uint32", "int64", "uint64",
+    "float32", "float64",
+}  # fmt: skip
+_BLOCK = 65536  # rows per output block
+
+
+class ConvertError(Exception):
+    """Bad input for the converter; the message names the file/topic/field (and log time)."""
+
+
+@dataclass
+class Source:
+    """One topic feeding observation columns or the action."""
+
+    topic: str  # topic name
+    fields: list[str]  # dotted field paths inside the message
+    msgtype: str | None = None  # expected type (checked against the bag) or None
+    names: list[str] | None = None  # column names, defaults to "topic:field[i]"
+
+
+@dataclass
+class TopicMap:
+    """A parsed topic map (see the module docstring)."""
+
+    observation: list[Source]  # primary first
+    action: Source
+    episode: str | None = None  # topic whose messages split trajectories
+    gap: float = 1.0  # seconds
+    staleness: float = 0.1  # seconds
+    min_length: int = 2  # rows
+    env: str | None = None  # environment name for the metadata
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass
+class Report:
+    """What a conversion did."""
+
+    out: str  # dataset written
+    bag: str  # bag read
+    rows: int = 0  # dataset rows
+    trajectories: int = 0
+    obs_dim: int = 0
+    act_dim: int = 0
+    messages_read: int = 0  # every message record in the bag
+    messages_used: int = 0  # messages on mapped topics
+    topic_counts: dict[str, int] = field(default_factory=dict)  # messages per topic in the bag
+    dropped: dict[str, int] = field(default_factory=dict)  # dropped rows by reason
+    splits: dict[str, int] = field(default_factory=dict)  # trajectory starts by cause
+    truncated: bool = False  # the bag ended mid-write; read up to its last complete chunk
+    truncated_at: str | None = None  # "file:byte" of the incomplete record
+    seconds: float = 0.0  # wall time
+
+    def lines(self) -> list[str]:
+        out = [
+            f"{self.rows} rows in {self.trajectories} trajectories (obs_dim {self.obs_dim}, "
+            f"act_dim {self.act_dim}) from {self.messages_read} messages in {self.seconds:.1f} s "
+            f"({self.messages_read / max(self.seconds, 1e-9):,.0f} msg/s)",
+        ]
+        if self.dropped:
+            out.append("dropped rows: " + ", ".join(f"{k} {v}" for k, v in sorted(self.dropped.items())))
+        if self.splits:
+            out.append("trajectory starts: " + ", ".join(f"{k} {v}" for k, v in sorted(self.splits.items())))
+        if self.truncated:
+            out.append(f"bag is truncated at {self.truncated_at}: read up to the last complete chunk")
+        return out
+
+
+# -- topic map -------------------------------------------------------------------------------------
+def _source(raw: Any, where: str) -> Source:
+    if not isinstance(raw, dict) or "topic" not in raw:
+        raise ConvertError(f"{where}: each source needs at least 'topic' (got {raw!r})")
+    unknown = set(raw) - _SOURCE_KEYS
+    if unknown:
+        raise ConvertError(f"{where}: unknown keys {sorted(unknown)} (allowed: {sorted(_SOURCE_KEYS)})")
+    fields = raw.get("fields", raw.get("field", ["data"]))
+    if isinstance(fields, str):
+        fields = [fields]
+    if not fields or not all(isinstance(f, str) and f for f in fields):
+        raise ConvertError(f"{where}: 'fields' must be a list of field paths (got {fields!r})")
+    names = raw.get("names")
+    return Source(str(raw["topic"]), list(fields), raw.get("type"), list(names) if names else None)
+
+
+def parse_map(raw: dict[str, Any] | None, where: str = "topic map") -> TopicMap:
+    """Validate a topic map dict (None: the default map for our own bags)."""
+    raw = DEFAULT_MAP if raw is None else raw
+    if not isinstance(raw, dict):
+        raise ConvertError(f"{where}: expected a mapping at the top level")
+    unknown = set(raw) - _MAP_KEYS
+    if unknown:
+        raise ConvertError(f"{where}: unknown keys {sorted(unknown)} (allowed: {sorted(_MAP_KEYS)})")
+    for key in ("observation", "action"):
+        if key not in raw:
+            raise ConvertError(f"{where}: missing '{key}'")
+    obs_raw = raw["observation"]
+    obs_raw = obs_raw if isinstance(obs_raw, list) else [obs_raw]
+    if not obs_raw:
+        raise ConvertError(f"{where}: 'observation' lists no source")
+    act_raw = raw["action"]
+    if isinstance(act_raw, list):
+        if len(act_raw) != 1:
+            raise ConvertError(f"{where}: 'action' must be exactly one source")
+        act_raw = act_raw[0]
+    tm = TopicMap(
+        observation=[_source(s, f"{where}: observation[{i}]") for i, s in enumerate(obs_raw)],
+        action=_source(act_raw, f"{where}: action"),
+        episode=raw.get("episode"),
+        gap=float(raw.get("gap", 1.0)),
+        staleness=float(raw.get("staleness", 0.1)),
+        min_length=int(raw.get("min_length", 2)),
+        env=raw.get("env"),
+    )
+    topics = [s.topic for s in tm.observation]
+    if len(set(topics)) != len(topics):
+        raise ConvertError(f"{where}: a topic appears twice in 'observation'; list all its fields once")
+    if tm.action.topic in topics:
+        raise ConvertError(f"{where}: {tm.action.topic} is both an observation and the action topic")
+    if not (tm.gap > 0 and tm.staleness >= 0 and tm.min_length >= 1):
+        raise ConvertError(f"{where}: need gap > 0, staleness >= 0, min_length >= 1")
+    return tm
+
+
+def load_map(path: str | Path) -> TopicMap:
+    import yaml
+
+    path = Path(path)
+    try:
+        raw = yaml.safe_load(path.read_text())
+    except (OSError, yaml.YAMLError) as exc:
+        raise ConvertError(f"{path}: cannot read topic map ({exc})") from None
+    return parse_map(raw, str(path))
+
+
+# -- field decoding --------------------------------------------------------------------------------
+def _typestore_for(channels: list[Channel]) -> Any:
+    """Jazzy's types plus any type the bag defines that Jazzy lacks (from the MCAP schemas)."""
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    store = get_typestore(Stores.ROS2_JAZZY)
+    extra: dict = {}
+    for ch in channels:
+        if ch.msgtype in store.types or ch.schema_encoding != "ros2msg":
+            continue
+        # ros2msg schemas: the main definition, then "MSG: pkg/Name" sections split by '=' lines.
+        parts = [p.strip() for p in ch.schema_text.split("=" * 80)]
+        extra.update(get_types_from_msg(parts[0], ch.msgtype))
+        for part in parts[1:]:
+            head, _, body = part.partition("\n")
+            if head.startswith("MSG: "):
+                name = head[5:].strip()
+                if "/msg/" not in name:
+                    name = name.replace("/", "/msg/", 1)
+                extra.update(get_types_from_msg(body, name))
+    if extra:
+        store.register(extra)
+    return store
+
+
+def _walk(store: Any, msgtype: str, path: str, where: str) -> str:
+    """Check that `path` names a numeric field (scalar, array or sequence); returns its kind."""
+    cur = msgtype
+    parts = path.split(".")
+    for i, name in enumerate(parts):
+        if cur not in store.fielddefs:
+            raise ConvertError(f"{where}: type {cur} is unknown to the decoder")
+        fields = dict(store.fielddefs[cur][1])
+        if name not in fields:
+            raise ConvertError(
+                f"{where}: field {path!r} does not exist in {msgtype} ({cur} has {', '.join(sorted(fields))})"
+            )
+        node, spec = fields[name]
+        last = i == len(parts) - 1
+        if node == 2:  # nested message
+            if last:
+                raise ConvertError(f"{where}: field {path!r} is a {spec} message, not a number; name a leaf")
+            cur = spec
+            continue
+        if not last:
+            raise ConvertError(f"{where}: field {path!r}: {'.'.join(parts[: i + 1])} has no sub-fields")
+        if node == 1:
+            if spec[0] not in _NUMERIC:
+                raise ConvertError(f"{where}: field {path!r} is {spec[0]}, not numeric")
+            return "scalar"
+        if node in (3, 4):  # array / sequence
+            inner_node, inner = spec[0]
+            if inner_node != 1 or inner[0] not in _NUMERIC:
+                raise ConvertError(f"{where}: field {path!r} is a sequence of non-numbers")
+            return "vector"
+    raise ConvertError(f"{where}: empty field path")
+
+
+def _fast_multiarray(dtype: str) -> Callable[[Any], np.ndarray]:
+    """Decode `data` of a little-endian Float64/Float32MultiArray without building the message."""
+    item = np.dtype(dtype)
+    size = item.itemsize
+    u32 = np.dtype("<u4")
+
+    def decode(buf: Any) -> np.ndarray:
+        if buf[1] != 1:
+            raise ValueError("big-endian CDR")
+        ndim = int(np.frombuffer(buf, u32, 1, 4)[0])
+        pos = 8
+        for _ in range(ndim):
+            n = int(np.frombuffer(buf, u32, 1, pos)[0])
+            pos += 4 + n
+            pos += -(pos - 4) % 4
+            pos += 8  # size, stride
+        pos += 4  # data_offset
+        count = int(np.frombuffer(buf, u32, 1, pos)[0])
+        pos += 4
+        if count:
+            pos += -(pos - 4) % size
+        return np.frombuffer(buf, item, count, pos)
+
+    return decode
+
+
+class _Decoder:
+    """message bytes -> float64 vector of the mapped fields of one topic."""
+
+    def __init__(self, store: Any, channel: Channel, src: Source, bag: str) -> None:
+        self.topic = src.topic
+        where = f"{bag}: topic {src.topic} ({channel.msgtype})"
+        if src.msgtype and src.msgtype != channel.msgtype:
+            raise ConvertError(
+                f"{bag}: topic {src.topic} has type {channel.msgtype}, the map expects {src.msgtype}"
+            )
+        if channel.message_encoding != "cdr":
+            raise ConvertError(f"{where}: message encoding {channel.message_encoding!r}, expected cdr")
+        self.kinds = [_walk(store, channel.msgtype, f, where) for f in src.fields]
+        self.msgtype = channel.msgtype
+        self.store = store
+        self.getters = [f.split(".") for f in src.fields]
+        self.fast = None
+        if src.fields == ["data"] and channel.msgtype in (
+            "std_msgs/msg/Float64MultiArray",
+            "std_msgs/msg/Float32MultiArray",
+        ):
+            self.fast = _fast_multiarray("<f8" if "64" in channel.msgtype else "<f4")
+
+    def __call__(self, buf: Any) -> np.ndarray:
+        if self.fast is not None:
+            try:
+                return self.fast(buf)
+            except (ValueError, IndexError):
+                pass  # unusual encoding: fall back to the generic decoder
+        msg = self.store.deserialize_cdr(bytes(buf), self.msgtype)
+        parts = []
+        for path, kind in zip(self.getters, self.kinds, strict=True):
+            v = msg
+            for name in path:
+                v = getattr(v, name)
+            parts.append(
+                np.atleast_1d(np.asarray(v, dtype=np.float64)) if kind == "vector" else np.array([float(v)])
+            )
+        return parts[0] if len(parts) == 1 else np.concatenate(parts)
+
+
+# -- the conversion --------------------------------------------------------------------------------
+def _tstr(t_ns: int) -> str:
+    return f"log time {t_ns} ns ({t_ns / 1e9:.6f} s)"
+
+
+class _Rows:
+    """Output rows in fixed-size blocks (bounded re-allocation, exact final size)."""
+
+    def __init__(self) -> None:
+        self.obs: list[np.ndarray] = []
+        self.act: list[np.ndarray] = []
+        self.traj: list[np.ndarray] = []
+        self.stamp: list[np.ndarray] = []
+        self.n = 0  # rows in the current block
+        self.total = 0
+
+    def add(self, obs: np.ndarray, act: np.ndarray, traj: int, t_ns: int) -> None:
+        if self.n == 0:
+            self.obs.append(np.empty((_BLOCK, obs.size), np.float32))
+            self.act.append(np.empty((_BLOCK, act.size), np.float32))
+            self.traj.append(np.empty(_BLOCK, np.int64))
+            self.stamp.append(np.empty(_BLOCK, np.int64))
+        i = self.n
+        self.obs[-1][i] = obs
+        self.act[-1][i] = act
+        self.traj[-1][i] = traj
+        self.stamp[-1][i] = t_ns
+        self.n = (i + 1) % _BLOCK
+        self.total += 1
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        cut = self.n if self.n else _BLOCK
+
+        def cat(blocks: list[np.ndarray]) -> np.ndarray:
+            if not blocks:
+                return np.zeros((0,))
+            return np.concatenate(blocks[:-1] + [blocks[-1][:cut]])
+
+        return cat(self.obs), cat(self.act), cat(self.traj), cat(self.stamp)
+
+
+def _column_names(tm: TopicMap, dims: list[int], act_dim: int, sidecar: dict | None) -> tuple[list, list]:
+    def names(src: Source, n: int, default: list[str] | None) -> list[str]:
+        if src.names and len(src.names) == n:
+            return list(src.names)
+        if default and len(default) == n:
+            return list(default)
+        if len(src.fields) == n:
+            return [f"{src.topic}:{f}" for f in src.fields]
+        return [f"{src.topic}:{src.fields[0] if len(src.fields) == 1 else 'fields'}[{i}]" for i in range(n)]
+
+    side = sidecar or {}
+    obs_names: list[str] = []
+    for k, (src, n) in enumerate(zip(tm.observation, dims, strict=True)):
+        default = side.get("observation_fields") if k == 0 and src.topic == "/tdsg/observation" else None
+        obs_names += names(src, n, default)
+    act_names = names(
+        tm.action, act_dim, side.get("action_fields") if tm.action.topic == "/tdsg/command" else None
+    )
+    return obs_names, act_names
+
+
+def convert(
+    bag: str | Path,
+    out: str | Path,
+    topic_map: TopicMap | dict | None = None,
+    env: str | None = None,
+    strict: bool = False,
+    progress: bool = False,
+) -> Report:
+    """Convert `bag` (directory or .mcap) into the dataset `out` (.npz); see the module docstring."""
+    t_start = time.perf_counter()
+    tm = topic_map if isinstance(topic_map, TopicMap) else parse_map(topic_map)
+    out = Path(out)
+    try:
+        source = resolve(bag)
+    except BagError as exc:
+        raise ConvertError(str(exc)) from None
+    bag_name = str(source.path)
+    scanner = McapScanner(source.files, strict=strict)
+    report = Report(out=str(out), bag=bag_name)
+
+    obs_topics = [s.topic for s in tm.observation]
+    mapped = set(obs_topics) | {tm.action.topic} | ({tm.episode} if tm.episode else set())
+    store_holder: dict[str, Any] = {}
+    roles: dict[int, tuple[str, int, _Decoder | None]] = {}  # channel id -> (role, source index, decoder)
+
+    def role_of(ch: Channel) -> tuple[str, int, _Decoder | None]:
+        if "store" not in store_holder:
+            store_holder["store"] = _typestore_for(list(scanner.channels.values()))
+        store = store_holder["store"]
+        if ch.msgtype not in store.types:
+            store_holder["store"] = store = _typestore_for(list(scanner.channels.values()))
+        if ch.topic == tm.action.topic:
+            return ("action", 0, _Decoder(store, ch, tm.action, bag_name))
+        if ch.topic == tm.episode:
+            return ("episode", 0, None)
+        k = obs_topics.index(ch.topic)
+        return ("obs", k, _Decoder(store, ch, tm.observation[k], bag_name))
+
+    def wanted(ch: Channel) -> bool:
+        if ch.topic not in mapped:
+            return False
+        roles[ch.id] = role_of(ch)  # validates type and fields before any message is used
+        return True
+
+    if source.metadata:  # fail fast when metadata.yaml already says a topic is absent or empty
+        listed = {
+            t["topic_metadata"]["name"]: int(t.get("message_count", 0))
+            for t in source.metadata.get("topics_with_message_count") or []
+        }
+        for topic in [*obs_topics, tm.action.topic]:
+            if topic not in listed:
+                raise ConvertError(
+                    f"{bag_name}: topic {topic} is not in the bag "
+                    f"(topics: {', '.join(sorted(listed)) or 'none'})"
+                )
+
+    n_obs = len(tm.observation)
+    stale_ns = int(round(tm.staleness * 1e9))
+    gap_ns = int(round(tm.gap * 1e9))
+    held: list[tuple[int, np.ndarray] | None] = [None] * n_obs
+    dims: list[int | None] = [None] * n_obs
+    act_dim: int | None = None
+    pending: list[tuple[int, np.ndarray]] = []  # rows waiting for their command
+    rows = _Rows()
+    traj = 0
+    new_traj = True  # the next accepted row starts a trajectory
+    cause = "start"
+    last_primary: int | None = None
+    dropped: dict[str, int] = {}
+    splits: dict[str, int] = {}
+    used = 0
+
+    def drop(reason: str, k: int = 1) -> None:
+        nonlocal new_traj, cause
+        dropped[reason] = dropped.get(reason, 0) + k
+        new_traj, cause = True, "after dropped rows"
+
+    def check(vec: np.ndarray, k: int | None, topic: str, t_ns: int) -> np.ndarray:
+        nonlocal act_dim
+        if k is None:
+            if act_dim is None:
+                act_dim = vec.size
+            elif vec.size != act_dim:
+                raise ConvertError(
+                    f"{bag_name}: topic {topic}: command size changed from {act_dim} to {vec.size} "
+                    f"at {_tstr(t_ns)}"
+                )
+        else:
+            if dims[k] is None:
+                dims[k] = vec.size
+            elif vec.size != dims[k]:
+                raise ConvertError(
+                    f"{bag_name}: topic {topic}: observation size changed from {dims[k]} to {vec.size} "
+                    f"at {_tstr(t_ns)}"
+                )
+        if not np.isfinite(vec).all():
+            bad = int(np.flatnonzero(~np.isfinite(vec))[0])
+            src = tm.action if k is None else tm.observation[k]
+            raise ConvertError(
+                f"{bag_name}: topic {topic}: NaN/Inf in {'/'.join(src.fields)} (element {bad}) "
+                f"at {_tstr(t_ns)}"
+            )
+        return vec
+
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(
+            total=scanner.state.bytes_total, unit="B", unit_scale=True, desc=f"convert {Path(bag_name).name}"
+        )
+    last_bytes = 0
+    try:
+        for batch in scanner.batches(wanted):
+            for t_ns, cid, buf in batch:
+                role, k, dec = roles[cid]
+                used += 1
+                if role == "obs":
+                    try:
+                        vec = dec(buf)
+                    except ConvertError:
+                        raise
+                    except Exception as exc:  # noqa: BLE001 - a message that does not decode
+                        raise ConvertError(
+                            f"{bag_name}: topic {dec.topic}: undecodable message at {_tstr(t_ns)} ({exc})"
+                        ) from None
+                    vec = check(vec, k, dec.topic, t_ns)
+                    if k:
+                        held[k] = (t_ns, vec)
+                        continue
+                    # A primary observation: expire rows whose command never came.
+                    if pending:
+                        drop("no command within staleness", len(pending))
+                        pending.clear()
+                    if last_primary is not None:
+                        if t_ns < last_primary:
+                            new_traj, cause = True, "time going backwards"
+                        elif t_ns - last_primary > gap_ns:
+                            new_traj, cause = True, "time gap"
+                    last_primary = t_ns
+                    parts = [vec]
+                    ok = True
+                    for j in range(1, n_obs):
+                        h = held[j]
+                        if h is None:
+                            drop(f"missing {obs_topics[j]}")
+                            ok = False
+                            break
+                        if t_ns - h[0] > stale_ns:
+                            drop(f"stale {obs_topics[j]}")
+                            ok = False
+                            break
+                        parts.append(h[1])
+                    if ok:
+                        pending.append((t_ns, parts[0] if n_obs == 1 else np.concatenate(parts)))
+                elif role == "action":
+                    if not pending:
+                        continue
+                    try:
+                        cmd = dec(buf)
+                    except Exception as exc:  # noqa: BLE001
+                        raise ConvertError(
+                            f"{bag_name}: topic {dec.topic}: undecodable message at {_tstr(t_ns)} ({exc})"
+                        ) from None
+                    cmd = check(cmd, None, dec.topic, t_ns)
+                    for t_obs, obs in pending:
+                        if t_ns - t_obs > stale_ns:
+                            drop("no command within staleness")
+                            continue
+                        if new_traj:
+                            traj += 1
+                            splits[cause] = splits.get(cause, 0) + 1
+                            new_traj = False
+                        rows.add(obs, cmd, traj, t_obs)
+                    pending.clear()
+                else:  # episode marker: the next row starts a new trajectory
+                    if pending:
+                        drop("no command before episode end", len(pending))
+                        pending.clear()
+                    new_traj, cause = True, "episode"
+            if bar is not None:
+                bar.update(scanner.bytes_done - last_bytes)
+                last_bytes = scanner.bytes_done
+    except BagError as exc:
+        raise ConvertError(str(exc)) from None
+    finally:
+        if bar is not None:
+            bar.close()
+    if pending:
+        drop("no command before the end of the bag", len(pending))
+
+    by_topic = {ch.topic: scanner.message_counts.get(ch.id, 0) for ch in scanner.channels.values()}
+    present = {ch.topic: ch for ch in scanner.channels.values()}
+    for topic in [*obs_topics, tm.action.topic]:
+        if topic not in present:
+            raise ConvertError(
+                f"{bag_name}: topic {topic} is not in the bag "
+                f"(topics: {', '.join(sorted(present)) or 'none'})"
+            )
+        if by_topic.get(topic, 0) == 0:
+            raise ConvertError(f"{bag_name}: topic {topic} has no messages")
+    if tm.episode and tm.episode not in present and tm.episode != DEFAULT_MAP["episode"]:
+        raise ConvertError(f"{bag_name}: episode topic {tm.episode} is not in the bag")
+
+    obs, act, traj_ids, _stamps = rows.arrays()
+    if obs.shape[0] == 0:
+        raise ConvertError(f"{bag_name}: no observation could be paired with a command (dropped: {dropped})")
+    # Trajectory ends; then drop trajectories shorter than min_length.
+    ends = np.ones(traj_ids.size, dtype=bool)
+    ends[:-1] = traj_ids[1:] != traj_ids[:-1]
+    if tm.min_length > 1:
+        _, inverse, counts = np.unique(traj_ids, return_inverse=True, return_counts=True)
+        keep = counts[inverse] >= tm.min_length
+        if not keep.all():
+            dropped[f"in trajectories shorter than {tm.min_length}"] = int((~keep).sum())
+            obs, act, ends, traj_ids = obs[keep], act[keep], ends[keep], traj_ids[keep]
+        if obs.shape[0] == 0:
+            raise ConvertError(f"{bag_name}: every trajectory is shorter than min_length {tm.min_length}")
+    bad = ~np.isfinite(obs).all(axis=1)
+    if bad.any():  # finite float64 beyond float32's range
+        raise ConvertError(f"{bag_name}: observation values overflow float32 (row {int(np.argmax(bad))})")
+
+    obs_dims = [int(d or 0) for d in dims]
+    obs_names, act_names = _column_names(tm, obs_dims, int(act_dim or 0), source.sidecar)
+    custom = (source.metadata or {}).get("custom_data") or {}
+    meta = {
+        "format": "tdsg",
+        "env": env or tm.env or (source.sidecar or {}).get("env") or custom.get("tdsg.env"),
+        "observation_fields": obs_names,
+        "action_fields": act_names,
+        "source": bag_name,
+        "source_files": [str(p) for p in source.files],
+        "topic_map": tm.as_dict(),
+        "collector": (source.sidecar or {}).get("collector") or {k: v for k, v in custom.items()},
+        "dt": (source.sidecar or {}).get("dt"),
+    }
+    report.rows = int(obs.shape[0])
+    report.trajectories = int(ends.sum())
+    report.obs_dim, report.act_dim = int(obs.shape[1]), int(act.shape[1])
+    report.messages_read = int(sum(scanner.message_counts.values()))
+    report.messages_used = used
+    report.topic_counts = dict(sorted(by_topic.items()))
+    report.dropped = dropped
+    report.splits = splits
+    report.truncated = scanner.state.truncated
+    if scanner.state.truncated:
+        report.truncated_at = f"{scanner.state.truncated_file}:{scanner.state.truncated_at}"
+    meta["report"] = {k: v for k, v in asdict(report).items() if k not in ("out", "seconds")}
+    _write_npz(out, obs, act, ends.astype(np.float32), meta)
+    report.seconds = time.perf_counter() - t_start
+    return report
+
+
+def _write_npz(out: Path, obs: np.ndarray, act: np.ndarray, terminals: np.ndarray, meta: dict) -> None:
+    """Atomic: a temp file next to `out`, renamed over it only when complete."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez(
+                f,
+                observations=obs,
+                actions=act,
+                terminals=terminals,
+                metadata_json=np.array(json.dumps(meta, sort_keys=True, default=str)),
+            )
+        os.replace(tmp, out)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def source_of(bag: str | Path) -> BagSource:
+    """The resolved files/metadata of a bag (for `tdsg bag info`)."""
+    return resolve(bag)

@@ -1,0 +1,343 @@
+"""Stream the messages of a rosbag2 MCAP bag in bounded memory, tolerating a truncated tail.
+
+Input: a bag directory (metadata.yaml + .mcap files; metadata.yaml may be
+missing when the recorder was killed) or a bare `.mcap` file.
+
+The reader walks the MCAP records in file order, one chunk in memory at a
+time, and needs neither the summary section nor the footer: a file cut off
+mid-write (a killed collector or recorder) is read up to its last complete
+chunk and reported as truncated. Anything else that does not parse (bad
+magic, unknown compression, a chunk that does not decompress or fails its
+CRC, records overrunning their chunk, a message on an undeclared channel)
+raises `BagError` naming the file and byte offset.
+
+Within a chunk, messages are yielded sorted by log time (stable, so ties keep
+recording order); chunks are yielded in file order.
+"""
+
+from __future__ import annotations
+
+import struct
+import zlib
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, BinaryIO
+
+MAGIC = b"\x89MCAP0\r\n"
+_OP_HEADER, _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 1, 2, 3, 4, 5, 6
+_OP_DATA_END = 0x0F
+_MAX_OP = 0x0F
+_REC = struct.Struct("<BQ")
+_U16 = struct.Struct("<H")
+_U32 = struct.Struct("<I")
+_MSG = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
+_CHUNK = struct.Struct("<QQQI")  # start, end, uncompressed size, uncompressed crc
+
+
+class BagError(Exception):
+    """A bag that cannot be read as asked; the message names the file and what is wrong."""
+
+
+@dataclass
+class Channel:
+    """One MCAP channel (a rosbag2 topic connection)."""
+
+    id: int  # MCAP channel id
+    topic: str  # topic name
+    msgtype: str  # ROS type name from the schema, e.g. "nav_msgs/msg/Odometry"
+    message_encoding: str  # "cdr" for ROS 2
+    schema_encoding: str  # "ros2msg" or "ros2idl"
+    schema_text: str  # the full message definition (with dependencies)
+    metadata: dict[str, str] = field(default_factory=dict)  # e.g. offered_qos_profiles
+
+
+@dataclass
+class ScanState:
+    """What a scan found beyond the messages."""
+
+    files: list[Path] = field(default_factory=list)  # .mcap files read, in order
+    bytes_total: int = 0  # size of all files
+    chunks: int = 0  # complete chunks read
+    truncated: bool = False  # a file ended inside a record (no footer)
+    truncated_file: Path | None = None
+    truncated_at: int | None = None  # byte offset of the incomplete record
+    complete: bool = True  # every file ended with footer + magic
+
+
+def _read_str(buf: Any, pos: int, where: str) -> tuple[str, int]:
+    (n,) = _U32.unpack_from(buf, pos)
+    pos += 4
+    end = pos + n
+    if end > len(buf):
+        raise BagError(f"{where}: string overruns its record")
+    return bytes(buf[pos:end]).decode("utf-8", errors="replace"), end
+
+
+def _parse_schema(body: Any, where: str) -> tuple[int, str, str, str]:
+    (sid,) = _U16.unpack_from(body, 0)
+    name, pos = _read_str(body, 2, where)
+    enc, pos = _read_str(body, pos, where)
+    (n,) = _U32.unpack_from(body, pos)
+    data = bytes(body[pos + 4 : pos + 4 + n]).decode("utf-8", errors="replace")
+    return sid, name, enc, data
+
+
+def _parse_channel(body: Any, where: str) -> tuple[int, int, str, str, dict[str, str]]:
+    cid, sid = struct.unpack_from("<HH", body, 0)
+    topic, pos = _read_str(body, 4, where)
+    enc, pos = _read_str(body, pos, where)
+    (n,) = _U32.unpack_from(body, pos)
+    pos += 4
+    end = pos + n
+    meta: dict[str, str] = {}
+    while pos < end:
+        k, pos = _read_str(body, pos, where)
+        v, pos = _read_str(body, pos, where)
+        meta[k] = v
+    return cid, sid, topic, enc, meta
+
+
+def _decompress(kind: str, data: bytes, size: int, where: str) -> bytes:
+    try:
+        if kind == "":
+            return data
+        if kind == "zstd":
+            import zstandard
+
+            return zstandard.ZstdDecompressor().decompress(data, max_output_size=size)
+        if kind == "lz4":
+            import lz4.frame
+
+            return lz4.frame.decompress(data)
+    except Exception as exc:  # noqa: BLE001 - every codec failure means the same thing here
+        raise BagError(f"{where}: chunk does not decompress ({kind}: {exc})") from None
+    raise BagError(f"{where}: unknown chunk compression {kind!r}")
+
+
+class McapScanner:
+    """Sequential record reader over the .mcap files of one bag."""
+
+    def __init__(self, files: list[Path], strict: bool = False, track_times: bool = False) -> None:
+        self.files = files
+        self.track_times = track_times  # keep first/last log time per channel in `time_ranges`
+        self.time_ranges: dict[int, list[int]] = {}
+        self.strict = strict  # truncation is an error instead of the end of the data
+        self.channels: dict[int, Channel] = {}
+        self._schemas: dict[int, tuple[str, str, str]] = {}
+        self.state = ScanState(files=list(files), bytes_total=sum(p.stat().st_size for p in files))
+        self.bytes_done = 0  # bytes of all files consumed so far (for progress bars)
+        self.message_counts: dict[int, int] = {}  # every message record seen, per channel id
+
+    # -- records -----------------------------------------------------------------------------
+    def _track(self, cid: int, t: int) -> None:
+        r = self.time_ranges.get(cid)
+        if r is None:
+            self.time_ranges[cid] = [t, t]
+        elif t < r[0]:
+            r[0] = t
+        elif t > r[1]:
+            r[1] = t
+
+    def _truncated(self, path: Path, offset: int) -> None:
+        if self.strict:
+            raise BagError(f"{path}: truncated at byte {offset} (the file ends inside a record)")
+        self.state.truncated = True
+        self.state.complete = False
+        self.state.truncated_file = path
+        self.state.truncated_at = offset
+
+    def _add_schema(self, body: Any, where: str) -> None:
+        sid, name, enc, data = _parse_schema(body, where)
+        self._schemas[sid] = (name, enc, data)
+
+    def _add_channel(self, body: Any, where: str) -> Channel:
+        cid, sid, topic, enc, meta = _parse_channel(body, where)
+        name, senc, data = self._schemas.get(sid, ("", "", ""))
+        if sid and sid not in self._schemas:
+            raise BagError(f"{where}: channel {topic} refers to undeclared schema {sid}")
+        chan = Channel(cid, topic, name, enc, senc, data, meta)
+        old = self.channels.get(cid)
+        if old is not None and (old.topic, old.msgtype) != (topic, name):
+            raise BagError(f"{where}: channel id {cid} declared twice ({old.topic} and {topic})")
+        self.channels[cid] = chan
+        return chan
+
+    def _messages_of(
+        self, buf: Any, base: int, path: Path, wanted: Callable[[int], bool]
+    ) -> list[tuple[int, int, Any]]:
+        """Parse the records of one chunk body; returns (log_time, channel id, data) sorted by time."""
+        out: list[tuple[int, int, Any]] = []
+        counts = self.message_counts
+        track = self.track_times
+        pos, n = 0, len(buf)
+        unpack_rec, unpack_msg = _REC.unpack_from, _MSG.unpack_from
+        view = memoryview(buf)
+        while pos < n:
+            if pos + 9 > n:
+                raise BagError(f"{path}: corrupt chunk at byte {base}: record header overruns the chunk")
+            op, length = unpack_rec(buf, pos)
+            body_start = pos + 9
+            end = body_start + length
+            if end > n:
+                raise BagError(f"{path}: corrupt chunk at byte {base}: record of {length} bytes overruns it")
+            if op == _OP_MESSAGE:
+                cid, _seq, log_time, _pub = unpack_msg(buf, body_start)
+                if cid not in self.channels:
+                    raise BagError(f"{path}: chunk at byte {base} has a message on undeclared channel {cid}")
+                counts[cid] = counts.get(cid, 0) + 1
+                if track:
+                    self._track(cid, log_time)
+                if wanted(cid):
+                    out.append((log_time, cid, view[body_start + 22 : end]))
+            elif op == _OP_SCHEMA:
+                self._add_schema(view[body_start:end], f"{path} (chunk at byte {base})")
+            elif op == _OP_CHANNEL:
+                self._add_channel(view[body_start:end], f"{path} (chunk at byte {base})")
+            elif op == 0 or op > _MAX_OP:
+                raise BagError(f"{path}: corrupt chunk at byte {base}: invalid record opcode {op}")
+            pos = end
+        out.sort(key=lambda m: m[0])
+        return out
+
+    def batches(
+        self, wanted: Callable[[Channel], bool] | None = None
+    ) -> Iterator[list[tuple[int, int, Any]]]:
+        """Yield lists of (log_time ns, channel id, CDR bytes) chunk by chunk, in file order.
+
+        `wanted(channel)` filters messages (all when None); channels are known in
+        `self.channels` by the time their messages are yielded.
+        """
+        cache: dict[int, bool] = {}
+
+        def want(cid: int) -> bool:
+            hit = cache.get(cid)
+            if hit is None:
+                hit = cache[cid] = True if wanted is None else bool(wanted(self.channels[cid]))
+            return hit
+
+        files_done = 0
+        for path in self.files:
+            size = path.stat().st_size
+            with path.open("rb") as f:
+                for offset, batch in self._scan_file(f, path, size, want):
+                    self.bytes_done = files_done + offset
+                    yield batch
+            files_done += size
+            self.bytes_done = files_done
+
+    def _scan_file(
+        self, f: BinaryIO, path: Path, size: int, want: Callable[[int], bool]
+    ) -> Iterator[tuple[int, list[tuple[int, int, Any]]]]:
+        """Yield (byte offset after the record, messages) per chunk or bare message record."""
+        head = f.read(8)
+        if head != MAGIC:
+            if len(head) < 8 and MAGIC.startswith(head):
+                self._truncated(path, 0)
+                return
+            hint = (
+                " (an SQLite .db3 bag? only MCAP storage is supported)" if head.startswith(b"SQLite") else ""
+            )
+            raise BagError(f"{path}: not an MCAP file, bad magic bytes{hint}")
+        offset = 8
+        counts = self.message_counts
+        while True:
+            rec = f.read(9)
+            if not rec:
+                self._truncated(path, offset)  # no footer: the writer never finished
+                return
+            if len(rec) < 9:
+                self._truncated(path, offset)
+                return
+            op, length = _REC.unpack(rec)
+            if op == 0 or op > _MAX_OP:
+                raise BagError(f"{path}: corrupt at byte {offset}: invalid record opcode {op}")
+            if offset + 9 + length > size:
+                self._truncated(path, offset)
+                return
+            if op in (_OP_DATA_END, _OP_FOOTER):
+                return  # the summary section follows; messages are all read
+            body = f.read(length)
+            where = f"{path} (byte {offset})"
+            if op == _OP_CHUNK:
+                batch = self._chunk(body, offset, path, want)
+                self.state.chunks += 1
+                yield offset + 9 + length, batch
+            elif op == _OP_MESSAGE:
+                cid, _seq, log_time, _pub = _MSG.unpack_from(body, 0)
+                if cid not in self.channels:
+                    raise BagError(f"{where}: message on undeclared channel {cid}")
+                counts[cid] = counts.get(cid, 0) + 1
+                if self.track_times:
+                    self._track(cid, log_time)
+                if want(cid):
+                    yield offset + 9 + length, [(log_time, cid, memoryview(body)[22:])]
+            elif op == _OP_SCHEMA:
+                self._add_schema(body, where)
+            elif op == _OP_CHANNEL:
+                self._add_channel(body, where)
+            offset += 9 + length
+
+    def _chunk(self, body: bytes, offset: int, path: Path, want: Callable[[int], bool]) -> list:
+        where = f"{path} (chunk at byte {offset})"
+        try:
+            _start, _end, usize, crc = _CHUNK.unpack_from(body, 0)
+            kind, pos = _read_str(body, _CHUNK.size, where)
+            (n,) = struct.unpack_from("<Q", body, pos)
+        except struct.error:
+            raise BagError(f"{where}: corrupt chunk header") from None
+        data = body[pos + 8 : pos + 8 + n]
+        if len(data) != n:
+            raise BagError(f"{where}: chunk data shorter than declared")
+        raw = _decompress(kind, data, usize, where)
+        if len(raw) != usize:
+            raise BagError(f"{where}: chunk decompressed to {len(raw)} bytes, header says {usize}")
+        if crc and zlib.crc32(raw) != crc:
+            raise BagError(f"{where}: chunk CRC mismatch (corrupt data)")
+        return self._messages_of(raw, offset, path, want)
+
+
+@dataclass
+class BagSource:
+    """Where a bag's data lives."""
+
+    path: Path  # what the user gave
+    files: list[Path]  # .mcap files in recording order
+    metadata: dict | None  # rosbag2_bagfile_information from metadata.yaml, None if missing
+    sidecar: dict | None  # tdsg.json written by `tdsg collect`, None if absent
+
+
+def resolve(path: str | Path) -> BagSource:
+    """Find the .mcap files of a bag directory or a bare .mcap file."""
+    import json
+
+    import yaml
+
+    path = Path(path)
+    if not path.exists():
+        raise BagError(f"bag {path} does not exist")
+    if path.is_file():
+        if path.suffix != ".mcap":
+            raise BagError(f"{path}: expected a bag directory or a .mcap file")
+        side = path.parent / "tdsg.json"
+        return BagSource(path, [path], None, json.loads(side.read_text()) if side.exists() else None)
+    meta = None
+    meta_path = path / "metadata.yaml"
+    if meta_path.exists():
+        try:
+            meta = yaml.safe_load(meta_path.read_text())["rosbag2_bagfile_information"]
+        except Exception as exc:  # noqa: BLE001 - any parse failure: say which file
+            raise BagError(f"{meta_path}: not a rosbag2 metadata file ({exc})") from None
+        if meta.get("storage_identifier") not in (None, "mcap"):
+            raise BagError(f"{meta_path}: storage {meta.get('storage_identifier')!r}; only mcap is supported")
+        files = [path / p for p in meta.get("relative_file_paths") or []]
+        missing = [str(p) for p in files if not p.exists()]
+        if missing:
+            raise BagError(f"{meta_path}: lists files that are missing: {', '.join(missing)}")
+    else:
+        files = sorted(path.glob("*.mcap"))
+    if not files:
+        raise BagError(f"{path}: no .mcap file in this bag directory")
+    side = path / "tdsg.json"
+    sidecar = json.loads(side.read_text()) if side.exists() else None
+    return BagSource(path, files, meta, sidecar)

@@ -1,0 +1,81 @@
+"""`tdsg bag info` and `tdsg bag convert`."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser("bag", help="inspect a bag or convert it into a dataset .npz")
+    sub = p.add_subparsers(dest="bag_command", metavar="{info,convert}")
+    sub.required = True
+
+    pi = sub.add_parser(
+        "info",
+        help="topics, types, message counts, rates and duration of a bag",
+        description=(
+            "Summarize a rosbag2 directory or a bare .mcap (also one without metadata.yaml or footer)."
+        ),
+    )
+    pi.add_argument("bag", help="bag directory or .mcap file")
+    pi.add_argument("--no-progress", action="store_true", help="no progress bar")
+    pi.set_defaults(func=run_info)
+
+    pc = sub.add_parser(
+        "convert",
+        help="bag -> OGBench-layout dataset .npz",
+        description=(
+            "Build observations from one or more topics/fields, pair each with the command that followed "
+            "it, split trajectories on the episode topic or time gaps, and write an .npz with "
+            "observations/actions/terminals and the metadata. With no --map it reads our own bags "
+            "(/tdsg/observation, /tdsg/command, /tdsg/episode). The map format is documented in "
+            "tdsg_ros/bag_convert.py."
+        ),
+    )
+    pc.add_argument("bag", help="bag directory or .mcap file")
+    pc.add_argument("--out", required=True, help="output .npz (written atomically)")
+    pc.add_argument("--map", default=None, help="topic map YAML (default: our own bags' topics)")
+    pc.add_argument("--env", default=None, help="environment name to record in the metadata")
+    pc.add_argument("--staleness", type=float, default=None, help="override the map's staleness (s)")
+    pc.add_argument("--gap", type=float, default=None, help="override the map's trajectory gap (s)")
+    pc.add_argument(
+        "--strict", action="store_true", help="fail on a truncated bag instead of reading up to it"
+    )
+    pc.add_argument("--no-progress", action="store_true", help="no progress bar")
+    pc.set_defaults(func=run_convert)
+
+
+def run_info(args: argparse.Namespace) -> int:
+    from tdsg_ros.bag_info import info
+    from tdsg_ros.bag_read import BagError
+
+    try:
+        result = info(args.bag, progress=not args.no_progress)
+    except BagError as exc:
+        print(f"tdsg bag info: error: {exc}", file=sys.stderr)
+        return 2
+    print("\n".join(result.lines()))
+    return 0
+
+
+def run_convert(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from tdsg_ros.bag_convert import ConvertError, convert, load_map, parse_map
+
+    try:
+        tm = load_map(args.map) if args.map else parse_map(None)
+        if args.staleness is not None:
+            tm = replace(tm, staleness=args.staleness)
+        if args.gap is not None:
+            tm = replace(tm, gap=args.gap)
+        report = convert(
+            args.bag, args.out, tm, env=args.env, strict=args.strict, progress=not args.no_progress
+        )
+    except ConvertError as exc:
+        print(f"tdsg bag convert: error: {exc}", file=sys.stderr)
+        return 2
+    print("\n".join(report.lines()))
+    print(f"wrote {report.out}")
+    return 0

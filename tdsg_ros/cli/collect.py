@@ -1,0 +1,52 @@
+"""`tdsg collect`: record oracle rollouts in a maze as a rosbag2/MCAP bag."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "collect",
+        help="record BFS+PD oracle rollouts as a rosbag2 bag (OGBench navigate/stitch recipe)",
+        description=(
+            "Drive the noisy BFS+PD waypoint oracle through a PointMaze and record the sim bridge's "
+            "topics (/clock, /tdsg/observation, /odom, /tdsg/command, /goal_pose, /tdsg/episode) "
+            "in sim time into a rosbag2 directory (metadata.yaml + zstd MCAP). Defaults follow "
+            "OGBench: navigate = 1000 x 1001 steps, stitch = 5000 x 201 steps."
+        ),
+    )
+    p.add_argument("--env", default="pointmaze-medium", help="environment (default: pointmaze-medium)")
+    p.add_argument("--kind", choices=["navigate", "stitch"], default="navigate", help="dataset recipe")
+    p.add_argument("--steps", type=int, default=None, help="total steps (default: the recipe's full size)")
+    p.add_argument("--episode-steps", type=int, default=None, help="steps per trajectory (1001 / 201)")
+    p.add_argument("--noise", type=float, default=0.5, help="std of the Gaussian action noise (default 0.5)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the env, start/goal cells and noise")
+    p.add_argument("--out", required=True, help="bag directory to create (must not exist)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from tdsg_ros.collect import CollectConfig, collect
+
+    cfg = CollectConfig(
+        env=args.env,
+        kind=args.kind,
+        steps=args.steps,
+        episode_steps=args.episode_steps,
+        noise=args.noise,
+        seed=args.seed,
+    )
+    try:
+        res = collect(cfg, args.out, progress=not args.no_progress)
+    except (ValueError, FileExistsError) as exc:
+        print(f"tdsg collect: error: {exc}", file=sys.stderr)
+        return 2
+    note = " (interrupted; the bag is finalized and usable)" if res.interrupted else ""
+    print(
+        f"wrote {res.bag}: {res.steps} steps in {res.trajectories} trajectories, {res.messages} messages, "
+        f"{res.seconds:.1f} s ({res.steps / max(res.seconds, 1e-9):,.0f} steps/s){note}"
+    )
+    return 130 if res.interrupted else 0
