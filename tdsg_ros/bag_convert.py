@@ -26,6 +26,7 @@ it. Other observation sources are sample-and-hold: their latest sample no
 older than `staleness`, else the row is dropped. Each row is paired with the
 first command received at or after it, within `staleness` (in a lockstep bag
 the command carries the observation's own stamp and follows it in the file).
+Observations faster than commands share the next command.
 A dropped row ends the trajectory it was in. Everything dropped is counted
 in the report.
 
@@ -457,10 +458,14 @@ def convert(
     splits: dict[str, int] = {}
     used = 0
 
-    def drop(reason: str, k: int = 1) -> None:
+    def split(why: str) -> None:
         nonlocal new_traj, cause
+        if not new_traj:  # the first cause of a trajectory break is the one reported
+            new_traj, cause = True, why
+
+    def drop(reason: str, k: int = 1) -> None:
         dropped[reason] = dropped.get(reason, 0) + k
-        new_traj, cause = True, "after dropped rows"
+        split("after dropped rows")
 
     def check(vec: np.ndarray, k: int | None, topic: str, t_ns: int) -> np.ndarray:
         nonlocal act_dim
@@ -480,9 +485,15 @@ def convert(
                     f"{bag_name}: topic {topic}: observation size changed from {dims[k]} to {vec.size} "
                     f"at {_tstr(t_ns)}"
                 )
-        if not np.isfinite(vec).all():
-            bad = int(np.flatnonzero(~np.isfinite(vec))[0])
+        if not np.isfinite(vec.astype(np.float32)).all():
             src = tm.action if k is None else tm.observation[k]
+            if np.isfinite(vec).all():
+                bad = int(np.flatnonzero(~np.isfinite(vec.astype(np.float32)))[0])
+                raise ConvertError(
+                    f"{bag_name}: topic {topic}: {'/'.join(src.fields)} element {bad} = {vec[bad]:g} "
+                    f"overflows float32 at {_tstr(t_ns)}"
+                )
+            bad = int(np.flatnonzero(~np.isfinite(vec))[0])
             raise ConvertError(
                 f"{bag_name}: topic {topic}: NaN/Inf in {'/'.join(src.fields)} (element {bad}) "
                 f"at {_tstr(t_ns)}"
@@ -497,6 +508,8 @@ def convert(
             total=scanner.state.bytes_total, unit="B", unit_scale=True, desc=f"convert {Path(bag_name).name}"
         )
     last_bytes = 0
+    errstate = np.errstate(over="ignore", invalid="ignore")  # overflow is diagnosed by check()
+    errstate.__enter__()
     try:
         for batch in scanner.batches(wanted):
             for t_ns, cid, buf in batch:
@@ -515,15 +528,16 @@ def convert(
                     if k:
                         held[k] = (t_ns, vec)
                         continue
-                    # A primary observation: expire rows whose command never came.
-                    if pending:
-                        drop("no command within staleness", len(pending))
-                        pending.clear()
+                    # A primary observation: expire rows whose command can no longer come in time.
+                    if pending and t_ns - pending[0][0] > stale_ns:
+                        keep = [p for p in pending if t_ns - p[0] <= stale_ns]
+                        drop("no command within staleness", len(pending) - len(keep))
+                        pending[:] = keep
                     if last_primary is not None:
                         if t_ns < last_primary:
-                            new_traj, cause = True, "time going backwards"
+                            split("time going backwards")
                         elif t_ns - last_primary > gap_ns:
-                            new_traj, cause = True, "time gap"
+                            split("time gap")
                     last_primary = t_ns
                     parts = [vec]
                     ok = True
@@ -561,16 +575,17 @@ def convert(
                         rows.add(obs, cmd, traj, t_obs)
                     pending.clear()
                 else:  # episode marker: the next row starts a new trajectory
+                    split("episode")
                     if pending:
                         drop("no command before episode end", len(pending))
                         pending.clear()
-                    new_traj, cause = True, "episode"
             if bar is not None:
                 bar.update(scanner.bytes_done - last_bytes)
                 last_bytes = scanner.bytes_done
     except BagError as exc:
         raise ConvertError(str(exc)) from None
     finally:
+        errstate.__exit__(None, None, None)
         if bar is not None:
             bar.close()
     if pending:
@@ -603,9 +618,6 @@ def convert(
             obs, act, ends, traj_ids = obs[keep], act[keep], ends[keep], traj_ids[keep]
         if obs.shape[0] == 0:
             raise ConvertError(f"{bag_name}: every trajectory is shorter than min_length {tm.min_length}")
-    bad = ~np.isfinite(obs).all(axis=1)
-    if bad.any():  # finite float64 beyond float32's range
-        raise ConvertError(f"{bag_name}: observation values overflow float32 (row {int(np.argmax(bad))})")
 
     obs_dims = [int(d or 0) for d in dims]
     obs_names, act_names = _column_names(tm, obs_dims, int(act_dim or 0), source.sidecar)
