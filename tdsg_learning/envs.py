@@ -144,7 +144,7 @@ class MazeEnv:
         if self._obs is None:
             raise RuntimeError(f"{self.name}: call reset() before step()")
         a = np.asarray(action, dtype=np.float64).reshape(self.act_dim)
-        a = np.clip(a, self.action_low, self.action_high)
+        a = np.minimum(np.maximum(a, self.action_low), self.action_high)  # np.clip, minus its overhead
         obs_dict, _, _, _, info = self._env.step(a)
         self._sim_time += self.dt
         self._obs = self._flatten(obs_dict)

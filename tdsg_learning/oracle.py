@@ -34,6 +34,7 @@ class WaypointOracle:
         self.env = env
         self.noise = float(noise)
         self.rng = rng if rng is not None else np.random.default_rng()
+        self._tables: dict[Cell, dict[Cell, tuple[float, float]]] = {}  # goal cell -> cell -> waypoint
 
     def waypoint(self, xy: np.ndarray) -> np.ndarray:
         """The point the PD law steers toward from world position `xy`."""
@@ -61,15 +62,37 @@ class WaypointOracle:
         centres = np.array([maze.cell_to_xy(*c) for c in cells])
         return cells[int(np.argmin(np.sum((centres - xy[:2]) ** 2, axis=1)))]
 
+    def _fast_waypoint(self, x: float, y: float) -> tuple[float, float]:
+        """`waypoint` from a per-goal lookup table of next-cell centres (the collector's hot path)."""
+        maze = self.env.maze
+        gx, gy = self.env.goal_xy.tolist()
+        goal_cell = maze.xy_to_cell(gx, gy)
+        cell = maze.xy_to_cell(x, y)
+        if cell == goal_cell:
+            return gx, gy
+        table = self._tables.get(goal_cell)
+        if table is None:
+            table = self._tables[goal_cell] = {}
+        w = table.get(cell)
+        if w is None:
+            w = table[cell] = tuple(self.waypoint(np.array([x, y])).tolist())
+        return w
+
     def clean_action(self, obs: np.ndarray) -> np.ndarray:
         """The PD action without noise, clipped to [-1, 1]."""
-        xy, v = obs[0:2], obs[2:4]
-        return np.clip(KP * (self.waypoint(xy) - xy) - KD * v, -1.0, 1.0)
+        return self._pd(obs, 0.0, 0.0)
+
+    def _pd(self, obs: np.ndarray, n0: float, n1: float) -> np.ndarray:
+        # Scalar float64 arithmetic: the same IEEE operations as the vector form, ~10x less overhead.
+        x, y, vx, vy = obs[:4].tolist()
+        wx, wy = self._fast_waypoint(x, y)
+        a0 = KP * (wx - x) - KD * vx + n0
+        a1 = KP * (wy - y) - KD * vy + n1
+        return np.array([min(max(a0, -1.0), 1.0), min(max(a1, -1.0), 1.0)])
 
     def action(self, obs: np.ndarray) -> np.ndarray:
         """PD action plus N(0, noise²) per dimension, clipped to [-1, 1]."""
-        xy, v = obs[0:2], obs[2:4]
-        a = KP * (self.waypoint(xy) - xy) - KD * v
         if self.noise > 0:
-            a = a + self.rng.normal(0.0, self.noise, size=2)
-        return np.clip(a, -1.0, 1.0)
+            n0, n1 = self.rng.normal(0.0, self.noise, size=2).tolist()
+            return self._pd(obs, n0, n1)
+        return self._pd(obs, 0.0, 0.0)

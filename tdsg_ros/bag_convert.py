@@ -37,8 +37,10 @@ the file, topic, field and the first offending log time; nothing is written.
 
 from __future__ import annotations
 
+import array
 import json
 import os
+import struct
 import tempfile
 import time
 from collections.abc import Callable
@@ -257,28 +259,35 @@ def _walk(store: Any, msgtype: str, path: str, where: str) -> str:
     raise ConvertError(f"{where}: empty field path")
 
 
-def _fast_multiarray(dtype: str) -> Callable[[Any], np.ndarray]:
-    """Decode `data` of a little-endian Float64/Float32MultiArray without building the message."""
-    item = np.dtype(dtype)
-    size = item.itemsize
-    u32 = np.dtype("<u4")
+_U32 = struct.Struct("<I")
+_F32_MAX = float(np.finfo(np.float32).max)
 
-    def decode(buf: Any) -> np.ndarray:
+
+def _fast_multiarray(code: str) -> Callable[[Any], tuple[float, ...]]:
+    """Decode `data` of a little-endian Float64/Float32MultiArray without building the message."""
+    size = struct.calcsize(code)
+    unpack_u32 = _U32.unpack_from
+    formats: dict[int, struct.Struct] = {}
+
+    def decode(buf: Any) -> tuple[float, ...]:
         if buf[1] != 1:
             raise ValueError("big-endian CDR")
-        ndim = int(np.frombuffer(buf, u32, 1, 4)[0])
+        (ndim,) = unpack_u32(buf, 4)
         pos = 8
         for _ in range(ndim):
-            n = int(np.frombuffer(buf, u32, 1, pos)[0])
+            (n,) = unpack_u32(buf, pos)
             pos += 4 + n
             pos += -(pos - 4) % 4
             pos += 8  # size, stride
         pos += 4  # data_offset
-        count = int(np.frombuffer(buf, u32, 1, pos)[0])
+        (count,) = unpack_u32(buf, pos)
         pos += 4
         if count:
             pos += -(pos - 4) % size
-        return np.frombuffer(buf, item, count, pos)
+        fmt = formats.get(count)
+        if fmt is None:
+            fmt = formats[count] = struct.Struct(f"<{count}{code}")
+        return fmt.unpack_from(buf, pos)
 
     return decode
 
@@ -304,24 +313,25 @@ class _Decoder:
             "std_msgs/msg/Float64MultiArray",
             "std_msgs/msg/Float32MultiArray",
         ):
-            self.fast = _fast_multiarray("<f8" if "64" in channel.msgtype else "<f4")
+            self.fast = _fast_multiarray("d" if "64" in channel.msgtype else "f")
 
-    def __call__(self, buf: Any) -> np.ndarray:
+    def __call__(self, buf: Any) -> tuple[float, ...]:
         if self.fast is not None:
             try:
                 return self.fast(buf)
             except (ValueError, IndexError):
                 pass  # unusual encoding: fall back to the generic decoder
         msg = self.store.deserialize_cdr(bytes(buf), self.msgtype)
-        parts = []
+        out: list[float] = []
         for path, kind in zip(self.getters, self.kinds, strict=True):
             v = msg
             for name in path:
                 v = getattr(v, name)
-            parts.append(
-                np.atleast_1d(np.asarray(v, dtype=np.float64)) if kind == "vector" else np.array([float(v)])
-            )
-        return parts[0] if len(parts) == 1 else np.concatenate(parts)
+            if kind == "vector":
+                out.extend(np.asarray(v, dtype=np.float64).ravel().tolist())
+            else:
+                out.append(float(v))
+        return tuple(out)
 
 
 # -- the conversion --------------------------------------------------------------------------------
@@ -330,39 +340,33 @@ def _tstr(t_ns: int) -> str:
 
 
 class _Rows:
-    """Output rows in fixed-size blocks (bounded re-allocation, exact final size)."""
+    """Output rows as flat float32 / int64 arrays (4 bytes per value, amortized growth)."""
 
     def __init__(self) -> None:
-        self.obs: list[np.ndarray] = []
-        self.act: list[np.ndarray] = []
-        self.traj: list[np.ndarray] = []
-        self.stamp: list[np.ndarray] = []
-        self.n = 0  # rows in the current block
-        self.total = 0
+        self.obs = array.array("f")
+        self.act = array.array("f")
+        self.traj = array.array("q")
+        self.stamp = array.array("q")
 
-    def add(self, obs: np.ndarray, act: np.ndarray, traj: int, t_ns: int) -> None:
-        if self.n == 0:
-            self.obs.append(np.empty((_BLOCK, obs.size), np.float32))
-            self.act.append(np.empty((_BLOCK, act.size), np.float32))
-            self.traj.append(np.empty(_BLOCK, np.int64))
-            self.stamp.append(np.empty(_BLOCK, np.int64))
-        i = self.n
-        self.obs[-1][i] = obs
-        self.act[-1][i] = act
-        self.traj[-1][i] = traj
-        self.stamp[-1][i] = t_ns
-        self.n = (i + 1) % _BLOCK
-        self.total += 1
+    def add(self, obs: tuple[float, ...], act: tuple[float, ...], traj: int, t_ns: int) -> None:
+        self.obs.extend(obs)  # double -> float: the same round-to-nearest cast as numpy's astype
+        self.act.extend(act)
+        self.traj.append(traj)
+        self.stamp.append(t_ns)
 
-    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        cut = self.n if self.n else _BLOCK
-
-        def cat(blocks: list[np.ndarray]) -> np.ndarray:
-            if not blocks:
-                return np.zeros((0,))
-            return np.concatenate(blocks[:-1] + [blocks[-1][:cut]])
-
-        return cat(self.obs), cat(self.act), cat(self.traj), cat(self.stamp)
+    def arrays(self, obs_dim: int, act_dim: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        n = len(self.traj)
+        obs = (
+            np.frombuffer(self.obs, np.float32).reshape(n, obs_dim)
+            if n
+            else np.zeros((0, obs_dim), np.float32)
+        )
+        act = (
+            np.frombuffer(self.act, np.float32).reshape(n, act_dim)
+            if n
+            else np.zeros((0, act_dim), np.float32)
+        )
+        return obs, act, np.frombuffer(self.traj, np.int64), np.frombuffer(self.stamp, np.int64)
 
 
 def _column_names(tm: TopicMap, dims: list[int], act_dim: int, sidecar: dict | None) -> tuple[list, list]:
@@ -445,10 +449,10 @@ def convert(
     n_obs = len(tm.observation)
     stale_ns = int(round(tm.staleness * 1e9))
     gap_ns = int(round(tm.gap * 1e9))
-    held: list[tuple[int, np.ndarray] | None] = [None] * n_obs
+    held: list[tuple[int, tuple[float, ...]] | None] = [None] * n_obs
     dims: list[int | None] = [None] * n_obs
     act_dim: int | None = None
-    pending: list[tuple[int, np.ndarray]] = []  # rows waiting for their command
+    pending: list[tuple[int, tuple[float, ...]]] = []  # rows waiting for their command
     rows = _Rows()
     traj = 0
     new_traj = True  # the next accepted row starts a trajectory
@@ -467,37 +471,45 @@ def convert(
         dropped[reason] = dropped.get(reason, 0) + k
         split("after dropped rows")
 
-    def check(vec: np.ndarray, k: int | None, topic: str, t_ns: int) -> np.ndarray:
+    def check(vec: tuple[float, ...], k: int | None, topic: str, t_ns: int) -> tuple[float, ...]:
         nonlocal act_dim
         if k is None:
             if act_dim is None:
-                act_dim = vec.size
-            elif vec.size != act_dim:
+                act_dim = len(vec)
+            elif len(vec) != act_dim:
                 raise ConvertError(
-                    f"{bag_name}: topic {topic}: command size changed from {act_dim} to {vec.size} "
+                    f"{bag_name}: topic {topic}: command size changed from {act_dim} to {len(vec)} "
                     f"at {_tstr(t_ns)}"
                 )
         else:
             if dims[k] is None:
-                dims[k] = vec.size
-            elif vec.size != dims[k]:
+                dims[k] = len(vec)
+            elif len(vec) != dims[k]:
                 raise ConvertError(
-                    f"{bag_name}: topic {topic}: observation size changed from {dims[k]} to {vec.size} "
+                    f"{bag_name}: topic {topic}: observation size changed from {dims[k]} to {len(vec)} "
                     f"at {_tstr(t_ns)}"
                 )
-        if not np.isfinite(vec.astype(np.float32)).all():
+        # Fast path: a finite sum means no NaN/Inf; min/max bound the float32 range.
+        if vec:
+            total = sum(vec)
+            if total - total == 0.0 and -_F32_MAX <= min(vec) and max(vec) <= _F32_MAX:
+                return vec
+            arr = np.asarray(vec, dtype=np.float64)
             src = tm.action if k is None else tm.observation[k]
-            if np.isfinite(vec).all():
-                bad = int(np.flatnonzero(~np.isfinite(vec.astype(np.float32)))[0])
+            bad_nan = ~np.isfinite(arr)
+            if bad_nan.any():
+                bad = int(np.flatnonzero(bad_nan)[0])
                 raise ConvertError(
-                    f"{bag_name}: topic {topic}: {'/'.join(src.fields)} element {bad} = {vec[bad]:g} "
+                    f"{bag_name}: topic {topic}: NaN/Inf in {'/'.join(src.fields)} (element {bad}) "
+                    f"at {_tstr(t_ns)}"
+                )
+            over = np.abs(arr) > _F32_MAX
+            if over.any():
+                bad = int(np.flatnonzero(over)[0])
+                raise ConvertError(
+                    f"{bag_name}: topic {topic}: {'/'.join(src.fields)} element {bad} = {arr[bad]:g} "
                     f"overflows float32 at {_tstr(t_ns)}"
                 )
-            bad = int(np.flatnonzero(~np.isfinite(vec))[0])
-            raise ConvertError(
-                f"{bag_name}: topic {topic}: NaN/Inf in {'/'.join(src.fields)} (element {bad}) "
-                f"at {_tstr(t_ns)}"
-            )
         return vec
 
     bar = None
@@ -508,8 +520,6 @@ def convert(
             total=scanner.state.bytes_total, unit="B", unit_scale=True, desc=f"convert {Path(bag_name).name}"
         )
     last_bytes = 0
-    errstate = np.errstate(over="ignore", invalid="ignore")  # overflow is diagnosed by check()
-    errstate.__enter__()
     try:
         for batch in scanner.batches(wanted):
             for t_ns, cid, buf in batch:
@@ -553,7 +563,7 @@ def convert(
                             break
                         parts.append(h[1])
                     if ok:
-                        pending.append((t_ns, parts[0] if n_obs == 1 else np.concatenate(parts)))
+                        pending.append((t_ns, vec if n_obs == 1 else sum(parts, ())))
                 elif role == "action":
                     if not pending:
                         continue
@@ -585,7 +595,6 @@ def convert(
     except BagError as exc:
         raise ConvertError(str(exc)) from None
     finally:
-        errstate.__exit__(None, None, None)
         if bar is not None:
             bar.close()
     if pending:
@@ -604,7 +613,9 @@ def convert(
     if tm.episode and tm.episode not in present and tm.episode != DEFAULT_MAP["episode"]:
         raise ConvertError(f"{bag_name}: episode topic {tm.episode} is not in the bag")
 
-    obs, act, traj_ids, _stamps = rows.arrays()
+    if rows.traj and (not all(dims) or not act_dim):
+        raise ConvertError(f"{bag_name}: an observation source or the command carries no values")
+    obs, act, traj_ids, _stamps = rows.arrays(sum(int(d or 0) for d in dims), int(act_dim or 0))
     if obs.shape[0] == 0:
         raise ConvertError(f"{bag_name}: no observation could be paired with a command (dropped: {dropped})")
     # Trajectory ends; then drop trajectories shorter than min_length.

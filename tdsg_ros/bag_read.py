@@ -32,6 +32,8 @@ _REC = struct.Struct("<BQ")
 _U16 = struct.Struct("<H")
 _U32 = struct.Struct("<I")
 _MSG = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
+_HEAD = struct.Struct("<BQH")  # opcode, record length, first u16 of the body (a message's channel id)
+_TIME = struct.Struct("<Q")
 _CHUNK = struct.Struct("<QQQI")  # start, end, uncompressed size, uncompressed crc
 
 
@@ -128,6 +130,8 @@ class McapScanner:
         self.state = ScanState(files=list(files), bytes_total=sum(p.stat().st_size for p in files))
         self.bytes_done = 0  # bytes of all files consumed so far (for progress bars)
         self.message_counts: dict[int, int] = {}  # every message record seen, per channel id
+        self._want: dict[int, bool] = {}  # channel id -> yield its messages
+        self._wanted_fn: Callable[[Channel], bool] | None = None
 
     # -- records -----------------------------------------------------------------------------
     def _track(self, cid: int, t: int) -> None:
@@ -161,43 +165,58 @@ class McapScanner:
         if old is not None and (old.topic, old.msgtype) != (topic, name):
             raise BagError(f"{where}: channel id {cid} declared twice ({old.topic} and {topic})")
         self.channels[cid] = chan
+        if cid not in self._want:
+            self.message_counts[cid] = 0
+            self._want[cid] = True if self._wanted_fn is None else bool(self._wanted_fn(chan))
         return chan
 
-    def _messages_of(
-        self, buf: Any, base: int, path: Path, wanted: Callable[[int], bool]
-    ) -> list[tuple[int, int, Any]]:
-        """Parse the records of one chunk body; returns (log_time, channel id, data) sorted by time."""
+    def _messages_of(self, buf: Any, base: int, path: Path) -> list[tuple[int, int, Any]]:
+        """Parse the records of one chunk body; returns (log_time, channel id, data) sorted by time.
+
+        The hot loop of every bag read: one struct unpack per record, one more per wanted message.
+        """
         out: list[tuple[int, int, Any]] = []
+        append = out.append
         counts = self.message_counts
+        want = self._want
         track = self.track_times
         pos, n = 0, len(buf)
-        unpack_rec, unpack_msg = _REC.unpack_from, _MSG.unpack_from
+        unpack_head, unpack_time = _HEAD.unpack_from, _TIME.unpack_from
         view = memoryview(buf)
+        last_time, ordered = -1, True
         while pos < n:
-            if pos + 9 > n:
+            if pos + 11 <= n:
+                op, length, cid = unpack_head(buf, pos)
+            elif pos + 9 <= n:  # a record too short to be a message
+                (op, length), cid = _REC.unpack_from(buf, pos), -1
+            else:
                 raise BagError(f"{path}: corrupt chunk at byte {base}: record header overruns the chunk")
-            op, length = unpack_rec(buf, pos)
-            body_start = pos + 9
-            end = body_start + length
+            end = pos + 9 + length
             if end > n:
                 raise BagError(f"{path}: corrupt chunk at byte {base}: record of {length} bytes overruns it")
             if op == _OP_MESSAGE:
-                cid, _seq, log_time, _pub = unpack_msg(buf, body_start)
-                if cid not in self.channels:
+                w = want.get(cid)
+                if w is None:
                     raise BagError(f"{path}: chunk at byte {base} has a message on undeclared channel {cid}")
-                counts[cid] = counts.get(cid, 0) + 1
-                if track:
-                    self._track(cid, log_time)
-                if wanted(cid):
-                    out.append((log_time, cid, view[body_start + 22 : end]))
+                counts[cid] += 1
+                if w or track:
+                    (log_time,) = unpack_time(buf, pos + 15)
+                    if track:
+                        self._track(cid, log_time)
+                    if w:
+                        if log_time < last_time:
+                            ordered = False
+                        last_time = log_time
+                        append((log_time, cid, view[pos + 31 : end]))
             elif op == _OP_SCHEMA:
-                self._add_schema(view[body_start:end], f"{path} (chunk at byte {base})")
+                self._add_schema(view[pos + 9 : end], f"{path} (chunk at byte {base})")
             elif op == _OP_CHANNEL:
-                self._add_channel(view[body_start:end], f"{path} (chunk at byte {base})")
+                self._add_channel(view[pos + 9 : end], f"{path} (chunk at byte {base})")
             elif op == 0 or op > _MAX_OP:
                 raise BagError(f"{path}: corrupt chunk at byte {base}: invalid record opcode {op}")
             pos = end
-        out.sort(key=lambda m: m[0])
+        if not ordered:
+            out.sort(key=lambda m: m[0])  # stable: equal times keep recording order
         return out
 
     def batches(
@@ -205,29 +224,22 @@ class McapScanner:
     ) -> Iterator[list[tuple[int, int, Any]]]:
         """Yield lists of (log_time ns, channel id, CDR bytes) chunk by chunk, in file order.
 
-        `wanted(channel)` filters messages (all when None); channels are known in
-        `self.channels` by the time their messages are yielded.
+        `wanted(channel)` filters messages (all when None); it is called once per channel,
+        when the channel is declared, so it may validate and raise.
         """
-        cache: dict[int, bool] = {}
-
-        def want(cid: int) -> bool:
-            hit = cache.get(cid)
-            if hit is None:
-                hit = cache[cid] = True if wanted is None else bool(wanted(self.channels[cid]))
-            return hit
-
+        self._wanted_fn = wanted
         files_done = 0
         for path in self.files:
             size = path.stat().st_size
             with path.open("rb") as f:
-                for offset, batch in self._scan_file(f, path, size, want):
+                for offset, batch in self._scan_file(f, path, size):
                     self.bytes_done = files_done + offset
                     yield batch
             files_done += size
             self.bytes_done = files_done
 
     def _scan_file(
-        self, f: BinaryIO, path: Path, size: int, want: Callable[[int], bool]
+        self, f: BinaryIO, path: Path, size: int
     ) -> Iterator[tuple[int, list[tuple[int, int, Any]]]]:
         """Yield (byte offset after the record, messages) per chunk or bare message record."""
         head = f.read(8)
@@ -260,17 +272,17 @@ class McapScanner:
             body = f.read(length)
             where = f"{path} (byte {offset})"
             if op == _OP_CHUNK:
-                batch = self._chunk(body, offset, path, want)
+                batch = self._chunk(body, offset, path)
                 self.state.chunks += 1
                 yield offset + 9 + length, batch
             elif op == _OP_MESSAGE:
                 cid, _seq, log_time, _pub = _MSG.unpack_from(body, 0)
-                if cid not in self.channels:
+                if cid not in self._want:
                     raise BagError(f"{where}: message on undeclared channel {cid}")
-                counts[cid] = counts.get(cid, 0) + 1
+                counts[cid] += 1
                 if self.track_times:
                     self._track(cid, log_time)
-                if want(cid):
+                if self._want[cid]:
                     yield offset + 9 + length, [(log_time, cid, memoryview(body)[22:])]
             elif op == _OP_SCHEMA:
                 self._add_schema(body, where)
@@ -278,7 +290,7 @@ class McapScanner:
                 self._add_channel(body, where)
             offset += 9 + length
 
-    def _chunk(self, body: bytes, offset: int, path: Path, want: Callable[[int], bool]) -> list:
+    def _chunk(self, body: bytes, offset: int, path: Path) -> list:
         where = f"{path} (chunk at byte {offset})"
         try:
             _start, _end, usize, crc = _CHUNK.unpack_from(body, 0)
@@ -294,7 +306,7 @@ class McapScanner:
             raise BagError(f"{where}: chunk decompressed to {len(raw)} bytes, header says {usize}")
         if crc and zlib.crc32(raw) != crc:
             raise BagError(f"{where}: chunk CRC mismatch (corrupt data)")
-        return self._messages_of(raw, offset, path, want)
+        return self._messages_of(raw, offset, path)
 
 
 @dataclass

@@ -17,6 +17,7 @@ created with `raw=True` delivers), used by the recorder node.
 
 from __future__ import annotations
 
+import struct
 from collections.abc import Iterable
 from pathlib import Path
 from types import TracebackType
@@ -26,6 +27,9 @@ from tdsg_ros.messages import TOPICS, TopicSpec, encode_cdr, has_fast_encoder, t
 
 # rmw's "infinite" duration as rosbag2 Jazzy writes it in metadata.yaml.
 _INFINITE = (9223372036, 854775807)
+# An MCAP Message record as rosbags writes it: opcode, length, channel, sequence 0, log, publish time.
+_MSG_RECORD = struct.Struct("<BQHIQQ")
+_CHUNK_BYTES = 2**20  # rosbags closes a chunk beyond this many uncompressed bytes
 
 _typestore = None
 
@@ -78,6 +82,7 @@ class BagWriter:
         path: str | Path,
         topics: Iterable[TopicSpec | str] = (),
         custom_data: dict[str, str] | None = None,
+        fast: bool = True,
     ) -> None:
         from rosbags.rosbag2 import StoragePlugin, Writer
         from rosbags.rosbag2.enums import CompressionFormat, CompressionMode
@@ -93,6 +98,8 @@ class BagWriter:
         for key, value in (custom_data or {}).items():
             self._writer.set_custom_data(str(key), str(value))
         self._writer.open()
+        self._fast = fast and self._fast_path_ok()  # fast=False: always rosbags' own write()
+        self._chunks_flushed = 0
         self._connections: dict[str, Any] = {}
         self.specs: dict[str, TopicSpec] = {}
         self.counts: dict[str, int] = {}
@@ -120,6 +127,62 @@ class BagWriter:
         self.specs[topic.name] = topic
         self.counts[topic.name] = 0
 
+    def _fast_path_ok(self) -> bool:
+        """Can messages go straight into rosbags' pending MCAP chunk (same bytes, ~4x faster)?
+
+        The collector writes ~5 messages per step and rosbags' per-message path dominates its
+        time. The shortcut appends exactly the record rosbags would (a test compares the files
+        byte for byte) and leaves chunking, indexes, summary and metadata to rosbags; with an
+        unexpected rosbags layout it is not used.
+        """
+        st = self._writer.storage
+        chunk = getattr(st, "chunk", None)
+        return (
+            type(st).__name__ == "McapWriter"
+            and all(hasattr(st, a) for a in ("channel_stats", "close_chunk", "message_start_time", "bio"))
+            and all(hasattr(chunk, a) for a in ("bio", "msgs", "message_start_time", "message_end_time"))
+            and hasattr(self._writer, "counts")
+            and hasattr(self._writer, "min_timestamp")
+        )
+
+    def _append(self, conn: Any, t: int, data: bytes | memoryview) -> None:
+        if not self._fast:
+            self._writer.write(conn, t, data)
+            self._flush_if_chunked()
+            return
+        w = self._writer
+        st = w.storage
+        cid = conn.id
+        if t < st.message_start_time:
+            st.message_start_time = t
+        if t > st.message_end_time:
+            st.message_end_time = t
+        st.channel_stats[cid] += 1
+        chunk = st.chunk
+        if t < chunk.message_start_time:
+            chunk.message_start_time = t
+        if t > chunk.message_end_time:
+            chunk.message_end_time = t
+        bio = chunk.bio
+        chunk.msgs[cid].append((t, bio.tell()))
+        bio.write(_MSG_RECORD.pack(0x05, 22 + len(data), cid, 0, t, t))
+        bio.write(data)
+        w.counts[cid] += 1
+        if t < w.min_timestamp:
+            w.min_timestamp = t
+        if t > w.max_timestamp:
+            w.max_timestamp = t
+        if bio.tell() > _CHUNK_BYTES:
+            st.close_chunk()
+            st.bio.flush()  # a killed writer keeps every closed chunk
+
+    def _flush_if_chunked(self) -> None:
+        st = self._writer.storage
+        n = len(getattr(st, "chunks", ()))
+        if n != self._chunks_flushed and hasattr(st, "bio"):
+            st.bio.flush()
+            self._chunks_flushed = n
+
     def _connection(self, topic: str) -> Any:
         conn = self._connections.get(topic)
         if conn is None:
@@ -137,13 +200,13 @@ class BagWriter:
                 data = self.typestore.serialize_cdr(msg, conn.msgtype)
         else:
             data = self.typestore.serialize_cdr(msg, conn.msgtype)
-        self._writer.write(conn, int(stamp_ns), data)
+        self._append(conn, int(stamp_ns), data)
         self.counts[topic] += 1
 
     def write_raw(self, topic: str, cdr: bytes | memoryview, stamp_ns: int) -> None:
         """Write one already-serialized CDR message (with its 4-byte encapsulation header)."""
         conn = self._connection(topic)
-        self._writer.write(conn, int(stamp_ns), cdr)
+        self._append(conn, int(stamp_ns), cdr)
         self.counts[topic] += 1
 
     def close(self) -> None:

@@ -101,8 +101,9 @@ def _xyz(v: np.ndarray) -> Content:
     return {"x": float(v[0]), "y": float(v[1]), "z": float(v[2])}
 
 
-def odometry(t_ns: int, position: np.ndarray, quat_xyzw: np.ndarray, linear: np.ndarray,
-             angular: np.ndarray) -> Content:
+def odometry(
+    t_ns: int, position: np.ndarray, quat_xyzw: np.ndarray, linear: np.ndarray, angular: np.ndarray
+) -> Content:
     """nav_msgs/Odometry: pose in `odom`, twist in `base_link`, zero covariances."""
     q = quat_xyzw
     return {
@@ -319,6 +320,81 @@ def _enc_clock(c: Content, w: _Cdr) -> None:
     w.time(c["clock"])
 
 
+# Hot-path encoders: whole messages from cached byte prefixes (same bytes as the _Cdr path; the
+# string lengths fix every later alignment, so the prefix per (label, size) or frame pair is constant).
+_F64_PREFIX: dict[tuple[str, int], bytes] = {}
+_ODOM_FRAMES: dict[tuple[str, str], tuple[bytes, bytes]] = {}
+_D7 = struct.Struct("<7d")
+_D6 = struct.Struct("<6d")
+
+
+def _hot_f64_multi(c: Content) -> bytes | None:
+    layout = c["layout"]
+    dims = layout["dim"]
+    data = c["data"]
+    if len(dims) != 1 or layout["data_offset"] != 0 or not isinstance(data, np.ndarray):
+        return None
+    d = dims[0]
+    n = data.size
+    if d["size"] != n or d["stride"] != n or n == 0:
+        return None
+    key = (d["label"], n)
+    prefix = _F64_PREFIX.get(key)
+    if prefix is None:
+        w = _Cdr()
+        _enc_layout(layout, w)
+        w.u32(n)
+        w.align(8)
+        prefix = _F64_PREFIX[key] = bytes(w.buf)
+    return prefix + data.astype("<f8", copy=False).tobytes()
+
+
+def _hot_odometry(c: Content) -> bytes | None:
+    h = c["header"]
+    key = (h["frame_id"], c["child_frame_id"])
+    frames = _ODOM_FRAMES.get(key)
+    if frames is None:
+        w = _Cdr()
+        w.time({"sec": 0, "nanosec": 0})
+        w.string(key[0])
+        w.string(key[1])
+        w.align(8)
+        # (bytes before the stamp, bytes after it up to the pose)
+        frames = _ODOM_FRAMES[key] = (bytes(w.buf[:4]), bytes(w.buf[12:]))
+    st = h["stamp"]
+    pose = c["pose"]
+    twist = c["twist"]
+    p, q = pose["pose"]["position"], pose["pose"]["orientation"]
+    lin, ang = twist["twist"]["linear"], twist["twist"]["angular"]
+    pcov = np.asarray(pose["covariance"], dtype="<f8")
+    tcov = np.asarray(twist["covariance"], dtype="<f8")
+    if pcov.size != 36 or tcov.size != 36:
+        return None
+    return b"".join(
+        (
+            frames[0],
+            _TIME.pack(st["sec"], st["nanosec"]),
+            frames[1],
+            _D7.pack(p["x"], p["y"], p["z"], q["x"], q["y"], q["z"], q["w"]),
+            pcov.tobytes(),
+            _D6.pack(lin["x"], lin["y"], lin["z"], ang["x"], ang["y"], ang["z"]),
+            tcov.tobytes(),
+        )
+    )
+
+
+def _hot_clock(c: Content) -> bytes:
+    t = c["clock"]
+    return _CDR_HEADER + _TIME.pack(t["sec"], t["nanosec"])
+
+
+_HOT: dict[str, Callable[[Content], bytes | None]] = {
+    "std_msgs/msg/Float64MultiArray": _hot_f64_multi,
+    "nav_msgs/msg/Odometry": _hot_odometry,
+    "rosgraph_msgs/msg/Clock": _hot_clock,
+}
+
+
 def _enc_layout(layout: Content, w: _Cdr) -> None:
     w.u32(len(layout["dim"]))
     for d in layout["dim"]:
@@ -396,6 +472,19 @@ def has_fast_encoder(msgtype: str) -> bool:
 
 def encode_cdr(msgtype: str, content: Content) -> bytes:
     """CDR bytes (with encapsulation header) of content for one of the fixed tdsg types."""
+    hot = _HOT.get(msgtype)
+    if hot is not None:
+        try:
+            out = hot(content)
+        except KeyError as exc:
+            raise KeyError(f"{msgtype}: content lacks field {exc.args[0]!r}") from None
+        if out is not None:
+            return out
+    return encode_cdr_generic(msgtype, content)
+
+
+def encode_cdr_generic(msgtype: str, content: Content) -> bytes:
+    """`encode_cdr` without the cached hot paths (the reference they are tested against)."""
     w = _Cdr()
     try:
         _ENCODERS[msgtype](content, w)

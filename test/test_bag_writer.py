@@ -42,6 +42,16 @@ def test_fast_encoder_matches_rosbags_serializer_byte_for_byte() -> None:
         for msgtype, content in _cases(rng):
             ref = bytes(ts.serialize_cdr(M.to_rosbags(ts, msgtype, content), msgtype))
             assert M.encode_cdr(msgtype, content) == ref, msgtype
+            assert M.encode_cdr_generic(msgtype, content) == ref, msgtype
+    # Frame names of every length mod 8 (the hot path caches alignment per frame pair and label).
+    for n in range(9):
+        odom = M.odometry(5, rng.normal(size=3), rng.normal(size=4), rng.normal(size=3), rng.normal(size=3))
+        odom["header"]["frame_id"] = "f" * n
+        odom["child_frame_id"] = "c" * (8 - n)
+        arr = M.multi_array(rng.normal(size=n + 1), "l" * n)
+        for msgtype, content in (("nav_msgs/msg/Odometry", odom), ("std_msgs/msg/Float64MultiArray", arr)):
+            ref = bytes(ts.serialize_cdr(M.to_rosbags(ts, msgtype, content), msgtype))
+            assert M.encode_cdr(msgtype, content) == ref, (msgtype, n)
 
 
 def test_fast_encoder_matches_rmw_serialization() -> None:
@@ -58,12 +68,13 @@ def test_fast_encoder_matches_rmw_serialization() -> None:
         assert serialization.deserialize_message(rmw, type(msg)) == msg, msgtype
 
 
-def _write_sample_bag(path: Path) -> dict[str, list]:
+def _write_sample_bag(path: Path, fast: bool = True, steps: int = 300) -> dict[str, list]:
     """A bag with every default topic; returns what was written per topic as (t, content)."""
     rng = np.random.default_rng(2)
     written: dict[str, list] = {t: [] for t in M.TOPICS}
-    with BagWriter(path, list(M.TOPICS), custom_data={"tdsg.test": "1"}) as bag:
-        for k in range(300):
+    with BagWriter(path, list(M.TOPICS), custom_data={"tdsg.test": "1"}, fast=fast) as bag:
+        assert bag._fast == fast
+        for k in range(steps):
             t = 1_000_000_000 + k * 10_000_000
             items = [
                 ("/clock", M.clock(t)),
@@ -146,6 +157,15 @@ def test_bag_decodes_with_rosbags_and_mcap_ros2(tmp_path: Path) -> None:
     assert episodes == [0, 1, 2]
     assert goal_data[7] == [7.0, 14.0]
     assert success == [True, False, True, False, True, False]
+
+
+def test_fast_write_path_writes_the_same_bytes_as_rosbags(tmp_path: Path) -> None:
+    # 3000 steps: several 1 MiB chunks, so chunk closing and indexes are compared too.
+    _write_sample_bag(tmp_path / "fast" / "bag", fast=True, steps=3000)
+    _write_sample_bag(tmp_path / "ref" / "bag", fast=False, steps=3000)
+    for name in ("bag.mcap", "metadata.yaml"):
+        assert (tmp_path / "fast/bag" / name).read_bytes() == (tmp_path / "ref/bag" / name).read_bytes(), name
+    assert (tmp_path / "fast/bag/bag.mcap").stat().st_size > 300_000
 
 
 def test_metadata_matches_rosbag2_jazzy_format(tmp_path: Path) -> None:

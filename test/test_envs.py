@@ -113,3 +113,29 @@ def test_antmaze_observation_is_qpos_qvel() -> None:
 def test_unknown_env_name() -> None:
     with pytest.raises(ValueError, match="pointmaze-medium"):
         envs.make("pointmaze-huge")
+
+
+def test_oracle_action_is_the_pd_law_with_noise() -> None:
+    """The oracle's scalar fast path against the vector formula of DESIGN §4, step by step."""
+    from tdsg_learning.oracle import KD, KP
+
+    env = envs.make("pointmaze-large", seed=0)
+    oracle = WaypointOracle(env, noise=0.5, rng=np.random.default_rng(1))
+    ref_rng = np.random.default_rng(1)
+    obs = env.reset()
+    free = env.maze.free_cells()
+    for i in range(2000):
+        a = oracle.action(obs)
+        w = oracle.waypoint(obs[:2])
+        ref = np.clip(KP * (w - obs[:2]) - KD * obs[2:4] + ref_rng.normal(0.0, 0.5, size=2), -1.0, 1.0)
+        np.testing.assert_array_equal(a, ref)
+        # The waypoint is the centre of a neighbouring cell one BFS step closer (or the goal).
+        cell = env.maze.xy_to_cell(*obs[:2])
+        goal_cell = env.maze.xy_to_cell(*env.goal_xy)
+        if cell != goal_cell:
+            dist = env.maze.bfs_distances(goal_cell)
+            nxt = env.maze.xy_to_cell(*w)
+            assert nxt in env.maze.neighbours(cell) and dist[nxt] == dist[cell] - 1
+        obs = env.step(a).obs
+        if i % 300 == 0:
+            env.set_goal_xy(np.array(env.maze.cell_to_xy(*free[i % len(free)])))
