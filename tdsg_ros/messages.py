@@ -37,10 +37,31 @@ class TopicSpec:
 
     name: str  # topic name, e.g. "/odom"
     msgtype: str  # ROS 2 type name, e.g. "nav_msgs/msg/Odometry"
-    reliability: str = "reliable"  # "reliable" or "best_effort"
-    durability: str = "volatile"  # "volatile" or "transient_local"
-    depth: int = 10  # keep-last history depth
-    history: str = "keep_last"  # "keep_last" or "keep_all"
+    reliability: str = "reliable"  # "reliable" or "best_effort" (or "system_default", "unknown", ...)
+    durability: str = "volatile"  # "volatile" or "transient_local" (or "system_default", "unknown", ...)
+    depth: int = 10  # keep-last history depth (0 when read from the graph: discovery does not carry it)
+    history: str = "keep_last"  # "keep_last" or "keep_all" (or "unknown" when read from the graph)
+
+    @classmethod
+    def from_qos(cls, name: str, msgtype: str, profile: Any) -> TopicSpec:
+        """From an rclpy `QoSProfile` (e.g. a publisher's offered profile from the graph).
+
+        Duck-typed (reads `.reliability.name` etc.), so this module needs no rclpy import.
+        """
+
+        def policy(value: Any) -> str:
+            return getattr(value, "name", str(value)).lower()
+
+        # Kept as reported: DDS discovery carries no history depth, so profiles read from the
+        # graph say depth 0 (history often "unknown"), and rosbag2 Jazzy records exactly that.
+        return cls(
+            name=name,
+            msgtype=msgtype,
+            reliability=policy(profile.reliability),
+            durability=policy(profile.durability),
+            depth=int(profile.depth),
+            history=policy(profile.history),
+        )
 
 
 # The contract of DESIGN §3 in rclpy-free form; mirrors tdsg_ros/qos.py (a test checks they agree).

@@ -9,7 +9,7 @@ import pytest
 import yaml
 
 from tdsg_ros import messages as M
-from tdsg_ros.bag_writer import BagWriter, jazzy_typestore
+from tdsg_ros.bag_writer import BagWriter, jazzy_typestore, qos_of
 
 
 def _cases(rng: np.random.Generator) -> list[tuple[str, dict]]:
@@ -218,6 +218,12 @@ def test_type_hashes_and_qos_match_the_live_ros_graph() -> None:
         for topic, spec in M.TOPICS.items():
             (info,) = node.get_publishers_info_by_topic(topic)
             assert str(info.topic_type_hash) == ts.hash_rihs01(spec.msgtype), topic
+            # What the recorder does with an offered profile it discovers: discovery carries no
+            # history depth, so it is recorded as reported (as rosbag2 Jazzy does).
+            found = M.TopicSpec.from_qos(topic, spec.msgtype, info.qos_profile)
+            assert (found.reliability, found.durability) == (spec.reliability, spec.durability), topic
+            assert found.depth == info.qos_profile.depth
+            qos_of(found)  # every reported value maps onto a rosbags Qos
             profile = info.qos_profile
             assert profile.reliability == ReliabilityPolicy[spec.reliability.upper()], topic
             assert profile.durability == DurabilityPolicy[spec.durability.upper()], topic
