@@ -164,8 +164,16 @@ def test_killed_collector_leaves_a_bag_readable_to_the_last_chunk(tmp_path: Path
         proc.send_signal(signal.SIGKILL)
         proc.wait()
     assert not (bag / "metadata.yaml").exists()  # never finalized
+    from tdsg_ros.bag_info import info
+
+    summary = info(bag)
+    assert not summary.complete and not summary.has_metadata and summary.chunks >= 2
+    assert "TRUNCATED" in "\n".join(summary.lines())
     report = convert(bag, tmp_path / "k.npz")
     assert report.truncated and report.rows > 1000
+    counts = {t.name: t.count for t in summary.topics}
+    # Every step whose command reached a complete chunk (a 1-step tail trajectory is dropped).
+    assert report.rows + report.dropped.get("in trajectories shorter than 2", 0) == counts["/tdsg/command"]
     part = ds.load(tmp_path / "k.npz")
     # The same seed run to completion: the killed bag's rows are exactly its prefix.
     full_steps = report.rows + 600
