@@ -105,6 +105,8 @@ class MazeEnv:
 
         self.max_episode_steps = max_steps(name)
         self._pending_seed = seed  # applied on the first reset that is given no seed
+        # The point's step is cheap enough that gymnasium's wrappers dominate it; see _point_step.
+        self._fast_point = body == "point" and render_mode != "human"
         self._sim_time = 0.0
         self._obs: np.ndarray | None = None
 
@@ -145,10 +147,35 @@ class MazeEnv:
             raise RuntimeError(f"{self.name}: call reset() before step()")
         a = np.asarray(action, dtype=np.float64).reshape(self.act_dim)
         a = np.minimum(np.maximum(a, self.action_low), self.action_high)  # np.clip, minus its overhead
+        if self._fast_point:
+            return self._point_step(a)
         obs_dict, _, _, _, info = self._env.step(a)
         self._sim_time += self.dt
         self._obs = self._flatten(obs_dict)
         return StepResult(self._obs.copy(), bool(info["success"]), info)
+
+    def _point_step(self, a: np.ndarray) -> StepResult:
+        """gymnasium-robotics' PointMaze step without its wrapper overhead, operation for operation.
+
+        PointEnv.step: clip the action to [-1, 1], clip qvel to [-5, 5] and mj_forward
+        (its `set_state`), set ctrl, mj_step × frame_skip, mj_rnePostConstraint; PointMazeEnv:
+        success = ‖xy − goal‖ ≤ 0.45 (its reward/termination values are unused here). A test
+        checks that observations and success match the wrapper's bit for bit.
+        """
+        import mujoco
+
+        mj = self._mj
+        data, model = mj.data, mj.model
+        data.qvel[:] = np.clip(data.qvel, -5.0, 5.0)
+        mujoco.mj_forward(model, data)
+        data.ctrl[:] = np.clip(a, -1.0, 1.0)
+        mujoco.mj_step(model, data, nstep=mj.frame_skip)
+        mujoco.mj_rnePostConstraint(model, data)
+        obs = np.concatenate([data.qpos, data.qvel])
+        success = bool(np.linalg.norm(obs[:2] - self._env.goal) <= 0.45)
+        self._sim_time += self.dt
+        self._obs = obs
+        return StepResult(obs.copy(), success, {"success": success})
 
     # -- goal ------------------------------------------------------------------------------------
     @property

@@ -139,3 +139,25 @@ def test_oracle_action_is_the_pd_law_with_noise() -> None:
         obs = env.step(a).obs
         if i % 300 == 0:
             env.set_goal_xy(np.array(env.maze.cell_to_xy(*free[i % len(free)])))
+
+
+def test_fast_point_step_matches_gymnasium_robotics_bit_for_bit() -> None:
+    fast = envs.make("pointmaze-medium", seed=5)
+    ref = envs.make("pointmaze-medium", seed=5)
+    ref._fast_point = False  # gymnasium-robotics' own PointMazeEnv.step
+    rng = np.random.default_rng(0)
+    o1, o2 = fast.reset((1, 1), (2, 2)), ref.reset((1, 1), (2, 2))
+    np.testing.assert_array_equal(o1, o2)
+    successes = 0
+    for k in range(3000):
+        a = rng.uniform(-1.5, 1.5, size=2)  # also out of range: both clip
+        r1, r2 = fast.step(a), ref.step(a)
+        np.testing.assert_array_equal(r1.obs, r2.obs)
+        np.testing.assert_array_equal(fast._mj.data.qacc, ref._mj.data.qacc)
+        assert r1.success == r2.success
+        successes += r1.success
+        if k % 500 == 499:  # new goals near the body so that success flips on and off
+            g = r1.obs[:2] + rng.uniform(-0.6, 0.6, size=2)
+            fast.set_goal_xy(g)
+            ref.set_goal_xy(g)
+    assert successes > 0
