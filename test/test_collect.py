@@ -53,23 +53,10 @@ def test_round_trip_bag_to_dataset_equals_rollout(tmp_path: Path) -> None:
         np.testing.assert_allclose(seg[1:, :2] - seg[:-1, :2], 0.01 * seg[1:, 2:], atol=1e-9)
         start = end + 1
 
-    # The same rollout rebuilt from /odom (pose + twist) instead of the flat observation topic.
-    odom_map = {
-        "observation": [
-            {
-                "topic": "/odom",
-                "fields": [
-                    "pose.pose.position.x",
-                    "pose.pose.position.y",
-                    "twist.twist.linear.x",
-                    "twist.twist.linear.y",
-                ],
-                "names": ["x", "y", "vx", "vy"],
-            }
-        ],
-        "action": {"topic": "/tdsg/command", "fields": ["data"]},
-        "episode": "/tdsg/episode",
-    }
+    # The same rollout rebuilt from /odom (pose + twist) with the shipped example map.
+    from tdsg_ros.bag_convert import load_map
+
+    odom_map = load_map(Path(__file__).resolve().parents[1] / "config" / "bag_map_odom.yaml")
     convert(tmp_path / "bag", tmp_path / "odom.npz", odom_map)
     d2 = ds.load(tmp_path / "odom.npz")
     np.testing.assert_array_equal(d2.observations, d.observations)
