@@ -107,7 +107,8 @@ class MazeEnv:
         self._pending_seed = seed  # applied on the first reset that is given no seed
         # The point's step is cheap enough that gymnasium's wrappers dominate it; see _point_step.
         self._fast_point = body == "point" and render_mode != "human"
-        self._sim_time = 0.0
+        self._steps = 0  # steps since make: the sim clock in units of dt (exact, no float drift)
+        self._dt_ns = int(round(self.dt * 1e9))
         self._obs: np.ndarray | None = None
 
     # -- episode control -------------------------------------------------------------------------
@@ -150,7 +151,7 @@ class MazeEnv:
         if self._fast_point:
             return self._point_step(a)
         obs_dict, _, _, _, info = self._env.step(a)
-        self._sim_time += self.dt
+        self._steps += 1
         self._obs = self._flatten(obs_dict)
         return StepResult(self._obs.copy(), bool(info["success"]), info)
 
@@ -173,7 +174,7 @@ class MazeEnv:
         mujoco.mj_rnePostConstraint(model, data)
         obs = np.concatenate([data.qpos, data.qvel])
         success = bool(np.linalg.norm(obs[:2] - self._env.goal) <= 0.45)
-        self._sim_time += self.dt
+        self._steps += 1
         self._obs = obs
         return StepResult(obs.copy(), success, {"success": success})
 
@@ -232,7 +233,12 @@ class MazeEnv:
     @property
     def sim_time(self) -> float:
         """Seconds of simulated time since `make`, monotonic across resets (drives /clock)."""
-        return self._sim_time
+        return self._steps * self._dt_ns / 1e9
+
+    @property
+    def sim_time_ns(self) -> int:
+        """`sim_time` in integer nanoseconds (steps × dt), for message stamps."""
+        return self._steps * self._dt_ns
 
     def render(self) -> np.ndarray:
         """An RGB frame (requires render_mode='rgb_array')."""

@@ -136,7 +136,6 @@ def collect(
     cell_rng = np.random.default_rng(cell_seq)
     oracle = WaypointOracle(env, noise=cfg.noise, rng=np.random.default_rng(noise_seq))
     maze = env.maze
-    dt_ns = int(round(env.dt * 1e9))
     topics = BAG_TOPICS + (["/joint_states"] if env.body != "point" else [])
     custom = {
         "tdsg.env": cfg.env,
@@ -161,8 +160,8 @@ def collect(
 
         bar = tqdm(total=cfg.steps, unit="step", desc=f"collect {cfg.env} {cfg.kind}", smoothing=0.05)
     t0 = time.perf_counter()
-    step_index = 0  # global step counter: the sim clock in units of dt
     done_steps = 0
+    recorded = 0  # steps written
     n_traj = 0
     interrupted = False
     with _Stop() as stop, BagWriter(out, topics, custom_data=custom) as bag:
@@ -176,11 +175,11 @@ def collect(
                 goal = _goal_cell(maze, cell_rng, start, cfg.kind, cfg.stitch_distance)
                 obs = env.reset(start_cell=start, goal_cell=goal)
                 env.set_goal_xy(np.array(maze.cell_to_xy(*goal)))
-                t_ns = step_index * dt_ns
+                t_ns = env.sim_time_ns
                 write("/tdsg/episode", M.episode(e), t_ns)
                 write("/goal_pose", M.goal_pose(t_ns, env.goal_xy), t_ns)
                 for _ in range(length):
-                    t_ns = step_index * dt_ns
+                    t_ns = env.sim_time_ns
                     for topic, content in M.state_messages(env, t_ns):
                         write(topic, content, t_ns)
                     action = oracle.action(obs)
@@ -189,7 +188,7 @@ def collect(
                         on_step(e, obs, action)
                     res = env.step(action)
                     obs = res.obs
-                    step_index += 1
+                    recorded += 1
                     if res.success:
                         here = maze.xy_to_cell(*obs[:2])
                         goal = _goal_cell(
@@ -200,7 +199,8 @@ def collect(
                             cfg.stitch_distance,
                         )
                         env.set_goal_xy(np.array(maze.cell_to_xy(*goal)))
-                        write("/goal_pose", M.goal_pose(step_index * dt_ns, env.goal_xy), step_index * dt_ns)
+                        t_goal = env.sim_time_ns
+                        write("/goal_pose", M.goal_pose(t_goal, env.goal_xy), t_goal)
                     if stop.flag:
                         raise KeyboardInterrupt
                 done_steps += length
@@ -214,5 +214,5 @@ def collect(
                 bar.close()
     env.close()
     seconds = time.perf_counter() - t0
-    started = n_traj + (1 if step_index > done_steps else 0)
-    return CollectResult(out, step_index, started, sum(bag.counts.values()), seconds, interrupted)
+    started = n_traj + (1 if recorded > done_steps else 0)
+    return CollectResult(out, recorded, started, sum(bag.counts.values()), seconds, interrupted)
