@@ -1,6 +1,6 @@
 """Data pipeline benchmark: collection steps/s (with bag writing), conversion msg/s, peak memory.
 
-    .venv/bin/python bench/data.py                  # the 1M-step pointmaze-medium navigate bag
+    .venv/bin/python bench/data.py                  # the full navigate recipe: 1000 x 1001 = 1,001,000 steps
     .venv/bin/python bench/data.py --steps 100000   # quicker
 
 Each phase runs in its own process (`tdsg collect`, then `tdsg bag convert`)
@@ -58,7 +58,7 @@ def _load() -> str:
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--steps", type=int, default=1_000_000, help="steps to collect (default 1M)")
+    p.add_argument("--steps", type=int, default=None, help="steps to collect (default: the recipe's, ~1M)")
     p.add_argument("--env", default="pointmaze-medium")
     p.add_argument("--kind", default="navigate", choices=["navigate", "stitch"])
     p.add_argument("--keep", default=None, help="keep the bag and dataset in this directory")
@@ -77,7 +77,7 @@ def main() -> int:
         size = sum(f.stat().st_size for f in bag.iterdir())
         conv = _phase("convert", {"bag": str(bag), "out": str(out)})
         load_convert = _load()
-        print(f"== bench/data.py: {a.env} {a.kind}, {a.steps} steps ({time.time() - t:.0f} s total)")
+        print(f"== bench/data.py: {a.env} {a.kind}, {col['steps']} steps ({time.time() - t:.0f} s total)")
         print(f"machine: before {load_before}")
         print(
             f"collect: {col['steps'] / col['seconds']:,.0f} steps/s incl. bag writing "
