@@ -520,11 +520,24 @@ def convert(
             total=scanner.state.bytes_total, unit="B", unit_scale=True, desc=f"convert {Path(bag_name).name}"
         )
     last_bytes = 0
+    unzip = None
+    if source.message_compression:  # rosbag2 compression_mode: message (each payload is a zstd frame)
+        import zstandard
+
+        unzip = zstandard.ZstdDecompressor().decompress
     try:
         for batch in scanner.batches(wanted):
             for t_ns, cid, buf in batch:
                 role, k, dec = roles[cid]
                 used += 1
+                if unzip is not None:
+                    try:
+                        buf = unzip(buf)
+                    except Exception as exc:  # noqa: BLE001 - a damaged compressed message
+                        raise ConvertError(
+                            f"{bag_name}: topic {scanner.channels[cid].topic}: message at {_tstr(t_ns)} "
+                            f"does not decompress ({exc})"
+                        ) from None
                 if role == "obs":
                     try:
                         vec = dec(buf)

@@ -317,6 +317,7 @@ class BagSource:
     files: list[Path]  # .mcap files in recording order
     metadata: dict | None  # rosbag2_bagfile_information from metadata.yaml, None if missing
     sidecar: dict | None  # tdsg.json written by `tdsg collect`, None if absent
+    message_compression: str = ""  # "zstd" when rosbag2 compressed each message (compression_mode: message)
 
 
 def resolve(path: str | Path) -> BagSource:
@@ -342,6 +343,15 @@ def resolve(path: str | Path) -> BagSource:
             raise BagError(f"{meta_path}: not a rosbag2 metadata file ({exc})") from None
         if meta.get("storage_identifier") not in (None, "mcap"):
             raise BagError(f"{meta_path}: storage {meta.get('storage_identifier')!r}; only mcap is supported")
+        mode = meta.get("compression_mode") or ""
+        fmt = meta.get("compression_format") or ""
+        if mode.lower() == "file":
+            raise BagError(
+                f"{meta_path}: file-compressed bag ({fmt}); decompress its files first "
+                "(`zstd -d` each file, fix relative_file_paths) or record with MCAP chunk compression"
+            )
+        if mode.lower() == "message" and fmt.lower() != "zstd":
+            raise BagError(f"{meta_path}: per-message compression {fmt!r} is not supported (only zstd)")
         files = [path / p for p in meta.get("relative_file_paths") or []]
         missing = [str(p) for p in files if not p.exists()]
         if missing:
@@ -352,4 +362,5 @@ def resolve(path: str | Path) -> BagSource:
         raise BagError(f"{path}: no .mcap file in this bag directory")
     side = path / "tdsg.json"
     sidecar = json.loads(side.read_text()) if side.exists() else None
-    return BagSource(path, files, meta, sidecar)
+    per_message = "zstd" if meta and (meta.get("compression_mode") or "").lower() == "message" else ""
+    return BagSource(path, files, meta, sidecar, per_message)

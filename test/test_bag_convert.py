@@ -289,3 +289,39 @@ def test_cli_exit_codes_and_info(tmp_path: Path) -> None:
     assert rates["/clock"] == pytest.approx(100.0)
     qos = {t.name: t.qos for t in bi.topics}
     assert "transient_local" in qos["/tdsg/episode"]
+
+
+def test_per_message_compressed_bag(tmp_path: Path) -> None:
+    """rosbag2's compression_mode: message (each CDR payload a zstd frame), written by rosbags itself."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.rosbag2.enums import CompressionFormat, CompressionMode
+
+    from tdsg_ros.bag_writer import jazzy_typestore, qos_of
+
+    ts = jazzy_typestore()
+    rng = np.random.default_rng(4)
+    obs = rng.normal(size=(40, 4))
+    writer = Writer(tmp_path / "zbag", version=9, storage_plugin=StoragePlugin.MCAP)
+    writer.set_compression(CompressionMode.MESSAGE, CompressionFormat.ZSTD)
+    with writer:
+        conns = {
+            t: writer.add_connection(
+                t, M.TOPICS[t].msgtype, typestore=ts, offered_qos_profiles=[qos_of(M.TOPICS[t])]
+            )
+            for t in ("/tdsg/observation", "/tdsg/command")
+        }
+        for k in range(40):
+            t = k * 10 * MS
+            writer.write(
+                conns["/tdsg/observation"],
+                t,
+                M.encode_cdr(M.TOPICS["/tdsg/observation"].msgtype, M.observation(obs[k])),
+            )
+            writer.write(
+                conns["/tdsg/command"],
+                t,
+                M.encode_cdr(M.TOPICS["/tdsg/command"].msgtype, M.command(obs[k, :2])),
+            )
+    report = convert(tmp_path / "zbag", tmp_path / "z.npz")
+    assert report.rows == 40
+    np.testing.assert_array_equal(ds.load(tmp_path / "z.npz").observations, obs.astype(np.float32))
