@@ -22,6 +22,8 @@ picks a new goal).
 
 from __future__ import annotations
 
+import contextlib
+import io
 import os
 import warnings
 from dataclasses import dataclass, field
@@ -79,7 +81,8 @@ class MazeEnv:
     def __init__(self, name: str, seed: int | None = None, render_mode: str | None = None) -> None:
         body, maze_name = parse_name(name)
         os.environ.setdefault("MUJOCO_GL", "egl")
-        with warnings.catch_warnings():
+        # gymnasium_robotics prints an unrelated Adroit notice to stderr on import: keep it quiet.
+        with warnings.catch_warnings(), contextlib.redirect_stderr(io.StringIO()):
             warnings.simplefilter("ignore")
             if body == "point":
                 from gymnasium_robotics.envs.maze.point_maze import PointMazeEnv as _Env

@@ -131,6 +131,8 @@ def collect(
 
     cfg = cfg.resolved()
     out = Path(out)
+    if out.exists():
+        raise FileExistsError(f"bag output {out} exists already; choose a new path or delete it")
     env = envs.make(cfg.env, seed=cfg.seed)
     cell_seq, noise_seq = np.random.SeedSequence(cfg.seed).spawn(2)
     cell_rng = np.random.default_rng(cell_seq)
@@ -155,10 +157,6 @@ def collect(
         lengths.append(cfg.steps % cfg.episode_steps)
 
     bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=cfg.steps, unit="step", desc=f"collect {cfg.env} {cfg.kind}", smoothing=0.05)
     t0 = time.perf_counter()
     done_steps = 0
     recorded = 0  # steps written
@@ -169,6 +167,10 @@ def collect(
         tmp.write_text(json.dumps(sidecar, indent=1, sort_keys=True))
         tmp.replace(out / "tdsg.json")
         write = bag.write
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=cfg.steps, unit="step", desc=f"collect {cfg.env} {cfg.kind}", smoothing=0.05)
         try:
             for e, length in enumerate(lengths):
                 start = maze.free_cells()[int(cell_rng.integers(len(maze.free_cells())))]
