@@ -94,7 +94,7 @@ class MLP(nn.Module):
             if self._activated(i):
                 y = F.gelu(y)
                 if self.layer_norm:
-                    y = F.layer_norm(y, y.shape[-1:]) * self.ln_weights[i] + self.ln_biases[i]
+                    y = torch.addcmul(self.ln_biases[i], F.layer_norm(y, y.shape[-1:]), self.ln_weights[i])
         return y
 
 

@@ -64,9 +64,11 @@ def psi_loss(
     reward = success - 1.0
     mask = 1.0 - success
     with torch.no_grad():
-        phi_t = psi_target(torch.cat([s_next, g, s], 0))  # [E, 3B, D]: one fused call
+        # One fused call for every target value; V̄(s, g) only feeds the code's sign variant.
+        rows = [s_next, g, s] if sign == "target_advantage" else [s_next, g]
+        phi_t = psi_target(torch.cat(rows, 0))  # [E, 2B or 3B, D]
         next_v_t = td_value(phi_t[:, :b], phi_t[:, b : 2 * b])
-        v_t = td_value(phi_t[:, 2 * b :], phi_t[:, b : 2 * b])
+        v_t = td_value(phi_t[:, 2 * b :], phi_t[:, b : 2 * b]) if sign == "target_advantage" else next_v_t
     phi = psi(torch.cat([s, g], 0))
     v = td_value(phi[:, :b], phi[:, b:])
     loss = ensemble_value_loss(v, next_v_t, v_t, reward, mask, discount, expectile, sign)

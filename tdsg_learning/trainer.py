@@ -247,7 +247,9 @@ def train(
 
     def keep_row(row: dict) -> bool:
         i = names.index(row["stage"]) if row["stage"] in names else len(names)
-        return i < start_stage or (i == start_stage and int(row["step"]) <= start_step)
+        # One-shot stages at or after the resume point run (and log) again.
+        gradient = i < len(stages) and stages[i].steps > 0
+        return i < start_stage or (i == start_stage and gradient and int(row["step"]) <= start_step)
 
     metrics = _Metrics(
         run_dir, int(offsets[start_stage] + start_step), keep_row if ckpt else None, opts.tensorboard

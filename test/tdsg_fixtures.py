@@ -7,17 +7,9 @@ fewer and shorter trajectories, so a test can make one in about a second.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-
 import numpy as np
 
-
-@dataclass
-class SmallDataset:
-    observations: np.ndarray
-    actions: np.ndarray
-    terminals: np.ndarray
-    metadata: dict = field(default_factory=dict)
+from tdsg_learning.dataset import Dataset
 
 
 def maze_dataset(
@@ -26,7 +18,7 @@ def maze_dataset(
     steps: int = 200,
     noise: float = 0.5,
     seed: int = 0,
-) -> SmallDataset:
+) -> Dataset:
     from tdsg_learning import envs
     from tdsg_learning.oracle import WaypointOracle
 
@@ -48,7 +40,7 @@ def maze_dataset(
                 cell = free[int(rng.integers(len(free)))]
                 env.set_goal_xy(np.array(env.maze.cell_to_xy(*cell)))
     env.close()
-    return SmallDataset(
+    return Dataset(
         np.stack(obs_l),
         np.stack(act_l),
         np.asarray(term_l, dtype=np.float32),

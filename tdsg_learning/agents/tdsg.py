@@ -391,8 +391,11 @@ def stages(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) -> list[Sta
         # High-level value, Eq. 10: reward on environment states (the goal is the state itself).
         hg_in = torch.cat([h_t, h_g], -1)
         with torch.no_grad():
-            nv_t = hv_t(torch.cat([b["h_next"], h_g], -1)).squeeze(-1)
-            v_t = hv_t(hg_in).squeeze(-1)
+            if cfg.high_expectile_sign == "target_advantage":
+                both = hv_t(torch.cat([torch.cat([b["h_next"], h_g], -1), hg_in], 0)).squeeze(-1)
+                nv_t, v_t = both[:, :B], both[:, B:]
+            else:  # V̄(h_t, h_g) is only needed by the code's sign variant
+                nv_t = v_t = hv_t(torch.cat([b["h_next"], h_g], -1)).squeeze(-1)
         v = hv(hg_in).squeeze(-1)
         success = b["success"]
         loss_hv = ensemble_value_loss(
@@ -412,20 +415,9 @@ def stages(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) -> list[Sta
             target = vae.encode(h_t, b["h_sub_a"], h_g)[0] if vae is not None else b["h_sub_a"]
         mean_h, log_std_h = ha(hg_in)
         loss_ha = -(w_h * gaussian_log_prob(target, mean_h, log_std_h)).mean()
-        # Low-level critics, Eq. 15-16, directions toward random dataset states (§7.1), reward Eq. 11.
         s, a, s_next = b["s"], b["a"], b["s_next"]
-        dir_c = unit(b["h_rand"] - h_t)
-        r = intrinsic_reward(h_t, b["h_next"], dir_c)
-        sa_in = torch.cat([s, a, dir_c], -1)
         with torch.no_grad():
-            q_target_v = lq_t(sa_in).squeeze(-1).min(0).values
-            v_next = lv(torch.cat([s_next, dir_c], -1)).squeeze(-1)
-        v_l = lv(torch.cat([s, dir_c], -1)).squeeze(-1)
-        loss_lv = expectile_loss(q_target_v - v_l, cfg.low_expectile).mean()
-        q = lq(sa_in).squeeze(-1)
-        loss_lq = (r + cfg.discount * v_next - q).square().mean(-1).sum()
-        # Low-level actor, Eq. 13-14, with the direction strategy of Table 4.
-        with torch.no_grad():
+            # The low-level actor's direction, by the strategy of Table 4 (Eq. 12/18, Eq. 17, uniform).
             if cfg.direction == "policy":
                 m, ls = mean_h.detach(), log_std_h.detach()
                 out_h = m + torch.exp(ls) * b["eps"] if cfg.direction_sample else m
@@ -435,10 +427,25 @@ def stages(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) -> list[Sta
                 dir_a = unit(b["h_sub"] - h_t)
             else:
                 dir_a = b["dir_uniform"]
+            # The critics' direction: toward a random dataset state (§7.1); reward Eq. 11.
+            dir_c = unit(b["h_rand"] - h_t)
+            r = intrinsic_reward(h_t, b["h_next"], dir_c)
+            sa_c = torch.cat([s, a, dir_c], -1)
             sa_a = torch.cat([s, a, dir_a], -1)
-            adv_l = lq_t(sa_a).squeeze(-1).min(0).values - lv(torch.cat([s, dir_a], -1)).squeeze(-1)
+            s_a = torch.cat([s, dir_a], -1)
+            q_t = lq_t(torch.cat([sa_c, sa_a], 0)).squeeze(-1).min(0).values  # one fused call
+            v_nt = lv(torch.cat([torch.cat([s_next, dir_c], -1), s_a], 0)).squeeze(-1)
+            q_target_v, q_a = q_t[:B], q_t[B:]
+            v_next, v_a = v_nt[:B], v_nt[B:]
+            adv_l = q_a - v_a
             w_l = awr_weights(adv_l, cfg.low_beta, cfg.awr_max_weight)
-        mean_l, log_std_l = la(torch.cat([s, dir_a], -1))
+        # Low-level V (Eq. 15, expectile on the target Q's min) and Q (Eq. 16).
+        v_l = lv(torch.cat([s, dir_c], -1)).squeeze(-1)
+        loss_lv = expectile_loss(q_target_v - v_l, cfg.low_expectile).mean()
+        q = lq(sa_c).squeeze(-1)
+        loss_lq = (r + cfg.discount * v_next - q).square().mean(-1).sum()
+        # Low-level actor, Eq. 13-14.
+        mean_l, log_std_l = la(s_a)
         loss_la = -(w_l * gaussian_log_prob(a, mean_l, log_std_l)).mean()
         loss = loss_hv + loss_ha + loss_lv + loss_lq + loss_la
         info = {
