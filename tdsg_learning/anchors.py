@@ -1,0 +1,459 @@
+"""Anchor states (paper §4.3, Alg. 2) and the k-means comparison of §6.4.
+
+`select(h, delta)` runs Alg. 2 on the TD states h = ψ(s) of the whole dataset:
+a greedy δ-threshold pass in dataset order followed by the distance-weighted
+refinement. `build(h, AnchorConfig(...))` picks between that and k-means with
+1× / 2× as many centroids (`anchor_method: "tdsg" | "kmeans1x" | "kmeans2x"`).
+
+How the paper's text is read where it leaves details open
+----------------------------------------------------------
+Greedy pass (Alg. 2, first loop; §4.3 steps 1-3):
+- State 0 creates anchor 0 (cluster 0). Each later state i, in dataset order,
+  is compared with every anchor created so far. Anchors are the greedy anchors
+  a_k = h of the state that created cluster k (never the refined ones).
+- k = the nearest anchor; on an exact tie the earliest-created anchor wins
+  (argmin's first index).
+- If ‖h_i − a_k‖ > δ, h_i creates a new anchor and cluster (strict ">", as in
+  "if d_k > δ"); a state at exactly δ joins. Otherwise h_i joins cluster k: the
+  pseudocode's "A_k ← A_k ∪ {h_i}" sits before "end if" but the text says it is
+  the else branch ("If the distance is within the threshold δ, h_i is assigned
+  to the cluster of the nearest anchor state").
+- A state joins the nearest anchor *existing when it is visited*; an anchor
+  created later may lie closer to it. That is what the sequential algorithm
+  does, and it is kept. Consequences, both checked in the tests: every state is
+  within δ of the anchor of its cluster (so within δ of some greedy anchor), and
+  greedy anchors are pairwise more than δ apart.
+Refinement (Alg. 2, second loop):
+- h_center = mean of all states; W_i = 1 / ‖h_i − h_center‖;
+  μ_j = Σ_{i∈A_j} W_i h_i / Σ_{i∈A_j} W_i. The pseudocode's denominator
+  "Σ (h_i)" is a typo for Σ W(h_i): the text calls μ_j a weighted mean.
+- A member exactly at the centre has infinite weight; the weighted mean then
+  tends to that member, so μ_j = h_center and that member (the first of its
+  duplicates) is the final anchor of its cluster.
+- Final anchor j = the member of A_j nearest μ_j; ties → lowest dataset index.
+  Output order = cluster order = creation order of the greedy anchors.
+Arithmetic (what "identical to the sequential algorithm" means bit for bit):
+- Every decision uses float64 Euclidean distances of the input values,
+  `np.linalg.norm(x - y, axis=-1)` on float64 rows. h_center is
+  `np.mean(h, axis=0, dtype=np.float64)`; the sums of μ_j accumulate in
+  dataset order (np.bincount adds its inputs in index order).
+
+How it is fast (1M × 32 states with ~1.5k anchors in a few seconds on 2 cores)
+------------------------------------------------------------------------------
+The greedy pass is sequential in principle, but only states that create an
+anchor need sequential treatment. States are processed in blocks of
+consecutive indices (consecutive states of a trajectory are close):
+1. Prune: only anchors within r + δ of the block's centroid (r = block radius)
+   can lie within δ of a block member (triangle inequality).
+2. Filter: squared distances from the block to those anchors in float32 with
+   one matrix product, ‖x‖² + ‖a‖² − 2x·a, on coordinates centred at the block
+   centroid (small magnitudes, small rounding). A rigorous rounding bound `err`
+   on |float32 value − exact value| (inputs rounded to float32, length-32 dot
+   products, the two additions; taken 3× larger than the derivation) splits the
+   block into states surely farther than δ from every existing anchor, and for
+   the rest a candidate set (value ≤ row minimum + 2·err) that surely contains
+   the exact nearest anchor. Usually it has one member; the exact float64
+   distance is then computed for each candidate pair only.
+3. Sequential part: walk the block in order; the first state whose exact
+   nearest existing anchor is farther than δ creates a new anchor, whose exact
+   distance to every later state of the block replaces those states' best
+   where strictly smaller (later anchors lose ties). Repeat from the next state
+   that is still uncovered. The Python loop runs once per new anchor, not once
+   per state.
+The refinement is vectorised with np.bincount (no per-cluster Python loop).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+# Unit roundoff of float32: the rounding bound of the float32 filter is a multiple of it.
+_U32 = float(np.finfo(np.float32).eps) / 2.0
+# 3× the derived coefficient (≈ 37 u for 32-dim inputs, see _err_bound): room for BLAS blocking/FMA variants.
+_ERR_COEF = 128.0
+# Relative slack on δ² comparisons for the float64 rounding of the exact distances themselves.
+_REL64 = 1e-9
+
+METHODS = ("tdsg", "kmeans1x", "kmeans2x")
+
+
+@dataclass
+class AnchorSet:
+    """The result of an anchor selection: which dataset states are anchors, and who belongs to whom."""
+
+    method: str  # "tdsg" (Alg. 2) or "kmeans"
+    indices: np.ndarray  # [K] int64: dataset index of the final anchor of each cluster, in cluster order
+    assignment: np.ndarray  # [N] int64: cluster of every dataset state (0..K-1)
+    greedy_indices: np.ndarray  # tdsg: greedy-pass anchors in creation order; kmeans: k-means++/random seeds
+    delta: float | None  # the δ threshold (tdsg); None for k-means
+    n_states: int  # N, the number of dataset states
+    max_member_distance: float  # max over states of ‖h_i − h_anchor(cluster(i))‖ (final anchors)
+    mean_member_distance: float  # mean of the same distance
+    max_member_distance_initial: (
+        float  # the same for the greedy anchors (≤ δ for tdsg) / k-means seeds' clusters
+    )
+    seconds: float  # wall time of the selection
+    extra: dict = field(
+        default_factory=dict
+    )  # method-specific facts (k-means iterations, requested count, ...)
+
+    @property
+    def count(self) -> int:
+        return int(self.indices.shape[0])
+
+    def summary(self) -> dict:
+        """Plain-JSON report: anchor count, fraction of the dataset, member-to-anchor distances, timing."""
+        sizes = np.bincount(self.assignment, minlength=self.count)
+        return {
+            "method": self.method,
+            "count": self.count,
+            "fraction": self.count / max(self.n_states, 1),
+            "n_states": self.n_states,
+            "delta": self.delta,
+            "max_member_distance": self.max_member_distance,
+            "mean_member_distance": self.mean_member_distance,
+            "max_member_distance_initial": self.max_member_distance_initial,
+            "cluster_size_min": int(sizes.min()) if sizes.size else 0,
+            "cluster_size_median": float(np.median(sizes)) if sizes.size else 0.0,
+            "cluster_size_max": int(sizes.max()) if sizes.size else 0,
+            "seconds": self.seconds,
+            **self.extra,
+        }
+
+
+@dataclass
+class AnchorConfig:
+    """How the high level's subgoal candidates are chosen (Table 3 / §6.4 switches)."""
+
+    anchor_method: str = (
+        "tdsg"  # "tdsg" = Alg. 2; "kmeans1x" / "kmeans2x" = k-means with 1× / 2× the TDSG count
+    )
+    delta: float = 20.0  # δ of Alg. 2 in TD units (paper/code: 20 antmaze & kitchen, 4 fetch)
+    block_size: int = (
+        128  # states per block of the fast greedy pass (speed only; the result does not depend on it)
+    )
+    kmeans_iters: int = 20  # Lloyd iterations of k-means (stops early when no state changes cluster)
+    kmeans_init: str = "kmeans++"  # "kmeans++" (on a subsample) or "random" (distinct random states)
+    kmeans_fit_size: int = 200_000  # states the Lloyd iterations run on (a random subsample; all if fewer)
+    seed: int = 0  # seed of k-means initialisation
+
+
+def _validate(h: np.ndarray, delta: float | None) -> np.ndarray:
+    h = np.asarray(h)
+    if h.ndim != 2 or h.shape[0] == 0 or h.shape[1] == 0:
+        raise ValueError(f"anchors: h must be a non-empty [N, dim] array, got shape {h.shape}")
+    if h.dtype not in (np.float32, np.float64):
+        h = h.astype(np.float64)
+    if not np.isfinite(h).all():
+        bad = int(np.flatnonzero(~np.isfinite(h).all(axis=1))[0])
+        raise ValueError(f"anchors: h has non-finite values (first at state {bad})")
+    if delta is not None and not (np.isfinite(delta) and delta > 0):
+        raise ValueError(f"anchors: delta must be a finite number > 0, got {delta!r}")
+    return h
+
+
+def _norm(x: np.ndarray) -> np.ndarray:
+    """Euclidean norm of each float64 row, the one distance formula every decision uses."""
+    return np.linalg.norm(x, axis=-1)
+
+
+def _err_bound(s: float) -> float:
+    """Bound on |float32 ‖x‖²+‖a‖²−2x·a − exact ‖x−a‖²| for centred inputs with ‖x_c‖ + ‖a_c‖ ≤ s.
+
+    Rounding the centred inputs to float32 moves ‖x − a‖ by ≤ u·s, i.e. ‖x − a‖²
+    by ≤ 3u·s²; the length-n float32 dot products err by ≤ γ_n·‖x‖‖a‖ (norms
+    alike) and the two additions by ≤ 2u·s², together ≈ (n + 5)·u·s² with
+    n = 32. _ERR_COEF = 128 covers that with a 3× margin.
+    """
+    return _ERR_COEF * _U32 * s * s
+
+
+def greedy_pass(h: np.ndarray, delta: float, block_size: int = 128) -> tuple[np.ndarray, np.ndarray]:
+    """First loop of Alg. 2, exactly: (greedy anchor indices in creation order, cluster of every state)."""
+    h = _validate(h, delta)
+    if block_size < 1:
+        raise ValueError(f"anchors: block_size must be ≥ 1, got {block_size}")
+    # The block products are small: BLAS threads cost more than they give (and spin on a loaded machine).
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _greedy_blocks(h, float(delta), block_size)
+
+
+def _exact_nearest(
+    xb: np.ndarray, anchors64: np.ndarray, rows: np.ndarray, cols: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each row's exact nearest anchor among candidate (row, anchor) pairs sorted by row; ties: lowest index.
+
+    Returns (rows, their exact distance, their anchor), one entry per distinct row.
+    """
+    d = _norm(xb[rows] - anchors64[cols])
+    if rows.size > 1 and not (rows[1:] != rows[:-1]).all():
+        order = np.lexsort((cols, d, rows))
+        rows_o = rows[order]
+        first = np.ones(order.size, bool)
+        first[1:] = rows_o[1:] != rows_o[:-1]
+        pick = order[first]
+        return rows[pick], d[pick], cols[pick]
+    return rows, d, cols
+
+
+def _greedy_blocks(h: np.ndarray, delta: float, block_size: int) -> tuple[np.ndarray, np.ndarray]:
+    n_total, dim = h.shape
+    delta2 = delta * delta
+    cap = 1024
+    anchors64 = np.empty((cap, dim), np.float64)  # greedy anchors' float64 values, grown by doubling
+    anchors_sq = np.empty(cap, np.float64)  # their squared norms, for the pruning test
+    greedy: list[int] = []
+    assignment = np.empty(n_total, np.int64)
+    for b0 in range(0, n_total, block_size):
+        xb = h[b0 : b0 + block_size].astype(np.float64)
+        n = xb.shape[0]
+        best = np.full(
+            n, np.inf
+        )  # exact distance to the nearest anchor so far, or > δ when that is all we know
+        arg = np.full(n, -1, np.int64)
+        n_anchors = len(greedy)
+        need_sequential = True
+        if n_anchors:
+            centre = xb.mean(axis=0)
+            xc = xb - centre
+            xn = _norm(xc)
+            radius = float(xn.max())
+            # Prune: ‖a − c‖ > r + δ ⇒ a is > δ from every member. Squared distance by expansion in float64
+            # (its rounding, ~1e-16 of ‖a‖² + ‖c‖², is covered by the relative slack).
+            c_sq = float(centre @ centre)
+            ac_sq = anchors_sq[:n_anchors] + c_sq - 2.0 * (anchors64[:n_anchors] @ centre)
+            reach = radius + delta
+            slack = 1e-9 * (float(anchors_sq[:n_anchors].max()) + c_sq) + 1e-12 * reach * reach
+            cand = np.flatnonzero(ac_sq <= reach * reach + slack)
+            if cand.size:
+                ac = anchors64[cand] - centre
+                xt = xc.astype(np.float32)
+                at = ac.astype(np.float32)
+                sq = (
+                    np.einsum("ij,ij->i", xt, xt)[:, None] + np.einsum("ij,ij->i", at, at)[None, :]
+                ) - 2.0 * (xt @ at.T)
+                err = _err_bound((radius + float(_norm(ac).max())) * (1.0 + 1e-6))
+                row_min = sq.min(axis=1)
+                in_set = sq <= (row_min + 2.0 * err)[:, None]  # surely holds each row's exact nearest anchor
+                surely_covered = row_min + err < delta2 * (1.0 - _REL64)
+                if surely_covered.all():
+                    # No state of the block can create an anchor: only the nearest anchor matters, and it
+                    # needs exact distances only where several candidates are close.
+                    need_sequential = False
+                    arg = cand[sq.argmin(axis=1)]
+                    multi = np.flatnonzero(in_set.sum(axis=1) > 1)
+                    if multi.size:
+                        pr, pc = np.nonzero(in_set[multi])
+                        r_, _, a_ = _exact_nearest(xb, anchors64, multi[pr], cand[pc])
+                        arg[r_] = a_
+                else:
+                    # Rows surely farther than δ from every anchor keep best = +inf; the rest get exact ones.
+                    maybe = np.flatnonzero((row_min - err) <= delta2 * (1.0 + _REL64))
+                    if maybe.size:
+                        pr, pc = np.nonzero(in_set[maybe])
+                        r_, d_, a_ = _exact_nearest(xb, anchors64, maybe[pr], cand[pc])
+                        best[r_] = d_
+                        arg[r_] = a_
+                    need_sequential = bool((best > delta).any())
+        # Sequential part: one iteration per anchor created in this block.
+        p = 0
+        while need_sequential and p < n:
+            over = np.flatnonzero(best[p:] > delta)
+            if over.size == 0:
+                break
+            q = p + int(over[0])
+            k = len(greedy)
+            if k == cap:
+                cap *= 2
+                anchors64 = np.concatenate([anchors64, np.empty_like(anchors64)])
+                anchors_sq = np.concatenate([anchors_sq, np.empty_like(anchors_sq)])
+            anchors64[k] = xb[q]
+            anchors_sq[k] = xb[q] @ xb[q]
+            greedy.append(b0 + q)
+            arg[q] = k
+            best[q] = 0.0
+            if q + 1 < n:
+                dn = _norm(xb[q + 1 :] - xb[q])
+                tail_best = best[q + 1 :]
+                closer = dn < tail_best
+                tail_best[closer] = dn[closer]
+                arg[q + 1 :][closer] = k
+            p = q + 1
+        assignment[b0 : b0 + n] = arg
+    return np.asarray(greedy, np.int64), assignment
+
+
+def _member_distances(
+    h: np.ndarray, assignment: np.ndarray, *points: np.ndarray, chunk: int = 16384
+) -> list[np.ndarray]:
+    """For each points array P: ‖h_i − P[assignment_i]‖ in float64, in one chunked pass over h."""
+    outs = [np.empty(h.shape[0], np.float64) for _ in points]
+    for c0 in range(0, h.shape[0], chunk):
+        sl = slice(c0, c0 + chunk)
+        x = h[sl].astype(np.float64)
+        a = assignment[sl]
+        for out, p in zip(outs, points, strict=True):
+            out[sl] = _norm(x - p[a])
+    return outs
+
+
+def first_argmin_per_cluster(values: np.ndarray, assignment: np.ndarray, n_clusters: int) -> np.ndarray:
+    """For every cluster, the lowest dataset index among its members with the smallest value."""
+    best = np.full(n_clusters, np.inf)
+    np.minimum.at(best, assignment, values)
+    hit = np.flatnonzero(values == best[assignment])
+    first = np.full(n_clusters, values.shape[0], np.int64)
+    np.minimum.at(first, assignment[hit], hit)
+    if (first == values.shape[0]).any():
+        raise ValueError("anchors: a cluster has no members")
+    return first
+
+
+def refine(h: np.ndarray, assignment: np.ndarray, n_clusters: int, chunk: int = 16384) -> np.ndarray:
+    """Second loop of Alg. 2: per cluster, the member nearest the 1/‖h − h_center‖-weighted mean."""
+    n_total, dim = h.shape
+    center = np.mean(h, axis=0, dtype=np.float64)
+    (dist_c,) = _member_distances(h, np.zeros(n_total, np.int64), center[None, :], chunk=chunk)
+    at_center = dist_c == 0.0
+    with np.errstate(divide="ignore"):
+        weight = 1.0 / dist_c  # +inf exactly at the centre; those clusters are handled below
+    weight[at_center] = 0.0
+    wsum = np.bincount(assignment, weights=weight, minlength=n_clusters)  # adds in index order too
+    mu = np.zeros((n_clusters, dim), np.float64)
+    for c0 in range(0, n_total, chunk):
+        sl = slice(c0, c0 + chunk)
+        # ufunc.at adds element by element in index order, chunks in order: the same float64 sums as a
+        # loop over each cluster's members (float32 × float64 promotes exactly: W_i · h_i in float64).
+        np.add.at(mu, assignment[sl], weight[sl, None] * h[sl])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mu /= wsum[:, None]
+    # Infinite weight at the centre: the weighted mean is the centre itself.
+    mu[np.unique(assignment[at_center])] = center
+    (dist_mu,) = _member_distances(h, assignment, mu, chunk=chunk)
+    return first_argmin_per_cluster(dist_mu, assignment, n_clusters)
+
+
+def select(h: np.ndarray, delta: float, block_size: int = 128) -> AnchorSet:
+    """Alg. 2 (greedy δ pass in dataset order + distance-weighted refinement) on TD states h [N, dim]."""
+    t0 = time.perf_counter()
+    h = _validate(h, delta)
+    greedy, assignment = greedy_pass(h, delta, block_size)
+    indices = refine(h, assignment, greedy.shape[0])
+    seconds = time.perf_counter() - t0
+    return _finish("tdsg", h, indices, assignment, greedy, float(delta), seconds, {})
+
+
+def _finish(
+    method: str,
+    h: np.ndarray,
+    indices: np.ndarray,
+    assignment: np.ndarray,
+    initial: np.ndarray,
+    delta: float | None,
+    seconds: float,
+    extra: dict,
+) -> AnchorSet:
+    """Attach the report (member-to-anchor distances) to a selection."""
+    if method == "tdsg":
+        d_final, d_init = _member_distances(
+            h, assignment, h[indices].astype(np.float64), h[initial].astype(np.float64)
+        )
+        max_init = float(d_init.max())
+    else:
+        (d_final,) = _member_distances(h, assignment, h[indices].astype(np.float64))
+        max_init = float("nan")  # k-means seeds do not define the final clusters
+    return AnchorSet(
+        method=method,
+        indices=indices.astype(np.int64),
+        assignment=assignment.astype(np.int64),
+        greedy_indices=initial.astype(np.int64),
+        delta=delta,
+        n_states=int(h.shape[0]),
+        max_member_distance=float(d_final.max()),
+        mean_member_distance=float(d_final.mean()),
+        max_member_distance_initial=max_init,
+        seconds=seconds,
+        extra=extra,
+    )
+
+
+def build(h: np.ndarray, cfg: AnchorConfig, device: str = "cpu") -> AnchorSet:
+    """Anchors by `cfg.anchor_method`; k-means uses 1× / 2× the TDSG anchor count for `cfg.delta` (§6.4)."""
+    if cfg.anchor_method not in METHODS:
+        raise ValueError(f"anchor_method must be one of {METHODS}, got {cfg.anchor_method!r}")
+    if cfg.anchor_method == "tdsg":
+        return select(h, cfg.delta, cfg.block_size)
+    from tdsg_learning.kmeans import kmeans
+
+    greedy, _ = greedy_pass(h, cfg.delta, cfg.block_size)
+    multiple = 1 if cfg.anchor_method == "kmeans1x" else 2
+    result = kmeans(
+        h,
+        multiple * greedy.shape[0],
+        seed=cfg.seed,
+        iters=cfg.kmeans_iters,
+        init=cfg.kmeans_init,
+        fit_size=cfg.kmeans_fit_size,
+        device=device,
+    )
+    result.delta = float(cfg.delta)
+    result.extra["tdsg_count"] = int(greedy.shape[0])
+    result.extra["multiple"] = multiple
+    return result
+
+
+def nearest(query, anchor_h, anchor_sqnorm=None):
+    """Nearest anchor of each query row (torch tensors, any device): the h_sub → h^a_sub swap of §4.4.1.
+
+    Uses ‖a‖² − 2q·a (the ‖q‖² term does not change the argmin); pass the
+    precomputed `anchor_sqnorm` [K] to skip recomputing it every batch.
+    """
+    if anchor_sqnorm is None:
+        anchor_sqnorm = (anchor_h * anchor_h).sum(-1)
+    return (anchor_sqnorm - 2.0 * query @ anchor_h.T).argmin(-1)
+
+
+def save(path: str | os.PathLike, anchors: AnchorSet, **arrays: np.ndarray) -> None:
+    """Write an AnchorSet (plus extra arrays, e.g. anchor_h, anchor_observations) to .npz atomically."""
+    path = Path(path)
+    meta = {k: v for k, v in asdict(anchors).items() if not isinstance(v, np.ndarray)}
+    payload = {
+        "indices": anchors.indices,
+        "assignment": anchors.assignment,
+        "greedy_indices": anchors.greedy_indices,
+        "meta_json": np.array(json.dumps(meta)),
+        **arrays,
+    }
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp.npz", dir=path.parent)
+    os.close(fd)
+    try:
+        np.savez(tmp, **payload)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def load(path: str | os.PathLike) -> tuple[AnchorSet, dict[str, np.ndarray]]:
+    """Read what `save` wrote: the AnchorSet and a dict of the extra arrays."""
+    with np.load(path, allow_pickle=False) as z:
+        missing = {"indices", "assignment", "greedy_indices", "meta_json"} - set(z.files)
+        if missing:
+            raise ValueError(f"{path}: not an anchors file, missing {sorted(missing)}")
+        meta = json.loads(str(z["meta_json"]))
+        anchors = AnchorSet(
+            indices=z["indices"], assignment=z["assignment"], greedy_indices=z["greedy_indices"], **meta
+        )
+        extra = {
+            k: z[k] for k in z.files if k not in {"indices", "assignment", "greedy_indices", "meta_json"}
+        }
+    return anchors, extra
