@@ -23,7 +23,8 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any
 
-from tdsg_ros.messages import TOPICS, TopicSpec, encode_cdr, has_fast_encoder, to_rosbags
+from tdsg_ros.cdr import encode_cdr, has_fast_encoder
+from tdsg_ros.messages import TOPICS, TopicSpec, to_rosbags
 
 # rmw's "infinite" duration as rosbag2 Jazzy writes it in metadata.yaml.
 _INFINITE = (9223372036, 854775807)
