@@ -177,7 +177,7 @@ class TDSubgoalSampler:
         d_max: float,
         max_offset: int | None = None,
         offsets: tuple[int, ...] | None = None,
-        chunk: int = 1 << 20,
+        chunk: int = 1 << 16,  # rows per pass: small enough for the temporaries to stay in cache
     ) -> None:
         if not d_min < d_max:
             raise ValueError(f"TD window needs d_min < d_max, got ({d_min}, {d_max})")
