@@ -95,13 +95,14 @@ def main() -> int:
     parser.add_argument("--n", type=int, default=1_000_000, help="number of states (multiple of --steps)")
     parser.add_argument("--steps", type=int, default=1000, help="steps per synthetic trajectory")
     parser.add_argument("--dim", type=int, default=32, help="TD representation dimension")
-    parser.add_argument("--delta", type=float, default=12.0, help="δ threshold (12 gives ~1.5k anchors here)")
+    parser.add_argument("--delta", type=float, default=20.0, help="δ threshold (20 gives ~1.4k anchors here)")
     parser.add_argument("--ref-n", type=int, default=20_000, help="subset size for the sequential reference")
     parser.add_argument("--threads", type=int, default=2, help="BLAS/torch threads")
     parser.add_argument("--block-size", type=int, default=128, help="block size of the fast greedy pass")
     parser.add_argument(
         "--kmeans", action="store_true", help="also time k-means with 1x and 2x the anchor count"
     )
+    parser.add_argument("--kmeans-iters", type=int, default=10, help="Lloyd iterations for --kmeans")
     parser.add_argument("--out", type=Path, default=None, help="also write the figures as JSON here")
     args = parser.parse_args()
 
@@ -171,7 +172,7 @@ def main() -> int:
 
         for mult in (1, 2):
             t0 = time.perf_counter()
-            km = kmeans(h, mult * result.count, seed=0)
+            km = kmeans(h, mult * result.count, seed=0, iters=args.kmeans_iters)
             km_s = time.perf_counter() - t0
             ks = km.summary()
             print(

@@ -49,18 +49,25 @@ consecutive indices (consecutive states of a trajectory are close):
    one matrix product, ‖x‖² + ‖a‖² − 2x·a, on coordinates centred at the block
    centroid (small magnitudes, small rounding). A rigorous rounding bound `err`
    on |float32 value − exact value| (inputs rounded to float32, length-32 dot
-   products, the two additions; taken 3× larger than the derivation) splits the
-   block into states surely farther than δ from every existing anchor, and for
-   the rest a candidate set (value ≤ row minimum + 2·err) that surely contains
-   the exact nearest anchor. Usually it has one member; the exact float64
-   distance is then computed for each candidate pair only.
+   products, the two additions; taken 3× larger than the derivation) gives, per
+   state, a candidate set (value ≤ row minimum + 2·err) that surely contains
+   the exact nearest anchor, and tells states surely within δ of an anchor
+   from states surely farther than δ from all of them.
+   - If every state of the block is surely covered (most blocks), no anchor
+     can be created in it: each state takes its nearest candidate, and exact
+     float64 distances are computed only for states with several candidates.
+   - Otherwise the exact distance to each candidate pair is computed (a state
+     surely farther than δ from all anchors needs none) and step 3 runs.
 3. Sequential part: walk the block in order; the first state whose exact
    nearest existing anchor is farther than δ creates a new anchor, whose exact
    distance to every later state of the block replaces those states' best
    where strictly smaller (later anchors lose ties). Repeat from the next state
    that is still uncovered. The Python loop runs once per new anchor, not once
    per state.
-The refinement is vectorised with np.bincount (no per-cluster Python loop).
+The block products are tiny, so BLAS runs single-threaded here (threadpoolctl):
+threads cost more than they give and spin on a loaded machine. Shuffled data
+(no locality, pruning useless) stays exact and costs ~3× more.
+The refinement is vectorised with np.add.at / np.bincount (no per-cluster loop).
 """
 
 from __future__ import annotations
@@ -71,9 +78,13 @@ import tempfile
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from threadpoolctl import threadpool_limits
+
+if TYPE_CHECKING:
+    import torch
 
 # Unit roundoff of float32: the rounding bound of the float32 filter is a multiple of it.
 _U32 = float(np.finfo(np.float32).eps) / 2.0
@@ -393,11 +404,14 @@ def build(h: np.ndarray, cfg: AnchorConfig, device: str = "cpu") -> AnchorSet:
         return select(h, cfg.delta, cfg.block_size)
     from tdsg_learning.kmeans import kmeans
 
+    h = _validate(h, cfg.delta)
     greedy, _ = greedy_pass(h, cfg.delta, cfg.block_size)
     multiple = 1 if cfg.anchor_method == "kmeans1x" else 2
+    # 2× the TDSG count can exceed the number of states on tiny datasets: cap it (extra["requested"] says so).
+    k = min(multiple * greedy.shape[0], h.shape[0], cfg.kmeans_fit_size)
     result = kmeans(
         h,
-        multiple * greedy.shape[0],
+        k,
         seed=cfg.seed,
         iters=cfg.kmeans_iters,
         init=cfg.kmeans_init,
@@ -407,10 +421,13 @@ def build(h: np.ndarray, cfg: AnchorConfig, device: str = "cpu") -> AnchorSet:
     result.delta = float(cfg.delta)
     result.extra["tdsg_count"] = int(greedy.shape[0])
     result.extra["multiple"] = multiple
+    result.extra["requested"] = int(multiple * greedy.shape[0])
     return result
 
 
-def nearest(query, anchor_h, anchor_sqnorm=None):
+def nearest(
+    query: torch.Tensor, anchor_h: torch.Tensor, anchor_sqnorm: torch.Tensor | None = None
+) -> torch.Tensor:
     """Nearest anchor of each query row (torch tensors, any device): the h_sub → h^a_sub swap of §4.4.1.
 
     Uses ‖a‖² − 2q·a (the ‖q‖² term does not change the argmin); pass the

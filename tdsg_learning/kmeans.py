@@ -3,8 +3,8 @@
 Lloyd's algorithm in torch (float32 matrix products, chunked), seeded:
 - Lloyd's iterations use a random subsample of `fit_size` states (default
   200k; all states when fewer), then every state is assigned to its nearest
-  final centroid: an iteration costs N·k·dim multiply-adds, minutes on 1M
-  states on 2 cores.
+  final centroid: an iteration costs N·k·dim multiply-adds (~100 GFLOP for
+  1M × 1.5k × 32; 1× with 10 iterations took ~50 s on 2 loaded cores).
 - init "kmeans++": k-means++ (D²) seeding on a random subsample of
   max(16·k, 4096) fitting states (seeding is k sequential passes);
   "random": k distinct random fitting states.

@@ -247,6 +247,11 @@ def test_build_switches_methods_with_the_tdsg_count() -> None:
     assert tdsg.method == "tdsg" and k1.method == k2.method == "kmeans"
     assert k1.count == tdsg.count and k2.count == 2 * tdsg.count
     assert k1.extra["tdsg_count"] == tdsg.count
+    # A tiny dataset where 2× the TDSG count exceeds the number of states: capped at N.
+    tiny = np.arange(12, dtype=np.float32)[:, None] * 10.0
+    capped = anchors.build(tiny, anchors.AnchorConfig(anchor_method="kmeans2x", delta=1.0))
+    assert capped.count == 12 and capped.extra["requested"] == 24
+    assert sorted(capped.indices.tolist()) == list(range(12))
 
 
 @pytest.mark.slow
