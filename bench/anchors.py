@@ -128,7 +128,19 @@ def main() -> int:
         f"({100 * s['fraction']:.3f}% of the dataset), max member-to-anchor distance "
         f"{s['max_member_distance']:.2f} (greedy anchors: {s['max_member_distance_initial']:.2f} <= delta)"
     )
-    figures.update({"n": int(h.shape[0]), "delta": args.delta, "fast_seconds": fast_s, "summary": s})
+    t0 = time.perf_counter()
+    anchors.greedy_pass(h, args.delta, block_size=args.block_size)
+    greedy_s = time.perf_counter() - t0
+    print(f"  of which the greedy pass alone (timed again): {greedy_s:.2f} s; refinement + report: the rest")
+    figures.update(
+        {
+            "n": int(h.shape[0]),
+            "delta": args.delta,
+            "fast_seconds": fast_s,
+            "greedy_seconds": greedy_s,
+            "summary": s,
+        }
+    )
 
     rng = np.random.default_rng(1)
     subset = np.sort(rng.choice(h.shape[0], size=min(args.ref_n, h.shape[0]), replace=False))

@@ -108,13 +108,9 @@ class AnchorSet:
     n_states: int  # N, the number of dataset states
     max_member_distance: float  # max over states of ‖h_i − h_anchor(cluster(i))‖ (final anchors)
     mean_member_distance: float  # mean of the same distance
-    max_member_distance_initial: (
-        float  # the same for the greedy anchors (≤ δ for tdsg) / k-means seeds' clusters
-    )
+    max_member_distance_initial: float | None  # the same to the greedy anchors (≤ δ); None for k-means
     seconds: float  # wall time of the selection
-    extra: dict = field(
-        default_factory=dict
-    )  # method-specific facts (k-means iterations, requested count, ...)
+    extra: dict = field(default_factory=dict)  # method facts (k-means iterations, requested count, ...)
 
     @property
     def count(self) -> int:
@@ -144,13 +140,9 @@ class AnchorSet:
 class AnchorConfig:
     """How the high level's subgoal candidates are chosen (Table 3 / §6.4 switches)."""
 
-    anchor_method: str = (
-        "tdsg"  # "tdsg" = Alg. 2; "kmeans1x" / "kmeans2x" = k-means with 1× / 2× the TDSG count
-    )
+    anchor_method: str = "tdsg"  # "tdsg" = Alg. 2; "kmeans1x" / "kmeans2x" = k-means, 1× / 2× its count
     delta: float = 20.0  # δ of Alg. 2 in TD units (paper/code: 20 antmaze & kitchen, 4 fetch)
-    block_size: int = (
-        128  # states per block of the fast greedy pass (speed only; the result does not depend on it)
-    )
+    block_size: int = 128  # states per block of the fast greedy pass (speed only; same result for any)
     kmeans_iters: int = 20  # Lloyd iterations of k-means (stops early when no state changes cluster)
     kmeans_init: str = "kmeans++"  # "kmeans++" (on a subsample) or "random" (distinct random states)
     kmeans_fit_size: int = 200_000  # states the Lloyd iterations run on (a random subsample; all if fewer)
@@ -226,9 +218,8 @@ def _greedy_blocks(h: np.ndarray, delta: float, block_size: int) -> tuple[np.nda
     for b0 in range(0, n_total, block_size):
         xb = h[b0 : b0 + block_size].astype(np.float64)
         n = xb.shape[0]
-        best = np.full(
-            n, np.inf
-        )  # exact distance to the nearest anchor so far, or > δ when that is all we know
+        # Exact distance to the nearest anchor so far, or any value > δ when that is all we know.
+        best = np.full(n, np.inf)
         arg = np.full(n, -1, np.int64)
         n_anchors = len(greedy)
         need_sequential = True
@@ -380,7 +371,7 @@ def _finish(
         max_init = float(d_init.max())
     else:
         (d_final,) = _member_distances(h, assignment, h[indices].astype(np.float64))
-        max_init = float("nan")  # k-means seeds do not define the final clusters
+        max_init = None  # k-means seeds do not define the final clusters
     return AnchorSet(
         method=method,
         indices=indices.astype(np.int64),

@@ -254,6 +254,14 @@ def test_build_switches_methods_with_the_tdsg_count() -> None:
     assert sorted(capped.indices.tolist()) == list(range(12))
 
 
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_kmeans_on_cuda_recovers_blobs() -> None:
+    h, labels = _blobs(8, 150, 5, seed=1)
+    got = kmeans(h, 8, seed=0, iters=50, device="cuda")
+    assert len(set(zip(got.assignment.tolist(), labels.tolist(), strict=True))) == 8
+    assert np.array_equal(got.assignment[got.indices], np.arange(8))
+
+
 @pytest.mark.slow
 def test_one_million_states_within_budget() -> None:
     """The issue's target: 1M × 32 trajectory-like states, ~1-2k anchors, ≤ 15 s on 2 cores (load matters)."""
