@@ -317,9 +317,12 @@ class OraclePolicy:
 
     def subgoal_observation(self, obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
         """The waypoint (next cell centre) the controller steers to, as an observation [x, y, 0, 0]."""
-        self._view.goal_xy = np.asarray(goal, dtype=np.float64)[:2]
+        obs, goal = np.asarray(obs, dtype=np.float64), np.asarray(goal, dtype=np.float64)
+        if obs.ndim == 2:
+            return np.stack([self.subgoal_observation(o, g) for o, g in zip(obs, goal, strict=True)])
+        self._view.goal_xy = goal[:2]
         out = np.zeros(self.obs_dim)
-        out[:2] = self._oracle.waypoint(np.asarray(obs, dtype=np.float64)[:2])
+        out[:2] = self._oracle.waypoint(obs[:2])
         return out
 
 
@@ -334,44 +337,90 @@ class Rollout:
     subgoal_xy: np.ndarray  # [T, 2] subgoal observation xy per step (NaN where the method has none)
     goal_xy: np.ndarray  # [2]
     success: bool  # env success signal fired
-    frames: list[np.ndarray]  # RGB frames (every `frame_every` steps), empty unless rendered
+    frames: list[np.ndarray]  # RGB frames (at most MAX_FRAMES, evenly spaced), empty unless rendered
 
 
-def record_rollout(
+# Rendered frame size: MuJoCo's offscreen readback is ~60 ms per 480² frame on these CPUs, 4x less at 240².
+FRAME_SIZE = 240
+# Frames per GIF at most; the frame interval grows with the step limit.
+MAX_FRAMES = 100
+
+
+def _shrink_renderer(env: Any, size: int) -> None:
+    """Render at size × size: set gymnasium's MujocoRenderer size before its first frame (no viewer yet)."""
+    inner = getattr(env, "_mj", None)
+    renderer = getattr(inner, "mujoco_renderer", None)
+    if renderer is not None and not getattr(renderer, "_viewers", {}):
+        renderer.width, renderer.height = size, size
+
+
+def record_rollouts(
     policy: Policy,
     env_name: str,
-    spec: EpisodeSpec,
+    specs: Sequence[EpisodeSpec],
     render: bool = False,
-    frame_every: int = 5,
     max_steps: int | None = None,
-) -> Rollout:
-    """Run one episode on a single env, recording positions, subgoals and (optionally) frames."""
+) -> list[Rollout]:
+    """Run episodes in lockstep (batched policy calls), recording positions, subgoals and frames."""
     from tdsg_learning import envs, tasks
 
     limit = int(max_steps if max_steps is not None else tasks.max_steps(env_name))
-    env = envs.make(env_name, render_mode="rgb_array" if render else None)
-    obs = env.reset(start_cell=spec.start_cell, goal_cell=spec.goal_cell, seed=spec.seed)
-    goal = env.goal_observation()
-    xy, sub, frames = [_body_xy(env)], [], []
-    success = False
-    for t in range(limit):
-        if render and t % frame_every == 0:
-            frames.append(np.asarray(env.render()))
-        s_obs = policy.subgoal_observation(obs, goal)
-        sub.append(np.asarray(s_obs, dtype=np.float64)[:2] if s_obs is not None else np.full(2, np.nan))
-        res = env.step(np.asarray(policy(obs, goal), dtype=np.float64))
-        obs = res.obs
-        xy.append(_body_xy(env))
-        if res.success:
-            success = True
-            break
+    every = max(1, math.ceil(limit / MAX_FRAMES))
+    pool = [envs.make(env_name, render_mode="rgb_array" if render else None) for _ in specs]
     if render:
-        frames.append(np.asarray(env.render()))
-    goal_xy = np.asarray(env.goal_xy, dtype=np.float64)[:2]
-    close = getattr(env, "close", None)
-    if close is not None:
-        close()
-    return Rollout(np.asarray(xy), np.asarray(sub).reshape(-1, 2), goal_xy, success, frames)
+        for e in pool:
+            _shrink_renderer(e, FRAME_SIZE)
+    obs = np.stack(
+        [
+            e.reset(start_cell=s.start_cell, goal_cell=s.goal_cell, seed=s.seed)
+            for e, s in zip(pool, specs, strict=True)
+        ]
+    )
+    goals = np.stack([e.goal_observation() for e in pool])
+    xy = [[_body_xy(e)] for e in pool]
+    sub: list[list[np.ndarray]] = [[] for _ in pool]
+    frames: list[list[np.ndarray]] = [[] for _ in pool]
+    done = np.zeros(len(pool), dtype=bool)
+    success = np.zeros(len(pool), dtype=bool)
+    for t in range(limit):
+        idx = np.flatnonzero(~done)
+        if idx.size == 0:
+            break
+        cond = policy.subgoal(obs[idx], goals[idx])
+        actions = np.asarray(policy.act(obs[idx], cond), dtype=np.float64).reshape(idx.size, -1)
+        s_obs = policy.subgoal_observation(obs[idx], goals[idx])
+        for n, j in enumerate(idx):
+            if render and t % every == 0:
+                frames[j].append(np.asarray(pool[j].render()))
+            sub[j].append(
+                np.asarray(s_obs[n], dtype=np.float64)[:2] if s_obs is not None else np.full(2, np.nan)
+            )
+            res = pool[j].step(actions[n])
+            obs[j] = res.obs
+            xy[j].append(_body_xy(pool[j]))
+            if res.success:
+                done[j], success[j] = True, True
+    out = []
+    for j, e in enumerate(pool):
+        if render:
+            frames[j].append(np.asarray(e.render()))
+        goal_xy = np.asarray(e.goal_xy, dtype=np.float64)[:2]
+        out.append(
+            Rollout(
+                np.asarray(xy[j]), np.asarray(sub[j]).reshape(-1, 2), goal_xy, bool(success[j]), frames[j]
+            )
+        )
+        close = getattr(e, "close", None)
+        if close is not None:
+            close()
+    return out
+
+
+def record_rollout(
+    policy: Policy, env_name: str, spec: EpisodeSpec, render: bool = False, max_steps: int | None = None
+) -> Rollout:
+    """One recorded episode (see `record_rollouts`)."""
+    return record_rollouts(policy, env_name, [spec], render=render, max_steps=max_steps)[0]
 
 
 def write_gif(frames: Sequence[np.ndarray], path: Path, fps: int = 20, max_side: int = 240) -> None:
@@ -531,8 +580,9 @@ def evaluate(
         # Videos for every suite task; for random pairs only the first 5 (50 GIFs tell nothing more).
         chosen = list(first.values()) if task_set == "suite" else list(first.values())[:5]
         videos, fig_rollout = {}, None
-        for s in chosen:
-            ro = record_rollout(pol, env_name, s, render=render, max_steps=max_steps)
+        for s, ro in zip(
+            chosen, record_rollouts(pol, env_name, chosen, render=render, max_steps=max_steps), strict=True
+        ):
             if render:
                 vpath = run_dir / "videos" / f"{env_name}{tag}-task{s.task_id}.gif"
                 write_gif(ro.frames, vpath)
