@@ -6,6 +6,7 @@ the style of the ros2/examples Jazzy nodes.
 
 from __future__ import annotations
 
+import signal
 import sys
 import time
 from collections.abc import Callable
@@ -93,15 +94,31 @@ class Timer:
         self._stats.add(time.perf_counter() - self._t0)
 
 
-def make_executor():
-    """EventsExecutor (rclpy.experimental): 2-3x lower latency than SingleThreadedExecutor here."""
-    from rclpy.experimental import EventsExecutor
+def make_executor(kind: str = "single"):
+    """The executor a node spins in.
 
-    return EventsExecutor()
+    `single` (SingleThreadedExecutor) is the default: it idles at ~0% CPU and stops on
+    SIGINT/SIGTERM. `events` (rclpy.experimental.EventsExecutor) has lower per-message latency,
+    but in these Jazzy wheels its spin() burns ~20% of a core while idle and does not return
+    when a signal shuts the context down, so it is only offered for in-process benchmarks.
+    """
+    if kind == "events":
+        from rclpy.experimental import EventsExecutor
+
+        return EventsExecutor()
+    if kind != "single":
+        raise ValueError(f"executor must be 'single' or 'events', got {kind!r}")
+    from rclpy.executors import SingleThreadedExecutor
+
+    return SingleThreadedExecutor()
 
 
 def run_node(factory: Callable[[], Node], name: str, args: list[str] | None = None) -> int:
     """Init rclpy, build the node, spin until SIGINT/SIGTERM, shut down; 0 on a clean stop."""
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        # A shell without job control starts `node &` with SIGINT ignored; a node must still
+        # stop on Ctrl-C / `kill -INT` like `ros2 run` does.
+        signal.signal(signal.SIGINT, signal.default_int_handler)
     rclpy.init(args=args)
     node = None
     try:
