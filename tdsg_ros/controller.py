@@ -37,16 +37,30 @@ class Controller(Node):
 
     def __init__(self, policy=None, **kwargs) -> None:
         super().__init__("controller", **kwargs)
-        run = declare(self, "run", "", "run directory (from `tdsg train`) whose low-level policy acts",
-                      read_only=True)
-        self.sync = bool(declare(self, "sync", True,
-                                 "pair the k-th subgoal with the k-th observation (lockstep); false: "
-                                 "use the latest fresh subgoal (real time)", read_only=True))
-        self.subgoal_timeout = float(declare(self, "subgoal_timeout", 0.5,
-                                             "seconds (wall time) after which a subgoal is stale and "
-                                             "a zero command is sent"))
-        self.report_latency = bool(declare(self, "report_latency", False,
-                                           "print per-step compute latency percentiles on shutdown"))
+        run = declare(
+            self, "run", "", "run directory (from `tdsg train`) whose low-level policy acts", read_only=True
+        )
+        self.sync = bool(
+            declare(
+                self,
+                "sync",
+                True,
+                "pair the k-th subgoal with the k-th observation (lockstep); false: "
+                "use the latest fresh subgoal (real time)",
+                read_only=True,
+            )
+        )
+        self.subgoal_timeout = float(
+            declare(
+                self,
+                "subgoal_timeout",
+                0.5,
+                "seconds (wall time) after which a subgoal is stale and a zero command is sent",
+            )
+        )
+        self.report_latency = bool(
+            declare(self, "report_latency", False, "print per-step compute latency percentiles on shutdown")
+        )
         self.policy = policy if policy is not None else load_policy(run, "controller")
         self.obs_dim = int(self.policy.obs_dim)
         self.cond_dim = int(self.policy.cond_dim)
@@ -65,7 +79,9 @@ class Controller(Node):
         self._latest_t = -np.inf
 
         self.pub = self.create_publisher(Float64MultiArray, "/tdsg/command", qos.COMMAND)
-        self.create_subscription(Float64MultiArray, "/tdsg/observation", self._on_observation, qos.OBSERVATION)
+        self.create_subscription(
+            Float64MultiArray, "/tdsg/observation", self._on_observation, qos.OBSERVATION
+        )
         self.create_subscription(Float32MultiArray, "/tdsg/subgoal", self._on_subgoal, qos.SUBGOAL)
         if self.sync:
             self.create_timer(max(self.subgoal_timeout / 4, 0.005), self._watchdog)
@@ -77,8 +93,10 @@ class Controller(Node):
     # -- helpers ---------------------------------------------------------------------------------
     def _decode_subgoal(self, msg: Float32MultiArray) -> np.ndarray | None:
         if len(msg.data) == 0:
-            self.get_logger().warn("planner sent no subgoal (no goal or bad observation): zero command",
-                                   throttle_duration_sec=WARN_PERIOD_S)
+            self.get_logger().warn(
+                "planner sent no subgoal (no goal or bad observation): zero command",
+                throttle_duration_sec=WARN_PERIOD_S,
+            )
             return None
         dec = from_array(msg, self.cond_dim, "/tdsg/subgoal")
         if dec.value is None:
@@ -88,8 +106,10 @@ class Controller(Node):
     def _decode_observation(self, msg: Float64MultiArray) -> np.ndarray | None:
         dec = from_array(msg, self.obs_dim, "/tdsg/observation")
         if dec.value is None:
-            self.get_logger().warn(f"{dec.error} (run trained on {self.policy.observation_fields}): "
-                                   "zero command", throttle_duration_sec=WARN_PERIOD_S)
+            self.get_logger().warn(
+                f"{dec.error} (run trained on {self.policy.observation_fields}): zero command",
+                throttle_duration_sec=WARN_PERIOD_S,
+            )
         return dec.value
 
     def _command(self, obs: np.ndarray | None, cond: np.ndarray | None) -> None:
@@ -100,8 +120,9 @@ class Controller(Node):
                 if not np.all(np.isfinite(action)):
                     raise ValueError(f"policy returned a non-finite action {action}")
             except Exception as exc:  # a broken run must not take the command stream down
-                self.get_logger().error(f"low-level policy failed: {exc}: zero command",
-                                        throttle_duration_sec=WARN_PERIOD_S)
+                self.get_logger().error(
+                    f"low-level policy failed: {exc}: zero command", throttle_duration_sec=WARN_PERIOD_S
+                )
                 action = self.zero
         if action is self.zero:
             self.zero_commands += 1
@@ -115,8 +136,10 @@ class Controller(Node):
             if not self.sync:
                 fresh = time.monotonic() - self._latest_t <= self.subgoal_timeout
                 if obs is not None and not fresh:
-                    self.get_logger().warn(f"subgoal older than subgoal_timeout={self.subgoal_timeout}s: "
-                                           "zero command", throttle_duration_sec=WARN_PERIOD_S)
+                    self.get_logger().warn(
+                        f"subgoal older than subgoal_timeout={self.subgoal_timeout}s: zero command",
+                        throttle_duration_sec=WARN_PERIOD_S,
+                    )
                 self._command(obs, self._latest if fresh else None)
                 return
             k = self._obs_seen
@@ -147,8 +170,11 @@ class Controller(Node):
         now = time.monotonic()
         while self._pending and now - self._pending[0][2] > self.subgoal_timeout:
             k, obs, _ = self._pending.popleft()
-            self.get_logger().warn(f"no subgoal for observation {k} within subgoal_timeout="
-                                   f"{self.subgoal_timeout}s: zero command", throttle_duration_sec=WARN_PERIOD_S)
+            self.get_logger().warn(
+                f"no subgoal for observation {k} within subgoal_timeout="
+                f"{self.subgoal_timeout}s: zero command",
+                throttle_duration_sec=WARN_PERIOD_S,
+            )
             self._command(obs, None)
         # Early subgoals whose observation was lost cannot be paired; keep the dict bounded.
         if len(self._early) > 100:

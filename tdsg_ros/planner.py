@@ -50,15 +50,22 @@ class Planner(Node):
 
     def __init__(self, policy=None, **kwargs) -> None:
         super().__init__("planner", **kwargs)
-        run = declare(self, "run", "", "run directory (from `tdsg train`) whose high-level policy plans",
-                      read_only=True)
-        env_name = declare(self, "env", "", "maze env for /goal_pose conversion and checks "
-                           "(default: the env the run was trained on)", read_only=True)
+        run = declare(
+            self, "run", "", "run directory (from `tdsg train`) whose high-level policy plans", read_only=True
+        )
+        env_name = declare(
+            self,
+            "env",
+            "",
+            "maze env for /goal_pose conversion and checks (default: the env the run was trained on)",
+            read_only=True,
+        )
         self.frame_id = declare(self, "frame_id", "map", "frame of the markers (the maze world frame)")
         self.markers = bool(declare(self, "markers", True, "publish RViz markers on /tdsg/markers"))
         self.marker_every = int(declare(self, "marker_every", 1, "publish the subgoal marker every N steps"))
-        self.report_latency = bool(declare(self, "report_latency", False,
-                                           "print per-step compute latency percentiles on shutdown"))
+        self.report_latency = bool(
+            declare(self, "report_latency", False, "print per-step compute latency percentiles on shutdown")
+        )
         self.policy = policy if policy is not None else load_policy(run, "planner")
         self.env = self._make_env(env_name or self.policy.env_name)
         self.obs_dim = int(self.policy.obs_dim)
@@ -73,15 +80,18 @@ class Planner(Node):
         # late RViz gets both and the per-step message stays small.
         self.anchor_pub = self.create_publisher(MarkerArray, "/tdsg/markers", qos.MARKERS)
         self.subgoal_marker_pub = self.create_publisher(MarkerArray, "/tdsg/markers", qos.MARKERS)
-        self.create_subscription(Float64MultiArray, "/tdsg/observation", self._on_observation, qos.OBSERVATION)
+        self.create_subscription(
+            Float64MultiArray, "/tdsg/observation", self._on_observation, qos.OBSERVATION
+        )
         self.create_subscription(PoseStamped, "/goal_pose", self._on_goal_pose, qos.GOAL_POSE)
         self.create_subscription(Float64MultiArray, "/tdsg/goal", self._on_goal, qos.GOAL)
         self._subgoal_marker = _marker("subgoal", Marker.SPHERE, self.frame_id, 0.3, (1.0, 0.3, 0.1, 1.0))
         if self.markers:
             self._publish_anchors()
+        anchors = self.policy.anchor_observations
         self.get_logger().info(
             f"planner: {self.policy.method} run for {self.policy.env_name}, cond_dim {self.cond_dim}, "
-            f"{0 if self.policy.anchor_observations is None else len(self.policy.anchor_observations)} anchors"
+            f"{0 if anchors is None else len(anchors)} anchors"
         )
 
     def _make_env(self, name: str):
@@ -120,7 +130,9 @@ class Planner(Node):
         if not maze.is_free(cell):
             self.get_logger().warn(
                 f"/goal_pose ({dec.value[0]:.2f}, {dec.value[1]:.2f}) is outside the free cells of "
-                f"{self.env.name} (cell {cell}); keeping the previous goal", throttle_duration_sec=WARN_PERIOD_S)
+                f"{self.env.name} (cell {cell}); keeping the previous goal",
+                throttle_duration_sec=WARN_PERIOD_S,
+            )
             return
         self.env.set_goal_xy(dec.value)
         self.goal = self.env.goal_observation()
@@ -144,13 +156,16 @@ class Planner(Node):
             self.steps += 1
             dec = from_array(msg, self.obs_dim, "/tdsg/observation")
             if dec.value is None:
-                self.get_logger().warn(f"{dec.error} (run trained on {self.policy.observation_fields})",
-                                       throttle_duration_sec=WARN_PERIOD_S)
+                self.get_logger().warn(
+                    f"{dec.error} (run trained on {self.policy.observation_fields})",
+                    throttle_duration_sec=WARN_PERIOD_S,
+                )
                 self._answer(EMPTY)
                 return
             if self.goal is None:
-                self.get_logger().warn("no goal yet (publish /goal_pose or /tdsg/goal)",
-                                       throttle_duration_sec=WARN_PERIOD_S)
+                self.get_logger().warn(
+                    "no goal yet (publish /goal_pose or /tdsg/goal)", throttle_duration_sec=WARN_PERIOD_S
+                )
                 self._answer(EMPTY)
                 return
             obs = dec.value
@@ -159,7 +174,9 @@ class Planner(Node):
                 if cond.size != self.cond_dim or not np.all(np.isfinite(cond)):
                     raise ValueError(f"policy returned {cond.size} values (expected {self.cond_dim}) or NaN")
             except Exception as exc:  # a broken run must not take the loop down
-                self.get_logger().error(f"high-level policy failed: {exc}", throttle_duration_sec=WARN_PERIOD_S)
+                self.get_logger().error(
+                    f"high-level policy failed: {exc}", throttle_duration_sec=WARN_PERIOD_S
+                )
                 self._answer(EMPTY)
                 return
             self._answer(cond)

@@ -53,15 +53,33 @@ class SimBridge(Node):
     def __init__(self, **kwargs) -> None:
         super().__init__("sim_bridge", **kwargs)
         env_name = declare(self, "env", "", "maze env to simulate, e.g. pointmaze-medium", read_only=True)
-        self.mode = declare(self, "mode", "lockstep", "lockstep (one step per command) or realtime "
-                            "(fixed-rate timer, sample-and-hold)", read_only=True)
+        self.mode = declare(
+            self,
+            "mode",
+            "lockstep",
+            "lockstep (one step per command) or realtime (fixed-rate timer, sample-and-hold)",
+            read_only=True,
+        )
         declare(self, "seed", 0, "reset seed of the next episode; advanced by one after each reset")
         declare(self, "task_id", 0, "0: random start and goal cell; 1..5: the env's evaluation task")
         max_steps = int(declare(self, "max_steps", 0, "steps per episode (0: the env's evaluation limit)"))
-        rate_hz = float(declare(self, "rate_hz", 0.0, "realtime step rate (0: 1/dt, i.e. sim time = wall time)",
-                                read_only=True))
-        self.command_timeout = float(declare(self, "command_timeout", 0.2,
-                                             "realtime: seconds after which the last command is replaced by zero"))
+        rate_hz = float(
+            declare(
+                self,
+                "rate_hz",
+                0.0,
+                "realtime step rate (0: 1/dt, i.e. sim time = wall time)",
+                read_only=True,
+            )
+        )
+        self.command_timeout = float(
+            declare(
+                self,
+                "command_timeout",
+                0.2,
+                "realtime: seconds after which the last command is replaced by zero",
+            )
+        )
         if self.mode not in MODES:
             raise StartupError(f"sim_bridge: parameter 'mode' = {self.mode!r}: expected one of {MODES}")
         if not env_name:
@@ -87,12 +105,19 @@ class SimBridge(Node):
         self.pub_clock = self.create_publisher(Clock, "/clock", qos.CLOCK)
         self.pub_obs = self.create_publisher(Float64MultiArray, "/tdsg/observation", qos.OBSERVATION)
         self.pub_odom = self.create_publisher(Odometry, "/odom", qos.ODOM)
-        self.pub_joints = (self.create_publisher(JointState, "/joint_states", qos.JOINT_STATES)
-                           if self.env.joint_state()[0] else None)
+        self.pub_joints = (
+            self.create_publisher(JointState, "/joint_states", qos.JOINT_STATES)
+            if self.env.joint_state()[0]
+            else None
+        )
         self.pub_episode = self.create_publisher(UInt32, "/tdsg/episode", qos.EPISODE)
         self.pub_goal = self.create_publisher(Float64MultiArray, "/tdsg/goal", qos.GOAL)
         self.pub_success = self.create_publisher(Bool, "/tdsg/success", qos.SUCCESS)
-        self._state_pubs = {"/clock": self.pub_clock, "/odom": self.pub_odom, "/joint_states": self.pub_joints}
+        self._state_pubs = {
+            "/clock": self.pub_clock,
+            "/odom": self.pub_odom,
+            "/joint_states": self.pub_joints,
+        }
         self.create_subscription(Float64MultiArray, "/tdsg/command", self._on_command, qos.COMMAND)
         self.create_subscription(PoseStamped, "/goal_pose", self._on_goal_pose, qos.GOAL_POSE)
         self.create_service(Trigger, "/sim_bridge/reset", self._on_reset)
@@ -110,7 +135,9 @@ class SimBridge(Node):
         for p in params:
             if p.name == "task_id" and p.value != 0 and p.value not in self.suite:
                 return SetParametersResult(
-                    successful=False, reason=f"task_id {p.value}: expected 0 (random) or one of {sorted(self.suite)}")
+                    successful=False,
+                    reason=f"task_id {p.value}: expected 0 (random) or one of {sorted(self.suite)}",
+                )
             if p.name == "command_timeout":
                 self.command_timeout = float(p.value)
         return SetParametersResult(successful=True)
@@ -156,13 +183,16 @@ class SimBridge(Node):
             return
         cell = self.env.maze.xy_to_cell(*dec.value)
         if not self.env.maze.is_free(cell):
-            self.get_logger().warn(f"/goal_pose ({dec.value[0]:.2f}, {dec.value[1]:.2f}) is outside the free "
-                                   f"cells of {self.env.name} (cell {cell}); ignored",
-                                   throttle_duration_sec=WARN_PERIOD_S)
+            self.get_logger().warn(
+                f"/goal_pose ({dec.value[0]:.2f}, {dec.value[1]:.2f}) is outside the free "
+                f"cells of {self.env.name} (cell {cell}); ignored",
+                throttle_duration_sec=WARN_PERIOD_S,
+            )
             return
         if self.episode < 0:
-            self.get_logger().warn("/goal_pose before the first /sim_bridge/reset; ignored",
-                                   throttle_duration_sec=WARN_PERIOD_S)
+            self.get_logger().warn(
+                "/goal_pose before the first /sim_bridge/reset; ignored", throttle_duration_sec=WARN_PERIOD_S
+            )
             return
         self.env.set_goal_xy(dec.value)
         self._publish_goal()
@@ -176,7 +206,9 @@ class SimBridge(Node):
     def _decode_command(self, msg: Float64MultiArray) -> np.ndarray:
         dec = from_array(msg, self.env.act_dim, "/tdsg/command")
         if dec.value is None:
-            self.get_logger().warn(f"{dec.error}: stepping with a zero command", throttle_duration_sec=WARN_PERIOD_S)
+            self.get_logger().warn(
+                f"{dec.error}: stepping with a zero command", throttle_duration_sec=WARN_PERIOD_S
+            )
             return self.zero
         return dec.value
 
@@ -192,8 +224,10 @@ class SimBridge(Node):
     def _on_tick(self) -> None:
         if time.monotonic() - self._command_t > self.command_timeout:
             if self._command_t > -np.inf:
-                self.get_logger().warn(f"no command for {self.command_timeout}s: holding zero",
-                                       throttle_duration_sec=WARN_PERIOD_S)
+                self.get_logger().warn(
+                    f"no command for {self.command_timeout}s: holding zero",
+                    throttle_duration_sec=WARN_PERIOD_S,
+                )
             self._command = self.zero
         self._step(self._command)
 

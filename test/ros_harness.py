@@ -121,7 +121,9 @@ def start_node(module: str, params: dict[str, object], extra: list[str] | None =
         args += ["-p", f"{k}:={value}"]
     args += extra or []
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    return subprocess.Popen(args, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    return subprocess.Popen(
+        args, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+    )
 
 
 def stop_node(proc: subprocess.Popen, timeout: float = 20) -> tuple[int, str]:

@@ -157,7 +157,9 @@ def test_contract_topics_types_qos_and_bad_input(graph):
         latched = {t for t in published if qos.TOPICS[t][1].durability == DurabilityPolicy.TRANSIENT_LOCAL}
         assert latched == {"/tdsg/episode", "/tdsg/goal"}
         # The point has no joints: no /joint_states publisher.
-        assert not [i for i in probe.get_publishers_info_by_topic("/joint_states") if i.node_name == "sim_bridge"]
+        assert not [
+            i for i in probe.get_publishers_info_by_topic("/joint_states") if i.node_name == "sim_bridge"
+        ]
         for topic in ("/tdsg/command", "/goal_pose"):
             infos = [i for i in probe.get_subscriptions_info_by_topic(topic) if i.node_name == "sim_bridge"]
             assert len(infos) == 1 and infos[0].topic_type == qos.TOPICS[topic][0], topic
@@ -220,8 +222,10 @@ def test_realtime_holds_command_then_zero_after_timeout(graph):
 
     from tdsg_ros.conversions import to_float64_array
 
-    proc = start_node("sim_bridge", {"env": ENV, "mode": "realtime", "task_id": 1, "seed": 0,
-                                     "rate_hz": 100.0, "command_timeout": 0.1})
+    proc = start_node(
+        "sim_bridge",
+        {"env": ENV, "mode": "realtime", "task_id": 1, "seed": 0, "rate_hz": 100.0, "command_timeout": 0.1},
+    )
     try:
         probe = graph.add(Probe())
         box = _listen_all(probe)
