@@ -138,3 +138,30 @@ def stop_node(proc: subprocess.Popen, timeout: float = 20) -> tuple[int, str]:
         proc.kill()
         out, _ = proc.communicate()
     return proc.returncode, out
+
+
+def train_tiny_run(out: Path, env_name: str = "pointmaze-medium") -> Path:
+    """A real TDSG run with the `tiny` preset on a small oracle dataset (~10 s on 2 cores)."""
+    import torch
+    from tdsg_fixtures import maze_dataset
+
+    from tdsg_learning import trainer
+    from tdsg_learning.agents import tdsg
+
+    torch.set_num_threads(1)
+    data = maze_dataset(env_name, trajectories=10, steps=200, seed=2)
+    cfg = tdsg.config_for("tiny", env_name, anchor_delta=3.0)
+    options = trainer.TrainOptions(progress=False, tensorboard=False, log_every=50)
+    trainer.train(out, "tdsg", cfg, data, env_name, "tiny", options=options)
+    return out
+
+
+def ros_msg_pose(x: float, y: float):
+    """geometry_msgs/PoseStamped in `map` at (x, y) (what RViz's 2D Goal Pose sends)."""
+    from geometry_msgs.msg import PoseStamped
+
+    msg = PoseStamped()
+    msg.header.frame_id = "map"
+    msg.pose.position.x, msg.pose.position.y = float(x), float(y)
+    msg.pose.orientation.w = 1.0
+    return msg
