@@ -497,7 +497,12 @@ def figure4(
     ax.scatter(*rollout.xy[0], marker="o", s=60, c="lime", edgecolors="k", zorder=5, label="start")
     ax.scatter(*rollout.goal_xy, marker="*", s=160, c="gold", edgecolors="k", zorder=5, label="goal")
     ax.set_title(title or f"{env_name}: {'success' if rollout.success else 'failure'}")
-    ax.legend(loc="upper right", fontsize=7, framealpha=0.8)
+    leg = ax.legend(loc="upper right", fontsize=7, framealpha=0.8)
+    for h in leg.legend_handles:
+        # Dataset dots are tiny and faint on purpose; their legend entry should not be.
+        if hasattr(h, "set_sizes"):
+            h.set_alpha(1.0)
+            h.set_sizes([20.0])
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}{path.suffix}")
     fig.savefig(tmp, dpi=120, bbox_inches="tight", format=path.suffix.lstrip("."))

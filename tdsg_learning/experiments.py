@@ -552,7 +552,9 @@ def run_job(cfg: BenchConfig, paths: Paths, job: Job) -> dict[str, Any]:
         from tdsg_learning import plots
 
         curve = str(
-            plots.learning_curves(run_dir, paths.root / "curves" / f"{job.job_id.replace('/', '__')}.png")
+            plots.learning_curves(
+                run_dir, paths.root / "curves" / f"{job.job_id.replace('/', '__')}.png", title=job.job_id
+            )
         )
     except (FileNotFoundError, ValueError) as e:
         curve = f"not drawn: {e}"

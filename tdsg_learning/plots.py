@@ -103,7 +103,7 @@ def metric_series(metrics: Path) -> dict[str, list[tuple[str, np.ndarray, np.nda
     return series
 
 
-def learning_curves(run_dir: str | Path, out: str | Path | None = None) -> Path:
+def learning_curves(run_dir: str | Path, out: str | Path | None = None, title: str | None = None) -> Path:
     """Draw loss / value / success curves of one run into `learning_curves.png` (returns the path)."""
     import matplotlib
 
@@ -138,7 +138,7 @@ def learning_curves(run_dir: str | Path, out: str | Path | None = None) -> Path:
             ax.set_ylim(-0.02, 1.02)
         ax.legend(fontsize=6, ncol=1 + len(series[panel]) // 8)
         ax.grid(alpha=0.3)
-    fig.suptitle(run_dir.name)
+    fig.suptitle(title or run_dir.name)
     path = Path(out) if out is not None else run_dir / "learning_curves.png"
     _savefig(fig, path)
     return path

@@ -165,3 +165,18 @@ def test_figure4_rollout_draws_dataset_anchors_and_subgoals(tmp_path):
     evaluate.figure4(tmp_path / "f.png", ENV, ro, free + rng.uniform(-0.4, 0.4, free.shape), free[::3])
     img = imageio.imread(tmp_path / "f.png")
     assert img.ndim == 3 and math.prod(img.shape[:2]) > 300 * 300
+
+
+def test_tdsg_eval_cli_oracle_and_bad_run_dir(tmp_path):
+    import subprocess
+    import sys
+
+    cmd = [sys.executable, "-m", "tdsg_ros.cli", "eval"]
+    args = [str(tmp_path / "o"), "--env", ENV, "--oracle", "--episodes", "1", "--workers", "1", "--no-render"]
+    ok = subprocess.run([*cmd, *args], capture_output=True, text=True, timeout=300)
+    assert ok.returncode == 0, ok.stderr[-2000:]
+    data = json.loads((tmp_path / "o" / "eval.json").read_text())
+    assert data["success"] == 1.0 and data["episodes"] == 5 and "success 100.0%" in ok.stdout
+    assert (tmp_path / "o" / "figures" / f"{ENV}-figure4.png").exists()
+    bad = subprocess.run([*cmd, str(tmp_path / "nothing")], capture_output=True, text=True, timeout=300)
+    assert bad.returncode == 2 and "config.json not found" in bad.stderr
