@@ -15,7 +15,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-PRESETS: tuple[str, ...] = ("paper", "cpu", "tiny")
+PRESETS: tuple[str, ...] = ("paper", "cpu", "demo", "tiny")
 
 
 @dataclass(frozen=True)
@@ -54,6 +54,20 @@ SCALES: dict[str, Scale] = {
         flat_steps=60_000,
         log_every=500,
         checkpoint_every=5_000,
+    ),
+    # `tdsg demo`: the cpu networks with fewer steps, so collection + training + evaluation + the
+    # closed loop fit in 25 minutes on 2 cores (pointmaze-medium, ~300k transitions). A cpu-preset
+    # run under load solved 19/20 suite episodes after 5,000 policy steps; the policy stage runs
+    # ~7 steps/s under a load of 7 and ~3x that on an idle machine.
+    "demo": Scale(
+        hidden=(256, 256),
+        batch_size=256,
+        psi_steps=10_000,
+        vae_steps=4_000,
+        rl_steps=8_000,
+        flat_steps=16_000,
+        log_every=250,
+        checkpoint_every=2_000,
     ),
     # Tests: toy sizes; trains in seconds, proves the plumbing, not the policy.
     "tiny": Scale(

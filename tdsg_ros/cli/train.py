@@ -36,8 +36,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--preset",
         default="cpu",
-        choices=["paper", "cpu", "tiny"],
-        help="compute budget: paper (Table 5), cpu (≤ 30 min on 2 cores), tiny (tests)",
+        choices=["paper", "cpu", "demo", "tiny"],
+        help="compute budget: paper (Table 5), cpu (≤ 30 min on 2 cores), demo (`tdsg demo`), tiny (tests)",
     )
     p.add_argument("--out", required=True, help="run directory to create (e.g. runs/NAME)")
     p.add_argument(
