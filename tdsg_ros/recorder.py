@@ -26,7 +26,9 @@ What it does, in the manner of `ros2 bag record` (which is not obtainable here):
   sim time of the last /clock sample that arrived before the message did (again by DDS
   reception time, from the recorder's own /clock reader; 0 before the first /clock), so a
   lagging recorder does not stamp an observation with the /clock of the step after it.
-  A recorded /clock message is stamped with its own time.
+  A recorded /clock message is stamped with its own time. `stamp_source:=callback` stamps with
+  the time the callback runs instead (rclpy's EventsExecutor in these wheels raises on
+  message-info callbacks, so in-process users of that executor need it).
 - SIGINT/SIGTERM finalise the bag (summary, footer, metadata.yaml) and exit 0. Every
   `flush_period` seconds the pending chunk is closed and flushed, so a SIGKILL loses at most
   that much: the bag (no metadata.yaml, no MCAP summary) is read by `tdsg bag info` /
@@ -79,6 +81,7 @@ DEFAULT_TOPICS = [
 ]
 # Never recorded by all_topics: the log stream (our own warnings would feed it) and parameter noise.
 SKIPPED_IN_ALL = {"/rosout", "/parameter_events"}
+STAMP_SOURCES = ("reception", "callback")
 _CDR_HEADER = 4  # every CDR message starts with a 4-byte encapsulation header
 _TIME = struct.Struct("<iI")  # builtin_interfaces/Time (sec, nanosec) after the CDR header
 _CLOCK_HISTORY = 4096  # /clock samples kept for stamping (trimmed by half when full)
@@ -191,6 +194,14 @@ class Recorder(Node):
         except Exception as exc:  # rclpy raises its own error types for invalid names
             raise StartupError(f"recorder: parameter 'topics': invalid topic name: {exc}") from exc
         self.use_sim_time = bool(self.get_parameter("use_sim_time").value)
+        self.stamp_source = declare(
+            self, "stamp_source", "reception",
+            "reception: the DDS reception time of each sample (needs message-info callbacks, which "
+            "rclpy's EventsExecutor does not deliver in these wheels); callback: the time the callback "
+            "runs (any executor)", read_only=True)
+        if self.stamp_source not in STAMP_SOURCES:
+            raise StartupError(f"recorder: parameter 'stamp_source' = {self.stamp_source!r}: "
+                               f"expected one of {STAMP_SOURCES}")
 
         self._lock = threading.Lock()  # guards the writer against rotate()/close() from other threads
         self._writer: BagWriter | None = None
@@ -208,7 +219,7 @@ class Recorder(Node):
         self.clock_topic = expand_topic_name("/clock", self.get_name(), self.get_namespace())
         if self.use_sim_time:
             self.create_subscription(message_class("rosgraph_msgs/msg/Clock"), self.clock_topic,
-                                     self._on_clock, _CLOCK_QOS, raw=True)
+                                     self._callback(self._on_clock), _CLOCK_QOS, raw=True)
         self._wall = Clock(clock_type=ClockType.STEADY_TIME)  # timers that run without /clock
         self._discover()
         self.create_timer(period, self._discover, clock=self._wall)
@@ -216,7 +227,8 @@ class Recorder(Node):
             self.create_timer(flush, self._flush, clock=self._wall)
         what = "all topics" if self.all_topics else ", ".join(sorted(self.wanted))
         stamps = "sim time (/clock)" if self.use_sim_time else "system time"
-        self.get_logger().info(f"recorder: writing {self.output} ({what}; stamps: receive time, {stamps})")
+        self.get_logger().info(
+            f"recorder: writing {self.output} ({what}; stamps: {self.stamp_source} time, {stamps})")
 
     # -- bag -------------------------------------------------------------------------------------
     def _open(self, out: str, param: str) -> Path:
@@ -251,7 +263,14 @@ class Recorder(Node):
         return old
 
     def _writer_custom_data(self) -> dict[str, str]:
-        return {"tdsg.recorder.stamps": "receive_sim_time" if self.use_sim_time else "receive_system_time"}
+        clock = "sim_time" if self.use_sim_time else "system_time"
+        return {"tdsg.recorder.stamps": f"{self.stamp_source}_{clock}"}
+
+    def _callback(self, fn: Any) -> Any:
+        """`fn(data, info)` as the subscription callback the chosen stamp source needs."""
+        if self.stamp_source == "reception":
+            return fn
+        return lambda data: fn(data, None)
 
     @property
     def counts(self) -> dict[str, int]:
@@ -321,7 +340,8 @@ class Recorder(Node):
                 return
         qos = subscription_qos(offered, self.depth)
         self._subs[topic] = self.create_subscription(
-            cls, topic, lambda data, info, t=topic: self._on_message(t, data, info), qos, raw=True)
+            cls, topic, self._callback(lambda data, info, t=topic: self._on_message(t, data, info)), qos,
+            raw=True)
         self.get_logger().info(
             f"recorder: recording {topic} ({msgtype}, {qos.reliability.name.lower()}, "
             f"{qos.durability.name.lower()})")
@@ -348,7 +368,7 @@ class Recorder(Node):
         received = info.get("received_timestamp", 0) if info else 0
         return int(received) if received > 0 else time.time_ns()  # an rmw without the field: now
 
-    def _on_clock(self, data: bytes, info: dict) -> None:
+    def _on_clock(self, data: bytes, info: dict | None) -> None:
         try:
             value = clock_ns(data)
         except struct.error:

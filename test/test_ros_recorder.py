@@ -187,16 +187,18 @@ def test_sigint_records_sequence_latched_and_qos(graph, tmp_path):
         assert all(c >= o for o, c in zip(stamps, cmd_stamps, strict=True))
 
 
-def test_sigterm_finalises(graph, tmp_path):
+def test_sigterm_finalises_all_topics(graph, tmp_path):
     probe = graph.add(Probe("recorder_source"))
     obs = probe.create_publisher(Float64MultiArray, "/tdsg/observation", qos.OBSERVATION)
+    extra = probe.create_publisher(String, "/test/extra", qos.SUCCESS)
     bag = tmp_path / "bag"
-    proc = _recorder(bag, ["/tdsg/observation"])
+    proc = start_node("recorder", {"output": str(bag), "all_topics": True})
     try:
-        _wait_matched(proc, [obs])
+        _wait_matched(proc, [obs, extra])
         for i in range(10):
             obs.publish(_array(_obs(i)))
-        _settle([obs])
+            extra.publish(String(data=f"extra {i}"))
+        _settle([obs, extra])
         proc.send_signal(signal.SIGTERM)
         out, _ = proc.communicate(timeout=20)
     finally:
@@ -205,8 +207,12 @@ def test_sigterm_finalises(graph, tmp_path):
             proc.communicate()
     assert proc.returncode == 0, out
     info = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
-    assert info["message_count"] == 10
-    assert [list(m.data) for _, m in _read_tdsg(bag)["/tdsg/observation"]] == [_obs(i) for i in range(10)]
+    assert info["message_count"] == 20
+    got = _read_tdsg(bag)
+    # all_topics: everything published, but never the log stream or parameter events.
+    assert set(got) == {"/tdsg/observation", "/test/extra"}
+    assert [list(m.data) for _, m in got["/tdsg/observation"]] == [_obs(i) for i in range(10)]
+    assert [m.data for _, m in got["/test/extra"]] == [f"extra {i}" for i in range(10)]
 
 
 def test_sigkill_leaves_convertible_bag(graph, tmp_path):
@@ -257,6 +263,22 @@ def test_sigkill_leaves_convertible_bag(graph, tmp_path):
     np.testing.assert_array_equal(data.actions, np.array([_cmd(i) for i in range(rows)], np.float32))
 
 
+def test_defaults_and_qos_matching():
+    from tdsg_ros.recorder import DEFAULT_TOPICS, matches, subscription_qos
+
+    # The default list is the sim bridge's topics plus the loop's: all contract topics.
+    assert set(DEFAULT_TOPICS) <= set(qos.TOPICS)
+    assert {"/tdsg/observation", "/tdsg/command", "/tdsg/episode", "/tdsg/subgoal"} <= set(DEFAULT_TOPICS)
+    latched = subscription_qos([qos.EPISODE], depth=100)
+    assert latched.durability == DurabilityPolicy.TRANSIENT_LOCAL
+    assert latched.reliability == ReliabilityPolicy.RELIABLE
+    mixed = subscription_qos([qos.EPISODE, BEST_EFFORT], depth=100)
+    assert mixed.reliability == ReliabilityPolicy.BEST_EFFORT
+    assert mixed.durability == DurabilityPolicy.VOLATILE
+    assert matches(mixed, qos.EPISODE) and matches(mixed, BEST_EFFORT)
+    assert not matches(latched, BEST_EFFORT) and not matches(latched, qos.OBSERVATION)
+
+
 def test_existing_output_is_refused(tmp_path):
     bag = tmp_path / "bag"
     bag.mkdir()
@@ -275,6 +297,9 @@ def test_in_process_rotate_sim_time_and_bad_message(graph, tmp_path):
 
     with pytest.raises(StartupError, match="parameter 'output'"):
         Recorder(topics=["/tdsg/observation"])
+    with pytest.raises(StartupError, match="parameter 'stamp_source'"):
+        Recorder(output=str(tmp_path / "x"), parameter_overrides=[Parameter("stamp_source", value="wall")])
+    assert not (tmp_path / "x").exists()
 
     probe = graph.add(Probe("recorder_source"))
     clock = probe.create_publisher(Clock, "/clock", qos.CLOCK)
