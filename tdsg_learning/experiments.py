@@ -500,15 +500,15 @@ def train_job(
         _export_snapshot(run_dir, snap, agent, config, obs.shape[1], act.shape[1])
         done.append((p, snap))
     rundir.write_json(
-        run_dir / DONE, {"snapshots": [[p, str(d)] for p, d in done], "total_steps": offsets[-1]}
+        run_dir / DONE, {"snapshots": [[p, d.name] for p, d in done], "total_steps": offsets[-1]}
     )
     return done
 
 
 def snapshots(run_dir: Path) -> list[tuple[int, Path]]:
-    """The run's snapshots, oldest first, as recorded when `train_job` finished."""
+    """The run's snapshots, oldest first, as recorded when `train_job` finished (names under snapshots/)."""
     rec = json.loads((run_dir / DONE).read_text())
-    return [(int(p), Path(d)) for p, d in rec["snapshots"]]
+    return [(int(p), run_dir / SNAPSHOTS / Path(name).name) for p, name in rec["snapshots"]]
 
 
 def train_done(run_dir: Path) -> bool:
@@ -529,11 +529,14 @@ def run_job(cfg: BenchConfig, paths: Paths, job: Job) -> dict[str, Any]:
     snaps = snapshots(run_dir)
     evals: dict[str, list[dict[str, Any]]] = {ts: [] for ts in TASK_SETS}
     edir = paths.eval_dir(job)
+    from tdsg_learning import tasks
+
+    n_tasks = len(tasks.suite(job.dataset.env))
     todo = []
     for i, (step, target) in enumerate(snaps):
         for task_set in TASK_SETS:
             out = edir / f"step{step}-{task_set}.json"
-            if not out.exists():
+            if not _eval_current(out, cfg.eval, task_set, n_tasks):
                 # Videos and the Figure-4 plot once, for the final snapshot's suite evaluation.
                 render = cfg.eval.render and task_set == "suite" and i == len(snaps) - 1
                 todo.append({"target": str(target), "tasks": task_set, "out": str(out), "render": render})
@@ -584,6 +587,15 @@ def run_job(cfg: BenchConfig, paths: Paths, job: Job) -> dict[str, Any]:
 
     _update_state(paths.root, record)
     return result
+
+
+def _eval_current(path: Path, ev: EvalSpec, task_set: str, n_tasks: int) -> bool:
+    """An evaluation file exists and was made with this config's protocol (else it is redone)."""
+    if not path.exists():
+        return False
+    rep = json.loads(path.read_text())
+    episodes = n_tasks * ev.suite_episodes if task_set == "suite" else ev.random_pairs
+    return rep.get("episodes") == episodes and rep.get("seed") == ev.seed and rep.get("tasks") == task_set
 
 
 def _write_evals_csv(run_dir: Path, evals: dict[str, list[dict[str, Any]]]) -> None:
