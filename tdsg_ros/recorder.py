@@ -162,6 +162,16 @@ class Recorder(Node):
         if topics is not None:
             overrides.append(Parameter("topics", Parameter.Type.STRING_ARRAY, [str(t) for t in topics]))
         super().__init__(name, parameter_overrides=overrides, **kwargs)
+        try:
+            self._setup()
+        except BaseException:
+            # An in-process caller gets the error without a half-built node left on the graph.
+            if getattr(self, "_writer", None) is not None:
+                self._writer.close()
+            self.destroy_node()
+            raise
+
+    def _setup(self) -> None:
         out = declare(self, "output", "", "bag directory to write (must not exist)", read_only=True)
         try:
             self.declare_parameter(
@@ -310,7 +320,7 @@ class Recorder(Node):
                 self._check_new_publishers(topic)
                 continue
             if self.all_topics:
-                if topic in SKIPPED_IN_ALL:
+                if topic in SKIPPED_IN_ALL or "/_" in topic:  # hidden topics, as rosbag2 -a
                     continue
             elif topic not in self.wanted:
                 continue
