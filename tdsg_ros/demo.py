@@ -34,15 +34,29 @@ class DemoSize:
     preset: str  # training preset of `tdsg train`
     eval_episodes: int  # offline evaluation episodes per task (5 tasks)
     closed_loop_episodes: int  # episodes per task driven through the ROS nodes
+    train_threads: int | None  # torch CPU threads for training (None: torch's choice)
 
 
 SIZES: dict[str, DemoSize] = {
     # ≤ 25 min on 2 cores: 300 trajectories (~300k transitions) and the `demo` training preset.
-    "default": DemoSize(trajectories=300, episode_steps=1001, preset="demo", eval_episodes=10,
-                        closed_loop_episodes=1),
-    # ≤ 3 min smoke test: a small bag and the `tiny` preset; the numbers mean nothing, the plumbing is real.
-    "fast": DemoSize(trajectories=20, episode_steps=501, preset="tiny", eval_episodes=1,
-                     closed_loop_episodes=1),
+    "default": DemoSize(
+        trajectories=300,
+        episode_steps=1001,
+        preset="demo",
+        eval_episodes=10,
+        closed_loop_episodes=1,
+        train_threads=None,
+    ),
+    # ≤ 3 min smoke test: a small bag and the `tiny` preset; the numbers mean nothing, the plumbing is
+    # real. One torch thread: toy networks gain nothing from two, and lose a lot on a busy machine.
+    "fast": DemoSize(
+        trajectories=10,
+        episode_steps=501,
+        preset="tiny",
+        eval_episodes=1,
+        closed_loop_episodes=1,
+        train_threads=1,
+    ),
 }
 
 
@@ -58,7 +72,7 @@ class Stage:
     clean: list[Path] = field(default_factory=list)  # stale outputs removed before the stage re-runs
 
 
-def _hash_path(digest: "hashlib._Hash", path: Path) -> None:
+def _hash_path(digest: hashlib._Hash, path: Path) -> None:
     files = sorted(p for p in path.rglob("*") if p.is_file()) if path.is_dir() else [path]
     for f in files:
         digest.update(str(f.relative_to(path) if path.is_dir() else f.name).encode())
@@ -92,7 +106,9 @@ def run_stages(stages: Iterable[Stage], out: Path, log: Callable[[str], None] = 
         previous = records.get(stage.name)
         if previous and previous.get("key") == key and all(p.exists() for p in stage.outputs):
             previous["reused"] = True
-            log(f"[demo] {stage.name}: reused (inputs unchanged, finished in {previous['wall_s']:.1f} s before)")
+            log(
+                f"[demo] {stage.name}: reused (inputs unchanged; it took {previous['wall_s']:.1f} s)"
+            )
             continue
         for path in stage.clean:
             if path.is_dir():
@@ -112,40 +128,53 @@ def run_stages(stages: Iterable[Stage], out: Path, log: Callable[[str], None] = 
             result = subprocess.run(command)
         wall = time.monotonic() - start
         if result.returncode != 0:
-            raise RuntimeError(f"stage '{stage.name}' failed (exit {result.returncode}): tdsg {shlex.join(stage.argv)}")
+            raise RuntimeError(
+                f"stage '{stage.name}' failed (exit {result.returncode}): tdsg {shlex.join(stage.argv)}"
+            )
         missing = [str(p) for p in stage.outputs if not p.exists()]
         if missing:
             raise RuntimeError(f"stage '{stage.name}' finished but did not write {', '.join(missing)}")
-        records[stage.name] = {"key": key, "wall_s": wall, "command": "tdsg " + shlex.join(stage.argv),
-                               "reused": False}
+        records[stage.name] = {
+            "key": key,
+            "wall_s": wall,
+            "command": "tdsg " + shlex.join(stage.argv),
+            "reused": False,
+        }
         _write_json_atomic(record_path, records)
     _write_json_atomic(record_path, records)
     return records
 
 
 def pipeline(out: Path, size: DemoSize, seed: int = 0) -> list[Stage]:
-    """The demo's stages: collect → bag info → convert → train → eval → closed loop over DDS."""
-    bag = out / "bag"
-    dataset = out / "dataset.npz"
-    run = out / "run"
-    closed_loop = out / "closed_loop"
+    """The demo's stages: collect → bag info → convert → train → eval → closed loop over DDS → convert."""
+    bag, dataset, run = out / "bag", out / "dataset.npz", out / "run"
+    closed_json, closed_bag = out / "closed_loop.json", out / "closed_loop_bag"
+    closed_npz = out / "closed_loop.npz"
+    weights = [run / "config.json", run / "weights.safetensors"]
     steps = size.trajectories * size.episode_steps
+    threads = [] if size.train_threads is None else ["--threads", str(size.train_threads)]
+    seed_arg = ["--seed", str(seed)]
     return [
-        Stage("collect", ["collect", "--env", ENV, "--kind", "navigate", "--steps", str(steps),
-                          "--episode-steps", str(size.episode_steps), "--seed", str(seed), "--out", str(bag)],
+        Stage("collect",
+              ["collect", "--env", ENV, "--kind", "navigate", "--steps", str(steps),
+               "--episode-steps", str(size.episode_steps), *seed_arg, "--out", str(bag)],
               outputs=[bag / "metadata.yaml"], clean=[bag]),
         Stage("bag_info", ["bag", "info", str(bag)], inputs=[bag], outputs=[out / "bag_info.txt"],
               stdout_to=out / "bag_info.txt"),
-        Stage("convert", ["bag", "convert", str(bag), "--out", str(dataset)], inputs=[bag], outputs=[dataset]),
-        Stage("train", ["train", "--dataset", str(dataset), "--env", ENV, "--preset", size.preset,
-                        "--seed", str(seed), "--out", str(run)],
-              inputs=[dataset], outputs=[run / "config.json", run / "weights.safetensors"], clean=[run]),
-        Stage("eval", ["eval", str(run), "--env", ENV, "--episodes", str(size.eval_episodes),
-                       "--seed", str(seed)],
-              inputs=[run / "config.json", run / "weights.safetensors"], outputs=[run / "eval.json"]),
-        Stage("closed_loop", ["ros", "eval", "--run", str(run), "--env", ENV,
-                              "--episodes", str(size.closed_loop_episodes), "--seed", str(seed),
-                              "--out", str(closed_loop)],
-              inputs=[run / "config.json", run / "weights.safetensors"],
-              outputs=[closed_loop / "ros_eval.json"], clean=[closed_loop]),
-    ]
+        Stage("convert", ["bag", "convert", str(bag), "--env", ENV, "--out", str(dataset)],
+              inputs=[bag], outputs=[dataset]),
+        Stage("train",
+              ["train", "--dataset", str(dataset), "--env", ENV, "--preset", size.preset, *seed_arg,
+               *threads, "--out", str(run)],
+              inputs=[dataset], outputs=weights, clean=[run]),
+        Stage("eval", ["eval", str(run), "--env", ENV, "--episodes", str(size.eval_episodes), *seed_arg],
+              inputs=weights, outputs=[run / "eval.json"]),
+        Stage("closed_loop",
+              ["ros", "eval", "--run", str(run), "--env", ENV, "--episodes", str(size.closed_loop_episodes),
+               *seed_arg, "--record", str(closed_bag), "--out", str(closed_json)],
+              inputs=weights, outputs=[closed_json, closed_bag / "metadata.yaml"],
+              clean=[closed_json, closed_bag]),
+        Stage("closed_loop_convert",
+              ["bag", "convert", str(closed_bag), "--env", ENV, "--out", str(closed_npz)],
+              inputs=[closed_bag], outputs=[closed_npz]),
+    ]  # fmt: skip

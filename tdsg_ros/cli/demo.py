@@ -17,8 +17,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "inputs are unchanged."
         ),
     )
-    p.add_argument("--fast", action="store_true",
-                   help="≤ 3-minute smoke variant: a small bag and the tiny preset (numbers are meaningless)")
+    p.add_argument(
+        "--fast",
+        action="store_true",
+        help="≤ 3-minute smoke variant: a small bag and the tiny preset (numbers are meaningless)",
+    )
     p.add_argument("--out", default=None, help="output directory (default: runs/demo, or runs/demo-fast)")
     p.add_argument("--seed", type=int, default=0, help="seed of collection, training and evaluation (0)")
     p.set_defaults(func=_main)
@@ -39,5 +42,8 @@ def _main(args: argparse.Namespace) -> int:
     start = time.monotonic()
     stages = demo.run_stages(demo.pipeline(out, demo.SIZES[size_name], args.seed), out)
     path = report.build(out, stages, size_name, demo.ENV)
-    print(f"[demo] finished in {time.monotonic() - start:.1f} s; report: {path} (and {path.with_suffix('.html')})")
+    print(
+        f"[demo] finished in {time.monotonic() - start:.1f} s; "
+        f"report: {path} (and {path.with_suffix('.html')})"
+    )
     return 0
