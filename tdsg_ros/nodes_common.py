@@ -38,6 +38,11 @@ def load_policy(run: str, node_name: str):
     path = Path(run).expanduser()
     if not path.is_dir():
         raise StartupError(f"{node_name}: parameter 'run' = {run!r}: no such run directory")
+    import torch
+
+    # One observation per call: intra-op threads only add wake-up latency (and on a busy
+    # machine their spin-waits slow the whole loop down ~10x).
+    torch.set_num_threads(1)
     from tdsg_learning import policy as policy_api
 
     try:

@@ -80,11 +80,14 @@ class Planner(Node):
         # late RViz gets both and the per-step message stays small.
         self.anchor_pub = self.create_publisher(MarkerArray, "/tdsg/markers", qos.MARKERS)
         self.subgoal_marker_pub = self.create_publisher(MarkerArray, "/tdsg/markers", qos.MARKERS)
+        self.create_subscription(PoseStamped, "/goal_pose", self._on_goal_pose, qos.GOAL_POSE)
+        self.create_subscription(Float64MultiArray, "/tdsg/goal", self._on_goal, qos.GOAL)
+        # Created after the goal subscriptions on purpose: when a reset's goal and first observation
+        # are both waiting, the executor takes ready subscriptions in creation order, so the new
+        # goal is in place before the observation it belongs to is planned for.
         self.create_subscription(
             Float64MultiArray, "/tdsg/observation", self._on_observation, qos.OBSERVATION
         )
-        self.create_subscription(PoseStamped, "/goal_pose", self._on_goal_pose, qos.GOAL_POSE)
-        self.create_subscription(Float64MultiArray, "/tdsg/goal", self._on_goal, qos.GOAL)
         self._subgoal_marker = _marker("subgoal", Marker.SPHERE, self.frame_id, 0.3, (1.0, 0.3, 0.1, 1.0))
         if self.markers:
             self._publish_anchors()

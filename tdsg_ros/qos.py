@@ -28,8 +28,11 @@ JOINT_STATES = _reliable(10)
 GOAL_POSE = _reliable(10)
 SUBGOAL = _reliable(10)
 COMMAND = _reliable(10)
-# Latched so RViz opened late still shows the anchors and the last subgoal.
+# Latched so RViz opened late still shows the anchors and the last subgoal. The planner has two
+# writers on this topic (anchors once, subgoal each step), each keeping its last message; a
+# subscriber needs depth >= 2 to receive both histories when it joins (MARKERS_SUBSCRIBER).
 MARKERS = _reliable(1, latched=True)
+MARKERS_SUBSCRIBER = _reliable(10, latched=True)
 # Latched so a late subscriber (recorder, evaluator) learns the current episode index.
 EPISODE = _reliable(1, latched=True)
 SUCCESS = _reliable(10)

@@ -95,6 +95,7 @@ class SimBridge(Node):
         self.add_on_set_parameters_callback(self._check_parameters)
 
         self.episode = -1  # index of the current episode; -1 before the first reset
+        self._reset_offset = 0.0  # seconds added to the env's sim time: one dt per reset
         self.steps = 0  # steps taken in the current episode
         self.active = False  # lockstep: commands are stepped only while an episode runs
         self.last_success = False
@@ -151,14 +152,19 @@ class SimBridge(Node):
         goal = task.goal_cell if task else None
         self.env.reset(start_cell=start, goal_cell=goal, seed=seed)
         self.set_parameters([Parameter("seed", Parameter.Type.INTEGER, seed + 1)])
+        if self.episode >= 0:
+            # A reset takes one tick of sim time, so the new episode's first state is stamped
+            # after the previous episode's last one (the env's own clock does not move on reset).
+            self._reset_offset += self.env.dt
         self.episode += 1
         self.steps = 0
         self.active = True
         self.last_success = False
         self._command, self._command_t = self.zero, -np.inf
+        self.pub_clock.publish(messages.to_rclpy("rosgraph_msgs/msg/Clock", messages.clock(self._now_ns())))
         self.pub_episode.publish(UInt32(data=self.episode))
         self._publish_goal()
-        self._publish_state()
+        self._publish_state(clock=False)
         where = f"task {task_id} {tuple(start)}->{tuple(goal)}" if task else "random start and goal"
         return f"episode {self.episode}: {where}, seed {seed}"
 
@@ -240,17 +246,25 @@ class SimBridge(Node):
         self._publish_state()
         self.pub_success.publish(Bool(data=self.last_success))
 
-    def _publish_state(self) -> None:
+    def _now_ns(self) -> int:
+        """Sim time of the current state: the env's clock plus one tick per reset."""
+        return int(round((self.env.sim_time + self._reset_offset) * 1e9))
+
+    def _publish_state(self, clock: bool = True) -> None:
         """The messages of `tdsg_ros.messages.state_messages` (the collector's bag content).
 
-        The observation goes first, through the fast array conversion (same fields; a test
-        checks it), because it starts the next loop iteration; the rest follows.
+        /clock goes first, so a recorder stamping with sim time stamps the observation and the
+        command that answers it with this state's time; the observation next, through the fast
+        array conversion (same fields; a test checks it), as it starts the next loop iteration.
         """
         env = self.env
-        t_ns = int(round(env.sim_time * 1e9))
+        t_ns = self._now_ns()
+        msgs = dict(messages.state_messages(env, t_ns))
+        if clock:
+            self.pub_clock.publish(messages.to_rclpy("rosgraph_msgs/msg/Clock", msgs["/clock"]))
         self.pub_obs.publish(to_float64_array(env.observation, OBSERVATION_LABEL))
-        for topic, content in messages.state_messages(env, t_ns):
-            if topic == "/tdsg/observation":
+        for topic, content in msgs.items():
+            if topic in ("/tdsg/observation", "/clock"):
                 continue
             pub = self._state_pubs.get(topic)
             if pub is not None:

@@ -115,7 +115,7 @@ def test_contract_types_qos_and_markers(graph):
 
     # A late RViz (transient local) still gets the anchors and the last subgoal marker.
     late = graph.add(Probe("late_rviz"))
-    markers = late.listen("/tdsg/markers", MarkerArray, qos.MARKERS)
+    markers = late.listen("/tdsg/markers", MarkerArray, qos.MARKERS_SUBSCRIBER)
     wait_for(lambda: len(markers) >= 2, 10, "latched markers")
     by_ns = {m.markers[0].ns: m.markers[0] for m in markers}
     assert set(by_ns) == {"anchors", "subgoal"}

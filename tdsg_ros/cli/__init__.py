@@ -13,7 +13,7 @@ import importlib
 import sys
 
 # Order is the order shown by `tdsg --help`.
-SUBCOMMANDS: list[str] = ["collect", "bag", "train", "eval", "bench", "demo"]
+SUBCOMMANDS: list[str] = ["collect", "bag", "train", "eval", "bench", "demo", "ros"]
 
 
 def build_parser() -> argparse.ArgumentParser:

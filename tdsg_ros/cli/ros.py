@@ -1,0 +1,104 @@
+"""`tdsg ros up` and `tdsg ros eval`: the deployed nodes without `launch`."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "ros",
+        help="run the ROS 2 nodes: bring up the graph, or evaluate a run closed-loop over DDS",
+        description="Start the sim bridge, planner, controller (and recorder) without ros2 launch.",
+    )
+    sub = p.add_subparsers(dest="ros_command", metavar="ACTION")
+
+    up = sub.add_parser(
+        "up",
+        help="start all nodes until Ctrl-C",
+        description="Start sim_bridge, planner, controller (and recorder with --record) as "
+        "separate processes (or in one with --in-process); Ctrl-C stops them all.",
+    )
+    up.add_argument("--run", required=True, help="run directory (runs/NAME) from `tdsg train`")
+    up.add_argument("--env", default=None, help="maze env for the sim bridge (default: the run's env)")
+    up.add_argument("--record", default=None, help="record into this new bag directory")
+    up.add_argument(
+        "--mode",
+        choices=("lockstep", "realtime"),
+        default="lockstep",
+        help="sim bridge mode (lockstep: one step per command; realtime: fixed-rate timer)",
+    )
+    up.add_argument("--task", type=int, default=1, help="first episode: task 1..5, 0 = random (1)")
+    up.add_argument("--seed", type=int, default=0, help="reset seed of the first episode (0)")
+    up.add_argument(
+        "--params-file", default=None, help="ROS params YAML passed to every node (config/tdsg.yaml)"
+    )
+    up.add_argument("--in-process", action="store_true", help="all nodes in one process and one executor")
+    up.set_defaults(func=_up)
+
+    ev = sub.add_parser(
+        "eval",
+        help="closed-loop evaluation over DDS (the 5 tasks, K episodes each)",
+        description="Evaluate RUN through the deployed nodes (separate processes, lockstep), "
+        "recording every episode; writes RUN/eval-ros.json.",
+    )
+    ev.add_argument("--run", required=True, help="run directory (runs/NAME) from `tdsg train`")
+    ev.add_argument("--env", default=None, help="env name (default: the run's env)")
+    ev.add_argument("--episodes", type=int, default=10, help="episodes per task (10)")
+    ev.add_argument("--seed", type=int, default=0, help="reset-noise seed, as in `tdsg eval --seed` (0)")
+    ev.add_argument("--max-steps", type=int, default=None, help="step limit (default: 2000 giant, 1000 else)")
+    ev.add_argument("--record", default=None, help="bag directory (default: RUN/ros-eval-bag; '' = none)")
+    ev.add_argument("--out", default=None, help="JSON path (default: RUN/eval-ros.json)")
+    ev.set_defaults(func=_eval)
+    p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
+
+
+def _env_of(run: str, env: str | None) -> str:
+    import json
+    from pathlib import Path
+
+    if env:
+        return env
+    cfg = Path(run) / "config.json"
+    if not cfg.is_file():
+        raise SystemExit(f"tdsg ros: --run {run}: no config.json (not a run directory)")
+    return json.loads(cfg.read_text())["env"]
+
+
+def _up(args: argparse.Namespace) -> int:
+    from tdsg_ros import bringup
+
+    cfg = bringup.BringupConfig(
+        run=args.run,
+        env=_env_of(args.run, args.env),
+        mode=args.mode,
+        seed=args.seed,
+        task_id=args.task,
+        record=args.record,
+        params_file=args.params_file,
+    )
+    return bringup.up(cfg, in_process=args.in_process)
+
+
+def _eval(args: argparse.Namespace) -> int:
+    from tdsg_ros import ros_eval
+
+    cfg = ros_eval.RosEvalConfig(
+        run=args.run,
+        env=args.env,
+        episodes=args.episodes,
+        seed=args.seed,
+        max_steps=args.max_steps,
+        record=args.record,
+        out=args.out,
+    )
+    s = ros_eval.evaluate(cfg)
+    o = s["overall"]
+    print(
+        f"success {o['success_rate']:.3f} (95% CI {o['ci95'][0]:.3f}-{o['ci95'][1]:.3f}) over "
+        f"{o['episodes']} episodes; {s['steps_per_s']:.0f} steps/s over DDS"
+    )
+    for t, r in s["per_task"].items():
+        print(f"  task {t}: {r['success_rate']:.2f} ({r['episodes']} episodes)")
+    print(f"results written to {s['out']}" + (f"; bag written to {s['bag']}" if s["bag"] else ""))
+    return 0
