@@ -38,6 +38,7 @@ class RosEvalConfig:
     log_dir: str | None = None  # node logs (default: RUN/ros-eval-logs)
     stall_timeout: float = 20.0  # seconds without a step before the loop is declared stalled
     progress: bool = True  # tqdm bar over episodes
+    report_latency: bool = False  # planner/controller write latency percentiles into their logs
 
 
 def _write_json(path: Path, data: dict[str, Any]) -> None:
@@ -79,6 +80,7 @@ def evaluate(cfg: RosEvalConfig) -> dict[str, Any]:
         max_steps=limit,
         record=record,
         log_dir=cfg.log_dir or str(run / "ros-eval-logs"),
+        report_latency=cfg.report_latency,
     )
     nodes = bringup.start(bcfg)
     rclpy.init()

@@ -1,0 +1,33 @@
+"""ROS 2 launch file for users with a full ROS install: `ros2 launch tdsg_ros tdsg.launch.py run:=RUN`.
+
+Starts the same four nodes as `tdsg ros up` (which needs no `launch`): sim_bridge,
+planner, controller, and a recorder when `record:=BAG` is given. Parameters come
+from config/tdsg.yaml, overridden by the launch arguments.
+"""
+
+from launch.actions import DeclareLaunchArgument
+from launch.conditions import IfCondition
+from launch.substitutions import LaunchConfiguration, PythonExpression
+from launch_ros.actions import Node
+from launch_ros.substitutions import FindPackageShare
+
+from launch import LaunchDescription
+
+
+def generate_launch_description() -> LaunchDescription:
+    params = [FindPackageShare("tdsg_ros"), "/config/tdsg.yaml"]
+    run, env, mode, record = (LaunchConfiguration(n) for n in ("run", "env", "mode", "record"))
+    lockstep = PythonExpression(["'", mode, "' == 'lockstep'"])
+    return LaunchDescription([
+        DeclareLaunchArgument("run", description="run directory from `tdsg train`"),
+        DeclareLaunchArgument("env", default_value="pointmaze-medium", description="maze env"),
+        DeclareLaunchArgument("mode", default_value="realtime", description="lockstep or realtime"),
+        DeclareLaunchArgument("record", default_value="", description="bag directory (empty: none)"),
+        Node(package="tdsg_ros", executable="sim_bridge", name="sim_bridge",
+             parameters=[params, {"env": env, "mode": mode}]),
+        Node(package="tdsg_ros", executable="planner", name="planner", parameters=[params, {"run": run}]),
+        Node(package="tdsg_ros", executable="controller", name="controller",
+             parameters=[params, {"run": run, "sync": lockstep}]),
+        Node(package="tdsg_ros", executable="recorder", name="recorder", parameters=[{"output": record}],
+             condition=IfCondition(PythonExpression(["'", record, "' != ''"]))),
+    ])
