@@ -267,3 +267,40 @@ def test_startup_errors_exit_nonzero_naming_the_parameter(params, needle):
     out, _ = proc.communicate(timeout=60)
     assert proc.returncode != 0
     assert needle in out, out
+
+
+def test_legged_body_publishes_joint_states(graph):
+    """AntMaze: /joint_states carries the 8 leg joints, equal to the observation's joint fields."""
+    from sensor_msgs.msg import JointState
+    from std_srvs.srv import Trigger
+
+    from tdsg_learning import envs
+
+    proc = start_node("sim_bridge", {"env": "antmaze-medium", "task_id": 1, "seed": 5})
+    try:
+        probe = graph.add(Probe())
+        box = _listen_all(probe)
+        joints = probe.listen("/joint_states", JointState, qos.JOINT_STATES)
+        client = probe.create_client(Trigger, "/sim_bridge/reset")
+        wait_for(lambda: probe.count_publishers("/joint_states") > 0, 60, "the joint_states publisher")
+        time.sleep(0.3)
+        _reset(probe, client, timeout=60)
+        wait_for(lambda: len(joints) == 1 and len(box["obs"]) == 1, 10, "the first joint state")
+        env = envs.make("antmaze-medium")
+        fields = env.observation_fields
+        obs = np.asarray(box["obs"][0].data)
+        msg = joints[0]
+        assert list(msg.name) == [f.removesuffix(".pos") for f in fields if f.endswith(".pos")]
+        pos_idx = [i for i, f in enumerate(fields) if f.endswith(".pos")]
+        vel_idx = [i for i, f in enumerate(fields) if f.endswith(".vel")]
+        np.testing.assert_array_equal(np.asarray(msg.position), obs[pos_idx])
+        np.testing.assert_array_equal(np.asarray(msg.velocity), obs[vel_idx])
+        assert msg.header.frame_id == "base_link"
+        odom = box["odom"][0].pose.pose
+        assert (odom.position.x, odom.position.y, odom.position.z) == tuple(obs[:3])
+        assert (odom.orientation.w, odom.orientation.x, odom.orientation.y, odom.orientation.z) == tuple(
+            obs[3:7]
+        )
+    finally:
+        rc, out = stop_node(proc)
+    assert rc == 0, out
