@@ -8,6 +8,8 @@ compute time per callback, p50/p99 (target p99 <= 2 ms), next to the machine loa
     python bench/ros_loop.py [--run RUN] [--steps-per-episode 300]
 
 Without --run a tiny-preset TDSG run is trained first on a small oracle dataset (~10 s).
+The planner publishes its per-step RViz subgoal marker unless --no-markers (as in
+`tdsg ros eval`, which turns markers off).
 """
 
 from __future__ import annotations
@@ -71,6 +73,7 @@ def main() -> None:
     parser.add_argument("--run", default=None, help="run directory (default: train a tiny one)")
     parser.add_argument("--env", default="pointmaze-medium", help="env (with the tiny run)")
     parser.add_argument("--steps-per-episode", type=int, default=300, help="step limit per episode (300)")
+    parser.add_argument("--no-markers", action="store_true", help="planner without RViz markers")
     args = parser.parse_args()
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
@@ -88,11 +91,13 @@ def main() -> None:
             log_dir=str(logs),
             progress=False,
             report_latency=True,
+            node_params={"planner": {"markers": not args.no_markers}},
         )
         summary = ros_eval.evaluate(cfg)
         load = os.getloadavg()
         print(
-            f"closed loop (lockstep, 3 processes over DDS): {summary['steps_per_s']:.0f} steps/s over "
+            f"closed loop (lockstep, 3 processes over DDS, planner markers "
+            f"{'off' if args.no_markers else 'on'}): {summary['steps_per_s']:.0f} steps/s over "
             f"{summary['steps']} steps (target >= 200)"
         )
         for node in ("planner", "controller"):

@@ -39,6 +39,7 @@ class RosEvalConfig:
     stall_timeout: float = 20.0  # seconds without a step before the loop is declared stalled
     progress: bool = True  # tqdm bar over episodes
     report_latency: bool = False  # planner/controller write latency percentiles into their logs
+    node_params: dict[str, dict[str, Any]] | None = None  # extra -p parameters per node (bench options)
 
 
 def _write_json(path: Path, data: dict[str, Any]) -> None:
@@ -81,6 +82,8 @@ def evaluate(cfg: RosEvalConfig) -> dict[str, Any]:
         record=record,
         log_dir=cfg.log_dir or str(run / "ros-eval-logs"),
         report_latency=cfg.report_latency,
+        # No RViz in an evaluation: the per-step subgoal marker would cost ~1 ms of planner time.
+        extra={"planner": {"markers": False}, **(cfg.node_params or {})},
     )
     nodes = bringup.start(bcfg)
     rclpy.init()
