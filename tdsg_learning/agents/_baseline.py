@@ -8,13 +8,16 @@ its own networks and losses.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import torch
 from torch import nn
 
-from tdsg_learning import presets
-from tdsg_learning.sampling import GoalMix
+from tdsg_learning import presets, rundir
+from tdsg_learning.policy import BasePolicy
+from tdsg_learning.sampling import GCDataset, GoalMix
 
 
 def resolve(
@@ -66,3 +69,57 @@ def gc_reward(idx: torch.Tensor, goal: torch.Tensor) -> tuple[torch.Tensor, torc
 
 def goal_mix(p_current: float, p_trajectory: float, p_random: float, geometric: bool) -> GoalMix:
     return GoalMix(p_current, p_trajectory, p_random, geometric=geometric)
+
+
+def value_actor_sampler(data: GCDataset, cfg: Any) -> Callable[[], dict[str, torch.Tensor]]:
+    """Batches of the flat value-based methods (GC-IQL, GCIVL): a transition, a goal for the value
+    (OGBench's value goal mix, geometric future) and one for the actor, with the sparse reward."""
+    vmix = goal_mix(cfg.value_p_current, cfg.value_p_trajectory, cfg.value_p_random, True)
+    amix = goal_mix(cfg.actor_p_current, cfg.actor_p_trajectory, cfg.actor_p_random, cfg.actor_geom_sample)
+    obs, act = data.observations, data.actions
+
+    def sample() -> dict[str, torch.Tensor]:
+        idx = data.sample_indices(cfg.batch_size)
+        vg = data.sample_goals(idx, vmix, cfg.discount)
+        ag = data.sample_goals(idx, amix, cfg.discount)
+        reward, mask = gc_reward(idx, vg)
+        return {
+            "s": obs[idx],
+            "a": act[idx],
+            "s_next": obs[idx + 1],
+            "vg": obs[vg],
+            "ag": obs[ag],
+            "reward": reward,
+            "mask": mask,
+        }
+
+    return sample
+
+
+class FlatPolicy(BasePolicy):
+    """A goal-conditioned actor π(a | s, g) acting with its mean; the conditioning vector is the goal.
+
+    Shared by GCBC, GC-IQL and GCIVL, whose saved `actor` network is a GaussianHead on [s, g].
+    """
+
+    def __init__(
+        self,
+        run_dir: str | Path,
+        record: dict[str, Any],
+        device: str,
+        config_cls: type,
+        build_networks: Callable[[Any, int, int], dict[str, nn.Module]],
+    ) -> None:
+        super().__init__(run_dir, record, device)
+        cfg = config_cls(**record["config"])
+        nets = {"actor": build_networks(cfg, self.obs_dim, self.act_dim)["actor"]}
+        rundir.load_weights(self.run_dir / rundir.WEIGHTS, nets)
+        self.actor = nets["actor"].to(self.device).eval()
+
+    @torch.inference_mode()
+    def _subgoal(self, obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        return goal
+
+    @torch.inference_mode()
+    def _act(self, obs: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        return self.actor.trunk(torch.cat([obs, cond], -1)).clamp(-1.0, 1.0)

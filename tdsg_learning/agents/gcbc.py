@@ -24,10 +24,8 @@ from typing import Any
 import torch
 from torch import nn
 
-from tdsg_learning import rundir
 from tdsg_learning.agents import _baseline as bl
 from tdsg_learning.nets import GaussianHead, gaussian_log_prob
-from tdsg_learning.policy import BasePolicy
 from tdsg_learning.sampling import GCDataset
 from tdsg_learning.trainer import Stage
 
@@ -89,22 +87,10 @@ def stages(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) -> list[Sta
     return [Stage("actor", cfg.steps, sample, update, optimizers={"adam": opt})]
 
 
-class Policy(BasePolicy):
+class Policy(bl.FlatPolicy):
     """π(a | s, g) with the mean action; the conditioning vector is the goal observation."""
 
     method = "gcbc"
 
     def __init__(self, run_dir: str | Path, record: dict[str, Any], device: str = "cpu") -> None:
-        super().__init__(run_dir, record, device)
-        cfg = Config(**record["config"])
-        nets = build_networks(cfg, self.obs_dim, self.act_dim)
-        rundir.load_weights(self.run_dir / rundir.WEIGHTS, nets)
-        self.actor = nets["actor"].to(self.device).eval()
-
-    @torch.inference_mode()
-    def _subgoal(self, obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
-        return goal
-
-    @torch.inference_mode()
-    def _act(self, obs: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
-        return self.actor.trunk(torch.cat([obs, cond], -1)).clamp(-1.0, 1.0)
+        super().__init__(run_dir, record, device, Config, build_networks)

@@ -28,11 +28,9 @@ from typing import Any
 import torch
 from torch import nn
 
-from tdsg_learning import rundir
 from tdsg_learning.agents import _baseline as bl
 from tdsg_learning.losses import awr_weights, expectile_loss
 from tdsg_learning.nets import MLP, GaussianHead, gaussian_log_prob, soft_update
-from tdsg_learning.policy import BasePolicy
 from tdsg_learning.sampling import GCDataset
 from tdsg_learning.trainer import Stage
 
@@ -139,24 +137,7 @@ def _q_frozen(q: MLP, x: torch.Tensor) -> torch.Tensor:
 def stages(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) -> list[Stage]:
     q, q_t, v, actor = nets["q"], nets["q_target"], nets["v"], nets["actor"]
     opt = bl.adam(cfg.lr, q, v, actor)
-    vmix = bl.goal_mix(cfg.value_p_current, cfg.value_p_trajectory, cfg.value_p_random, True)
-    amix = bl.goal_mix(cfg.actor_p_current, cfg.actor_p_trajectory, cfg.actor_p_random, cfg.actor_geom_sample)
-    obs, act = data.observations, data.actions
-
-    def sample() -> dict[str, torch.Tensor]:
-        idx = data.sample_indices(cfg.batch_size)
-        vg = data.sample_goals(idx, vmix, cfg.discount)
-        ag = data.sample_goals(idx, amix, cfg.discount)
-        reward, mask = bl.gc_reward(idx, vg)
-        return {
-            "s": obs[idx],
-            "a": act[idx],
-            "s_next": obs[idx + 1],
-            "vg": obs[vg],
-            "ag": obs[ag],
-            "reward": reward,
-            "mask": mask,
-        }
+    sample = bl.value_actor_sampler(data, cfg)
 
     def update(b: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         lc, ic = critic_losses(q, q_t, v, b, cfg)  # type: ignore[arg-type]
@@ -168,22 +149,10 @@ def stages(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) -> list[Sta
     return [Stage("gciql", cfg.steps, sample, update, optimizers={"adam": opt})]
 
 
-class Policy(BasePolicy):
+class Policy(bl.FlatPolicy):
     """π(a | s, g) with the mean action; the conditioning vector is the goal."""
 
     method = "gciql"
 
     def __init__(self, run_dir: str | Path, record: dict[str, Any], device: str = "cpu") -> None:
-        super().__init__(run_dir, record, device)
-        cfg = Config(**record["config"])
-        nets = {"actor": build_networks(cfg, self.obs_dim, self.act_dim)["actor"]}
-        rundir.load_weights(self.run_dir / rundir.WEIGHTS, nets)
-        self.actor = nets["actor"].to(self.device).eval()
-
-    @torch.inference_mode()
-    def _subgoal(self, obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
-        return goal
-
-    @torch.inference_mode()
-    def _act(self, obs: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
-        return self.actor.trunk(torch.cat([obs, cond], -1)).clamp(-1.0, 1.0)
+        super().__init__(run_dir, record, device, Config, build_networks)

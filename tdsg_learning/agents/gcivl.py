@@ -27,11 +27,9 @@ from typing import Any
 import torch
 from torch import nn
 
-from tdsg_learning import rundir
 from tdsg_learning.agents import _baseline as bl
 from tdsg_learning.losses import awr_weights
 from tdsg_learning.nets import MLP, GaussianHead, gaussian_log_prob, soft_update
-from tdsg_learning.policy import BasePolicy
 from tdsg_learning.sampling import GCDataset
 from tdsg_learning.td_repr import ensemble_value_loss
 from tdsg_learning.trainer import Stage
@@ -113,24 +111,7 @@ def actor_loss(
 def stages(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) -> list[Stage]:
     value, value_t, actor = nets["value"], nets["value_target"], nets["actor"]
     opt = bl.adam(cfg.lr, value, actor)
-    vmix = bl.goal_mix(cfg.value_p_current, cfg.value_p_trajectory, cfg.value_p_random, True)
-    amix = bl.goal_mix(cfg.actor_p_current, cfg.actor_p_trajectory, cfg.actor_p_random, cfg.actor_geom_sample)
-    obs, act = data.observations, data.actions
-
-    def sample() -> dict[str, torch.Tensor]:
-        idx = data.sample_indices(cfg.batch_size)
-        vg = data.sample_goals(idx, vmix, cfg.discount)
-        ag = data.sample_goals(idx, amix, cfg.discount)
-        reward, mask = bl.gc_reward(idx, vg)
-        return {
-            "s": obs[idx],
-            "a": act[idx],
-            "s_next": obs[idx + 1],
-            "vg": obs[vg],
-            "ag": obs[ag],
-            "reward": reward,
-            "mask": mask,
-        }
+    sample = bl.value_actor_sampler(data, cfg)
 
     def update(b: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         lv, iv = value_loss(value, value_t, b["s"], b["s_next"], b["vg"], b["reward"], b["mask"], cfg)  # type: ignore[arg-type]
@@ -142,23 +123,10 @@ def stages(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) -> list[Sta
     return [Stage("gcivl", cfg.steps, sample, update, optimizers={"adam": opt})]
 
 
-class Policy(BasePolicy):
+class Policy(bl.FlatPolicy):
     """AWR actor π(a | s, g) with the mean action; the conditioning vector is the goal."""
 
     method = "gcivl"
 
     def __init__(self, run_dir: str | Path, record: dict[str, Any], device: str = "cpu") -> None:
-        super().__init__(run_dir, record, device)
-        cfg = Config(**record["config"])
-        nets = build_networks(cfg, self.obs_dim, self.act_dim)
-        nets = {"actor": nets["actor"]}
-        rundir.load_weights(self.run_dir / rundir.WEIGHTS, nets)
-        self.actor = nets["actor"].to(self.device).eval()
-
-    @torch.inference_mode()
-    def _subgoal(self, obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
-        return goal
-
-    @torch.inference_mode()
-    def _act(self, obs: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
-        return self.actor.trunk(torch.cat([obs, cond], -1)).clamp(-1.0, 1.0)
+        super().__init__(run_dir, record, device, Config, build_networks)
