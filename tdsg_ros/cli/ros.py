@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -57,6 +58,8 @@ def _env_of(run: str, env: str | None) -> str:
     import json
     from pathlib import Path
 
+    if not Path(run).is_dir():
+        raise SystemExit(f"tdsg ros: --run {run}: no such run directory")
     if env:
         return env
     cfg = Path(run) / "config.json"
@@ -85,14 +88,18 @@ def _eval(args: argparse.Namespace) -> int:
 
     cfg = ros_eval.RosEvalConfig(
         run=args.run,
-        env=args.env,
+        env=_env_of(args.run, args.env),
         episodes=args.episodes,
         seed=args.seed,
         max_steps=args.max_steps,
         record=args.record,
         out=args.out,
     )
-    s = ros_eval.evaluate(cfg)
+    try:
+        s = ros_eval.evaluate(cfg)
+    except (RuntimeError, TimeoutError, FileExistsError, ValueError) as exc:
+        print(f"tdsg ros eval: {exc}", file=sys.stderr)
+        return 1
     o = s["overall"]
     print(
         f"success {o['success_rate']:.3f} (95% CI {o['ci95'][0]:.3f}-{o['ci95'][1]:.3f}) over "
