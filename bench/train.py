@@ -63,6 +63,7 @@ def bench_stages(method: str, preset: str, env: str, data_obj, device: str, step
         if device.startswith("cuda"):
             torch.cuda.synchronize()
         t0 = time.perf_counter()
+        c0 = time.process_time()
         t_sample = 0.0
         for _ in range(steps):
             ts = time.perf_counter()
@@ -71,11 +72,16 @@ def bench_stages(method: str, preset: str, env: str, data_obj, device: str, step
             info = stage.update(batch)
         float(next(iter(info.values())))  # sync once, as the trainer does at log time
         wall = time.perf_counter() - t0
+        cpu = time.process_time() - c0
         out[stage.name] = {
             "steps_per_s": round(steps / wall, 2),
+            # Steps per second of this process's CPU time: what an otherwise idle machine would give
+            # with --threads 1 (the wall-clock figure suffers from other users of the cores).
+            "steps_per_cpu_s": round(steps / max(cpu, 1e-9), 2),
             "sample_ms": round(1000 * t_sample / steps, 3),
             "planned_steps": stage.steps,
             "planned_minutes": round(stage.steps / (steps / wall) / 60, 1),
+            "planned_cpu_minutes": round(stage.steps / (steps / max(cpu, 1e-9)) / 60, 1),
         }
     return out
 
@@ -127,7 +133,7 @@ def main() -> int:
     ap.add_argument("--steps", type=int, default=100, help="timed updates per gradient stage")
     ap.add_argument("--warmup", type=int, default=10, help="untimed updates first")
     ap.add_argument("--device", default="cpu")
-    ap.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    ap.add_argument("--threads", type=int, default=1, help="torch CPU threads (1: best on a shared machine)")
     ap.add_argument("--latency-repeats", type=int, default=2000)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -163,9 +169,10 @@ def main() -> int:
         for name, r in stages.items():
             if "steps_per_s" in r:
                 print(
-                    f"  {name:14s} {r['steps_per_s']:9.1f} grad steps/s "
-                    f"(sampling {r['sample_ms']:.2f} ms/batch; "
-                    f"{r['planned_steps']} steps ≈ {r['planned_minutes']} min)"
+                    f"  {name:14s} {r['steps_per_s']:8.1f} grad steps/s wall, "
+                    f"{r['steps_per_cpu_s']:8.1f} per CPU-s "
+                    f"(sampling {r['sample_ms']:.2f} ms/batch; {r['planned_steps']} steps ≈ "
+                    f"{r['planned_minutes']} min wall, {r['planned_cpu_minutes']} min CPU)"
                 )
             else:
                 print(f"  {name:14s} one-shot {r['one_shot_s']:.2f} s")

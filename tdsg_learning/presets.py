@@ -1,10 +1,31 @@
 """Presets: network/batch/step sizes per compute budget, and per-environment hyperparameters.
 
 `paper` is Table 5 of the TDSG paper (3×512 MLPs, batch 1024, 200k ψ steps,
-200k encoder/decoder steps, 500k RL steps). `cpu` is sized so that the whole
-TDSG pipeline trains pointmaze-medium (1M transitions) in ≤ 30 minutes on 2
-CPU cores and still solves it; the measurements behind it are in the comment
-on CPU below. `tiny` exists for tests: a few hundred steps of toy networks.
+200k encoder/decoder steps, 500k RL steps). `tiny` exists for tests: a few
+hundred steps of toy networks (proves the plumbing, not the policy).
+
+`cpu` is sized so that the whole TDSG pipeline trains pointmaze-medium (1M
+transitions, 1000 × 1001 oracle steps) in ≤ 30 minutes on 2 CPU cores and
+still solves it. Measured (2026-12-15, torch 2.13 CPU, 1 thread, the machine
+shared with ~6 other jobs, load average 6-13, so wall clock was 2-4× the
+process's CPU time; CPU time is what an idle core would take):
+  - 2×256 MLPs, batch 256 (HIQL's small OGBench setting). Per gradient step,
+    CPU time: ψ ≈ 19 ms, VAE ≈ 14 ms, high + low policies ≈ 40 ms. 3×512 at
+    batch 1024 is ~10× more per step and would not fit.
+  - ψ 20k steps (≈ 6.5 min CPU) reaches Spearman 0.96 between ‖ψ(s) − ψ(g)‖
+    and fine-grid BFS distance (goals at rest; 0.90 between moving dataset
+    states); the TD distance per env step is ≈ 1.18.
+  - VAE 10k steps (≈ 2.5 min): reconstruction RMSE ≈ 0.11 TD units.
+  - One-shot stages on 1M states: precompute h ≈ 12 s, TD-aware subgoal table
+    (200 offsets) ≤ 80 s wall under load (99% of states have an in-window
+    later state, ≈ 14 candidates each), anchors ≈ 5 s (δ = 20: 52 anchors).
+  - Policies: success on the medium suite / 50 random pairs (≥ 6 cells apart),
+    10 episodes per task, by RL step: 5k 92% / 64%, 10k 90% / 82%,
+    15k 80% / 92% (one of the five tasks flips all-or-nothing between
+    checkpoints, as DESIGN §4 warns). 15k steps ≈ 10 min CPU.
+  Whole pipeline ≈ 16 min of CPU time on one core: under 30 minutes on 2
+  cores with margin for a slower or busier machine.
+  - `subgoal_max_offset` = 200 for cpu (see agents/tdsg.py).
 
 Agents read the sizes from `SCALES[preset]` and the environment-dependent
 hyperparameters from `env_hparams(env)`, then put both into their own
@@ -44,13 +65,13 @@ SCALES: dict[str, Scale] = {
         log_every=1000,
         checkpoint_every=25_000,
     ),
-    # CPU: see the module docstring; sizes measured with bench/train.py on 2 cores.
+    # CPU: see the module docstring for the measurements behind these sizes.
     "cpu": Scale(
         hidden=(256, 256),
         batch_size=256,
         psi_steps=20_000,
         vae_steps=10_000,
-        rl_steps=30_000,
+        rl_steps=15_000,
         flat_steps=60_000,
         log_every=500,
         checkpoint_every=5_000,

@@ -72,6 +72,7 @@ class Config:
     z_dim: int = 10  # subgoal embedding dimension (Table 5)
     vae_beta: float = 0.1  # KL weight β
     vae_kappa: float = 0.8  # KL balancing κ (weight of the prior's term)
+    # (the VAE's goals follow the high-level mix below: the decoder is queried on those goals)
     # -- anchors (Alg. 2) ---------------------------------------------------------------------------------
     use_anchors: bool = True  # False: the TD-aware subgoal itself is the target (ablation)
     anchor_delta: float = 20.0  # δ in TD units
@@ -101,8 +102,8 @@ class Config:
             raise ValueError(f"direction must be one of {DIRECTIONS}, got {self.direction!r}")
         if self.anchor_method not in ("tdsg", "kmeans1x", "kmeans2x"):
             raise ValueError(f"anchor_method must be tdsg|kmeans1x|kmeans2x, got {self.anchor_method!r}")
-        if self.subgoal_window <= 0 or self.subgoal_distance <= self.subgoal_window * 0:
-            raise ValueError("subgoal_window must be > 0 and subgoal_distance > 0")
+        if self.subgoal_window <= 0 or self.subgoal_distance - self.subgoal_window < 0:
+            raise ValueError("need subgoal_window > 0 and subgoal_distance ≥ subgoal_window")
 
     @property
     def psi_goals(self) -> GoalMix:
@@ -131,7 +132,7 @@ def config_for(preset: str, env: str, **overrides: Any) -> Config:
         subgoal_distance=hp.subgoal_distance,
         anchor_delta=hp.anchor_delta,
     )
-    if preset == "cpu":
+    if preset in ("cpu", "demo"):
         # Looking 200 steps ahead covers the window (d + w = 20 TD units ≈ 20-40 steps of
         # motion) with margin; the full trajectory scan costs minutes on 2 cores.
         cfg = dataclasses.replace(cfg, subgoal_max_offset=200)
