@@ -168,7 +168,7 @@ def test_resume_after_sigkill(data_file, tmp_path):
     _same_weights(straight, killed)
 
 
-def test_clear_errors(data_file, tmp_path):
+def test_clear_errors(data_file, tmp_path, capsys):
     data = dataset_lib.load(data_file)
     cfg = tdsg.config_for("tiny", ENV, psi_steps=20, vae_steps=10, rl_steps=10)
     o = trainer.TrainOptions(progress=False, tensorboard=False, log_every=5, checkpoint_every=5)
@@ -196,3 +196,21 @@ def test_clear_errors(data_file, tmp_path):
                 "no_equals_sign",
             ]
         )
+    rc = cli_main(
+        ["train", "--dataset", str(tmp_path / "missing.npz"), "--env", ENV, "--out", str(tmp_path / "y")]
+    )
+    assert rc == 2 and "missing.npz" in capsys.readouterr().err
+    rc = cli_main(
+        [
+            "train",
+            "--dataset",
+            str(data_file),
+            "--env",
+            ENV,
+            "--out",
+            str(tmp_path / "z"),
+            "--set",
+            "no_such_field=1",
+        ]
+    )
+    assert rc == 2 and "no_such_field" in capsys.readouterr().err
