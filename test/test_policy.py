@@ -9,7 +9,7 @@ import pytest
 import torch
 from tdsg_fixtures import maze_dataset
 
-from tdsg_learning import policy, trainer
+from tdsg_learning import envs, policy, trainer
 from tdsg_learning.agents import tdsg
 
 torch.set_num_threads(1)
@@ -93,3 +93,19 @@ def test_shape_and_run_errors(run, tmp_path):
     (tmp_path / "config.json").write_text('{"method": "nope"}')
     with pytest.raises(ValueError, match="unknown method 'nope'"):
         policy.load(tmp_path)
+
+
+def test_drives_the_real_env_in_a_batch(run):
+    out, _ = run
+    p = policy.load(out)
+    pool = [envs.make(ENV) for _ in range(3)]
+    obs = np.stack([e.reset(start_cell=(1, 1), goal_cell=(3, 1), seed=k) for k, e in enumerate(pool)])
+    goals = np.stack([e.goal_observation() for e in pool])
+    start = obs.copy()
+    for _ in range(30):
+        acts = p(obs, goals)
+        assert acts.shape == (3, 2) and np.all(np.isfinite(acts))
+        obs = np.stack([e.step(a.astype(np.float64)).obs for e, a in zip(pool, acts, strict=True)])
+    assert np.all(np.linalg.norm(obs[:, :2] - start[:, :2], axis=1) > 1e-3)  # the actions move the point
+    for e in pool:
+        e.close()

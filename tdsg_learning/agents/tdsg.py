@@ -133,8 +133,9 @@ def config_for(preset: str, env: str, **overrides: Any) -> Config:
         anchor_delta=hp.anchor_delta,
     )
     if preset in ("cpu", "demo"):
-        # Looking 200 steps ahead covers the window (d + w = 20 TD units ≈ 20-40 steps of
-        # motion) with margin; the full trajectory scan costs minutes on 2 cores.
+        # Looking 200 steps ahead covers the window (d + w = 20 TD units; measured ≈ 1.2 TD units
+        # per env step on pointmaze, so ≈ 17 steps of straight motion) with room for detours;
+        # scanning to the trajectory end (1000 offsets on 1M states) costs minutes on 2 cores.
         cfg = dataclasses.replace(cfg, subgoal_max_offset=200)
     bad = set(overrides) - {f.name for f in dataclasses.fields(Config)}
     if bad:
