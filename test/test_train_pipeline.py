@@ -214,3 +214,7 @@ def test_clear_errors(data_file, tmp_path, capsys):
         ]
     )
     assert rc == 2 and "no_such_field" in capsys.readouterr().err
+    rc = cli_main(
+        ["train", "--dataset", str(data_file), "--env", "pointmaze-large", "--out", str(tmp_path / "w")]
+    )
+    assert rc == 2 and "recorded on 'pointmaze-umaze'" in capsys.readouterr().err

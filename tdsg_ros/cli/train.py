@@ -89,6 +89,9 @@ def _run(args: argparse.Namespace) -> int:
     agent = trainer.agent_module(args.method)
     config = agent.config_for(args.preset, args.env, **dict(args.overrides))
     data = dataset_lib.load(args.dataset)
+    recorded_env = (data.metadata or {}).get("env")
+    if recorded_env and recorded_env != args.env:
+        raise ValueError(f"{args.dataset} was recorded on '{recorded_env}', not --env '{args.env}'")
     sc = presets.scale(args.preset)
     opts = trainer.TrainOptions(
         log_every=sc.log_every, checkpoint_every=sc.checkpoint_every, progress=not args.no_progress
