@@ -174,7 +174,9 @@ def pipeline(out: Path, size: DemoSize, seed: int = 0) -> list[Stage]:
                *seed_arg, "--record", str(closed_bag), "--out", str(closed_json)],
               inputs=weights, outputs=[closed_json, closed_bag / "metadata.yaml"],
               clean=[closed_json, closed_bag]),
+        # Lockstep: a command answers its observation whenever the busy machine gets to it, so the
+        # real-robot staleness limit (0.1 s) would drop rows that are in fact paired correctly.
         Stage("closed_loop_convert",
-              ["bag", "convert", str(closed_bag), "--env", ENV, "--out", str(closed_npz)],
+              ["bag", "convert", str(closed_bag), "--env", ENV, "--staleness", "5", "--out", str(closed_npz)],
               inputs=[closed_bag], outputs=[closed_npz]),
     ]  # fmt: skip
