@@ -34,21 +34,22 @@ class DemoSize:
     preset: str  # training preset of `tdsg train`
     eval_episodes: int  # offline evaluation episodes per task (5 tasks)
     closed_loop_episodes: int  # episodes per task driven through the ROS nodes
-    train_threads: int | None  # torch CPU threads for training (None: torch's choice)
+    train_threads: int  # torch CPU threads for training
 
 
 SIZES: dict[str, DemoSize] = {
-    # ≤ 25 min on 2 cores: 300 trajectories (~300k transitions) and the `demo` training preset.
+    # ≤ 25 min on 2 cores: 300 trajectories (~300k transitions) and the `demo` training preset. One torch
+    # thread: on 2 cores that share the sim, the nodes and the evaluator, a second thread slowed the
+    # 2×256 updates (oversubscribed spinning) far more than it helped.
     "default": DemoSize(
         trajectories=300,
         episode_steps=1001,
         preset="demo",
         eval_episodes=10,
         closed_loop_episodes=1,
-        train_threads=None,
+        train_threads=1,
     ),
-    # ≤ 3 min smoke test: a small bag and the `tiny` preset; the numbers mean nothing, the plumbing is
-    # real. One torch thread: toy networks gain nothing from two, and lose a lot on a busy machine.
+    # ≤ 3 min smoke test: a small bag and the `tiny` preset; the numbers mean nothing, the plumbing is real.
     "fast": DemoSize(
         trajectories=10,
         episode_steps=501,
@@ -152,7 +153,7 @@ def pipeline(out: Path, size: DemoSize, seed: int = 0) -> list[Stage]:
     closed_npz = out / "closed_loop.npz"
     weights = [run / "config.json", run / "weights.safetensors"]
     steps = size.trajectories * size.episode_steps
-    threads = [] if size.train_threads is None else ["--threads", str(size.train_threads)]
+    threads = ["--threads", str(size.train_threads)]
     seed_arg = ["--seed", str(seed)]
     return [
         Stage("collect",
