@@ -77,16 +77,17 @@ SCALES: dict[str, Scale] = {
         checkpoint_every=5_000,
     ),
     # `tdsg demo`: the cpu networks with fewer steps, so collection + training + evaluation + the
-    # closed loop fit in 25 minutes on 2 cores (pointmaze-medium, ~300k transitions). A cpu-preset
-    # run under load solved 19/20 suite episodes after 5,000 policy steps; the policy stage runs
-    # ~7 steps/s under a load of 7 and ~3x that on an idle machine.
+    # closed loop fit in 25 minutes on 2 cores (pointmaze-medium, 500k transitions). Measured with one
+    # torch thread at load ~2: ψ ~97 steps/s, VAE ~115, policies ~37. A first demo run with ψ 10k /
+    # VAE 4k / RL 8k steps on 300k transitions solved 2 of the 5 tasks; ψ quality is what the cpu
+    # preset's longer ψ stage buys, so the demo keeps its ψ length and trims the RL stage.
     "demo": Scale(
         hidden=(256, 256),
         batch_size=256,
-        psi_steps=10_000,
-        vae_steps=4_000,
-        rl_steps=8_000,
-        flat_steps=16_000,
+        psi_steps=20_000,
+        vae_steps=5_000,
+        rl_steps=10_000,
+        flat_steps=20_000,
         log_every=250,
         checkpoint_every=2_000,
     ),

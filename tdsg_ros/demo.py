@@ -38,11 +38,11 @@ class DemoSize:
 
 
 SIZES: dict[str, DemoSize] = {
-    # ≤ 25 min on 2 cores: 300 trajectories (~300k transitions) and the `demo` training preset. One torch
+    # ≤ 25 min on 2 cores: 500 trajectories (~500k transitions) and the `demo` training preset. One torch
     # thread: on 2 cores that share the sim, the nodes and the evaluator, a second thread slowed the
     # 2×256 updates (oversubscribed spinning) far more than it helped.
     "default": DemoSize(
-        trajectories=300,
+        trajectories=500,
         episode_steps=1001,
         preset="demo",
         eval_episodes=10,
