@@ -6,25 +6,26 @@ hundred steps of toy networks (proves the plumbing, not the policy).
 
 `cpu` is sized so that the whole TDSG pipeline trains pointmaze-medium (1M
 transitions, 1000 × 1001 oracle steps) in ≤ 30 minutes on 2 CPU cores and
-still solves it. Measured (2026-12-15, torch 2.13 CPU, 1 thread, the machine
-shared with ~6 other jobs, load average 6-13, so wall clock was 2-4× the
-process's CPU time; CPU time is what an idle core would take):
-  - 2×256 MLPs, batch 256 (HIQL's small OGBench setting). Per gradient step,
-    CPU time: ψ ≈ 19 ms, VAE ≈ 14 ms, high + low policies ≈ 40 ms. 3×512 at
-    batch 1024 is ~10× more per step and would not fit.
-  - ψ 20k steps (≈ 6.5 min CPU) reaches Spearman 0.96 between ‖ψ(s) − ψ(g)‖
-    and fine-grid BFS distance (goals at rest; 0.90 between moving dataset
-    states); the TD distance per env step is ≈ 1.18.
-  - VAE 10k steps (≈ 2.5 min): reconstruction RMSE ≈ 0.11 TD units.
-  - One-shot stages on 1M states: precompute h ≈ 12 s, TD-aware subgoal table
-    (200 offsets) ≤ 80 s wall under load (99% of states have an in-window
-    later state, ≈ 14 candidates each), anchors ≈ 5 s (δ = 20: 52 anchors).
+still solves it. Measured 2026-12-15 with torch 2.13 CPU and 1 thread
+(bench/train.py; `--threads 1` beats torch's 2 OpenMP threads on a shared box):
+  - 2×256 MLPs, batch 256 (HIQL's small OGBench setting). Grad steps/s at
+    load average 1.4 (≈ idle): ψ 99, VAE 119, high + low policies 46; under
+    a load of 5-13 from other jobs the wall-clock rates were 2-4× lower. The
+    paper's 3×512 at batch 1024 runs ψ 5.2, VAE 9.2, policies 3.0 steps/s
+    (≈ 60 h for Table 5's step counts: paper scale is for GPUs).
+  - ψ 20k steps: Spearman 0.96 between ‖ψ(s) − ψ(g)‖ and fine-grid BFS
+    distance (goals at rest; 0.90 between moving dataset states); the TD
+    distance per env step is ≈ 1.18.
+  - VAE 10k steps: reconstruction RMSE ≈ 0.11 TD units.
+  - One-shot stages on 1M states: precompute h 5 s, TD-aware subgoal table
+    (200 offsets) 9 s (99% of states have an in-window later state, ≈ 14
+    candidates each), anchors 2 s (δ = 20: 52 anchors).
   - Policies: success on the medium suite / 50 random pairs (≥ 6 cells apart),
     10 episodes per task, by RL step: 5k 92% / 64%, 10k 90% / 82%,
-    15k 80% / 92% (one of the five tasks flips all-or-nothing between
-    checkpoints, as DESIGN §4 warns). 15k steps ≈ 10 min CPU.
-  Whole pipeline ≈ 16 min of CPU time on one core: under 30 minutes on 2
-  cores with margin for a slower or busier machine.
+    15k 80% / 92% (task 2 flips all-or-nothing between checkpoints, as
+    DESIGN §4 warns).
+  - `tdsg train --preset cpu --threads 1` on pointmaze-medium 1M, end to end:
+    13 min 50 s wall, 12.4 min CPU at load average 4-5 (≈ 11 min when idle).
   - `subgoal_max_offset` = 200 for cpu (see agents/tdsg.py).
 
 Agents read the sizes from `SCALES[preset]` and the environment-dependent
