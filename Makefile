@@ -28,6 +28,7 @@ install/.built: $(STAMP) $(SOURCES)
 build: install/.built
 
 test: setup
+	$(VENV)/bin/ruff check .
 	$(PY) -m pytest -q -m "not slow" test
 
 test-all: setup

@@ -25,7 +25,9 @@ def colcon_install(tmp_path_factory) -> Path:
     shutil.copytree(
         REPO,
         src,
-        ignore=shutil.ignore_patterns(".venv", "build", "install", "log", ".git", "runs", "results", "*.egg-info"),
+        ignore=shutil.ignore_patterns(
+            ".venv", "build", "install", "log", ".git", "runs", "results", "*.egg-info"
+        ),
     )
     venv_bin = Path(sys.executable).parent
     colcon = shutil.which("colcon", path=str(venv_bin)) or shutil.which("colcon")
