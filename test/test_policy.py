@@ -109,3 +109,23 @@ def test_drives_the_real_env_in_a_batch(run):
     assert np.all(np.linalg.norm(obs[:, :2] - start[:, :2], axis=1) > 1e-3)  # the actions move the point
     for e in pool:
         e.close()
+
+
+def test_repeated_input_reuses_the_forward_pass_and_new_input_does_not(run):
+    """The planner asks for subgoal() then subgoal_observation() on one input: one forward pass."""
+    out, data = run
+    p, fresh = policy.load(out), policy.load(out)
+    calls = []
+    original = p.psi.forward
+    p.psi.forward = lambda x: calls.append(1) or original(x)
+    o, g = data.observations[3], data.observations[-1]
+    first = p.subgoal(o, g)
+    point = p.subgoal_observation(o, g)
+    assert len(calls) == 1
+    assert np.array_equal(point, fresh.subgoal_observation(o, g))
+    # A new observation (or goal) is computed, never served from the previous step.
+    o2 = data.observations[40]
+    assert np.array_equal(p.subgoal(o2, g), fresh.subgoal(o2, g)) and len(calls) == 2
+    assert not np.allclose(p.subgoal(o2, g), first)
+    assert np.array_equal(p.subgoal(o2, data.observations[-2]), fresh.subgoal(o2, data.observations[-2]))
+    assert len(calls) == 3

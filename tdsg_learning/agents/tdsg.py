@@ -504,13 +504,21 @@ class Policy(BasePolicy):
         else:
             self.anchor_observations = None
             self._anchor_h = None
+        # (obs, goal, h_t, h_hat) of the last call: the planner asks for the direction and then for
+        # the subgoal's observation on the same input, which would otherwise run every net twice.
+        self._last: tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor] | None = None
 
     def _subgoal_h(self, obs: torch.Tensor, goal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        last = self._last
+        if (last is not None and last[0].shape == obs.shape and last[1].shape == goal.shape
+                and torch.equal(last[0], obs) and torch.equal(last[1], goal)):
+            return last[2], last[3]
         n = obs.shape[0]
         hh = self.psi(torch.cat([obs, goal], 0))
         h_t, h_g = hh[:n], hh[n:]
         out = self.high_actor.trunk(torch.cat([h_t, h_g], -1))  # the deterministic mean
         h_hat = self.vae.decode(out, h_t, h_g) if self.vae is not None else out
+        self._last = (obs.clone(), goal.clone(), h_t, h_hat)
         return h_t, h_hat
 
     @torch.inference_mode()
