@@ -34,6 +34,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from tdsg_learning import atomic
+
 # Episodes stepped together in one worker; bounded so env instances stay cheap.
 DEFAULT_BATCH = 16
 
@@ -256,13 +258,6 @@ def summarize(results: Sequence[EpisodeResult]) -> dict[str, Any]:
         "task_mean_success": float(np.mean([t["success"] for t in per_task.values()])) if per_task else 0.0,
         "per_task": per_task,
     }
-
-
-def _atomic_write_text(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def eval_filename(task_set: str) -> str:
@@ -610,6 +605,6 @@ def evaluate(
             )
             report["figure"] = str(fpath)
     out_path = Path(out) if out is not None else run_dir / eval_filename(task_set)
-    _atomic_write_text(out_path, json.dumps(report, indent=1))
+    atomic.atomic_write_text(out_path, json.dumps(report, indent=1))
     report["path"] = str(out_path)
     return report

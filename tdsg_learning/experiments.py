@@ -42,6 +42,8 @@ from typing import Any
 
 import numpy as np
 
+from tdsg_learning import atomic
+
 TASK_SETS = ("suite", "random")
 
 
@@ -255,13 +257,6 @@ def paths_of(cfg: BenchConfig) -> Paths:
     return Paths(root, runs)
 
 
-def _atomic_write(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}.{threading.get_ident()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 _STATE_LOCK = threading.Lock()
 
 
@@ -270,7 +265,7 @@ def _update_state(root: Path, fn) -> dict:
         p = root / "state.json"
         state = json.loads(p.read_text()) if p.exists() else {"sessions": [], "jobs": {}}
         fn(state)
-        _atomic_write(p, json.dumps(state, indent=1))
+        atomic.atomic_write_text(p, json.dumps(state, indent=1))
         return state
 
 
@@ -605,7 +600,7 @@ def _write_evals_csv(run_dir: Path, evals: dict[str, list[dict[str, Any]]]) -> N
     for ts, rows in evals.items():
         for r in rows:
             w.writerow([r["step"], ts, f"{r['success']:.4f}", f"{r['ci95'][0]:.4f}", f"{r['ci95'][1]:.4f}"])
-    _atomic_write(run_dir / "evals.csv", buf.getvalue())
+    atomic.atomic_write_text(run_dir / "evals.csv", buf.getvalue())
 
 
 # --------------------------------------------------------------------------- tables
@@ -702,7 +697,7 @@ def write_tables(cfg: BenchConfig, paths: Paths, command: str) -> dict[str, Path
     for r in rows:
         w.writerow({k: (f"{v:.4f}" if isinstance(v, float) else v) for k, v in r.items()})
     out["csv"] = paths.root / "table.csv"
-    _atomic_write(out["csv"], buf.getvalue())
+    atomic.atomic_write_text(out["csv"], buf.getvalue())
     buf = io.StringIO()
     rfields = [
         "dataset",
@@ -720,7 +715,7 @@ def write_tables(cfg: BenchConfig, paths: Paths, command: str) -> dict[str, Path
     for r in sorted(results, key=lambda r: r["job"]):
         w.writerow(r)
     out["runs"] = paths.root / "runs.csv"
-    _atomic_write(out["runs"], buf.getvalue())
+    atomic.atomic_write_text(out["runs"], buf.getvalue())
 
     sessions = state.get("sessions", [])
     elapsed = sum(s.get("wall_s", 0.0) for s in sessions)
@@ -761,7 +756,7 @@ def write_tables(cfg: BenchConfig, paths: Paths, command: str) -> dict[str, Path
         lines += ["", "Failed jobs (last error):", ""]
         lines += [f"- `{k}`: {v.splitlines()[0] if v else ''}" for k, v in sorted(failed.items())]
     out["md"] = paths.root / "table.md"
-    _atomic_write(out["md"], "\n".join(lines) + "\n")
+    atomic.atomic_write_text(out["md"], "\n".join(lines) + "\n")
     done_rows = [r for r in rows if r["seeds_done"]]
     if done_rows:
         from tdsg_learning import plots

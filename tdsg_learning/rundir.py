@@ -17,12 +17,16 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+
+from tdsg_learning.atomic import atomic_write_bytes, atomic_write_text, write_json
+from tdsg_learning.atomic import tmp_beside as _tmp_beside
+
+__all__ = ["atomic_write_bytes", "atomic_write_text", "write_json"]  # re-exported for the trainer
 
 FORMAT_VERSION = 1
 CONFIG = "config.json"
@@ -34,27 +38,6 @@ TB = "tb"
 CHECKPOINTS = "checkpoints"
 LATEST = "latest.pt"
 EVAL = "eval.json"
-
-
-def _tmp_beside(path: Path) -> Path:
-    fd, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    return Path(name)
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _tmp_beside(path)
-    try:
-        tmp.write_bytes(data)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-
-
-def write_json(path: Path, obj: Any) -> None:
-    atomic_write_bytes(Path(path), (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode())
 
 
 def read_json(path: Path) -> Any:

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import shlex
 import shutil
 import subprocess
@@ -21,6 +20,8 @@ import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
+
+from tdsg_learning.atomic import atomic_write_text, write_json
 
 ENV = "pointmaze-medium"
 
@@ -92,16 +93,17 @@ def stage_key(stage: Stage) -> str:
     return digest.hexdigest()
 
 
-def _write_json_atomic(path: Path, data: dict) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2))
-    os.replace(tmp, path)
+class StageError(RuntimeError):
+    """A stage's command failed or did not write its outputs."""
 
 
 def run_stages(stages: Iterable[Stage], out: Path, log: Callable[[str], None] = print) -> dict:
     """Run (or reuse) each stage in order; returns the stage records written to `out/stages.json`."""
     record_path = out / "stages.json"
-    records: dict = json.loads(record_path.read_text()) if record_path.exists() else {}
+    stages = list(stages)
+    known: dict = json.loads(record_path.read_text()) if record_path.exists() else {}
+    # Only this pipeline's stages, in its order (a record of a stage no longer run would mislead).
+    records: dict = {s.name: known[s.name] for s in stages if s.name in known}
     for stage in stages:
         key = stage_key(stage)
         previous = records.get(stage.name)
@@ -122,27 +124,25 @@ def run_stages(stages: Iterable[Stage], out: Path, log: Callable[[str], None] = 
         if stage.stdout_to is not None:
             result = subprocess.run(command, stdout=subprocess.PIPE, text=True)
             sys.stdout.write(result.stdout)
-            tmp = stage.stdout_to.with_suffix(".tmp")
-            tmp.write_text(result.stdout)
-            os.replace(tmp, stage.stdout_to)
+            atomic_write_text(stage.stdout_to, result.stdout)
         else:
             result = subprocess.run(command)
         wall = time.monotonic() - start
         if result.returncode != 0:
-            raise RuntimeError(
+            raise StageError(
                 f"stage '{stage.name}' failed (exit {result.returncode}): tdsg {shlex.join(stage.argv)}"
             )
         missing = [str(p) for p in stage.outputs if not p.exists()]
         if missing:
-            raise RuntimeError(f"stage '{stage.name}' finished but did not write {', '.join(missing)}")
+            raise StageError(f"stage '{stage.name}' finished but did not write {', '.join(missing)}")
         records[stage.name] = {
             "key": key,
             "wall_s": wall,
             "command": "tdsg " + shlex.join(stage.argv),
             "reused": False,
         }
-        _write_json_atomic(record_path, records)
-    _write_json_atomic(record_path, records)
+        write_json(record_path, records, sort_keys=False)
+    write_json(record_path, records, sort_keys=False)
     return records
 
 

@@ -16,6 +16,8 @@ from typing import Any
 
 import numpy as np
 
+from tdsg_learning.atomic import atomic_write_text
+
 
 def _pct(x: float | None) -> str:
     return "–" if x is None else f"{100 * x:.0f}%"
@@ -199,8 +201,8 @@ def build(out: Path, stages: dict, size_name: str, env: str) -> Path:
         lines += [""]
     markdown_text = "\n".join(lines)
     md_path = out / "report.md"
-    _write_atomic(md_path, markdown_text)
-    _write_atomic(out / "report.html", _html(markdown_text, out))
+    atomic_write_text(md_path, markdown_text)
+    atomic_write_text(out / "report.html", _html(markdown_text, out))
     return md_path
 
 
@@ -230,9 +232,3 @@ def _html(markdown_text: str, base: Path) -> str:
         f"<!doctype html><html><head><meta charset='utf-8'><title>tdsg demo</title><style>{style}</style>"
         f"</head><body>{body}</body></html>"
     )
-
-
-def _write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)

@@ -16,12 +16,12 @@ with 95% Wilson intervals, loop rate) unless told otherwise, written atomically.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
+
+from tdsg_learning.atomic import write_json
 
 
 @dataclass
@@ -40,14 +40,6 @@ class RosEvalConfig:
     progress: bool = True  # tqdm bar over episodes
     report_latency: bool = False  # planner/controller write latency percentiles into their logs
     node_params: dict[str, dict[str, Any]] | None = None  # extra -p parameters per node (bench options)
-
-
-def _write_json(path: Path, data: dict[str, Any]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(data, f, indent=2)
-    os.replace(tmp, path)
 
 
 def evaluate(cfg: RosEvalConfig) -> dict[str, Any]:
@@ -188,6 +180,6 @@ def evaluate(cfg: RosEvalConfig) -> dict[str, Any]:
         "bag": record,
         "config": asdict(cfg),
     }
-    _write_json(out, summary)
+    write_json(out, summary, sort_keys=False)
     summary["out"] = str(out)
     return summary

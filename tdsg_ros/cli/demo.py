@@ -29,6 +29,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def _main(args: argparse.Namespace) -> int:
     import os
+    import sys
     import time
     from pathlib import Path
 
@@ -40,7 +41,11 @@ def _main(args: argparse.Namespace) -> int:
     out = Path(args.out or ("runs/demo-fast" if args.fast else "runs/demo"))
     out.mkdir(parents=True, exist_ok=True)
     start = time.monotonic()
-    stages = demo.run_stages(demo.pipeline(out, demo.SIZES[size_name], args.seed), out)
+    try:
+        stages = demo.run_stages(demo.pipeline(out, demo.SIZES[size_name], args.seed), out)
+    except demo.StageError as exc:
+        print(f"tdsg demo: {exc}; finished stages are kept, a re-run resumes after them", file=sys.stderr)
+        return 1
     path = report.build(out, stages, size_name, demo.ENV)
     print(
         f"[demo] finished in {time.monotonic() - start:.1f} s; "

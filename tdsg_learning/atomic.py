@@ -1,0 +1,41 @@
+"""Atomic file writes: a unique temp file beside the target, then `os.replace`.
+
+Readers (and a process killed mid-write) see the old file or the new one, never
+half of one. Kept free of torch so the CLI, the bench runner and the ROS side
+can use it without paying for the import.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+
+def tmp_beside(path: Path) -> Path:
+    """A new, unique, empty file in `path`'s directory (same filesystem, so the rename is atomic)."""
+    fd, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    return Path(name)
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = tmp_beside(path)
+    try:
+        tmp.write_bytes(data)
+        os.chmod(tmp, 0o644)  # mkstemp creates 0600; results are for everyone to read
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    atomic_write_bytes(path, text.encode())
+
+
+def write_json(path: Path, obj: Any, sort_keys: bool = True) -> None:
+    atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=sort_keys) + "\n").encode())
