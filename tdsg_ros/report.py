@@ -30,15 +30,12 @@ def _ci(ci: list[float] | None) -> str:
 def dataset_summary(path: Path) -> dict[str, Any]:
     with np.load(path, allow_pickle=False) as data:
         terminals = data["terminals"]
-        summary = {
+        return {
             "transitions": int(terminals.shape[0]),
             "trajectories": int(np.count_nonzero(terminals)),
             "obs_dim": int(data["observations"].shape[1]),
             "act_dim": int(data["actions"].shape[1]),
         }
-        meta = json.loads(str(data["metadata_json"])) if "metadata_json" in data.files else {}
-    summary["metadata"] = meta
-    return summary
 
 
 def closed_loop_summary(ros_eval: dict[str, Any]) -> dict[str, Any]:
@@ -105,7 +102,7 @@ def build(out: Path, stages: dict, size_name: str, env: str) -> Path:
     closed_data = dataset_summary(out / "closed_loop.npz") if (out / "closed_loop.npz").exists() else None
     curves = plots.learning_curves(run, out / "learning_curves.png")
 
-    anchors = run_stages.get("anchors", {}).get("results", run_stages.get("anchors", {}))
+    anchors = run_stages.get("anchors", {})  # the trainer's one-shot record: count, fraction, delta, ...
     lines = [
         f"# tdsg demo ({size_name}): {env}",
         "",
