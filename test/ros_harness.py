@@ -30,6 +30,24 @@ def wait_for(cond: Callable[[], bool], timeout: float, what: str, poll: float = 
     raise AssertionError(f"timed out after {timeout}s waiting for {what}")
 
 
+def node_endpoints(
+    get_info: Callable[[str], list], topic: str, node: str, count: int = 1, timeout: float = 10.0
+) -> list:
+    """The `count` endpoints of `node` on `topic` (e.g. `probe.get_publishers_info_by_topic`).
+
+    Waits because Fast DDS can report an endpoint before the ROS node-name mapping of its
+    participant arrives: a matched publisher does not yet mean `node_name == node` in the graph.
+    """
+    found: list = []
+
+    def named() -> bool:
+        found[:] = [i for i in get_info(topic) if i.node_name == node]
+        return len(found) == count
+
+    wait_for(named, timeout, f"{count} endpoint(s) of {node} on {topic}")
+    return found
+
+
 class Graph:
     """rclpy initialised for the test, nodes spun by a SingleThreadedExecutor in a background thread."""
 

@@ -12,6 +12,7 @@ from ros_harness import (
     Graph,
     OraclePolicy,
     Probe,
+    node_endpoints,
     ros_msg_pose,
     start_node,
     stop_node,
@@ -83,8 +84,7 @@ def test_contract_types_qos_and_markers(graph):
     }
     for node, topics in expected_pubs.items():
         for topic, count in topics.items():
-            infos = [i for i in probe.get_publishers_info_by_topic(topic) if i.node_name == node]
-            assert len(infos) == count, (node, topic)
+            infos = node_endpoints(probe.get_publishers_info_by_topic, topic, node, count)
             for info in infos:
                 assert info.topic_type == qos.TOPICS[topic][0]
                 assert info.qos_profile.reliability == ReliabilityPolicy.RELIABLE
@@ -95,8 +95,8 @@ def test_contract_types_qos_and_markers(graph):
     }
     for node, topics in expected_subs.items():
         for topic in topics:
-            infos = [i for i in probe.get_subscriptions_info_by_topic(topic) if i.node_name == node]
-            assert len(infos) == 1 and infos[0].topic_type == qos.TOPICS[topic][0], (node, topic)
+            infos = node_endpoints(probe.get_subscriptions_info_by_topic, topic, node)
+            assert infos[0].topic_type == qos.TOPICS[topic][0], (node, topic)
             assert infos[0].qos_profile.durability == qos.TOPICS[topic][1].durability, (node, topic)
 
     # One step: the goal, an observation -> one subgoal (the goal, for the oracle) and its command.

@@ -7,7 +7,7 @@ import time
 
 import numpy as np
 import pytest
-from ros_harness import Graph, Probe, start_node, stop_node, wait_for
+from ros_harness import Graph, Probe, node_endpoints, start_node, stop_node, wait_for
 
 from tdsg_ros import qos
 
@@ -52,21 +52,6 @@ def _listen_all(probe: Probe) -> dict[str, list]:
 def _wait_matched(pub, subs: int = 1, timeout: float = 30.0) -> None:
     wait_for(lambda: pub.get_subscription_count() >= subs, timeout, f"a subscriber on {pub.topic_name}")
 
-
-def _bridge_endpoints(get_info, topic: str, timeout: float = 10.0) -> list:
-    """The sim_bridge's one endpoint on `topic`, once discovery has named its node.
-
-    Fast DDS can report an endpoint before the ROS node-name mapping of its participant arrives, so
-    a matched publisher does not yet mean `node_name == "sim_bridge"` in the graph cache.
-    """
-    found: list = []
-
-    def named() -> bool:
-        found[:] = [i for i in get_info(topic) if i.node_name == "sim_bridge"]
-        return len(found) == 1
-
-    wait_for(named, timeout, f"the sim_bridge endpoint on {topic}")
-    return found
 
 
 def test_lockstep_trajectory_over_dds_equals_in_process(graph):
@@ -164,7 +149,7 @@ def test_contract_topics_types_qos_and_bad_input(graph):
 
         published = {"/clock", "/tdsg/observation", "/odom", "/tdsg/episode", "/tdsg/goal", "/tdsg/success"}
         for topic in published:
-            infos = _bridge_endpoints(probe.get_publishers_info_by_topic, topic)
+            infos = node_endpoints(probe.get_publishers_info_by_topic, topic, "sim_bridge")
             msgtype, profile = qos.TOPICS[topic]
             assert infos[0].topic_type == msgtype, topic
             assert infos[0].qos_profile.reliability == ReliabilityPolicy.RELIABLE, topic
@@ -176,7 +161,7 @@ def test_contract_topics_types_qos_and_bad_input(graph):
             i for i in probe.get_publishers_info_by_topic("/joint_states") if i.node_name == "sim_bridge"
         ]
         for topic in ("/tdsg/command", "/goal_pose"):
-            infos = _bridge_endpoints(probe.get_subscriptions_info_by_topic, topic)
+            infos = node_endpoints(probe.get_subscriptions_info_by_topic, topic, "sim_bridge")
             assert infos[0].topic_type == qos.TOPICS[topic][0], topic
             assert infos[0].qos_profile.durability == DurabilityPolicy.VOLATILE, topic
         wait_for(
