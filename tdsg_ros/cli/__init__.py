@@ -13,7 +13,7 @@ import importlib
 import sys
 
 # Order is the order shown by `tdsg --help`.
-SUBCOMMANDS: list[str] = ["collect", "bag", "train", "eval", "bench", "demo", "ros"]
+SUBCOMMANDS: list[str] = ["collect", "bag", "train", "eval", "diagnose", "bench", "demo", "ros"]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,73 @@
+"""`tdsg diagnose RUN`: does a run fail at long-range guidance or at short-range control?"""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "diagnose",
+        help="split a run's failures into far-goal guidance vs low-level control (BFS waypoints)",
+        description=(
+            "Run the same episodes three ways: the run's policy toward the real goal (own); the same "
+            "policy given the BFS waypoint K cells ahead as its goal (waypoint); and the low level "
+            "conditioned directly on that waypoint, bypassing the high level (low_level; TDSG and "
+            "HIQL). Also ranks the run's learned distance against BFS cell distance (Spearman). "
+            "Writes RUN/diagnose-<tasks>.json."
+        ),
+    )
+    p.add_argument("run", help="run directory written by `tdsg train` (or a bench snapshot)")
+    p.add_argument("--env", default=None, help="env name (default: the run's env)")
+    p.add_argument("--tasks", choices=("suite", "random"), default="random", help="task set (random)")
+    p.add_argument("--episodes", type=int, default=50, help="suite: episodes per task; random: pairs (50)")
+    p.add_argument("--k", type=int, default=2, help="waypoint distance in BFS cells ahead (2)")
+    p.add_argument(
+        "--modes", default="own,waypoint,low_level", help="comma-separated subset of own,waypoint,low_level"
+    )
+    p.add_argument("--workers", type=int, default=1, help="worker processes for the episodes (1)")
+    p.add_argument("--pairs", type=int, default=2000, help="random cell pairs for the distance ranking")
+    p.add_argument("--seed", type=int, default=0, help="seed of pairs and reset noise (0)")
+    p.add_argument("--out", default=None, help="JSON path (default: RUN/diagnose-<tasks>.json)")
+    p.set_defaults(func=_main)
+
+
+def _main(args: argparse.Namespace) -> int:
+    import json
+    import os
+    import sys
+    from pathlib import Path
+
+    run = Path(args.run)
+    if not (run / "config.json").exists():
+        print(f"tdsg diagnose: {run}/config.json not found (not a run directory)", file=sys.stderr)
+        return 2
+    env_name = args.env or json.loads((run / "config.json").read_text()).get("env")
+    if not env_name:
+        print(f"tdsg diagnose: {run}/config.json names no env; pass --env", file=sys.stderr)
+        return 2
+    import torch
+
+    from tdsg_learning import diagnose
+
+    torch.set_num_threads(int(os.environ.get("TDSG_NUM_THREADS", "1")))
+    try:
+        report = diagnose.diagnose(
+            run,
+            env_name,
+            task_set=args.tasks,
+            episodes=args.episodes,
+            k=args.k,
+            modes=tuple(m.strip() for m in args.modes.split(",") if m.strip()),
+            workers=args.workers,
+            seed=args.seed,
+            pairs=args.pairs,
+            out=args.out,
+        )
+    except (ValueError, FileNotFoundError, KeyError) as e:
+        print(f"tdsg diagnose: {e}", file=sys.stderr)
+        return 2
+    for line in diagnose.summary_lines(report):
+        print(line)
+    print(f"wrote {report['path']}")
+    return 0
