@@ -27,13 +27,7 @@ FALLING = {
 OPTS = dict(log_every=50, checkpoint_every=100, progress=False, tensorboard=False)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    # Toy networks gain nothing from threads, and on a shared 2-core machine threads only contend.
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
