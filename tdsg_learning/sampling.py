@@ -153,11 +153,15 @@ class SubgoalStats:
     pairs: int  # total (state, subgoal) pairs stored
 
 
+SUPER_ROWS = 1 << 16  # states whose in-window pairs are gathered together (bounds kept allocations)
+
+
 class TDSubgoalSampler:
     """Alg. 1: for s_t, a later state s_j of the same trajectory with d_min < ‖h_j − h_t‖ < d_max.
 
-    The candidates of every state are found once, with one vectorised pass per
-    offset over the whole dataset, and kept as a compressed table (state →
+    The candidates of every state are found once, in vectorised blocks of
+    states that each read their rows and the `max_offset` rows after them once
+    for all offsets, and kept as a compressed table (state →
     list of in-window offsets); a batch then picks one candidate per state
     uniformly with a single gather. States with no in-window later state fall
     back to the later state whose distance is nearest to the window (and a
@@ -177,7 +181,7 @@ class TDSubgoalSampler:
         d_max: float,
         max_offset: int | None = None,
         offsets: tuple[int, ...] | None = None,
-        chunk: int = 1 << 16,  # rows per pass: small enough for the temporaries to stay in cache
+        chunk: int | None = None,  # states per vectorised block (None: sized from offsets x dim)
     ) -> None:
         if not d_min < d_max:
             raise ValueError(f"TD window needs d_min < d_max, got ({d_min}, {d_max})")
@@ -192,32 +196,59 @@ class TDSubgoalSampler:
             offset_list = list(range(1, top + 1))
         else:
             offset_list = sorted({int(o) for o in offsets if 0 < int(o) <= longest})
+        off_t = torch.tensor(offset_list, dtype=torch.int64, device=dev)
+        top_off = offset_list[-1] if offset_list else 0
+        contiguous = offset_list == list(range(1, top_off + 1))
+        dim = h.shape[1]
+        n_off = len(offset_list)
+        if chunk is None:
+            # [rows, dim, offsets] difference buffer of ~2M floats: big enough to amortise the
+            # per-block overhead, small enough to stay near the cache.
+            chunk = max(1, (1 << 21) // max(1, n_off * dim))
+        super_rows = max(chunk, SUPER_ROWS)
         best_gap = torch.full((n,), float("inf"), device=dev)
         best_off = torch.zeros(n, dtype=torch.int64, device=dev)
         pair_states: list[torch.Tensor] = []
         pair_offsets: list[torch.Tensor] = []
         mid = 0.5 * (d_min + d_max)
         half = 0.5 * (d_max - d_min)
-        for o in offset_list:
-            # States i with i + o still in their trajectory: i ∈ [0, n − o) and i + o ≤ end(i).
-            for lo in range(0, n - o, chunk):
-                hi = min(lo + chunk, n - o)
-                d = (h[lo + o : hi + o] - h[lo:hi]).norm(dim=-1)
-                same = (idx_all[lo:hi] + o) <= ends[lo:hi]
-                inside = same & (d > d_min) & (d < d_max)
+        # One difference buffer reused by every block, and in-window pairs kept only once per
+        # super-block: a big temporary per block next to small kept tensors fragments glibc's
+        # heap (a 1M-state run once held 16 GB that way).
+        # Laid out [rows, offsets, dim] like the unfolded view below, so the subtraction streams.
+        diff = torch.empty((min(chunk, n), n_off, dim), dtype=h.dtype, device=dev).permute(0, 2, 1)
+        for slo in range(0, n if n_off else 0, super_rows):
+            shi = min(slo + super_rows, n)
+            in_window = torch.zeros((shi - slo, n_off), dtype=torch.bool, device=dev)
+            for lo in range(slo, shi, chunk):
+                hi = min(lo + chunk, shi)
+                m = hi - lo
+                # The block's rows and the `top_off` rows after them, read once for all offsets
+                # (zero rows past the dataset end are masked out by `same` below).
+                hb = h[lo : min(hi + top_off, n)]
+                if hb.shape[0] < m + top_off:
+                    hb = torch.cat([hb, hb.new_zeros(m + top_off - hb.shape[0], dim)])
+                win = hb.unfold(0, top_off + 1, 1)  # [m, dim, top_off + 1]: win[i, :, o] = h[lo + i + o]
+                later = win[:, :, 1:] if contiguous else win[:, :, off_t]
+                torch.sub(later, hb[:m, :, None], out=diff[:m])
+                d = torch.linalg.vector_norm(diff[:m], dim=1)  # [m, offsets]
+                same = (idx_all[lo:hi, None] + off_t[None, :]) <= ends[lo:hi, None]
+                in_window[lo - slo : hi - slo] = same & (d > d_min) & (d < d_max)
                 gap = torch.where(same, ((d - mid).abs() - half).clamp(min=0), float("inf"))
-                better = gap < best_gap[lo:hi]
-                best_gap[lo:hi] = torch.where(better, gap, best_gap[lo:hi])
-                best_off[lo:hi] = torch.where(better, o, best_off[lo:hi])
-                hit = torch.nonzero(inside).squeeze(1)
-                if hit.numel():
-                    pair_states.append(hit + lo)
-                    pair_offsets.append(torch.full_like(hit, o, dtype=torch.int32))
+                # The first (smallest) offset nearest the window; none in the trajectory -> 0 (itself).
+                arg = torch.argmin(gap, dim=1)
+                nearest = gap.gather(1, arg[:, None]).squeeze(1)
+                found = torch.isfinite(nearest)
+                best_gap[lo:hi] = torch.where(found, nearest, best_gap[lo:hi])
+                best_off[lo:hi] = torch.where(found, off_t[arg], best_off[lo:hi])
+            rows, cols = torch.nonzero(in_window, as_tuple=True)  # row-major: states, then offsets
+            if rows.numel():
+                pair_states.append(rows + slo)
+                pair_offsets.append(off_t[cols].to(torch.int32))
+            del in_window, rows, cols
         if pair_states:
-            states = torch.cat(pair_states)
+            states = torch.cat(pair_states)  # already sorted: blocks and rows go in dataset order
             offs = torch.cat(pair_offsets)
-            order = torch.argsort(states, stable=True)
-            states, offs = states[order], offs[order]
         else:
             states = torch.zeros(0, dtype=torch.int64, device=dev)
             offs = torch.zeros(0, dtype=torch.int32, device=dev)

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+from tdsg_learning import sampling
 from tdsg_learning.sampling import GCDataset, GoalMix, TDSubgoalSampler, trajectory_ends
 
 torch.set_num_threads(1)
@@ -104,8 +105,13 @@ def _brute_force_candidates(h, ends, d_min, d_max, max_offset=None, offsets=None
     return out
 
 
+@pytest.mark.parametrize("blocks", [(17, None), (7, 20)], ids=["one-super-block", "many-super-blocks"])
 @pytest.mark.parametrize("variant", ["any", "max_offset", "discrete"])
-def test_td_subgoal_sampler_equals_brute_force(variant):
+def test_td_subgoal_sampler_equals_brute_force(variant, blocks, monkeypatch):
+    chunk, super_rows = blocks
+    if super_rows is not None:
+        # Blocks of 7 states inside super-blocks of 20: pairs are gathered across many boundaries.
+        monkeypatch.setattr(sampling, "SUPER_ROWS", super_rows)
     lengths = [40, 1, 25, 60]
     data, term = _dataset(lengths, seed=3)
     # A random walk in TD space, so distance grows (noisily) with the offset.
@@ -113,7 +119,7 @@ def test_td_subgoal_sampler_equals_brute_force(variant):
     h = np.cumsum(rng.normal(scale=1.0, size=(data.size, 4)), axis=0).astype(np.float32)
     ends = trajectory_ends(term)
     kw = {"any": {}, "max_offset": {"max_offset": 7}, "discrete": {"offsets": (2, 4, 8, 16)}}[variant]
-    sampler = TDSubgoalSampler(data, torch.tensor(h), 2.0, 4.0, chunk=17, **kw)
+    sampler = TDSubgoalSampler(data, torch.tensor(h), 2.0, 4.0, chunk=chunk, **kw)
     ref = _brute_force_candidates(h, ends, 2.0, 4.0, kw.get("max_offset"), kw.get("offsets"))
     for i in range(data.size):
         c = int(sampler.counts[i])
