@@ -261,7 +261,12 @@ _STATE_LOCK = threading.Lock()
 
 
 def _update_state(root: Path, fn) -> dict:
-    with _STATE_LOCK:
+    """Read-modify-write state.json under a thread lock and a file lock (two `tdsg bench` runs of
+    one config, e.g. an `--only` retry beside the main run, must not drop each other's jobs)."""
+    import fcntl
+
+    with _STATE_LOCK, open(root / ".state.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
         p = root / "state.json"
         state = json.loads(p.read_text()) if p.exists() else {"sessions": [], "jobs": {}}
         fn(state)

@@ -186,3 +186,20 @@ eval: {{evaluations: 2, table_last: 2, snapshot_every: 100, suite_episodes: 1, r
     assert (evals / "step200-suite.json").stat().st_mtime_ns == mtime
     state = json.loads((root / "state.json").read_text())
     assert len(state["sessions"]) == 2 and state["jobs"]["umaze/gcbc/seed0"]["train_s"] == 0.0
+
+
+def test_state_updates_from_two_processes_are_not_lost(tmp_path):
+    """Two bench processes on one results root (a `--only` retry beside the main run) both count."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys; from pathlib import Path; from tdsg_learning import experiments as E\n"
+        "root = Path(sys.argv[1]); tag = sys.argv[2]\n"
+        "for i in range(100):\n"
+        "    E._update_state(root, lambda s: s['jobs'].__setitem__(f'{tag}{i}', i))\n"
+    )
+    procs = [subprocess.Popen([sys.executable, "-c", code, str(tmp_path), tag]) for tag in ("a", "b")]
+    assert [p.wait(timeout=120) for p in procs] == [0, 0]
+    state = json.loads((tmp_path / "state.json").read_text())
+    assert len(state["jobs"]) == 200
