@@ -305,3 +305,39 @@ def summary_lines(report: dict[str, Any]) -> list[str]:
             f"{d['median_bfs_cells']:.0f} cells) {d['spearman_near']:.3f}, far {d['spearman_far']:.3f}"
         )
     return lines
+
+
+def table_markdown(reports: list[dict[str, Any]], command: str) -> str:
+    """One markdown table over several diagnose reports, with the command and the machine."""
+    from tdsg_learning.experiments import hardware
+
+    hw = hardware()
+    first = reports[0]
+    lines = [
+        "# Failure diagnosis: far-goal guidance vs low-level control",
+        "",
+        f"- command: `{command}`",
+        f"- protocol: {first['tasks']} set, {first['episodes']} episodes per run (seed {first['seed']}); "
+        f"waypoints {first['waypoint_cells_ahead']} BFS cells ahead; Spearman over random free-cell "
+        "pairs at rest, split at the median BFS distance",
+        f"- hardware: {hw.get('cpu', '')}, {hw.get('cores')} cores, torch {hw.get('torch', '?')}; "
+        f"load average {hw.get('load_avg')}",
+        "- own: the run toward the real goal; waypoint: the run given the BFS waypoint as its goal; "
+        "low_level: the low level conditioned on the waypoint directly (high level bypassed)",
+        "",
+        "| run | method | env | own (%) | waypoint (%) | low_level (%) | Spearman all | near | far |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+
+    def pct(r: dict[str, Any], mode: str) -> str:
+        m = r["modes"].get(mode)
+        return "—" if m is None else f"{100 * m['success']:.0f}"
+
+    for r in reports:
+        d = r.get("distance") or {}
+        fig = [f"{d[k]:.2f}" if k in d else "—" for k in ("spearman", "spearman_near", "spearman_far")]
+        lines.append(
+            f"| `{r['run']}` | {r['method']} | {r['env']} | {pct(r, 'own')} | {pct(r, 'waypoint')} | "
+            f"{pct(r, 'low_level')} | {' | '.join(fig)} |"
+        )
+    return "\n".join(lines) + "\n"

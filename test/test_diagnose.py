@@ -150,3 +150,21 @@ def test_cli_names_a_missing_run(tmp_path):
         capture_output=True, text=True, timeout=60,
     )  # fmt: skip
     assert proc.returncode == 2 and "nope/config.json not found" in proc.stderr
+
+
+def test_cli_table_over_two_methods(runs, tmp_path):
+    table = tmp_path / "diagnosis.md"
+    proc = subprocess.run(
+        [sys.executable, "-m", "tdsg_ros.cli", "diagnose", str(runs["tdsg"]), str(runs["hiql"]),
+         "--episodes", "2", "--pairs", "200", "--table", str(table)],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    rows = [line for line in table.read_text().splitlines() if line.startswith("| `")]
+    assert [r.split(" | ")[1] for r in rows] == ["tdsg", "hiql"]
+    for run, row in zip((runs["tdsg"], runs["hiql"]), rows, strict=True):
+        rep = json.loads((run / "diagnose-random.json").read_text())
+        cells = [c.strip() for c in row.strip("|").split("|")]
+        assert cells[3:6] == [f"{100 * rep['modes'][m]['success']:.0f}" for m in diagnose.MODES]
+        assert cells[6] == f"{rep['distance']['spearman']:.2f}"
+    assert "command: `tdsg diagnose" in table.read_text()

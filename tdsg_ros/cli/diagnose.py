@@ -17,7 +17,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "Writes RUN/diagnose-<tasks>.json."
         ),
     )
-    p.add_argument("run", help="run directory written by `tdsg train` (or a bench snapshot)")
+    p.add_argument("runs", nargs="+", metavar="RUN", help="run directories (`tdsg train` or bench snapshots)")
     p.add_argument("--env", default=None, help="env name (default: the run's env)")
     p.add_argument("--tasks", choices=("suite", "random"), default="random", help="task set (random)")
     p.add_argument("--episodes", type=int, default=50, help="suite: episodes per task; random: pairs (50)")
@@ -28,46 +28,58 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--workers", type=int, default=1, help="worker processes for the episodes (1)")
     p.add_argument("--pairs", type=int, default=2000, help="random cell pairs for the distance ranking")
     p.add_argument("--seed", type=int, default=0, help="seed of pairs and reset noise (0)")
-    p.add_argument("--out", default=None, help="JSON path (default: RUN/diagnose-<tasks>.json)")
+    p.add_argument("--out", default=None, help="JSON path, one RUN only (default: RUN/diagnose-<tasks>.json)")
+    p.add_argument("--table", default=None, help="also write one markdown table over all RUNs here")
     p.set_defaults(func=_main)
 
 
 def _main(args: argparse.Namespace) -> int:
     import json
     import os
+    import shlex
     import sys
     from pathlib import Path
 
-    run = Path(args.run)
-    if not (run / "config.json").exists():
-        print(f"tdsg diagnose: {run}/config.json not found (not a run directory)", file=sys.stderr)
-        return 2
-    env_name = args.env or json.loads((run / "config.json").read_text()).get("env")
-    if not env_name:
-        print(f"tdsg diagnose: {run}/config.json names no env; pass --env", file=sys.stderr)
+    if args.out and len(args.runs) > 1:
+        print("tdsg diagnose: --out takes one RUN; use --table for several", file=sys.stderr)
         return 2
     import torch
 
-    from tdsg_learning import diagnose
+    from tdsg_learning import atomic, diagnose
 
     torch.set_num_threads(int(os.environ.get("TDSG_NUM_THREADS", "1")))
-    try:
-        report = diagnose.diagnose(
-            run,
-            env_name,
-            task_set=args.tasks,
-            episodes=args.episodes,
-            k=args.k,
-            modes=tuple(m.strip() for m in args.modes.split(",") if m.strip()),
-            workers=args.workers,
-            seed=args.seed,
-            pairs=args.pairs,
-            out=args.out,
-        )
-    except (ValueError, FileNotFoundError, KeyError) as e:
-        print(f"tdsg diagnose: {e}", file=sys.stderr)
-        return 2
-    for line in diagnose.summary_lines(report):
-        print(line)
-    print(f"wrote {report['path']}")
+    reports = []
+    for name in args.runs:
+        run = Path(name)
+        if not (run / "config.json").exists():
+            print(f"tdsg diagnose: {run}/config.json not found (not a run directory)", file=sys.stderr)
+            return 2
+        env_name = args.env or json.loads((run / "config.json").read_text()).get("env")
+        if not env_name:
+            print(f"tdsg diagnose: {run}/config.json names no env; pass --env", file=sys.stderr)
+            return 2
+        try:
+            report = diagnose.diagnose(
+                run,
+                env_name,
+                task_set=args.tasks,
+                episodes=args.episodes,
+                k=args.k,
+                modes=tuple(m.strip() for m in args.modes.split(",") if m.strip()),
+                workers=args.workers,
+                seed=args.seed,
+                pairs=args.pairs,
+                out=args.out,
+            )
+        except (ValueError, FileNotFoundError, KeyError) as e:
+            print(f"tdsg diagnose: {run}: {e}", file=sys.stderr)
+            return 2
+        for line in diagnose.summary_lines(report):
+            print(line)
+        print(f"wrote {report['path']}")
+        reports.append(report)
+    if args.table:
+        command = "tdsg diagnose " + " ".join(shlex.quote(a) for a in sys.argv[2:])
+        atomic.atomic_write_text(Path(args.table), diagnose.table_markdown(reports, command))
+        print(f"wrote {args.table}")
     return 0
