@@ -576,6 +576,9 @@ def run_job(cfg: BenchConfig, paths: Paths, job: Job) -> dict[str, Any]:
         "n_evaluations": len(snaps),
         "curve": curve,
         "wall_s_this_session": round(time.monotonic() - t0, 1),
+        # Epoch seconds: the table's wall clock and how many jobs really ran side by side.
+        "started_at": round(time.time() - (time.monotonic() - t0), 1),
+        "finished_at": round(time.time(), 1),
         **{k: round(v, 1) for k, v in timing.items()},
     }
 
@@ -681,6 +684,34 @@ def hardware() -> dict[str, Any]:
     return info
 
 
+def wall_clock(sessions: list[dict[str, Any]], results: list[dict[str, Any]]) -> tuple[float, int]:
+    """(seconds from the first session's start to the last session end or job finish, the most jobs
+    that ran at once). Concurrency counts overlapping job intervals where jobs recorded them, and
+    falls back to the sessions' own `parallel` for runs from before jobs were timestamped."""
+    import calendar
+
+    def epoch(x: dict[str, Any]) -> float:
+        return float(calendar.timegm(time.strptime(x["start"], "%Y-%m-%dT%H:%M:%SZ")))
+
+    timed = [x for x in sessions if "start" in x]
+    if not timed:
+        return 0.0, 1
+    starts = [epoch(x) for x in timed]
+    ends = [t + x.get("wall_s", 0.0) for t, x in zip(starts, timed, strict=True)]
+    ends += [r["finished_at"] for r in results if "finished_at" in r]
+    events = sorted(
+        [(r["started_at"], 1) for r in results if "started_at" in r]
+        + [(r["finished_at"], -1) for r in results if "finished_at" in r],
+        key=lambda e: (e[0], e[1]),
+    )
+    most = running = 0
+    for _, delta in events:
+        running += delta
+        most = max(most, running)
+    most = max(most, max((x.get("parallel", 1) for x in sessions), default=1))
+    return max(ends) - min(starts), most
+
+
 def _pct(mean: float, std: float) -> str:
     if math.isnan(mean):
         return "—"
@@ -723,7 +754,7 @@ def write_tables(cfg: BenchConfig, paths: Paths, command: str) -> dict[str, Path
     atomic.atomic_write_text(out["runs"], buf.getvalue())
 
     sessions = state.get("sessions", [])
-    elapsed = sum(s.get("wall_s", 0.0) for s in sessions)
+    elapsed, side_by_side = wall_clock(sessions, results)
     job_s = sum(r.get("train_s_total", 0.0) + r.get("eval_s_total", 0.0) for r in results)
     hw = sessions[-1].get("hardware", hardware()) if sessions else hardware()
     ev = cfg.eval
@@ -740,10 +771,10 @@ def write_tables(cfg: BenchConfig, paths: Paths, command: str) -> dict[str, Path
         "table = mean ± std over seeds (%)",
         f"- hardware: {hw.get('cpu', '?')}, {hw.get('cores', '?')} cores, torch {hw.get('torch', '?')}, "
         f"cuda {hw.get('cuda', '?')}; {cfg.threads} thread(s) per job, "
-        f"{sessions[-1].get('parallel', '?') if sessions else '?'} jobs side by side; "
+        f"up to {side_by_side} jobs side by side; "
         f"load average at the last session start {hw.get('load_avg', '?')}",
-        f"- wall clock: {elapsed / 3600:.2f} h over {len(sessions)} session(s); "
-        f"{job_s / 3600:.2f} h of job time (train + eval, summed over jobs)",
+        f"- wall clock: {elapsed / 3600:.2f} h from the first session's start to the last finish, over "
+        f"{len(sessions)} session(s); {job_s / 3600:.2f} h of job time (train + eval, summed over jobs)",
         "",
         "| dataset | method | seeds | suite success (%) | random success (%) "
         "| suite per seed | random per seed |",
@@ -812,6 +843,7 @@ def run(
     n_par = parallel_jobs(cfg, len(jobs))
     started = time.time()
     session = {
+        "id": f"{started:.3f}-{os.getpid()}",
         "start": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(started)),
         "parallel": n_par,
         "hardware": hardware(),
@@ -820,7 +852,10 @@ def run(
     _update_state(paths.root, lambda s: s["sessions"].append({**session, "wall_s": 0.0}))
 
     def close_session(state: dict) -> None:
-        state["sessions"][-1]["wall_s"] = round(time.time() - started, 1)
+        # This run's own entry: another `tdsg bench` of the same config may have appended since.
+        mine = [x for x in state["sessions"] if x.get("id") == session["id"]]
+        for x in mine or state["sessions"][-1:]:
+            x["wall_s"] = round(time.time() - started, 1)
 
     errors: dict[str, str] = {}
     try:
@@ -847,6 +882,7 @@ def run(
                     errors[j.job_id] = str(e)
                     bar.write(f"FAILED {j.job_id}: {str(e).splitlines()[0]}")
                 bar.update(1)
+                _update_state(paths.root, close_session)  # a killed run still leaves its wall clock
         bar.close()
     finally:
 

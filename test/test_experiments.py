@@ -203,3 +203,23 @@ def test_state_updates_from_two_processes_are_not_lost(tmp_path):
     assert [p.wait(timeout=120) for p in procs] == [0, 0]
     state = json.loads((tmp_path / "state.json").read_text())
     assert len(state["jobs"]) == 200
+
+
+def test_wall_clock_spans_sessions_and_counts_overlapping_jobs():
+    from tdsg_learning.experiments import wall_clock
+
+    sessions = [
+        {"start": "2026-01-01T00:00:00Z", "wall_s": 0.0, "parallel": 1},  # killed: never closed
+        {"start": "2026-01-01T01:00:00Z", "wall_s": 600.0, "parallel": 1},
+    ]
+    t0 = 1767225600.0  # 2026-01-01T00:00:00Z
+    jobs = [
+        {"started_at": t0 + 3600, "finished_at": t0 + 4000},
+        {"started_at": t0 + 3700, "finished_at": t0 + 5000},  # overlaps the first: 2 at once
+        {"started_at": t0 + 5000, "finished_at": t0 + 5400},  # starts as the second ends
+        {"suite": 1.0},  # recorded before jobs were timestamped
+    ]
+    elapsed, most = wall_clock(sessions, jobs)
+    assert elapsed == 5400.0
+    assert most == 2
+    assert wall_clock([], []) == (0.0, 1)
