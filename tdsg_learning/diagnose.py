@@ -38,6 +38,7 @@ import numpy as np
 from tdsg_learning import atomic
 
 MODES: tuple[str, ...] = ("own", "waypoint", "low_level")
+TRAIN_STEP_FIELDS = ("psi_steps", "vae_steps", "rl_steps", "steps")  # config fields shown in the table
 DEFAULT_K = 2  # cells ahead: ~25 env steps of the point mass, HIQL's subgoal_steps
 Conditioner = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
@@ -257,9 +258,12 @@ def diagnose(
     if "low_level" in modes and subgoal_conditioner(probe) is None:
         modes = tuple(m for m in modes if m != "low_level")  # flat methods: `waypoint` is the same thing
     specs = evaluate.episode_specs(env_name, task_set, episodes, seed)
+    trained = json.loads((run_dir / "config.json").read_text()).get("config", {})
     report: dict[str, Any] = {
         "run": str(run_dir),
         "method": probe.method,
+        # Gradient steps per stage, to read the distance figures against the training budget.
+        "train_steps": {k: trained[k] for k in TRAIN_STEP_FIELDS if isinstance(trained.get(k), int)},
         "env": env_name,
         "tasks": task_set,
         "episodes": len(specs),
@@ -325,8 +329,9 @@ def table_markdown(reports: list[dict[str, Any]], command: str) -> str:
         "- own: the run toward the real goal; waypoint: the run given the BFS waypoint as its goal; "
         "low_level: the low level conditioned on the waypoint directly (high level bypassed)",
         "",
-        "| run | method | env | own (%) | waypoint (%) | low_level (%) | Spearman all | near | far |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| run | method | gradient steps | env | own (%) | waypoint (%) | low_level (%) "
+        "| Spearman all | near | far |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
 
     def pct(r: dict[str, Any], mode: str) -> str:
@@ -336,8 +341,10 @@ def table_markdown(reports: list[dict[str, Any]], command: str) -> str:
     for r in reports:
         d = r.get("distance") or {}
         fig = [f"{d[k]:.2f}" if k in d else "—" for k in ("spearman", "spearman_near", "spearman_far")]
+        budget = r.get("train_steps", {}).items()
+        steps = ", ".join(f"{k.removesuffix('_steps').replace('psi', 'ψ')} {v}" for k, v in budget)
         lines.append(
-            f"| `{r['run']}` | {r['method']} | {r['env']} | {pct(r, 'own')} | {pct(r, 'waypoint')} | "
-            f"{pct(r, 'low_level')} | {' | '.join(fig)} |"
+            f"| `{r['run']}` | {r['method']} | {steps} | {r['env']} | {pct(r, 'own')} | "
+            f"{pct(r, 'waypoint')} | {pct(r, 'low_level')} | {' | '.join(fig)} |"
         )
     return "\n".join(lines) + "\n"

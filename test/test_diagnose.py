@@ -165,6 +165,7 @@ def test_cli_table_over_two_methods(runs, tmp_path):
     for run, row in zip((runs["tdsg"], runs["hiql"]), rows, strict=True):
         rep = json.loads((run / "diagnose-random.json").read_text())
         cells = [c.strip() for c in row.strip("|").split("|")]
-        assert cells[3:6] == [f"{100 * rep['modes'][m]['success']:.0f}" for m in diagnose.MODES]
-        assert cells[6] == f"{rep['distance']['spearman']:.2f}"
+        assert cells[4:7] == [f"{100 * rep['modes'][m]['success']:.0f}" for m in diagnose.MODES]
+        assert cells[7] == f"{rep['distance']['spearman']:.2f}"
+    assert "ψ 200, vae 100, rl 200" in rows[0] and "steps 200" in rows[1]  # the tiny preset's budgets
     assert "command: `tdsg diagnose" in table.read_text()
