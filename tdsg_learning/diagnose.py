@@ -60,10 +60,7 @@ class Waypoints:
         cell = self.maze.xy_to_cell(float(xy[0]), float(xy[1]))
         if self.maze.is_free(cell):
             return cell
-        # Numerical overshoot into a wall cell: the nearest free cell stands for the body.
-        cells = self.maze.free_cells()
-        centres = np.array([self.maze.cell_to_xy(*c) for c in cells])
-        return cells[int(np.argmin(np.sum((centres - np.asarray(xy[:2])) ** 2, axis=1)))]
+        return self.maze.nearest_free_cell(xy)  # numerical overshoot into a wall cell
 
     def cell_ahead(self, cell: tuple[int, int], goal_cell: tuple[int, int]) -> tuple[int, int]:
         key = (cell, goal_cell)

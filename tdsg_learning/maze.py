@@ -139,6 +139,15 @@ class MazeGeometry:
                 out.append(nxt)
         return out
 
+    def nearest_free_cell(self, xy: np.ndarray, dist: np.ndarray | None = None) -> Cell:
+        """The free cell whose centre is nearest to `xy` (only cells with `dist >= 0` when given).
+
+        For a body that numerical overshoot has put inside a wall cell.
+        """
+        cells = [c for c in self.free_cells() if dist is None or dist[c] >= 0]
+        centres = np.array([self.cell_to_xy(*c) for c in cells])
+        return cells[int(np.argmin(np.sum((centres - np.asarray(xy)[:2]) ** 2, axis=1)))]
+
     def _check_free(self, cell: Cell, what: str) -> Cell:
         cell = (int(cell[0]), int(cell[1]))
         if not self.is_free(cell):

@@ -48,19 +48,13 @@ class WaypointOracle:
         if not maze.is_free(cell) or dist[cell] < 0:
             # Only reachable by numerical overshoot into a wall cell: head back to the nearest
             # free cell with a known distance.
-            cell = self._nearest_reachable(xy, dist)
+            cell = maze.nearest_free_cell(xy, dist)
             if cell == goal_cell:
                 return goal_xy
         best: Cell = min(
             (n for n in maze.neighbours(cell) if dist[n] >= 0), key=lambda n: dist[n], default=cell
         )
         return np.array(maze.cell_to_xy(*best))
-
-    def _nearest_reachable(self, xy: np.ndarray, dist: np.ndarray) -> Cell:
-        maze = self.env.maze
-        cells = [c for c in maze.free_cells() if dist[c] >= 0]
-        centres = np.array([maze.cell_to_xy(*c) for c in cells])
-        return cells[int(np.argmin(np.sum((centres - xy[:2]) ** 2, axis=1)))]
 
     def _fast_waypoint(self, x: float, y: float) -> tuple[float, float]:
         """`waypoint` from a per-goal lookup table of next-cell centres (the collector's hot path)."""

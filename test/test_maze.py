@@ -104,3 +104,18 @@ def test_task_suites() -> None:
     geom = mz.geometry("medium")
     assert all(geom.bfs_distances(p.goal_cell)[p.start_cell] >= 6 for p in pairs)
     assert len({(p.start_cell, p.goal_cell) for p in pairs}) > 10
+
+
+def test_nearest_free_cell_by_brute_force() -> None:
+    m = mz.geometry("medium")
+    rng = np.random.default_rng(0)
+    goal = m.free_cells()[0]
+    dist = m.bfs_distances(goal)
+    for xy in rng.uniform(-4.0, 4.0, size=(50, 2)):
+        ref = min(m.free_cells(), key=lambda c: float(np.sum((np.array(m.cell_to_xy(*c)) - xy) ** 2)))
+        assert m.nearest_free_cell(xy) == ref
+        assert m.nearest_free_cell(xy, dist) == ref  # medium is connected: every free cell counts
+    # Only cells with a known distance are candidates.
+    blocked = dist.copy()
+    blocked[goal] = -1
+    assert m.nearest_free_cell(np.array(m.cell_to_xy(*goal)), blocked) != goal
