@@ -25,13 +25,16 @@ datasets:
     env: pointmaze-medium
     path: data/pointmaze-medium-navigate.npz
     collect: --env pointmaze-medium --kind navigate --seed 0              # 1000 x 1001 steps
-    methods: [tdsg, hiql]
+    methods: [tdsg, hiql, tdsg-equal-time]
     seeds: [0]          # a sanity check, one seed each
 methods:
   - {method: tdsg, seeds: [0, 1]}
   - {method: hiql, seeds: [0, 1]}
   - {method: gciql, seeds: [0]}
   - {method: gcbc, seeds: [0]}
+  # TDSG given HIQL's training time: the cpu preset's TDSG (psi 20k + VAE 10k + policies 15k steps)
+  # takes ~12 core-minutes against HIQL's ~28 (60k steps); psi 60k + policies 40k is ~26.
+  - {label: tdsg-equal-time, method: tdsg, seeds: [0, 1], overrides: {psi_steps: 60000, rl_steps: 40000}}
 eval:
   evaluations: 3        # snapshots at the end and 2 x snapshot_every before it
   table_last: 3         # the table reports the mean of the last 3 evaluations
