@@ -712,6 +712,53 @@ def wall_clock(sessions: list[dict[str, Any]], results: list[dict[str, Any]]) ->
     return max(ends) - min(starts), most
 
 
+# Bins of BFS cell distance for the random set's breakdown: [6, 10), [10, 15), [15, ∞). A stitch
+# trajectory spans 4 cells, so the farther bins are the pairs that need trajectories joined.
+DISTANCE_BINS: tuple[int, ...] = (6, 10, 15)
+
+
+def _bin_label(i: int) -> str:
+    lo = DISTANCE_BINS[i]
+    return f"{lo}-{DISTANCE_BINS[i + 1] - 1}" if i + 1 < len(DISTANCE_BINS) else f"≥{lo}"
+
+
+def success_by_distance(
+    cfg: BenchConfig, paths: Paths, results: list[dict[str, Any]]
+) -> list[dict[str, Any]]:
+    """Random-set success per BFS-distance bin for each (dataset, method label), pooled over the
+    seeds and the last `table_last` evaluations (one episode per pair and evaluation)."""
+    from tdsg_learning.envs import parse_name
+    from tdsg_learning.maze import geometry
+
+    rows = []
+    for d in cfg.datasets:
+        maze = geometry(parse_name(d.env)[1])
+        dist_to: dict[tuple[int, int], np.ndarray] = {}
+        for m in cfg.methods:
+            rs = [r for r in results if r["dataset"] == d.name and r["label"] == m.label]
+            if not rs:
+                continue
+            wins = [0] * len(DISTANCE_BINS)
+            counts = [0] * len(DISTANCE_BINS)
+            for r in rs:
+                edir = paths.root / "evals" / d.name / m.label / f"seed{r['seed']}"
+                for e in r.get("evaluations", {}).get("random", [])[-cfg.eval.table_last :]:
+                    rep = json.loads((edir / f"step{e['step']}-random.json").read_text())
+                    for t in rep["per_task"].values():
+                        goal = tuple(t["goal_cell"])
+                        if goal not in dist_to:
+                            dist_to[goal] = maze.bfs_distances(goal)
+                        dist = dist_to[goal][tuple(t["start_cell"])]
+                        b = int(np.searchsorted(DISTANCE_BINS, dist, side="right")) - 1
+                        if b < 0:
+                            continue  # closer than the random set's 6-cell minimum
+                        wins[b] += int(t["successes"])
+                        counts[b] += int(t["episodes"])
+            if sum(counts):
+                rows.append({"dataset": d.name, "method": m.label, "wins": wins, "episodes": counts})
+    return rows
+
+
 def _pct(mean: float, std: float) -> str:
     if math.isnan(mean):
         return "—"
@@ -786,6 +833,21 @@ def write_tables(cfg: BenchConfig, paths: Paths, command: str) -> dict[str, Path
             f"{_pct(r['suite_mean'], r['suite_std'])} | {_pct(r['random_mean'], r['random_std'])} | "
             f"{r['suite_per_seed']} | {r['random_per_seed']} |"
         )
+    by_dist = success_by_distance(cfg, paths, results)
+    if by_dist:
+        bins = [_bin_label(i) for i in range(len(DISTANCE_BINS))]
+        lines += [
+            "",
+            f"Random-set success by BFS cell distance of the pair, pooled over seeds and the last "
+            f"{ev.table_last} evaluations: % (episodes)",
+            "",
+            "| dataset | method | " + " | ".join(f"{b} cells" for b in bins) + " |",
+            "|---|---|" + "---|" * len(bins),
+        ]
+        for r in by_dist:
+            pairs = zip(r["wins"], r["episodes"], strict=True)
+            cells = [f"{100 * w / n:.0f} ({n})" if n else "—" for w, n in pairs]
+            lines.append(f"| {r['dataset']} | {r['method']} | " + " | ".join(cells) + " |")
     failed = state.get("failed", {})
     failed = {k: v for k, v in failed.items() if k in wanted and k not in state["jobs"]}
     if failed:

@@ -223,3 +223,72 @@ def test_wall_clock_spans_sessions_and_counts_overlapping_jobs():
     assert elapsed == 5400.0
     assert most == 2
     assert wall_clock([], []) == (0.0, 1)
+
+
+def _bfs_cells(free: np.ndarray, start: tuple[int, int], goal: tuple[int, int]) -> int:
+    """Reference 4-neighbour BFS on the free-cell mask, independent of MazeGeometry."""
+    from collections import deque
+
+    seen = {start: 0}
+    todo = deque([start])
+    while todo:
+        r, c = todo.popleft()
+        if (r, c) == goal:
+            return seen[(r, c)]
+        for n in ((r + 1, c), (r - 1, c), (r, c + 1), (r, c - 1)):
+            if 0 <= n[0] < free.shape[0] and 0 <= n[1] < free.shape[1] and free[n] and n not in seen:
+                seen[n] = seen[(r, c)] + 1
+                todo.append(n)
+    raise AssertionError(f"{goal} unreachable from {start}")
+
+
+def test_random_success_by_bfs_distance(tmp_path):
+    from tdsg_learning import maze, tasks
+
+    cfg = experiments.load_config(
+        _write(
+            tmp_path,
+            f"name: t\nresults_root: {tmp_path}\nmethods: [{{method: a, seeds: [0, 1]}}]\n"
+            "datasets: [{name: d1, env: pointmaze-large, path: x.npz}]\neval: {table_last: 2}\n",
+        )
+    )
+    paths = experiments.paths_of(cfg)
+    pairs = tasks.random_pairs("pointmaze-large", n=40, seed=3)
+    free = maze.geometry("large").free_mask
+    rng = np.random.default_rng(0)
+    want_wins, want_n = [0, 0, 0], [0, 0, 0]
+    jobs = {}
+    for seed in (0, 1):
+        edir = paths.root / "evals" / "d1" / "a" / f"seed{seed}"
+        edir.mkdir(parents=True)
+        steps = [100, 200, 300]  # only the last 2 count
+        for step in steps:
+            wins = rng.integers(0, 2, size=len(pairs))
+            per_task = {
+                str(t.task_id): {
+                    "start_cell": list(t.start_cell),
+                    "goal_cell": list(t.goal_cell),
+                    "episodes": 1,
+                    "successes": int(w),
+                }  # fmt: skip
+                for t, w in zip(pairs, wins, strict=True)
+            }
+            (edir / f"step{step}-random.json").write_text(json.dumps({"per_task": per_task}))
+            if step == steps[0]:
+                continue
+            for t, w in zip(pairs, wins, strict=True):
+                dist = _bfs_cells(free, tuple(t.start_cell), tuple(t.goal_cell))
+                b = 0 if dist < 10 else 1 if dist < 15 else 2
+                want_wins[b] += int(w)
+                want_n[b] += 1
+        jobs[f"d1/a/seed{seed}"] = {"job": f"d1/a/seed{seed}", "dataset": "d1", "label": "a", "method": "a",
+                                     "seed": seed, "suite": 0.5, "random": 0.5,
+                                     "evaluations": {"random": [{"step": s} for s in steps]}}  # fmt: skip
+    (paths.root / "state.json").write_text(json.dumps({"sessions": [], "jobs": jobs}))
+    assert min(want_n) > 0  # every bin is exercised
+    md = experiments.write_tables(cfg, paths, "tdsg bench t.yaml")["md"].read_text()
+    row = next(line for line in md.splitlines() if line.startswith("| d1 | a | ") and "(" in line)
+    got = row.strip("|").split("|")[2:]
+    want = [f"{100 * w / n:.0f} ({n})" for w, n in zip(want_wins, want_n, strict=True)]
+    assert [c.strip() for c in got] == want
+    assert "| 6-9 cells | 10-14 cells | ≥15 cells |" in md
