@@ -722,41 +722,66 @@ def _bin_label(i: int) -> str:
     return f"{lo}-{DISTANCE_BINS[i + 1] - 1}" if i + 1 < len(DISTANCE_BINS) else f"≥{lo}"
 
 
+def _pooled_tasks(
+    cfg: BenchConfig, paths: Paths, results: list[dict[str, Any]], task_set: str, bucket_of
+) -> list[dict[str, Any]]:
+    """Episodes and successes per bucket for each (dataset, method label), pooled over the seeds and
+    the last `table_last` evaluations of `task_set`. `bucket_of(dataset, task)` maps one task entry
+    of an evaluation report to a bucket index, or None to leave it out."""
+    rows = []
+    for d in cfg.datasets:
+        for m in cfg.methods:
+            wins: dict[int, int] = {}
+            counts: dict[int, int] = {}
+            for r in (r for r in results if r["dataset"] == d.name and r["label"] == m.label):
+                edir = paths.root / "evals" / d.name / m.label / f"seed{r['seed']}"
+                for e in r.get("evaluations", {}).get(task_set, [])[-cfg.eval.table_last :]:
+                    rep = json.loads((edir / f"step{e['step']}-{task_set}.json").read_text())
+                    for task_id, t in rep["per_task"].items():
+                        b = bucket_of(d, task_id, t)
+                        if b is not None:
+                            wins[b] = wins.get(b, 0) + int(t["successes"])
+                            counts[b] = counts.get(b, 0) + int(t["episodes"])
+            if counts:
+                rows.append({"dataset": d.name, "method": m.label, "wins": wins, "episodes": counts})
+    return rows
+
+
 def success_by_distance(
     cfg: BenchConfig, paths: Paths, results: list[dict[str, Any]]
 ) -> list[dict[str, Any]]:
-    """Random-set success per BFS-distance bin for each (dataset, method label), pooled over the
-    seeds and the last `table_last` evaluations (one episode per pair and evaluation)."""
+    """Random-set success per BFS-distance bin (index into DISTANCE_BINS) for each (dataset, method)."""
     from tdsg_learning.envs import parse_name
     from tdsg_learning.maze import geometry
 
-    rows = []
-    for d in cfg.datasets:
-        maze = geometry(parse_name(d.env)[1])
-        dist_to: dict[tuple[int, int], np.ndarray] = {}
-        for m in cfg.methods:
-            rs = [r for r in results if r["dataset"] == d.name and r["label"] == m.label]
-            if not rs:
-                continue
-            wins = [0] * len(DISTANCE_BINS)
-            counts = [0] * len(DISTANCE_BINS)
-            for r in rs:
-                edir = paths.root / "evals" / d.name / m.label / f"seed{r['seed']}"
-                for e in r.get("evaluations", {}).get("random", [])[-cfg.eval.table_last :]:
-                    rep = json.loads((edir / f"step{e['step']}-random.json").read_text())
-                    for t in rep["per_task"].values():
-                        goal = tuple(t["goal_cell"])
-                        if goal not in dist_to:
-                            dist_to[goal] = maze.bfs_distances(goal)
-                        dist = dist_to[goal][tuple(t["start_cell"])]
-                        b = int(np.searchsorted(DISTANCE_BINS, dist, side="right")) - 1
-                        if b < 0:
-                            continue  # closer than the random set's 6-cell minimum
-                        wins[b] += int(t["successes"])
-                        counts[b] += int(t["episodes"])
-            if sum(counts):
-                rows.append({"dataset": d.name, "method": m.label, "wins": wins, "episodes": counts})
-    return rows
+    dist_to: dict[tuple[str, tuple[int, int]], np.ndarray] = {}
+
+    def bin_of(d: DatasetSpec, task_id: str, t: dict[str, Any]) -> int | None:
+        key = (d.env, tuple(t["goal_cell"]))
+        if key not in dist_to:
+            dist_to[key] = geometry(parse_name(d.env)[1]).bfs_distances(key[1])
+        b = int(np.searchsorted(DISTANCE_BINS, dist_to[key][tuple(t["start_cell"])], side="right")) - 1
+        return b if b >= 0 else None  # None: closer than the random set's 6-cell minimum
+
+    return _pooled_tasks(cfg, paths, results, "random", bin_of)
+
+
+def success_by_suite_task(
+    cfg: BenchConfig, paths: Paths, results: list[dict[str, Any]]
+) -> list[dict[str, Any]]:
+    """Suite success per task id (1..5) for each (dataset, method)."""
+    return _pooled_tasks(cfg, paths, results, "suite", lambda d, task_id, t: int(task_id))
+
+
+def _pooled_table(rows: list[dict[str, Any]], buckets: list[int], headers: list[str]) -> list[str]:
+    lines = ["| dataset | method | " + " | ".join(headers) + " |", "|---|---|" + "---|" * len(headers)]
+    for r in rows:
+        cells = []
+        for b in buckets:
+            n = r["episodes"].get(b, 0)
+            cells.append(f"{100 * r['wins'].get(b, 0) / n:.0f} ({n})" if n else "—")
+        lines.append(f"| {r['dataset']} | {r['method']} | " + " | ".join(cells) + " |")
+    return lines
 
 
 def _pct(mean: float, std: float) -> str:
@@ -835,19 +860,27 @@ def write_tables(cfg: BenchConfig, paths: Paths, command: str) -> dict[str, Path
         )
     by_dist = success_by_distance(cfg, paths, results)
     if by_dist:
-        bins = [_bin_label(i) for i in range(len(DISTANCE_BINS))]
         lines += [
             "",
-            f"Random-set success by BFS cell distance of the pair, pooled over seeds and the last "
+            "Random-set success by BFS cell distance of the pair, pooled over seeds and the last "
             f"{ev.table_last} evaluations: % (episodes)",
             "",
-            "| dataset | method | " + " | ".join(f"{b} cells" for b in bins) + " |",
-            "|---|---|" + "---|" * len(bins),
+            *_pooled_table(
+                by_dist,
+                list(range(len(DISTANCE_BINS))),
+                [f"{_bin_label(i)} cells" for i in range(len(DISTANCE_BINS))],
+            ),
         ]
-        for r in by_dist:
-            pairs = zip(r["wins"], r["episodes"], strict=True)
-            cells = [f"{100 * w / n:.0f} ({n})" if n else "—" for w, n in pairs]
-            lines.append(f"| {r['dataset']} | {r['method']} | " + " | ".join(cells) + " |")
+    by_task = success_by_suite_task(cfg, paths, results)
+    if by_task:
+        ids = sorted({b for r in by_task for b in r["episodes"]})
+        lines += [
+            "",
+            f"Suite success per task, pooled over seeds and the last {ev.table_last} evaluations: "
+            "% (episodes)",
+            "",
+            *_pooled_table(by_task, ids, [f"task {i}" for i in ids]),
+        ]
     failed = state.get("failed", {})
     failed = {k: v for k, v in failed.items() if k in wanted and k not in state["jobs"]}
     if failed:

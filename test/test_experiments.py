@@ -281,9 +281,13 @@ def test_random_success_by_bfs_distance(tmp_path):
                 b = 0 if dist < 10 else 1 if dist < 15 else 2
                 want_wins[b] += int(w)
                 want_n[b] += 1
+        for step in steps:  # suite: task k succeeds in k of 5 episodes at every evaluation
+            per_task = {str(k): {"episodes": 5, "successes": k} for k in range(1, 6)}
+            (edir / f"step{step}-suite.json").write_text(json.dumps({"per_task": per_task}))
         jobs[f"d1/a/seed{seed}"] = {"job": f"d1/a/seed{seed}", "dataset": "d1", "label": "a", "method": "a",
                                      "seed": seed, "suite": 0.5, "random": 0.5,
-                                     "evaluations": {"random": [{"step": s} for s in steps]}}  # fmt: skip
+                                     "evaluations": {ts: [{"step": s} for s in steps]
+                                                     for ts in ("random", "suite")}}  # fmt: skip
     (paths.root / "state.json").write_text(json.dumps({"sessions": [], "jobs": jobs}))
     assert min(want_n) > 0  # every bin is exercised
     md = experiments.write_tables(cfg, paths, "tdsg bench t.yaml")["md"].read_text()
@@ -292,3 +296,5 @@ def test_random_success_by_bfs_distance(tmp_path):
     want = [f"{100 * w / n:.0f} ({n})" for w, n in zip(want_wins, want_n, strict=True)]
     assert [c.strip() for c in got] == want
     assert "| 6-9 cells | 10-14 cells | ≥15 cells |" in md
+    # 2 seeds × the last 2 evaluations × 5 episodes = 20 episodes per task.
+    assert "| d1 | a | 20 (20) | 40 (20) | 60 (20) | 80 (20) | 100 (20) |" in md
