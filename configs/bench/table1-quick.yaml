@@ -4,7 +4,8 @@ name: table1-quick
 description: >
   TDSG vs HIQL (2 seeds), GC-IQL and GCBC (1 seed) on pointmaze-large-stitch and
   pointmaze-giant-navigate, cpu preset; pointmaze-medium-navigate as a sanity row
-  (TDSG and HIQL should both be >= 95% there).
+  (TDSG and HIQL should both be >= 95% there). tdsg-equal-time: TDSG trained for about
+  HIQL's time (psi 60k + VAE 10k + policies 40k steps instead of the preset's 20k + 10k + 15k).
 preset: cpu
 parallel: auto          # one single-threaded job per core
 threads: 1
