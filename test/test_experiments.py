@@ -67,8 +67,12 @@ def test_shipped_configs_parse_and_plan_the_issue_jobs():
     assert {j for j in quick if j.startswith("pointmaze-medium-navigate/")} == {
         "pointmaze-medium-navigate/tdsg/seed0",
         "pointmaze-medium-navigate/hiql/seed0",
+        "pointmaze-medium-navigate/tdsg-equal-time/seed0",
     }
     assert cfgs["table1-quick"].preset == "cpu"
+    # The extra row: TDSG with the longer ψ and policy stages, passed to `tdsg train` as --set.
+    row = next(m for m in cfgs["table1-quick"].methods if m.label == "tdsg-equal-time")
+    assert row.method == "tdsg" and dict(row.overrides) == {"psi_steps": 60000, "rl_steps": 40000}
     # Stitch data gets OGBench's stitch goal mix for HIQL.
     stitch = next(d for d in cfgs["table1-quick"].datasets if d.name == "pointmaze-large-stitch")
     assert stitch.overrides_for("hiql") == {"actor_p_trajectory": 0.5, "actor_p_random": 0.5}
