@@ -75,19 +75,28 @@ def _quat_rotate_inverse(q_wxyz: np.ndarray, v: np.ndarray) -> np.ndarray:
     return 2.0 * np.dot(u, v) * u + (w * w - np.dot(u, u)) * v + 2.0 * w * np.cross(u, v)
 
 
+def simulator_class(body: str) -> type:
+    """The gymnasium-robotics env class for a body ("point" or "ant"), imported on first use.
+
+    Nodes call this before rclpy.init: importing MuJoCo takes seconds, and a SIGINT that lands
+    inside its C initialisation surfaces as an ImportError instead of a KeyboardInterrupt."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    # gymnasium_robotics prints an unrelated Adroit notice to stderr on import: keep it quiet.
+    with warnings.catch_warnings(), contextlib.redirect_stderr(io.StringIO()):
+        warnings.simplefilter("ignore")
+        if body == "point":
+            from gymnasium_robotics.envs.maze.point_maze import PointMazeEnv as cls
+        else:
+            from gymnasium_robotics.envs.maze.ant_maze_v4 import AntMazeEnv as cls
+    return cls
+
+
 class MazeEnv:
     """One named maze environment (see the module docstring for observation layouts)."""
 
     def __init__(self, name: str, seed: int | None = None, render_mode: str | None = None) -> None:
         body, maze_name = parse_name(name)
-        os.environ.setdefault("MUJOCO_GL", "egl")
-        # gymnasium_robotics prints an unrelated Adroit notice to stderr on import: keep it quiet.
-        with warnings.catch_warnings(), contextlib.redirect_stderr(io.StringIO()):
-            warnings.simplefilter("ignore")
-            if body == "point":
-                from gymnasium_robotics.envs.maze.point_maze import PointMazeEnv as _Env
-            else:
-                from gymnasium_robotics.envs.maze.ant_maze_v4 import AntMazeEnv as _Env
+        _Env = simulator_class(body)
         self.name = name
         self.body = body  # "point" or "ant"
         self.maze: MazeGeometry = geometry(maze_name, scale=1.0 if body == "point" else 4.0)

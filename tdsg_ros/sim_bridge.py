@@ -272,6 +272,12 @@ class SimBridge(Node):
 
 
 def main(args: list[str] | None = None) -> int:
+    from tdsg_learning import envs
+
+    try:
+        envs.simulator_class("point")  # MuJoCo loads before the node shows on the graph
+    except KeyboardInterrupt:
+        return 0
     return run_node(SimBridge, "sim_bridge", args)
 
 

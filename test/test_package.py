@@ -103,6 +103,13 @@ def test_installed_node_starts_and_exits_cleanly_on_sigint(colcon_install):
                 seen = True
                 break
         assert seen, f"sim_bridge node never appeared on the graph (rc={proc.poll()})"
+        # The name shows as soon as the node object exists; its reset service is made last, once
+        # the simulator is built. Interrupting before that would test a half-started node.
+        services: list[str] = []
+        while time.monotonic() < deadline and proc.poll() is None and "/sim_bridge/reset" not in services:
+            rclpy.spin_once(node, timeout_sec=0.2)
+            services = [n for n, _ in node.get_service_names_and_types_by_node("sim_bridge", "/")]
+        assert "/sim_bridge/reset" in services, f"sim_bridge never offered its reset service: {services}"
         proc.send_signal(signal.SIGINT)
         out, _ = proc.communicate(timeout=30)
         assert proc.returncode == 0, out
