@@ -726,7 +726,7 @@ def _pooled_tasks(
     cfg: BenchConfig, paths: Paths, results: list[dict[str, Any]], task_set: str, bucket_of
 ) -> list[dict[str, Any]]:
     """Episodes and successes per bucket for each (dataset, method label), pooled over the seeds and
-    the last `table_last` evaluations of `task_set`. `bucket_of(dataset, task)` maps one task entry
+    the last `table_last` evaluations of `task_set`. `bucket_of(dataset, task_id, entry)` maps one task entry
     of an evaluation report to a bucket index, or None to leave it out."""
     rows = []
     for d in cfg.datasets:
