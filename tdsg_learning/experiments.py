@@ -734,7 +734,7 @@ def _pooled_tasks(
             wins: dict[int, int] = {}
             counts: dict[int, int] = {}
             for r in (r for r in results if r["dataset"] == d.name and r["label"] == m.label):
-                edir = paths.root / "evals" / d.name / m.label / f"seed{r['seed']}"
+                edir = paths.eval_dir(Job(d, m, r["seed"]))
                 for e in r.get("evaluations", {}).get(task_set, [])[-cfg.eval.table_last :]:
                     rep = json.loads((edir / f"step{e['step']}-{task_set}.json").read_text())
                     for task_id, t in rep["per_task"].items():
@@ -754,12 +754,13 @@ def success_by_distance(
     from tdsg_learning.envs import parse_name
     from tdsg_learning.maze import geometry
 
-    dist_to: dict[tuple[str, tuple[int, int]], np.ndarray] = {}
+    mazes = {d.env: geometry(parse_name(d.env)[1]) for d in cfg.datasets}
+    dist_to: dict[tuple[str, tuple[int, int]], np.ndarray] = {}  # BFS distances per (env, goal cell)
 
     def bin_of(d: DatasetSpec, task_id: str, t: dict[str, Any]) -> int | None:
         key = (d.env, tuple(t["goal_cell"]))
         if key not in dist_to:
-            dist_to[key] = geometry(parse_name(d.env)[1]).bfs_distances(key[1])
+            dist_to[key] = mazes[d.env].bfs_distances(key[1])
         b = int(np.searchsorted(DISTANCE_BINS, dist_to[key][tuple(t["start_cell"])], side="right")) - 1
         return b if b >= 0 else None  # None: closer than the random set's 6-cell minimum
 
