@@ -25,10 +25,10 @@ setup(
     license="Apache-2.0",
     entry_points={
         "console_scripts": [
-            "sim_bridge = tdsg_ros.sim_bridge:main",
-            "planner = tdsg_ros.planner:main",
-            "controller = tdsg_ros.controller:main",
-            "recorder = tdsg_ros.recorder:main",
+            "sim_bridge = tdsg_ros.nodes.sim_bridge:main",
+            "planner = tdsg_ros.nodes.planner:main",
+            "controller = tdsg_ros.nodes.controller:main",
+            "recorder = tdsg_ros.nodes.recorder:main",
             "tdsg = tdsg_ros.cli:main",
         ],
     },

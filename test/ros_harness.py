@@ -94,7 +94,7 @@ class Probe(Node):
 
 
 class OraclePolicy:
-    """A flat policy with the `tdsg_learning.policy.Policy` protocol, driven by the BFS+PD oracle.
+    """A flat policy with the `tdsg_learning.training.policy.Policy` protocol, driven by the BFS+PD oracle.
 
     cond = the goal observation; act = the noise-free oracle action toward cond's (x, y).
     Lets the planner/controller loop be tested before (and independently of) a trained run.
@@ -104,7 +104,7 @@ class OraclePolicy:
 
     def __init__(self, env_name: str = "pointmaze-medium") -> None:
         from tdsg_learning import envs
-        from tdsg_learning.oracle import WaypointOracle
+        from tdsg_learning.envs.oracle import WaypointOracle
 
         self.env_name = env_name
         self._env = envs.make(env_name)
@@ -132,8 +132,8 @@ class OraclePolicy:
 
 
 def start_node(module: str, params: dict[str, object], extra: list[str] | None = None) -> subprocess.Popen:
-    """A node as its own process: `python -m tdsg_ros.<module> --ros-args -p k:=v ...`."""
-    args = [sys.executable, "-m", f"tdsg_ros.{module}", "--ros-args"]
+    """A node as its own process: `python -m tdsg_ros.nodes.<module> --ros-args -p k:=v ...`."""
+    args = [sys.executable, "-m", f"tdsg_ros.nodes.{module}", "--ros-args"]
     for k, v in params.items():
         value = str(v).lower() if isinstance(v, bool) else str(v)
         args += ["-p", f"{k}:={value}"]
@@ -163,8 +163,8 @@ def train_tiny_run(out: Path, env_name: str = "pointmaze-medium") -> Path:
     import torch
     from tdsg_fixtures import maze_dataset
 
-    from tdsg_learning import trainer
     from tdsg_learning.agents import tdsg
+    from tdsg_learning.training import trainer
 
     torch.set_num_threads(1)
     data = maze_dataset(env_name, trajectories=10, steps=200, seed=2)

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from tdsg_learning.dataset import Dataset
+from tdsg_learning.data.dataset import Dataset
 
 
 def maze_dataset(
@@ -20,7 +20,7 @@ def maze_dataset(
     seed: int = 0,
 ) -> Dataset:
     from tdsg_learning import envs
-    from tdsg_learning.oracle import WaypointOracle
+    from tdsg_learning.envs.oracle import WaypointOracle
 
     env = envs.make(env_name, seed=seed)
     rng = np.random.default_rng(seed)

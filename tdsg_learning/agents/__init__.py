@@ -1,7 +1,7 @@
 """Agents: one module per method, each with `Config`, `config_for`, `build_networks`, `stages`, `Policy`.
 
 The contract is written down in docs/INTERFACES.md ("Agents and trainer").
-`tdsg train --method NAME` and `tdsg_learning.policy.load` find a method's
+`tdsg train --method NAME` and `tdsg_learning.training.policy.load` find a method's
 module as `tdsg_learning.agents.<NAME>`.
 """
 

@@ -15,9 +15,9 @@ from typing import Any
 import torch
 from torch import nn
 
-from tdsg_learning import presets, rundir
-from tdsg_learning.policy import BasePolicy
-from tdsg_learning.sampling import GCDataset, GoalMix
+from tdsg_learning.data.sampling import GCDataset, GoalMix
+from tdsg_learning.training import presets, rundir
+from tdsg_learning.training.policy import BasePolicy
 
 
 def resolve(

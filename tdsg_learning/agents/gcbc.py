@@ -25,9 +25,9 @@ import torch
 from torch import nn
 
 from tdsg_learning.agents import _baseline as bl
-from tdsg_learning.nets import GaussianHead, gaussian_log_prob
-from tdsg_learning.sampling import GCDataset
-from tdsg_learning.trainer import Stage
+from tdsg_learning.data.sampling import GCDataset
+from tdsg_learning.nn.nets import GaussianHead, gaussian_log_prob
+from tdsg_learning.training.trainer import Stage
 
 
 @dataclass

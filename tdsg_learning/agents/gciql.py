@@ -29,10 +29,10 @@ import torch
 from torch import nn
 
 from tdsg_learning.agents import _baseline as bl
-from tdsg_learning.losses import awr_weights, expectile_loss
-from tdsg_learning.nets import MLP, GaussianHead, gaussian_log_prob, soft_update
-from tdsg_learning.sampling import GCDataset
-from tdsg_learning.trainer import Stage
+from tdsg_learning.data.sampling import GCDataset
+from tdsg_learning.nn.losses import awr_weights, expectile_loss
+from tdsg_learning.nn.nets import MLP, GaussianHead, gaussian_log_prob, soft_update
+from tdsg_learning.training.trainer import Stage
 
 ACTOR_LOSSES = ("ddpgbc", "awr")
 

@@ -25,12 +25,12 @@ import numpy as np
 import torch
 from torch import nn
 
-from tdsg_learning import rundir
 from tdsg_learning.agents import _baseline as bl
 from tdsg_learning.agents import hilp
-from tdsg_learning.losses import unit
-from tdsg_learning.sampling import GCDataset
-from tdsg_learning.trainer import Stage
+from tdsg_learning.data.sampling import GCDataset
+from tdsg_learning.nn.losses import unit
+from tdsg_learning.training import rundir
+from tdsg_learning.training.trainer import Stage
 
 PLANNING = "planning.npz"
 

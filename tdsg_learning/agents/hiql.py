@@ -37,14 +37,14 @@ from typing import Any
 import torch
 from torch import nn
 
-from tdsg_learning import rundir
 from tdsg_learning.agents import _baseline as bl
-from tdsg_learning.losses import awr_weights
-from tdsg_learning.nets import MLP, GaussianHead, gaussian_log_prob, soft_update
-from tdsg_learning.policy import BasePolicy
-from tdsg_learning.sampling import GCDataset
-from tdsg_learning.td_repr import ensemble_value_loss
-from tdsg_learning.trainer import Stage
+from tdsg_learning.data.sampling import GCDataset
+from tdsg_learning.nn.losses import awr_weights
+from tdsg_learning.nn.nets import MLP, GaussianHead, gaussian_log_prob, soft_update
+from tdsg_learning.nn.td_repr import ensemble_value_loss
+from tdsg_learning.training import rundir
+from tdsg_learning.training.policy import BasePolicy
+from tdsg_learning.training.trainer import Stage
 
 
 @dataclass

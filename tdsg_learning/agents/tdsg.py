@@ -28,14 +28,14 @@ import numpy as np
 import torch
 from torch import nn
 
-from tdsg_learning import presets, rundir
-from tdsg_learning.losses import awr_weights, expectile_loss, intrinsic_reward, unit
-from tdsg_learning.nets import MLP, GaussianHead, gaussian_log_prob, soft_update
-from tdsg_learning.policy import BasePolicy
-from tdsg_learning.sampling import GCDataset, GoalMix, TDSubgoalSampler
-from tdsg_learning.td_repr import build_psi, ensemble_value_loss, precompute, psi_loss
-from tdsg_learning.trainer import Stage
-from tdsg_learning.vae import SubgoalVAE
+from tdsg_learning.data.sampling import GCDataset, GoalMix, TDSubgoalSampler
+from tdsg_learning.nn.losses import awr_weights, expectile_loss, intrinsic_reward, unit
+from tdsg_learning.nn.nets import MLP, GaussianHead, gaussian_log_prob, soft_update
+from tdsg_learning.nn.td_repr import build_psi, ensemble_value_loss, precompute, psi_loss
+from tdsg_learning.nn.vae import SubgoalVAE
+from tdsg_learning.training import presets, rundir
+from tdsg_learning.training.policy import BasePolicy
+from tdsg_learning.training.trainer import Stage
 
 DIRECTIONS = ("policy", "dataset", "uniform")
 

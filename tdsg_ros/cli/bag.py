@@ -30,7 +30,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "it, split trajectories on the episode topic or time gaps, and write an .npz with "
             "observations/actions/terminals and the metadata. With no --map it reads our own bags "
             "(/tdsg/observation, /tdsg/command, /tdsg/episode). The map format is documented in "
-            "tdsg_ros/bag_convert.py."
+            "tdsg_ros/bag/convert.py."
         ),
     )
     pc.add_argument("bag", help="bag directory or .mcap file")
@@ -47,8 +47,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run_info(args: argparse.Namespace) -> int:
-    from tdsg_ros.bag_info import info
-    from tdsg_ros.bag_read import BagError
+    from tdsg_ros.bag.info import info
+    from tdsg_ros.bag.read import BagError
 
     try:
         result = info(args.bag, progress=not args.no_progress)
@@ -62,7 +62,7 @@ def run_info(args: argparse.Namespace) -> int:
 def run_convert(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
-    from tdsg_ros.bag_convert import ConvertError, convert, load_map, parse_map
+    from tdsg_ros.bag.convert import ConvertError, convert, load_map, parse_map
 
     try:
         tm = load_map(args.map) if args.map else parse_map(None)

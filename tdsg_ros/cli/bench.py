@@ -31,7 +31,7 @@ def _main(args: argparse.Namespace) -> int:
     import shlex
     import sys
 
-    from tdsg_learning import experiments
+    from tdsg_learning.experiments import runner as experiments
 
     try:
         cfg = experiments.load_config(args.config)

@@ -29,7 +29,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from tdsg_ros.collect import CollectConfig, collect
+    from tdsg_ros.bag.collect import CollectConfig, collect
 
     cfg = CollectConfig(
         env=args.env,

@@ -35,7 +35,7 @@ def _main(args: argparse.Namespace) -> int:
 
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    from tdsg_ros import demo, report
+    from tdsg_ros.pipeline import demo, report
 
     size_name = "fast" if args.fast else "default"
     out = Path(args.out or ("runs/demo-fast" if args.fast else "runs/demo"))

@@ -45,7 +45,8 @@ def _main(args: argparse.Namespace) -> int:
         return 2
     import torch
 
-    from tdsg_learning import atomic, diagnose
+    from tdsg_learning.evaluation import diagnose
+    from tdsg_learning.util import atomic
 
     torch.set_num_threads(int(os.environ.get("TDSG_NUM_THREADS", "1")))
     reports = []

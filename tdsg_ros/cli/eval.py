@@ -45,7 +45,7 @@ def _main(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     os.environ.setdefault("MUJOCO_GL", "egl")
-    from tdsg_learning import evaluate
+    from tdsg_learning.evaluation import evaluate
 
     run = Path(args.run)
     if args.oracle:

@@ -69,7 +69,7 @@ def _env_of(run: str, env: str | None) -> str:
 
 
 def _up(args: argparse.Namespace) -> int:
-    from tdsg_ros import bringup
+    from tdsg_ros.system import bringup
 
     cfg = bringup.BringupConfig(
         run=args.run,
@@ -84,7 +84,7 @@ def _up(args: argparse.Namespace) -> int:
 
 
 def _eval(args: argparse.Namespace) -> int:
-    from tdsg_ros import ros_eval
+    from tdsg_ros.system import ros_eval
 
     cfg = ros_eval.RosEvalConfig(
         run=args.run,

@@ -79,8 +79,8 @@ def run(args: argparse.Namespace) -> int:
 def _run(args: argparse.Namespace) -> int:
     import torch
 
-    from tdsg_learning import dataset as dataset_lib
-    from tdsg_learning import presets, trainer
+    from tdsg_learning.data import dataset as dataset_lib
+    from tdsg_learning.training import presets, trainer
 
     if args.threads:
         torch.set_num_threads(args.threads)

@@ -1,0 +1,101 @@
+"""Data pipeline benchmark: collection steps/s (with bag writing), conversion msg/s, peak memory.
+
+    .venv/bin/python benchmarks/data.py                  # the navigate recipe: 1000 x 1001 steps
+    .venv/bin/python benchmarks/data.py --steps 100000   # quicker
+
+Each phase runs in its own process (`tdsg collect`, then `tdsg bag convert`)
+so its peak RSS is its own. Targets (issue 3): >= 4,000 steps/s, >= 150,000
+msg/s, <= 1 GiB peak for a 1M-step bag. Figures on a shared machine are noisy:
+the load average is printed next to them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+_CHILD = r"""
+import json, resource, sys, time
+phase, args = sys.argv[1], json.loads(sys.argv[2])
+t0 = time.perf_counter()
+if phase == "collect":
+    from tdsg_ros.bag.collect import CollectConfig, collect
+    res = collect(CollectConfig(env=args["env"], kind=args["kind"], steps=args["steps"], seed=0),
+                  args["bag"], progress=True)
+    out = {"steps": res.steps, "messages": res.messages, "seconds": res.seconds}
+else:
+    from tdsg_ros.bag.convert import convert
+    rep = convert(args["bag"], args["out"], progress=True)
+    out = {"rows": rep.rows, "messages": rep.messages_read, "seconds": rep.seconds}
+out["wall"] = time.perf_counter() - t0
+out["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+print("RESULT " + json.dumps(out))
+"""
+
+
+def _phase(phase: str, args: dict) -> dict:
+    env = dict(os.environ, OMP_NUM_THREADS="1", MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
+    proc = subprocess.run(
+        [sys.executable, "-c", _CHILD, phase, json.dumps(args)], stdout=subprocess.PIPE, text=True, env=env
+    )
+    if proc.returncode != 0:
+        raise SystemExit(f"benchmarks/data.py: the {phase} phase failed (exit {proc.returncode})")
+    line = next(x for x in proc.stdout.splitlines() if x.startswith("RESULT "))
+    return json.loads(line[len("RESULT ") :])
+
+
+def _load() -> str:
+    one, five, _ = os.getloadavg()
+    return f"load {one:.2f}/{five:.2f} (1/5 min) on {os.cpu_count()} cores"
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--steps", type=int, default=None, help="steps to collect (default: the recipe's, ~1M)")
+    p.add_argument("--env", default="pointmaze-medium")
+    p.add_argument("--kind", default="navigate", choices=["navigate", "stitch"])
+    p.add_argument("--keep", default=None, help="keep the bag and dataset in this directory")
+    a = p.parse_args()
+
+    work = Path(a.keep) if a.keep else Path(tempfile.mkdtemp(prefix="tdsg_bench_data_"))
+    work.mkdir(parents=True, exist_ok=True)
+    bag, out = work / "bag", work / "data.npz"
+    if bag.exists():
+        raise SystemExit(f"{bag} exists; pass an empty --keep directory")
+    try:
+        load_before = _load()
+        t = time.time()
+        col = _phase("collect", {"env": a.env, "kind": a.kind, "steps": a.steps, "bag": str(bag)})
+        load_collect = _load()
+        size = sum(f.stat().st_size for f in bag.iterdir())
+        conv = _phase("convert", {"bag": str(bag), "out": str(out)})
+        load_convert = _load()
+        print(f"== data.py: {a.env} {a.kind}, {col['steps']} steps ({time.time() - t:.0f} s total)")
+        print(f"machine: before {load_before}")
+        print(
+            f"collect: {col['steps'] / col['seconds']:,.0f} steps/s incl. bag writing "
+            f"({col['steps']} steps, {col['messages']} messages, {col['seconds']:.1f} s, "
+            f"bag {size / 2**20:.1f} MiB), peak RSS {col['peak_rss_mib']:.0f} MiB  [{load_collect}]"
+        )
+        print(
+            f"convert: {conv['messages'] / conv['seconds']:,.0f} msg/s ({conv['messages']} messages -> "
+            f"{conv['rows']} rows, {conv['seconds']:.1f} s), peak RSS {conv['peak_rss_mib']:.0f} MiB  "
+            f"[{load_convert}]"
+        )
+        print("targets: >= 4,000 steps/s, >= 150,000 msg/s, <= 1024 MiB peak")
+    finally:
+        if not a.keep:
+            shutil.rmtree(work, ignore_errors=True)
+    print(f"output: {'kept in ' + str(work) if a.keep else 'printed above (temporary files removed)'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,59 @@
+"""Evaluation task suites: OGBench's 5 (start cell -> goal cell) tasks per maze.
+
+Cells are (row, col) map indices, identical in OGBench and gymnasium-robotics
+(see `tdsg_learning.envs.maze`). AntMaze uses the tasks of the maze of the same
+name. OGBench has no U maze; its 5 tasks here are this project's own choice.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from tdsg_learning.envs.maze import Cell, geometry
+from tdsg_learning.envs.registry import parse_name
+
+SUCCESS_RADIUS = 0.45  # gymnasium-robotics' success distance (world units)
+
+_SUITES: dict[str, list[tuple[Cell, Cell]]] = {
+    "umaze": [((1, 1), (3, 1)), ((3, 1), (1, 1)), ((1, 3), (3, 1)), ((1, 1), (3, 3)), ((3, 2), (1, 2))],
+    "medium": [((1, 1), (6, 6)), ((6, 1), (1, 6)), ((5, 3), (4, 2)), ((6, 5), (6, 1)), ((2, 6), (1, 1))],
+    "large": [((1, 1), (7, 10)), ((5, 4), (7, 1)), ((7, 4), (1, 10)), ((3, 8), (5, 4)), ((1, 1), (5, 4))],
+    "giant": [((1, 1), (10, 14)), ((1, 14), (10, 1)), ((8, 14), (1, 1)), ((8, 3), (5, 12)), ((5, 9), (3, 8))],
+}
+
+
+@dataclass(frozen=True)
+class Task:
+    """One evaluation task."""
+
+    task_id: int  # 1..5 for the suite; 1..n for random pairs
+    start_cell: Cell  # (row, col) the episode starts in
+    goal_cell: Cell  # (row, col) whose centre is the goal
+
+
+def _maze_of(env_name: str) -> str:
+    return parse_name(env_name)[1]
+
+
+def suite(env_name: str) -> list[Task]:
+    """OGBench's 5 tasks for the maze of `env_name` (ids 1..5)."""
+    return [Task(i + 1, s, g) for i, (s, g) in enumerate(_SUITES[_maze_of(env_name)])]
+
+
+def max_steps(env_name: str) -> int:
+    """Evaluation step limit: 2000 on giant, 1000 elsewhere."""
+    return 2000 if _maze_of(env_name) == "giant" else 1000
+
+
+def random_pairs(env_name: str, n: int = 50, seed: int = 0, min_bfs: int = 6) -> list[Task]:
+    """`n` random (start, goal) free-cell pairs at least `min_bfs` cell steps apart (ids 1..n)."""
+    maze = geometry(_maze_of(env_name))
+    cells = maze.free_cells()
+    rng = np.random.default_rng(seed)
+    far = [(s, g) for g in cells for s in cells if maze.bfs_distances(g)[s] >= min_bfs]
+    if not far:
+        raise ValueError(f"{env_name}: no free-cell pair is {min_bfs} or more cell steps apart")
+    picks = rng.integers(0, len(far), size=n)
+    return [Task(i + 1, far[k][0], far[k][1]) for i, k in enumerate(picks)]

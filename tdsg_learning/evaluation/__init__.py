@@ -1,0 +1,1 @@
+"""Evaluation: rollouts and success statistics (`evaluate`), failure analysis (`diagnose`)."""

@@ -1,0 +1,1 @@
+"""Experiment tables (`tdsg bench`): datasets × methods × seeds, resumable."""

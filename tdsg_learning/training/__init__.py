@@ -1,0 +1,1 @@
+"""Training: the stage runner (`trainer`), run directories (`rundir`), `presets`, the `policy` loader."""

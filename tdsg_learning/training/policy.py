@@ -1,0 +1,111 @@
+"""The policy API (docs/INTERFACES.md): load a run directory, answer subgoal(obs, goal) and act(obs, cond).
+
+`load(run_dir)` reads config.json, imports `tdsg_learning.agents.<method>` and
+builds its `Policy` from the safetensors weights (no pickle anywhere).
+Every Policy takes one observation [obs_dim] or a batch [B, obs_dim] of
+numpy arrays and returns numpy float32 arrays of the matching shape.
+Agents subclass `BasePolicy` and implement the torch-level `_subgoal` and
+`_act` on [B, ·] float32 tensors (and optionally `_subgoal_observation`).
+"""
+
+from __future__ import annotations
+
+import importlib
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from tdsg_learning.training import rundir
+
+
+class BasePolicy:
+    """Shape handling and attributes shared by every method's Policy."""
+
+    method: str = ""
+
+    def __init__(self, run_dir: str | Path, record: dict[str, Any], device: str = "cpu") -> None:
+        self.run_dir = Path(run_dir)
+        self.record = record
+        self.device = torch.device(device)
+        self.env_name: str = record["env"]
+        self.obs_dim: int = int(record["obs_dim"])
+        self.act_dim: int = int(record["act_dim"])
+        self.observation_fields: list[str] = list(record["observation_fields"])
+        self.cond_dim: int = self.obs_dim  # flat methods condition on the goal itself
+        self.anchor_observations: np.ndarray | None = None
+
+    # -- numpy boundary ----------------------------------------------------------------------------------
+    def _tensor(self, x: np.ndarray, dim: int, what: str) -> tuple[torch.Tensor, bool]:
+        a = np.asarray(x, dtype=np.float32)
+        single = a.ndim == 1
+        if single:
+            a = a[None]
+        if a.ndim != 2 or a.shape[1] != dim:
+            raise ValueError(f"{what}: expected shape [{dim}] or [B, {dim}], got {list(np.shape(x))}")
+        return torch.from_numpy(a).to(self.device), single
+
+    @staticmethod
+    def _numpy(t: torch.Tensor, single: bool) -> np.ndarray:
+        a = t.detach().to("cpu", torch.float32).numpy()
+        return a[0] if single else a
+
+    def subgoal(self, obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        """The low level's conditioning vector for (obs, goal): [cond_dim] or [B, cond_dim]."""
+        o, single = self._tensor(obs, self.obs_dim, "obs")
+        g, single_g = self._tensor(goal, self.obs_dim, "goal")
+        if g.shape[0] != o.shape[0]:
+            if g.shape[0] != 1:
+                raise ValueError(f"goal batch {g.shape[0]} does not match obs batch {o.shape[0]}")
+            g = g.expand(o.shape[0], -1)
+        return self._numpy(self._subgoal(o, g), single and single_g)
+
+    def act(self, obs: np.ndarray, cond: np.ndarray) -> np.ndarray:
+        """Deterministic action in [-1, 1] for (obs, conditioning vector)."""
+        o, single = self._tensor(obs, self.obs_dim, "obs")
+        c, _ = self._tensor(cond, self.cond_dim, "cond")
+        if c.shape[0] != o.shape[0]:
+            raise ValueError(f"cond batch {c.shape[0]} does not match obs batch {o.shape[0]}")
+        return self._numpy(self._act(o, c), single)
+
+    def __call__(self, obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        o, single = self._tensor(obs, self.obs_dim, "obs")
+        g, _ = self._tensor(goal, self.obs_dim, "goal")
+        if g.shape[0] != o.shape[0]:
+            g = g.expand(o.shape[0], -1)
+        with torch.inference_mode():
+            return self._numpy(self._act(o, self._subgoal(o, g)), single)
+
+    def subgoal_observation(self, obs: np.ndarray, goal: np.ndarray) -> np.ndarray | None:
+        """An observation-space point showing the current subgoal (None if the method has none)."""
+        o, single = self._tensor(obs, self.obs_dim, "obs")
+        g, _ = self._tensor(goal, self.obs_dim, "goal")
+        if g.shape[0] != o.shape[0]:
+            g = g.expand(o.shape[0], -1)
+        out = self._subgoal_observation(o, g)
+        return None if out is None else self._numpy(out, single)
+
+    # -- per method ---------------------------------------------------------------------------------------
+    def _subgoal(self, obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    def _act(self, obs: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    def _subgoal_observation(self, obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor | None:
+        return None
+
+
+def load(run_dir: str | Path, device: str = "cpu") -> BasePolicy:
+    """Load the trained policy of a run directory (dispatches on config.json["method"])."""
+    run_dir = Path(run_dir)
+    record = rundir.read_json(run_dir / rundir.CONFIG)
+    method = record.get("method")
+    if not isinstance(method, str):
+        raise ValueError(f"{run_dir / rundir.CONFIG}: no 'method' field")
+    try:
+        module = importlib.import_module(f"tdsg_learning.agents.{method}")
+    except ModuleNotFoundError:
+        raise ValueError(f"{run_dir / rundir.CONFIG}: unknown method '{method}'") from None
+    return module.Policy(run_dir, record, device=device)

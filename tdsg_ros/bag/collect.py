@@ -1,0 +1,220 @@
+"""`tdsg collect`: run the waypoint oracle in a maze and record it as a rosbag2 bag.
+
+The bag holds the topics the live sim bridge publishes (DESIGN §3), built by
+the same `tdsg_ros.bag.messages` builders, stamped in sim time (log time = header
+stamp = step index × dt):
+
+  at each reset:  /tdsg/episode (index), /goal_pose
+  at each step:   /clock, /tdsg/observation, /odom (+ /joint_states for legged
+                  bodies), then /tdsg/command (the action applied next)
+  on arrival:     /goal_pose (the new goal), before the next step's messages
+
+Recipe (DESIGN §4, OGBench): "navigate" starts each trajectory in a random
+free cell with a random goal cell and picks a new random goal cell on
+arrival; "stitch" uses goals `stitch_distance` BFS steps away. Deterministic
+for a seed. Messages stream to disk chunk by chunk (bounded memory).
+
+Next to metadata.yaml the bag directory gets `tdsg.json` (written first, so it
+survives a killed run): env, observation fields, dt and these settings.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from tdsg_ros.bag import messages as M
+from tdsg_ros.bag.write import BagWriter
+
+SHAPES = {"navigate": (1000, 1001), "stitch": (5000, 201)}  # trajectories x steps (OGBench)
+BAG_TOPICS = ["/clock", "/tdsg/observation", "/odom", "/tdsg/command", "/goal_pose", "/tdsg/episode"]
+
+
+@dataclass
+class CollectConfig:
+    """Settings of one collection run (all recorded in the bag)."""
+
+    env: str = "pointmaze-medium"  # environment name (tdsg_learning.envs.ENV_NAMES)
+    kind: str = "navigate"  # "navigate" or "stitch" (OGBench dataset types)
+    steps: int | None = None  # total steps; default trajectories x episode_steps of the kind
+    episode_steps: int | None = None  # steps per trajectory; default 1001 navigate, 201 stitch
+    noise: float = 0.5  # std of the Gaussian action noise
+    seed: int = 0  # seeds the env, the start/goal choice and the noise
+    stitch_distance: int = 4  # BFS cell steps from a stitch goal's start to the goal
+
+    def resolved(self) -> CollectConfig:
+        if self.kind not in SHAPES:
+            raise ValueError(f"--kind must be one of {sorted(SHAPES)}, got {self.kind!r}")
+        n_traj, ep = SHAPES[self.kind]
+        ep = self.episode_steps or ep
+        steps = self.steps if self.steps is not None else n_traj * ep
+        if ep < 2:
+            raise ValueError(f"--episode-steps must be >= 2, got {ep}")
+        if steps < 1:
+            raise ValueError(f"--steps must be >= 1, got {steps}")
+        if not (np.isfinite(self.noise) and self.noise >= 0):
+            raise ValueError(f"--noise must be a finite value >= 0, got {self.noise}")
+        if self.stitch_distance < 1:
+            raise ValueError(f"stitch_distance must be >= 1, got {self.stitch_distance}")
+        return CollectConfig(self.env, self.kind, steps, ep, self.noise, self.seed, self.stitch_distance)
+
+
+@dataclass
+class CollectResult:
+    """What a collection wrote."""
+
+    bag: Path  # the bag directory
+    steps: int  # steps recorded
+    trajectories: int
+    messages: int
+    seconds: float
+    interrupted: bool  # stopped early by Ctrl-C / SIGTERM (the bag is finalized anyway)
+
+
+def _goal_cell(
+    maze, rng: np.random.Generator, cell: tuple[int, int], kind: str, dist: int
+) -> tuple[int, int]:
+    """A new goal cell: random other free cell (navigate) or one `dist` BFS steps away (stitch)."""
+    free = maze.free_cells()
+    if kind == "navigate":
+        choices = [c for c in free if c != cell]
+    else:
+        d = maze.bfs_distances(cell)
+        choices = [c for c in free if d[c] == dist]
+        if not choices:  # dead ends near a small maze's edge: the farthest cells within reach
+            reach = max(int(d[c]) for c in free if 0 < d[c] <= dist)
+            choices = [c for c in free if d[c] == reach]
+    return choices[int(rng.integers(len(choices)))]
+
+
+class _Stop:
+    """Turn SIGTERM into a clean stop (the bag is then finalized like after Ctrl-C)."""
+
+    def __init__(self) -> None:
+        self.flag = False
+        self._old = None
+
+    def __enter__(self) -> _Stop:
+        try:
+            self._old = signal.signal(signal.SIGTERM, self._handle)
+        except ValueError:  # not the main thread
+            self._old = None
+        return self
+
+    def _handle(self, *_: object) -> None:
+        self.flag = True
+
+    def __exit__(self, *_: object) -> None:
+        if self._old is not None:
+            signal.signal(signal.SIGTERM, self._old)
+
+
+def collect(
+    cfg: CollectConfig,
+    out: str | Path,
+    progress: bool = False,
+    on_step: Callable[[int, np.ndarray, np.ndarray], None] | None = None,
+) -> CollectResult:
+    """Record `cfg` into the new bag directory `out`.
+
+    `on_step(trajectory, obs, action)` sees every recorded (observation, command) pair,
+    e.g. for tests that compare the bag with the rollout.
+    """
+    from tdsg_learning import envs
+    from tdsg_learning.envs.oracle import WaypointOracle
+
+    cfg = cfg.resolved()
+    out = Path(out)
+    if out.exists():
+        raise FileExistsError(f"bag output {out} exists already; choose a new path or delete it")
+    env = envs.make(cfg.env, seed=cfg.seed)
+    cell_seq, noise_seq = np.random.SeedSequence(cfg.seed).spawn(2)
+    cell_rng = np.random.default_rng(cell_seq)
+    oracle = WaypointOracle(env, noise=cfg.noise, rng=np.random.default_rng(noise_seq))
+    maze = env.maze
+    topics = BAG_TOPICS + (["/joint_states"] if env.body != "point" else [])
+    custom = {
+        "tdsg.env": cfg.env,
+        "tdsg.collector": json.dumps(asdict(cfg), sort_keys=True),
+        "tdsg.observation_fields": json.dumps(env.observation_fields),
+    }
+    sidecar = {
+        "env": cfg.env,
+        "observation_fields": env.observation_fields,
+        "action_fields": [f"a{i}" for i in range(env.act_dim)],
+        "dt": env.dt,
+        "collector": asdict(cfg),
+    }
+    assert cfg.steps is not None and cfg.episode_steps is not None
+    lengths = [cfg.episode_steps] * (cfg.steps // cfg.episode_steps)
+    if cfg.steps % cfg.episode_steps:
+        lengths.append(cfg.steps % cfg.episode_steps)
+
+    bar = None
+    t0 = time.perf_counter()
+    done_steps = 0
+    recorded = 0  # steps written
+    n_traj = 0
+    interrupted = False
+    with _Stop() as stop, BagWriter(out, topics, custom_data=custom) as bag:
+        tmp = out / ".tdsg.json.tmp"
+        tmp.write_text(json.dumps(sidecar, indent=1, sort_keys=True))
+        tmp.replace(out / "tdsg.json")
+        write = bag.write
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=cfg.steps, unit="step", desc=f"collect {cfg.env} {cfg.kind}", smoothing=0.05)
+        try:
+            for e, length in enumerate(lengths):
+                start = maze.free_cells()[int(cell_rng.integers(len(maze.free_cells())))]
+                goal = _goal_cell(maze, cell_rng, start, cfg.kind, cfg.stitch_distance)
+                obs = env.reset(start_cell=start, goal_cell=goal)
+                env.set_goal_xy(np.array(maze.cell_to_xy(*goal)))
+                t_ns = env.sim_time_ns
+                write("/tdsg/episode", M.episode(e), t_ns)
+                write("/goal_pose", M.goal_pose(t_ns, env.goal_xy), t_ns)
+                for _ in range(length):
+                    t_ns = env.sim_time_ns
+                    for topic, content in M.state_messages(env, t_ns):
+                        write(topic, content, t_ns)
+                    action = oracle.action(obs)
+                    write("/tdsg/command", M.command(action), t_ns)
+                    if on_step is not None:
+                        on_step(e, obs, action)
+                    res = env.step(action)
+                    obs = res.obs
+                    recorded += 1
+                    if res.success:
+                        here = maze.xy_to_cell(*obs[:2])
+                        goal = _goal_cell(
+                            maze,
+                            cell_rng,
+                            here if maze.is_free(here) else goal,
+                            cfg.kind,
+                            cfg.stitch_distance,
+                        )
+                        env.set_goal_xy(np.array(maze.cell_to_xy(*goal)))
+                        t_goal = env.sim_time_ns
+                        write("/goal_pose", M.goal_pose(t_goal, env.goal_xy), t_goal)
+                    if stop.flag:
+                        raise KeyboardInterrupt
+                done_steps += length
+                n_traj += 1
+                if bar is not None:
+                    bar.update(length)
+        except KeyboardInterrupt:
+            interrupted = True
+        finally:
+            if bar is not None:
+                bar.close()
+    env.close()
+    seconds = time.perf_counter() - t0
+    started = n_traj + (1 if recorded > done_steps else 0)
+    return CollectResult(out, recorded, started, sum(bag.counts.values()), seconds, interrupted)

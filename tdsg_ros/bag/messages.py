@@ -1,0 +1,281 @@
+"""Message content for every tdsg topic (DESIGN §3), shared by the bag collector and the live sim bridge.
+
+Builders return the *content* of a message as nested plain dicts keyed by ROS
+field names (sequences of messages are lists of dicts, numeric sequences are
+numpy arrays). `to_rosbags` turns content into a rosbags message (for bags,
+no rclpy needed) and `to_rclpy` into an rclpy message (for the nodes), so a
+bag written by `tdsg collect` and one recorded from the live bridge carry the
+same fields, frames and layouts.
+
+Frames: `/odom` header frame `odom`, child `base_link`, twist in `base_link`;
+`/goal_pose` frame `map`; `/joint_states` frame `base_link`. Layout dim labels:
+`observation` on `/tdsg/observation`, `command` on `/tdsg/command`.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+# Re-exported: the fast CDR encoders of these contents (tdsg_ros.bag.cdr).
+from tdsg_ros.bag.cdr import encode_cdr, encode_cdr_generic, has_fast_encoder
+
+OBSERVATION_LABEL = "observation"  # layout dim label of /tdsg/observation
+COMMAND_LABEL = "command"  # layout dim label of /tdsg/command
+ODOM_FRAME = "odom"
+BASE_FRAME = "base_link"
+MAP_FRAME = "map"
+
+Content = dict[str, Any]
+
+
+@dataclass(frozen=True)
+class TopicSpec:
+    """One topic of a bag: name, type and the QoS its publisher offers (recorded in metadata.yaml)."""
+
+    name: str  # topic name, e.g. "/odom"
+    msgtype: str  # ROS 2 type name, e.g. "nav_msgs/msg/Odometry"
+    reliability: str = "reliable"  # "reliable" or "best_effort" (or "system_default", "unknown", ...)
+    durability: str = "volatile"  # "volatile" or "transient_local" (or "system_default", "unknown", ...)
+    depth: int = 10  # keep-last history depth (0 when read from the graph: discovery does not carry it)
+    history: str = "keep_last"  # "keep_last" or "keep_all" (or "unknown" when read from the graph)
+
+    @classmethod
+    def from_qos(cls, name: str, msgtype: str, profile: Any) -> TopicSpec:
+        """From an rclpy `QoSProfile` (e.g. a publisher's offered profile from the graph).
+
+        Duck-typed (reads `.reliability.name` etc.), so this module needs no rclpy import.
+        """
+
+        def policy(value: Any) -> str:
+            return getattr(value, "name", str(value)).lower()
+
+        # Kept as reported: DDS discovery carries no history depth, so profiles read from the
+        # graph say depth 0 (history often "unknown"), and rosbag2 Jazzy records exactly that.
+        return cls(
+            name=name,
+            msgtype=msgtype,
+            reliability=policy(profile.reliability),
+            durability=policy(profile.durability),
+            depth=int(profile.depth),
+            history=policy(profile.history),
+        )
+
+
+# The contract of DESIGN §3 in rclpy-free form; mirrors tdsg_ros/nodes/qos.py (a test checks they agree).
+TOPICS: dict[str, TopicSpec] = {
+    spec.name: spec
+    for spec in (
+        TopicSpec("/clock", "rosgraph_msgs/msg/Clock"),
+        TopicSpec("/tdsg/observation", "std_msgs/msg/Float64MultiArray"),
+        TopicSpec("/odom", "nav_msgs/msg/Odometry"),
+        TopicSpec("/joint_states", "sensor_msgs/msg/JointState"),
+        TopicSpec("/goal_pose", "geometry_msgs/msg/PoseStamped"),
+        TopicSpec("/tdsg/goal", "std_msgs/msg/Float64MultiArray", durability="transient_local", depth=1),
+        TopicSpec("/tdsg/subgoal", "std_msgs/msg/Float32MultiArray"),
+        TopicSpec("/tdsg/command", "std_msgs/msg/Float64MultiArray"),
+        TopicSpec(
+            "/tdsg/markers", "visualization_msgs/msg/MarkerArray", durability="transient_local", depth=1
+        ),
+        TopicSpec("/tdsg/episode", "std_msgs/msg/UInt32", durability="transient_local", depth=1),
+        TopicSpec("/tdsg/success", "std_msgs/msg/Bool"),
+    )
+}
+
+
+# -- builders --------------------------------------------------------------------------------------
+def stamp(t_ns: int) -> Content:
+    """builtin_interfaces/Time of `t_ns` nanoseconds."""
+    t_ns = int(t_ns)
+    return {"sec": t_ns // 1_000_000_000, "nanosec": t_ns % 1_000_000_000}
+
+
+def header(t_ns: int, frame_id: str) -> Content:
+    return {"stamp": stamp(t_ns), "frame_id": frame_id}
+
+
+def clock(t_ns: int) -> Content:
+    """rosgraph_msgs/Clock."""
+    return {"clock": stamp(t_ns)}
+
+
+def multi_array(values: np.ndarray, label: str, dtype: type = np.float64) -> Content:
+    """std_msgs/Float64MultiArray (or Float32 with dtype=np.float32): one dim named `label`."""
+    data = np.ascontiguousarray(values, dtype=dtype).ravel()
+    n = int(data.size)
+    return {"layout": {"dim": [{"label": label, "size": n, "stride": n}], "data_offset": 0}, "data": data}
+
+
+def observation(obs: np.ndarray) -> Content:
+    """/tdsg/observation: the flat float64 observation."""
+    return multi_array(obs, OBSERVATION_LABEL)
+
+
+def command(action: np.ndarray) -> Content:
+    """/tdsg/command: the action, ros2_control forward-command shape."""
+    return multi_array(action, COMMAND_LABEL)
+
+
+def _xyz(v: np.ndarray) -> Content:
+    return {"x": float(v[0]), "y": float(v[1]), "z": float(v[2])}
+
+
+def odometry(
+    t_ns: int, position: np.ndarray, quat_xyzw: np.ndarray, linear: np.ndarray, angular: np.ndarray
+) -> Content:
+    """nav_msgs/Odometry: pose in `odom`, twist in `base_link`, zero covariances."""
+    q = quat_xyzw
+    return {
+        "header": header(t_ns, ODOM_FRAME),
+        "child_frame_id": BASE_FRAME,
+        "pose": {
+            "pose": {
+                "position": _xyz(position),
+                "orientation": {"x": float(q[0]), "y": float(q[1]), "z": float(q[2]), "w": float(q[3])},
+            },
+            "covariance": np.zeros(36),
+        },
+        "twist": {"twist": {"linear": _xyz(linear), "angular": _xyz(angular)}, "covariance": np.zeros(36)},
+    }
+
+
+def joint_states(t_ns: int, names: list[str], positions: np.ndarray, velocities: np.ndarray) -> Content:
+    """sensor_msgs/JointState (no efforts)."""
+    return {
+        "header": header(t_ns, BASE_FRAME),
+        "name": list(names),
+        "position": np.asarray(positions, dtype=np.float64),
+        "velocity": np.asarray(velocities, dtype=np.float64),
+        "effort": np.zeros(0),
+    }
+
+
+def goal_pose(t_ns: int, xy: np.ndarray) -> Content:
+    """geometry_msgs/PoseStamped in `map` at (x, y, 0), identity orientation (RViz "2D Goal Pose")."""
+    return {
+        "header": header(t_ns, MAP_FRAME),
+        "pose": {
+            "position": {"x": float(xy[0]), "y": float(xy[1]), "z": 0.0},
+            "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0},
+        },
+    }
+
+
+def episode(index: int) -> Content:
+    """std_msgs/UInt32: the episode index, published on every reset."""
+    return {"data": int(index)}
+
+
+def success(flag: bool) -> Content:
+    """std_msgs/Bool."""
+    return {"data": bool(flag)}
+
+
+def state_messages(env: Any, t_ns: int) -> list[tuple[str, Content]]:
+    """Everything the sim bridge publishes about the body after each step, in publishing order.
+
+    `env` is a `tdsg_learning.envs.MazeEnv`. /joint_states only for legged bodies.
+    """
+    pos, quat = env.body_pose()
+    lin, ang = env.body_twist()
+    out = [
+        ("/clock", clock(t_ns)),
+        ("/tdsg/observation", observation(env.observation)),
+        ("/odom", odometry(t_ns, pos, quat, lin, ang)),
+    ]
+    names, jpos, jvel = env.joint_state()
+    if names:
+        out.append(("/joint_states", joint_states(t_ns, names, jpos, jvel)))
+    return out
+
+
+# -- content -> message objects --------------------------------------------------------------------
+def _compile(
+    msgtype: str, cls_of: Callable[[str], type], fielddefs: dict, lists: bool, cache: dict
+) -> Callable[[Content], Any]:
+    """A function content -> message object of `msgtype`, recursing into nested message fields.
+
+    Compiled once per type (the collector builds ~5 messages per step, so per-call
+    introspection of the type tree would dominate). `lists`: pass numeric sequences as
+    Python lists (rclpy's setters reject numpy float32 items).
+    """
+    key = (msgtype, id(cls_of), lists)
+    if key in cache:
+        return cache[key]
+    cls = cls_of(msgtype)
+    plan: list[tuple[str, int, Callable | None]] = []
+    for name, (node, spec) in fielddefs[msgtype][1]:
+        if node == 2:  # nested message
+            plan.append((name, 1, _compile(spec, cls_of, fielddefs, lists, cache)))
+        elif node == 4 and spec[0][0] == 2:  # sequence of messages
+            plan.append((name, 2, _compile(spec[0][1], cls_of, fielddefs, lists, cache)))
+        elif node == 4 and lists:
+            plan.append((name, 3, None))
+        else:
+            plan.append((name, 0, None))
+
+    def build(content: Content) -> Any:
+        kwargs = {}
+        try:
+            for name, kind, sub in plan:
+                value = content[name]
+                if kind == 1:
+                    value = sub(value)
+                elif kind == 2:
+                    value = [sub(v) for v in value]
+                elif kind == 3 and isinstance(value, np.ndarray):
+                    value = value.tolist()
+                kwargs[name] = value
+        except KeyError as exc:
+            raise KeyError(f"{msgtype}: content has no field {exc.args[0]!r}") from None
+        return cls(**kwargs)
+
+    cache[key] = build
+    return build
+
+
+_CACHE: dict = {}
+
+
+def to_rosbags(typestore: Any, msgtype: str, content: Content) -> Any:
+    """A rosbags message object of `msgtype` (from a rosbags typestore) with this content."""
+    cls_of = typestore.types.__getitem__
+    key = (msgtype, id(typestore))
+    build = _CACHE.get(key)
+    if build is None:
+        build = _CACHE[key] = _compile(msgtype, cls_of, typestore.fielddefs, False, {})
+    return build(content)
+
+
+_JAZZY_FIELDDEFS: dict | None = None
+
+
+def rclpy_class(msgtype: str) -> type:
+    """The generated rclpy message class of 'pkg/msg/Name'."""
+    pkg, _, name = msgtype.split("/")
+    return getattr(importlib.import_module(f"{pkg}.msg"), name)
+
+
+def to_rclpy(msgtype: str, content: Content) -> Any:
+    """An rclpy message of `msgtype` with this content (needs the ROS message packages)."""
+    global _JAZZY_FIELDDEFS
+    key = (msgtype, "rclpy")
+    build = _CACHE.get(key)
+    if build is None:
+        if _JAZZY_FIELDDEFS is None:
+            from rosbags.typesys import Stores, get_typestore
+
+            _JAZZY_FIELDDEFS = get_typestore(Stores.ROS2_JAZZY).fielddefs
+        build = _CACHE[key] = _compile(msgtype, rclpy_class, _JAZZY_FIELDDEFS, True, {})
+    return build(content)
+
+
+__all__ = [
+    "TOPICS", "Content", "TopicSpec", "clock", "command", "encode_cdr", "encode_cdr_generic", "episode",
+    "goal_pose", "has_fast_encoder", "joint_states", "multi_array", "observation", "odometry", "rclpy_class",
+    "state_messages", "success", "to_rclpy", "to_rosbags",
+]  # fmt: skip

@@ -1,0 +1,151 @@
+"""What every tdsg node shares: parameter declaration, policy loading, latency stats, `main()`.
+
+Kept apart from the nodes so each node module stays a small `Node` subclass in
+the style of the ros2/examples Jazzy nodes.
+"""
+
+from __future__ import annotations
+
+import signal
+import sys
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import rclpy
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+
+
+class StartupError(RuntimeError):
+    """A node cannot start (bad parameter, missing run directory, unknown env); exits non-zero."""
+
+
+def declare(node: Node, name: str, default: Any, description: str, read_only: bool = False) -> Any:
+    """Declare one parameter with a descriptor and return its value."""
+    node.declare_parameter(name, default, ParameterDescriptor(description=description, read_only=read_only))
+    return node.get_parameter(name).value
+
+
+def load_policy(run: str, node_name: str):
+    """`tdsg_learning.training.policy.load(run)` with errors that name the `run` parameter."""
+    from pathlib import Path
+
+    if not run:
+        raise StartupError(f"{node_name}: parameter 'run' is required (a run directory from `tdsg train`)")
+    path = Path(run).expanduser()
+    if not path.is_dir():
+        raise StartupError(f"{node_name}: parameter 'run' = {run!r}: no such run directory")
+    import torch
+
+    # One observation per call: intra-op threads only add wake-up latency (and on a busy
+    # machine their spin-waits slow the whole loop down ~10x).
+    torch.set_num_threads(1)
+    from tdsg_learning.training import policy as policy_api
+
+    try:
+        return policy_api.load(path)
+    except Exception as exc:  # corrupt config, missing weights, unknown method
+        raise StartupError(f"{node_name}: parameter 'run' = {run!r}: cannot load the run: {exc}") from exc
+
+
+class LatencyStats:
+    """Per-callback compute time, kept in a bounded ring so a long run does not grow memory."""
+
+    def __init__(self, capacity: int = 200_000) -> None:
+        self._buf = np.zeros(capacity)
+        self._n = 0
+
+    def add(self, seconds: float) -> None:
+        self._buf[self._n % self._buf.size] = seconds
+        self._n += 1
+
+    @property
+    def count(self) -> int:
+        return self._n
+
+    def summary(self) -> dict[str, float]:
+        """p50/p99/max in milliseconds over the retained samples (empty when none)."""
+        if self._n == 0:
+            return {}
+        vals = self._buf[: min(self._n, self._buf.size)] * 1e3
+        return {
+            "n": float(self._n),
+            "p50_ms": float(np.percentile(vals, 50)),
+            "p99_ms": float(np.percentile(vals, 99)),
+            "max_ms": float(vals.max()),
+        }
+
+    def line(self, name: str) -> str:
+        """One machine-readable line for benchmarks/ros_loop.py: `LATENCY <name> n=.. p50_ms=.. ...`."""
+        s = self.summary()
+        return f"LATENCY {name} " + " ".join(f"{k}={v:.4f}" for k, v in s.items())
+
+
+class Timer:
+    """Context manager adding the elapsed perf_counter time to a LatencyStats."""
+
+    def __init__(self, stats: LatencyStats) -> None:
+        self._stats = stats
+        self._t0 = 0.0
+
+    def __enter__(self) -> Timer:
+        self._t0 = time.perf_counter()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stats.add(time.perf_counter() - self._t0)
+
+
+def make_executor(kind: str = "single"):
+    """The executor a node spins in.
+
+    `single` (SingleThreadedExecutor) is the default: it idles at ~0% CPU and stops on
+    SIGINT/SIGTERM. `events` (rclpy.experimental.EventsExecutor) has lower per-message latency,
+    but in these Jazzy wheels its spin() burns ~20% of a core while idle and does not return
+    when a signal shuts the context down, so it is only offered for in-process benchmarks.
+    """
+    if kind == "events":
+        from rclpy.experimental import EventsExecutor
+
+        return EventsExecutor()
+    if kind != "single":
+        raise ValueError(f"executor must be 'single' or 'events', got {kind!r}")
+    from rclpy.executors import SingleThreadedExecutor
+
+    return SingleThreadedExecutor()
+
+
+def run_node(factory: Callable[[], Node], name: str, args: list[str] | None = None) -> int:
+    """Init rclpy, build the node, spin until SIGINT/SIGTERM, shut down; 0 on a clean stop."""
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        # A shell without job control starts `node &` with SIGINT ignored; a node must still
+        # stop on Ctrl-C / `kill -INT` like `ros2 run` does.
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = factory()
+    except StartupError as exc:
+        print(str(exc), file=sys.stderr, flush=True)
+        rclpy.try_shutdown()
+        return 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        rclpy.try_shutdown()
+        return 0
+    executor = make_executor()
+    executor.add_node(node)
+    try:
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        finish = getattr(node, "on_shutdown", None)
+        if finish is not None:
+            finish()
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0

@@ -1,0 +1,194 @@
+"""Low-level controller node: (observation, subgoal direction) -> /tdsg/command.
+
+All math is the run's `Policy.act(obs, cond)`; the node only pairs messages,
+validates them and keeps the command stream alive:
+
+- `sync: true` (lockstep; default): the planner answers every observation with
+  exactly one subgoal message (empty when it has none), so the k-th subgoal
+  belongs to the k-th observation. One command per pair: deterministic, no
+  lag. If the planner does not answer within `subgoal_timeout` seconds (wall
+  time) the observation gets a zero command, and its late answer is dropped.
+- `sync: false` (real time): every observation gets a command from the latest
+  subgoal if it is younger than `subgoal_timeout`, else a zero command.
+
+Bad input (observation or subgoal of the wrong length, NaN, an empty
+subgoal) gives a zero command and a throttled warning; the node keeps running.
+"""
+
+from __future__ import annotations
+
+import collections
+import sys
+import time
+
+import numpy as np
+from rclpy.node import Node
+from std_msgs.msg import Float32MultiArray, Float64MultiArray
+
+from tdsg_ros.nodes import qos
+from tdsg_ros.nodes.common import LatencyStats, Timer, declare, load_policy, run_node
+from tdsg_ros.nodes.conversions import COMMAND_LABEL, from_array, to_float64_array
+
+WARN_PERIOD_S = 2.0  # throttle of repeated warnings
+
+
+class Controller(Node):
+    """Publishes `Policy.act(observation, subgoal)` on /tdsg/command."""
+
+    def __init__(self, policy=None, **kwargs) -> None:
+        super().__init__("controller", **kwargs)
+        run = declare(
+            self, "run", "", "run directory (from `tdsg train`) whose low-level policy acts", read_only=True
+        )
+        self.sync = bool(
+            declare(
+                self,
+                "sync",
+                True,
+                "pair the k-th subgoal with the k-th observation (lockstep); false: "
+                "use the latest fresh subgoal (real time)",
+                read_only=True,
+            )
+        )
+        self.subgoal_timeout = float(
+            declare(
+                self,
+                "subgoal_timeout",
+                0.5,
+                "seconds (wall time) after which a subgoal is stale and a zero command is sent",
+            )
+        )
+        self.report_latency = bool(
+            declare(self, "report_latency", False, "print per-step compute latency percentiles on shutdown")
+        )
+        self.policy = policy if policy is not None else load_policy(run, "controller")
+        self.obs_dim = int(self.policy.obs_dim)
+        self.cond_dim = int(self.policy.cond_dim)
+        self.zero = np.zeros(int(self.policy.act_dim))
+        self.latency = LatencyStats()
+        self.commands_sent = 0
+        self.zero_commands = 0
+
+        # sync mode: observations waiting for their subgoal, and subgoals that came first.
+        self._obs_seen = 0
+        self._sub_seen = 0
+        self._pending: collections.deque[tuple[int, np.ndarray | None, float]] = collections.deque()
+        self._early: dict[int, np.ndarray | None] = {}
+        # real-time mode: the latest subgoal and when it arrived.
+        self._latest: np.ndarray | None = None
+        self._latest_t = -np.inf
+
+        self.pub = self.create_publisher(Float64MultiArray, "/tdsg/command", qos.COMMAND)
+        self.create_subscription(
+            Float64MultiArray, "/tdsg/observation", self._on_observation, qos.OBSERVATION
+        )
+        self.create_subscription(Float32MultiArray, "/tdsg/subgoal", self._on_subgoal, qos.SUBGOAL)
+        if self.sync:
+            self.create_timer(max(self.subgoal_timeout / 4, 0.005), self._watchdog)
+        self.get_logger().info(
+            f"controller: {self.policy.method} run, obs_dim {self.obs_dim}, cond_dim {self.cond_dim}, "
+            f"{'sync' if self.sync else 'latest-subgoal'} pairing"
+        )
+
+    # -- helpers ---------------------------------------------------------------------------------
+    def _decode_subgoal(self, msg: Float32MultiArray) -> np.ndarray | None:
+        if len(msg.data) == 0:
+            self.get_logger().warn(
+                "planner sent no subgoal (no goal or bad observation): zero command",
+                throttle_duration_sec=WARN_PERIOD_S,
+            )
+            return None
+        dec = from_array(msg, self.cond_dim, "/tdsg/subgoal")
+        if dec.value is None:
+            self.get_logger().warn(f"{dec.error}: zero command", throttle_duration_sec=WARN_PERIOD_S)
+        return dec.value
+
+    def _decode_observation(self, msg: Float64MultiArray) -> np.ndarray | None:
+        dec = from_array(msg, self.obs_dim, "/tdsg/observation")
+        if dec.value is None:
+            self.get_logger().warn(
+                f"{dec.error} (run trained on {self.policy.observation_fields}): zero command",
+                throttle_duration_sec=WARN_PERIOD_S,
+            )
+        return dec.value
+
+    def _command(self, obs: np.ndarray | None, cond: np.ndarray | None) -> None:
+        action = self.zero
+        if obs is not None and cond is not None:
+            try:
+                action = np.asarray(self.policy.act(obs, cond), dtype=np.float64).reshape(self.zero.shape)
+                if not np.all(np.isfinite(action)):
+                    raise ValueError(f"policy returned a non-finite action {action}")
+            except Exception as exc:  # a broken run must not take the command stream down
+                self.get_logger().error(
+                    f"low-level policy failed: {exc}: zero command", throttle_duration_sec=WARN_PERIOD_S
+                )
+                action = self.zero
+        if action is self.zero:
+            self.zero_commands += 1
+        self.pub.publish(to_float64_array(action, COMMAND_LABEL))
+        self.commands_sent += 1
+
+    # -- callbacks -------------------------------------------------------------------------------
+    def _on_observation(self, msg: Float64MultiArray) -> None:
+        with Timer(self.latency):
+            obs = self._decode_observation(msg)
+            if not self.sync:
+                fresh = time.monotonic() - self._latest_t <= self.subgoal_timeout
+                if obs is not None and not fresh:
+                    self.get_logger().warn(
+                        f"subgoal older than subgoal_timeout={self.subgoal_timeout}s: zero command",
+                        throttle_duration_sec=WARN_PERIOD_S,
+                    )
+                self._command(obs, self._latest if fresh else None)
+                return
+            k = self._obs_seen
+            self._obs_seen += 1
+            if k in self._early:
+                self._command(obs, self._early.pop(k))
+            else:
+                self._pending.append((k, obs, time.monotonic()))
+
+    def _on_subgoal(self, msg: Float32MultiArray) -> None:
+        with Timer(self.latency):
+            cond = self._decode_subgoal(msg)
+            if not self.sync:
+                self._latest, self._latest_t = cond, time.monotonic()
+                return
+            k = self._sub_seen
+            self._sub_seen += 1
+            while self._pending and self._pending[0][0] < k:
+                self._pending.popleft()  # already answered by the watchdog
+            if self._pending and self._pending[0][0] == k:
+                _, obs, _ = self._pending.popleft()
+                self._command(obs, cond)
+            elif k >= self._obs_seen:
+                self._early[k] = cond  # the planner was faster than our copy of the observation
+            # else: the watchdog already answered observation k; its late subgoal is dropped.
+
+    def _watchdog(self) -> None:
+        now = time.monotonic()
+        while self._pending and now - self._pending[0][2] > self.subgoal_timeout:
+            k, obs, _ = self._pending.popleft()
+            self.get_logger().warn(
+                f"no subgoal for observation {k} within subgoal_timeout="
+                f"{self.subgoal_timeout}s: zero command",
+                throttle_duration_sec=WARN_PERIOD_S,
+            )
+            self._command(obs, None)
+        # Early subgoals whose observation was lost cannot be paired; keep the dict bounded.
+        if len(self._early) > 100:
+            for key in sorted(self._early)[:-100]:
+                del self._early[key]
+
+    def on_shutdown(self) -> None:
+        if self.report_latency:
+            print(self.latency.line("controller"), flush=True)
+
+
+def main(args: list[str] | None = None) -> int:
+    return run_node(Controller, "controller", args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,212 @@
+"""Subgoal planner node: observation + current goal -> /tdsg/subgoal (and RViz markers).
+
+All math is the run's `Policy.subgoal(obs, goal)` (TDSG: the unit direction in
+TD space of Eq. 12/18; flat methods: the goal itself). The goal comes from
+`/goal_pose` (x, y converted to a goal observation with the env's own
+`goal_observation()`), or as a full goal observation on `/tdsg/goal` (the sim
+bridge publishes it on every reset). The latest of the two wins.
+
+The planner answers every observation with exactly one subgoal message; when
+it has no subgoal (bad observation, no goal yet, policy failure) the message
+is empty, so the controller can pair answers with observations in lockstep.
+
+Markers: the run's anchors once (latched), and each `marker_every` steps the
+observation-space point that stands for the current subgoal.
+"""
+
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+from geometry_msgs.msg import Point, PoseStamped
+from rclpy.node import Node
+from std_msgs.msg import Float32MultiArray, Float64MultiArray
+from visualization_msgs.msg import Marker, MarkerArray
+
+from tdsg_ros.nodes import qos
+from tdsg_ros.nodes.common import LatencyStats, StartupError, Timer, declare, load_policy, run_node
+from tdsg_ros.nodes.conversions import SUBGOAL_LABEL, from_array, pose_xy, to_float32_array
+
+WARN_PERIOD_S = 2.0  # throttle of repeated warnings
+EMPTY = np.zeros(0, dtype=np.float32)
+
+
+def _marker(ns: str, mtype: int, frame: str, scale: float, rgba: tuple[float, float, float, float]) -> Marker:
+    m = Marker()
+    m.header.frame_id = frame
+    m.ns = ns
+    m.id = 0
+    m.type = mtype
+    m.action = Marker.ADD
+    m.pose.orientation.w = 1.0
+    m.scale.x = m.scale.y = m.scale.z = scale
+    m.color.r, m.color.g, m.color.b, m.color.a = rgba
+    return m
+
+
+class Planner(Node):
+    """Publishes `Policy.subgoal(observation, goal)` on /tdsg/subgoal."""
+
+    def __init__(self, policy=None, **kwargs) -> None:
+        super().__init__("planner", **kwargs)
+        run = declare(
+            self, "run", "", "run directory (from `tdsg train`) whose high-level policy plans", read_only=True
+        )
+        env_name = declare(
+            self,
+            "env",
+            "",
+            "maze env for /goal_pose conversion and checks (default: the env the run was trained on)",
+            read_only=True,
+        )
+        self.frame_id = declare(self, "frame_id", "map", "frame of the markers (the maze world frame)")
+        self.markers = bool(declare(self, "markers", True, "publish RViz markers on /tdsg/markers"))
+        self.marker_every = int(declare(self, "marker_every", 1, "publish the subgoal marker every N steps"))
+        self.report_latency = bool(
+            declare(self, "report_latency", False, "print per-step compute latency percentiles on shutdown")
+        )
+        self.policy = policy if policy is not None else load_policy(run, "planner")
+        self.env = self._make_env(env_name or self.policy.env_name)
+        self.obs_dim = int(self.policy.obs_dim)
+        self.cond_dim = int(self.policy.cond_dim)
+        self.goal: np.ndarray | None = None
+        self.latency = LatencyStats()
+        self.steps = 0
+        self.empty_answers = 0
+
+        self.pub = self.create_publisher(Float32MultiArray, "/tdsg/subgoal", qos.SUBGOAL)
+        # Two latched publishers on one topic: anchors once, the current subgoal each step, so a
+        # late RViz gets both and the per-step message stays small.
+        self.anchor_pub = self.create_publisher(MarkerArray, "/tdsg/markers", qos.MARKERS)
+        self.subgoal_marker_pub = self.create_publisher(MarkerArray, "/tdsg/markers", qos.MARKERS)
+        self.create_subscription(PoseStamped, "/goal_pose", self._on_goal_pose, qos.GOAL_POSE)
+        self.create_subscription(Float64MultiArray, "/tdsg/goal", self._on_goal, qos.GOAL)
+        # Created after the goal subscriptions on purpose: when a reset's goal and first observation
+        # are both waiting, the executor takes ready subscriptions in creation order, so the new
+        # goal is in place before the observation it belongs to is planned for.
+        self.create_subscription(
+            Float64MultiArray, "/tdsg/observation", self._on_observation, qos.OBSERVATION
+        )
+        self._subgoal_marker = _marker("subgoal", Marker.SPHERE, self.frame_id, 0.3, (1.0, 0.3, 0.1, 1.0))
+        if self.markers:
+            self._publish_anchors()
+        anchors = self.policy.anchor_observations
+        self.get_logger().info(
+            f"planner: {self.policy.method} run for {self.policy.env_name}, cond_dim {self.cond_dim}, "
+            f"{0 if anchors is None else len(anchors)} anchors"
+        )
+
+    def _make_env(self, name: str):
+        from tdsg_learning import envs
+
+        try:
+            env = envs.make(name)
+        except ValueError as exc:
+            raise StartupError(f"planner: parameter 'env' = {name!r}: {exc}") from exc
+        fields = list(self.policy.observation_fields)
+        if fields != list(env.observation_fields):
+            raise StartupError(
+                f"planner: parameter 'run' was trained on observation fields {fields}, but env "
+                f"{name!r} observes {env.observation_fields}"
+            )
+        env.reset(seed=0)  # goal_observation() needs a built episode
+        return env
+
+    def _publish_anchors(self) -> None:
+        anchors = self.policy.anchor_observations
+        if anchors is None or len(anchors) == 0:
+            return
+        m = _marker("anchors", Marker.SPHERE_LIST, self.frame_id, 0.15, (0.2, 0.6, 1.0, 0.8))
+        m.points = [Point(x=float(a[0]), y=float(a[1]), z=0.0) for a in np.asarray(anchors)]
+        m.header.stamp = self.get_clock().now().to_msg()
+        self.anchor_pub.publish(MarkerArray(markers=[m]))
+
+    # -- goals -----------------------------------------------------------------------------------
+    def _on_goal_pose(self, msg: PoseStamped) -> None:
+        dec = pose_xy(msg)
+        if dec.value is None:
+            self.get_logger().warn(f"/goal_pose rejected: {dec.error}", throttle_duration_sec=WARN_PERIOD_S)
+            return
+        maze = self.env.maze
+        cell = maze.xy_to_cell(*dec.value)
+        if not maze.is_free(cell):
+            self.get_logger().warn(
+                f"/goal_pose ({dec.value[0]:.2f}, {dec.value[1]:.2f}) is outside the free cells of "
+                f"{self.env.name} (cell {cell}); keeping the previous goal",
+                throttle_duration_sec=WARN_PERIOD_S,
+            )
+            return
+        self.env.set_goal_xy(dec.value)
+        self.goal = self.env.goal_observation()
+        self.get_logger().info(f"goal from /goal_pose: ({dec.value[0]:.2f}, {dec.value[1]:.2f})")
+
+    def _on_goal(self, msg: Float64MultiArray) -> None:
+        dec = from_array(msg, self.obs_dim, "/tdsg/goal")
+        if dec.value is None:
+            self.get_logger().warn(f"/tdsg/goal rejected: {dec.error}", throttle_duration_sec=WARN_PERIOD_S)
+            return
+        self.goal = dec.value
+
+    # -- per step --------------------------------------------------------------------------------
+    def _answer(self, cond: np.ndarray) -> None:
+        if cond.size == 0:
+            self.empty_answers += 1
+        self.pub.publish(to_float32_array(cond, SUBGOAL_LABEL))
+
+    def _on_observation(self, msg: Float64MultiArray) -> None:
+        with Timer(self.latency):
+            self.steps += 1
+            dec = from_array(msg, self.obs_dim, "/tdsg/observation")
+            if dec.value is None:
+                self.get_logger().warn(
+                    f"{dec.error} (run trained on {self.policy.observation_fields})",
+                    throttle_duration_sec=WARN_PERIOD_S,
+                )
+                self._answer(EMPTY)
+                return
+            if self.goal is None:
+                self.get_logger().warn(
+                    "no goal yet (publish /goal_pose or /tdsg/goal)", throttle_duration_sec=WARN_PERIOD_S
+                )
+                self._answer(EMPTY)
+                return
+            obs = dec.value
+            try:
+                cond = np.asarray(self.policy.subgoal(obs, self.goal), dtype=np.float64).ravel()
+                if cond.size != self.cond_dim or not np.all(np.isfinite(cond)):
+                    raise ValueError(f"policy returned {cond.size} values (expected {self.cond_dim}) or NaN")
+            except Exception as exc:  # a broken run must not take the loop down
+                self.get_logger().error(
+                    f"high-level policy failed: {exc}", throttle_duration_sec=WARN_PERIOD_S
+                )
+                self._answer(EMPTY)
+                return
+            self._answer(cond)
+            if self.markers and self.marker_every > 0 and self.steps % self.marker_every == 0:
+                self._publish_subgoal_marker(obs)
+
+    def _publish_subgoal_marker(self, obs: np.ndarray) -> None:
+        try:
+            point = self.policy.subgoal_observation(obs, self.goal)
+        except Exception as exc:
+            self.get_logger().warn(f"subgoal_observation failed: {exc}", throttle_duration_sec=WARN_PERIOD_S)
+            return
+        if point is None:
+            return
+        m = self._subgoal_marker
+        m.pose.position.x, m.pose.position.y = float(point[0]), float(point[1])
+        m.header.stamp = self.get_clock().now().to_msg()
+        self.subgoal_marker_pub.publish(MarkerArray(markers=[m]))
+
+    def on_shutdown(self) -> None:
+        if self.report_latency:
+            print(self.latency.line("planner"), flush=True)
+
+
+def main(args: list[str] | None = None) -> int:
+    return run_node(Planner, "planner", args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,287 @@
+"""Sim bridge node: one named MuJoCo maze env on the ROS graph.
+
+Publishes /clock (sim time), /tdsg/observation, /odom, /joint_states (legged
+bodies), /tdsg/episode (latched, on every reset), /tdsg/goal (latched full goal
+observation, on every reset and goal change) and /tdsg/success (after every
+step); consumes /tdsg/command and /goal_pose; serves /sim_bridge/reset.
+
+Modes (`mode` parameter):
+- `lockstep`: one physics step per received command, then the next state is
+  published. Deterministic (same seed and commands -> same trajectory as the
+  env in process) and as fast as the loop can go. No episode runs until the
+  first /sim_bridge/reset. An episode ends at the env's success signal or
+  after `max_steps` steps; later commands are ignored until the next reset.
+- `realtime`: a wall-clock timer steps the env at `rate_hz` with the last
+  command held; a command older than `command_timeout` is replaced by zero.
+  The episode starts at launch and the body keeps moving after success.
+
+Resets: `task_id` 0 draws a random free start and goal cell; 1..5 is the
+env's OGBench task. The reset seed is the `seed` parameter, which the bridge
+then advances by one, so a sequence of resets is reproducible from one value
+and a driver may also set `seed` (and `task_id`) before each reset.
+
+A bad command (wrong length, NaN) is logged (throttled) and replaced by zero.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+import numpy as np
+from geometry_msgs.msg import PoseStamped
+from nav_msgs.msg import Odometry
+from rcl_interfaces.msg import SetParametersResult
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Bool, Float64MultiArray, UInt32
+from std_srvs.srv import Trigger
+
+from tdsg_ros.bag import messages
+from tdsg_ros.nodes import qos
+from tdsg_ros.nodes.common import StartupError, declare, run_node
+from tdsg_ros.nodes.conversions import GOAL_LABEL, OBSERVATION_LABEL, from_array, pose_xy, to_float64_array
+
+WARN_PERIOD_S = 2.0  # throttle of repeated warnings
+MODES = ("lockstep", "realtime")
+
+
+class SimBridge(Node):
+    """Steps a `tdsg_learning.envs.MazeEnv` from /tdsg/command and publishes its state."""
+
+    def __init__(self, **kwargs) -> None:
+        super().__init__("sim_bridge", **kwargs)
+        env_name = declare(self, "env", "", "maze env to simulate, e.g. pointmaze-medium", read_only=True)
+        self.mode = declare(
+            self,
+            "mode",
+            "lockstep",
+            "lockstep (one step per command) or realtime (fixed-rate timer, sample-and-hold)",
+            read_only=True,
+        )
+        declare(self, "seed", 0, "reset seed of the next episode; advanced by one after each reset")
+        declare(self, "task_id", 0, "0: random start and goal cell; 1..5: the env's evaluation task")
+        max_steps = int(declare(self, "max_steps", 0, "steps per episode (0: the env's evaluation limit)"))
+        rate_hz = float(
+            declare(
+                self,
+                "rate_hz",
+                0.0,
+                "realtime step rate (0: 1/dt, i.e. sim time = wall time)",
+                read_only=True,
+            )
+        )
+        self.command_timeout = float(
+            declare(
+                self,
+                "command_timeout",
+                0.2,
+                "realtime: seconds after which the last command is replaced by zero",
+            )
+        )
+        if self.mode not in MODES:
+            raise StartupError(f"sim_bridge: parameter 'mode' = {self.mode!r}: expected one of {MODES}")
+        if not env_name:
+            raise StartupError("sim_bridge: parameter 'env' is required, e.g. -p env:=pointmaze-medium")
+        from tdsg_learning import envs
+        from tdsg_learning.envs import tasks
+
+        try:
+            self.env = envs.make(env_name)
+        except ValueError as exc:
+            raise StartupError(f"sim_bridge: parameter 'env' = {env_name!r}: {exc}") from exc
+        self.suite = {t.task_id: t for t in tasks.suite(env_name)}
+        self.max_steps = max_steps if max_steps > 0 else int(self.env.max_episode_steps)
+        self.add_on_set_parameters_callback(self._check_parameters)
+
+        self.episode = -1  # index of the current episode; -1 before the first reset
+        self._reset_offset = 0.0  # seconds added to the env's sim time: one dt per reset
+        self.steps = 0  # steps taken in the current episode
+        self.active = False  # lockstep: commands are stepped only while an episode runs
+        self.last_success = False
+        self.zero = np.zeros(self.env.act_dim)
+        self._command = self.zero
+        self._command_t = -np.inf
+
+        self.pub_clock = self.create_publisher(Clock, "/clock", qos.CLOCK)
+        self.pub_obs = self.create_publisher(Float64MultiArray, "/tdsg/observation", qos.OBSERVATION)
+        self.pub_odom = self.create_publisher(Odometry, "/odom", qos.ODOM)
+        self.pub_joints = (
+            self.create_publisher(JointState, "/joint_states", qos.JOINT_STATES)
+            if self.env.joint_state()[0]
+            else None
+        )
+        self.pub_episode = self.create_publisher(UInt32, "/tdsg/episode", qos.EPISODE)
+        self.pub_goal = self.create_publisher(Float64MultiArray, "/tdsg/goal", qos.GOAL)
+        self.pub_success = self.create_publisher(Bool, "/tdsg/success", qos.SUCCESS)
+        self._state_pubs = {
+            "/clock": self.pub_clock,
+            "/odom": self.pub_odom,
+            "/joint_states": self.pub_joints,
+        }
+        self.create_subscription(Float64MultiArray, "/tdsg/command", self._on_command, qos.COMMAND)
+        self.create_subscription(PoseStamped, "/goal_pose", self._on_goal_pose, qos.GOAL_POSE)
+        self.create_service(Trigger, "/sim_bridge/reset", self._on_reset)
+
+        if self.mode == "realtime":
+            self._reset()
+            period = 1.0 / rate_hz if rate_hz > 0 else self.env.dt
+            self.create_timer(period, self._on_tick)
+            self.get_logger().info(f"sim_bridge: {env_name} realtime at {1 / period:.1f} Hz")
+        else:
+            self.get_logger().info(f"sim_bridge: {env_name} lockstep; waiting for /sim_bridge/reset")
+
+    # -- parameters ------------------------------------------------------------------------------
+    def _check_parameters(self, params: list[Parameter]) -> SetParametersResult:
+        for p in params:
+            if p.name == "task_id" and p.value != 0 and p.value not in self.suite:
+                return SetParametersResult(
+                    successful=False,
+                    reason=f"task_id {p.value}: expected 0 (random) or one of {sorted(self.suite)}",
+                )
+            if p.name == "command_timeout":
+                self.command_timeout = float(p.value)
+        return SetParametersResult(successful=True)
+
+    # -- episodes --------------------------------------------------------------------------------
+    def _reset(self) -> str:
+        seed = int(self.get_parameter("seed").value)
+        task_id = int(self.get_parameter("task_id").value)
+        task = self.suite.get(task_id)
+        start = task.start_cell if task else None
+        goal = task.goal_cell if task else None
+        self.env.reset(start_cell=start, goal_cell=goal, seed=seed)
+        self.set_parameters([Parameter("seed", Parameter.Type.INTEGER, seed + 1)])
+        if self.episode >= 0:
+            # A reset takes one tick of sim time, so the new episode's first state is stamped
+            # after the previous episode's last one (the env's own clock does not move on reset).
+            self._reset_offset += self.env.dt
+        self.episode += 1
+        self.steps = 0
+        self.active = True
+        self.last_success = False
+        self._command, self._command_t = self.zero, -np.inf
+        self.pub_clock.publish(messages.to_rclpy("rosgraph_msgs/msg/Clock", messages.clock(self._now_ns())))
+        self.pub_episode.publish(UInt32(data=self.episode))
+        self._publish_goal()
+        self._publish_state(clock=False)
+        where = f"task {task_id} {tuple(start)}->{tuple(goal)}" if task else "random start and goal"
+        return f"episode {self.episode}: {where}, seed {seed}"
+
+    def _on_reset(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        try:
+            response.message = self._reset()
+            response.success = True
+            self.get_logger().info(response.message)
+        except Exception as exc:  # e.g. a task cell that is a wall in a modified map
+            response.success = False
+            response.message = f"reset failed: {exc}"
+            self.get_logger().error(response.message)
+        return response
+
+    def _publish_goal(self) -> None:
+        self.pub_goal.publish(to_float64_array(self.env.goal_observation(), GOAL_LABEL))
+
+    def _on_goal_pose(self, msg: PoseStamped) -> None:
+        dec = pose_xy(msg)
+        if dec.value is None:
+            self.get_logger().warn(f"/goal_pose rejected: {dec.error}", throttle_duration_sec=WARN_PERIOD_S)
+            return
+        cell = self.env.maze.xy_to_cell(*dec.value)
+        if not self.env.maze.is_free(cell):
+            self.get_logger().warn(
+                f"/goal_pose ({dec.value[0]:.2f}, {dec.value[1]:.2f}) is outside the free "
+                f"cells of {self.env.name} (cell {cell}); ignored",
+                throttle_duration_sec=WARN_PERIOD_S,
+            )
+            return
+        if self.episode < 0:
+            self.get_logger().warn(
+                "/goal_pose before the first /sim_bridge/reset; ignored", throttle_duration_sec=WARN_PERIOD_S
+            )
+            return
+        self.env.set_goal_xy(dec.value)
+        self._publish_goal()
+        self.get_logger().info(f"new goal ({dec.value[0]:.2f}, {dec.value[1]:.2f}) in episode {self.episode}")
+        if self.mode == "lockstep" and not self.active:
+            # The episode had ended: carry on from the current state toward the new goal.
+            self.steps, self.active, self.last_success = 0, True, False
+            self._publish_state()
+
+    # -- stepping --------------------------------------------------------------------------------
+    def _decode_command(self, msg: Float64MultiArray) -> np.ndarray:
+        dec = from_array(msg, self.env.act_dim, "/tdsg/command")
+        if dec.value is None:
+            self.get_logger().warn(
+                f"{dec.error}: stepping with a zero command", throttle_duration_sec=WARN_PERIOD_S
+            )
+            return self.zero
+        return dec.value
+
+    def _on_command(self, msg: Float64MultiArray) -> None:
+        action = self._decode_command(msg)
+        if self.mode == "realtime":
+            self._command, self._command_t = action, time.monotonic()
+            return
+        if not self.active:
+            return  # the answer to an episode's final observation, or a command before any reset
+        self._step(action)
+
+    def _on_tick(self) -> None:
+        if time.monotonic() - self._command_t > self.command_timeout:
+            if self._command_t > -np.inf:
+                self.get_logger().warn(
+                    f"no command for {self.command_timeout}s: holding zero",
+                    throttle_duration_sec=WARN_PERIOD_S,
+                )
+            self._command = self.zero
+        self._step(self._command)
+
+    def _step(self, action: np.ndarray) -> None:
+        result = self.env.step(action)
+        self.steps += 1
+        self.last_success = bool(result.success)
+        if self.mode == "lockstep" and (result.success or self.steps >= self.max_steps):
+            self.active = False
+        self._publish_state()
+        self.pub_success.publish(Bool(data=self.last_success))
+
+    def _now_ns(self) -> int:
+        """Sim time of the current state: the env's clock plus one tick per reset."""
+        return int(round((self.env.sim_time + self._reset_offset) * 1e9))
+
+    def _publish_state(self, clock: bool = True) -> None:
+        """The messages of `tdsg_ros.bag.messages.state_messages` (the collector's bag content).
+
+        /clock goes first, so a recorder stamping with sim time stamps the observation and the
+        command that answers it with this state's time; the observation next, through the fast
+        array conversion (same fields; a test checks it), as it starts the next loop iteration.
+        """
+        env = self.env
+        t_ns = self._now_ns()
+        msgs = dict(messages.state_messages(env, t_ns))
+        if clock:
+            self.pub_clock.publish(messages.to_rclpy("rosgraph_msgs/msg/Clock", msgs["/clock"]))
+        self.pub_obs.publish(to_float64_array(env.observation, OBSERVATION_LABEL))
+        for topic, content in msgs.items():
+            if topic in ("/tdsg/observation", "/clock"):
+                continue
+            pub = self._state_pubs.get(topic)
+            if pub is not None:
+                pub.publish(messages.to_rclpy(messages.TOPICS[topic].msgtype, content))
+
+
+def main(args: list[str] | None = None) -> int:
+    from tdsg_learning import envs
+
+    try:
+        envs.simulator_class("point")  # MuJoCo loads before the node shows on the graph
+    except KeyboardInterrupt:
+        return 0
+    return run_node(SimBridge, "sim_bridge", args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

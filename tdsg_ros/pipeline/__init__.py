@@ -1,0 +1,1 @@
+"""The end-to-end product pipeline: `tdsg demo` and its report."""

@@ -1,0 +1,231 @@
+"""The demo's report: `report.md` and a self-contained `report.html` built from the stage artifacts.
+
+Every number comes from a file a stage wrote (dataset, stages.json, eval.json,
+the closed-loop JSON); nothing here computes results of its own except
+counting the dataset's transitions and trajectories.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import os
+import platform
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tdsg_learning.util.atomic import atomic_write_text
+
+
+def _pct(x: float | None) -> str:
+    return "–" if x is None else f"{100 * x:.0f}%"
+
+
+def _ci(ci: list[float] | None) -> str:
+    return "–" if not ci else f"[{100 * ci[0]:.0f}, {100 * ci[1]:.0f}]"
+
+
+def dataset_summary(path: Path) -> dict[str, Any]:
+    with np.load(path, allow_pickle=False) as data:
+        terminals = data["terminals"]
+        return {
+            "transitions": int(terminals.shape[0]),
+            "trajectories": int(np.count_nonzero(terminals)),
+            "obs_dim": int(data["observations"].shape[1]),
+            "act_dim": int(data["actions"].shape[1]),
+        }
+
+
+def closed_loop_summary(ros_eval: dict[str, Any]) -> dict[str, Any]:
+    """`tdsg ros eval`'s JSON (per-episode rows) in the shape of `tdsg eval`'s summary."""
+    episodes = ros_eval["episodes"]
+    per_task: dict[str, Any] = {}
+    for row in episodes:
+        task = per_task.setdefault(
+            str(row["task_id"]),
+            {"start_cell": row["start_cell"], "goal_cell": row["goal_cell"], "episodes": 0, "successes": 0},
+        )
+        task["episodes"] += 1
+        task["successes"] += int(bool(row["success"]))
+    successes = sum(int(bool(r["success"])) for r in episodes)
+    return {
+        "episodes": len(episodes),
+        "successes": successes,
+        "success": successes / len(episodes) if episodes else 0.0,
+        "ci95": ros_eval.get("overall", {}).get("ci95"),
+        "per_task": per_task,
+        "steps_per_s": ros_eval.get("steps_per_s"),
+    }
+
+
+def _success_rows(offline: dict | None, closed: dict | None) -> list[str]:
+    rows = ["| task | start → goal | offline success (95% CI) | closed loop over DDS |", "|---|---|---|---|"]
+    tasks = sorted(
+        set((offline or {}).get("per_task", {})) | set((closed or {}).get("per_task", {})), key=int
+    )
+    for tid in tasks:
+        off = (offline or {}).get("per_task", {}).get(tid)
+        clo = (closed or {}).get("per_task", {}).get(tid)
+        ref = off or clo
+        route = f"{tuple(ref['start_cell'])} → {tuple(ref['goal_cell'])}"
+        off_txt = "–" if off is None else f"{off['successes']}/{off['episodes']} {_ci(off.get('ci95'))}"
+        clo_txt = "–" if clo is None else f"{clo['successes']}/{clo['episodes']}"
+        rows.append(f"| {tid} | {route} | {off_txt} | {clo_txt} |")
+    off_all = (
+        "–"
+        if offline is None
+        else (
+            f"{offline['successes']}/{offline['episodes']} = "
+            f"{_pct(offline['success'])} {_ci(offline.get('ci95'))}"
+        )
+    )
+    clo_all = (
+        "–" if closed is None else f"{closed['successes']}/{closed['episodes']} = {_pct(closed['success'])}"
+    )
+    rows.append(f"| **all** | | **{off_all}** | **{clo_all}** |")
+    return rows
+
+
+def build(out: Path, stages: dict, size_name: str, env: str) -> Path:
+    """Write `out/report.md` and `out/report.html`; returns the markdown path."""
+    from tdsg_learning.viz import plots
+
+    run = out / "run"
+    data = dataset_summary(out / "dataset.npz")
+    run_stages = json.loads((run / "stages.json").read_text()) if (run / "stages.json").exists() else {}
+    config = json.loads((run / "config.json").read_text())
+    offline = json.loads((run / "eval.json").read_text())
+    closed_path = out / "closed_loop.json"
+    closed = closed_loop_summary(json.loads(closed_path.read_text())) if closed_path.exists() else None
+    closed_data = dataset_summary(out / "closed_loop.npz") if (out / "closed_loop.npz").exists() else None
+    curves = plots.learning_curves(run, out / "learning_curves.png")
+
+    anchors = run_stages.get("anchors", {})  # the trainer's one-shot record: count, fraction, delta, ...
+    lines = [
+        f"# tdsg demo ({size_name}): {env}",
+        "",
+        f"Machine: {platform.node()} · {os.cpu_count()} CPU cores · {platform.machine()}"
+        f" · training preset `{config.get('preset')}`, method `{config.get('method')}`.",
+        "",
+        "## Dataset",
+        "",
+        f"Collected as a rosbag2/MCAP bag (`{out / 'bag'}`), converted to `{out / 'dataset.npz'}`:"
+        f" **{data['transitions']:,} transitions** in **{data['trajectories']} trajectories**,"
+        f" observation dim {data['obs_dim']}, action dim {data['act_dim']}.",
+        "",
+        "```",
+        (out / "bag_info.txt").read_text().rstrip() if (out / "bag_info.txt").exists() else "(no bag info)",
+        "```",
+        "",
+        "## Anchor states",
+        "",
+    ]
+    if anchors:
+        lines += [
+            f"**{anchors.get('count', '–')} anchors** = "
+            f"{100 * anchors.get('fraction', float('nan')):.3f}% of the "
+            f"dataset (paper: < 1%), δ = {anchors.get('delta', '–')}, max member-to-anchor TD distance "
+            f"{anchors.get('max_member_distance', float('nan')):.2f}.",
+            "",
+        ]
+    if offline.get("figure"):
+        lines += [f"![anchors and one rollout]({os.path.relpath(offline['figure'], out)})", ""]
+    lines += [
+        "## Learning curves",
+        "",
+        f"![learning curves]({os.path.relpath(curves, out)})",
+        "",
+        "## Success",
+        "",
+        f"Offline: `tdsg eval`, {offline['episodes_per_task']} episode(s) per task, deterministic policy, "
+        f"{offline.get('max_steps') or 1000}-step limit. Closed loop: `tdsg ros eval`, the sim bridge, "
+        "planner "
+        "and controller as separate processes over FastDDS (lockstep), every episode recorded to MCAP.",
+        "",
+    ]
+    lines += _success_rows(offline, closed)
+    lines += [""]
+    if closed is not None and closed.get("steps_per_s"):
+        lines += [
+            f"Closed-loop rate over DDS: {closed['steps_per_s']:.0f} steps/s (lockstep, three processes).",
+            "",
+        ]
+    if closed_data is not None:
+        lines += [
+            f"The closed-loop bag (`{out / 'closed_loop_bag'}`) converts back into "
+            f"`{out / 'closed_loop.npz'}`: {closed_data['transitions']:,} transitions in "
+            f"{closed_data['trajectories']} trajectories.",
+            "",
+        ]
+    videos = offline.get("videos", {})
+    if videos:
+        lines += ["## Rollouts", ""]
+        lines += [
+            f"Task {tid}: ![rollout task {tid}]({os.path.relpath(path, out)})"
+            for tid, path in sorted(videos.items(), key=lambda kv: int(kv[0]))
+        ]
+        lines += [""]
+    lines += [
+        "## Stage wall-clock times",
+        "",
+        "| stage | command | wall (s) | this run |",
+        "|---|---|---|---|",
+    ]
+    for name, rec in stages.items():
+        lines.append(
+            f"| {name} | `{rec['command']}` | {rec['wall_s']:.1f} | "
+            f"{'reused' if rec.get('reused') else 'ran'} |"
+        )
+    total = sum(rec["wall_s"] for rec in stages.values())
+    lines += [f"| **total** | | **{total:.1f}** | |", ""]
+    if run_stages:
+        lines += [
+            "Training stages (`run/stages.json`):",
+            "",
+            "| stage | wall (s) | steps/s |",
+            "|---|---|---|",
+        ]
+        pipeline_order = ["psi", "precompute_h", "subgoals", "vae", "anchors", "policies"]
+        ordered = sorted(run_stages, key=lambda n: pipeline_order.index(n) if n in pipeline_order else 99)
+        for name in ordered:
+            rec = run_stages[name]
+            sps = rec.get("steps_per_s")
+            lines.append(
+                f"| {name} | {rec.get('wall_s', float('nan')):.1f} | {'' if sps is None else f'{sps:.0f}'} |"
+            )
+        lines += [""]
+    markdown_text = "\n".join(lines)
+    md_path = out / "report.md"
+    atomic_write_text(md_path, markdown_text)
+    atomic_write_text(out / "report.html", _html(markdown_text, out))
+    return md_path
+
+
+def _html(markdown_text: str, base: Path) -> str:
+    """Markdown → one HTML file with the images inlined, so it opens anywhere."""
+    import re
+
+    import markdown
+
+    body = markdown.markdown(markdown_text, extensions=["tables", "fenced_code"])
+
+    def inline(match: re.Match) -> str:
+        src = match.group(1)
+        path = base / src
+        if not path.is_file():
+            return match.group(0)
+        mime = "image/gif" if path.suffix == ".gif" else "image/png"
+        return f'src="data:{mime};base64,{base64.b64encode(path.read_bytes()).decode()}"'
+
+    body = re.sub(r'src="([^"]+)"', inline, body)
+    style = (
+        "body{font-family:sans-serif;max-width:1100px;margin:2em auto;line-height:1.4}"
+        "table{border-collapse:collapse}td,th{border:1px solid #ccc;padding:3px 8px}"
+        "img{max-width:100%}pre{background:#f4f4f4;padding:8px;overflow-x:auto}"
+    )
+    return (
+        f"<!doctype html><html><head><meta charset='utf-8'><title>tdsg demo</title><style>{style}</style>"
+        f"</head><body>{body}</body></html>"
+    )

@@ -1,0 +1,318 @@
+"""Bringup without `launch`: the four tdsg nodes as separate processes (default) or in one executor.
+
+`launch` / `launch_ros` are not obtainable here (DESIGN §2); users with a full
+ROS install can use `launch/tdsg.launch.py` instead. This module starts each
+node as `python -m tdsg_ros.nodes.<node> --ros-args -p ...`, waits until the graph is
+wired (every subscription the lockstep loop needs has its publisher), kicks the
+first episode in lockstep mode, and stops everything with SIGINT (then
+SIGTERM, then SIGKILL for a process that hangs).
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any
+
+
+@dataclass
+class BringupConfig:
+    """What `tdsg ros up` / `tdsg ros eval` start."""
+
+    run: str  # run directory (planner and controller load its policy)
+    env: str  # maze env of the sim bridge, e.g. pointmaze-medium
+    mode: str = "lockstep"  # sim bridge mode: lockstep or realtime
+    seed: int = 0  # reset seed of the first episode (advanced by one per reset)
+    task_id: int = 0  # 0: random start and goal; 1..5: the env's evaluation task
+    max_steps: int = 0  # steps per episode (0: the env's evaluation limit)
+    record: str | None = None  # bag directory to record into (None: no recorder)
+    record_topics: list[str] | None = None  # topics to record (None: the recorder's default list)
+    params_file: str | None = None  # a ROS params YAML (config/tdsg.yaml) passed to every node
+    report_latency: bool = False  # planner/controller print latency percentiles on exit
+    log_dir: str | None = None  # where each node's stdout/stderr goes (None: inherit the terminal)
+    extra: dict[str, dict[str, Any]] = field(default_factory=dict)  # more -p params per node
+
+
+def _value(v: Any) -> str:
+    if isinstance(v, bool):
+        return str(v).lower()
+    if isinstance(v, list | tuple):
+        return "[" + ", ".join(f"'{x}'" for x in v) + "]"
+    return str(v)
+
+
+def node_params(cfg: BringupConfig) -> dict[str, dict[str, Any]]:
+    """The -p parameters of each node for this configuration."""
+    params: dict[str, dict[str, Any]] = {
+        "sim_bridge": {
+            "env": cfg.env,
+            "mode": cfg.mode,
+            "seed": cfg.seed,
+            "task_id": cfg.task_id,
+            "max_steps": cfg.max_steps,
+        },
+        "planner": {"run": cfg.run, "report_latency": cfg.report_latency},
+        "controller": {"run": cfg.run, "sync": cfg.mode == "lockstep", "report_latency": cfg.report_latency},
+    }
+    if cfg.record:
+        # Receive-time stamps (system time): in a lockstep loop receive order is causal order
+        # (observation k, its command k, observation k+1), which the converter pairs on. Sim-time
+        # stamps are not used: the bridge's /clock for step k+1 can reach the recorder before the
+        # command k that caused it, which would stamp that command one step late.
+        params["recorder"] = {"output": cfg.record, "use_sim_time": False}
+        if cfg.record_topics:
+            params["recorder"]["topics"] = list(cfg.record_topics)
+    for node, extra in cfg.extra.items():
+        params.setdefault(node, {}).update(extra)
+    return params
+
+
+def command_line(node: str, params: dict[str, Any], params_file: str | None = None) -> list[str]:
+    args = [sys.executable, "-m", f"tdsg_ros.nodes.{node}", "--ros-args"]
+    if params_file:
+        args += ["--params-file", params_file]
+    for k, v in params.items():
+        args += ["-p", f"{k}:={_value(v)}"]
+    return args
+
+
+@dataclass
+class NodeProcess:
+    """One started node."""
+
+    name: str  # node name (= module name)
+    proc: subprocess.Popen  # the process
+    log: IO[str] | None  # its log file, if any
+    log_path: Path | None  # where its output goes, for error messages
+
+
+def start(cfg: BringupConfig) -> list[NodeProcess]:
+    """Start every node of `cfg` as its own process (recorder first, so it misses nothing)."""
+    order = ["recorder", "sim_bridge", "planner", "controller"]
+    params = node_params(cfg)
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    env.setdefault("MUJOCO_GL", "egl")
+    out: list[NodeProcess] = []
+    for name in [n for n in order if n in params]:
+        log, path = None, None
+        if cfg.log_dir:
+            Path(cfg.log_dir).mkdir(parents=True, exist_ok=True)
+            path = Path(cfg.log_dir) / f"{name}.log"
+            log = open(path, "w")  # noqa: SIM115 - closed in stop()
+        proc = subprocess.Popen(
+            command_line(name, params[name], cfg.params_file),
+            env=env,
+            stdout=log,
+            stderr=subprocess.STDOUT if log else None,
+            text=True,
+        )
+        out.append(NodeProcess(name, proc, log, path))
+    return out
+
+
+def check_alive(nodes: Sequence[NodeProcess]) -> None:
+    """Raise naming the first node process that has exited (with the tail of its log)."""
+    for n in nodes:
+        rc = n.proc.poll()
+        if rc is not None:
+            tail = ""
+            if n.log_path and n.log_path.exists():
+                if n.log:
+                    n.log.flush()
+                tail = "\n" + "\n".join(n.log_path.read_text().splitlines()[-10:])
+            raise RuntimeError(f"node {n.name} exited with code {rc}{tail}")
+
+
+def stop(nodes: Sequence[NodeProcess], timeout: float = 15.0) -> dict[str, int]:
+    """SIGINT every node (controller first, recorder last, so it records the end), escalate if needed."""
+    codes: dict[str, int] = {}
+    for n in reversed(nodes):  # reverse start order: the recorder stops last
+        if n.proc.poll() is None:
+            n.proc.send_signal(signal.SIGINT)
+        for sig in (None, signal.SIGTERM, signal.SIGKILL):
+            if sig is not None and n.proc.poll() is None:
+                n.proc.send_signal(sig)
+            try:
+                n.proc.wait(timeout=timeout)
+                break
+            except subprocess.TimeoutExpired:
+                continue
+        codes[n.name] = n.proc.returncode
+        if n.log:
+            n.log.close()
+    return codes
+
+
+def graph_ready(node, record: bool) -> tuple[bool, str]:
+    """Is the lockstep loop wired? Returns (ready, what is still missing)."""
+    need = {
+        ("sub", "/tdsg/observation"): 3 if record else 2,  # planner, controller (+ recorder)
+        ("pub", "/tdsg/observation"): 1,
+        ("sub", "/tdsg/goal"): 1,
+        ("pub", "/tdsg/subgoal"): 1,
+        ("sub", "/tdsg/subgoal"): 1,
+        ("pub", "/tdsg/command"): 1,
+        ("sub", "/tdsg/command"): 2 if record else 1,
+    }
+    if record:
+        need[("sub", "/tdsg/episode")] = 1
+        need[("sub", "/tdsg/success")] = 0
+    for (kind, topic), n in need.items():
+        have = node.count_subscribers(topic) if kind == "sub" else node.count_publishers(topic)
+        if have < n:
+            return False, f"{topic}: {have} {'subscribers' if kind == 'sub' else 'publishers'} of {n}"
+    return True, ""
+
+
+def wait_ready(
+    node, executor, record: bool, nodes: Sequence[NodeProcess], timeout: float = 120.0, settle: float = 0.5
+) -> None:
+    """Spin `node` until the graph is wired and the reset service is up; raise naming what is missing."""
+    from std_srvs.srv import Trigger
+
+    client = node.create_client(Trigger, "/sim_bridge/reset")
+    deadline = time.monotonic() + timeout
+    missing = ""
+    while time.monotonic() < deadline:
+        check_alive(nodes)
+        ok, missing = graph_ready(node, record)
+        if ok and client.service_is_ready():
+            break
+        executor.spin_once(timeout_sec=0.1)
+    else:
+        raise TimeoutError(f"the tdsg graph was not wired after {timeout}s: {missing or '/sim_bridge/reset'}")
+    # Discovery is seen here; give every endpoint pair a moment to match before the first message.
+    end = time.monotonic() + settle
+    while time.monotonic() < end:
+        executor.spin_once(timeout_sec=0.05)
+    node.destroy_client(client)
+
+
+def call_reset(node, executor, timeout: float = 30.0) -> str:
+    """Call /sim_bridge/reset and return its message; raise if it fails."""
+    from std_srvs.srv import Trigger
+
+    client = node.create_client(Trigger, "/sim_bridge/reset")
+    try:
+        if not client.wait_for_service(timeout_sec=timeout):
+            raise TimeoutError("/sim_bridge/reset is not available")
+        future = client.call_async(Trigger.Request())
+        executor.spin_until_future_complete(future, timeout_sec=timeout)
+        if not future.done():
+            raise TimeoutError(f"/sim_bridge/reset did not answer within {timeout}s")
+        response = future.result()
+        if not response.success:
+            raise RuntimeError(f"/sim_bridge/reset failed: {response.message}")
+        return response.message
+    finally:
+        node.destroy_client(client)
+
+
+def up(cfg: BringupConfig, in_process: bool = False, until: Callable[[], bool] | None = None) -> int:
+    """`tdsg ros up`: start the nodes, kick the first episode (lockstep), run until Ctrl-C or `until()`."""
+    if in_process:
+        return up_in_process(cfg, until)
+    import rclpy
+    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+
+    nodes = start(cfg)
+    rclpy.init()
+    probe = rclpy.create_node("tdsg_bringup")
+    executor = SingleThreadedExecutor()
+    executor.add_node(probe)
+    rc = 0
+    try:
+        wait_ready(probe, executor, bool(cfg.record), nodes)
+        if cfg.mode == "lockstep":
+            print(f"tdsg ros up: {call_reset(probe, executor)}", flush=True)
+        print("tdsg ros up: running (Ctrl-C stops all nodes)", flush=True)
+        while until is None or not until():
+            check_alive(nodes)
+            executor.spin_once(timeout_sec=0.2)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except (RuntimeError, TimeoutError) as exc:
+        print(f"tdsg ros up: {exc}", file=sys.stderr, flush=True)
+        rc = 1
+    finally:
+        probe.destroy_node()
+        rclpy.try_shutdown()
+        codes = stop(nodes)
+        bad = {k: v for k, v in codes.items() if v != 0}
+        print(
+            f"tdsg ros up: stopped {', '.join(codes)}" + (f" (non-zero exits: {bad})" if bad else ""),
+            flush=True,
+        )
+        if cfg.record:
+            print(f"bag written to {cfg.record}", flush=True)
+        if bad and rc == 0:
+            rc = 1
+    return rc
+
+
+def up_in_process(cfg: BringupConfig, until: Callable[[], bool] | None = None) -> int:
+    """All four nodes in one process and one executor (no DDS hop saved, but one interpreter)."""
+    import rclpy
+    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+    from rclpy.parameter import Parameter
+
+    from tdsg_ros.nodes.controller import Controller
+    from tdsg_ros.nodes.planner import Planner
+    from tdsg_ros.nodes.sim_bridge import SimBridge
+
+    params = node_params(cfg)
+    rclpy.init()
+    executor = SingleThreadedExecutor()
+    built = []
+    rc = 0
+    try:
+
+        def overrides(name: str) -> list[Parameter]:
+            return [Parameter(k, value=v) for k, v in params[name].items() if name != "recorder"]
+
+        built.append(SimBridge(parameter_overrides=overrides("sim_bridge")))
+        from tdsg_ros.nodes.common import load_policy
+
+        policy = load_policy(cfg.run, "planner")  # one policy object serves both levels
+        built.append(Planner(policy=policy, parameter_overrides=overrides("planner")))
+        built.append(Controller(policy=policy, parameter_overrides=overrides("controller")))
+        if cfg.record:
+            from tdsg_ros.nodes.recorder import Recorder
+
+            sim_time = Parameter("use_sim_time", value=bool(params["recorder"]["use_sim_time"]))
+            built.append(
+                Recorder(output=cfg.record, topics=cfg.record_topics, parameter_overrides=[sim_time])
+            )
+        for n in built:
+            executor.add_node(n)
+        probe = rclpy.create_node("tdsg_bringup")
+        executor.add_node(probe)
+        built.append(probe)
+        wait_ready(probe, executor, bool(cfg.record), [])
+        if cfg.mode == "lockstep":
+            print(f"tdsg ros up: {call_reset(probe, executor)}", flush=True)
+        print("tdsg ros up: running in one process (Ctrl-C stops)", flush=True)
+        while until is None or not until():
+            executor.spin_once(timeout_sec=0.2)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except Exception as exc:
+        print(f"tdsg ros up: {exc}", file=sys.stderr, flush=True)
+        rc = 1
+    finally:
+        for n in reversed(built):
+            finish = getattr(n, "close", None) or getattr(n, "on_shutdown", None)
+            if finish is not None:
+                finish()
+            n.destroy_node()
+        executor.shutdown()
+        rclpy.try_shutdown()
+        if cfg.record:
+            print(f"bag written to {cfg.record}", flush=True)
+    return rc

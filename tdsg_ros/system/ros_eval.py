@@ -1,0 +1,186 @@
+"""Closed-loop evaluation over DDS: `tdsg ros eval --run RUN --env NAME --episodes K`.
+
+The same episodes as `tdsg eval` (`tdsg_learning.evaluation.evaluate.episode_specs`: the
+env's 5 tasks, K episodes each, episode k with reset seed `seed·100003 + k`),
+but run through the deployed graph: sim bridge (lockstep), planner and
+controller as separate processes, and a recorder writing every episode into
+one bag (episodes delimited by /tdsg/episode, which `tdsg bag convert` splits
+on). A driver node sets the bridge's `task_id`/`seed` parameters, calls
+/sim_bridge/reset, and counts /tdsg/success (one message per step) until
+success or the step limit.
+
+Output: `RUN/eval-ros.json` (per-episode results, per-task and overall success
+with 95% Wilson intervals, loop rate) unless told otherwise, written atomically.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+from tdsg_learning.util.atomic import write_json
+
+
+@dataclass
+class RosEvalConfig:
+    """One `tdsg ros eval` invocation."""
+
+    run: str  # run directory
+    env: str | None = None  # env name (default: the run's env)
+    episodes: int = 10  # episodes per task of the suite
+    seed: int = 0  # seed of the reset noise (same meaning as `tdsg eval --seed`)
+    max_steps: int | None = None  # step limit (default: the env's evaluation limit)
+    record: str | None = None  # bag directory (default: RUN/ros-eval-bag; "" disables recording)
+    out: str | None = None  # JSON path (default: RUN/eval-ros.json)
+    log_dir: str | None = None  # node logs (default: RUN/ros-eval-logs)
+    stall_timeout: float = 20.0  # seconds without a step before the loop is declared stalled
+    progress: bool = True  # tqdm bar over episodes
+    report_latency: bool = False  # planner/controller write latency percentiles into their logs
+    node_params: dict[str, dict[str, Any]] | None = None  # extra -p parameters per node (bench options)
+
+
+def evaluate(cfg: RosEvalConfig) -> dict[str, Any]:
+    """Run the evaluation; returns the summary that is also written to `out`."""
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.parameter import Parameter
+    from rclpy.parameter_client import AsyncParameterClient
+    from std_msgs.msg import Bool, Float64MultiArray
+    from tqdm import tqdm
+
+    from tdsg_learning.envs import tasks
+    from tdsg_learning.evaluation import evaluate as offline
+    from tdsg_ros.nodes import qos
+    from tdsg_ros.system import bringup
+
+    run = Path(cfg.run)
+    config = json.loads((run / "config.json").read_text()) if (run / "config.json").is_file() else {}
+    env_name = cfg.env or config.get("env")
+    if not env_name:
+        raise ValueError(f"--env is required: {run}/config.json names no env")
+    limit = int(cfg.max_steps or tasks.max_steps(env_name))
+    specs = offline.episode_specs(env_name, "suite", cfg.episodes, cfg.seed)
+    record = str(run / "ros-eval-bag") if cfg.record is None else (cfg.record or None)
+    if record and Path(record).exists():
+        raise FileExistsError(f"bag {record} already exists (pass --record NEW_DIR)")
+    out = Path(cfg.out) if cfg.out else run / "eval-ros.json"
+    bcfg = bringup.BringupConfig(
+        run=str(run),
+        env=env_name,
+        mode="lockstep",
+        max_steps=limit,
+        record=record,
+        log_dir=cfg.log_dir or str(run / "ros-eval-logs"),
+        report_latency=cfg.report_latency,
+        # No RViz in an evaluation: the per-step subgoal marker would cost ~1 ms of planner time.
+        extra={"planner": {"markers": False}, **(cfg.node_params or {})},
+    )
+    nodes = bringup.start(bcfg)
+    rclpy.init()
+    driver = rclpy.create_node("tdsg_ros_eval")
+    executor = SingleThreadedExecutor()
+    executor.add_node(driver)
+    flags: list[bool] = []
+    commands = [0]
+    driver.create_subscription(Bool, "/tdsg/success", lambda m: flags.append(bool(m.data)), qos.SUCCESS)
+
+    def on_command(msg: Float64MultiArray) -> None:
+        commands[0] += 1
+
+    driver.create_subscription(Float64MultiArray, "/tdsg/command", on_command, qos.COMMAND)
+    params = AsyncParameterClient(driver, "sim_bridge")
+    results = []
+    t_loop, steps_total = 0.0, 0
+    try:
+        bringup.wait_ready(driver, executor, bool(record), nodes)
+        if not params.wait_for_services(timeout_sec=30):
+            raise TimeoutError("the sim bridge's parameter services are not available")
+        bar = tqdm(specs, desc=f"ros eval {env_name}", unit="ep", disable=not cfg.progress)
+        for spec in bar:
+            future = params.set_parameters(
+                [Parameter("task_id", value=spec.task_id), Parameter("seed", value=spec.seed)]
+            )
+            executor.spin_until_future_complete(future, timeout_sec=30)
+            if not future.done() or not all(r.successful for r in future.result().results):
+                raise RuntimeError(f"setting task_id={spec.task_id}, seed={spec.seed} on sim_bridge failed")
+            flags.clear()
+            commands[0] = 0
+            t0 = time.perf_counter()
+            bringup.call_reset(driver, executor)
+            last_n, last_t = 0, time.monotonic()
+            while not (flags and flags[-1]) and len(flags) < limit:
+                executor.spin_once(timeout_sec=0.1)
+                if len(flags) != last_n:
+                    last_n, last_t = len(flags), time.monotonic()
+                elif time.monotonic() - last_t > cfg.stall_timeout:
+                    bringup.check_alive(nodes)
+                    raise TimeoutError(
+                        f"episode {spec.index}: no /tdsg/success for {cfg.stall_timeout}s "
+                        f"after {len(flags)} steps (node logs in {bcfg.log_dir})"
+                    )
+            # The controller also answers the episode's final observation; wait for that command
+            # before the next reset, or it would reach the bridge as the new episode's first one
+            # (and the recorder would file it under the next episode).
+            end = time.monotonic() + cfg.stall_timeout
+            while commands[0] < len(flags) + 1 and time.monotonic() < end:
+                executor.spin_once(timeout_sec=0.05)
+            if commands[0] < len(flags) + 1:
+                raise TimeoutError(
+                    f"episode {spec.index}: the controller did not answer the final "
+                    f"observation within {cfg.stall_timeout}s (logs in {bcfg.log_dir})"
+                )
+            t_loop += time.perf_counter() - t0
+            steps_total += len(flags)
+            ok = bool(flags and flags[-1])
+            results.append(
+                {
+                    "index": spec.index,
+                    "task_id": spec.task_id,
+                    "start_cell": list(spec.start_cell),
+                    "goal_cell": list(spec.goal_cell),
+                    "seed": spec.seed,
+                    "success": ok,
+                    "steps": len(flags),
+                }
+            )
+            bar.set_postfix(success=f"{sum(r['success'] for r in results)}/{len(results)}")
+        bar.close()
+    finally:
+        driver.destroy_node()
+        rclpy.try_shutdown()
+        codes = bringup.stop(nodes)
+    bad = {k: v for k, v in codes.items() if v != 0}
+    if bad:
+        raise RuntimeError(f"nodes exited with non-zero codes {bad} (logs in {bcfg.log_dir})")
+
+    def rate(rows: list[dict[str, Any]]) -> dict[str, Any]:
+        k = sum(r["success"] for r in rows)
+        lo, hi = offline.wilson_interval(k, len(rows))
+        return {"success_rate": k / max(len(rows), 1), "ci95": [lo, hi], "episodes": len(rows)}
+
+    per_task = {
+        str(t): rate([r for r in results if r["task_id"] == t])
+        for t in sorted({r["task_id"] for r in results})
+    }
+    summary = {
+        "run": str(run),
+        "env": env_name,
+        "method": config.get("method"),
+        "seed": cfg.seed,
+        "episodes_per_task": cfg.episodes,
+        "max_steps": limit,
+        "transport": "ros2-dds-lockstep",
+        "overall": rate(results),
+        "per_task": per_task,
+        "episodes": results,
+        "steps": steps_total,
+        "steps_per_s": steps_total / t_loop if t_loop > 0 else 0.0,
+        "bag": record,
+        "config": asdict(cfg),
+    }
+    write_json(out, summary, sort_keys=False)
+    summary["out"] = str(out)
+    return summary

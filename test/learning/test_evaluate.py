@@ -1,0 +1,184 @@
+"""The evaluator: success as the env signals it, intervals, worker independence, output files."""
+
+from __future__ import annotations
+
+import functools
+import json
+import math
+
+import imageio.v2 as imageio
+import numpy as np
+import pytest
+
+from tdsg_learning import envs
+from tdsg_learning.envs import tasks
+from tdsg_learning.evaluation import evaluate
+
+ENV = "pointmaze-medium"
+
+
+class StillPolicy:
+    """Zero action: the point stays near its start (never reaches a far goal)."""
+
+    method = "still"
+    anchor_observations = None
+
+    def subgoal(self, obs, goal):
+        return np.asarray(goal)
+
+    def act(self, obs, cond):
+        return np.zeros(np.asarray(obs).shape[:-1] + (2,))
+
+    def __call__(self, obs, goal):
+        return self.act(obs, self.subgoal(obs, goal))
+
+    def subgoal_observation(self, obs, goal):
+        return None
+
+
+def _reference_rollout(policy, spec: evaluate.EpisodeSpec, limit: int) -> tuple[bool, int, list[bool]]:
+    """Independent loop: success = body within SUCCESS_RADIUS of the goal, computed here from positions."""
+    env = envs.make(ENV)
+    obs = env.reset(start_cell=spec.start_cell, goal_cell=spec.goal_cell, seed=spec.seed)
+    goal = env.goal_observation()
+    env_flags = []
+    for t in range(limit):
+        res = env.step(policy(obs, goal))
+        obs = res.obs
+        env_flags.append(res.success)
+        if np.linalg.norm(env.body_pose()[0][:2] - env.goal_xy) <= tasks.SUCCESS_RADIUS:
+            return True, t + 1, env_flags
+    return False, limit, env_flags
+
+
+def test_wilson_interval_matches_reference_values():
+    # Reference values of the 95% Wilson score interval (z = 1.96), computed by hand.
+    lo, hi = evaluate.wilson_interval(5, 10)
+    assert lo == pytest.approx(0.2366, abs=1e-4) and hi == pytest.approx(0.7634, abs=1e-4)
+    lo, hi = evaluate.wilson_interval(0, 10)
+    assert lo == 0.0 and hi == pytest.approx(0.2775, abs=1e-4)
+    lo, hi = evaluate.wilson_interval(10, 10)
+    assert hi == 1.0 and lo == pytest.approx(0.7225, abs=1e-4)
+    # Symmetric in successes/failures, and narrower with more episodes.
+    assert evaluate.wilson_interval(3, 20)[0] == pytest.approx(1 - evaluate.wilson_interval(17, 20)[1])
+    assert np.diff(evaluate.wilson_interval(50, 100)) < np.diff(evaluate.wilson_interval(5, 10))
+
+
+def test_success_equals_env_signal_and_distance_rule():
+    """Per episode, the evaluator's success and step count equal an independent distance-based rollout."""
+    policy = evaluate.OraclePolicy(ENV)
+    specs = evaluate.episode_specs(ENV, "suite", 1)
+    limit = tasks.max_steps(ENV)
+    results = evaluate.run_episodes(policy, ENV, specs, batch=3)
+    assert [r.task_id for r in results] == [1, 2, 3, 4, 5]
+    for spec, r in zip(specs, results, strict=True):
+        ok, steps, env_flags = _reference_rollout(policy, spec, limit)
+        assert r.success == ok and r.steps == steps
+        # The env's own signal fires exactly at the step the distance rule does, not before.
+        assert env_flags[-1] is True and not any(env_flags[:-1])
+        assert r.final_distance <= tasks.SUCCESS_RADIUS
+    assert all(r.success for r in results)  # the noise-free oracle solves every medium task
+
+    still = evaluate.run_episodes(StillPolicy(), ENV, specs, max_steps=40)
+    for spec, r in zip(specs, still, strict=True):
+        ok, steps, _ = _reference_rollout(StillPolicy(), spec, 40)
+        assert (r.success, r.steps) == (ok, steps) == (False, 40)
+        assert r.final_distance > tasks.SUCCESS_RADIUS
+
+
+def test_summary_counts_and_intervals():
+    rs = [
+        evaluate.EpisodeResult(
+            i, 1 + i // 4, (1, 1), (6, 6), success=(i % 4) < (i // 4), steps=10, final_distance=0
+        )
+        for i in range(12)
+    ]  # task 1: 0/4, task 2: 1/4, task 3: 2/4
+    s = evaluate.summarize(rs)
+    assert [s["per_task"][k]["successes"] for k in ("1", "2", "3")] == [0, 1, 2]
+    assert s["successes"] == 3 and s["success"] == pytest.approx(0.25)
+    assert s["ci95"] == pytest.approx(list(evaluate.wilson_interval(3, 12)))
+    assert s["task_mean_success"] == pytest.approx(np.mean([0, 0.25, 0.5]))
+
+
+def test_random_pairs_are_far_apart_and_seeded():
+    a = evaluate.episode_specs("pointmaze-large", "random", 30, seed=3)
+    b = evaluate.episode_specs("pointmaze-large", "random", 30, seed=3)
+    c = evaluate.episode_specs("pointmaze-large", "random", 30, seed=4)
+    assert a == b and a != c and len(a) == 30
+    maze = envs.make("pointmaze-large").maze
+    assert all(maze.bfs_distances(s.goal_cell)[s.start_cell] >= 6 for s in a)
+    with pytest.raises(ValueError, match="task set"):
+        evaluate.episode_specs(ENV, "bogus", 3)
+
+
+def test_evaluate_writes_json_videos_and_figure_independent_of_workers(tmp_path):
+    factory = functools.partial(evaluate.OraclePolicy, ENV)
+    one = evaluate.evaluate(
+        tmp_path / "w1",
+        ENV,
+        episodes=2,
+        workers=1,
+        policy_factory=factory,
+        render=False,
+        figure=False,
+        show_progress=False,
+    )
+    two = evaluate.evaluate(
+        tmp_path / "w2",
+        ENV,
+        episodes=2,
+        workers=2,
+        policy_factory=factory,
+        render=True,
+        figure=True,
+        show_progress=False,
+    )
+    # Same seeds per episode index: the split over worker processes changes nothing.
+    assert one["episodes_detail"] == two["episodes_detail"]
+    data = json.loads((tmp_path / "w2" / "eval.json").read_text())
+    assert (
+        data["episodes"] == 10
+        and data["success"] == 1.0
+        and set(data["per_task"]) == {"1", "2", "3", "4", "5"}
+    )
+    assert data["ci95"][1] == 1.0 and 0.6 < data["ci95"][0] < 0.8
+    for tid in "12345":
+        frames = imageio.mimread(tmp_path / "w2" / "videos" / f"{ENV}-task{tid}.gif")
+        # One frame every 5 steps of a 100-200 step episode, and the body visibly moves.
+        assert len(frames) > 10 and frames[0].shape[2] in (3, 4)
+        assert not np.array_equal(frames[0], frames[-1])
+    fig = imageio.imread(tmp_path / "w2" / "figures" / f"{ENV}-figure4.png")
+    assert fig.shape[0] > 300 and fig.shape[1] > 300
+    # No temp files left behind by the atomic writes.
+    assert not list((tmp_path / "w2").rglob(".*tmp*"))
+
+
+def test_figure4_rollout_draws_dataset_anchors_and_subgoals(tmp_path):
+    policy = evaluate.OraclePolicy(ENV)
+    spec = evaluate.episode_specs(ENV, "suite", 1)[0]
+    ro = evaluate.record_rollout(policy, ENV, spec)
+    assert ro.success and len(ro.subgoal_xy) == len(ro.xy) - 1
+    # Subgoals of the oracle are the cell centres along the BFS path.
+    maze = envs.make(ENV).maze
+    centres = {maze.cell_to_xy(*c) for c in maze.shortest_path(spec.start_cell, spec.goal_cell)}
+    assert all(tuple(p) in centres or np.linalg.norm(p - ro.goal_xy) < 1e-9 for p in ro.subgoal_xy)
+    rng = np.random.default_rng(0)
+    free = np.array([maze.cell_to_xy(*c) for c in maze.free_cells()])
+    evaluate.figure4(tmp_path / "f.png", ENV, ro, free + rng.uniform(-0.4, 0.4, free.shape), free[::3])
+    img = imageio.imread(tmp_path / "f.png")
+    assert img.ndim == 3 and math.prod(img.shape[:2]) > 300 * 300
+
+
+def test_tdsg_eval_cli_oracle_and_bad_run_dir(tmp_path):
+    import subprocess
+    import sys
+
+    cmd = [sys.executable, "-m", "tdsg_ros.cli", "eval"]
+    args = [str(tmp_path / "o"), "--env", ENV, "--oracle", "--episodes", "1", "--workers", "1", "--no-render"]
+    ok = subprocess.run([*cmd, *args], capture_output=True, text=True, timeout=300)
+    assert ok.returncode == 0, ok.stderr[-2000:]
+    data = json.loads((tmp_path / "o" / "eval.json").read_text())
+    assert data["success"] == 1.0 and data["episodes"] == 5 and "success 100.0%" in ok.stdout
+    assert (tmp_path / "o" / "figures" / f"{ENV}-figure4.png").exists()
+    bad = subprocess.run([*cmd, str(tmp_path / "nothing")], capture_output=True, text=True, timeout=300)
+    assert bad.returncode == 2 and "config.json not found" in bad.stderr

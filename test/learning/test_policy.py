@@ -1,0 +1,132 @@
+"""The policy API on a trained tiny TDSG run: shapes, batch = singles, no pickle, anchors, errors."""
+
+from __future__ import annotations
+
+import pickle
+
+import numpy as np
+import pytest
+import torch
+from tdsg_fixtures import maze_dataset
+
+from tdsg_learning import envs
+from tdsg_learning.agents import tdsg
+from tdsg_learning.training import policy, trainer
+
+torch.set_num_threads(1)
+ENV = "pointmaze-umaze"
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    data = maze_dataset(ENV, trajectories=8, steps=150, seed=2)
+    cfg = tdsg.config_for("tiny", ENV, anchor_delta=3.0)
+    out = tmp_path_factory.mktemp("runs") / "tiny"
+    trainer.train(
+        out,
+        "tdsg",
+        cfg,
+        data,
+        ENV,
+        "tiny",
+        options=trainer.TrainOptions(progress=False, tensorboard=False, log_every=50),
+    )
+    return out, data
+
+
+def test_load_without_pickle(run, monkeypatch):
+    out, _ = run
+
+    def refuse(*a, **k):
+        raise AssertionError("policy loading must not unpickle")
+
+    monkeypatch.setattr(pickle, "load", refuse)
+    monkeypatch.setattr(pickle, "loads", refuse)
+    monkeypatch.setattr(torch, "load", refuse)
+    p = policy.load(out)
+    assert p.method == "tdsg" and p.env_name == ENV
+    assert (p.obs_dim, p.act_dim, p.cond_dim) == (4, 2, 32)
+    assert p.observation_fields == ["x", "y", "vx", "vy"]
+    assert p.anchor_observations is not None and p.anchor_observations.shape[1] == 4
+
+
+def test_single_and_batch_agree(run):
+    out, data = run
+    p = policy.load(out)
+    obs, goal = data.observations[:16], data.observations[-16:]
+    cond = p.subgoal(obs, goal)
+    assert cond.shape == (16, 32) and cond.dtype == np.float32
+    assert np.allclose(np.linalg.norm(cond, axis=1), 1.0, atol=1e-5)  # unit direction in TD space
+    act = p.act(obs, cond)
+    assert act.shape == (16, 2) and np.all(np.abs(act) <= 1.0)
+    for i in (0, 7, 15):
+        c1 = p.subgoal(obs[i], goal[i])
+        assert c1.shape == (32,)
+        assert np.allclose(c1, cond[i], atol=1e-5)
+        assert np.allclose(p.act(obs[i], c1), act[i], atol=1e-5)
+        assert np.allclose(p(obs[i].astype(np.float64), goal[i]), act[i], atol=1e-5)
+    assert np.allclose(p(obs, goal), act, atol=1e-5)
+    # One goal for a whole batch broadcasts.
+    assert np.allclose(p.subgoal(obs, goal[0]), p.subgoal(obs, np.repeat(goal[:1], 16, 0)), atol=1e-6)
+
+
+def test_subgoal_observation_is_an_anchor(run):
+    out, data = run
+    p = policy.load(out)
+    s = p.subgoal_observation(data.observations[:5], data.observations[-5:])
+    assert s.shape == (5, 4)
+    for row in s:
+        assert np.any(np.all(np.isclose(p.anchor_observations, row), axis=1))
+    assert p.subgoal_observation(data.observations[0], data.observations[-1]).shape == (4,)
+
+
+def test_shape_and_run_errors(run, tmp_path):
+    out, data = run
+    p = policy.load(out)
+    with pytest.raises(ValueError, match=r"obs: expected shape \[4\]"):
+        p.subgoal(np.zeros(3), np.zeros(4))
+    with pytest.raises(ValueError, match=r"cond: expected shape \[32\]"):
+        p.act(np.zeros(4), np.zeros(4))
+    with pytest.raises(ValueError, match="does not match"):
+        p.subgoal(np.zeros((3, 4)), np.zeros((2, 4)))
+    with pytest.raises(FileNotFoundError, match="config.json"):
+        policy.load(tmp_path)
+    (tmp_path / "config.json").write_text('{"method": "nope"}')
+    with pytest.raises(ValueError, match="unknown method 'nope'"):
+        policy.load(tmp_path)
+
+
+def test_drives_the_real_env_in_a_batch(run):
+    out, _ = run
+    p = policy.load(out)
+    pool = [envs.make(ENV) for _ in range(3)]
+    obs = np.stack([e.reset(start_cell=(1, 1), goal_cell=(3, 1), seed=k) for k, e in enumerate(pool)])
+    goals = np.stack([e.goal_observation() for e in pool])
+    start = obs.copy()
+    for _ in range(30):
+        acts = p(obs, goals)
+        assert acts.shape == (3, 2) and np.all(np.isfinite(acts))
+        obs = np.stack([e.step(a.astype(np.float64)).obs for e, a in zip(pool, acts, strict=True)])
+    assert np.all(np.linalg.norm(obs[:, :2] - start[:, :2], axis=1) > 1e-3)  # the actions move the point
+    for e in pool:
+        e.close()
+
+
+def test_repeated_input_reuses_the_forward_pass_and_new_input_does_not(run):
+    """The planner asks for subgoal() then subgoal_observation() on one input: one forward pass."""
+    out, data = run
+    p, fresh = policy.load(out), policy.load(out)
+    calls = []
+    original = p.psi.forward
+    p.psi.forward = lambda x: calls.append(1) or original(x)
+    o, g = data.observations[3], data.observations[-1]
+    first = p.subgoal(o, g)
+    point = p.subgoal_observation(o, g)
+    assert len(calls) == 1
+    assert np.array_equal(point, fresh.subgoal_observation(o, g))
+    # A new observation (or goal) is computed, never served from the previous step.
+    o2 = data.observations[40]
+    assert np.array_equal(p.subgoal(o2, g), fresh.subgoal(o2, g)) and len(calls) == 2
+    assert not np.allclose(p.subgoal(o2, g), first)
+    assert np.array_equal(p.subgoal(o2, data.observations[-2]), fresh.subgoal(o2, data.observations[-2]))
+    assert len(calls) == 3

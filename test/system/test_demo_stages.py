@@ -1,0 +1,68 @@
+"""The demo's stage runner: reuse keyed on command + input content, failures named, stale records dropped."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from tdsg_ros.pipeline import demo
+
+
+@pytest.fixture(scope="module")
+def small_bag(tmp_path_factory) -> Path:
+    bag = tmp_path_factory.mktemp("bags") / "b"
+    subprocess.run(
+        [sys.executable, "-m", "tdsg_ros.cli", "collect", "--steps", "120", "--episode-steps", "60",
+         "--seed", "3", "--out", str(bag), "--no-progress"],
+        check=True, capture_output=True, timeout=300,
+    )
+    return bag
+
+
+def _info_stage(bag: Path, out: Path) -> demo.Stage:
+    return demo.Stage("info", ["bag", "info", str(bag)], inputs=[bag], outputs=[out / "info.txt"],
+                      stdout_to=out / "info.txt")
+
+
+def test_reuse_until_an_input_changes(small_bag: Path, tmp_path: Path):
+    logs: list[str] = []
+    first = demo.run_stages([_info_stage(small_bag, tmp_path)], tmp_path, logs.append)
+    assert first["info"]["reused"] is False and "messages:" in (tmp_path / "info.txt").read_text()
+    second = demo.run_stages([_info_stage(small_bag, tmp_path)], tmp_path, logs.append)
+    assert second["info"]["reused"] is True and second["info"]["key"] == first["info"]["key"]
+    # Same command, different bytes in an input file: the stage runs again.
+    meta = small_bag / "metadata.yaml"
+    meta.write_text(meta.read_text() + "\n")
+    third = demo.run_stages([_info_stage(small_bag, tmp_path)], tmp_path, logs.append)
+    assert third["info"]["reused"] is False and third["info"]["key"] != first["info"]["key"]
+    # A missing output also forces a re-run.
+    (tmp_path / "info.txt").unlink()
+    again = demo.run_stages([_info_stage(small_bag, tmp_path)], tmp_path, logs.append)
+    assert again["info"]["reused"] is False
+
+
+def test_failed_stage_is_named_and_not_recorded(small_bag: Path, tmp_path: Path):
+    demo.run_stages([_info_stage(small_bag, tmp_path)], tmp_path, lambda _: None)
+    argv = ["bag", "convert", str(tmp_path / "no-such-bag"), "--out", str(tmp_path / "x.npz")]
+    bad = demo.Stage("convert", argv, outputs=[tmp_path / "x.npz"])
+    with pytest.raises(demo.StageError, match="stage 'convert' failed"):
+        demo.run_stages([_info_stage(small_bag, tmp_path), bad], tmp_path, lambda _: None)
+    records = json.loads((tmp_path / "stages.json").read_text())
+    assert list(records) == ["info"] and not (tmp_path / "x.npz").exists()
+
+
+def test_records_of_stages_no_longer_in_the_pipeline_are_dropped(small_bag: Path, tmp_path: Path):
+    (tmp_path / "stages.json").write_text(json.dumps({"old_stage": {"key": "k", "wall_s": 1.0}}))
+    records = demo.run_stages([_info_stage(small_bag, tmp_path)], tmp_path, lambda _: None)
+    assert list(records) == ["info"]
+    assert list(json.loads((tmp_path / "stages.json").read_text())) == ["info"]
+
+
+def test_missing_input_names_the_stage(tmp_path: Path):
+    stage = demo.Stage("convert", ["bag", "convert", "x"], inputs=[tmp_path / "absent"])
+    with pytest.raises(FileNotFoundError, match="stage 'convert': input .*absent does not exist"):
+        demo.stage_key(stage)

@@ -1,0 +1,137 @@
+"""Closed loop across separate processes with a trained run: `tdsg ros eval` and `tdsg ros up`."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from ros_harness import REPO, Graph, Probe, train_tiny_run, wait_for
+
+from tdsg_ros.nodes import qos
+
+pytestmark = pytest.mark.ros
+ENV = "pointmaze-medium"
+MAX_STEPS = 120
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    return train_tiny_run(tmp_path_factory.mktemp("runs") / "tiny")
+
+
+def _reference_episode(policy, spec, limit: int) -> tuple[np.ndarray, bool]:
+    """The in-process loop the nodes implement: act(obs, subgoal(obs, goal)), one step per call."""
+    from tdsg_learning import envs
+
+    env = envs.make(ENV)
+    o = env.reset(start_cell=spec.start_cell, goal_cell=spec.goal_cell, seed=spec.seed)
+    goal = env.goal_observation()
+    obs, ok = [o], False
+    for _ in range(limit):
+        r = env.step(policy.act(o, policy.subgoal(o, goal)))
+        o = r.obs
+        obs.append(o)
+        if r.success:
+            ok = True
+            break
+    return np.array(obs), ok
+
+
+def test_ros_eval_matches_in_process_and_offline_eval_and_bag_round_trips(tiny_run, tmp_path):
+    from tdsg_learning.data.dataset import load, trajectory_bounds
+    from tdsg_learning.evaluation import evaluate as offline
+    from tdsg_learning.training import policy as policy_api
+    from tdsg_ros.bag.convert import convert
+    from tdsg_ros.system import ros_eval
+
+    bag = tmp_path / "bag"
+    cfg = ros_eval.RosEvalConfig(
+        run=str(tiny_run),
+        episodes=1,
+        seed=3,
+        max_steps=MAX_STEPS,
+        record=str(bag),
+        out=str(tmp_path / "eval-ros.json"),
+        progress=False,
+    )
+    summary = ros_eval.evaluate(cfg)
+    on_disk = json.loads((tmp_path / "eval-ros.json").read_text())
+    assert on_disk["overall"] == summary["overall"] and len(on_disk["episodes"]) == 5
+    specs = offline.episode_specs(ENV, "suite", 1, 3)
+    assert [(e["task_id"], e["seed"]) for e in summary["episodes"]] == [(s.task_id, s.seed) for s in specs]
+
+    # Each DDS episode is the in-process rollout, step for step.
+    policy = policy_api.load(tiny_run)
+    refs = [_reference_episode(policy, s, MAX_STEPS) for s in specs]
+    for e, (obs, ok) in zip(summary["episodes"], refs, strict=True):
+        assert e["success"] == ok and e["steps"] == len(obs) - 1, (e, len(obs), ok)
+
+    # The recorded bag converts back into one trajectory per episode with exactly those observations.
+    # Stamps are receive times; on a loaded 2-core machine a command can take longer than the
+    # default 0.1 s staleness to follow its observation, so the map allows more (order is causal).
+    from tdsg_ros.bag.fields import DEFAULT_MAP
+
+    report = convert(bag, tmp_path / "ds.npz", topic_map=dict(DEFAULT_MAP, staleness=5.0, gap=10.0))
+    assert not report.dropped, report.dropped
+    ds = load(tmp_path / "ds.npz")
+    starts, ends = trajectory_bounds(ds.terminals)
+    assert report.trajectories == len(specs)
+    for (s, e), (obs, _) in zip(zip(starts, ends, strict=True), refs, strict=True):
+        np.testing.assert_array_equal(ds.observations[s : e + 1], obs.astype(np.float32))
+
+    # And the success rate agrees with the offline evaluator (batched policy calls) within noise.
+    offline_results = offline.run_episodes(policy, ENV, specs, max_steps=MAX_STEPS)
+    k_off = sum(r.success for r in offline_results)
+    k_ros = sum(e["success"] for e in summary["episodes"])
+    lo, hi = offline.wilson_interval(k_off, len(specs))
+    assert lo <= k_ros / len(specs) <= hi, (k_ros, k_off)
+    assert summary["steps_per_s"] > 20
+
+
+def _tdsg(*args: str) -> subprocess.Popen:
+    exe = [sys.executable, "-m", "tdsg_ros.cli", *args]
+    return subprocess.Popen(
+        exe,
+        cwd=REPO,
+        env=dict(os.environ, PYTHONUNBUFFERED="1"),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+
+
+@pytest.mark.parametrize("in_process", [False, True], ids=["processes", "one-process"])
+def test_ros_up_runs_the_loop_records_and_stops_cleanly(tiny_run, tmp_path, in_process):
+    from std_msgs.msg import Bool, Float64MultiArray
+
+    bag = tmp_path / "up-bag"
+    args = ["ros", "up", "--run", str(tiny_run), "--record", str(bag), "--task", "2"]
+    proc = _tdsg(*args, *(["--in-process"] if in_process else []))
+    graph = Graph()
+    try:
+        probe = graph.add(Probe())
+        success = probe.listen("/tdsg/success", Bool, qos.SUCCESS)
+        commands = probe.listen("/tdsg/command", Float64MultiArray, qos.COMMAND)
+        wait_for(lambda: len(success) >= 50 or proc.poll() is not None, 90, "50 lockstep steps")
+        assert proc.poll() is None, proc.communicate()[0]
+        assert any(np.abs(np.asarray(c.data)).max() > 0 for c in commands), "only zero commands"
+    finally:
+        graph.close()
+        time.sleep(0.2)
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 0, out
+    assert f"bag written to {bag}" in out, out
+    assert (bag / "metadata.yaml").is_file(), out
+    from tdsg_ros.bag.convert import convert
+
+    report = convert(bag, tmp_path / "up.npz")
+    assert report.rows >= 50
+    if not in_process:
+        assert "stopped controller, planner, sim_bridge, recorder" in out, out
