@@ -13,7 +13,7 @@ export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
 setup: $(STAMP) install/.built
 
 # Reinstall only when the requirements change: a no-op `make setup` takes well under a second.
-$(STAMP): requirements.txt
+$(STAMP): requirements.txt setup.py setup.cfg
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	touch $(VENV)/COLCON_IGNORE
 	$(PY) -m pip install --quiet -r requirements.txt

@@ -10,7 +10,6 @@ setup(
     name=PACKAGE,
     version="0.1.0",
     packages=find_packages(include=["tdsg_ros", "tdsg_ros.*", "tdsg_learning", "tdsg_learning.*"]),
-    package_data={"tdsg_learning": ["presets/*.json"], "tdsg_ros": ["configs/*.yaml"]},
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),

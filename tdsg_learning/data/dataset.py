@@ -20,12 +20,13 @@ from __future__ import annotations
 import json
 import os
 import re
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from tdsg_learning.util.atomic import tmp_beside
 
 
 @dataclass
@@ -90,24 +91,27 @@ def _check(ds: Dataset, source: str) -> Dataset:
 
 
 def save(ds: Dataset, path: str | Path) -> Path:
-    """Write our `.npz` atomically (temp file in the same directory, then rename)."""
-    ds = _check(ds, "dataset to save")
+    """Write our `.npz` atomically (temp file in the same directory, then rename), mode 0644.
+
+    The one writer of the format (`tdsg bag convert` and the fixtures call it); `load` is the reader.
+    """
     path = Path(path)
+    ds = _check(ds, f"dataset for {path}")
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    tmp = tmp_beside(path)
     try:
-        with os.fdopen(fd, "wb") as f:
+        with open(tmp, "wb") as f:
             np.savez(
                 f,
                 observations=ds.observations,
                 actions=ds.actions,
                 terminals=ds.terminals,
-                metadata_json=np.array(json.dumps(ds.metadata, sort_keys=True)),
+                metadata_json=np.array(json.dumps(ds.metadata, sort_keys=True, default=str)),
             )
+        os.chmod(tmp, 0o644)
         os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    finally:
+        tmp.unlink(missing_ok=True)
     return path
 
 

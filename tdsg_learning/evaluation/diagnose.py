@@ -311,7 +311,7 @@ def summary_lines(report: dict[str, Any]) -> list[str]:
 
 def table_markdown(reports: list[dict[str, Any]], command: str) -> str:
     """One markdown table over several diagnose reports, with the command and the machine."""
-    from tdsg_learning.experiments.runner import hardware
+    from tdsg_learning.util.hardware import hardware
 
     hw = hardware()
     first = reports[0]

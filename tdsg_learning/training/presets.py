@@ -38,6 +38,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 PRESETS: tuple[str, ...] = ("paper", "cpu", "demo", "tiny")
+# One line per preset for CLI help (`tdsg train --help` lists them from here).
+PRESET_HELP: dict[str, str] = {
+    "paper": "Table 5 of the paper (3×512, batch 1024; for GPUs)",
+    "cpu": "2×256, batch 256, sized for 2 CPU cores",
+    "demo": "the cpu networks with fewer steps (`tdsg demo`)",
+    "tiny": "toy sizes for tests (numbers are meaningless)",
+}
 
 
 @dataclass(frozen=True)

@@ -38,9 +38,6 @@ the file, topic, field and the first offending log time; nothing is written.
 from __future__ import annotations
 
 import array
-import json
-import os
-import tempfile
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -48,6 +45,7 @@ from typing import Any
 
 import numpy as np
 
+from tdsg_learning.data import dataset
 from tdsg_ros.bag.fields import (
     DEFAULT_MAP,
     F32_MAX,
@@ -433,25 +431,6 @@ def convert(
     if scanner.state.truncated:
         report.truncated_at = f"{scanner.state.truncated_file}:{scanner.state.truncated_at}"
     meta["report"] = {k: v for k, v in asdict(report).items() if k not in ("out", "seconds")}
-    _write_npz(out, obs, act, ends.astype(np.float32), meta)
+    dataset.save(dataset.Dataset(obs, act, ends.astype(np.float32), meta), out)
     report.seconds = time.perf_counter() - t_start
     return report
-
-
-def _write_npz(out: Path, obs: np.ndarray, act: np.ndarray, terminals: np.ndarray, meta: dict) -> None:
-    """Atomic: a temp file next to `out`, renamed over it only when complete."""
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(
-                f,
-                observations=obs,
-                actions=act,
-                terminals=terminals,
-                metadata_json=np.array(json.dumps(meta, sort_keys=True, default=str)),
-            )
-        os.replace(tmp, out)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise

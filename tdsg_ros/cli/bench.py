@@ -3,9 +3,17 @@
 from __future__ import annotations
 
 import argparse
+import sys
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from tdsg_learning.experiments.config import DatasetSpec
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
+    from tdsg_learning.training.presets import PRESETS
+
     p = subparsers.add_parser(
         "bench",
         help="run a benchmark config (datasets × methods × seeds) and write results/<name>/table.md",
@@ -19,22 +27,43 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("config", help="bench YAML, e.g. configs/bench/table1-quick.yaml")
     p.add_argument("--only", default=None, help="run only jobs whose id (dataset/label/seedN) contains this")
     p.add_argument("--parallel", default=None, help="jobs side by side (overrides the config; 'auto' or N)")
-    p.add_argument("--preset", default=None, help="override the config's preset (paper, cpu, tiny)")
+    p.add_argument("--preset", default=None, choices=PRESETS, help="override the config's preset")
     p.add_argument("--dry-run", action="store_true", help="print what would run, run nothing")
     p.add_argument("--tables-only", action="store_true", help="rewrite the tables from finished jobs only")
     p.add_argument("--results", default=None, help="results root (default: the config's, 'results')")
     p.set_defaults(func=_main)
 
 
+def bag_path(d: DatasetSpec) -> Path:
+    """Where the dataset's bag is recorded before conversion: beside the .npz, `<name>.bag/`."""
+    p = Path(d.path)
+    return p.with_name(p.stem + ".bag")
+
+
+def dataset_commands(d: DatasetSpec) -> list[list[str]]:
+    """`tdsg collect` into a bag, then `tdsg bag convert` into the dataset file (the user's pipeline)."""
+    if not d.collect:
+        raise FileNotFoundError(
+            f"dataset {d.name}: {d.path} does not exist and the config gives no 'collect' args"
+        )
+    tdsg = [sys.executable, "-m", "tdsg_ros.cli"]  # this interpreter's CLI, console script or not
+    bag = bag_path(d)
+    cmds = []
+    if not (bag / "metadata.yaml").exists():
+        cmds.append([*tdsg, "collect", *d.collect, "--out", str(bag), "--no-progress"])
+    cmds.append([*tdsg, "bag", "convert", str(bag), "--out", d.path, "--env", d.env, "--no-progress"])
+    return cmds
+
+
 def _main(args: argparse.Namespace) -> int:
     import dataclasses
     import shlex
-    import sys
 
-    from tdsg_learning.experiments import runner as experiments
+    from tdsg_learning.experiments import config as bench_config
+    from tdsg_learning.experiments import runner, state, tables
 
     try:
-        cfg = experiments.load_config(args.config)
+        cfg = bench_config.load_config(args.config)
     except (FileNotFoundError, ValueError) as e:
         print(f"tdsg bench: {e}", file=sys.stderr)
         return 2
@@ -48,15 +77,15 @@ def _main(args: argparse.Namespace) -> int:
     command = "tdsg bench " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if len(sys.argv) > 2 else ""
     command = command or f"tdsg bench {args.config}"
     if args.dry_run:
-        for line in experiments.plan(cfg):
+        for line in runner.plan(cfg, dataset_commands):
             print(line)
         return 0
-    paths = experiments.paths_of(cfg)
+    paths = state.paths_of(cfg)
     if args.tables_only:
-        out = experiments.write_tables(cfg, paths, command)
+        out = tables.write_tables(cfg, paths, command)
         print(f"wrote {', '.join(str(p) for p in out.values())}")
         return 0
-    summary = experiments.run(cfg, command=command, only=args.only)
+    summary = runner.run(cfg, dataset_commands, command=command, only=args.only)
     for k, e in summary["errors"].items():
         print(f"FAILED {k}: {e.splitlines()[0]}", file=sys.stderr)
     print(f"results in {summary['root']}: {', '.join(summary['tables'].values())}")

@@ -20,6 +20,10 @@ def _parse_override(text: str) -> tuple[str, Any]:
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
+    # The registries, not hand-typed lists: both modules are torch-free, so --help stays fast.
+    from tdsg_learning.agents import METHODS
+    from tdsg_learning.training.presets import PRESET_HELP, PRESETS
+
     p = subparsers.add_parser(
         "train",
         help="train TDSG or a baseline offline on a dataset",
@@ -37,13 +41,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--preset",
         default="cpu",
-        choices=["paper", "cpu", "demo", "tiny"],
-        help="compute budget: paper (Table 5), cpu (≤ 30 min on 2 cores), demo (`tdsg demo`), tiny (tests)",
+        choices=PRESETS,
+        help="compute budget: " + "; ".join(f"{k}: {v}" for k, v in PRESET_HELP.items()),
     )
     p.add_argument("--out", required=True, help="run directory to create (e.g. runs/NAME)")
-    p.add_argument(
-        "--method", default="tdsg", help="tdsg (default), gcbc, gciql, gcivl, hiql, hilp, hilp_plan"
-    )
+    p.add_argument("--method", default="tdsg", choices=METHODS, help="TDSG (default) or a baseline")
     p.add_argument("--device", default="cpu", help="cpu or cuda (the dataset is moved onto it)")
     p.add_argument("--seed", type=int, default=0, help="seed for initialisation and batch sampling")
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoints/latest.pt")

@@ -28,14 +28,15 @@ def _ci(ci: list[float] | None) -> str:
 
 
 def dataset_summary(path: Path) -> dict[str, Any]:
-    with np.load(path, allow_pickle=False) as data:
-        terminals = data["terminals"]
-        return {
-            "transitions": int(terminals.shape[0]),
-            "trajectories": int(np.count_nonzero(terminals)),
-            "obs_dim": int(data["observations"].shape[1]),
-            "act_dim": int(data["actions"].shape[1]),
-        }
+    from tdsg_learning.data import dataset
+
+    ds = dataset.load(path)
+    return {
+        "transitions": len(ds),
+        "trajectories": int(np.count_nonzero(ds.terminals)),
+        "obs_dim": ds.obs_dim,
+        "act_dim": ds.act_dim,
+    }
 
 
 def closed_loop_summary(ros_eval: dict[str, Any]) -> dict[str, Any]:

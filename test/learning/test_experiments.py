@@ -15,7 +15,7 @@ from tdsg_fixtures import maze_dataset
 
 from tdsg_learning.agents import gcbc
 from tdsg_learning.data import dataset
-from tdsg_learning.experiments import runner as experiments
+from tdsg_learning.experiments import config, job, state, tables
 from tdsg_learning.training import policy, rundir, trainer
 
 ENV = "pointmaze-umaze"
@@ -40,27 +40,27 @@ def _write(tmp_path: Path, text: str) -> Path:
 
 def test_config_errors_name_the_file_and_field(tmp_path):
     with pytest.raises(ValueError, match=r"bench.yaml: missing required field 'methods'"):
-        experiments.load_config(_write(tmp_path, "name: x\ndatasets: []\n"))
+        config.load_config(_write(tmp_path, "name: x\ndatasets: []\n"))
     with pytest.raises(ValueError, match=r"datasets\[0\]: missing required field 'env'"):
-        experiments.load_config(_write(tmp_path, "methods: [gcbc]\ndatasets: [{name: a, path: a.npz}]\n"))
+        config.load_config(_write(tmp_path, "methods: [gcbc]\ndatasets: [{name: a, path: a.npz}]\n"))
     with pytest.raises(ValueError, match="duplicate labels"):
-        experiments.load_config(_write(tmp_path, "methods: [tdsg, tdsg]\ndatasets: []\n"))
+        config.load_config(_write(tmp_path, "methods: [tdsg, tdsg]\ndatasets: []\n"))
     with pytest.raises(ValueError, match=r"datasets\[0\].methods: \['hiql'\] are not method labels"):
-        experiments.load_config(
+        config.load_config(
             _write(tmp_path, "methods: [gcbc]\ndatasets: [{name: a, env: e, path: p, methods: [hiql]}]\n")
         )
     with pytest.raises(ValueError, match="eval: unknown fields"):
-        experiments.load_config(_write(tmp_path, "methods: [gcbc]\ndatasets: []\neval: {episodes: 3}\n"))
+        config.load_config(_write(tmp_path, "methods: [gcbc]\ndatasets: []\neval: {episodes: 3}\n"))
     with pytest.raises(FileNotFoundError, match="does not exist"):
-        experiments.load_config(tmp_path / "missing.yaml")
+        config.load_config(tmp_path / "missing.yaml")
 
 
 def test_shipped_configs_parse_and_plan_the_issue_jobs():
     root = Path(__file__).resolve().parents[2] / "configs" / "bench"
     names = {p.stem for p in root.glob("*.yaml")}
     assert {"table1", "table1-quick", "table2", "table3", "table4", "figure6"} <= names
-    cfgs = {n: experiments.load_config(root / f"{n}.yaml") for n in names}
-    quick = {j.job_id for j in experiments.jobs_of(cfgs["table1-quick"])}
+    cfgs = {n: config.load_config(root / f"{n}.yaml") for n in names}
+    quick = {j.job_id for j in config.jobs_of(cfgs["table1-quick"])}
     # The issue's table1-quick: TDSG and HIQL × 2 seeds, GC-IQL and GCBC × 1 seed on both
     # discriminating datasets, plus TDSG and HIQL on medium-navigate.
     for d in ("pointmaze-large-stitch", "pointmaze-giant-navigate"):
@@ -78,17 +78,17 @@ def test_shipped_configs_parse_and_plan_the_issue_jobs():
     # Stitch data gets OGBench's stitch goal mix for HIQL.
     stitch = next(d for d in cfgs["table1-quick"].datasets if d.name == "pointmaze-large-stitch")
     assert stitch.overrides_for("hiql") == {"actor_p_trajectory": 0.5, "actor_p_random": 0.5}
-    assert len(experiments.jobs_of(cfgs["table1"])) == 6 * 7 * 3
+    assert len(config.jobs_of(cfgs["table1"])) == 6 * 7 * 3
 
 
 def test_snapshot_points():
-    assert experiments.snapshot_points(200, 3, 50) == [100, 150, 200]
-    assert experiments.snapshot_points(200, 5, 100) == [100, 200]
-    assert experiments.snapshot_points(60000, 1, 5000) == [60000]
+    assert job.snapshot_points(200, 3, 50) == [100, 150, 200]
+    assert job.snapshot_points(200, 5, 100) == [100, 200]
+    assert job.snapshot_points(60000, 1, 5000) == [60000]
 
 
 def test_segmented_training_equals_a_straight_run_and_snapshots_load(data_path, tmp_path):
-    snaps = experiments.train_job(
+    snaps = job.train_job(
         "gcbc", str(data_path), ENV, "tiny", 0, tmp_path / "seg", {}, 3, 60, progress=False
     )
     assert [s for s, _ in snaps] == [80, 140, 200]
@@ -109,14 +109,14 @@ def test_segmented_training_equals_a_straight_run_and_snapshots_load(data_path, 
     assert policy.load(snaps[0][1]).act(obs, obs).shape == (3, 2)
     # Called again, nothing is retrained (the snapshots are reused as they are).
     mtime = (tmp_path / "seg" / rundir.WEIGHTS).stat().st_mtime_ns
-    again = experiments.train_job(
+    again = job.train_job(
         "gcbc", str(data_path), ENV, "tiny", 0, tmp_path / "seg", {}, 3, 60, progress=False
     )
     assert again == snaps and (tmp_path / "seg" / rundir.WEIGHTS).stat().st_mtime_ns == mtime
 
 
 def test_tables_are_mean_and_std_over_seeds(tmp_path):
-    cfg = experiments.load_config(
+    cfg = config.load_config(
         _write(
             tmp_path,
             f"name: t\nresults_root: {tmp_path}\n"
@@ -124,7 +124,7 @@ def test_tables_are_mean_and_std_over_seeds(tmp_path):
             "datasets: [{name: d1, env: pointmaze-umaze, path: x.npz}]\n",
         )
     )
-    paths = experiments.paths_of(cfg)
+    paths = state.paths_of(cfg)
     suite = {0: 0.2, 1: 0.6, 2: 0.7}
     jobs = {}
     for seed, v in suite.items():
@@ -134,7 +134,7 @@ def test_tables_are_mean_and_std_over_seeds(tmp_path):
                           "suite": 0.5, "random": 0.25}  # fmt: skip
     paths.root.mkdir(parents=True)
     (paths.root / "state.json").write_text(json.dumps({"sessions": [], "jobs": jobs}))
-    out = experiments.write_tables(cfg, paths, "tdsg bench t.yaml")
+    out = tables.write_tables(cfg, paths, "tdsg bench t.yaml")
     rows = list(csv.DictReader(open(out["csv"])))
     a = next(r for r in rows if r["method"] == "a")
     vals = np.array(list(suite.values()))
@@ -200,10 +200,10 @@ def test_state_updates_from_two_processes_are_not_lost(tmp_path):
     import sys
 
     code = (
-        "import sys; from pathlib import Path; from tdsg_learning import experiments as E\n"
+        "import sys; from pathlib import Path; from tdsg_learning.experiments import state as E\n"
         "root = Path(sys.argv[1]); tag = sys.argv[2]\n"
         "for i in range(100):\n"
-        "    E._update_state(root, lambda s: s['jobs'].__setitem__(f'{tag}{i}', i))\n"
+        "    E.update_state(root, lambda s: s['jobs'].__setitem__(f'{tag}{i}', i))\n"
     )
     procs = [subprocess.Popen([sys.executable, "-c", code, str(tmp_path), tag]) for tag in ("a", "b")]
     assert [p.wait(timeout=120) for p in procs] == [0, 0]
@@ -212,7 +212,7 @@ def test_state_updates_from_two_processes_are_not_lost(tmp_path):
 
 
 def test_wall_clock_spans_sessions_and_counts_overlapping_jobs():
-    from tdsg_learning.experiments.runner import wall_clock
+    from tdsg_learning.experiments.tables import wall_clock
 
     sessions = [
         {"start": "2026-01-01T00:00:00Z", "wall_s": 0.0, "parallel": 1},  # killed: never closed
@@ -251,14 +251,14 @@ def _bfs_cells(free: np.ndarray, start: tuple[int, int], goal: tuple[int, int]) 
 def test_random_success_by_bfs_distance(tmp_path):
     from tdsg_learning.envs import maze, tasks
 
-    cfg = experiments.load_config(
+    cfg = config.load_config(
         _write(
             tmp_path,
             f"name: t\nresults_root: {tmp_path}\nmethods: [{{method: a, seeds: [0, 1]}}]\n"
             "datasets: [{name: d1, env: pointmaze-large, path: x.npz}]\neval: {table_last: 2}\n",
         )
     )
-    paths = experiments.paths_of(cfg)
+    paths = state.paths_of(cfg)
     pairs = tasks.random_pairs("pointmaze-large", n=40, seed=3)
     free = maze.geometry("large").free_mask
     rng = np.random.default_rng(0)
@@ -296,7 +296,7 @@ def test_random_success_by_bfs_distance(tmp_path):
                                                      for ts in ("random", "suite")}}  # fmt: skip
     (paths.root / "state.json").write_text(json.dumps({"sessions": [], "jobs": jobs}))
     assert min(want_n) > 0  # every bin is exercised
-    md = experiments.write_tables(cfg, paths, "tdsg bench t.yaml")["md"].read_text()
+    md = tables.write_tables(cfg, paths, "tdsg bench t.yaml")["md"].read_text()
     row = next(line for line in md.splitlines() if line.startswith("| d1 | a | ") and "(" in line)
     got = row.strip("|").split("|")[2:]
     want = [f"{100 * w / n:.0f} ({n})" for w, n in zip(want_wins, want_n, strict=True)]

@@ -1,0 +1,189 @@
+"""A bench config (YAML, see configs/bench/): its schema, checks naming the file and field, its jobs."""
+
+from __future__ import annotations
+
+import os
+import shlex
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+TASK_SETS = ("suite", "random")
+
+@dataclass(frozen=True)
+class DatasetSpec:
+    """One dataset of the bench."""
+
+    name: str  # row label, e.g. pointmaze-large-stitch
+    env: str  # evaluation env, e.g. pointmaze-large
+    path: str  # dataset file (relative paths are relative to the working directory)
+    collect: tuple[str, ...] = ()  # `tdsg collect` arguments used when `path` does not exist
+    methods: tuple[str, ...] = ()  # method labels to run on it (empty: all)
+    overrides: tuple[tuple[str, tuple[tuple[str, Any], ...]], ...] = ()  # per base method: config overrides
+    seeds: tuple[int, ...] = ()  # restrict every method row to these seeds here (empty: the rows' seeds)
+
+    def overrides_for(self, method: str) -> dict[str, Any]:
+        """Config overrides this dataset asks of `method` (e.g. OGBench's stitch goal mix)."""
+        return dict(dict(self.overrides).get(method, ()))
+
+@dataclass(frozen=True)
+class MethodSpec:
+    """One row of the table: a method with its config overrides."""
+
+    label: str  # row label, unique in the config (e.g. tdsg-d15)
+    method: str  # `tdsg train --method`
+    seeds: tuple[int, ...]  # training seeds
+    overrides: tuple[tuple[str, Any], ...] = ()  # `--set key=value` for tdsg train
+
+@dataclass(frozen=True)
+class EvalSpec:
+    """Evaluation protocol of the bench."""
+
+    evaluations: int = (
+        3  # snapshots evaluated per run: the final one and every `snapshot_every` steps before it
+    )
+    table_last: int = 3  # the table averages the last this-many evaluations of each run
+    snapshot_every: int = 0  # training steps between snapshots (0: the preset's checkpoint_every)
+    suite_episodes: int = 10  # episodes per suite task
+    random_pairs: int = 50  # held-out random (start, goal) pairs, one episode each
+    workers: int = 1  # eval worker processes per job (jobs already run side by side)
+    seed: int = 0  # seed of the random pairs and of the reset noise
+    render: bool = True  # GIFs + Figure-4 plot for the final checkpoint's suite evaluation
+
+@dataclass
+class BenchConfig:
+    """A parsed bench YAML."""
+
+    name: str  # results/<name>/
+    preset: str  # `tdsg train --preset`
+    datasets: list[DatasetSpec]
+    methods: list[MethodSpec]
+    eval: EvalSpec
+    parallel: int | str = "auto"  # jobs side by side; "auto" = one single-threaded job per core
+    threads: int = 1  # torch/OMP threads per job
+    train_args: tuple[str, ...] = ()  # extra `tdsg train` arguments for every job
+    description: str = ""  # one paragraph shown at the top of table.md
+    results_root: str = "results"  # parent of results/<name>/
+    runs_root: str = ""  # where run directories go; default results/<name>/runs
+    source: str = ""  # path of the YAML file
+
+@dataclass(frozen=True)
+class Job:
+    """One training run and its evaluations."""
+
+    dataset: DatasetSpec
+    method: MethodSpec
+    seed: int
+
+    @property
+    def job_id(self) -> str:
+        return f"{self.dataset.name}/{self.method.label}/seed{self.seed}"
+
+def _require(d: dict, key: str, where: str) -> Any:
+    if key not in d:
+        raise ValueError(f"{where}: missing required field '{key}'")
+    return d[key]
+
+def load_config(path: str | Path) -> BenchConfig:
+    """Parse and check a bench YAML; errors name the file and the field."""
+    import yaml
+
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"bench config {path} does not exist")
+    raw = yaml.safe_load(path.read_text())
+    if not isinstance(raw, dict):
+        raise ValueError(f"{path}: expected a mapping at the top level")
+    where = str(path)
+    seeds_default = tuple(int(s) for s in raw.get("seeds", [0]))
+    methods: list[MethodSpec] = []
+    for i, m in enumerate(_require(raw, "methods", where)):
+        if isinstance(m, str):
+            m = {"method": m}
+        mw = f"{where}: methods[{i}]"
+        method = str(_require(m, "method", mw))
+        overrides = m.get("overrides") or {}
+        if not isinstance(overrides, dict):
+            raise ValueError(f"{mw}.overrides: expected a mapping key: value")
+        methods.append(
+            MethodSpec(
+                label=str(m.get("label", method)),
+                method=method,
+                seeds=tuple(int(s) for s in m.get("seeds", seeds_default)),
+                overrides=tuple(sorted(overrides.items())),
+            )
+        )
+    labels = [m.label for m in methods]
+    dup = {x for x in labels if labels.count(x) > 1}
+    if dup:
+        raise ValueError(f"{where}: methods: duplicate labels {sorted(dup)} (give each row a 'label')")
+    datasets: list[DatasetSpec] = []
+    for i, d in enumerate(_require(raw, "datasets", where)):
+        dw = f"{where}: datasets[{i}]"
+        only = tuple(str(x) for x in d.get("methods", []))
+        unknown = set(only) - set(labels)
+        if unknown:
+            raise ValueError(f"{dw}.methods: {sorted(unknown)} are not method labels of this config {labels}")
+        collect = d.get("collect", [])
+        if isinstance(collect, str):
+            collect = shlex.split(collect)
+        d_over = d.get("overrides") or {}
+        if not isinstance(d_over, dict) or not all(isinstance(v, dict) for v in d_over.values()):
+            raise ValueError(f"{dw}.overrides: expected a mapping method: {{key: value}}")
+        datasets.append(
+            DatasetSpec(
+                name=str(_require(d, "name", dw)),
+                env=str(_require(d, "env", dw)),
+                path=str(_require(d, "path", dw)),
+                collect=tuple(str(x) for x in collect),
+                methods=only,
+                overrides=tuple(sorted((str(m), tuple(sorted(o.items()))) for m, o in d_over.items())),
+                seeds=tuple(int(x) for x in d.get("seeds", [])),
+            )
+        )
+    ev = raw.get("eval", {}) or {}
+    known = set(EvalSpec.__dataclass_fields__)
+    bad = set(ev) - known
+    if bad:
+        raise ValueError(f"{where}: eval: unknown fields {sorted(bad)} (known: {sorted(known)})")
+    parallel = raw.get("parallel", "auto")
+    if parallel != "auto" and (not isinstance(parallel, int) or parallel < 1):
+        raise ValueError(f"{where}: parallel must be 'auto' or a positive integer, got {parallel!r}")
+    train_args = raw.get("train_args", [])
+    if isinstance(train_args, str):
+        train_args = shlex.split(train_args)
+    return BenchConfig(
+        name=str(raw.get("name", path.stem)),
+        preset=str(raw.get("preset", "cpu")),
+        datasets=datasets,
+        methods=methods,
+        eval=EvalSpec(**ev),
+        parallel=parallel,
+        threads=int(raw.get("threads", 1)),
+        train_args=tuple(str(x) for x in train_args),
+        description=str(raw.get("description", "")).strip(),
+        results_root=str(raw.get("results_root", "results")),
+        runs_root=str(raw.get("runs_root", "")),
+        source=str(path),
+    )
+
+def jobs_of(cfg: BenchConfig) -> list[Job]:
+    """All (dataset, method row, seed) jobs, datasets outermost."""
+    out = []
+    for d in cfg.datasets:
+        for m in cfg.methods:
+            if d.methods and m.label not in d.methods:
+                continue
+            for s in m.seeds:
+                if not d.seeds or s in d.seeds:
+                    out.append(Job(d, m, s))
+    return out
+
+def parallel_jobs(cfg: BenchConfig, n_jobs: int) -> int:
+    if cfg.parallel == "auto":
+        return max(1, min(n_jobs, (os.cpu_count() or 1) // max(1, cfg.threads)))
+    return max(1, min(n_jobs, int(cfg.parallel)))
+
+def job_overrides(job: Job) -> dict[str, Any]:
+    """Dataset-level overrides for the job's method, then the method row's own (which win)."""
+    return {**job.dataset.overrides_for(job.method.method), **dict(job.method.overrides)}

@@ -1,0 +1,262 @@
+"""The bench's tables: mean ± std over seeds, per-distance and per-task breakdowns, table.md/csv/png."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tdsg_learning.experiments.config import BenchConfig, DatasetSpec, Job, jobs_of
+from tdsg_learning.experiments.state import Paths
+from tdsg_learning.util import atomic
+from tdsg_learning.util.hardware import hardware
+
+
+def _mean_std(xs: list[float]) -> tuple[float, float]:
+    if not xs:
+        return (math.nan, math.nan)
+    a = np.asarray(xs, dtype=float)
+    # Sample std over seeds (ddof=1), 0 for a single seed.
+    return float(a.mean()), float(a.std(ddof=1)) if len(a) > 1 else 0.0
+
+def aggregate(cfg: BenchConfig, results: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """One row per (dataset, method label): mean ± std over seeds of each seed's last-K mean."""
+    rows = []
+    for d in cfg.datasets:
+        for m in cfg.methods:
+            if d.methods and m.label not in d.methods:
+                continue
+            rs = sorted(
+                (r for r in results if r["dataset"] == d.name and r["label"] == m.label),
+                key=lambda r: r["seed"],
+            )
+            su, ss = _mean_std([r["suite"] for r in rs])
+            ru, rsd = _mean_std([r["random"] for r in rs])
+            rows.append(
+                {
+                    "dataset": d.name,
+                    "env": d.env,
+                    "method": m.label,
+                    "base_method": m.method,
+                    "overrides": json.dumps(dict(m.overrides)) if m.overrides else "",
+                    "seeds_done": len(rs),
+                    "seeds_planned": len([x for x in m.seeds if not d.seeds or x in d.seeds]),
+                    "suite_mean": su,
+                    "suite_std": ss,
+                    "random_mean": ru,
+                    "random_std": rsd,
+                    "suite_per_seed": " ".join(f"{100 * r['suite']:.0f}" for r in rs),
+                    "random_per_seed": " ".join(f"{100 * r['random']:.0f}" for r in rs),
+                }
+            )
+    return rows
+
+def wall_clock(sessions: list[dict[str, Any]], results: list[dict[str, Any]]) -> tuple[float, int]:
+    """(seconds from the first session's start to the last session end or job finish, the most jobs
+    that ran at once). Concurrency counts overlapping job intervals where jobs recorded them, and
+    falls back to the sessions' own `parallel` for runs from before jobs were timestamped."""
+    import calendar
+
+    def epoch(x: dict[str, Any]) -> float:
+        return float(calendar.timegm(time.strptime(x["start"], "%Y-%m-%dT%H:%M:%SZ")))
+
+    timed = [x for x in sessions if "start" in x]
+    if not timed:
+        return 0.0, 1
+    starts = [epoch(x) for x in timed]
+    ends = [t + x.get("wall_s", 0.0) for t, x in zip(starts, timed, strict=True)]
+    ends += [r["finished_at"] for r in results if "finished_at" in r]
+    events = sorted(
+        [(r["started_at"], 1) for r in results if "started_at" in r]
+        + [(r["finished_at"], -1) for r in results if "finished_at" in r],
+        key=lambda e: (e[0], e[1]),
+    )
+    most = running = 0
+    for _, delta in events:
+        running += delta
+        most = max(most, running)
+    most = max(most, max((x.get("parallel", 1) for x in sessions), default=1))
+    return max(ends) - min(starts), most
+
+# Bins of BFS cell distance for the random set's breakdown: [6, 10), [10, 15), [15, ∞). A stitch
+# trajectory spans 4 cells, so the farther bins are the pairs that need trajectories joined.
+DISTANCE_BINS: tuple[int, ...] = (6, 10, 15)
+
+def _bin_label(i: int) -> str:
+    lo = DISTANCE_BINS[i]
+    return f"{lo}-{DISTANCE_BINS[i + 1] - 1}" if i + 1 < len(DISTANCE_BINS) else f"≥{lo}"
+
+def _pooled_tasks(
+    cfg: BenchConfig, paths: Paths, results: list[dict[str, Any]], task_set: str, bucket_of
+) -> list[dict[str, Any]]:
+    """Episodes and successes per bucket for each (dataset, method label), pooled over the seeds and
+    the last `table_last` evaluations of `task_set`. `bucket_of(dataset, task_id, entry)` maps one task entry
+    of an evaluation report to a bucket index, or None to leave it out."""
+    rows = []
+    for d in cfg.datasets:
+        for m in cfg.methods:
+            wins: dict[int, int] = {}
+            counts: dict[int, int] = {}
+            for r in (r for r in results if r["dataset"] == d.name and r["label"] == m.label):
+                edir = paths.eval_dir(Job(d, m, r["seed"]))
+                for e in r.get("evaluations", {}).get(task_set, [])[-cfg.eval.table_last :]:
+                    rep = json.loads((edir / f"step{e['step']}-{task_set}.json").read_text())
+                    for task_id, t in rep["per_task"].items():
+                        b = bucket_of(d, task_id, t)
+                        if b is not None:
+                            wins[b] = wins.get(b, 0) + int(t["successes"])
+                            counts[b] = counts.get(b, 0) + int(t["episodes"])
+            if counts:
+                rows.append({"dataset": d.name, "method": m.label, "wins": wins, "episodes": counts})
+    return rows
+
+def success_by_distance(
+    cfg: BenchConfig, paths: Paths, results: list[dict[str, Any]]
+) -> list[dict[str, Any]]:
+    """Random-set success per BFS-distance bin (index into DISTANCE_BINS) for each (dataset, method)."""
+    from tdsg_learning.envs import parse_name
+    from tdsg_learning.envs.maze import geometry
+
+    mazes = {d.env: geometry(parse_name(d.env)[1]) for d in cfg.datasets}
+    dist_to: dict[tuple[str, tuple[int, int]], np.ndarray] = {}  # BFS distances per (env, goal cell)
+
+    def bin_of(d: DatasetSpec, task_id: str, t: dict[str, Any]) -> int | None:
+        key = (d.env, tuple(t["goal_cell"]))
+        if key not in dist_to:
+            dist_to[key] = mazes[d.env].bfs_distances(key[1])
+        b = int(np.searchsorted(DISTANCE_BINS, dist_to[key][tuple(t["start_cell"])], side="right")) - 1
+        return b if b >= 0 else None  # None: closer than the random set's 6-cell minimum
+
+    return _pooled_tasks(cfg, paths, results, "random", bin_of)
+
+def success_by_suite_task(
+    cfg: BenchConfig, paths: Paths, results: list[dict[str, Any]]
+) -> list[dict[str, Any]]:
+    """Suite success per task id (1..5) for each (dataset, method)."""
+    return _pooled_tasks(cfg, paths, results, "suite", lambda d, task_id, t: int(task_id))
+
+def _pooled_table(rows: list[dict[str, Any]], buckets: list[int], headers: list[str]) -> list[str]:
+    lines = ["| dataset | method | " + " | ".join(headers) + " |", "|---|---|" + "---|" * len(headers)]
+    for r in rows:
+        cells = []
+        for b in buckets:
+            n = r["episodes"].get(b, 0)
+            cells.append(f"{100 * r['wins'].get(b, 0) / n:.0f} ({n})" if n else "—")
+        lines.append(f"| {r['dataset']} | {r['method']} | " + " | ".join(cells) + " |")
+    return lines
+
+def _pct(mean: float, std: float) -> str:
+    if math.isnan(mean):
+        return "—"
+    return f"{100 * mean:.1f} ± {100 * std:.1f}"
+
+def write_tables(cfg: BenchConfig, paths: Paths, command: str) -> dict[str, Path]:
+    """table.md, table.csv, runs.csv and table.png from the finished jobs in state.json."""
+    state_p = paths.root / "state.json"
+    state = json.loads(state_p.read_text()) if state_p.exists() else {"sessions": [], "jobs": {}}
+    wanted = {j.job_id for j in jobs_of(cfg)}
+    results = [r for jid, r in state["jobs"].items() if jid in wanted]
+    rows = aggregate(cfg, results)
+    out: dict[str, Path] = {}
+    buf = io.StringIO()
+    fields = list(rows[0].keys()) if rows else ["dataset", "method"]
+    w = csv.DictWriter(buf, fieldnames=fields)
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: (f"{v:.4f}" if isinstance(v, float) else v) for k, v in r.items()})
+    out["csv"] = paths.root / "table.csv"
+    atomic.atomic_write_text(out["csv"], buf.getvalue())
+    buf = io.StringIO()
+    rfields = [
+        "dataset",
+        "method",
+        "label",
+        "seed",
+        "suite",
+        "random",
+        "n_evaluations",
+        "train_s_total",
+        "eval_s_total",
+    ]
+    w = csv.DictWriter(buf, fieldnames=rfields, extrasaction="ignore")
+    w.writeheader()
+    for r in sorted(results, key=lambda r: r["job"]):
+        w.writerow(r)
+    out["runs"] = paths.root / "runs.csv"
+    atomic.atomic_write_text(out["runs"], buf.getvalue())
+
+    sessions = state.get("sessions", [])
+    elapsed, side_by_side = wall_clock(sessions, results)
+    job_s = sum(r.get("train_s_total", 0.0) + r.get("eval_s_total", 0.0) for r in results)
+    hw = sessions[-1].get("hardware", hardware()) if sessions else hardware()
+    ev = cfg.eval
+    lines = [
+        f"# {cfg.name}",
+        "",
+        *([cfg.description, ""] if cfg.description else []),
+        f"- command: `{command}`",
+        f"- config: `{cfg.source}`; preset `{cfg.preset}`; {len(wanted)} jobs, {len(results)} finished",
+        f"- protocol: success = mean of each run's last {ev.table_last} of {ev.evaluations} snapshot "
+        f"evaluations ({ev.snapshot_every or 'checkpoint_every'} steps apart); "
+        f"suite = the env's 5 tasks × {ev.suite_episodes} episodes; random = {ev.random_pairs} held-out "
+        f"(start, goal) pairs ≥ 6 BFS cells apart, 1 episode each (seed {ev.seed}); "
+        "table = mean ± std over seeds (%)",
+        f"- hardware: {hw.get('cpu', '?')}, {hw.get('cores', '?')} cores, torch {hw.get('torch', '?')}, "
+        f"cuda {hw.get('cuda', '?')}; {cfg.threads} thread(s) per job, "
+        f"up to {side_by_side} jobs side by side; "
+        f"load average at the last session start {hw.get('load_avg', '?')}",
+        f"- wall clock: {elapsed / 3600:.2f} h from the first session's start to the last finish, over "
+        f"{len(sessions)} session(s); {job_s / 3600:.2f} h of job time (train + eval, summed over jobs)",
+        "",
+        "| dataset | method | seeds | suite success (%) | random success (%) "
+        "| suite per seed | random per seed |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['dataset']} | {r['method']} | {r['seeds_done']}/{r['seeds_planned']} | "
+            f"{_pct(r['suite_mean'], r['suite_std'])} | {_pct(r['random_mean'], r['random_std'])} | "
+            f"{r['suite_per_seed']} | {r['random_per_seed']} |"
+        )
+    by_dist = success_by_distance(cfg, paths, results)
+    if by_dist:
+        lines += [
+            "",
+            "Random-set success by BFS cell distance of the pair, pooled over seeds and the last "
+            f"{ev.table_last} evaluations: % (episodes)",
+            "",
+            *_pooled_table(
+                by_dist,
+                list(range(len(DISTANCE_BINS))),
+                [f"{_bin_label(i)} cells" for i in range(len(DISTANCE_BINS))],
+            ),
+        ]
+    by_task = success_by_suite_task(cfg, paths, results)
+    if by_task:
+        ids = sorted({b for r in by_task for b in r["episodes"]})
+        lines += [
+            "",
+            f"Suite success per task, pooled over seeds and the last {ev.table_last} evaluations: "
+            "% (episodes)",
+            "",
+            *_pooled_table(by_task, ids, [f"task {i}" for i in ids]),
+        ]
+    failed = state.get("failed", {})
+    failed = {k: v for k, v in failed.items() if k in wanted and k not in state["jobs"]}
+    if failed:
+        lines += ["", "Failed jobs (last error):", ""]
+        lines += [f"- `{k}`: {v.splitlines()[0] if v else ''}" for k, v in sorted(failed.items())]
+    out["md"] = paths.root / "table.md"
+    atomic.atomic_write_text(out["md"], "\n".join(lines) + "\n")
+    done_rows = [r for r in rows if r["seeds_done"]]
+    if done_rows:
+        from tdsg_learning.viz import plots
+
+        out["png"] = plots.bar_chart(done_rows, paths.root / "table.png", title=cfg.name)
+    return out
