@@ -26,9 +26,9 @@ from ros_harness import Graph, Probe, start_node, stop_node, wait_for  # noqa: E
 from rosgraph_msgs.msg import Clock  # noqa: E402
 from std_msgs.msg import Float64MultiArray, String, UInt32  # noqa: E402
 
-from tdsg_ros.nodes import qos  # noqa: E402
 from tdsg_ros.bag.read import McapScanner, resolve  # noqa: E402
 from tdsg_ros.bag.write import jazzy_typestore  # noqa: E402
+from tdsg_ros.nodes import qos  # noqa: E402
 
 pytestmark = pytest.mark.ros
 
