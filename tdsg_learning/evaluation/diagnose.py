@@ -245,7 +245,7 @@ def diagnose(
     show_progress: bool = True,
 ) -> dict[str, Any]:
     """Success under each mode on the same episodes, plus the distance quality; writes diagnose.json."""
-    from tdsg_learning.evaluation import evaluate
+    from tdsg_learning.evaluation import rollouts, stats
     from tdsg_learning.training import policy
 
     run_dir = Path(run_dir)
@@ -255,7 +255,7 @@ def diagnose(
     probe = policy.load(run_dir)
     if "low_level" in modes and subgoal_conditioner(probe) is None:
         modes = tuple(m for m in modes if m != "low_level")  # flat methods: `waypoint` is the same thing
-    specs = evaluate.episode_specs(env_name, task_set, episodes, seed)
+    specs = rollouts.episode_specs(env_name, task_set, episodes, seed)
     trained = json.loads((run_dir / "config.json").read_text()).get("config", {})
     report: dict[str, Any] = {
         "run": str(run_dir),
@@ -272,8 +272,8 @@ def diagnose(
     for mode in modes:
         t0 = time.monotonic()
         factory = functools.partial(_load, str(run_dir), env_name, k, mode)
-        results = evaluate.run_parallel(factory, env_name, specs, workers, show_progress=show_progress)
-        summary = evaluate.summarize(results)
+        results = rollouts.run_parallel(factory, env_name, specs, workers, show_progress=show_progress)
+        summary = stats.summarize(results)
         report["modes"][mode] = {
             "success": summary["success"],
             "ci95": summary["ci95"],

@@ -19,14 +19,14 @@ def eval_job(spec: dict[str, Any]) -> None:
     """Evaluate each item (a snapshot on a task set) with `evaluate.evaluate`, writing its JSON."""
     import functools
 
-    from tdsg_learning.evaluation import evaluate
+    from tdsg_learning.evaluation import evaluate, rollouts
 
     for item in spec["items"]:
         episodes = spec["suite_episodes"] if item["tasks"] == "suite" else spec["random_pairs"]
         rep = evaluate.evaluate(
             item["target"], spec["env"], task_set=item["tasks"], episodes=episodes, workers=spec["workers"],
             seed=spec["seed"], render=item["render"], figure=item["render"], out=item["out"],
-            policy_factory=functools.partial(evaluate.load_policy, item["target"], "cpu"),
+            policy_factory=functools.partial(rollouts.load_policy, item["target"], "cpu"),
         )  # fmt: skip
         print(f"{item['target']} {item['tasks']}: success {100 * rep['success']:.1f}% -> {item['out']}")
 

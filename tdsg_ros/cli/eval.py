@@ -45,19 +45,19 @@ def _main(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     os.environ.setdefault("MUJOCO_GL", "egl")
-    from tdsg_learning.evaluation import evaluate
+    from tdsg_learning.evaluation import evaluate, oracle_policy, rollouts
 
     run = Path(args.run)
     if args.oracle:
         if not args.env:
             print("tdsg eval: --oracle needs --env", file=sys.stderr)
             return 2
-        factory = functools.partial(evaluate.OraclePolicy, args.env)
+        factory = functools.partial(oracle_policy.OraclePolicy, args.env)
     elif not (run / "config.json").exists():
         print(f"tdsg eval: {run}/config.json not found (not a run directory)", file=sys.stderr)
         return 2
     else:
-        factory = functools.partial(evaluate.load_policy, str(run), args.device)
+        factory = functools.partial(rollouts.load_policy, str(run), args.device)
     env_name = args.env or json.loads((run / "config.json").read_text()).get("env")
     if not env_name:
         print(f"tdsg eval: {run}/config.json names no env; pass --env", file=sys.stderr)

@@ -1,6 +1,6 @@
 """Closed-loop evaluation over DDS: `tdsg ros eval --run RUN --env NAME --episodes K`.
 
-The same episodes as `tdsg eval` (`tdsg_learning.evaluation.evaluate.episode_specs`: the
+The same episodes as `tdsg eval` (`tdsg_learning.evaluation.rollouts.episode_specs`: the
 env's 5 tasks, K episodes each, episode k with reset seed `seed·100003 + k`),
 but run through the deployed graph: sim bridge (lockstep), planner and
 controller as separate processes, and a recorder writing every episode into
@@ -52,7 +52,7 @@ def evaluate(cfg: RosEvalConfig) -> dict[str, Any]:
     from tqdm import tqdm
 
     from tdsg_learning.envs import tasks
-    from tdsg_learning.evaluation import evaluate as offline
+    from tdsg_learning.evaluation import rollouts, stats
     from tdsg_ros.nodes import qos
     from tdsg_ros.system import bringup
 
@@ -62,7 +62,7 @@ def evaluate(cfg: RosEvalConfig) -> dict[str, Any]:
     if not env_name:
         raise ValueError(f"--env is required: {run}/config.json names no env")
     limit = int(cfg.max_steps or tasks.max_steps(env_name))
-    specs = offline.episode_specs(env_name, "suite", cfg.episodes, cfg.seed)
+    specs = rollouts.episode_specs(env_name, "suite", cfg.episodes, cfg.seed)
     record = str(run / "ros-eval-bag") if cfg.record is None else (cfg.record or None)
     if record and Path(record).exists():
         raise FileExistsError(f"bag {record} already exists (pass --record NEW_DIR)")
@@ -158,7 +158,7 @@ def evaluate(cfg: RosEvalConfig) -> dict[str, Any]:
 
     def rate(rows: list[dict[str, Any]]) -> dict[str, Any]:
         k = sum(r["success"] for r in rows)
-        lo, hi = offline.wilson_interval(k, len(rows))
+        lo, hi = stats.wilson_interval(k, len(rows))
         return {"success_rate": k / max(len(rows), 1), "ci95": [lo, hi], "episodes": len(rows)}
 
     per_task = {

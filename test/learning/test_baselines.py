@@ -184,16 +184,16 @@ def test_resumed_training_equals_a_straight_run(method, data, tmp_path):
 @pytest.mark.parametrize("method", ["gcbc", "hiql"])
 def test_baseline_learns_to_solve_umaze(method, tmp_path):
     """Real learning: trained on oracle data the policy solves the umaze suite; untrained it does not."""
-    from tdsg_learning.evaluation import evaluate
+    from tdsg_learning.evaluation import rollouts
 
     ds = maze_dataset(ENV, trajectories=40, steps=400, seed=0)
     agent = importlib.import_module(f"tdsg_learning.agents.{method}")
-    specs = evaluate.episode_specs(ENV, "suite", 4)
+    specs = rollouts.episode_specs(ENV, "suite", 4)
     rates = {}
     for steps in (1, 3000):
         cfg = agent.config_for("tiny", ENV, hidden=(128, 128), batch_size=256, steps=steps)
         run = trainer.train(tmp_path / f"s{steps}", method, cfg, ds, ENV, "tiny",
                             options=trainer.TrainOptions(**{**OPTS, "log_every": 500}))  # fmt: skip
-        res = evaluate.run_episodes(policy.load(run), ENV, specs)
+        res = rollouts.run_episodes(policy.load(run), ENV, specs)
         rates[steps] = np.mean([r.success for r in res])
     assert rates[3000] >= 0.85 and rates[3000] - rates[1] >= 0.4, rates

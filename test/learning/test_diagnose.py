@@ -13,7 +13,7 @@ from tdsg_fixtures import maze_dataset
 
 from tdsg_learning import envs
 from tdsg_learning.agents import hiql, tdsg
-from tdsg_learning.evaluation import diagnose, evaluate
+from tdsg_learning.evaluation import diagnose, rollouts
 from tdsg_learning.training import policy, trainer
 
 ENV = "pointmaze-medium"
@@ -89,10 +89,10 @@ class StraightLine:
 
 def test_waypoints_turn_a_straight_line_controller_into_a_maze_solver():
     """Real MuJoCo rollouts: the waypoint mode is what separates guidance from control."""
-    specs = evaluate.episode_specs(ENV, "random", 8, seed=1)
-    far = sum(r.success for r in evaluate.run_episodes(StraightLine(), ENV, specs, max_steps=400))
+    specs = rollouts.episode_specs(ENV, "random", 8, seed=1)
+    far = sum(r.success for r in rollouts.run_episodes(StraightLine(), ENV, specs, max_steps=400))
     guided = diagnose.GuidedPolicy(StraightLine(), ENV, k=1, mode="waypoint")
-    near = sum(r.success for r in evaluate.run_episodes(guided, ENV, specs, max_steps=400))
+    near = sum(r.success for r in rollouts.run_episodes(guided, ENV, specs, max_steps=400))
     assert near == len(specs)
     assert far <= len(specs) // 2, "random pairs >= 6 cells apart should mostly need turns"
 

@@ -12,7 +12,8 @@ import pytest
 
 from tdsg_learning import envs
 from tdsg_learning.envs import tasks
-from tdsg_learning.evaluation import evaluate
+from tdsg_learning.evaluation import evaluate, oracle_policy, rollouts, stats
+from tdsg_learning.viz import figure4, media
 
 ENV = "pointmaze-medium"
 
@@ -36,7 +37,7 @@ class StillPolicy:
         return None
 
 
-def _reference_rollout(policy, spec: evaluate.EpisodeSpec, limit: int) -> tuple[bool, int, list[bool]]:
+def _reference_rollout(policy, spec: rollouts.EpisodeSpec, limit: int) -> tuple[bool, int, list[bool]]:
     """Independent loop: success = body within SUCCESS_RADIUS of the goal, computed here from positions."""
     env = envs.make(ENV)
     obs = env.reset(start_cell=spec.start_cell, goal_cell=spec.goal_cell, seed=spec.seed)
@@ -53,23 +54,23 @@ def _reference_rollout(policy, spec: evaluate.EpisodeSpec, limit: int) -> tuple[
 
 def test_wilson_interval_matches_reference_values():
     # Reference values of the 95% Wilson score interval (z = 1.96), computed by hand.
-    lo, hi = evaluate.wilson_interval(5, 10)
+    lo, hi = stats.wilson_interval(5, 10)
     assert lo == pytest.approx(0.2366, abs=1e-4) and hi == pytest.approx(0.7634, abs=1e-4)
-    lo, hi = evaluate.wilson_interval(0, 10)
+    lo, hi = stats.wilson_interval(0, 10)
     assert lo == 0.0 and hi == pytest.approx(0.2775, abs=1e-4)
-    lo, hi = evaluate.wilson_interval(10, 10)
+    lo, hi = stats.wilson_interval(10, 10)
     assert hi == 1.0 and lo == pytest.approx(0.7225, abs=1e-4)
     # Symmetric in successes/failures, and narrower with more episodes.
-    assert evaluate.wilson_interval(3, 20)[0] == pytest.approx(1 - evaluate.wilson_interval(17, 20)[1])
-    assert np.diff(evaluate.wilson_interval(50, 100)) < np.diff(evaluate.wilson_interval(5, 10))
+    assert stats.wilson_interval(3, 20)[0] == pytest.approx(1 - stats.wilson_interval(17, 20)[1])
+    assert np.diff(stats.wilson_interval(50, 100)) < np.diff(stats.wilson_interval(5, 10))
 
 
 def test_success_equals_env_signal_and_distance_rule():
     """Per episode, the evaluator's success and step count equal an independent distance-based rollout."""
-    policy = evaluate.OraclePolicy(ENV)
-    specs = evaluate.episode_specs(ENV, "suite", 1)
+    policy = oracle_policy.OraclePolicy(ENV)
+    specs = rollouts.episode_specs(ENV, "suite", 1)
     limit = tasks.max_steps(ENV)
-    results = evaluate.run_episodes(policy, ENV, specs, batch=3)
+    results = rollouts.run_episodes(policy, ENV, specs, batch=3)
     assert [r.task_id for r in results] == [1, 2, 3, 4, 5]
     for spec, r in zip(specs, results, strict=True):
         ok, steps, env_flags = _reference_rollout(policy, spec, limit)
@@ -79,7 +80,7 @@ def test_success_equals_env_signal_and_distance_rule():
         assert r.final_distance <= tasks.SUCCESS_RADIUS
     assert all(r.success for r in results)  # the noise-free oracle solves every medium task
 
-    still = evaluate.run_episodes(StillPolicy(), ENV, specs, max_steps=40)
+    still = rollouts.run_episodes(StillPolicy(), ENV, specs, max_steps=40)
     for spec, r in zip(specs, still, strict=True):
         ok, steps, _ = _reference_rollout(StillPolicy(), spec, 40)
         assert (r.success, r.steps) == (ok, steps) == (False, 40)
@@ -88,31 +89,31 @@ def test_success_equals_env_signal_and_distance_rule():
 
 def test_summary_counts_and_intervals():
     rs = [
-        evaluate.EpisodeResult(
+        rollouts.EpisodeResult(
             i, 1 + i // 4, (1, 1), (6, 6), success=(i % 4) < (i // 4), steps=10, final_distance=0
         )
         for i in range(12)
     ]  # task 1: 0/4, task 2: 1/4, task 3: 2/4
-    s = evaluate.summarize(rs)
+    s = stats.summarize(rs)
     assert [s["per_task"][k]["successes"] for k in ("1", "2", "3")] == [0, 1, 2]
     assert s["successes"] == 3 and s["success"] == pytest.approx(0.25)
-    assert s["ci95"] == pytest.approx(list(evaluate.wilson_interval(3, 12)))
+    assert s["ci95"] == pytest.approx(list(stats.wilson_interval(3, 12)))
     assert s["task_mean_success"] == pytest.approx(np.mean([0, 0.25, 0.5]))
 
 
 def test_random_pairs_are_far_apart_and_seeded():
-    a = evaluate.episode_specs("pointmaze-large", "random", 30, seed=3)
-    b = evaluate.episode_specs("pointmaze-large", "random", 30, seed=3)
-    c = evaluate.episode_specs("pointmaze-large", "random", 30, seed=4)
+    a = rollouts.episode_specs("pointmaze-large", "random", 30, seed=3)
+    b = rollouts.episode_specs("pointmaze-large", "random", 30, seed=3)
+    c = rollouts.episode_specs("pointmaze-large", "random", 30, seed=4)
     assert a == b and a != c and len(a) == 30
     maze = envs.make("pointmaze-large").maze
     assert all(maze.bfs_distances(s.goal_cell)[s.start_cell] >= 6 for s in a)
     with pytest.raises(ValueError, match="task set"):
-        evaluate.episode_specs(ENV, "bogus", 3)
+        rollouts.episode_specs(ENV, "bogus", 3)
 
 
 def test_evaluate_writes_json_videos_and_figure_independent_of_workers(tmp_path):
-    factory = functools.partial(evaluate.OraclePolicy, ENV)
+    factory = functools.partial(oracle_policy.OraclePolicy, ENV)
     one = evaluate.evaluate(
         tmp_path / "w1",
         ENV,
@@ -154,9 +155,9 @@ def test_evaluate_writes_json_videos_and_figure_independent_of_workers(tmp_path)
 
 
 def test_figure4_rollout_draws_dataset_anchors_and_subgoals(tmp_path):
-    policy = evaluate.OraclePolicy(ENV)
-    spec = evaluate.episode_specs(ENV, "suite", 1)[0]
-    ro = evaluate.record_rollout(policy, ENV, spec)
+    policy = oracle_policy.OraclePolicy(ENV)
+    spec = rollouts.episode_specs(ENV, "suite", 1)[0]
+    ro = media.record_rollout(policy, ENV, spec)
     assert ro.success and len(ro.subgoal_xy) == len(ro.xy) - 1
     # Subgoals of the oracle are the cell centres along the BFS path.
     maze = envs.make(ENV).maze
@@ -164,7 +165,7 @@ def test_figure4_rollout_draws_dataset_anchors_and_subgoals(tmp_path):
     assert all(tuple(p) in centres or np.linalg.norm(p - ro.goal_xy) < 1e-9 for p in ro.subgoal_xy)
     rng = np.random.default_rng(0)
     free = np.array([maze.cell_to_xy(*c) for c in maze.free_cells()])
-    evaluate.figure4(tmp_path / "f.png", ENV, ro, free + rng.uniform(-0.4, 0.4, free.shape), free[::3])
+    figure4.figure4(tmp_path / "f.png", ENV, ro, free + rng.uniform(-0.4, 0.4, free.shape), free[::3])
     img = imageio.imread(tmp_path / "f.png")
     assert img.ndim == 3 and math.prod(img.shape[:2]) > 300 * 300
 

@@ -45,7 +45,7 @@ def _reference_episode(policy, spec, limit: int) -> tuple[np.ndarray, bool]:
 
 def test_ros_eval_matches_in_process_and_offline_eval_and_bag_round_trips(tiny_run, tmp_path):
     from tdsg_learning.data.dataset import load, trajectory_bounds
-    from tdsg_learning.evaluation import evaluate as offline
+    from tdsg_learning.evaluation import rollouts, stats
     from tdsg_learning.training import policy as policy_api
     from tdsg_ros.bag.convert import convert
     from tdsg_ros.system import ros_eval
@@ -63,7 +63,7 @@ def test_ros_eval_matches_in_process_and_offline_eval_and_bag_round_trips(tiny_r
     summary = ros_eval.evaluate(cfg)
     on_disk = json.loads((tmp_path / "eval-ros.json").read_text())
     assert on_disk["overall"] == summary["overall"] and len(on_disk["episodes"]) == 5
-    specs = offline.episode_specs(ENV, "suite", 1, 3)
+    specs = rollouts.episode_specs(ENV, "suite", 1, 3)
     assert [(e["task_id"], e["seed"]) for e in summary["episodes"]] == [(s.task_id, s.seed) for s in specs]
 
     # Each DDS episode is the in-process rollout, step for step.
@@ -86,10 +86,10 @@ def test_ros_eval_matches_in_process_and_offline_eval_and_bag_round_trips(tiny_r
         np.testing.assert_array_equal(ds.observations[s : e + 1], obs.astype(np.float32))
 
     # And the success rate agrees with the offline evaluator (batched policy calls) within noise.
-    offline_results = offline.run_episodes(policy, ENV, specs, max_steps=MAX_STEPS)
+    offline_results = rollouts.run_episodes(policy, ENV, specs, max_steps=MAX_STEPS)
     k_off = sum(r.success for r in offline_results)
     k_ros = sum(e["success"] for e in summary["episodes"])
-    lo, hi = offline.wilson_interval(k_off, len(specs))
+    lo, hi = stats.wilson_interval(k_off, len(specs))
     assert lo <= k_ros / len(specs) <= hi, (k_ros, k_off)
     assert summary["steps_per_s"] > 20
 

@@ -1,0 +1,200 @@
+"""Rollouts of a policy on a maze: the episodes of a task set, run batched in worker processes.
+
+Protocol (DESIGN §4): deterministic policy, the goal given as the env's goal
+observation, an episode ends at the env's own success signal
+(gymnasium-robotics' distance ≤ 0.45) or at `tasks.max_steps(env)` steps.
+
+Episodes are spread over worker processes. Inside a worker the episodes run
+in lockstep on several env instances so the policy is called on a batch (one
+network forward for all live episodes instead of one per episode), which is
+what makes a 2000-step giant-maze evaluation affordable on CPU. Episode k of
+an evaluation with seed s always gets reset seed `s * 100003 + k`, so results
+do not depend on how many workers or how large a batch was used.
+"""
+
+from __future__ import annotations
+
+import math
+import multiprocessing as mp
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+
+# Episodes stepped together in one worker; bounded so env instances stay cheap.
+DEFAULT_BATCH = 16
+
+class Policy(Protocol):
+    """The part of `tdsg_learning.training.policy.Policy` the evaluator uses (docs/INTERFACES.md)."""
+
+    method: str
+    anchor_observations: np.ndarray | None
+
+    def subgoal(self, obs: np.ndarray, goal: np.ndarray) -> np.ndarray: ...
+
+    def act(self, obs: np.ndarray, cond: np.ndarray) -> np.ndarray: ...
+
+    def subgoal_observation(self, obs: np.ndarray, goal: np.ndarray) -> np.ndarray | None: ...
+
+PolicyFactory = Callable[[], Policy]
+
+@dataclass(frozen=True)
+class EpisodeSpec:
+    """One episode to run: which task, and the seed for the env's reset noise."""
+
+    index: int  # global episode index; also the order of results
+    task_id: int  # 1..5 for the suite, 1..N for random pairs
+    start_cell: tuple[int, int]  # (row, col)
+    goal_cell: tuple[int, int]  # (row, col)
+    seed: int  # reset seed: start/goal position noise of the env
+
+@dataclass
+class EpisodeResult:
+    """Outcome of one episode, as recorded from the env."""
+
+    index: int  # global episode index
+    task_id: int  # task it belongs to
+    start_cell: tuple[int, int]  # (row, col)
+    goal_cell: tuple[int, int]  # (row, col)
+    success: bool  # the env's own success signal fired before the step limit
+    steps: int  # steps taken (first success step, or the limit)
+    final_distance: float  # body xy to goal xy at the end, metres
+
+def episode_specs(env_name: str, task_set: str, episodes: int, seed: int = 0) -> list[EpisodeSpec]:
+    """The episodes of an evaluation.
+
+    `suite`: the env's 5 tasks, `episodes` episodes each. `random`: `episodes`
+    held-out (start, goal) pairs at least 6 BFS cells apart (seeded by `seed`),
+    one episode each.
+    """
+    from tdsg_learning.envs import tasks
+
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    if task_set == "suite":
+        task_list = tasks.suite(env_name)
+        per_task = episodes
+    elif task_set == "random":
+        task_list = tasks.random_pairs(env_name, n=episodes, seed=seed)
+        per_task = 1
+    else:
+        raise ValueError(f"task set must be 'suite' or 'random', got {task_set!r}")
+    specs = []
+    for task in task_list:
+        for _ in range(per_task):
+            k = len(specs)
+            specs.append(
+                EpisodeSpec(
+                    index=k,
+                    task_id=int(task.task_id),
+                    start_cell=tuple(int(c) for c in task.start_cell),
+                    goal_cell=tuple(int(c) for c in task.goal_cell),
+                    seed=seed * 100_003 + k,
+                )
+            )
+    return specs
+
+def body_xy(env: Any) -> np.ndarray:
+    return np.asarray(env.body_pose()[0][:2], dtype=np.float64)
+
+def run_episodes(
+    policy: Policy,
+    env_name: str,
+    specs: Sequence[EpisodeSpec],
+    batch: int = DEFAULT_BATCH,
+    max_steps: int | None = None,
+    progress: Callable[[int], None] | None = None,
+) -> list[EpisodeResult]:
+    """Run episodes in lockstep batches of `batch` envs with one batched policy call per step."""
+    from tdsg_learning import envs
+    from tdsg_learning.envs import tasks
+
+    limit = int(max_steps if max_steps is not None else tasks.max_steps(env_name))
+    results: list[EpisodeResult] = []
+    pool = [envs.make(env_name) for _ in range(min(batch, len(specs)))]
+    for lo in range(0, len(specs), len(pool)):
+        chunk = list(specs[lo : lo + len(pool)])
+        live = pool[: len(chunk)]
+        obs = np.stack(
+            [
+                e.reset(start_cell=s.start_cell, goal_cell=s.goal_cell, seed=s.seed)
+                for e, s in zip(live, chunk, strict=True)
+            ]
+        )
+        goals = np.stack([e.goal_observation() for e in live])
+        done = np.zeros(len(chunk), dtype=bool)
+        success = np.zeros(len(chunk), dtype=bool)
+        steps = np.full(len(chunk), limit, dtype=np.int64)
+        for t in range(limit):
+            idx = np.flatnonzero(~done)
+            if idx.size == 0:
+                break
+            actions = np.asarray(policy(obs[idx], goals[idx]), dtype=np.float64).reshape(idx.size, -1)
+            for j, a in zip(idx, actions, strict=True):
+                res = live[j].step(a)
+                obs[j] = res.obs
+                if res.success:
+                    done[j], success[j], steps[j] = True, True, t + 1
+        for j, s in enumerate(chunk):
+            dist = float(
+                np.linalg.norm(body_xy(live[j]) - np.asarray(live[j].goal_xy, dtype=np.float64)[:2])
+            )
+            results.append(
+                EpisodeResult(
+                    s.index, s.task_id, s.start_cell, s.goal_cell, bool(success[j]), int(steps[j]), dist
+                )
+            )
+        if progress is not None:
+            progress(len(chunk))
+    for e in pool:
+        close = getattr(e, "close", None)
+        if close is not None:
+            close()
+    return results
+
+def _worker(args: tuple[PolicyFactory, str, list[EpisodeSpec], int, int | None]) -> list[EpisodeResult]:
+    factory, env_name, specs, batch, max_steps = args
+    import torch
+
+    # Workers share the machine: one thread each (the parent chose how many workers).
+    torch.set_num_threads(1)
+    return run_episodes(factory(), env_name, specs, batch=batch, max_steps=max_steps)
+
+def run_parallel(
+    factory: PolicyFactory,
+    env_name: str,
+    specs: Sequence[EpisodeSpec],
+    workers: int = 2,
+    batch: int = DEFAULT_BATCH,
+    max_steps: int | None = None,
+    show_progress: bool = True,
+) -> list[EpisodeResult]:
+    """Run `specs` on `workers` processes (spawned: MuJoCo/EGL and torch do not survive fork well)."""
+    from tqdm import tqdm
+
+    workers = max(1, min(int(workers), len(specs)))
+    bar = tqdm(total=len(specs), desc=f"eval {env_name}", unit="ep", disable=not show_progress)
+    results: list[EpisodeResult] = []
+    if workers == 1:
+        results = run_episodes(
+            factory(), env_name, specs, batch=batch, max_steps=max_steps, progress=bar.update
+        )
+    else:
+        # Small chunks so the bar moves and a slow chunk does not hold back the others.
+        chunk = max(1, min(batch, math.ceil(len(specs) / workers)))
+        parts = [list(specs[i : i + chunk]) for i in range(0, len(specs), chunk)]
+        ctx = mp.get_context("spawn")
+        with ctx.Pool(workers) as pool:
+            for part in pool.imap_unordered(
+                _worker, [(factory, env_name, p, batch, max_steps) for p in parts]
+            ):
+                results.extend(part)
+                bar.update(len(part))
+    bar.close()
+    return sorted(results, key=lambda r: r.index)
+
+def load_policy(run_dir: str, device: str = "cpu") -> Policy:
+    from tdsg_learning.training import policy
+
+    return policy.load(run_dir, device=device)

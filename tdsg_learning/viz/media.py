@@ -1,0 +1,120 @@
+"""Recorded rollouts for videos and figures: body path, subgoals, frames; GIF writing."""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tdsg_learning.evaluation.rollouts import EpisodeSpec, Policy, body_xy
+
+
+@dataclass
+class Rollout:
+    """One recorded episode: body positions, the policy's subgoal points, frames if rendered."""
+
+    xy: np.ndarray  # [T+1, 2] body positions
+    subgoal_xy: np.ndarray  # [T, 2] subgoal observation xy per step (NaN where the method has none)
+    goal_xy: np.ndarray  # [2]
+    success: bool  # env success signal fired
+    frames: list[np.ndarray]  # RGB frames (at most MAX_FRAMES, evenly spaced), empty unless rendered
+
+# Rendered frame size: MuJoCo's offscreen readback is ~60 ms per 480² frame on these CPUs, 4x less at 240².
+FRAME_SIZE = 240
+
+# Frames per GIF at most; the frame interval grows with the step limit.
+MAX_FRAMES = 100
+
+def _shrink_renderer(env: Any, size: int) -> None:
+    """Render at size × size: set gymnasium's MujocoRenderer size before its first frame (no viewer yet)."""
+    inner = getattr(env, "_mj", None)
+    renderer = getattr(inner, "mujoco_renderer", None)
+    if renderer is not None and not getattr(renderer, "_viewers", {}):
+        renderer.width, renderer.height = size, size
+
+def record_rollouts(
+    policy: Policy,
+    env_name: str,
+    specs: Sequence[EpisodeSpec],
+    render: bool = False,
+    max_steps: int | None = None,
+) -> list[Rollout]:
+    """Run episodes in lockstep (batched policy calls), recording positions, subgoals and frames."""
+    from tdsg_learning import envs
+    from tdsg_learning.envs import tasks
+
+    limit = int(max_steps if max_steps is not None else tasks.max_steps(env_name))
+    every = max(1, math.ceil(limit / MAX_FRAMES))
+    pool = [envs.make(env_name, render_mode="rgb_array" if render else None) for _ in specs]
+    if render:
+        for e in pool:
+            _shrink_renderer(e, FRAME_SIZE)
+    obs = np.stack(
+        [
+            e.reset(start_cell=s.start_cell, goal_cell=s.goal_cell, seed=s.seed)
+            for e, s in zip(pool, specs, strict=True)
+        ]
+    )
+    goals = np.stack([e.goal_observation() for e in pool])
+    xy = [[body_xy(e)] for e in pool]
+    sub: list[list[np.ndarray]] = [[] for _ in pool]
+    frames: list[list[np.ndarray]] = [[] for _ in pool]
+    done = np.zeros(len(pool), dtype=bool)
+    success = np.zeros(len(pool), dtype=bool)
+    for t in range(limit):
+        idx = np.flatnonzero(~done)
+        if idx.size == 0:
+            break
+        cond = policy.subgoal(obs[idx], goals[idx])
+        actions = np.asarray(policy.act(obs[idx], cond), dtype=np.float64).reshape(idx.size, -1)
+        s_obs = policy.subgoal_observation(obs[idx], goals[idx])
+        for n, j in enumerate(idx):
+            if render and t % every == 0:
+                frames[j].append(np.asarray(pool[j].render()))
+            sub[j].append(
+                np.asarray(s_obs[n], dtype=np.float64)[:2] if s_obs is not None else np.full(2, np.nan)
+            )
+            res = pool[j].step(actions[n])
+            obs[j] = res.obs
+            xy[j].append(body_xy(pool[j]))
+            if res.success:
+                done[j], success[j] = True, True
+    out = []
+    for j, e in enumerate(pool):
+        if render:
+            frames[j].append(np.asarray(e.render()))
+        goal_xy = np.asarray(e.goal_xy, dtype=np.float64)[:2]
+        out.append(
+            Rollout(
+                np.asarray(xy[j]), np.asarray(sub[j]).reshape(-1, 2), goal_xy, bool(success[j]), frames[j]
+            )
+        )
+        close = getattr(e, "close", None)
+        if close is not None:
+            close()
+    return out
+
+def record_rollout(
+    policy: Policy, env_name: str, spec: EpisodeSpec, render: bool = False, max_steps: int | None = None
+) -> Rollout:
+    """One recorded episode (see `record_rollouts`)."""
+    return record_rollouts(policy, env_name, [spec], render=render, max_steps=max_steps)[0]
+
+def write_gif(frames: Sequence[np.ndarray], path: Path, fps: int = 20, max_side: int = 240) -> None:
+    """Write frames as a looping GIF, downscaled (nearest) so a 2000-step rollout stays a few MB."""
+    import imageio.v2 as imageio
+
+    if not frames:
+        raise ValueError(f"no frames to write to {path}")
+    h, w = frames[0].shape[:2]
+    stride = max(1, math.ceil(max(h, w) / max_side))
+    small = [np.ascontiguousarray(f[::stride, ::stride, :3]).astype(np.uint8) for f in frames]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}{path.suffix}")
+    imageio.mimsave(tmp, small, format="GIF", duration=1.0 / fps, loop=0)
+    os.replace(tmp, path)
