@@ -1,0 +1,125 @@
+"""The package layout as a map (docs/INTERFACES.md): no import cycles, dependencies one way, small modules.
+
+Read from the source with `ast` (nothing is imported), so the checks see lazy imports inside
+functions too: a cycle hidden in a function body is still a cycle in the design.
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+PACKAGES = ("tdsg_learning", "tdsg_ros")
+# A module longer than this says why at the top of its docstring ("Long module: ...").
+MAX_LINES = 400
+
+
+def _modules() -> dict[str, Path]:
+    out = {}
+    for pkg in PACKAGES:
+        for path in sorted((REPO / pkg).rglob("*.py")):
+            rel = path.relative_to(REPO).with_suffix("")
+            parts = list(rel.parts)
+            if parts[-1] == "__init__":
+                parts = parts[:-1]
+            out[".".join(parts)] = path
+    return out
+
+
+def _imports(path: Path, name: str, modules: dict[str, Path]) -> set[str]:
+    """Project modules `name` imports (`from a.b import c` counts a.b.c when c is a module)."""
+    is_pkg = path.name == "__init__.py"
+    found: set[str] = set()
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Import):
+            targets = [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                anchor = name.split(".") if is_pkg else name.split(".")[:-1]
+                anchor = anchor[: len(anchor) - (node.level - 1)]
+                base = ".".join(anchor + ([base] if base else []))
+            targets = [f"{base}.{a.name}" if f"{base}.{a.name}" in modules else base for a in node.names]
+        else:
+            continue
+        for t in targets:
+            # The deepest project module the dotted name refers to.
+            while t and t not in modules:
+                t = t.rpartition(".")[0]
+            if t and t != name:
+                found.add(t)
+    return found
+
+
+def _graph() -> dict[str, set[str]]:
+    modules = _modules()
+    return {name: _imports(path, name, modules) for name, path in modules.items()}
+
+
+def _find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
+    state: dict[str, int] = {}  # 1 = on the stack, 2 = done
+    stack: list[str] = []
+
+    def visit(n: str) -> list[str] | None:
+        state[n] = 1
+        stack.append(n)
+        for m in sorted(graph[n]):
+            if state.get(m) == 1:
+                return stack[stack.index(m) :] + [m]
+            if m not in state and (c := visit(m)):
+                return c
+        stack.pop()
+        state[n] = 2
+        return None
+
+    for n in sorted(graph):
+        if n not in state and (c := visit(n)):
+            return c
+    return None
+
+
+def test_cycle_finder_finds_a_cycle():
+    assert _find_cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
+    assert _find_cycle({"a": {"b"}, "b": set(), "c": {"a", "b"}}) is None
+
+
+def test_no_import_cycles():
+    cycle = _find_cycle(_graph())
+    assert cycle is None, "import cycle: " + " -> ".join(cycle or [])
+
+
+# (importer prefix, forbidden prefixes): the layers of INTERFACES.md, dependencies pointing down only.
+_ROS_LAYERS = ["tdsg_ros.topics", "tdsg_ros.bag", "tdsg_ros.nodes", "tdsg_ros.system", "tdsg_ros.pipeline",
+               "tdsg_ros.cli"]  # fmt: skip
+LAYER_RULES = [("tdsg_learning", ("tdsg_ros",))] + [
+    (layer, tuple(_ROS_LAYERS[i + 1 :])) for i, layer in enumerate(_ROS_LAYERS[:-1])
+]
+
+
+def _under(name: str, prefix: str) -> bool:
+    return name == prefix or name.startswith(prefix + ".")
+
+
+@pytest.mark.parametrize(("importer", "forbidden"), LAYER_RULES, ids=[r[0] for r in LAYER_RULES])
+def test_dependencies_point_one_way(importer: str, forbidden: tuple[str, ...]):
+    bad = [
+        f"{n} imports {m}"
+        for n, deps in _graph().items()
+        if _under(n, importer)
+        for m in sorted(deps)
+        if any(_under(m, f) for f in forbidden)
+    ]
+    assert not bad, "\n".join(bad)
+
+
+def test_long_modules_say_why():
+    long = []
+    for name, path in _modules().items():
+        n = len(path.read_text().splitlines())
+        doc = ast.get_docstring(ast.parse(path.read_text())) or ""
+        if n > MAX_LINES and "Long module:" not in doc:
+            long.append(f"{name} ({n} lines)")
+    assert not long, "modules over 400 lines without a 'Long module:' reason: " + ", ".join(long)
