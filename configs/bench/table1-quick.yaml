@@ -6,7 +6,7 @@ description: >
   pointmaze-giant-navigate, cpu preset; pointmaze-medium-navigate as a sanity row
   (TDSG and HIQL should both be >= 95% there). tdsg-equal-time: TDSG trained for about
   HIQL's time (psi 60k + VAE 10k + policies 40k steps instead of the preset's 20k + 10k + 15k).
-preset: cpu
+preset: cpu-steps      # the step counts this table was run with (cpu is now a time budget)
 parallel: auto          # one single-threaded job per core
 threads: 1
 datasets:

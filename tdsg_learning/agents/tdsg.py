@@ -38,6 +38,10 @@ from tdsg_learning.training.policy import BasePolicy
 from tdsg_learning.training.trainer import Stage
 
 DIRECTIONS = ("policy", "dataset", "uniform")
+# Shares of a time budget (`tdsg train --minutes`) per gradient stage. From the cpu-steps preset's
+# measured stage times at HIQL's budget (table1-quick's tdsg-equal-time row, the best TDSG there):
+# ψ 60k steps ≈ 39%, VAE 10k ≈ 5%, policies 40k ≈ 56%; the VAE gets a little more room here.
+TIME_SHARES = {"psi": 0.35, "vae": 0.10, "policies": 0.55}
 
 
 @dataclass
@@ -132,7 +136,7 @@ def config_for(preset: str, env: str, **overrides: Any) -> Config:
         subgoal_distance=hp.subgoal_distance,
         anchor_delta=hp.anchor_delta,
     )
-    if preset in ("cpu", "demo"):
+    if preset in ("cpu", "cpu-steps", "demo"):
         # Looking 200 steps ahead covers the window (d + w = 20 TD units; measured ≈ 1.2 TD units
         # per env step on pointmaze, so ≈ 17 steps of straight motion) with room for detours;
         # scanning to the trajectory end (1000 offsets on 1M states) costs minutes on 2 cores.

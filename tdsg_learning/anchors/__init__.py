@@ -15,8 +15,17 @@ from tdsg_learning.anchors.greedy import greedy_pass, refine, select
 from tdsg_learning.anchors.kmeans import kmeans
 
 __all__ = [
-    "METHODS", "AnchorConfig", "AnchorSet", "build", "greedy_pass", "kmeans", "load", "nearest", "refine",
-    "save", "select",
+    "METHODS",
+    "AnchorConfig",
+    "AnchorSet",
+    "build",
+    "greedy_pass",
+    "kmeans",
+    "load",
+    "nearest",
+    "refine",
+    "save",
+    "select",
 ]
 
 
@@ -58,4 +67,3 @@ def build(h: np.ndarray, cfg: AnchorConfig, device: str = "cpu") -> AnchorSet:
     result.extra["multiple"] = multiple
     result.extra["requested"] = int(multiple * greedy.shape[0])
     return result
-

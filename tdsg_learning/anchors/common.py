@@ -189,4 +189,3 @@ def load(path: str | os.PathLike) -> tuple[AnchorSet, dict[str, np.ndarray]]:
             k: z[k] for k in z.files if k not in {"indices", "assignment", "greedy_indices", "meta_json"}
         }
     return anchors, extra
-

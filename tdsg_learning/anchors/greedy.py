@@ -255,4 +255,3 @@ def select(h: np.ndarray, delta: float, block_size: int = 128) -> AnchorSet:
     indices = refine(h, assignment, greedy.shape[0])
     seconds = time.perf_counter() - t0
     return finish("tdsg", h, indices, assignment, greedy, float(delta), seconds, {})
-

@@ -8,6 +8,12 @@ from tdsg_learning.envs.env import ANT_FIELDS, POINT_FIELDS, MazeEnv, StepResult
 from tdsg_learning.envs.registry import ENV_NAMES, parse_name
 
 __all__ = [
-    "ANT_FIELDS", "ENV_NAMES", "POINT_FIELDS", "MazeEnv", "StepResult",
-    "make", "parse_name", "simulator_class",
+    "ANT_FIELDS",
+    "ENV_NAMES",
+    "POINT_FIELDS",
+    "MazeEnv",
+    "StepResult",
+    "make",
+    "parse_name",
+    "simulator_class",
 ]

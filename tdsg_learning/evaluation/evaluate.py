@@ -37,6 +37,7 @@ def eval_filename(task_set: str) -> str:
     """`eval.json` for the suite (the run directory contract), `eval-random.json` for random pairs."""
     return "eval.json" if task_set == "suite" else f"eval-{task_set}.json"
 
+
 def evaluate(
     run_dir: str | Path,
     env_name: str,

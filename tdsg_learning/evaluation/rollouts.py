@@ -25,6 +25,7 @@ import numpy as np
 # Episodes stepped together in one worker; bounded so env instances stay cheap.
 DEFAULT_BATCH = 16
 
+
 class Policy(Protocol):
     """The part of `tdsg_learning.training.policy.Policy` the evaluator uses (docs/INTERFACES.md)."""
 
@@ -37,7 +38,9 @@ class Policy(Protocol):
 
     def subgoal_observation(self, obs: np.ndarray, goal: np.ndarray) -> np.ndarray | None: ...
 
+
 PolicyFactory = Callable[[], Policy]
+
 
 @dataclass(frozen=True)
 class EpisodeSpec:
@@ -48,6 +51,7 @@ class EpisodeSpec:
     start_cell: tuple[int, int]  # (row, col)
     goal_cell: tuple[int, int]  # (row, col)
     seed: int  # reset seed: start/goal position noise of the env
+
 
 @dataclass
 class EpisodeResult:
@@ -60,6 +64,7 @@ class EpisodeResult:
     success: bool  # the env's own success signal fired before the step limit
     steps: int  # steps taken (first success step, or the limit)
     final_distance: float  # body xy to goal xy at the end, metres
+
 
 def episode_specs(env_name: str, task_set: str, episodes: int, seed: int = 0) -> list[EpisodeSpec]:
     """The episodes of an evaluation.
@@ -95,8 +100,10 @@ def episode_specs(env_name: str, task_set: str, episodes: int, seed: int = 0) ->
             )
     return specs
 
+
 def body_xy(env: Any) -> np.ndarray:
     return np.asarray(env.body_pose()[0][:2], dtype=np.float64)
+
 
 def run_episodes(
     policy: Policy,
@@ -137,9 +144,7 @@ def run_episodes(
                 if res.success:
                     done[j], success[j], steps[j] = True, True, t + 1
         for j, s in enumerate(chunk):
-            dist = float(
-                np.linalg.norm(body_xy(live[j]) - np.asarray(live[j].goal_xy, dtype=np.float64)[:2])
-            )
+            dist = float(np.linalg.norm(body_xy(live[j]) - np.asarray(live[j].goal_xy, dtype=np.float64)[:2]))
             results.append(
                 EpisodeResult(
                     s.index, s.task_id, s.start_cell, s.goal_cell, bool(success[j]), int(steps[j]), dist
@@ -153,6 +158,7 @@ def run_episodes(
             close()
     return results
 
+
 def _worker(args: tuple[PolicyFactory, str, list[EpisodeSpec], int, int | None]) -> list[EpisodeResult]:
     factory, env_name, specs, batch, max_steps = args
     import torch
@@ -160,6 +166,7 @@ def _worker(args: tuple[PolicyFactory, str, list[EpisodeSpec], int, int | None])
     # Workers share the machine: one thread each (the parent chose how many workers).
     torch.set_num_threads(1)
     return run_episodes(factory(), env_name, specs, batch=batch, max_steps=max_steps)
+
 
 def run_parallel(
     factory: PolicyFactory,
@@ -193,6 +200,7 @@ def run_parallel(
                 bar.update(len(part))
     bar.close()
     return sorted(results, key=lambda r: r.index)
+
 
 def load_policy(run_dir: str, device: str = "cpu") -> Policy:
     from tdsg_learning.training import policy

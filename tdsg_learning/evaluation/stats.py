@@ -24,6 +24,7 @@ def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float,
     hi = 1.0 if successes == n else min(1.0, centre + half)
     return (lo, hi)
 
+
 def summarize(results: Sequence[EpisodeResult]) -> dict[str, Any]:
     """Per-task and overall success with 95% Wilson intervals."""
     per_task: dict[str, Any] = {}

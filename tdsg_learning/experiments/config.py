@@ -10,6 +10,7 @@ from typing import Any
 
 TASK_SETS = ("suite", "random")
 
+
 @dataclass(frozen=True)
 class DatasetSpec:
     """One dataset of the bench."""
@@ -26,6 +27,7 @@ class DatasetSpec:
         """Config overrides this dataset asks of `method` (e.g. OGBench's stitch goal mix)."""
         return dict(dict(self.overrides).get(method, ()))
 
+
 @dataclass(frozen=True)
 class MethodSpec:
     """One row of the table: a method with its config overrides."""
@@ -34,6 +36,8 @@ class MethodSpec:
     method: str  # `tdsg train --method`
     seeds: tuple[int, ...]  # training seeds
     overrides: tuple[tuple[str, Any], ...] = ()  # `--set key=value` for tdsg train
+    minutes: float | None = None  # this row's time budget (None: the config's `minutes`)
+
 
 @dataclass(frozen=True)
 class EvalSpec:
@@ -50,6 +54,7 @@ class EvalSpec:
     seed: int = 0  # seed of the random pairs and of the reset noise
     render: bool = True  # GIFs + Figure-4 plot for the final checkpoint's suite evaluation
 
+
 @dataclass
 class BenchConfig:
     """A parsed bench YAML."""
@@ -62,10 +67,13 @@ class BenchConfig:
     parallel: int | str = "auto"  # jobs side by side; "auto" = one single-threaded job per core
     threads: int = 1  # torch/OMP threads per job
     train_args: tuple[str, ...] = ()  # extra `tdsg train` arguments for every job
+    minutes: float | None = None  # time budget per job, every method alike (None: the preset's)
+    clock: str = "cpu"  # what `minutes` counts: each job's process CPU time, or "wall" time
     description: str = ""  # one paragraph shown at the top of table.md
     results_root: str = "results"  # parent of results/<name>/
     runs_root: str = ""  # where run directories go; default results/<name>/runs
     source: str = ""  # path of the YAML file
+
 
 @dataclass(frozen=True)
 class Job:
@@ -79,10 +87,12 @@ class Job:
     def job_id(self) -> str:
         return f"{self.dataset.name}/{self.method.label}/seed{self.seed}"
 
+
 def _require(d: dict, key: str, where: str) -> Any:
     if key not in d:
         raise ValueError(f"{where}: missing required field '{key}'")
     return d[key]
+
 
 def load_config(path: str | Path) -> BenchConfig:
     """Parse and check a bench YAML; errors name the file and the field."""
@@ -111,6 +121,7 @@ def load_config(path: str | Path) -> BenchConfig:
                 method=method,
                 seeds=tuple(int(s) for s in m.get("seeds", seeds_default)),
                 overrides=tuple(sorted(overrides.items())),
+                minutes=_minutes(m.get("minutes"), mw),
             )
         )
     labels = [m.label for m in methods]
@@ -152,6 +163,9 @@ def load_config(path: str | Path) -> BenchConfig:
     train_args = raw.get("train_args", [])
     if isinstance(train_args, str):
         train_args = shlex.split(train_args)
+    clock = raw.get("clock", "cpu")
+    if clock not in ("cpu", "wall"):
+        raise ValueError(f"{where}: clock must be 'cpu' or 'wall', got {clock!r}")
     return BenchConfig(
         name=str(raw.get("name", path.stem)),
         preset=str(raw.get("preset", "cpu")),
@@ -164,8 +178,19 @@ def load_config(path: str | Path) -> BenchConfig:
         description=str(raw.get("description", "")).strip(),
         results_root=str(raw.get("results_root", "results")),
         runs_root=str(raw.get("runs_root", "")),
+        minutes=_minutes(raw.get("minutes"), where),
+        clock=clock,
         source=str(path),
     )
+
+
+def _minutes(value: Any, where: str) -> float | None:
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int | float) or not value > 0:
+        raise ValueError(f"{where}: minutes must be a number > 0, got {value!r}")
+    return float(value)
+
 
 def jobs_of(cfg: BenchConfig) -> list[Job]:
     """All (dataset, method row, seed) jobs, datasets outermost."""
@@ -179,10 +204,12 @@ def jobs_of(cfg: BenchConfig) -> list[Job]:
                     out.append(Job(d, m, s))
     return out
 
+
 def parallel_jobs(cfg: BenchConfig, n_jobs: int) -> int:
     if cfg.parallel == "auto":
         return max(1, min(n_jobs, (os.cpu_count() or 1) // max(1, cfg.threads)))
     return max(1, min(n_jobs, int(cfg.parallel)))
+
 
 def job_overrides(job: Job) -> dict[str, Any]:
     """Dataset-level overrides for the job's method, then the method row's own (which win)."""

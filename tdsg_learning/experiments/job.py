@@ -6,13 +6,10 @@
 from __future__ import annotations
 
 import json
-import os
 import sys
 import time
 from pathlib import Path
 from typing import Any
-
-import numpy as np
 
 
 def eval_job(spec: dict[str, Any]) -> None:
@@ -30,55 +27,9 @@ def eval_job(spec: dict[str, Any]) -> None:
         )  # fmt: skip
         print(f"{item['target']} {item['tasks']}: success {100 * rep['success']:.1f}% -> {item['out']}")
 
-SNAPSHOTS = "snapshots"
 
 DONE = "bench_done.json"
 
-def snapshot_points(total: int, count: int, every: int) -> list[int]:
-    """Global steps of the snapshots: the final step and `count − 1` more, `every` apart, before it."""
-    if total <= 0:
-        raise ValueError(f"a run with {total} gradient steps has nothing to snapshot")
-    return sorted({total - k * every for k in range(max(1, count)) if total - k * every > 0})
-
-def trained_steps(run_dir: Path, offsets: list[int]) -> int:
-    """Global gradient steps a run directory holds (its resume checkpoint; the total when finished)."""
-    from tdsg_learning.training import rundir
-
-    if (run_dir / rundir.WEIGHTS).exists():
-        return offsets[-1]
-    ckpt = run_dir / rundir.CHECKPOINTS / rundir.LATEST
-    if not ckpt.exists():
-        return 0
-    import torch
-
-    c = torch.load(ckpt, map_location="cpu", weights_only=True)
-    return int(offsets[int(c["stage"])] + int(c["step"]))
-
-def _export_snapshot(run_dir: Path, snap: Path, agent: Any, config: Any, obs_dim: int, act_dim: int) -> None:
-    """A loadable run directory at the current training step: config.json, artifacts, weights."""
-    import shutil
-
-    import torch
-
-    from tdsg_learning.training import rundir
-
-    tmp = snap.with_name(f".{snap.name}.tmp{os.getpid()}")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    for f in run_dir.iterdir():
-        if f.is_file() and (f.name == rundir.CONFIG or f.suffix == ".npz"):
-            shutil.copy2(f, tmp / f.name)
-    final = run_dir / rundir.WEIGHTS
-    if final.exists():
-        shutil.copy2(final, tmp / rundir.WEIGHTS)
-    else:
-        ckpt = torch.load(run_dir / rundir.CHECKPOINTS / rundir.LATEST, map_location="cpu", weights_only=True)
-        nets = agent.build_networks(config, obs_dim, act_dim)
-        for k, net in nets.items():
-            net.load_state_dict(ckpt["nets"][k])
-        rundir.save_weights(tmp / rundir.WEIGHTS, nets)
-    shutil.rmtree(snap, ignore_errors=True)
-    os.replace(tmp, snap)
 
 def train_job(
     method: str,
@@ -91,73 +42,68 @@ def train_job(
     snapshots: int = 3,
     snapshot_every: int = 0,
     progress: bool = True,
+    minutes: float | None = None,
+    clock: str = "cpu",
 ) -> list[tuple[int, Path]]:
-    """Train with `trainer.train` (what `tdsg train` runs), pausing at each snapshot step to save a copy.
+    """Train with `trainer.train` (what `tdsg train` runs); the trainer saves a snapshot every
+    `snapshot_every` steps of the last gradient stage, and the last `snapshots` of them are the job's.
 
-    Resumable at any point: the trainer resumes from its checkpoint, and a
-    finished snapshot is never redone. Returns [(global step, snapshot dir)].
+    `minutes`: a time budget (default: the preset's, None for step presets). Resumable at any
+    point: the trainer resumes from its checkpoint; a finished job is never redone.
+    Returns [(global step, snapshot dir)], oldest first.
     """
     import shutil
 
     from tdsg_learning.data import dataset as dataset_lib
-    from tdsg_learning.data.sampling import GCDataset
     from tdsg_learning.training import presets, rundir, trainer
 
     run_dir = Path(out)
+    if train_done(run_dir):
+        return finished_snapshots(run_dir)
     agent = trainer.agent_module(method)
     config = agent.config_for(preset, env, **overrides)
     data = dataset_lib.load(dataset_path)
-    obs = np.asarray(data.observations, dtype=np.float32)
-    act = np.asarray(data.actions, dtype=np.float32)
-    # The stage list (hence the step count) is built the way the trainer builds it.
-    probe = GCDataset(obs, act, np.asarray(data.terminals), device="cpu", seed=seed)
-    nets = agent.build_networks(config, probe.obs_dim, probe.act_dim)
-    steps = [s.steps for s in agent.stages(config, probe, nets)]
-    del probe, nets
-    offsets = [int(x) for x in np.cumsum([0, *steps])]
     sc = presets.scale(preset)
-    every = snapshot_every or sc.checkpoint_every
-    points = snapshot_points(offsets[-1], snapshots, every)
-    if (run_dir / rundir.CONFIG).exists() and trained_steps(run_dir, offsets) == 0:
+    minutes = sc.minutes if minutes is None else minutes
+    budget = trainer.TimeBudget(minutes, clock) if minutes else None
+    ckpt = run_dir / rundir.CHECKPOINTS / rundir.LATEST
+    if (run_dir / rundir.CONFIG).exists() and not ckpt.exists():
         # Killed before the first checkpoint: nothing to resume from; keep the remains aside.
         aside = run_dir.with_name(f"{run_dir.name}.incomplete-{int(time.time())}")
         shutil.move(str(run_dir), aside)
         print(f"{run_dir}: no checkpoint to resume from; moved to {aside}", file=sys.stderr)
-    done: list[tuple[int, Path]] = []
-    for p in points:
-        snap = run_dir / SNAPSHOTS / f"step_{p}"
-        if (snap / rundir.WEIGHTS).exists():
-            done.append((p, snap))
-            continue
-        cur = trained_steps(run_dir, offsets)
-        if cur > p:
-            # Passed without a snapshot (an older run); this point cannot be recovered.
-            print(f"{run_dir}: already at step {cur}, snapshot at {p} skipped", file=sys.stderr)
-            continue
-        if cur < p:
-            opts = trainer.TrainOptions(
-                log_every=sc.log_every, checkpoint_every=sc.checkpoint_every, progress=progress,
-                stop_after=None if p == offsets[-1] else p - cur,
-            )  # fmt: skip
-            resume = (run_dir / rundir.CONFIG).exists()
-            trainer.train(run_dir, method, config, data, env, preset, seed=seed, resume=resume, options=opts,
-                          dataset_path=str(dataset_path))  # fmt: skip
-        if trained_steps(run_dir, offsets) != p:
-            raise RuntimeError(f"{run_dir}: expected to be at step {p}, at {trained_steps(run_dir, offsets)}")
-        _export_snapshot(run_dir, snap, agent, config, obs.shape[1], act.shape[1])
-        done.append((p, snap))
+    opts = trainer.TrainOptions(
+        log_every=sc.log_every, checkpoint_every=sc.checkpoint_every, progress=progress,
+        snapshot_every=snapshot_every or sc.checkpoint_every,
+    )  # fmt: skip
+    resume = (run_dir / rundir.CONFIG).exists()
+    trainer.train(run_dir, method, config, data, env, preset, seed=seed, resume=resume, options=opts,
+                  dataset_path=str(dataset_path), budget=budget)  # fmt: skip
+    found = sorted(
+        (int(d.name.removeprefix("step_")), d)
+        for d in (run_dir / rundir.SNAPSHOTS).glob("step_*")
+        if (d / rundir.WEIGHTS).exists()
+    )
+    if not found:
+        raise RuntimeError(f"{run_dir}: training finished without a snapshot")
+    done = found[-max(1, snapshots) :]
     rundir.write_json(
-        run_dir / DONE, {"snapshots": [[p, d.name] for p, d in done], "total_steps": offsets[-1]}
+        run_dir / DONE, {"snapshots": [[s, d.name] for s, d in done], "total_steps": found[-1][0]}
     )
     return done
 
-def snapshots(run_dir: Path) -> list[tuple[int, Path]]:
+
+def finished_snapshots(run_dir: Path) -> list[tuple[int, Path]]:
     """The run's snapshots, oldest first, as recorded when `train_job` finished (names under snapshots/)."""
+    from tdsg_learning.training import rundir
+
     rec = json.loads((run_dir / DONE).read_text())
-    return [(int(p), run_dir / SNAPSHOTS / Path(name).name) for p, name in rec["snapshots"]]
+    return [(int(p), run_dir / rundir.SNAPSHOTS / Path(name).name) for p, name in rec["snapshots"]]
+
 
 def train_done(run_dir: Path) -> bool:
     return (run_dir / DONE).exists()
+
 
 def main(argv: list[str] | None = None) -> int:
     """`python -m tdsg_learning.experiments.job train-job ...`: the bench's training subprocess."""
@@ -165,7 +111,7 @@ def main(argv: list[str] | None = None) -> int:
 
     p = argparse.ArgumentParser(prog="python -m tdsg_learning.experiments.job")
     sub = p.add_subparsers(dest="cmd", required=True)
-    t = sub.add_parser("train-job", help="train one bench job in segments, saving snapshots")
+    t = sub.add_parser("train-job", help="train one bench job, saving snapshots")
     t.add_argument("--method", required=True)
     t.add_argument("--dataset", required=True)
     t.add_argument("--env", required=True)
@@ -176,6 +122,8 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--snapshot-every", type=int, default=0)
     t.add_argument("--threads", type=int, default=1)
     t.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=JSON")
+    t.add_argument("--minutes", type=float, default=None, help="time budget (default: the preset's)")
+    t.add_argument("--clock", choices=("cpu", "wall"), default="cpu")
     t.add_argument("--no-progress", action="store_true")
     e = sub.add_parser("eval-job", help="evaluate snapshots of one bench job")
     e.add_argument(
@@ -199,9 +147,11 @@ def main(argv: list[str] | None = None) -> int:
         except json.JSONDecodeError:
             overrides[k] = v
     done = train_job(args.method, args.dataset, args.env, args.preset, args.seed, args.out, overrides,
-                     args.snapshots, args.snapshot_every, progress=not args.no_progress)  # fmt: skip
+                     args.snapshots, args.snapshot_every, progress=not args.no_progress,
+                     minutes=args.minutes, clock=args.clock)  # fmt: skip
     print(f"trained {args.out}: snapshots at steps {[s for s, _ in done]}")
     return 0
+
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -52,7 +52,7 @@ from tdsg_learning.experiments.config import (
     jobs_of,
     parallel_jobs,
 )
-from tdsg_learning.experiments.job import DONE, snapshots, train_done
+from tdsg_learning.experiments.job import DONE, finished_snapshots, train_done
 from tdsg_learning.experiments.state import Paths, paths_of, update_state
 from tdsg_learning.experiments.tables import write_tables
 from tdsg_learning.util import atomic
@@ -66,6 +66,7 @@ def _child_env(threads: int) -> dict[str, str]:
     env.setdefault("MUJOCO_GL", "egl")
     return env
 
+
 def _run_logged(cmd: list[str], log: Path, threads: int) -> None:
     """Run a command with output appended to `log`; raise with the log's tail if it fails."""
     log.parent.mkdir(parents=True, exist_ok=True)
@@ -77,6 +78,7 @@ def _run_logged(cmd: list[str], log: Path, threads: int) -> None:
         tail = "".join(log.read_text().splitlines(keepends=True)[-15:])
         raise RuntimeError(f"command failed (exit {rc}): {shlex.join(cmd)}\nlast lines of {log}:\n{tail}")
 
+
 # How a missing dataset file is made: the commands for one DatasetSpec, run in order. The learning
 # library cannot record bags itself (that is tdsg_ros's job), so the caller supplies them
 # (`tdsg bench` passes `tdsg collect` + `tdsg bag convert`).
@@ -84,7 +86,7 @@ DatasetCommands = Callable[[DatasetSpec], list[list[str]]]
 
 
 def train_cmd(cfg: BenchConfig, job: Job, run_dir: Path) -> list[str]:
-    """The training subprocess: `train_job` below, i.e. the trainer `tdsg train` runs, in segments."""
+    """The training subprocess: `job.train_job`, i.e. the trainer `tdsg train` runs, with snapshots."""
     cmd = [
         sys.executable, "-m", "tdsg_learning.experiments.job", "train-job",
         "--method", job.method.method,
@@ -98,12 +100,16 @@ def train_cmd(cfg: BenchConfig, job: Job, run_dir: Path) -> list[str]:
         "--threads", str(cfg.threads),
         *cfg.train_args,
     ]  # fmt: skip
+    minutes = job.method.minutes if job.method.minutes is not None else cfg.minutes
+    if minutes is not None:
+        cmd += ["--minutes", str(minutes), "--clock", cfg.clock]
     for k, v in sorted(job_overrides(job).items()):
         cmd += ["--set", f"{k}={json.dumps(v)}"]
     return cmd
 
+
 def eval_job_cmd(cfg: BenchConfig, job: Job, todo: list[dict[str, Any]]) -> list[str]:
-    """The evaluation subprocess: `eval_job` below, each item what `tdsg eval` would do."""
+    """The evaluation subprocess: `job.eval_job`, each item what `tdsg eval` would do."""
     spec = {
         "env": job.dataset.env,
         "suite_episodes": cfg.eval.suite_episodes,
@@ -113,6 +119,7 @@ def eval_job_cmd(cfg: BenchConfig, job: Job, todo: list[dict[str, Any]]) -> list
         "items": todo,
     }
     return [sys.executable, "-m", "tdsg_learning.experiments.job", "eval-job", "--spec", json.dumps(spec)]
+
 
 def run_job(cfg: BenchConfig, paths: Paths, job: Job) -> dict[str, Any]:
     """Train (or resume) and evaluate one job; every completed step is skipped on the next call."""
@@ -125,7 +132,7 @@ def run_job(cfg: BenchConfig, paths: Paths, job: Job) -> dict[str, Any]:
         if not train_done(run_dir):
             raise RuntimeError(f"{job.job_id}: training exited 0 but {run_dir / DONE} is missing")
         timing["train_s"] = time.monotonic() - ts
-    snaps = snapshots(run_dir)
+    snaps = finished_snapshots(run_dir)
     evals: dict[str, list[dict[str, Any]]] = {ts: [] for ts in TASK_SETS}
     edir = paths.eval_dir(job)
     from tdsg_learning.envs import tasks
@@ -190,6 +197,7 @@ def run_job(cfg: BenchConfig, paths: Paths, job: Job) -> dict[str, Any]:
     update_state(paths.root, record)
     return result
 
+
 def _eval_current(path: Path, ev: EvalSpec, task_set: str, n_tasks: int) -> bool:
     """An evaluation file exists and was made with this config's protocol (else it is redone)."""
     if not path.exists():
@@ -197,6 +205,7 @@ def _eval_current(path: Path, ev: EvalSpec, task_set: str, n_tasks: int) -> bool
     rep = json.loads(path.read_text())
     episodes = n_tasks * ev.suite_episodes if task_set == "suite" else ev.random_pairs
     return rep.get("episodes") == episodes and rep.get("seed") == ev.seed and rep.get("tasks") == task_set
+
 
 def _write_evals_csv(run_dir: Path, evals: dict[str, list[dict[str, Any]]]) -> None:
     buf = io.StringIO()
@@ -207,6 +216,7 @@ def _write_evals_csv(run_dir: Path, evals: dict[str, list[dict[str, Any]]]) -> N
             w.writerow([r["step"], ts, f"{r['success']:.4f}", f"{r['ci95'][0]:.4f}", f"{r['ci95'][1]:.4f}"])
     atomic.atomic_write_text(run_dir / "evals.csv", buf.getvalue())
 
+
 def _ensure_dataset(d: DatasetSpec, paths: Paths, threads: int, dataset_cmds: DatasetCommands) -> None:
     if Path(d.path).exists():
         return
@@ -216,6 +226,7 @@ def _ensure_dataset(d: DatasetSpec, paths: Paths, threads: int, dataset_cmds: Da
         _run_logged(cmd, log, threads)
     if not Path(d.path).exists():
         raise RuntimeError(f"collection exited 0 but {d.path} is missing (see {log})")
+
 
 def plan(cfg: BenchConfig, dataset_cmds: DatasetCommands) -> list[str]:
     """Human-readable list of what `run` would do now (skips finished steps)."""
@@ -229,6 +240,7 @@ def plan(cfg: BenchConfig, dataset_cmds: DatasetCommands) -> list[str]:
         status = "trained" if train_done(rd) else "train"
         lines.append(f"{j.job_id}: {status} -> {rd}")
     return lines
+
 
 def run(
     cfg: BenchConfig,

@@ -28,12 +28,15 @@ class Paths:
         name = what if job is None else f"{job.job_id.replace('/', '__')}__{what}"
         return self.root / "logs" / f"{name}.log"
 
+
 def paths_of(cfg: BenchConfig) -> Paths:
     root = Path(cfg.results_root) / cfg.name
     runs = Path(cfg.runs_root) / cfg.name if cfg.runs_root else root / "runs"
     return Paths(root, runs)
 
+
 _STATE_LOCK = threading.Lock()
+
 
 def update_state(root: Path, fn) -> dict:
     """Read-modify-write state.json under a thread lock and a file lock (two `tdsg bench` runs of

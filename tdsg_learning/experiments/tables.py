@@ -25,6 +25,7 @@ def _mean_std(xs: list[float]) -> tuple[float, float]:
     # Sample std over seeds (ddof=1), 0 for a single seed.
     return float(a.mean()), float(a.std(ddof=1)) if len(a) > 1 else 0.0
 
+
 def aggregate(cfg: BenchConfig, results: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """One row per (dataset, method label): mean ± std over seeds of each seed's last-K mean."""
     rows = []
@@ -57,6 +58,7 @@ def aggregate(cfg: BenchConfig, results: list[dict[str, Any]]) -> list[dict[str,
             )
     return rows
 
+
 def wall_clock(sessions: list[dict[str, Any]], results: list[dict[str, Any]]) -> tuple[float, int]:
     """(seconds from the first session's start to the last session end or job finish, the most jobs
     that ran at once). Concurrency counts overlapping job intervals where jobs recorded them, and
@@ -84,13 +86,16 @@ def wall_clock(sessions: list[dict[str, Any]], results: list[dict[str, Any]]) ->
     most = max(most, max((x.get("parallel", 1) for x in sessions), default=1))
     return max(ends) - min(starts), most
 
+
 # Bins of BFS cell distance for the random set's breakdown: [6, 10), [10, 15), [15, ∞). A stitch
 # trajectory spans 4 cells, so the farther bins are the pairs that need trajectories joined.
 DISTANCE_BINS: tuple[int, ...] = (6, 10, 15)
 
+
 def _bin_label(i: int) -> str:
     lo = DISTANCE_BINS[i]
     return f"{lo}-{DISTANCE_BINS[i + 1] - 1}" if i + 1 < len(DISTANCE_BINS) else f"≥{lo}"
+
 
 def _pooled_tasks(
     cfg: BenchConfig, paths: Paths, results: list[dict[str, Any]], task_set: str, bucket_of
@@ -116,6 +121,7 @@ def _pooled_tasks(
                 rows.append({"dataset": d.name, "method": m.label, "wins": wins, "episodes": counts})
     return rows
 
+
 def success_by_distance(
     cfg: BenchConfig, paths: Paths, results: list[dict[str, Any]]
 ) -> list[dict[str, Any]]:
@@ -135,11 +141,13 @@ def success_by_distance(
 
     return _pooled_tasks(cfg, paths, results, "random", bin_of)
 
+
 def success_by_suite_task(
     cfg: BenchConfig, paths: Paths, results: list[dict[str, Any]]
 ) -> list[dict[str, Any]]:
     """Suite success per task id (1..5) for each (dataset, method)."""
     return _pooled_tasks(cfg, paths, results, "suite", lambda d, task_id, t: int(task_id))
+
 
 def _pooled_table(rows: list[dict[str, Any]], buckets: list[int], headers: list[str]) -> list[str]:
     lines = ["| dataset | method | " + " | ".join(headers) + " |", "|---|---|" + "---|" * len(headers)]
@@ -151,10 +159,12 @@ def _pooled_table(rows: list[dict[str, Any]], buckets: list[int], headers: list[
         lines.append(f"| {r['dataset']} | {r['method']} | " + " | ".join(cells) + " |")
     return lines
 
+
 def _pct(mean: float, std: float) -> str:
     if math.isnan(mean):
         return "—"
     return f"{100 * mean:.1f} ± {100 * std:.1f}"
+
 
 def write_tables(cfg: BenchConfig, paths: Paths, command: str) -> dict[str, Path]:
     """table.md, table.csv, runs.csv and table.png from the finished jobs in state.json."""

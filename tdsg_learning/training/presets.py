@@ -37,11 +37,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-PRESETS: tuple[str, ...] = ("paper", "cpu", "demo", "tiny")
+PRESETS: tuple[str, ...] = ("paper", "cpu", "cpu-steps", "demo", "tiny")
 # One line per preset for CLI help (`tdsg train --help` lists them from here).
 PRESET_HELP: dict[str, str] = {
     "paper": "Table 5 of the paper (3×512, batch 1024; for GPUs)",
-    "cpu": "2×256, batch 256, sized for 2 CPU cores",
+    "cpu": "2×256, batch 256, 30 CPU-minutes per run for every method (time budget)",
+    "cpu-steps": "the cpu sizes with fixed step counts (the budget of docs/results/table1-quick)",
     "demo": "the cpu networks with fewer steps (`tdsg demo`)",
     "tiny": "toy sizes for tests (numbers are meaningless)",
 }
@@ -59,6 +60,7 @@ class Scale:
     flat_steps: int  # gradient steps for single-stage baselines (GCBC, GC-IQL, HIQL, ...)
     log_every: int  # steps between metric rows
     checkpoint_every: int  # steps between checkpoints
+    minutes: float | None = None  # a time budget for the whole run (CPU-minutes); None: the step counts
 
 
 SCALES: dict[str, Scale] = {
@@ -73,7 +75,20 @@ SCALES: dict[str, Scale] = {
         log_every=1000,
         checkpoint_every=25_000,
     ),
-    # CPU: see the module docstring for the measurements behind these sizes.
+    # CPU with step counts: see the module docstring for the measurements behind these sizes.
+    "cpu-steps": Scale(
+        hidden=(256, 256),
+        batch_size=256,
+        psi_steps=20_000,
+        vae_steps=10_000,
+        rl_steps=15_000,
+        flat_steps=60_000,
+        log_every=500,
+        checkpoint_every=5_000,
+    ),
+    # CPU, equal compute: every method gets the same 30 CPU-minutes (TDSG split over its stages by
+    # agents/tdsg.py's TIME_SHARES). 30 ≥ the 28 core-minutes HIQL's 60k steps took in table1-quick,
+    # so no method gets less than it had there. The step counts above become caps (trainer.TIME_STEP_CAP).
     "cpu": Scale(
         hidden=(256, 256),
         batch_size=256,
@@ -83,6 +98,7 @@ SCALES: dict[str, Scale] = {
         flat_steps=60_000,
         log_every=500,
         checkpoint_every=5_000,
+        minutes=30.0,
     ),
     # `tdsg demo`: the cpu networks with fewer steps, so collection + training + evaluation + the
     # closed loop fit in 25 minutes on 2 cores (pointmaze-medium, 500k transitions). Measured with one

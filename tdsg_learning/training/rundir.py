@@ -9,6 +9,7 @@ runs/NAME/
   stages.json           per-stage summary (steps, wall time, steps/s, one-shot results)
   tb/                   TensorBoard event files (tags "<stage>/<name>")
   checkpoints/latest.pt resume point (torch.save of tensors/ints only; loaded weights_only)
+  snapshots/step_N/     optional loadable copies (config, artifacts, weights) taken during training
   eval.json             written by the evaluator, not by training
 """
 
@@ -36,6 +37,7 @@ METRICS = "metrics.csv"
 STAGES = "stages.json"
 TB = "tb"
 CHECKPOINTS = "checkpoints"
+SNAPSHOTS = "snapshots"  # snapshots/step_N/: loadable copies during training (bench evaluations)
 LATEST = "latest.pt"
 EVAL = "eval.json"
 
@@ -115,3 +117,22 @@ def dataset_fingerprint(observations: np.ndarray, actions: np.ndarray, terminals
         h.update(str((a.dtype.str, a.shape)).encode())
         h.update(a.tobytes())
     return h.hexdigest()
+
+
+def export_snapshot(run_dir: Path, snap: Path, nets: dict[str, torch.nn.Module]) -> None:
+    """A loadable run directory of the current weights at `snap` (config.json, .npz artifacts, weights).
+
+    Built beside the target and renamed into place, so a snapshot directory is complete or absent.
+    """
+    import shutil
+
+    run_dir, snap = Path(run_dir), Path(snap)
+    tmp = snap.with_name(f".{snap.name}.tmp{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    for f in run_dir.iterdir():
+        if f.is_file() and (f.name == CONFIG or f.suffix == ".npz"):
+            shutil.copy2(f, tmp / f.name)
+    save_weights(tmp / WEIGHTS, nets)
+    shutil.rmtree(snap, ignore_errors=True)
+    os.replace(tmp, snap)

@@ -9,6 +9,17 @@ resumed run replays exactly the batches and updates of a straight run.
 One-shot stages are re-run on resume (they must be deterministic and must not
 draw from the data generator); their inputs (trained networks) are restored
 first.
+
+Time budgets (`TimeBudget`, `tdsg train --minutes M`): instead of the stages'
+step counts, the run spends M minutes of process CPU time (or wall time) in
+all. Each gradient stage gets a fixed share (`TIME_SHARES` of the agent
+module; a single gradient stage gets all of it) of the budget that remains
+when it starts, so one-shot stages and overruns are absorbed by the later
+stages and the run ends within one step of M. A stage's steps are then its
+config's steps at most (a cap, normally never reached; see `TIME_STEP_CAP`).
+The checkpoint keeps the time used, so a resumed run spends only the rest; it
+is a valid run but not bit-identical to a straight one (how many steps fit in
+a minute depends on the machine's speed at the time).
 """
 
 from __future__ import annotations
@@ -31,6 +42,7 @@ from torch import nn
 
 from tdsg_learning.data.sampling import GCDataset
 from tdsg_learning.training import rundir
+from tdsg_learning.training.rundir import export_snapshot
 
 Batch = dict[str, torch.Tensor]
 Info = dict[str, torch.Tensor | float]
@@ -72,6 +84,46 @@ class TrainOptions:
     stop_after: int | None = (
         None  # stop (as if killed) after this many gradient steps in this call; for tests
     )
+    snapshot_every: int = 0  # >0: a loadable copy of the weights every N steps of the last gradient stage
+
+
+CLOCKS = ("cpu", "wall")
+# Under a time budget a stage's step count becomes a cap of this many times its configured steps.
+TIME_STEP_CAP = 1000
+
+
+@dataclass(frozen=True)
+class TimeBudget:
+    """Train for a fixed amount of compute instead of fixed step counts (equal-compute comparisons)."""
+
+    minutes: float  # the whole run: every stage, one-shot stages included
+    clock: str = "cpu"  # "cpu": this process's CPU time (all threads); "wall": elapsed time
+
+    def __post_init__(self) -> None:
+        if not (self.minutes > 0):
+            raise ValueError(f"time budget: minutes must be > 0, got {self.minutes!r}")
+        if self.clock not in CLOCKS:
+            raise ValueError(f"time budget: clock must be one of {CLOCKS}, got {self.clock!r}")
+
+    def now(self) -> float:
+        return time.process_time() if self.clock == "cpu" else time.perf_counter()
+
+
+def time_shares(agent: Any, stages: list[Stage]) -> dict[str, float]:
+    """Each gradient stage's share of a time budget, normalised to sum 1 (the agent's TIME_SHARES)."""
+    names = [s.name for s in stages if s.steps > 0]
+    shares = dict(getattr(agent, "TIME_SHARES", {}))
+    if len(names) == 1 and not shares:
+        return {names[0]: 1.0}
+    missing = [n for n in names if n not in shares]
+    if missing or any(shares[n] <= 0 for n in names):
+        raise ValueError(f"{agent.__name__}.TIME_SHARES must give every gradient stage {names} a share > 0")
+    total = sum(shares[n] for n in names)
+    return {n: shares[n] / total for n in names}
+
+
+def snapshot_dir(run_dir: Path, global_step: int) -> Path:
+    return Path(run_dir) / rundir.SNAPSHOTS / f"step_{global_step}"
 
 
 def agent_module(method: str):
@@ -139,13 +191,24 @@ def _to_floats(info: Info) -> dict[str, float]:
 
 
 def _checkpoint(
-    path: Path, stage_idx: int, step: int, nets: dict[str, nn.Module], stages: list[Stage], data: GCDataset
+    path: Path,
+    stage_idx: int,
+    step: int,
+    nets: dict[str, nn.Module],
+    stages: list[Stage],
+    data: GCDataset,
+    clock: dict[str, Any],
 ) -> None:
     rundir.torch_save(
         path,
         {
             "stage": stage_idx,
             "step": step,
+            # Time budgets: seconds used so far, the current stage's allotment, steps each stage got.
+            "clock_used": torch.tensor(float(clock["used"]), dtype=torch.float64),
+            "clock_allot": torch.tensor(float(clock["allot"]), dtype=torch.float64),
+            "clock_stage0": torch.tensor(float(clock["stage0"]), dtype=torch.float64),
+            "stage_steps": torch.tensor(clock["stage_steps"], dtype=torch.int64),
             "nets": {k: v.state_dict() for k, v in nets.items()},
             "optimizers": {f"{s.name}/{k}": o.state_dict() for s in stages for k, o in s.optimizers.items()},
             "data_rng": data.rng_state(),
@@ -167,12 +230,14 @@ def train(
     resume: bool = False,
     options: TrainOptions | None = None,
     dataset_path: str | None = None,
+    budget: TimeBudget | None = None,
 ) -> Path:
     """Train `method` with `config` on `dataset` (observations/actions/terminals/metadata) into run_dir.
 
     Returns the run directory. With `resume`, continues from
-    run_dir/checkpoints/latest.pt; the stored config, seed and dataset
-    fingerprint must match.
+    run_dir/checkpoints/latest.pt; the stored config, seed, time budget and
+    dataset fingerprint must match. With `budget`, stages run for time, not
+    for their step counts (module docstring).
     """
     opts = options or TrainOptions()
     run_dir = Path(run_dir)
@@ -198,6 +263,7 @@ def train(
             "trajectories": int(np.asarray(term).astype(bool).sum()),
         },
         "config": config_to_json(config),
+        "budget": dataclasses.asdict(budget) if budget else None,
     }
     ckpt_path = run_dir / rundir.CHECKPOINTS / rundir.LATEST
     ckpt = None
@@ -205,7 +271,7 @@ def train(
         if not ckpt_path.exists():
             raise FileNotFoundError(f"--resume: no checkpoint at {ckpt_path}")
         stored = rundir.read_json(run_dir / rundir.CONFIG)
-        for key in ("method", "seed", "obs_dim", "act_dim", "config"):
+        for key in ("method", "seed", "obs_dim", "act_dim", "config", "budget"):
             if stored.get(key) != record[key]:
                 raise ValueError(
                     f"--resume: {run_dir / rundir.CONFIG} has a different '{key}' than this call"
@@ -229,6 +295,12 @@ def train(
         raise ValueError(f"{method}: stage names must be unique, got {names}")
 
     start_stage, start_step = 0, 0
+    shares = time_shares(agent, stages) if budget else {}
+    # Under a time budget step counts are caps, and the steps a stage really got are recorded.
+    caps = [s.steps * (TIME_STEP_CAP if budget else 1) for s in stages]
+    # used: budget seconds spent so far; stage0: `used` when the current stage began; allot: its share.
+    clock: dict[str, Any] = {"used": 0.0, "stage0": 0.0, "allot": 0.0,
+                             "stage_steps": [0] * len(stages) if budget else list(caps)}  # fmt: skip
     if ckpt is not None:
         start_stage, start_step = int(ckpt["stage"]), int(ckpt["step"])
         for k, net in nets.items():
@@ -240,10 +312,19 @@ def train(
         torch.set_rng_state(ckpt["torch_rng"].cpu())
         if torch.cuda.is_available() and ckpt["cuda_rng"]:
             torch.cuda.set_rng_state_all([t.cpu() for t in ckpt["cuda_rng"]])
+        if budget and "clock_used" in ckpt:
+            clock["used"] = float(ckpt["clock_used"])
+            clock["allot"] = float(ckpt["clock_allot"])
+            clock["stage0"] = float(ckpt["clock_stage0"])
+            clock["stage_steps"] = [int(x) for x in ckpt["stage_steps"].tolist()]
 
-    offsets = np.cumsum([0] + [s.steps for s in stages])
+    def offset(i: int) -> int:
+        """Global step at the start of stage i (steps the earlier stages got)."""
+        return int(sum(clock["stage_steps"][:i]))
+
     summary_path = run_dir / rundir.STAGES
     summary: dict[str, Any] = rundir.read_json(summary_path) if (resume and summary_path.exists()) else {}
+    last_gradient = max((i for i, s in enumerate(stages) if s.steps > 0), default=-1)
 
     def keep_row(row: dict) -> bool:
         i = names.index(row["stage"]) if row["stage"] in names else len(names)
@@ -251,10 +332,20 @@ def train(
         gradient = i < len(stages) and stages[i].steps > 0
         return i < start_stage or (i == start_stage and gradient and int(row["step"]) <= start_step)
 
-    metrics = _Metrics(
-        run_dir, int(offsets[start_stage] + start_step), keep_row if ckpt else None, opts.tensorboard
-    )
-    budget = opts.stop_after
+    keep = keep_row if ckpt else None
+    metrics = _Metrics(run_dir, offset(start_stage) + start_step, keep, opts.tensorboard)
+    remaining_calls = opts.stop_after
+    tick = budget.now() if budget else 0.0
+
+    def spend() -> float:
+        """Add the clock time since the last call to the budget used; returns the total used."""
+        nonlocal tick
+        if budget:
+            now = budget.now()
+            clock["used"] += now - tick
+            tick = now
+        return clock["used"]
+
     try:
         for i, stage in enumerate(stages):
             if stage.steps == 0:
@@ -263,13 +354,10 @@ def train(
                 result = stage.run() or {}
                 entry = {"kind": "one-shot", "wall_s": round(time.perf_counter() - t0, 3), **result}
                 if i >= start_stage:
+                    spend()  # a re-run one-shot stage after a resume is paid for again: it did run
                     summary[stage.name] = entry
-                    metrics.log(
-                        stage.name,
-                        0,
-                        int(offsets[i]),
-                        {k: float(v) for k, v in result.items() if isinstance(v, int | float)},
-                    )
+                    scalars = {k: float(v) for k, v in result.items() if isinstance(v, int | float)}
+                    metrics.log(stage.name, 0, offset(i), scalars)
                     print(f"[{stage.name}] {json.dumps(entry)}", file=sys.stderr)
                     if stage.artifacts is not None:
                         stage.artifacts(run_dir)
@@ -277,50 +365,60 @@ def train(
             if i < start_stage:
                 continue
             step = start_step if i == start_stage else 0
-            if step >= stage.steps:
+            if budget and not (i == start_stage and start_step > 0):
+                # The stage's allotment: its share of what is left for it and the stages after it.
+                later = sum(shares.get(s.name, 0.0) for s in stages[i:])
+                clock["stage0"] = spend()
+                clock["allot"] = (budget.minutes * 60 - clock["stage0"]) * shares[stage.name] / later
+            if step >= caps[i]:
                 continue
-            if budget is not None and budget <= 0:
+            if remaining_calls is not None and remaining_calls <= 0:
                 return run_dir
             from tqdm import tqdm
 
-            bar = tqdm(
-                total=stage.steps,
-                initial=step,
-                desc=stage.name,
-                unit="step",
-                disable=not opts.progress,
-                dynamic_ncols=True,
-                mininterval=1.0,
-            )
+            bar = tqdm(total=caps[i] if not budget else None, initial=step, desc=stage.name, unit="step",
+                       disable=not opts.progress, dynamic_ncols=True, mininterval=1.0)  # fmt: skip
             t0, s0 = time.perf_counter(), step
-            while step < stage.steps:
+            while True:
                 info = stage.update(stage.sample())
                 step += 1
                 bar.update(1)
-                if step % opts.log_every == 0 or step == stage.steps:
+                done = step >= caps[i]
+                if budget and not done:
+                    done = spend() - clock["stage0"] >= clock["allot"]
+                if step % opts.log_every == 0 or done:
                     vals = _to_floats(info)
-                    metrics.log(stage.name, step, int(offsets[i] + step), vals)
+                    metrics.log(stage.name, step, offset(i) + step, vals)
                     bar.set_postfix({k: f"{v:.3g}" for k, v in list(vals.items())[:4]}, refresh=False)
-                done = step == stage.steps
-                if budget is not None:
-                    budget -= 1
-                if done or step % opts.checkpoint_every == 0 or budget == 0:
+                if remaining_calls is not None:
+                    remaining_calls -= 1
+                if budget:
+                    clock["stage_steps"][i] = step
+                if i == last_gradient and opts.snapshot_every and (step % opts.snapshot_every == 0 or done):
+                    export_snapshot(run_dir, snapshot_dir(run_dir, offset(i) + step), nets)
+                if done or step % opts.checkpoint_every == 0 or remaining_calls == 0:
                     nxt = (i + 1, 0) if done else (i, step)
-                    _checkpoint(ckpt_path, nxt[0], nxt[1], nets, stages, data)
-                if budget == 0 and not done:
+                    _checkpoint(ckpt_path, nxt[0], nxt[1], nets, stages, data, clock)
+                if done:
+                    break
+                if remaining_calls == 0:
                     bar.close()
                     return run_dir
             bar.close()
             wall = time.perf_counter() - t0
             summary[stage.name] = {
                 "kind": "gradient",
-                "steps": stage.steps,
+                "steps": step,
                 "wall_s": round(wall, 3),
-                "steps_per_s": round((stage.steps - s0) / max(wall, 1e-9), 2),
+                "steps_per_s": round((step - s0) / max(wall, 1e-9), 2),
+                **({"clock": budget.clock, "clock_s": round(spend() - clock["stage0"], 3),
+                    "allot_s": round(clock["allot"], 3)} if budget else {}),  # fmt: skip
             }
             rundir.write_json(summary_path, summary)
             if stage.artifacts is not None:
                 stage.artifacts(run_dir)
+        if budget:
+            summary["budget"] = {**dataclasses.asdict(budget), "used_s": round(spend(), 3)}
         rundir.write_json(summary_path, summary)
         rundir.save_weights(run_dir / rundir.WEIGHTS, nets)
     finally:

@@ -31,6 +31,7 @@ def draw_maze(ax: Any, maze: Any) -> None:
     ax.set_xticks([])
     ax.set_yticks([])
 
+
 def figure4(
     path: Path,
     env_name: str,
@@ -81,6 +82,7 @@ def figure4(
     fig.savefig(tmp, dpi=120, bbox_inches="tight", format=path.suffix.lstrip("."))
     plt.close(fig)
     os.replace(tmp, path)
+
 
 def dataset_xy_from_config(run_dir: Path) -> np.ndarray | None:
     """Body xy of the run's training dataset (config.json "dataset" path), or None when unavailable."""

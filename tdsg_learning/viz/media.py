@@ -24,11 +24,13 @@ class Rollout:
     success: bool  # env success signal fired
     frames: list[np.ndarray]  # RGB frames (at most MAX_FRAMES, evenly spaced), empty unless rendered
 
+
 # Rendered frame size: MuJoCo's offscreen readback is ~60 ms per 480² frame on these CPUs, 4x less at 240².
 FRAME_SIZE = 240
 
 # Frames per GIF at most; the frame interval grows with the step limit.
 MAX_FRAMES = 100
+
 
 def _shrink_renderer(env: Any, size: int) -> None:
     """Render at size × size: set gymnasium's MujocoRenderer size before its first frame (no viewer yet)."""
@@ -36,6 +38,7 @@ def _shrink_renderer(env: Any, size: int) -> None:
     renderer = getattr(inner, "mujoco_renderer", None)
     if renderer is not None and not getattr(renderer, "_viewers", {}):
         renderer.width, renderer.height = size, size
+
 
 def record_rollouts(
     policy: Policy,
@@ -99,11 +102,13 @@ def record_rollouts(
             close()
     return out
 
+
 def record_rollout(
     policy: Policy, env_name: str, spec: EpisodeSpec, render: bool = False, max_steps: int | None = None
 ) -> Rollout:
     """One recorded episode (see `record_rollouts`)."""
     return record_rollouts(policy, env_name, [spec], render=render, max_steps=max_steps)[0]
+
 
 def write_gif(frames: Sequence[np.ndarray], path: Path, fps: int = 20, max_side: int = 240) -> None:
     """Write frames as a looping GIF, downscaled (nearest) so a 2000-step rollout stays a few MB."""

@@ -64,6 +64,22 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=None,
         help="torch CPU threads (default: torch's choice; 1 is fastest on a machine shared with other jobs)",
     )
+    budget = p.add_mutually_exclusive_group()
+    budget.add_argument(
+        "--minutes",
+        type=float,
+        default=None,
+        help="time budget for the whole run, every stage included (default: the preset's; cpu: 30)",
+    )
+    budget.add_argument(
+        "--steps-budget", action="store_true", help="train the preset's step counts, not its time budget"
+    )
+    p.add_argument(
+        "--clock",
+        choices=("cpu", "wall"),
+        default="cpu",
+        help="what --minutes counts: this process's CPU time (default: fair on a shared machine) or wall",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=run)
 
@@ -98,6 +114,8 @@ def _run(args: argparse.Namespace) -> int:
     opts = trainer.TrainOptions(
         log_every=sc.log_every, checkpoint_every=sc.checkpoint_every, progress=not args.no_progress
     )
+    minutes = None if args.steps_budget else (args.minutes if args.minutes is not None else sc.minutes)
+    budget = trainer.TimeBudget(minutes, args.clock) if minutes is not None else None
     out = trainer.train(
         args.out,
         args.method,
@@ -110,6 +128,7 @@ def _run(args: argparse.Namespace) -> int:
         resume=args.resume,
         options=opts,
         dataset_path=str(args.dataset),
+        budget=budget,
     )
     print(f"run directory: {out}")
     return 0

@@ -71,7 +71,7 @@ def test_shipped_configs_parse_and_plan_the_issue_jobs():
         "pointmaze-medium-navigate/hiql/seed0",
         "pointmaze-medium-navigate/tdsg-equal-time/seed0",
     }
-    assert cfgs["table1-quick"].preset == "cpu"
+    assert cfgs["table1-quick"].preset == "cpu-steps"
     # The extra row: TDSG with the longer ψ and policy stages, passed to `tdsg train` as --set.
     row = next(m for m in cfgs["table1-quick"].methods if m.label == "tdsg-equal-time")
     assert row.method == "tdsg" and dict(row.overrides) == {"psi_steps": 60000, "rl_steps": 40000}
@@ -81,17 +81,11 @@ def test_shipped_configs_parse_and_plan_the_issue_jobs():
     assert len(config.jobs_of(cfgs["table1"])) == 6 * 7 * 3
 
 
-def test_snapshot_points():
-    assert job.snapshot_points(200, 3, 50) == [100, 150, 200]
-    assert job.snapshot_points(200, 5, 100) == [100, 200]
-    assert job.snapshot_points(60000, 1, 5000) == [60000]
-
-
-def test_segmented_training_equals_a_straight_run_and_snapshots_load(data_path, tmp_path):
+def test_snapshotted_training_equals_a_straight_run_and_snapshots_load(data_path, tmp_path):
     snaps = job.train_job(
         "gcbc", str(data_path), ENV, "tiny", 0, tmp_path / "seg", {}, 3, 60, progress=False
     )
-    assert [s for s, _ in snaps] == [80, 140, 200]
+    assert [s for s, _ in snaps] == [120, 180, 200]  # every 60 steps of the stage, and its end
     cfg = gcbc.config_for("tiny", ENV)
     straight = trainer.train(tmp_path / "straight", "gcbc", cfg, dataset.load(data_path), ENV, "tiny",
                              options=trainer.TrainOptions(progress=False, tensorboard=False))  # fmt: skip
