@@ -1,4 +1,4 @@
-"""Time budgets (`tdsg train --minutes`): each stage stops on its share of the clock; resumes spend the rest."""
+"""Time budgets (`tdsg train --minutes`): each stage stops on its share of the clock; resumes use the rest."""
 
 from __future__ import annotations
 
