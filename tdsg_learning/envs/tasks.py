@@ -15,6 +15,10 @@ from tdsg_learning.envs.maze import Cell, geometry
 from tdsg_learning.envs.registry import parse_name
 
 SUCCESS_RADIUS = 0.45  # gymnasium-robotics' success distance (world units)
+# Evaluation task sets: the fixed suite, random pairs, and far random pairs (DESIGN §4).
+TASK_SETS: tuple[str, ...] = ("suite", "random", "far")
+# Default BFS cell distance a random / far pair has at least.
+MIN_BFS: dict[str, int] = {"random": 6, "far": 15}
 
 _SUITES: dict[str, list[tuple[Cell, Cell]]] = {
     "umaze": [((1, 1), (3, 1)), ((3, 1), (1, 1)), ((1, 3), (3, 1)), ((1, 1), (3, 3)), ((3, 2), (1, 2))],
@@ -45,6 +49,13 @@ def suite(env_name: str) -> list[Task]:
 def max_steps(env_name: str) -> int:
     """Evaluation step limit: 2000 on giant, 1000 elsewhere."""
     return 2000 if _maze_of(env_name) == "giant" else 1000
+
+
+def max_bfs(env_name: str) -> int:
+    """The largest BFS cell distance between two free cells (no far set exists beyond it)."""
+    maze = geometry(_maze_of(env_name))
+    cells = maze.free_cells()
+    return int(max(max(maze.bfs_distances(g)[s] for s in cells) for g in cells))
 
 
 def random_pairs(env_name: str, n: int = 50, seed: int = 0, min_bfs: int = 6) -> list[Task]:

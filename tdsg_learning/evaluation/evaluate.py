@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from tdsg_learning.envs import tasks
 from tdsg_learning.evaluation.rollouts import (
     DEFAULT_BATCH,
     PolicyFactory,
@@ -34,7 +35,7 @@ from tdsg_learning.viz.media import record_rollouts, write_gif
 
 
 def eval_filename(task_set: str) -> str:
-    """`eval.json` for the suite (the run directory contract), `eval-random.json` for random pairs."""
+    """`eval.json` for the suite (the run directory contract), `eval-<set>.json` for the others."""
     return "eval.json" if task_set == "suite" else f"eval-{task_set}.json"
 
 
@@ -52,6 +53,7 @@ def evaluate(
     batch: int = DEFAULT_BATCH,
     max_steps: int | None = None,
     show_progress: bool = True,
+    min_bfs: int | None = None,
 ) -> dict[str, Any]:
     """Evaluate the run in `run_dir` and write eval.json (+ videos and the Figure-4 plot).
 
@@ -60,7 +62,7 @@ def evaluate(
     """
     run_dir = Path(run_dir)
     factory = policy_factory or functools.partial(load_policy, str(run_dir))
-    specs = episode_specs(env_name, task_set, episodes, seed)
+    specs = episode_specs(env_name, task_set, episodes, seed, min_bfs)
     t0 = time.monotonic()
     results = run_parallel(factory, env_name, specs, workers, batch, max_steps, show_progress)
     wall = time.monotonic() - t0
@@ -71,6 +73,8 @@ def evaluate(
         "tasks": task_set,
         "seed": seed,
         "episodes_per_task": episodes if task_set == "suite" else 1,
+        # The pairs' minimum BFS cell distance (random and far sets).
+        "min_bfs": None if task_set == "suite" else (tasks.MIN_BFS[task_set] if min_bfs is None else min_bfs),
         "max_steps": int(max_steps) if max_steps is not None else None,
         "workers": workers,
         "wall_s": round(wall, 2),

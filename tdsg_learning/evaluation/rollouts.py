@@ -66,12 +66,14 @@ class EpisodeResult:
     final_distance: float  # body xy to goal xy at the end, metres
 
 
-def episode_specs(env_name: str, task_set: str, episodes: int, seed: int = 0) -> list[EpisodeSpec]:
+def episode_specs(
+    env_name: str, task_set: str, episodes: int, seed: int = 0, min_bfs: int | None = None
+) -> list[EpisodeSpec]:
     """The episodes of an evaluation.
 
-    `suite`: the env's 5 tasks, `episodes` episodes each. `random`: `episodes`
-    held-out (start, goal) pairs at least 6 BFS cells apart (seeded by `seed`),
-    one episode each.
+    `suite`: the env's 5 tasks, `episodes` episodes each. `random` / `far`:
+    `episodes` held-out (start, goal) pairs at least `min_bfs` BFS cells apart
+    (default `tasks.MIN_BFS`: 6 / 15; seeded by `seed`), one episode each.
     """
     from tdsg_learning.envs import tasks
 
@@ -80,11 +82,12 @@ def episode_specs(env_name: str, task_set: str, episodes: int, seed: int = 0) ->
     if task_set == "suite":
         task_list = tasks.suite(env_name)
         per_task = episodes
-    elif task_set == "random":
-        task_list = tasks.random_pairs(env_name, n=episodes, seed=seed)
+    elif task_set in tasks.MIN_BFS:
+        limit = tasks.MIN_BFS[task_set] if min_bfs is None else min_bfs
+        task_list = tasks.random_pairs(env_name, n=episodes, seed=seed, min_bfs=limit)
         per_task = 1
     else:
-        raise ValueError(f"task set must be 'suite' or 'random', got {task_set!r}")
+        raise ValueError(f"task set must be one of {', '.join(tasks.TASK_SETS)}, got {task_set!r}")
     specs = []
     for task in task_list:
         for _ in range(per_task):

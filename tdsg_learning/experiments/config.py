@@ -8,8 +8,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-TASK_SETS = ("suite", "random")
-
 
 @dataclass(frozen=True)
 class DatasetSpec:
@@ -49,7 +47,8 @@ class EvalSpec:
     table_last: int = 3  # the table averages the last this-many evaluations of each run
     snapshot_every: int = 0  # training steps between snapshots (0: the preset's checkpoint_every)
     suite_episodes: int = 10  # episodes per suite task
-    random_pairs: int = 50  # held-out random (start, goal) pairs, one episode each
+    random_pairs: int = 50  # held-out random (start, goal) pairs ≥ 6 BFS cells apart, one episode each
+    far_pairs: int = 0  # far random pairs (≥ 15 BFS cells apart), one episode each; 0: no far set
     workers: int = 1  # eval worker processes per job (jobs already run side by side)
     seed: int = 0  # seed of the random pairs and of the reset noise
     render: bool = True  # GIFs + Figure-4 plot for the final checkpoint's suite evaluation

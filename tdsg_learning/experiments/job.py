@@ -19,7 +19,7 @@ def eval_job(spec: dict[str, Any]) -> None:
     from tdsg_learning.evaluation import evaluate, rollouts
 
     for item in spec["items"]:
-        episodes = spec["suite_episodes"] if item["tasks"] == "suite" else spec["random_pairs"]
+        episodes = spec["suite_episodes"] if item["tasks"] == "suite" else spec[f"{item['tasks']}_pairs"]
         rep = evaluate.evaluate(
             item["target"], spec["env"], task_set=item["tasks"], episodes=episodes, workers=spec["workers"],
             seed=spec["seed"], render=item["render"], figure=item["render"], out=item["out"],
@@ -126,9 +126,7 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--clock", choices=("cpu", "wall"), default="cpu")
     t.add_argument("--no-progress", action="store_true")
     e = sub.add_parser("eval-job", help="evaluate snapshots of one bench job")
-    e.add_argument(
-        "--spec", required=True, help="JSON: env, suite_episodes, random_pairs, workers, seed, items"
-    )
+    e.add_argument("--spec", required=True, help="JSON: env, episodes per task set, workers, seed, items")
     e.add_argument("--threads", type=int, default=1)
     args = p.parse_args(argv)
     import torch

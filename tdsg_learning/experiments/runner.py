@@ -43,7 +43,6 @@ from typing import Any
 import numpy as np
 
 from tdsg_learning.experiments.config import (
-    TASK_SETS,
     BenchConfig,
     DatasetSpec,
     EvalSpec,
@@ -114,6 +113,7 @@ def eval_job_cmd(cfg: BenchConfig, job: Job, todo: list[dict[str, Any]]) -> list
         "env": job.dataset.env,
         "suite_episodes": cfg.eval.suite_episodes,
         "random_pairs": cfg.eval.random_pairs,
+        "far_pairs": cfg.eval.far_pairs,
         "workers": cfg.eval.workers,
         "seed": cfg.eval.seed,
         "items": todo,
@@ -133,14 +133,15 @@ def run_job(cfg: BenchConfig, paths: Paths, job: Job) -> dict[str, Any]:
             raise RuntimeError(f"{job.job_id}: training exited 0 but {run_dir / DONE} is missing")
         timing["train_s"] = time.monotonic() - ts
     snaps = finished_snapshots(run_dir)
-    evals: dict[str, list[dict[str, Any]]] = {ts: [] for ts in TASK_SETS}
+    sets = task_sets_of(cfg, job.dataset.env)
+    evals: dict[str, list[dict[str, Any]]] = {ts: [] for ts in sets}
     edir = paths.eval_dir(job)
     from tdsg_learning.envs import tasks
 
     n_tasks = len(tasks.suite(job.dataset.env))
     todo = []
     for i, (step, target) in enumerate(snaps):
-        for task_set in TASK_SETS:
+        for task_set in sets:
             out = edir / f"step{step}-{task_set}.json"
             if not _eval_current(out, cfg.eval, task_set, n_tasks):
                 # Videos and the Figure-4 plot once, for the final snapshot's suite evaluation.
@@ -152,9 +153,11 @@ def run_job(cfg: BenchConfig, paths: Paths, job: Job) -> dict[str, Any]:
         _run_logged(eval_job_cmd(cfg, job, todo), paths.log(job, "eval"), cfg.threads)
         timing["eval_s"] += time.monotonic() - ts
     for step, _ in snaps:
-        for task_set in TASK_SETS:
+        for task_set in sets:
             rep = json.loads((edir / f"step{step}-{task_set}.json").read_text())
-            evals[task_set].append({"step": step, "success": float(rep["success"]), "ci95": rep["ci95"]})
+            keep = {"success": float(rep["success"]), "ci95": rep["ci95"]}
+            keep |= {"successes": int(rep["successes"]), "episodes": int(rep["episodes"])}
+            evals[task_set].append({"step": step, **keep})
     _write_evals_csv(run_dir, evals)
     curve = None
     try:
@@ -176,9 +179,8 @@ def run_job(cfg: BenchConfig, paths: Paths, job: Job) -> dict[str, Any]:
         "seed": job.seed,
         "run_dir": str(run_dir),
         "evaluations": evals,
-        # The table's number: the mean of the last `table_last` evaluations.
-        "suite": float(np.mean([e["success"] for e in evals["suite"][-cfg.eval.table_last :]])),
-        "random": float(np.mean([e["success"] for e in evals["random"][-cfg.eval.table_last :]])),
+        # The table's numbers: the mean of the last `table_last` evaluations of each task set.
+        **{ts: float(np.mean([e["success"] for e in evals[ts][-cfg.eval.table_last :]])) for ts in sets},
         "n_evaluations": len(snaps),
         "curve": curve,
         "wall_s_this_session": round(time.monotonic() - t0, 1),
@@ -203,8 +205,21 @@ def _eval_current(path: Path, ev: EvalSpec, task_set: str, n_tasks: int) -> bool
     if not path.exists():
         return False
     rep = json.loads(path.read_text())
-    episodes = n_tasks * ev.suite_episodes if task_set == "suite" else ev.random_pairs
+    episodes = n_tasks * ev.suite_episodes if task_set == "suite" else pairs_of(ev, task_set)
     return rep.get("episodes") == episodes and rep.get("seed") == ev.seed and rep.get("tasks") == task_set
+
+
+def pairs_of(ev: EvalSpec, task_set: str) -> int:
+    """Episodes of a random-pair task set (one per pair)."""
+    return ev.far_pairs if task_set == "far" else ev.random_pairs
+
+
+def task_sets_of(cfg: BenchConfig, env: str) -> list[str]:
+    """The task sets a job on `env` is evaluated on: the far set only where asked and possible."""
+    from tdsg_learning.envs import tasks
+
+    far = cfg.eval.far_pairs > 0 and tasks.max_bfs(env) >= tasks.MIN_BFS["far"]
+    return [ts for ts in tasks.TASK_SETS if ts != "far" or far]
 
 
 def _write_evals_csv(run_dir: Path, evals: dict[str, list[dict[str, Any]]]) -> None:

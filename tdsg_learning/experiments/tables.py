@@ -12,6 +12,8 @@ from typing import Any
 
 import numpy as np
 
+from tdsg_learning.envs.tasks import TASK_SETS
+from tdsg_learning.evaluation.stats import wilson_interval
 from tdsg_learning.experiments.config import BenchConfig, DatasetSpec, Job, jobs_of
 from tdsg_learning.experiments.state import Paths
 from tdsg_learning.util import atomic
@@ -39,6 +41,7 @@ def aggregate(cfg: BenchConfig, results: list[dict[str, Any]]) -> list[dict[str,
             )
             su, ss = _mean_std([r["suite"] for r in rs])
             ru, rsd = _mean_std([r["random"] for r in rs])
+            fu, fsd = _mean_std([r["far"] for r in rs if "far" in r])
             rows.append(
                 {
                     "dataset": d.name,
@@ -52,8 +55,11 @@ def aggregate(cfg: BenchConfig, results: list[dict[str, Any]]) -> list[dict[str,
                     "suite_std": ss,
                     "random_mean": ru,
                     "random_std": rsd,
+                    "far_mean": fu,
+                    "far_std": fsd,
                     "suite_per_seed": " ".join(f"{100 * r['suite']:.0f}" for r in rs),
                     "random_per_seed": " ".join(f"{100 * r['random']:.0f}" for r in rs),
+                    "far_per_seed": " ".join(f"{100 * r['far']:.0f}" for r in rs if "far" in r),
                 }
             )
     return rows
@@ -160,6 +166,18 @@ def _pooled_table(rows: list[dict[str, Any]], buckets: list[int], headers: list[
     return lines
 
 
+def pooled_success(
+    cfg: BenchConfig, paths: Paths, results: list[dict[str, Any]], task_set: str
+) -> dict[tuple[str, str], tuple[int, int]]:
+    """(successes, episodes) per (dataset, method label), pooled over seeds and the last evaluations."""
+    rows = _pooled_tasks(cfg, paths, results, task_set, lambda d, task_id, t: 0)
+    return {(r["dataset"], r["method"]): (r["wins"].get(0, 0), r["episodes"].get(0, 0)) for r in rows}
+
+
+def _wilson(lo: float, hi: float) -> str:
+    return "" if math.isnan(lo) else f" [{100 * lo:.0f}–{100 * hi:.0f}]"
+
+
 def _pct(mean: float, std: float) -> str:
     if math.isnan(mean):
         return "—"
@@ -173,6 +191,13 @@ def write_tables(cfg: BenchConfig, paths: Paths, command: str) -> dict[str, Path
     wanted = {j.job_id for j in jobs_of(cfg)}
     results = [r for jid, r in state["jobs"].items() if jid in wanted]
     rows = aggregate(cfg, results)
+    sets = [ts for ts in TASK_SETS if any(ts in r for r in results)] or ["suite", "random"]
+    pooled = {ts: pooled_success(cfg, paths, results, ts) for ts in sets}
+    for r in rows:
+        for ts in sets:
+            wins, n = pooled[ts].get((r["dataset"], r["method"]), (0, 0))
+            lo, hi = wilson_interval(wins, n) if n else (math.nan, math.nan)
+            r[f"{ts}_pooled_episodes"], r[f"{ts}_wilson_lo"], r[f"{ts}_wilson_hi"] = n, lo, hi
     out: dict[str, Path] = {}
     buf = io.StringIO()
     fields = list(rows[0].keys()) if rows else ["dataset", "method"]
@@ -188,8 +213,7 @@ def write_tables(cfg: BenchConfig, paths: Paths, command: str) -> dict[str, Path
         "method",
         "label",
         "seed",
-        "suite",
-        "random",
+        *sets,
         "n_evaluations",
         "train_s_total",
         "eval_s_total",
@@ -216,7 +240,13 @@ def write_tables(cfg: BenchConfig, paths: Paths, command: str) -> dict[str, Path
         f"evaluations ({ev.snapshot_every or 'checkpoint_every'} steps apart); "
         f"suite = the env's 5 tasks × {ev.suite_episodes} episodes; random = {ev.random_pairs} held-out "
         f"(start, goal) pairs ≥ 6 BFS cells apart, 1 episode each (seed {ev.seed}); "
-        "table = mean ± std over seeds (%)",
+        + (
+            f"far = {ev.far_pairs} pairs ≥ 15 BFS cells apart (mazes that have them); "
+            if "far" in sets
+            else ""
+        )
+        + "table = mean ± std over seeds (%) [Wilson 95% interval of the episodes pooled over seeds "
+        "and those evaluations]",
         f"- hardware: {hw.get('cpu', '?')}, {hw.get('cores', '?')} cores, torch {hw.get('torch', '?')}, "
         f"cuda {hw.get('cuda', '?')}; {cfg.threads} thread(s) per job, "
         f"up to {side_by_side} jobs side by side; "
@@ -224,15 +254,24 @@ def write_tables(cfg: BenchConfig, paths: Paths, command: str) -> dict[str, Path
         f"- wall clock: {elapsed / 3600:.2f} h from the first session's start to the last finish, over "
         f"{len(sessions)} session(s); {job_s / 3600:.2f} h of job time (train + eval, summed over jobs)",
         "",
-        "| dataset | method | seeds | suite success (%) | random success (%) "
-        "| suite per seed | random per seed |",
-        "|---|---|---|---|---|---|---|",
+        "| dataset | method | seeds | "
+        + " | ".join(f"{ts} success (%)" for ts in sets)
+        + " | "
+        + " | ".join(f"{ts} per seed" for ts in sets)
+        + " |",
+        "|---|---|---|" + "---|" * (2 * len(sets)),
     ]
     for r in rows:
+        cells = [
+            _pct(r[f"{ts}_mean"], r[f"{ts}_std"]) + _wilson(r[f"{ts}_wilson_lo"], r[f"{ts}_wilson_hi"])
+            for ts in sets
+        ]
         lines.append(
             f"| {r['dataset']} | {r['method']} | {r['seeds_done']}/{r['seeds_planned']} | "
-            f"{_pct(r['suite_mean'], r['suite_std'])} | {_pct(r['random_mean'], r['random_std'])} | "
-            f"{r['suite_per_seed']} | {r['random_per_seed']} |"
+            + " | ".join(cells)
+            + " | "
+            + " | ".join(r[f"{ts}_per_seed"] or "—" for ts in sets)
+            + " |"
         )
     by_dist = success_by_distance(cfg, paths, results)
     if by_dist:

@@ -11,17 +11,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="evaluate a trained run (success with 95%% intervals, eval.json, videos, Figure-4 plot)",
         description=(
             "Roll out the run's deterministic policy on a maze. --tasks suite: the env's 5 tasks "
-            "(OGBench's), --episodes episodes each; --tasks random: --episodes held-out (start, goal) "
-            "cell pairs at least 6 BFS cells apart, one episode each. Writes eval.json (suite) or "
-            "eval-random.json into the run directory, one GIF per task under videos/ and a "
-            "Figure-4-style plot under figures/."
+            "(OGBench's), --episodes episodes each; --tasks random / far: --episodes held-out "
+            "(start, goal) cell pairs at least 6 / 15 BFS cells apart (--min-bfs), one episode each. "
+            "Writes eval.json (suite) or eval-random.json / eval-far.json into the run directory, one "
+            "GIF per task under videos/ and a Figure-4-style plot under figures/."
         ),
     )
     p.add_argument("run", help="run directory (runs/NAME) written by `tdsg train`")
     p.add_argument("--env", default=None, help="env name, e.g. pointmaze-large (default: the run's env)")
     p.add_argument("--episodes", type=int, default=50, help="suite: episodes per task; random: pairs (50)")
     p.add_argument("--workers", type=int, default=2, help="worker processes for the episodes (2)")
-    p.add_argument("--tasks", choices=("suite", "random"), default="suite", help="task set (suite)")
+    p.add_argument("--tasks", choices=("suite", "random", "far"), default="suite", help="task set (suite)")
+    p.add_argument(
+        "--min-bfs", type=int, default=None, help="random/far: minimum BFS cell distance of a pair (6 / 15)"
+    )
     p.add_argument("--seed", type=int, default=0, help="seed of the random pairs and the reset noise (0)")
     p.add_argument("--max-steps", type=int, default=None, help="step limit (default: 2000 giant, 1000 else)")
     p.add_argument("--out", default=None, help="JSON path (default: RUN/eval.json or RUN/eval-random.json)")
@@ -48,6 +51,9 @@ def _main(args: argparse.Namespace) -> int:
     from tdsg_learning.evaluation import evaluate, oracle_policy, rollouts
 
     run = Path(args.run)
+    if args.min_bfs is not None and (args.tasks == "suite" or args.min_bfs < 1):
+        print("tdsg eval: --min-bfs takes a number >= 1 and applies to --tasks random|far", file=sys.stderr)
+        return 2
     if args.oracle:
         if not args.env:
             print("tdsg eval: --oracle needs --env", file=sys.stderr)
@@ -78,6 +84,7 @@ def _main(args: argparse.Namespace) -> int:
             policy_factory=factory,
             out=args.out,
             max_steps=args.max_steps,
+            min_bfs=args.min_bfs,
         )
     except (ValueError, FileNotFoundError, KeyError) as e:
         print(f"tdsg eval: {e}", file=sys.stderr)

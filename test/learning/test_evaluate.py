@@ -112,6 +112,35 @@ def test_random_pairs_are_far_apart_and_seeded():
         rollouts.episode_specs(ENV, "bogus", 3)
 
 
+def _grid_bfs(free: np.ndarray, start: tuple[int, int], goal: tuple[int, int]) -> int:
+    """Cell steps between two free cells, by a plain BFS on the free mask (independent of MazeGeometry)."""
+    from collections import deque
+
+    seen, queue = {start: 0}, deque([start])
+    while queue:
+        r, c = queue.popleft()
+        if (r, c) == goal:
+            return seen[(r, c)]
+        for nr, nc in ((r + 1, c), (r - 1, c), (r, c + 1), (r, c - 1)):
+            if free[nr, nc] and (nr, nc) not in seen:
+                seen[(nr, nc)] = seen[(r, c)] + 1
+                queue.append((nr, nc))
+    raise AssertionError("unreachable")
+
+
+def test_far_set_and_min_bfs():
+    from tdsg_learning.envs import maze
+
+    free = maze.geometry("giant").free_mask
+    far = rollouts.episode_specs("pointmaze-giant", "far", 40, seed=1)
+    assert len(far) == 40 and all(_grid_bfs(free, s.start_cell, s.goal_cell) >= 15 for s in far)
+    custom = rollouts.episode_specs("pointmaze-giant", "random", 40, seed=1, min_bfs=25)
+    assert all(_grid_bfs(free, s.start_cell, s.goal_cell) >= 25 for s in custom)
+    assert tasks.max_bfs("pointmaze-medium") == 11
+    with pytest.raises(ValueError, match="15 or more"):
+        rollouts.episode_specs("pointmaze-medium", "far", 5)  # medium has no pair that far apart
+
+
 def test_evaluate_writes_json_videos_and_figure_independent_of_workers(tmp_path):
     factory = functools.partial(oracle_policy.OraclePolicy, ENV)
     one = evaluate.evaluate(

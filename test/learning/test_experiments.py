@@ -298,3 +298,28 @@ def test_random_success_by_bfs_distance(tmp_path):
     assert "| 6-9 cells | 10-14 cells | ≥15 cells |" in md
     # 2 seeds × the last 2 evaluations × 5 episodes = 20 episodes per task.
     assert "| d1 | a | 20 (20) | 40 (20) | 60 (20) | 80 (20) | 100 (20) |" in md
+
+
+def test_main_table_shows_the_pooled_wilson_interval(tmp_path):
+    """2 seeds × the last 2 evaluations × 5 tasks × 5 episodes: 60 of 100 suite episodes succeed."""
+    test_random_success_by_bfs_distance(tmp_path)
+    cfg = config.load_config(tmp_path / "bench.yaml")
+    md = (state.paths_of(cfg).root / "table.md").read_text()
+    row = next(line for line in md.splitlines() if line.startswith("| d1 | a | 2/2 |"))
+    # Wilson 95% for 60/100 by hand: centre (0.6 + z²/200) / (1 + z²/100), half-width
+    # z·sqrt(0.24/100 + z²/40000) / (1 + z²/100) with z = 1.96: [0.502, 0.691].
+    z = 1.959964
+    centre = (0.6 + z * z / 200) / (1 + z * z / 100)
+    half = z * np.sqrt(0.24 / 100 + z * z / 40000) / (1 + z * z / 100)
+    assert f"50.0 ± 0.0 [{100 * (centre - half):.0f}–{100 * (centre + half):.0f}]" in row
+
+
+def test_far_set_only_where_the_maze_has_far_pairs(tmp_path):
+    from tdsg_learning.experiments import runner
+
+    one = "name: t\nmethods: [gcbc]\ndatasets: [{name: d, env: pointmaze-umaze, path: x.npz}]\n"
+    cfg = config.load_config(_write(tmp_path, one + "eval: {far_pairs: 100}\n"))
+    assert runner.task_sets_of(cfg, "pointmaze-large") == ["suite", "random", "far"]
+    assert runner.task_sets_of(cfg, "pointmaze-medium") == ["suite", "random"]  # its longest BFS path is 11
+    no_far = config.load_config(_write(tmp_path, one))
+    assert runner.task_sets_of(no_far, "pointmaze-giant") == ["suite", "random"]
