@@ -55,39 +55,6 @@ def synthetic_td_states(n_traj: int, steps: int, dim: int, seed: int = 0, box: f
     return h.astype(np.float32)
 
 
-def sequential_reference(h: np.ndarray, delta: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Alg. 2 written as the paper does: one state at a time against all anchors, one cluster at a time."""
-    H = h.astype(np.float64)
-    anchors = [0]
-    assignment = np.zeros(len(H), np.int64)
-    for i in range(1, len(H)):
-        d = np.linalg.norm(H[anchors] - H[i], axis=1)
-        k = int(np.argmin(d))
-        if d[k] > delta:
-            assignment[i] = len(anchors)
-            anchors.append(i)
-        else:
-            assignment[i] = k
-    center = np.mean(h, axis=0, dtype=np.float64)
-    with np.errstate(divide="ignore"):
-        weight = 1.0 / np.linalg.norm(H - center, axis=1)
-    members = np.argsort(assignment, kind="stable")
-    bounds = np.searchsorted(assignment[members], np.arange(len(anchors) + 1))
-    final = []
-    for j in range(len(anchors)):
-        mem = members[bounds[j] : bounds[j + 1]]
-        if np.isinf(weight[mem]).any():
-            mu = center
-        else:
-            num, den = np.zeros(H.shape[1]), 0.0
-            for i in mem:
-                num = num + weight[i] * H[i]
-                den = den + weight[i]
-            mu = num / den
-        final.append(mem[int(np.argmin(np.linalg.norm(H[mem] - mu, axis=1)))])
-    return np.asarray(anchors), assignment, np.asarray(final)
-
-
 def main() -> int:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -109,7 +76,9 @@ def main() -> int:
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ[var] = str(args.threads)
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "test"))
     import torch
+    from tdsg_fixtures import sequential_alg2
 
     from tdsg_learning import anchors
 
@@ -146,7 +115,7 @@ def main() -> int:
     subset = np.sort(rng.choice(h.shape[0], size=min(args.ref_n, h.shape[0]), replace=False))
     hs = h[subset]
     t0 = time.perf_counter()
-    ref = sequential_reference(hs, args.delta)
+    ref = sequential_alg2(hs, args.delta)
     ref_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     fast_sub = anchors.select(hs, args.delta, block_size=args.block_size)

@@ -46,3 +46,39 @@ def maze_dataset(
         np.asarray(term_l, dtype=np.float32),
         {"env": env_name, "observation_fields": list(env.observation_fields)},
     )
+
+
+def sequential_alg2(h: np.ndarray, delta: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Alg. 2 line by line: one state at a time against every anchor so far, then one cluster at a time.
+
+    The reference the fast `anchors.select` is checked against (test_anchors, benchmarks/anchors.py).
+    """
+    H = h.astype(np.float64)
+    anchors = [0]
+    assignment = np.zeros(len(H), np.int64)
+    for i in range(1, len(H)):
+        d = np.linalg.norm(H[anchors] - H[i], axis=1)
+        k = int(np.argmin(d))
+        if d[k] > delta:
+            assignment[i] = len(anchors)
+            anchors.append(i)
+        else:
+            assignment[i] = k
+    center = np.mean(h, axis=0, dtype=np.float64)
+    with np.errstate(divide="ignore"):
+        weight = 1.0 / np.linalg.norm(H - center, axis=1)
+    members = np.argsort(assignment, kind="stable")
+    bounds = np.searchsorted(assignment[members], np.arange(len(anchors) + 1))
+    final = []
+    for j in range(len(anchors)):
+        mem = members[bounds[j] : bounds[j + 1]]
+        if np.isinf(weight[mem]).any():
+            mu = center
+        else:
+            num, den = np.zeros(H.shape[1]), 0.0
+            for i in mem:
+                num = num + weight[i] * H[i]
+                den = den + weight[i]
+            mu = num / den
+        final.append(mem[int(np.argmin(np.linalg.norm(H[mem] - mu, axis=1)))])
+    return np.asarray(anchors), assignment, np.asarray(final)

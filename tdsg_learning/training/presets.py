@@ -35,6 +35,7 @@ hyperparameters from `env_hparams(env)`, then put both into their own
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 PRESETS: tuple[str, ...] = ("paper", "cpu", "cpu-steps", "demo", "tiny")
@@ -86,20 +87,6 @@ SCALES: dict[str, Scale] = {
         log_every=500,
         checkpoint_every=5_000,
     ),
-    # CPU, equal compute: every method gets the same 30 CPU-minutes (TDSG split over its stages by
-    # agents/tdsg.py's TIME_SHARES). 30 ≥ the 28 core-minutes HIQL's 60k steps took in table1-quick,
-    # so no method gets less than it had there. The step counts above become caps (trainer.TIME_STEP_CAP).
-    "cpu": Scale(
-        hidden=(256, 256),
-        batch_size=256,
-        psi_steps=20_000,
-        vae_steps=10_000,
-        rl_steps=15_000,
-        flat_steps=60_000,
-        log_every=500,
-        checkpoint_every=5_000,
-        minutes=30.0,
-    ),
     # `tdsg demo`: the cpu networks with fewer steps, so collection + training + evaluation + the
     # closed loop fit in 25 minutes on 2 cores (pointmaze-medium, 500k transitions). Measured with one
     # torch thread at load ~2: ψ ~97 steps/s, VAE ~115, policies ~37. A first demo run with ψ 10k /
@@ -127,6 +114,10 @@ SCALES: dict[str, Scale] = {
         checkpoint_every=100,
     ),
 }
+# CPU, equal compute: every method gets the same 30 CPU-minutes (TDSG split over its stages by
+# agents/tdsg.py's TIME_SHARES). 30 ≥ the 28 core-minutes HIQL's 60k steps took in table1-quick,
+# so no method gets less than it had there. The step counts become caps (trainer.TIME_STEP_CAP).
+SCALES["cpu"] = dataclasses.replace(SCALES["cpu-steps"], minutes=30.0)
 
 
 @dataclass(frozen=True)

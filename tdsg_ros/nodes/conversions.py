@@ -36,22 +36,22 @@ def _layout(msg: Float64MultiArray | Float32MultiArray, label: str, n: int) -> N
     msg.layout.data_offset = 0
 
 
+def _to_array(cls: type, typecode: str, dtype: type, values: np.ndarray, label: str):
+    vec = np.ascontiguousarray(values, dtype=dtype).ravel()
+    msg = cls()
+    _layout(msg, label, vec.size)
+    msg.data = array.array(typecode, vec.tobytes())
+    return msg
+
+
 def to_float64_array(values: np.ndarray, label: str) -> Float64MultiArray:
     """A 1-D float64 vector as Float64MultiArray with one layout dim named `label`."""
-    vec = np.ascontiguousarray(values, dtype=np.float64).ravel()
-    msg = Float64MultiArray()
-    _layout(msg, label, vec.size)
-    msg.data = array.array("d", vec.tobytes())
-    return msg
+    return _to_array(Float64MultiArray, "d", np.float64, values, label)
 
 
 def to_float32_array(values: np.ndarray, label: str) -> Float32MultiArray:
     """A 1-D vector as Float32MultiArray (the subgoal direction) with one layout dim named `label`."""
-    vec = np.ascontiguousarray(values, dtype=np.float32).ravel()
-    msg = Float32MultiArray()
-    _layout(msg, label, vec.size)
-    msg.data = array.array("f", vec.tobytes())
-    return msg
+    return _to_array(Float32MultiArray, "f", np.float32, values, label)
 
 
 def from_array(msg: Float64MultiArray | Float32MultiArray, expected_len: int, what: str) -> Decoded:

@@ -7,40 +7,10 @@ import time
 import numpy as np
 import pytest
 import torch
+from tdsg_fixtures import sequential_alg2
 
 from tdsg_learning import anchors
 from tdsg_learning.anchors.kmeans import kmeans
-
-
-def sequential_alg2(h: np.ndarray, delta: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Alg. 2 line by line: one state at a time against every anchor so far, then one cluster at a time."""
-    H = h.astype(np.float64)
-    greedy = [0]
-    assignment = np.zeros(len(H), np.int64)
-    for i in range(1, len(H)):
-        d = np.linalg.norm(H[greedy] - H[i], axis=1)
-        k = int(np.argmin(d))
-        if d[k] > delta:
-            assignment[i] = len(greedy)
-            greedy.append(i)
-        else:
-            assignment[i] = k
-    center = np.mean(h, axis=0, dtype=np.float64)
-    with np.errstate(divide="ignore"):
-        weight = 1.0 / np.linalg.norm(H - center, axis=1)
-    final = []
-    for j in range(len(greedy)):
-        members = np.flatnonzero(assignment == j)
-        if np.isinf(weight[members]).any():
-            mu = center  # a member at the centre: infinite weight, the weighted mean is the centre
-        else:
-            num, den = np.zeros(H.shape[1]), 0.0
-            for i in members:
-                num = num + weight[i] * H[i]
-                den = den + weight[i]
-            mu = num / den
-        final.append(members[int(np.argmin(np.linalg.norm(H[members] - mu, axis=1)))])
-    return np.asarray(greedy), assignment, np.asarray(final)
 
 
 def _random_case(seed: int) -> tuple[np.ndarray, float]:
