@@ -44,7 +44,7 @@ demo-fast: setup
 	$(VENV)/bin/tdsg demo --fast
 
 bench: setup
-	for b in bench/*.py; do echo "== $$b"; $(PY) $$b || exit 1; done
+	for b in benchmarks/*.py; do echo "== $$b"; $(PY) $$b || exit 1; done
 
 clean:
 	rm -rf build install log $(VENV)
