@@ -209,6 +209,26 @@ def _eval_current(path: Path, ev: EvalSpec, task_set: str, n_tasks: int) -> bool
     return rep.get("episodes") == episodes and rep.get("seed") == ev.seed and rep.get("tasks") == task_set
 
 
+def recorded_done(cfg: BenchConfig, paths: Paths, job: Job, state: dict[str, Any]) -> bool:
+    """A job state.json records as finished whose run directory is gone (a fresh checkout of
+    committed results), with every evaluation it lists still on disk under this protocol: its table
+    numbers stand, so it is not trained again. A job whose run directory exists resumes as usual."""
+    rec = state.get("jobs", {}).get(job.job_id)
+    if not rec or paths.run_dir(job).exists():
+        return False
+    from tdsg_learning.envs import tasks
+
+    n_tasks = len(tasks.suite(job.dataset.env))
+    edir = paths.eval_dir(job)
+    sets = task_sets_of(cfg, job.dataset.env)
+    evals = rec.get("evaluations", {})
+    return all(
+        len(evals.get(ts, [])) >= cfg.eval.evaluations
+        and all(_eval_current(edir / f"step{e['step']}-{ts}.json", cfg.eval, ts, n_tasks) for e in evals[ts])
+        for ts in sets
+    )
+
+
 def pairs_of(ev: EvalSpec, task_set: str) -> int:
     """Episodes of a random-pair task set (one per pair)."""
     return ev.far_pairs if task_set == "far" else ev.random_pairs
@@ -272,6 +292,12 @@ def run(
     jobs = [j for j in jobs_of(cfg) if only is None or only in j.job_id]
     if not jobs:
         raise ValueError(f"{cfg.source}: no jobs" + (f" match --only {only!r}" if only else ""))
+    kept = update_state(paths.root, lambda s: None)
+    recorded = [j for j in jobs if recorded_done(cfg, paths, j, kept)]
+    if recorded:
+        note = "finished in an earlier session (state.json + evals/): kept as they are"
+        print(f"{len(recorded)} job(s) {note}", file=sys.stderr)
+    jobs = [j for j in jobs if j not in recorded]
     n_par = parallel_jobs(cfg, len(jobs))
     started = time.time()
     session = {

@@ -186,6 +186,17 @@ eval: {{evaluations: 2, table_last: 2, snapshot_every: 100, suite_episodes: 1, r
     assert (evals / "step200-suite.json").stat().st_mtime_ns == mtime
     state = json.loads((root / "state.json").read_text())
     assert len(state["sessions"]) == 2 and state["jobs"]["umaze/gcbc/seed0"]["train_s"] == 0.0
+    # A fresh checkout of committed results (state.json + evals/, no run directories): the finished
+    # job is kept, not trained again, and the table is rebuilt from it.
+    import shutil
+
+    shutil.rmtree(root / "runs")
+    third = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert third.returncode == 0, third.stderr[-3000:]
+    assert "1 job(s) finished in an earlier session" in third.stderr
+    assert not (root / "runs" / "umaze" / "gcbc" / "seed0").exists()
+    assert (evals / "step200-suite.json").stat().st_mtime_ns == mtime
+    assert "| umaze | gcbc | 1/1 |" in (root / "table.md").read_text()
 
 
 def test_state_updates_from_two_processes_are_not_lost(tmp_path):
