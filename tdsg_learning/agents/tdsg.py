@@ -97,6 +97,12 @@ class Config:
     low_q_ensemble: int = 2  # Q members; V regresses on their min (IQL)
     direction: str = "policy"  # actor's direction vector: "policy" | "dataset" | "uniform" (Table 4)
     direction_sample: bool = True  # "policy": z ~ π^h (Eq. 12); False: π^h's mean (authors' code)
+    # -- low-level learning speed (issue 12; each off by default = the paper's recipe) -----------------
+    low_hindsight: float = 0.0  # share of the actor's batch conditioned on unit(h_sub − h_t), its own
+    # TD-aware subgoal sample (a state the data action leads toward: hindsight), instead of π^h's
+    low_adv_norm: bool = False  # divide the low-level advantage by its batch std before exp(β·A)
+    actor_ema: float = 0.0  # > 0: Polyak averages of both actors (rate 1 − actor_ema per step), used
+    # by the Policy (evaluation and deployment) instead of the last weights
 
     def __post_init__(self) -> None:
         self.hidden = tuple(self.hidden)
@@ -106,6 +112,10 @@ class Config:
             raise ValueError(f"direction must be one of {DIRECTIONS}, got {self.direction!r}")
         if self.anchor_method not in ("tdsg", "kmeans1x", "kmeans2x"):
             raise ValueError(f"anchor_method must be tdsg|kmeans1x|kmeans2x, got {self.anchor_method!r}")
+        if not 0.0 <= self.low_hindsight <= 1.0:
+            raise ValueError(f"low_hindsight must be in [0, 1], got {self.low_hindsight!r}")
+        if not 0.0 <= self.actor_ema < 1.0:
+            raise ValueError(f"actor_ema must be in [0, 1), got {self.actor_ema!r}")
         if self.subgoal_window <= 0 or self.subgoal_distance - self.subgoal_window < 0:
             raise ValueError("need subgoal_window > 0 and subgoal_distance ≥ subgoal_window")
 
@@ -170,8 +180,12 @@ def build_networks(cfg: Config, obs_dim: int, act_dim: int) -> dict[str, nn.Modu
     }
     if cfg.use_subgoal_vae:
         nets["vae"] = SubgoalVAE(d, cfg.z_dim, cfg.hidden)
-    for k in ("psi_target", "high_value_target", "low_q_target"):
-        nets[k].requires_grad_(False)
+    if cfg.actor_ema > 0:
+        nets["high_actor_ema"] = copy.deepcopy(nets["high_actor"])
+        nets["low_actor_ema"] = copy.deepcopy(nets["low_actor"])
+    for k in ("psi_target", "high_value_target", "low_q_target", "high_actor_ema", "low_actor_ema"):
+        if k in nets:
+            nets[k].requires_grad_(False)
     return nets
 
 
@@ -390,6 +404,9 @@ def stages(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) -> list[Sta
             b["dir_uniform"] = data.uniform_directions(B, d)
         if cfg.direction == "policy" and cfg.direction_sample:
             b["eps"] = torch.randn(B, _high_out_dim(cfg), generator=data.generator, device=data.device)
+        if cfg.low_hindsight > 0:
+            u = torch.rand(B, generator=data.generator, device=data.device)
+            b["hindsight"] = (u < cfg.low_hindsight)[:, None]
         return b
 
     def rl_loss(b: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
@@ -433,6 +450,8 @@ def stages(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) -> list[Sta
                 dir_a = unit(b["h_sub"] - h_t)
             else:
                 dir_a = b["dir_uniform"]
+            if cfg.low_hindsight > 0:  # toward the state the data action leads to (its own subgoal)
+                dir_a = torch.where(b["hindsight"], unit(b["h_sub"] - h_t), dir_a)
             # The critics' direction: toward a random dataset state (§7.1); reward Eq. 11.
             dir_c = unit(b["h_rand"] - h_t)
             r = intrinsic_reward(h_t, b["h_next"], dir_c)
@@ -444,6 +463,8 @@ def stages(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) -> list[Sta
             q_target_v, q_a = q_t[:B], q_t[B:]
             v_next, v_a = v_nt[:B], v_nt[B:]
             adv_l = q_a - v_a
+            if cfg.low_adv_norm:
+                adv_l = adv_l / (adv_l.std() + 1e-6)
             w_l = awr_weights(adv_l, cfg.low_beta, cfg.awr_max_weight)
         # Low-level V (Eq. 15, expectile on the target Q's min) and Q (Eq. 16).
         v_l = lv(torch.cat([s, dir_c], -1)).squeeze(-1)
@@ -475,6 +496,9 @@ def stages(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) -> list[Sta
         _step(rl_opt, loss)
         soft_update(hv_t, hv, cfg.target_tau)
         soft_update(lq_t, lq, cfg.target_tau)
+        if cfg.actor_ema > 0:
+            soft_update(nets["high_actor_ema"], ha, 1.0 - cfg.actor_ema)
+            soft_update(nets["low_actor_ema"], la, 1.0 - cfg.actor_ema)
         info["subgoal_in_window"] = b["inside"].float().mean()
         return info
 
@@ -492,12 +516,14 @@ class Policy(BasePolicy):
         cfg = Config(**record["config"])
         self.config = cfg
         nets = build_networks(cfg, self.obs_dim, self.act_dim)
-        keep = ["psi", "high_actor", "low_actor"] + (["vae"] if cfg.use_subgoal_vae else [])
+        # With actor_ema the averaged actors are the deployed ones.
+        actors = ["high_actor_ema", "low_actor_ema"] if cfg.actor_ema > 0 else ["high_actor", "low_actor"]
+        keep = ["psi", *actors] + (["vae"] if cfg.use_subgoal_vae else [])
         nets = {k: nets[k] for k in keep}
         rundir.load_weights(self.run_dir / rundir.WEIGHTS, nets)
         self.psi = nets["psi"].member(0).to(self.device).eval()  # type: ignore[union-attr]
-        self.high_actor = nets["high_actor"].to(self.device).eval()
-        self.low_actor = nets["low_actor"].to(self.device).eval()
+        self.high_actor = nets[actors[0]].to(self.device).eval()
+        self.low_actor = nets[actors[1]].to(self.device).eval()
         self.vae = nets["vae"].to(self.device).eval() if cfg.use_subgoal_vae else None
         self.cond_dim = cfg.psi_dim
         path = self.run_dir / rundir.ANCHORS

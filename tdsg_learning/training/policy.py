@@ -38,7 +38,7 @@ class BasePolicy:
 
     # -- numpy boundary ----------------------------------------------------------------------------------
     def _tensor(self, x: np.ndarray, dim: int, what: str) -> tuple[torch.Tensor, bool]:
-        a = np.asarray(x, dtype=np.float32)
+        a = np.ascontiguousarray(x, dtype=np.float32)  # views with negative strides are fine too
         single = a.ndim == 1
         if single:
             a = a[None]

@@ -155,3 +155,46 @@ def test_losses_decrease_on_real_maze_data(small):
         pol.update(pol.sample())
     last = np.mean([float(pol.update(pol.sample())["low_actor_mse"]) for _ in range(20)])
     assert last < first
+
+
+def test_low_level_options_train_resume_exactly_and_deploy_the_averaged_actors(small, tmp_path):
+    """Hindsight directions, advantage normalisation and EMA actors (issue 12): the EMA actors are
+    what the Policy runs, and a run with every option on still resumes bit for bit."""
+    from safetensors.torch import load_file
+
+    from tdsg_learning.training import policy, rundir, trainer
+
+    opts = {"low_hindsight": 0.5, "low_adv_norm": True, "actor_ema": 0.9, "direction_sample": False}
+    cfg = tdsg.config_for("tiny", ENV, **opts)
+    o = {"progress": False, "tensorboard": False, "log_every": 50, "checkpoint_every": 40}
+    full = trainer.TrainOptions(**o)
+    straight = trainer.train(tmp_path / "a", "tdsg", cfg, small, ENV, "tiny", options=full)
+    part = trainer.TrainOptions(**{**o, "stop_after": 350})  # inside the policies stage
+    trainer.train(tmp_path / "b", "tdsg", cfg, small, ENV, "tiny", options=part)
+    resumed = trainer.train(tmp_path / "b", "tdsg", cfg, small, ENV, "tiny", resume=True,
+                            options=trainer.TrainOptions(**o))  # fmt: skip
+    wa, wb = load_file(str(straight / rundir.WEIGHTS)), load_file(str(resumed / rundir.WEIGHTS))
+    assert wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wa)
+    ema = {k.removeprefix("low_actor_ema."): v for k, v in wa.items() if k.startswith("low_actor_ema.")}
+    raw = {k.removeprefix("low_actor."): v for k, v in wa.items() if k.startswith("low_actor.")}
+    assert ema.keys() == raw.keys() and any(not torch.equal(ema[k], raw[k]) for k in raw)
+    pol = policy.load(straight)
+    for k, v in pol.low_actor.state_dict().items():  # the deployed low level is the average
+        assert torch.equal(v, ema[k])
+    obs = small.observations[:4]
+    assert pol.act(obs, pol.subgoal(obs, obs[::-1])).shape == (4, small.actions.shape[1])
+    with pytest.raises(ValueError, match="low_hindsight"):
+        tdsg.config_for("tiny", ENV, low_hindsight=1.5)
+    with pytest.raises(ValueError, match="actor_ema"):
+        tdsg.config_for("tiny", ENV, actor_ema=1.0)
+
+
+def test_hindsight_directions_point_at_the_samples_own_subgoal(small):
+    """With low_hindsight=1 every actor direction is unit(h_sub − h_t), Eq. 17's 'dataset' direction:
+    from the same seeds the first update sees the same batch, so both recipes give the same low-level
+    actor loss and advantage to the bit, and the default policy directions give another."""
+    hind = _run_stages(tdsg.config_for("tiny", ENV, low_hindsight=1.0), small, rl_steps=1)[3]["policies"]
+    data = _run_stages(tdsg.config_for("tiny", ENV, direction="dataset"), small, rl_steps=1)[3]["policies"]
+    pol = _run_stages(tdsg.config_for("tiny", ENV), small, rl_steps=1)[3]["policies"]
+    assert hind["low_actor_loss"] == data["low_actor_loss"] and hind["low_adv"] == data["low_adv"]
+    assert pol["low_actor_loss"] != hind["low_actor_loss"]
