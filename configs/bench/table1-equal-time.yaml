@@ -10,6 +10,8 @@ minutes: 30             # per job, every method alike (>= the 28 core-minutes HI
 clock: cpu              # CPU time of the job's own process: a loaded machine does not shorten a job
 parallel: auto          # one single-threaded job per core
 threads: 1
+results_root: docs/results   # state.json + evals/ are committed, so a later session continues the table
+runs_root: runs/bench        # run directories (checkpoints, snapshots) stay out of git
 datasets:
   - name: pointmaze-medium-navigate
     env: pointmaze-medium
