@@ -46,6 +46,7 @@ from typing import Any
 import numpy as np
 
 from tdsg_learning.data import dataset
+from tdsg_learning.util.atomic import tmp_beside
 from tdsg_ros.bag.fields import (
     DEFAULT_MAP,
     F32_MAX,
@@ -79,6 +80,7 @@ class Report:
     splits: dict[str, int] = field(default_factory=dict)  # trajectory starts by cause
     truncated: bool = False  # the bag ended mid-write; read up to its last complete chunk
     truncated_at: str | None = None  # "file:byte" of the incomplete record
+    corrupt_chunks: list[str] = field(default_factory=list)  # skipped chunks: file, offset, time range
     seconds: float = 0.0  # wall time
 
     def lines(self) -> list[str]:
@@ -93,6 +95,12 @@ class Report:
             out.append("trajectory starts: " + ", ".join(f"{k} {v}" for k, v in sorted(self.splits.items())))
         if self.truncated:
             out.append(f"bag is truncated at {self.truncated_at}: read up to the last complete chunk")
+        if self.corrupt_chunks:
+            out.append(
+                f"{len(self.corrupt_chunks)} corrupt chunk(s) skipped "
+                "(each ends a trajectory; --strict fails):"
+            )
+            out += [f"  {c}" for c in self.corrupt_chunks]
         return out
 
 
@@ -152,6 +160,23 @@ def _column_names(tm: TopicMap, dims: list[int], act_dim: int, sidecar: dict | N
     return obs_names, act_names
 
 
+def _check_out(out: Path) -> None:
+    """The dataset path can be written: ends in .npz, is no directory, its directory is writable."""
+    if out.suffix != ".npz":
+        raise ConvertError(f"--out {out}: a dataset file must end in .npz (the loader goes by the suffix)")
+    if out.is_dir():
+        raise ConvertError(f"--out {out}: is a directory; give the path of the .npz file to write")
+    where = out.parent
+    while not where.exists() and where != where.parent:
+        where = where.parent  # dataset.save creates the missing directories below this one
+    if not where.is_dir():
+        raise ConvertError(f"--out {out}: {where} is not a directory")
+    try:
+        tmp_beside(where / out.name).unlink()
+    except OSError as exc:
+        raise ConvertError(f"--out {out}: cannot write in {where} ({exc.strerror})") from None
+
+
 def convert(
     bag: str | Path,
     out: str | Path,
@@ -164,6 +189,7 @@ def convert(
     t_start = time.perf_counter()
     tm = topic_map if isinstance(topic_map, TopicMap) else parse_map(topic_map)
     out = Path(out)
+    _check_out(out)  # before reading the bag: a bad --out fails at once, with nothing written
     try:
         source = resolve(bag)
     except BagError as exc:
@@ -287,8 +313,16 @@ def convert(
         import zstandard
 
         unzip = zstandard.ZstdDecompressor().decompress
+    holes = 0  # corrupt chunks skipped so far: rows on either side of one are not consecutive
     try:
         for batch in scanner.batches(wanted):
+            if len(scanner.state.corrupt) != holes:
+                holes = len(scanner.state.corrupt)
+                split("corrupt chunk skipped")
+                if pending:
+                    drop("no command (corrupt chunk skipped)", len(pending))
+                    pending.clear()
+                last_primary = None
             for t_ns, cid, buf in batch:
                 role, k, dec = roles[cid]
                 used += 1
@@ -428,6 +462,7 @@ def convert(
     report.dropped = dropped
     report.splits = splits
     report.truncated = scanner.state.truncated
+    report.corrupt_chunks = scanner.state.corrupt_lines()
     if scanner.state.truncated:
         report.truncated_at = f"{scanner.state.truncated_file}:{scanner.state.truncated_at}"
     meta["report"] = {k: v for k, v in asdict(report).items() if k not in ("out", "seconds")}

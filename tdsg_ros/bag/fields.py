@@ -78,10 +78,26 @@ def _source(raw: Any, where: str) -> Source:
     fields = raw.get("fields", raw.get("field", ["data"]))
     if isinstance(fields, str):
         fields = [fields]
-    if not fields or not all(isinstance(f, str) and f for f in fields):
+    if not isinstance(fields, list) or not fields or not all(isinstance(f, str) and f for f in fields):
         raise ConvertError(f"{where}: 'fields' must be a list of field paths (got {fields!r})")
-    names = raw.get("names")
-    return Source(str(raw["topic"]), list(fields), raw.get("type"), list(names) if names else None)
+    topic, msgtype, names = raw["topic"], raw.get("type"), raw.get("names")
+    if not (isinstance(topic, str) and topic):
+        raise ConvertError(f"{where}: 'topic' must be a topic name, got {topic!r}")
+    if msgtype is not None and not (isinstance(msgtype, str) and msgtype):
+        raise ConvertError(f"{where}: 'type' must be a message type like std_msgs/msg/Float64MultiArray")
+    if names is not None and not (isinstance(names, list) and all(isinstance(n, str) and n for n in names)):
+        raise ConvertError(f"{where}: 'names' must be a list of column names, got {names!r}")
+    return Source(topic, list(fields), msgtype, list(names) if names else None)
+
+
+def _number(raw: dict[str, Any], key: str, default: float, where: str, integer: bool = False) -> float:
+    """A number of the map (YAML int or float; not a string, not a bool, finite)."""
+    value = raw.get(key, default)
+    ok = isinstance(value, int if integer else int | float) and not isinstance(value, bool)
+    if not ok or not np.isfinite(value):
+        kind = "an integer" if integer else "a number"
+        raise ConvertError(f"{where}: '{key}' must be {kind}, got {value!r}")
+    return float(value)
 
 
 def parse_map(raw: dict[str, Any] | None, where: str = "topic map") -> TopicMap:
@@ -104,13 +120,16 @@ def parse_map(raw: dict[str, Any] | None, where: str = "topic map") -> TopicMap:
         if len(act_raw) != 1:
             raise ConvertError(f"{where}: 'action' must be exactly one source")
         act_raw = act_raw[0]
+    for key in ("episode", "env"):
+        if raw.get(key) is not None and not (isinstance(raw[key], str) and raw[key]):
+            raise ConvertError(f"{where}: '{key}' must be a name (string), got {raw[key]!r}")
     tm = TopicMap(
         observation=[_source(s, f"{where}: observation[{i}]") for i, s in enumerate(obs_raw)],
         action=_source(act_raw, f"{where}: action"),
         episode=raw.get("episode"),
-        gap=float(raw.get("gap", 1.0)),
-        staleness=float(raw.get("staleness", 0.1)),
-        min_length=int(raw.get("min_length", 2)),
+        gap=_number(raw, "gap", 1.0, where),
+        staleness=_number(raw, "staleness", 0.1, where),
+        min_length=int(_number(raw, "min_length", 2, where, integer=True)),
         env=raw.get("env"),
     )
     topics = [s.topic for s in tm.observation]
@@ -118,8 +137,10 @@ def parse_map(raw: dict[str, Any] | None, where: str = "topic map") -> TopicMap:
         raise ConvertError(f"{where}: a topic appears twice in 'observation'; list all its fields once")
     if tm.action.topic in topics:
         raise ConvertError(f"{where}: {tm.action.topic} is both an observation and the action topic")
-    if not (tm.gap > 0 and tm.staleness >= 0 and tm.min_length >= 1):
-        raise ConvertError(f"{where}: need gap > 0, staleness >= 0, min_length >= 1")
+    for key, bad, need in (("gap", tm.gap <= 0, "> 0"), ("staleness", tm.staleness < 0, ">= 0"),
+                           ("min_length", tm.min_length < 1, ">= 1")):  # fmt: skip
+        if bad:
+            raise ConvertError(f"{where}: '{key}' = {getattr(tm, key):g}: must be {need}")
     return tm
 
 

@@ -46,6 +46,7 @@ class BagInfo:
     start_ns: int | None
     end_ns: int | None
     topics: list[TopicInfo] = field(default_factory=list)
+    corrupt: list[str] = field(default_factory=list)  # chunks skipped as corrupt (file, offset, times)
 
     @property
     def duration_s(self) -> float:
@@ -53,12 +54,20 @@ class BagInfo:
             return 0.0
         return (self.end_ns - self.start_ns) / 1e9
 
+    def _state(self) -> str:
+        parts = []
+        if self.truncated_at:
+            parts.append(f"TRUNCATED at {self.truncated_at}: read to the last complete chunk")
+        if self.corrupt:
+            parts.append(f"CORRUPT: {len(self.corrupt)} chunk(s) skipped (listed below; --strict fails)")
+        return "; ".join(parts) or ("complete" if self.complete else "incomplete")
+
     def lines(self) -> list[str]:
         out = [
             f"bag:        {self.path}",
             f"files:      {', '.join(self.files)} ({self.size_bytes / 2**20:.1f} MiB, {self.chunks} chunks)",
             f"metadata:   {'metadata.yaml' if self.has_metadata else 'none (read from the .mcap records)'}",
-            f"state:      {'complete' if self.complete else f'TRUNCATED at {self.truncated_at}: read to the last complete chunk'}",  # noqa: E501
+            f"state:      {self._state()}",
             f"messages:   {self.message_count}",
             f"duration:   {self.duration_s:.3f} s"
             + (
@@ -68,6 +77,7 @@ class BagInfo:
             ),
             "topics:",
         ]
+        out += [f"  corrupt chunk skipped: {c}" for c in self.corrupt]
         width = max([len(t.name) for t in self.topics] + [5])
         twidth = max([len(t.msgtype) for t in self.topics] + [4])
         for t in self.topics:
@@ -76,10 +86,13 @@ class BagInfo:
         return out
 
 
-def info(bag: str | Path, progress: bool = False) -> BagInfo:
-    """Scan `bag` (directory or .mcap) and summarize it."""
+def info(bag: str | Path, progress: bool = False, strict: bool = False) -> BagInfo:
+    """Scan `bag` (directory or .mcap) and summarize it.
+
+    `strict`: a truncated bag or a corrupt chunk is a BagError instead of a line of the summary.
+    """
     source = resolve(bag)
-    scanner = McapScanner(source.files, track_times=True)
+    scanner = McapScanner(source.files, strict=strict, track_times=True)
     bar = None
     if progress:
         from tqdm import tqdm
@@ -113,11 +126,12 @@ def info(bag: str | Path, progress: bool = False) -> BagInfo:
         files=[str(p) for p in source.files],
         size_bytes=st.bytes_total,
         has_metadata=source.metadata is not None,
-        complete=not st.truncated,
+        complete=not st.truncated and not st.corrupt,
         truncated_at=f"{st.truncated_file}:{st.truncated_at}" if st.truncated else None,
         chunks=st.chunks,
         message_count=sum(t.count for t in topics),
         start_ns=min(starts) if starts else None,
         end_ns=max(ends) if ends else None,
         topics=topics,
+        corrupt=st.corrupt_lines(),
     )

@@ -6,10 +6,14 @@ missing when the recorder was killed) or a bare `.mcap` file.
 The reader walks the MCAP records in file order, one chunk in memory at a
 time, and needs neither the summary section nor the footer: a file cut off
 mid-write (a killed collector or recorder) is read up to its last complete
-chunk and reported as truncated. Anything else that does not parse (bad
-magic, unknown compression, a chunk that does not decompress or fails its
-CRC, records overrunning their chunk, a message on an undeclared channel)
-raises `BagError` naming the file and byte offset.
+chunk and reported as truncated. A corrupt chunk (its data does not
+decompress, decompresses to the wrong size, fails its CRC-32, or holds records
+that do not parse) is skipped and listed in `ScanState.corrupt` with its file,
+byte offset and log-time range, like truncation; with `strict=True` it raises
+`BagError` instead. Chunks with CRC 0 (bags written before the writer computed
+CRCs) are read unchecked. Anything else that does not parse (bad magic, no
+header record after it, unknown compression) raises `BagError` naming the
+file and byte offset.
 
 Within a chunk, messages are yielded sorted by log time (stable, so ties keep
 recording order); chunks are yielded in file order.
@@ -22,7 +26,10 @@ import zlib
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import TYPE_CHECKING, Any, BinaryIO
+
+if TYPE_CHECKING:
+    from tdsg_ros.bag.source import BagSource
 
 MAGIC = b"\x89MCAP0\r\n"
 _OP_HEADER, _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 1, 2, 3, 4, 5, 6
@@ -35,6 +42,7 @@ _MSG = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
 _HEAD = struct.Struct("<BQH")  # opcode, record length, first u16 of the body (a message's channel id)
 _TIME = struct.Struct("<Q")
 _CHUNK = struct.Struct("<QQQI")  # start, end, uncompressed size, uncompressed crc
+_MAX_HEADER = 2**16  # a Header record holds two short strings (profile, library)
 
 
 class BagError(Exception):
@@ -65,6 +73,28 @@ class ScanState:
     truncated_file: Path | None = None
     truncated_at: int | None = None  # byte offset of the incomplete record
     complete: bool = True  # every file ended with footer + magic
+    corrupt: list[CorruptChunk] = field(default_factory=list)  # chunks skipped as corrupt
+
+    def corrupt_lines(self) -> list[str]:
+        """One line per skipped chunk, for reports."""
+        return [c.describe() for c in self.corrupt]
+
+
+@dataclass
+class CorruptChunk:
+    """A chunk the scanner skipped: where it is and which log times it covered."""
+
+    file: Path
+    offset: int  # byte offset of the chunk record
+    start_ns: int  # the chunk header's message start time
+    end_ns: int  # ... and end time
+    reason: str  # what is wrong ("CRC mismatch", "does not decompress (...)")
+
+    def describe(self) -> str:
+        return (
+            f"{self.file} (chunk at byte {self.offset}, log time {self.start_ns / 1e9:.6f}"
+            f"..{self.end_ns / 1e9:.6f} s): {self.reason}"
+        )
 
 
 def _read_str(buf: Any, pos: int, where: str) -> tuple[str, int]:
@@ -100,10 +130,14 @@ def _parse_channel(body: Any, where: str) -> tuple[int, int, str, str, dict[str,
     return cid, sid, topic, enc, meta
 
 
+class _Corrupt(Exception):
+    """A chunk whose content is damaged (skippable), as opposed to a file that is not MCAP."""
+
+
 def _decompress(kind: str, data: bytes, size: int, where: str) -> bytes:
+    if kind not in ("", "zstd", "lz4"):
+        raise BagError(f"{where}: unknown chunk compression {kind!r}")
     try:
-        if kind == "":
-            return data
         if kind == "zstd":
             import zstandard
 
@@ -113,8 +147,8 @@ def _decompress(kind: str, data: bytes, size: int, where: str) -> bytes:
 
             return lz4.frame.decompress(data)
     except Exception as exc:  # noqa: BLE001 - every codec failure means the same thing here
-        raise BagError(f"{where}: chunk does not decompress ({kind}: {exc})") from None
-    raise BagError(f"{where}: unknown chunk compression {kind!r}")
+        raise _Corrupt(f"chunk does not decompress ({kind}: {exc})") from None
+    return data
 
 
 class McapScanner:
@@ -142,6 +176,13 @@ class McapScanner:
             r[0] = t
         elif t > r[1]:
             r[1] = t
+
+    def _corrupt(self, path: Path, offset: int, start: int, end: int, reason: str) -> None:
+        chunk = CorruptChunk(path, offset, start, end, reason)
+        if self.strict:
+            raise BagError(f"{chunk.describe()} (corrupt chunk)")
+        self.state.corrupt.append(chunk)
+        self.state.complete = False
 
     def _truncated(self, path: Path, offset: int) -> None:
         if self.strict:
@@ -262,6 +303,14 @@ class McapScanner:
                 self._truncated(path, offset)
                 return
             op, length = _REC.unpack(rec)
+            if offset == 8 and (op != _OP_HEADER or length > _MAX_HEADER):
+                # Every MCAP writer starts with a small Header record: anything else is not a bag
+                # cut short but damage (or another format), which must not pass as "truncated".
+                raise BagError(
+                    f"{path}: not a valid MCAP file: the magic bytes are followed by "
+                    f"{'a record of opcode ' + str(op) if op != _OP_HEADER else 'an oversized header'}"
+                    " instead of the header record (corrupt)"
+                )
             if op == 0 or op > _MAX_OP:
                 raise BagError(f"{path}: corrupt at byte {offset}: invalid record opcode {op}")
             if offset + 9 + length > size:
@@ -273,8 +322,11 @@ class McapScanner:
             where = f"{path} (byte {offset})"
             if op == _OP_CHUNK:
                 batch = self._chunk(body, offset, path)
-                self.state.chunks += 1
-                yield offset + 9 + length, batch
+                if batch is not None:
+                    self.state.chunks += 1
+                    yield offset + 9 + length, batch
+                else:  # skipped as corrupt: an empty batch tells the reader there is a hole here
+                    yield offset + 9 + length, []
             elif op == _OP_MESSAGE:
                 cid, _seq, log_time, _pub = _MSG.unpack_from(body, 0)
                 if cid not in self._want:
@@ -290,77 +342,40 @@ class McapScanner:
                 self._add_channel(body, where)
             offset += 9 + length
 
-    def _chunk(self, body: bytes, offset: int, path: Path) -> list:
+    def _chunk(self, body: bytes, offset: int, path: Path) -> list | None:
+        """The chunk's messages, or None when it is corrupt and skipped (non-strict)."""
         where = f"{path} (chunk at byte {offset})"
+        start = end = 0
         try:
-            _start, _end, usize, crc = _CHUNK.unpack_from(body, 0)
-            kind, pos = _read_str(body, _CHUNK.size, where)
-            (n,) = struct.unpack_from("<Q", body, pos)
-        except struct.error:
-            raise BagError(f"{where}: corrupt chunk header") from None
-        data = body[pos + 8 : pos + 8 + n]
-        if len(data) != n:
-            raise BagError(f"{where}: chunk data shorter than declared")
-        raw = _decompress(kind, data, usize, where)
-        if len(raw) != usize:
-            raise BagError(f"{where}: chunk decompressed to {len(raw)} bytes, header says {usize}")
-        if crc and zlib.crc32(raw) != crc:
-            raise BagError(f"{where}: chunk CRC mismatch (corrupt data)")
-        return self._messages_of(raw, offset, path)
-
-
-@dataclass
-class BagSource:
-    """Where a bag's data lives."""
-
-    path: Path  # what the user gave
-    files: list[Path]  # .mcap files in recording order
-    metadata: dict | None  # rosbag2_bagfile_information from metadata.yaml, None if missing
-    sidecar: dict | None  # tdsg.json written by `tdsg collect`, None if absent
-    message_compression: str = ""  # "zstd" when rosbag2 compressed each message (compression_mode: message)
+            try:
+                start, end, usize, crc = _CHUNK.unpack_from(body, 0)
+                kind, pos = _read_str(body, _CHUNK.size, where)
+                (n,) = struct.unpack_from("<Q", body, pos)
+            except (struct.error, BagError):
+                raise _Corrupt("corrupt chunk header") from None
+            data = body[pos + 8 : pos + 8 + n]
+            if len(data) != n:
+                raise _Corrupt("chunk data shorter than declared")
+            raw = _decompress(kind, data, usize, where)
+            if len(raw) != usize:
+                raise _Corrupt(f"chunk decompressed to {len(raw)} bytes, header says {usize}")
+            if crc and zlib.crc32(raw) != crc:
+                raise _Corrupt(f"CRC-32 mismatch (stored {crc:08x}, data {zlib.crc32(raw):08x})")
+            counts, ranges = dict(self.message_counts), {k: list(v) for k, v in self.time_ranges.items()}
+            try:
+                return self._messages_of(raw, offset, path)
+            except BagError as exc:  # records that do not parse: undo what the chunk counted
+                self.message_counts.clear()
+                self.message_counts.update(counts)
+                self.time_ranges = ranges
+                raise _Corrupt(str(exc).removeprefix(f"{path}: ")) from None
+        except _Corrupt as exc:
+            self._corrupt(path, offset, start, end, str(exc))
+            return None
 
 
 def resolve(path: str | Path) -> BagSource:
-    """Find the .mcap files of a bag directory or a bare .mcap file."""
-    import json
+    """Find the .mcap files, metadata.yaml and tdsg.json of a bag (see `tdsg_ros.bag.source`)."""
+    from tdsg_ros.bag.source import resolve as _resolve
 
-    import yaml
-
-    path = Path(path)
-    if not path.exists():
-        raise BagError(f"bag {path} does not exist")
-    if path.is_file():
-        if path.suffix != ".mcap":
-            raise BagError(f"{path}: expected a bag directory or a .mcap file")
-        side = path.parent / "tdsg.json"
-        return BagSource(path, [path], None, json.loads(side.read_text()) if side.exists() else None)
-    meta = None
-    meta_path = path / "metadata.yaml"
-    if meta_path.exists():
-        try:
-            meta = yaml.safe_load(meta_path.read_text())["rosbag2_bagfile_information"]
-        except Exception as exc:  # noqa: BLE001 - any parse failure: say which file
-            raise BagError(f"{meta_path}: not a rosbag2 metadata file ({exc})") from None
-        if meta.get("storage_identifier") not in (None, "mcap"):
-            raise BagError(f"{meta_path}: storage {meta.get('storage_identifier')!r}; only mcap is supported")
-        mode = meta.get("compression_mode") or ""
-        fmt = meta.get("compression_format") or ""
-        if mode.lower() == "file":
-            raise BagError(
-                f"{meta_path}: file-compressed bag ({fmt}); decompress its files first "
-                "(`zstd -d` each file, fix relative_file_paths) or record with MCAP chunk compression"
-            )
-        if mode.lower() == "message" and fmt.lower() != "zstd":
-            raise BagError(f"{meta_path}: per-message compression {fmt!r} is not supported (only zstd)")
-        files = [path / p for p in meta.get("relative_file_paths") or []]
-        missing = [str(p) for p in files if not p.exists()]
-        if missing:
-            raise BagError(f"{meta_path}: lists files that are missing: {', '.join(missing)}")
-    else:
-        files = sorted(path.glob("*.mcap"))
-    if not files:
-        raise BagError(f"{path}: no .mcap file in this bag directory")
-    side = path / "tdsg.json"
-    sidecar = json.loads(side.read_text()) if side.exists() else None
-    per_message = "zstd" if meta and (meta.get("compression_mode") or "").lower() == "message" else ""
-    return BagSource(path, files, meta, sidecar, per_message)
+    return _resolve(path)

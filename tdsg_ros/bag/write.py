@@ -23,6 +23,7 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any
 
+from tdsg_ros.bag import mcap_crc
 from tdsg_ros.bag.cdr import encode_cdr, has_fast_encoder
 from tdsg_ros.bag.messages import TOPICS, TopicSpec, to_rosbags
 
@@ -99,6 +100,7 @@ class BagWriter:
         for key, value in (custom_data or {}).items():
             self._writer.set_custom_data(str(key), str(value))
         self._writer.open()
+        self.crc = mcap_crc.install(self._writer.storage)  # every chunk carries its CRC-32
         self._fast = fast and self._fast_path_ok()  # fast=False: always rosbags' own write()
         self._chunks_flushed = 0
         self._connections: dict[str, Any] = {}

@@ -197,18 +197,23 @@ def test_truncated_and_corrupt_mcap(tmp_path: Path) -> None:
     bad = _corrupt_copy(bag, tmp_path / "magic", lambda b: b"GARBAGE!" + b[8:])
     _expect_error(bad, out, r"magic.mcap: not an MCAP file")
 
-    # A damaged zstd frame in the second chunk (rosbags writes no chunk CRC, so damage inside
-    # raw literals would go unnoticed; the frame structure is checked).
+    # A damaged zstd frame in the second chunk: strict fails naming the chunk; the default skips
+    # it and reports it (test_bag_crc.py covers damage that decompresses, caught by the CRC).
     def flip(b: bytearray) -> bytearray:
         second = b.find(b"\x28\xb5\x2f\xfd", b.find(b"\x28\xb5\x2f\xfd") + 4)
         b[second : second + 8] = bytes(x ^ 0xFF for x in b[second : second + 8])
         return b
 
+    flipped = _corrupt_copy(bag, tmp_path / "flip", flip)
     _expect_error(
-        _corrupt_copy(bag, tmp_path / "flip", flip),
+        flipped,
         out,
-        r"flip.mcap \(chunk at byte \d+\): chunk does not decompress",
+        r"flip.mcap \(chunk at byte \d+, log time [\d.]+\.\.[\d.]+ s\): chunk does not decompress",
+        strict=True,
     )
+    skipped = convert(flipped, tmp_path / "flip.npz")
+    assert len(skipped.corrupt_chunks) == 1 and "chunk does not decompress" in skipped.corrupt_chunks[0]
+    assert 0 < skipped.rows < 3000
 
     # Cut in the middle of the first chunk: nothing complete to read.
     cut = _corrupt_copy(bag, tmp_path / "cut", lambda b: b[:300])
