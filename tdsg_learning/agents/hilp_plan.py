@@ -83,8 +83,8 @@ class Policy(hilp.Policy):
         path = self.run_dir / PLANNING
         if not path.exists():
             raise FileNotFoundError(f"{path}: no planning states (was this run trained with hilp_plan?)")
-        with np.load(path, allow_pickle=False) as z:
-            self._ex_obs = torch.as_tensor(z["observations"], dtype=torch.float32, device=self.device)
+        z = rundir.read_npz(path, ("observations",))  # errors name the file
+        self._ex_obs = torch.as_tensor(z["observations"], dtype=torch.float32, device=self.device)
         with torch.inference_mode():
             self._ex_phi = torch.cat([self.phi(c) for c in self._ex_obs.split(65536)], 0)
 

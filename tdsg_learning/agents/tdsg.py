@@ -498,9 +498,9 @@ class Policy(BasePolicy):
         self.cond_dim = cfg.psi_dim
         path = self.run_dir / rundir.ANCHORS
         if path.exists():
-            with np.load(path, allow_pickle=False) as z:
-                self.anchor_observations = z["observations"].astype(np.float32)
-                self._anchor_h = torch.as_tensor(z["h"], device=self.device)
+            z = rundir.read_npz(path, ("observations", "h"))  # errors name the file
+            self.anchor_observations = z["observations"].astype(np.float32)
+            self._anchor_h = torch.as_tensor(z["h"], device=self.device)
         else:
             self.anchor_observations = None
             self._anchor_h = None

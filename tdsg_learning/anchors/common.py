@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+import zipfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -176,17 +177,22 @@ def save(path: str | os.PathLike, anchors: AnchorSet, **arrays: np.ndarray) -> N
 
 
 def load(path: str | os.PathLike) -> tuple[AnchorSet, dict[str, np.ndarray]]:
-    """Read what `save` wrote: the AnchorSet and a dict of the extra arrays."""
-    with np.load(path, allow_pickle=False) as z:
-        missing = {"indices", "assignment", "greedy_indices", "meta_json"} - set(z.files)
-        if missing:
-            raise ValueError(f"{path}: not an anchors file, missing {sorted(missing)}")
-        meta = json.loads(str(z["meta_json"]))
-        anchors = AnchorSet(
-            indices=z["indices"], assignment=z["assignment"], greedy_indices=z["greedy_indices"], **meta
-        )
-        extra = {
-            k: z[k] for k in z.files if k not in {"indices", "assignment", "greedy_indices", "meta_json"}
-        }
+    """Read what `save` wrote: the AnchorSet and a dict of the extra arrays (errors name the file)."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            missing = {"indices", "assignment", "greedy_indices", "meta_json"} - set(z.files)
+            if missing:
+                raise ValueError(f"{path}: not an anchors file, missing {sorted(missing)}")
+            meta = json.loads(str(z["meta_json"]))
+            anchors = AnchorSet(
+                indices=z["indices"], assignment=z["assignment"], greedy_indices=z["greedy_indices"], **meta
+            )
+            extra = {
+                k: z[k] for k in z.files if k not in {"indices", "assignment", "greedy_indices", "meta_json"}
+            }
+    except (OSError, EOFError, ValueError, TypeError, zipfile.BadZipFile) as exc:
+        if str(path) in str(exc):
+            raise
+        raise ValueError(f"{path}: not a readable anchors file ({type(exc).__name__}: {exc})") from None
     return anchors, extra
 

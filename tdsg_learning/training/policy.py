@@ -99,13 +99,10 @@ class BasePolicy:
 
 def load(run_dir: str | Path, device: str = "cpu") -> BasePolicy:
     """Load the trained policy of a run directory (dispatches on config.json["method"])."""
+    from tdsg_learning.training import config_check
+
     run_dir = Path(run_dir)
-    record = rundir.read_json(run_dir / rundir.CONFIG)
-    method = record.get("method")
-    if not isinstance(method, str):
-        raise ValueError(f"{run_dir / rundir.CONFIG}: no 'method' field")
-    try:
-        module = importlib.import_module(f"tdsg_learning.agents.{method}")
-    except ModuleNotFoundError:
-        raise ValueError(f"{run_dir / rundir.CONFIG}: unknown method '{method}'") from None
+    # Method, dims, fields and every config value checked first, so a bad file is one clear error.
+    record = config_check.check_record(rundir.read_json(run_dir / rundir.CONFIG), run_dir / rundir.CONFIG)
+    module = importlib.import_module(f"tdsg_learning.agents.{record['method']}")
     return module.Policy(run_dir, record, device=device)

@@ -17,6 +17,9 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import shutil
+import sys
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -40,6 +43,64 @@ LATEST = "latest.pt"
 EVAL = "eval.json"
 
 
+def run_started(run_dir: Path) -> bool:
+    """A directory is a run once its first checkpoint (or its final weights) exists."""
+    run_dir = Path(run_dir)
+    return (run_dir / CHECKPOINTS / LATEST).is_file() or (run_dir / WEIGHTS).is_file()
+
+
+def check_run_dir(run_dir: Path, resume: bool) -> bool:
+    """Can training go into `run_dir`? True: resume from its checkpoint; False: start from scratch.
+
+    A directory with config.json but no checkpoint is a start that ended before its first
+    checkpoint (a crash, Ctrl-C): a plain run starts over in it, and --resume starts from scratch
+    (there is nothing to resume), each with a line on stderr saying so.
+    """
+    run_dir = Path(run_dir)
+    if run_dir.exists() and not run_dir.is_dir():
+        raise FileExistsError(f"{run_dir}: exists and is not a directory; choose another --out")
+    if (run_dir / CHECKPOINTS / LATEST).is_file():
+        if not resume:
+            raise FileExistsError(f"{run_dir} already holds a run (use --resume, or another --out)")
+        return True
+    if (run_dir / WEIGHTS).is_file():
+        raise FileExistsError(
+            f"{run_dir} already holds a finished run ({WEIGHTS}, no checkpoint to resume); use another --out"
+        )
+    if resume:
+        print(f"--resume: {run_dir} has no checkpoint yet; starting from scratch", file=sys.stderr)
+    elif (run_dir / CONFIG).exists():
+        print(
+            f"{run_dir}: an earlier start ended before its first checkpoint; starting over", file=sys.stderr
+        )
+    return False
+
+
+def clear_unstarted(run_dir: Path) -> None:
+    """Remove what a start that never reached its first checkpoint left (config, metrics, tb/)."""
+    run_dir = Path(run_dir)
+    if run_started(run_dir):
+        raise FileExistsError(f"{run_dir} already holds a run")
+    for name in (CONFIG, METRICS, STAGES):
+        (run_dir / name).unlink(missing_ok=True)
+    for name in (TB, CHECKPOINTS):
+        if (run_dir / name).is_dir():
+            shutil.rmtree(run_dir / name)
+
+
+def load_checkpoint(path: Path, device: str = "cpu") -> Any:
+    """`torch.load(weights_only=True)` with an error naming the file when it does not load."""
+    try:
+        return torch.load(path, map_location=device, weights_only=True)
+    except Exception as exc:  # noqa: BLE001 - truncated zip, garbage, foreign pickle: all unreadable
+        raise ValueError(f"{path}: cannot read the checkpoint ({_first_line(exc)})") from None
+
+
+def _first_line(exc: BaseException) -> str:
+    lines = str(exc).strip().splitlines()
+    return f"{type(exc).__name__}: {lines[0] if lines else ''}"
+
+
 def read_json(path: Path) -> Any:
     path = Path(path)
     try:
@@ -60,6 +121,21 @@ def save_npz(path: Path, **arrays: np.ndarray) -> None:
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
+
+
+def read_npz(path: Path, keys: tuple[str, ...]) -> dict[str, np.ndarray]:
+    """Arrays `keys` of an .npz run artifact (anchors.npz, planning.npz); errors name the file."""
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            missing = [k for k in keys if k not in z.files]
+            if missing:
+                raise ValueError(f"{path}: missing arrays {missing} (has {sorted(z.files)})")
+            return {k: np.asarray(z[k]) for k in keys}
+    except (OSError, EOFError, ValueError, zipfile.BadZipFile) as exc:
+        if str(path) in str(exc):
+            raise
+        raise ValueError(f"{path}: not a readable .npz file ({_first_line(exc)})") from None
 
 
 def torch_save(path: Path, obj: Any) -> None:
@@ -98,13 +174,19 @@ def load_weights(path: Path, nets: dict[str, torch.nn.Module], required: bool = 
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"{path}: no weights (training did not finish?)")
-    flat = load_file(str(path))
+    try:
+        flat = load_file(str(path))
+    except Exception as exc:  # noqa: BLE001 - safetensors raises its own error type for a bad file
+        raise ValueError(f"{path}: not a readable safetensors file ({_first_line(exc)})") from None
     for name, net in nets.items():
         prefix = f"{name}."
         sd = {k[len(prefix) :]: v for k, v in flat.items() if k.startswith(prefix)}
         if not sd and required:
             raise KeyError(f"{path}: no weights for network '{name}'")
-        net.load_state_dict(sd)
+        try:
+            net.load_state_dict(sd)
+        except RuntimeError as exc:  # missing/unexpected keys or shapes: not this config's networks
+            raise ValueError(f"{path}: weights of network '{name}' do not fit ({_first_line(exc)})") from None
 
 
 def dataset_fingerprint(observations: np.ndarray, actions: np.ndarray, terminals: np.ndarray) -> str:

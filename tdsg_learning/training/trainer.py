@@ -30,7 +30,7 @@ import torch
 from torch import nn
 
 from tdsg_learning.data.sampling import GCDataset
-from tdsg_learning.training import rundir
+from tdsg_learning.training import config_check, rundir
 
 Batch = dict[str, torch.Tensor]
 Info = dict[str, torch.Tensor | float]
@@ -75,14 +75,11 @@ class TrainOptions:
 
 
 def agent_module(method: str):
-    try:
-        return importlib.import_module(f"tdsg_learning.agents.{method}")
-    except ModuleNotFoundError as e:
-        if e.name == f"tdsg_learning.agents.{method}":
-            from tdsg_learning.agents import METHODS
+    from tdsg_learning.agents import METHODS
 
-            raise ValueError(f"unknown method '{method}' (known: {', '.join(METHODS)})") from None
-        raise
+    if method not in METHODS:  # e.g. "_baseline": a module of helpers, not a method
+        raise ValueError(f"unknown method '{method}' (known: {', '.join(METHODS)})")
+    return importlib.import_module(f"tdsg_learning.agents.{method}")
 
 
 def config_to_json(config: Any) -> dict[str, Any]:
@@ -177,6 +174,7 @@ def train(
     opts = options or TrainOptions()
     run_dir = Path(run_dir)
     agent = agent_module(method)
+    config_check.check_config(config, f"{method} config")  # type and range of every field, before any write
     obs = np.asarray(dataset.observations, dtype=np.float32)
     act = np.asarray(dataset.actions, dtype=np.float32)
     term = np.asarray(dataset.terminals)
@@ -201,9 +199,9 @@ def train(
     }
     ckpt_path = run_dir / rundir.CHECKPOINTS / rundir.LATEST
     ckpt = None
-    if resume:
-        if not ckpt_path.exists():
-            raise FileNotFoundError(f"--resume: no checkpoint at {ckpt_path}")
+    # A directory becomes a run with its first checkpoint: a start that crashed before it is redone.
+    started = rundir.check_run_dir(run_dir, resume)
+    if resume and started:
         stored = rundir.read_json(run_dir / rundir.CONFIG)
         for key in ("method", "seed", "obs_dim", "act_dim", "config"):
             if stored.get(key) != record[key]:
@@ -212,10 +210,9 @@ def train(
                 )
         if stored["dataset"]["fingerprint"] != record["dataset"]["fingerprint"]:
             raise ValueError(f"--resume: dataset differs from the one in {run_dir / rundir.CONFIG}")
-        ckpt = torch.load(ckpt_path, map_location=device, weights_only=True)
+        ckpt = rundir.load_checkpoint(ckpt_path, device)
     else:
-        if (run_dir / rundir.CONFIG).exists():
-            raise FileExistsError(f"{run_dir} already holds a run (use --resume, or another --out)")
+        rundir.clear_unstarted(run_dir)
         run_dir.mkdir(parents=True, exist_ok=True)
         rundir.write_json(run_dir / rundir.CONFIG, record)
 

@@ -15,9 +15,15 @@ from typing import Any
 
 
 def tmp_beside(path: Path) -> Path:
-    """A new, unique, empty file in `path`'s directory (same filesystem, so the rename is atomic)."""
+    """A new, unique, empty file in `path`'s directory (same filesystem, so the rename is atomic).
+
+    Mode 0644 like every other output (mkstemp creates 0600, which the rename would keep).
+    """
     fd, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
+    try:
+        os.fchmod(fd, 0o644)
+    finally:
+        os.close(fd)
     return Path(name)
 
 

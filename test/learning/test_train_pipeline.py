@@ -172,8 +172,7 @@ def test_clear_errors(data_file, tmp_path, capsys):
     data = dataset_lib.load(data_file)
     cfg = tdsg.config_for("tiny", ENV, psi_steps=20, vae_steps=10, rl_steps=10)
     o = trainer.TrainOptions(progress=False, tensorboard=False, log_every=5, checkpoint_every=5)
-    with pytest.raises(FileNotFoundError, match="no checkpoint"):
-        trainer.train(tmp_path / "none", "tdsg", cfg, data, ENV, "tiny", resume=True, options=o)
+    # (--resume without a checkpoint starts from scratch: test/learning/test_run_dir.py)
     run = trainer.train(tmp_path / "r", "tdsg", cfg, data, ENV, "tiny", options=o)
     with pytest.raises(FileExistsError, match="already holds a run"):
         trainer.train(run, "tdsg", cfg, data, ENV, "tiny", options=o)

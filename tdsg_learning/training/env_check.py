@@ -1,0 +1,51 @@
+"""Does a dataset fit the environment a run is trained for? Checked before training (issue 13).
+
+`tdsg train --env E` used to accept a 6- or 3-column dataset for pointmaze-medium, or an unknown
+`--env pointmaze-foo`, train to the end and fail only at evaluation. `check_env` and
+`check_dataset` answer from the env registry and the observation layouts alone (no MuJoCo
+model is built), in one line naming the file, the env and what differs.
+"""
+
+from __future__ import annotations
+
+import re
+from typing import Any
+
+import numpy as np
+
+# Action sizes of gymnasium-robotics' bodies (PointMaze: force x/y; AntMaze: 8 hip/ankle torques).
+ACT_DIMS: dict[str, int] = {"point": 2, "ant": 8}
+# Column names a dataset gets when its file names none (OGBench/D4RL .npz, `dataset._check`).
+_GENERIC = re.compile(r"^obs(\[\d+\]|\d+)$")
+
+
+def check_env(env_name: str) -> tuple[list[str], int]:
+    """(observation fields, act_dim) of a known env; ValueError listing the known names otherwise."""
+    from tdsg_learning.envs import ANT_FIELDS, POINT_FIELDS, parse_name
+
+    body, _maze = parse_name(env_name)  # ValueError: unknown environment ... expected one of ...
+    return list(POINT_FIELDS if body == "point" else ANT_FIELDS), ACT_DIMS[body]
+
+
+def check_dataset(data: Any, env_name: str, path: Any) -> None:
+    """The dataset's env, observation size and names, and action size against `env_name`."""
+    fields, act_dim = check_env(env_name)
+    meta = dict(getattr(data, "metadata", None) or {})
+    recorded = meta.get("env")
+    if recorded and recorded != env_name:
+        raise ValueError(f"{path} was recorded on '{recorded}', not --env '{env_name}'")
+    obs_dim = int(np.shape(data.observations)[1])
+    if obs_dim != len(fields):
+        raise ValueError(
+            f"{path}: observations have {obs_dim} columns, but {env_name} observes {len(fields)} "
+            f"({', '.join(fields)})"
+        )
+    names = [str(f) for f in meta.get("observation_fields") or []]
+    if names and not all(_GENERIC.match(n) for n in names) and names != fields:
+        raise ValueError(
+            f"{path}: observation fields {names} are not {env_name}'s {fields} "
+            "(name the columns in the topic map's `names:` when converting the bag)"
+        )
+    got_act = int(np.shape(data.actions)[1])
+    if got_act != act_dim:
+        raise ValueError(f"{path}: actions have {got_act} columns, but {env_name} takes {act_dim}")
