@@ -52,7 +52,7 @@ class CollectConfig:
         if self.kind not in SHAPES:
             raise ValueError(f"--kind must be one of {sorted(SHAPES)}, got {self.kind!r}")
         n_traj, ep = SHAPES[self.kind]
-        ep = self.episode_steps or ep
+        ep = self.episode_steps if self.episode_steps is not None else ep  # 0 is an error, not the default
         steps = self.steps if self.steps is not None else n_traj * ep
         if ep < 2:
             raise ValueError(f"--episode-steps must be >= 2, got {ep}")

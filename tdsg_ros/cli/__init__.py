@@ -21,13 +21,28 @@ def build_parser() -> argparse.ArgumentParser:
         prog="tdsg",
         description="Train and run TDSG hierarchical goal-reaching policies from rosbag2/MCAP logs.",
     )
+    parser.add_argument(
+        "--debug", action="store_true", help="show the full traceback of an error (also after the command)"
+    )
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in SUBCOMMANDS:
         importlib.import_module(f"tdsg_ros.cli.{name}").register(subparsers)
     return parser
 
 
+def _prog(args: argparse.Namespace) -> str:
+    words = [getattr(args, k, None) for k in ("command", "bag_command", "ros_command")]
+    return " ".join(["tdsg", *[w for w in words if w]])
+
+
 def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    # --debug anywhere on the line (`tdsg train ... --debug` as well as `tdsg --debug train ...`).
+    debug = "--debug" in argv
+    argv = [a for a in argv if a != "--debug"]
+    from tdsg_ros.cli import errors
+
+    errors.DEBUG = debug
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
@@ -38,6 +53,10 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
+    except Exception as exc:  # the one top-level handler: one line, the traceback only with --debug
+        if debug:
+            raise
+        return errors.unexpected(_prog(args), exc)
 
 
 if __name__ == "__main__":

@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import argparse
-import sys
+
+from tdsg_ros.cli import errors
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -20,6 +21,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     pi.add_argument("bag", help="bag directory or .mcap file")
     pi.add_argument("--no-progress", action="store_true", help="no progress bar")
+    pi.add_argument(
+        "--strict", action="store_true", help="exit 2 on a truncated bag or a corrupt chunk (CRC, zstd)"
+    )
     pi.set_defaults(func=run_info)
 
     pc = sub.add_parser(
@@ -40,7 +44,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     pc.add_argument("--staleness", type=float, default=None, help="override the map's staleness (s)")
     pc.add_argument("--gap", type=float, default=None, help="override the map's trajectory gap (s)")
     pc.add_argument(
-        "--strict", action="store_true", help="fail on a truncated bag instead of reading up to it"
+        "--strict",
+        action="store_true",
+        help="fail on a truncated bag or a corrupt chunk instead of reading up to it / skipping it",
     )
     pc.add_argument("--no-progress", action="store_true", help="no progress bar")
     pc.set_defaults(func=run_convert)
@@ -51,10 +57,9 @@ def run_info(args: argparse.Namespace) -> int:
     from tdsg_ros.bag.read import BagError
 
     try:
-        result = info(args.bag, progress=not args.no_progress)
-    except BagError as exc:
-        print(f"tdsg bag info: error: {exc}", file=sys.stderr)
-        return 2
+        result = info(args.bag, progress=not args.no_progress, strict=args.strict)
+    except (BagError, OSError) as exc:
+        return errors.fail("tdsg bag info", exc)
     print("\n".join(result.lines()))
     return 0
 
@@ -67,15 +72,18 @@ def run_convert(args: argparse.Namespace) -> int:
     try:
         tm = load_map(args.map) if args.map else parse_map(None)
         if args.staleness is not None:
+            if not 0 <= args.staleness < float("inf"):
+                raise ConvertError(f"--staleness {args.staleness}: must be a finite number >= 0 (seconds)")
             tm = replace(tm, staleness=args.staleness)
         if args.gap is not None:
+            if not 0 < args.gap < float("inf"):
+                raise ConvertError(f"--gap {args.gap}: must be a finite number > 0 (seconds)")
             tm = replace(tm, gap=args.gap)
         report = convert(
             args.bag, args.out, tm, env=args.env, strict=args.strict, progress=not args.no_progress
         )
-    except ConvertError as exc:
-        print(f"tdsg bag convert: error: {exc}", file=sys.stderr)
-        return 2
+    except (ConvertError, OSError) as exc:  # OSError: an --out that cannot be written
+        return errors.fail("tdsg bag convert", exc)
     print("\n".join(report.lines()))
     print(f"wrote {report.out}")
     return 0

@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import argparse
-import sys
+
+from tdsg_ros.cli import errors
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -41,9 +42,8 @@ def run(args: argparse.Namespace) -> int:
     )
     try:
         res = collect(cfg, args.out, progress=not args.no_progress)
-    except (ValueError, FileExistsError) as exc:
-        print(f"tdsg collect: error: {exc}", file=sys.stderr)
-        return 2
+    except (ValueError, OSError) as exc:  # bad settings, an --out that exists or cannot be created
+        return errors.fail("tdsg collect", exc)
     note = " (interrupted; the bag is finalized and usable)" if res.interrupted else ""
     print(
         f"wrote {res.bag}: {res.steps} steps in {res.trajectories} trajectories, {res.messages} messages, "

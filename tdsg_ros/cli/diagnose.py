@@ -34,7 +34,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _main(args: argparse.Namespace) -> int:
-    import json
     import os
     import shlex
     import sys
@@ -46,20 +45,18 @@ def _main(args: argparse.Namespace) -> int:
     import torch
 
     from tdsg_learning.evaluation import diagnose
+    from tdsg_learning.training import env_check
     from tdsg_learning.util import atomic
+    from tdsg_ros.cli import errors
+    from tdsg_ros.cli.eval import run_record
 
     torch.set_num_threads(int(os.environ.get("TDSG_NUM_THREADS", "1")))
     reports = []
     for name in args.runs:
         run = Path(name)
-        if not (run / "config.json").exists():
-            print(f"tdsg diagnose: {run}/config.json not found (not a run directory)", file=sys.stderr)
-            return 2
-        env_name = args.env or json.loads((run / "config.json").read_text()).get("env")
-        if not env_name:
-            print(f"tdsg diagnose: {run}/config.json names no env; pass --env", file=sys.stderr)
-            return 2
         try:
+            env_name = args.env or run_record(run)["env"]
+            env_check.check_env(env_name)
             report = diagnose.diagnose(
                 run,
                 env_name,
@@ -72,9 +69,8 @@ def _main(args: argparse.Namespace) -> int:
                 pairs=args.pairs,
                 out=args.out,
             )
-        except (ValueError, FileNotFoundError, KeyError) as e:
-            print(f"tdsg diagnose: {run}: {e}", file=sys.stderr)
-            return 2
+        except (ValueError, KeyError, OSError) as e:
+            return errors.fail("tdsg diagnose", e)
         for line in diagnose.summary_lines(report):
             print(line)
         print(f"wrote {report['path']}")

@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
+
+from tdsg_ros.cli import errors
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -37,35 +40,44 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_main)
 
 
+def run_record(run: Path) -> dict:
+    """The checked config.json of a run directory (ValueError/FileNotFoundError naming the file)."""
+    from tdsg_learning.training import config_check, rundir
+
+    if not run.is_dir():
+        raise FileNotFoundError(f"{run}: no such run directory")
+    return config_check.check_record(rundir.read_json(run / rundir.CONFIG), run / rundir.CONFIG)
+
+
 def _main(args: argparse.Namespace) -> int:
     import functools
-    import json
     import os
-    import sys
-    from pathlib import Path
+
+    from tdsg_learning.training import env_check
 
     os.environ.setdefault("MUJOCO_GL", "egl")
     from tdsg_learning.evaluation import evaluate
 
     run = Path(args.run)
-    if args.oracle:
-        if not args.env:
-            print("tdsg eval: --oracle needs --env", file=sys.stderr)
-            return 2
-        factory = functools.partial(evaluate.OraclePolicy, args.env)
-    elif not (run / "config.json").exists():
-        print(f"tdsg eval: {run}/config.json not found (not a run directory)", file=sys.stderr)
-        return 2
-    else:
-        factory = functools.partial(evaluate.load_policy, str(run), args.device)
-    env_name = args.env or json.loads((run / "config.json").read_text()).get("env")
-    if not env_name:
-        print(f"tdsg eval: {run}/config.json names no env; pass --env", file=sys.stderr)
-        return 2
+    counts = (("--episodes", args.episodes), ("--workers", args.workers), ("--max-steps", args.max_steps))
+    for flag, value in counts:
+        if value is not None and value < 1:
+            return errors.fail("tdsg eval", f"{flag} {value}: must be >= 1")
     try:
+        if args.oracle:
+            if not args.env:
+                return errors.fail("tdsg eval", "--oracle needs --env")
+            factory = functools.partial(evaluate.OraclePolicy, args.env)
+            env_name = args.env
+        else:
+            record = run_record(run)
+            factory = functools.partial(evaluate.load_policy, str(run), args.device)
+            env_name = args.env or record["env"]
+        env_check.check_env(env_name)
         import torch
 
         torch.set_num_threads(int(os.environ.get("TDSG_NUM_THREADS", "1")))
+        factory()  # load once here: a bad run fails with one line, not once per worker process
         report = evaluate.evaluate(
             run,
             env_name,
@@ -79,9 +91,8 @@ def _main(args: argparse.Namespace) -> int:
             out=args.out,
             max_steps=args.max_steps,
         )
-    except (ValueError, FileNotFoundError, KeyError) as e:
-        print(f"tdsg eval: {e}", file=sys.stderr)
-        return 2
+    except (ValueError, KeyError, OSError) as e:
+        return errors.fail("tdsg eval", e)
     lo, hi = report["ci95"]
     for tid, t in report["per_task"].items():
         if args.tasks == "suite":

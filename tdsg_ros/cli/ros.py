@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from tdsg_ros.cli import errors
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
@@ -55,25 +57,32 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _env_of(run: str, env: str | None) -> str:
-    import json
+    """The env to run: --env, else the run's (its config.json checked); ValueError/OSError naming it."""
     from pathlib import Path
 
-    if not Path(run).is_dir():
-        raise SystemExit(f"tdsg ros: --run {run}: no such run directory")
-    if env:
-        return env
-    cfg = Path(run) / "config.json"
-    if not cfg.is_file():
-        raise SystemExit(f"tdsg ros: --run {run}: no config.json (not a run directory)")
-    return json.loads(cfg.read_text())["env"]
+    from tdsg_learning.training import env_check
+    from tdsg_ros.cli.eval import run_record
+
+    try:
+        name = env or run_record(Path(run))["env"]
+    except (ValueError, OSError) as exc:
+        raise ValueError(f"--run {run}: {exc}") from None
+    env_check.check_env(name)
+    return name
 
 
 def _up(args: argparse.Namespace) -> int:
     from tdsg_ros.system import bringup
 
+    try:
+        env = _env_of(args.run, args.env)
+        if not 0 <= args.task <= 5:
+            raise ValueError(f"--task {args.task}: expected 0 (random start and goal) or a task 1..5")
+    except (ValueError, OSError) as exc:
+        return errors.fail("tdsg ros up", exc)
     cfg = bringup.BringupConfig(
         run=args.run,
-        env=_env_of(args.run, args.env),
+        env=env,
         mode=args.mode,
         seed=args.seed,
         task_id=args.task,
@@ -86,9 +95,16 @@ def _up(args: argparse.Namespace) -> int:
 def _eval(args: argparse.Namespace) -> int:
     from tdsg_ros.system import ros_eval
 
+    try:
+        env = _env_of(args.run, args.env)
+        for flag, value in (("--episodes", args.episodes), ("--max-steps", args.max_steps)):
+            if value is not None and value < 1:
+                raise ValueError(f"{flag} {value}: must be >= 1")
+    except (ValueError, OSError) as exc:
+        return errors.fail("tdsg ros eval", exc)
     cfg = ros_eval.RosEvalConfig(
         run=args.run,
-        env=_env_of(args.run, args.env),
+        env=env,
         episodes=args.episodes,
         seed=args.seed,
         max_steps=args.max_steps,
@@ -97,8 +113,10 @@ def _eval(args: argparse.Namespace) -> int:
     )
     try:
         s = ros_eval.evaluate(cfg)
-    except (RuntimeError, TimeoutError, FileExistsError, ValueError) as exc:
-        print(f"tdsg ros eval: {exc}", file=sys.stderr)
+    except (FileExistsError, ValueError) as exc:  # bad input: the --record bag exists, a bad run
+        return errors.fail("tdsg ros eval", exc)
+    except (RuntimeError, TimeoutError) as exc:  # the graph did not come up or answer in time
+        print(f"tdsg ros eval: error: {errors.one_line(exc)}", file=sys.stderr)
         return 1
     o = s["overall"]
     print(

@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from typing import Any
+
+from tdsg_ros.cli import errors
 
 
 def _parse_override(text: str) -> tuple[str, Any]:
@@ -71,29 +72,31 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     try:
         return _run(args)
-    except (ValueError, KeyError, FileNotFoundError, FileExistsError) as e:
+    except (ValueError, KeyError, OSError) as e:
         # Bad input (dataset file, config field, run directory): one clear line, no traceback.
-        msg = e.args[0] if isinstance(e, KeyError) and e.args else e
-        print(f"tdsg train: error: {msg}", file=sys.stderr)
-        return 2
+        return errors.fail("tdsg train", e)
 
 
 def _run(args: argparse.Namespace) -> int:
     import torch
 
     from tdsg_learning.data import dataset as dataset_lib
-    from tdsg_learning.training import presets, trainer
+    from tdsg_learning.training import config_check, env_check, presets, trainer
 
+    if args.threads is not None and args.threads < 1:
+        raise ValueError(f"--threads {args.threads}: must be >= 1")
     if args.threads:
         torch.set_num_threads(args.threads)
     if args.device.startswith("cuda") and not torch.cuda.is_available():
         raise SystemExit("--device cuda: no CUDA device available to torch")
-    agent = trainer.agent_module(args.method)
-    config = agent.config_for(args.preset, args.env, **dict(args.overrides))
+    # Everything is checked before the run directory is touched: env, config values, dataset.
+    try:
+        env_check.check_env(args.env)
+    except ValueError as exc:
+        raise ValueError(f"--env: {exc}") from None
+    config = config_check.resolve(args.method, args.preset, args.env, dict(args.overrides))
     data = dataset_lib.load(args.dataset)
-    recorded_env = (data.metadata or {}).get("env")
-    if recorded_env and recorded_env != args.env:
-        raise ValueError(f"{args.dataset} was recorded on '{recorded_env}', not --env '{args.env}'")
+    env_check.check_dataset(data, args.env, args.dataset)
     sc = presets.scale(args.preset)
     opts = trainer.TrainOptions(
         log_every=sc.log_every, checkpoint_every=sc.checkpoint_every, progress=not args.no_progress

@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 import rclpy
 from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 
@@ -23,10 +24,30 @@ class StartupError(RuntimeError):
     """A node cannot start (bad parameter, missing run directory, unknown env); exits non-zero."""
 
 
+_KINDS = {bool: "true or false", int: "an integer", float: "a number with a decimal point (e.g. 1.0)",
+          str: "a string"}  # fmt: skip
+
+
 def declare(node: Node, name: str, default: Any, description: str, read_only: bool = False) -> Any:
-    """Declare one parameter with a descriptor and return its value."""
-    node.declare_parameter(name, default, ParameterDescriptor(description=description, read_only=read_only))
+    """Declare one parameter with a descriptor and return its value.
+
+    A value of the wrong type (`-p max_steps:=abc`) is a StartupError naming the parameter.
+    """
+    try:
+        node.declare_parameter(
+            name, default, ParameterDescriptor(description=description, read_only=read_only)
+        )
+    except ParameterException as exc:
+        reason = str(exc.args[0] if exc.args else exc)
+        kind = _KINDS.get(type(default), type(default).__name__)
+        raise StartupError(f"{node.get_name()}: parameter '{name}': expected {kind} ({reason})") from None
     return node.get_parameter(name).value
+
+
+def require(node_name: str, name: str, value: Any, ok: bool, need: str) -> None:
+    """A StartupError naming the parameter unless `ok` (its value must be `need`)."""
+    if not ok:
+        raise StartupError(f"{node_name}: parameter '{name}' = {value!r}: must be {need}")
 
 
 def load_policy(run: str, node_name: str):

@@ -18,6 +18,7 @@ subgoal) gives a zero command and a throttled warning; the node keeps running.
 from __future__ import annotations
 
 import collections
+import math
 import sys
 import time
 
@@ -26,7 +27,7 @@ from rclpy.node import Node
 from std_msgs.msg import Float32MultiArray, Float64MultiArray
 
 from tdsg_ros.nodes import qos
-from tdsg_ros.nodes.common import LatencyStats, Timer, declare, load_policy, run_node
+from tdsg_ros.nodes.common import LatencyStats, Timer, declare, load_policy, require, run_node
 from tdsg_ros.nodes.conversions import COMMAND_LABEL, from_array, to_float64_array
 
 WARN_PERIOD_S = 2.0  # throttle of repeated warnings
@@ -61,6 +62,8 @@ class Controller(Node):
         self.report_latency = bool(
             declare(self, "report_latency", False, "print per-step compute latency percentiles on shutdown")
         )
+        timeout = self.subgoal_timeout
+        require("controller", "subgoal_timeout", timeout, 0 < timeout < math.inf, "a finite time > 0 (s)")
         self.policy = policy if policy is not None else load_policy(run, "controller")
         self.obs_dim = int(self.policy.obs_dim)
         self.cond_dim = int(self.policy.cond_dim)

@@ -25,7 +25,7 @@ from std_msgs.msg import Float32MultiArray, Float64MultiArray
 from visualization_msgs.msg import Marker, MarkerArray
 
 from tdsg_ros.nodes import qos
-from tdsg_ros.nodes.common import LatencyStats, StartupError, Timer, declare, load_policy, run_node
+from tdsg_ros.nodes.common import LatencyStats, StartupError, Timer, declare, load_policy, require, run_node
 from tdsg_ros.nodes.conversions import SUBGOAL_LABEL, from_array, pose_xy, to_float32_array
 
 WARN_PERIOD_S = 2.0  # throttle of repeated warnings
@@ -63,6 +63,7 @@ class Planner(Node):
         self.frame_id = declare(self, "frame_id", "map", "frame of the markers (the maze world frame)")
         self.markers = bool(declare(self, "markers", True, "publish RViz markers on /tdsg/markers"))
         self.marker_every = int(declare(self, "marker_every", 1, "publish the subgoal marker every N steps"))
+        require("planner", "marker_every", self.marker_every, self.marker_every >= 0, ">= 0 (0: never)")
         self.report_latency = bool(
             declare(self, "report_latency", False, "print per-step compute latency percentiles on shutdown")
         )

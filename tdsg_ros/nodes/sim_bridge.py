@@ -25,6 +25,7 @@ A bad command (wrong length, NaN) is logged (throttled) and replaced by zero.
 
 from __future__ import annotations
 
+import math
 import sys
 import time
 
@@ -41,7 +42,7 @@ from std_srvs.srv import Trigger
 
 from tdsg_ros.bag import messages
 from tdsg_ros.nodes import qos
-from tdsg_ros.nodes.common import StartupError, declare, run_node
+from tdsg_ros.nodes.common import StartupError, declare, require, run_node
 from tdsg_ros.nodes.conversions import GOAL_LABEL, OBSERVATION_LABEL, from_array, pose_xy, to_float64_array
 
 WARN_PERIOD_S = 2.0  # throttle of repeated warnings
@@ -83,6 +84,12 @@ class SimBridge(Node):
         )
         if self.mode not in MODES:
             raise StartupError(f"sim_bridge: parameter 'mode' = {self.mode!r}: expected one of {MODES}")
+        seed = self.get_parameter("seed").value
+        require("sim_bridge", "seed", seed, seed >= 0, ">= 0 (a reset seed)")
+        require("sim_bridge", "max_steps", max_steps, max_steps >= 0, ">= 0 (0: the env's limit)")
+        require("sim_bridge", "rate_hz", rate_hz, 0 <= rate_hz < math.inf, "a finite rate >= 0 (0: 1/dt)")
+        require("sim_bridge", "command_timeout", self.command_timeout,
+                0 < self.command_timeout < math.inf, "a finite time > 0 (seconds)")  # fmt: skip
         if not env_name:
             raise StartupError("sim_bridge: parameter 'env' is required, e.g. -p env:=pointmaze-medium")
         from tdsg_learning import envs
@@ -93,6 +100,9 @@ class SimBridge(Node):
         except ValueError as exc:
             raise StartupError(f"sim_bridge: parameter 'env' = {env_name!r}: {exc}") from exc
         self.suite = {t.task_id: t for t in tasks.suite(env_name)}
+        task_id = self.get_parameter("task_id").value
+        require("sim_bridge", "task_id", task_id, task_id == 0 or task_id in self.suite,
+                f"0 (random start and goal) or a task of {env_name}: {sorted(self.suite)}")  # fmt: skip
         self.max_steps = max_steps if max_steps > 0 else int(self.env.max_episode_steps)
         self.add_on_set_parameters_callback(self._check_parameters)
 
