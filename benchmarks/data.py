@@ -2,6 +2,8 @@
 
     .venv/bin/python benchmarks/data.py                  # the navigate recipe: 1000 x 1001 steps
     .venv/bin/python benchmarks/data.py --steps 100000   # quicker
+    .venv/bin/python benchmarks/data.py --steps 200000 --crc-compare 3
+        # chunk CRCs off/on, alternating in one run: collection steps/s and conversion msg/s of each
 
 Each phase runs in its own process (`tdsg collect`, then `tdsg bag convert`)
 so its peak RSS is its own. Targets (issue 3): >= 4,000 steps/s, >= 150,000
@@ -24,6 +26,9 @@ from pathlib import Path
 _CHILD = r"""
 import json, resource, sys, time
 phase, args = sys.argv[1], json.loads(sys.argv[2])
+if args.get("no_crc"):  # the writer as before issue 13: rosbags' chunks with CRC 0
+    import tdsg_ros.bag.mcap_crc as crc
+    crc.install = lambda storage: False
 t0 = time.perf_counter()
 if phase == "collect":
     from tdsg_ros.bag.collect import CollectConfig, collect
@@ -62,7 +67,13 @@ def main() -> int:
     p.add_argument("--env", default="pointmaze-medium")
     p.add_argument("--kind", default="navigate", choices=["navigate", "stitch"])
     p.add_argument("--keep", default=None, help="keep the bag and dataset in this directory")
+    p.add_argument(
+        "--crc-compare", type=int, default=0, metavar="N",
+        help="N rounds of collect + convert without and with chunk CRCs, alternating (issue 13)",
+    )  # fmt: skip
     a = p.parse_args()
+    if a.crc_compare:
+        return _crc_compare(a)
 
     work = Path(a.keep) if a.keep else Path(tempfile.mkdtemp(prefix="tdsg_bench_data_"))
     work.mkdir(parents=True, exist_ok=True)
@@ -94,6 +105,39 @@ def main() -> int:
         if not a.keep:
             shutil.rmtree(work, ignore_errors=True)
     print(f"output: {'kept in ' + str(work) if a.keep else 'printed above (temporary files removed)'}")
+    return 0
+
+
+def _crc_compare(a: argparse.Namespace) -> int:
+    """Chunk CRCs off (rosbags' CRC 0) and on, alternating, on one machine in one run."""
+    import statistics
+
+    work = Path(tempfile.mkdtemp(prefix="tdsg_bench_crc_"))
+    rates: dict[str, dict[str, list[float]]] = {k: {"collect": [], "convert": []} for k in ("no CRC", "CRC")}
+    print(f"== data.py --crc-compare {a.crc_compare}: {a.env} {a.kind}, {a.steps} steps per bag")
+    print(f"machine: before {_load()}")
+    try:
+        for r in range(a.crc_compare):
+            for label, no_crc in (("no CRC", True), ("CRC", False)):
+                bag, out = work / f"bag{r}{int(no_crc)}", work / f"data{r}{int(no_crc)}.npz"
+                spec = {"env": a.env, "kind": a.kind, "steps": a.steps, "bag": str(bag), "no_crc": no_crc}
+                col = _phase("collect", spec)
+                conv = _phase("convert", {"bag": str(bag), "out": str(out), "no_crc": no_crc})
+                rates[label]["collect"].append(col["steps"] / col["seconds"])
+                rates[label]["convert"].append(conv["messages"] / conv["seconds"])
+                print(
+                    f"round {r + 1} {label:>6}: collect {rates[label]['collect'][-1]:,.0f} steps/s, "
+                    f"convert {rates[label]['convert'][-1]:,.0f} msg/s  [{_load()}]"
+                )
+                shutil.rmtree(bag)
+                out.unlink()
+        for label, v in rates.items():
+            print(
+                f"median {label:>6}: collect {statistics.median(v['collect']):,.0f} steps/s, "
+                f"convert {statistics.median(v['convert']):,.0f} msg/s"
+            )
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
     return 0
 
 

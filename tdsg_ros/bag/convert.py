@@ -162,10 +162,10 @@ def _column_names(tm: TopicMap, dims: list[int], act_dim: int, sidecar: dict | N
 
 def _check_out(out: Path) -> None:
     """The dataset path can be written: ends in .npz, is no directory, its directory is writable."""
-    if out.suffix != ".npz":
-        raise ConvertError(f"--out {out}: a dataset file must end in .npz (the loader goes by the suffix)")
     if out.is_dir():
         raise ConvertError(f"--out {out}: is a directory; give the path of the .npz file to write")
+    if out.suffix != ".npz":
+        raise ConvertError(f"--out {out}: a dataset file must end in .npz (the loader goes by the suffix)")
     where = out.parent
     while not where.exists() and where != where.parent:
         where = where.parent  # dataset.save creates the missing directories below this one

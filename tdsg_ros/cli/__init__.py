@@ -11,13 +11,21 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
+from typing import NoReturn
 
 # Order is the order shown by `tdsg --help`.
 SUBCOMMANDS: list[str] = ["collect", "bag", "train", "eval", "diagnose", "bench", "demo", "ros"]
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with usage errors on one line, like every other `tdsg` error (subparsers inherit it)."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (see `{self.prog} --help`)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="tdsg",
         description="Train and run TDSG hierarchical goal-reaching policies from rosbag2/MCAP logs.",
     )

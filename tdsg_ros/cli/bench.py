@@ -7,8 +7,10 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from tdsg_ros.cli import errors
+
 if TYPE_CHECKING:
-    from tdsg_learning.experiments.config import DatasetSpec
+    from tdsg_learning.experiments.config import BenchConfig, DatasetSpec
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -55,6 +57,18 @@ def dataset_commands(d: DatasetSpec) -> list[list[str]]:
     return cmds
 
 
+def check_overrides(cfg: BenchConfig, where: str) -> None:
+    """Every method's overrides (with each dataset's) pass `--set`'s checks before any job starts."""
+    from tdsg_learning.training import config_check, trainer
+
+    for m in cfg.methods:
+        agent = trainer.agent_module(m.method)
+        for d in cfg.datasets:
+            overrides = {**dict(m.overrides), **d.overrides_for(m.method)}
+            at = f"{where}: method {m.label}, dataset {d.name}"
+            config_check.check_overrides(agent.Config, overrides, at)
+
+
 def _main(args: argparse.Namespace) -> int:
     import dataclasses
     import shlex
@@ -64,9 +78,9 @@ def _main(args: argparse.Namespace) -> int:
 
     try:
         cfg = bench_config.load_config(args.config)
-    except (FileNotFoundError, ValueError) as e:
-        print(f"tdsg bench: {e}", file=sys.stderr)
-        return 2
+        check_overrides(cfg, args.config)
+    except (OSError, ValueError) as e:
+        return errors.fail("tdsg bench", e)
     if args.parallel is not None:
         par = args.parallel if args.parallel == "auto" else int(args.parallel)
         cfg = dataclasses.replace(cfg, parallel=par)
