@@ -12,6 +12,6 @@ datasets:
 seeds: [0, 1, 2]
 methods:
   - {label: tdsg, method: tdsg, overrides: {anchor_method: tdsg}}
-  - {label: kmeans-1x, method: tdsg, overrides: {anchor_method: kmeans}}
+  - {label: kmeans-1x, method: tdsg, overrides: {anchor_method: kmeans1x}}
   - {label: kmeans-2x, method: tdsg, overrides: {anchor_method: kmeans2x}}
 eval: {evaluations: 3, table_last: 3, snapshot_every: 5000, suite_episodes: 10, random_pairs: 50, workers: 1}
