@@ -162,6 +162,7 @@ def save_weights(path: Path, nets: dict[str, torch.nn.Module]) -> None:
     tmp = _tmp_beside(path)
     try:
         save_file(tensors, str(tmp))
+        os.chmod(tmp, 0o644)  # safetensors creates its file 0600 (also over an existing 0644 one)
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
