@@ -70,6 +70,13 @@ def run_convert(args: argparse.Namespace) -> int:
     from tdsg_ros.bag.convert import ConvertError, convert, load_map, parse_map
 
     try:
+        if args.env is not None:
+            from tdsg_learning.envs.registry import parse_name
+
+            try:
+                parse_name(args.env)
+            except ValueError as exc:
+                raise ConvertError(f"--env: {exc}") from None
         tm = load_map(args.map) if args.map else parse_map(None)
         if args.staleness is not None:
             if not 0 <= args.staleness < float("inf"):

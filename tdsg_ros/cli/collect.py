@@ -41,6 +41,7 @@ def run(args: argparse.Namespace) -> int:
         seed=args.seed,
     )
     try:
+        errors.check_min(("--seed", args.seed, 0))
         res = collect(cfg, args.out, progress=not args.no_progress)
     except (ValueError, OSError) as exc:  # bad settings, an --out that exists or cannot be created
         return errors.fail("tdsg collect", exc)

@@ -39,6 +39,13 @@ def _main(args: argparse.Namespace) -> int:
     import sys
     from pathlib import Path
 
+    from tdsg_ros.cli import errors
+
+    try:
+        errors.check_min(("--episodes", args.episodes, 1), ("--k", args.k, 1), ("--workers", args.workers, 1),
+                         ("--pairs", args.pairs, 1), ("--seed", args.seed, 0))  # fmt: skip
+    except ValueError as exc:
+        return errors.fail("tdsg diagnose", exc)
     if args.out and len(args.runs) > 1:
         print("tdsg diagnose: --out takes one RUN; use --table for several", file=sys.stderr)
         return 2
@@ -47,7 +54,6 @@ def _main(args: argparse.Namespace) -> int:
     from tdsg_learning.evaluation import diagnose
     from tdsg_learning.training import env_check
     from tdsg_learning.util import atomic
-    from tdsg_ros.cli import errors
     from tdsg_ros.cli.eval import run_record
 
     torch.set_num_threads(int(os.environ.get("TDSG_NUM_THREADS", "1")))

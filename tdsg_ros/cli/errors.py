@@ -13,6 +13,13 @@ DEBUG_HINT = "run with --debug for the traceback"
 DEBUG = False  # set by `tdsg --debug`: `fail` re-raises, so the traceback shows
 
 
+def check_min(*flags: tuple[str, int | None, int]) -> None:
+    """ValueError `FLAG VALUE: must be >= LO` for the first (flag, value, lo) below its minimum."""
+    for flag, value, lo in flags:
+        if value is not None and value < lo:
+            raise ValueError(f"{flag} {value}: must be >= {lo}")
+
+
 def one_line(text: object) -> str:
     """`text` on one line: multi-line messages (YAML, torch) joined with ' | '."""
     lines = [ln.strip() for ln in str(text).strip().splitlines() if ln.strip()]

@@ -59,11 +59,9 @@ def _main(args: argparse.Namespace) -> int:
     from tdsg_learning.evaluation import evaluate
 
     run = Path(args.run)
-    counts = (("--episodes", args.episodes), ("--workers", args.workers), ("--max-steps", args.max_steps))
-    for flag, value in counts:
-        if value is not None and value < 1:
-            return errors.fail("tdsg eval", f"{flag} {value}: must be >= 1")
     try:
+        errors.check_min(("--episodes", args.episodes, 1), ("--workers", args.workers, 1),
+                         ("--max-steps", args.max_steps, 1), ("--seed", args.seed, 0))  # fmt: skip
         if args.oracle:
             if not args.env:
                 return errors.fail("tdsg eval", "--oracle needs --env")

@@ -78,6 +78,7 @@ def _up(args: argparse.Namespace) -> int:
         env = _env_of(args.run, args.env)
         if not 0 <= args.task <= 5:
             raise ValueError(f"--task {args.task}: expected 0 (random start and goal) or a task 1..5")
+        errors.check_min(("--seed", args.seed, 0))
     except (ValueError, OSError) as exc:
         return errors.fail("tdsg ros up", exc)
     cfg = bringup.BringupConfig(
@@ -97,9 +98,9 @@ def _eval(args: argparse.Namespace) -> int:
 
     try:
         env = _env_of(args.run, args.env)
-        for flag, value in (("--episodes", args.episodes), ("--max-steps", args.max_steps)):
-            if value is not None and value < 1:
-                raise ValueError(f"{flag} {value}: must be >= 1")
+        errors.check_min(
+            ("--episodes", args.episodes, 1), ("--max-steps", args.max_steps, 1), ("--seed", args.seed, 0)
+        )
     except (ValueError, OSError) as exc:
         return errors.fail("tdsg ros eval", exc)
     cfg = ros_eval.RosEvalConfig(

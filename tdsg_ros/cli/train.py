@@ -83,8 +83,7 @@ def _run(args: argparse.Namespace) -> int:
     from tdsg_learning.data import dataset as dataset_lib
     from tdsg_learning.training import config_check, env_check, presets, trainer
 
-    if args.threads is not None and args.threads < 1:
-        raise ValueError(f"--threads {args.threads}: must be >= 1")
+    errors.check_min(("--threads", args.threads, 1), ("--seed", args.seed, 0))
     if args.threads:
         torch.set_num_threads(args.threads)
     if args.device.startswith("cuda") and not torch.cuda.is_available():

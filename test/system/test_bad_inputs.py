@@ -199,6 +199,8 @@ CASES: dict[str, Case] = {
         _train(w, w.run), r"already holds a run \(use --resume", []),
     "train-threads-zero": lambda w, t: (
         _train(w, t / "o", "--threads", "0"), r"--threads 0: must be >= 1", [t / "o"]),
+    "train-seed-negative": lambda w, t: (
+        _train(w, t / "o", "--seed", "-1"), r"--seed -1: must be >= 0", [t / "o"]),
     # -- tdsg collect ------------------------------------------------------------------------------------
     "collect-episode-steps-zero": lambda w, t: (
         _collect(t / "b", "--steps", "10", "--episode-steps", "0"),
@@ -207,6 +209,8 @@ CASES: dict[str, Case] = {
         _collect(t / "b", "--steps", "0"), r"--steps must be >= 1", [t / "b"]),
     "collect-env-unknown": lambda w, t: (
         _collect(t / "b", "--env", "pointmaze-foo", "--steps", "10"), r"pointmaze-foo", [t / "b"]),
+    "collect-seed-negative": lambda w, t: (
+        _collect(t / "b", "--steps", "10", "--seed", "-2"), r"--seed -2: must be >= 0", [t / "b"]),
     "collect-out-exists": lambda w, t: (
         _collect(w.bag, "--steps", "10"), r"bag output .*bag exists already", []),
     # -- tdsg bag info / convert: metadata.yaml, tdsg.json, topic maps, MCAP, --out ----------------------
@@ -246,6 +250,9 @@ CASES: dict[str, Case] = {
     "convert-gap-negative": lambda w, t: (
         _convert(w.bag, t / "d.npz", "--gap", "-1"),
         r"--gap -1.0: must be a finite number > 0", [t / "d.npz"]),
+    "convert-env-unknown": lambda w, t: (
+        _convert(w.bag, t / "d.npz", "--env", "pointmaze-foo"), r"--env: unknown environment 'pointmaze-foo'",
+        [t / "d.npz"]),
     "convert-out-is-a-directory": lambda w, t: (
         _convert(w.bag, w.root), r"--out .*: is a directory", []),
     "convert-out-not-npz": lambda w, t: (
@@ -284,6 +291,11 @@ CASES: dict[str, Case] = {
     "eval-episodes-zero": lambda w, t: (
         _eval(w.run, "--episodes", "0", "--out", str(t / "e.json")),
         r"--episodes 0: must be >= 1", [t / "e.json"]),
+    "eval-seed-negative": lambda w, t: (
+        _eval(w.run, "--seed", "-1", "--out", str(t / "e.json")), r"--seed -1: must be >= 0", [t / "e.json"]),
+    "diagnose-k-zero": lambda w, t: (
+        ["diagnose", str(w.run), "--k", "0", "--out", str(t / "d.json")],
+        r"--k 0: must be >= 1", [t / "d.json"]),
     "eval-env-unknown": lambda w, t: (
         _eval(w.run, "--env", "pointmaze-foo", "--out", str(t / "e.json")),
         r"unknown environment 'pointmaze-foo'", [t / "e.json"]),
