@@ -29,7 +29,7 @@ phase, args = sys.argv[1], json.loads(sys.argv[2])
 if args.get("no_crc"):  # the writer as before issue 13: rosbags' chunks with CRC 0
     import tdsg_ros.bag.mcap_crc as crc
     crc.install = lambda storage: False
-t0 = time.perf_counter()
+t0, c0 = time.perf_counter(), time.process_time()
 if phase == "collect":
     from tdsg_ros.bag.collect import CollectConfig, collect
     res = collect(CollectConfig(env=args["env"], kind=args["kind"], steps=args["steps"], seed=0),
@@ -40,6 +40,7 @@ else:
     rep = convert(args["bag"], args["out"], progress=True)
     out = {"rows": rep.rows, "messages": rep.messages_read, "seconds": rep.seconds}
 out["wall"] = time.perf_counter() - t0
+out["cpu_s"] = time.process_time() - c0  # this process's CPU time: steady under other users' load
 out["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 print("RESULT " + json.dumps(out))
 """
@@ -108,12 +109,38 @@ def main() -> int:
     return 0
 
 
+def _chunk_costs(mcap: Path) -> None:
+    """In-process cost per chunk of the CRC next to what closing a chunk costs anyway (zstd)."""
+    import zlib
+
+    import zstandard
+    from mcap.stream_reader import StreamReader
+    from rosbags.rosbag2.storage_mcap import zstd  # the compressor rosbags closes chunks with
+
+    with open(mcap, "rb") as f:
+        chunk = next(r for r in StreamReader(f, emit_chunks=True).records if type(r).__name__ == "Chunk")
+    raw = zstandard.ZstdDecompressor().decompress(chunk.data, max_output_size=chunk.uncompressed_size)
+    assert zlib.crc32(raw) == chunk.uncompressed_crc
+    cost = {}
+    for name, fn in (("crc32", lambda: zlib.crc32(raw)), ("zstd", lambda: zstd.compress(raw))):
+        n, t0 = 0, time.perf_counter()
+        while time.perf_counter() - t0 < 0.5:
+            fn()
+            n += 1
+        cost[name] = (time.perf_counter() - t0) / n * 1e3
+    print(
+        f"per {len(raw) / 2**20:.2f} MiB chunk: zlib.crc32 {cost['crc32']:.2f} ms, "
+        f"rosbags' zstd compress {cost['zstd']:.2f} ms (in process)"
+    )
+
+
 def _crc_compare(a: argparse.Namespace) -> int:
     """Chunk CRCs off (rosbags' CRC 0) and on, alternating, on one machine in one run."""
     import statistics
 
     work = Path(tempfile.mkdtemp(prefix="tdsg_bench_crc_"))
-    rates: dict[str, dict[str, list[float]]] = {k: {"collect": [], "convert": []} for k in ("no CRC", "CRC")}
+    keys = ("collect", "convert", "collect_cpu", "convert_cpu")
+    rates: dict[str, dict[str, list[float]]] = {k: {q: [] for q in keys} for k in ("no CRC", "CRC")}
     print(f"== data.py --crc-compare {a.crc_compare}: {a.env} {a.kind}, {a.steps} steps per bag")
     print(f"machine: before {_load()}")
     try:
@@ -123,18 +150,26 @@ def _crc_compare(a: argparse.Namespace) -> int:
                 spec = {"env": a.env, "kind": a.kind, "steps": a.steps, "bag": str(bag), "no_crc": no_crc}
                 col = _phase("collect", spec)
                 conv = _phase("convert", {"bag": str(bag), "out": str(out), "no_crc": no_crc})
-                rates[label]["collect"].append(col["steps"] / col["seconds"])
-                rates[label]["convert"].append(conv["messages"] / conv["seconds"])
+                v = rates[label]
+                v["collect"].append(col["steps"] / col["seconds"])
+                v["convert"].append(conv["messages"] / conv["seconds"])
+                v["collect_cpu"].append(col["steps"] / col["cpu_s"])
+                v["convert_cpu"].append(conv["messages"] / conv["cpu_s"])
                 print(
-                    f"round {r + 1} {label:>6}: collect {rates[label]['collect'][-1]:,.0f} steps/s, "
-                    f"convert {rates[label]['convert'][-1]:,.0f} msg/s  [{_load()}]"
+                    f"round {r + 1} {label:>6}: collect {v['collect'][-1]:,.0f} steps/s "
+                    f"({v['collect_cpu'][-1]:,.0f} per CPU-s), convert {v['convert'][-1]:,.0f} msg/s "
+                    f"({v['convert_cpu'][-1]:,.0f} per CPU-s)  [{_load()}]"
                 )
+                if r == 0 and not no_crc:
+                    _chunk_costs(bag / f"{bag.name}.mcap")
                 shutil.rmtree(bag)
                 out.unlink()
         for label, v in rates.items():
+            m = {k: statistics.median(x) for k, x in v.items()}
             print(
-                f"median {label:>6}: collect {statistics.median(v['collect']):,.0f} steps/s, "
-                f"convert {statistics.median(v['convert']):,.0f} msg/s"
+                f"median {label:>6}: collect {m['collect']:,.0f} steps/s "
+                f"({m['collect_cpu']:,.0f} per CPU-s), "
+                f"convert {m['convert']:,.0f} msg/s ({m['convert_cpu']:,.0f} per CPU-s)"
             )
     finally:
         shutil.rmtree(work, ignore_errors=True)
