@@ -114,7 +114,7 @@ def test_tables_are_mean_and_std_over_seeds(tmp_path):
         _write(
             tmp_path,
             f"name: t\nresults_root: {tmp_path}\n"
-            "methods: [{method: a, seeds: [0, 1, 2]}, {method: b, seeds: [0]}]\n"
+            "methods: [{label: a, method: gcbc, seeds: [0, 1, 2]}, {label: b, method: hiql, seeds: [0]}]\n"
             "datasets: [{name: d1, env: pointmaze-umaze, path: x.npz}]\n",
         )
     )
@@ -259,7 +259,7 @@ def test_random_success_by_bfs_distance(tmp_path):
     cfg = config.load_config(
         _write(
             tmp_path,
-            f"name: t\nresults_root: {tmp_path}\nmethods: [{{method: a, seeds: [0, 1]}}]\n"
+            f"name: t\nresults_root: {tmp_path}\nmethods: [{{label: a, method: gcbc, seeds: [0, 1]}}]\n"
             "datasets: [{name: d1, env: pointmaze-large, path: x.npz}]\neval: {table_last: 2}\n",
         )
     )
