@@ -52,6 +52,7 @@ class Scale:
     flat_steps: int  # gradient steps for single-stage baselines (GCBC, GC-IQL, HIQL, ...)
     log_every: int  # steps between metric rows
     checkpoint_every: int  # steps between checkpoints
+    fast: bool = True  # compiled fast update (trainer.make_update); tiny: off (compiling outlasts its steps)
 
 
 SCALES: dict[str, Scale] = {
@@ -102,6 +103,7 @@ SCALES: dict[str, Scale] = {
         flat_steps=200,
         log_every=50,
         checkpoint_every=100,
+        fast=False,
     ),
 }
 

@@ -41,11 +41,15 @@ class SubgoalVAE(nn.Module):
         h_g: torch.Tensor,
         beta: float,
         kappa: float,
-        generator: torch.Generator | None,
+        generator: torch.Generator | None = None,
+        eps: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """Eq. 6-7 on a batch; `eps` [B, z_dim] is the reparameterisation noise (drawn from
+        `generator` when not given: a compiled update gets it from the batch instead)."""
         mean_q, log_std_q = self.encode(h_t, h_sub, h_g)
         mean_p, log_std_p = self.prior(torch.cat([h_t, h_g], -1))
-        eps = torch.randn(mean_q.shape, generator=generator, device=mean_q.device)
+        if eps is None:
+            eps = torch.randn(mean_q.shape, generator=generator, device=mean_q.device)
         z = mean_q + torch.exp(log_std_q) * eps  # reparameterised sample from q
         recon = 0.5 * (self.decode(z, h_t, h_g) - h_sub).square().sum(-1)
         kl = kl_balance(mean_q, log_std_q, mean_p, log_std_p, beta, kappa)

@@ -8,14 +8,14 @@ its own networks and losses.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 import torch
 from torch import nn
 
-from tdsg_learning import presets, rundir
+from tdsg_learning import presets, rundir, trainer
 from tdsg_learning.policy import BasePolicy
 from tdsg_learning.sampling import GCDataset, GoalMix
 
@@ -25,12 +25,17 @@ def resolve(
 ):
     """A baseline config: preset sizes, OGBench's per-env settings, then the user's overrides.
 
-    Every baseline config has `hidden`, `batch_size`, `steps` and `discount`.
+    Every baseline config has `hidden`, `batch_size`, `steps`, `discount` and `fast`.
     OGBench trains its giant mazes with γ = 0.995 (hyperparameters.sh), which
     is applied here for `*-giant` envs unless overridden.
     """
     sc = presets.scale(preset)
-    base: dict[str, Any] = {"hidden": sc.hidden, "batch_size": sc.batch_size, "steps": sc.flat_steps}
+    base: dict[str, Any] = {
+        "hidden": sc.hidden,
+        "batch_size": sc.batch_size,
+        "steps": sc.flat_steps,
+        "fast": sc.fast,
+    }
     if env.endswith("-giant"):
         base["discount"] = 0.995
     base.update(env_fields)
@@ -45,15 +50,18 @@ def resolve(
     return dataclasses.replace(config_cls(), **fields)
 
 
-def adam(lr: float, *modules: nn.Module) -> torch.optim.Adam:
-    params = [p for m in modules for p in m.parameters() if p.requires_grad]
-    return torch.optim.Adam(params, lr=lr)
-
-
-def step(opt: torch.optim.Optimizer, loss: torch.Tensor) -> None:
-    opt.zero_grad(set_to_none=True)
-    loss.backward()
-    opt.step()
+def updater(
+    cfg: Any,
+    loss_fn: trainer.LossFn,
+    modules: Sequence[nn.Module],
+    targets: Sequence[tuple[nn.Module, nn.Module]] = (),
+) -> tuple[Callable[[dict[str, torch.Tensor]], trainer.Info], torch.optim.Adam]:
+    """A baseline stage's update and its optimizer (Adam over `modules`), fast or reference per
+    `cfg.fast` / `cfg.bf16_matmul`; targets are soft-updated with `cfg.target_tau`."""
+    opt = trainer.adam(cfg.lr, *modules, fast=cfg.fast)
+    tau = getattr(cfg, "target_tau", 0.0)
+    update = trainer.make_update(loss_fn, opt, targets, tau, fast=cfg.fast, bf16_matmul=cfg.bf16_matmul)
+    return update, opt
 
 
 def frozen(net: nn.Module) -> nn.Module:

@@ -42,6 +42,8 @@ class Config:
     actor_p_trajectory: float = 1.0  # goal = a later state of the same trajectory
     actor_p_random: float = 0.0  # goal = a random dataset state
     actor_geom_sample: bool = False  # False: uniform over the rest of the trajectory; True: Geom(1 − γ)
+    fast: bool = True  # compiled fused update (trainer.make_update); False: the eager reference path
+    bf16_matmul: bool = True  # fast path: float32 matmuls on bf16 units, float32 accumulation
 
     def __post_init__(self) -> None:
         self.hidden = tuple(self.hidden)
@@ -70,7 +72,6 @@ def actor_loss(
 
 def stages(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) -> list[Stage]:
     actor = nets["actor"]
-    opt = bl.adam(cfg.lr, actor)
     mix = bl.goal_mix(cfg.actor_p_current, cfg.actor_p_trajectory, cfg.actor_p_random, cfg.actor_geom_sample)
     obs, act = data.observations, data.actions
 
@@ -79,11 +80,10 @@ def stages(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) -> list[Sta
         goal = data.sample_goals(idx, mix, cfg.discount)
         return {"s": obs[idx], "a": act[idx], "g": obs[goal]}
 
-    def update(b: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        loss, info = actor_loss(actor, b["s"], b["a"], b["g"])  # type: ignore[arg-type]
-        bl.step(opt, loss)
-        return info
+    def loss(b: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        return actor_loss(actor, b["s"], b["a"], b["g"])  # type: ignore[arg-type]
 
+    update, opt = bl.updater(cfg, loss, [actor])
     return [Stage("actor", cfg.steps, sample, update, optimizers={"adam": opt})]
 
 

@@ -30,7 +30,7 @@ from torch import nn
 
 from tdsg_learning.agents import _baseline as bl
 from tdsg_learning.losses import awr_weights, expectile_loss
-from tdsg_learning.nets import MLP, GaussianHead, gaussian_log_prob, soft_update
+from tdsg_learning.nets import MLP, GaussianHead, gaussian_log_prob
 from tdsg_learning.sampling import GCDataset
 from tdsg_learning.trainer import Stage
 
@@ -57,6 +57,8 @@ class Config:
     actor_p_trajectory: float = 1.0  # actor goals: later state of the trajectory (stitch: 0.5)
     actor_p_random: float = 0.0  # actor goals: random state (stitch: 0.5)
     actor_geom_sample: bool = False  # actor goals uniform over the rest of the trajectory
+    fast: bool = True  # compiled fused update (trainer.make_update); False: the eager reference path
+    bf16_matmul: bool = True  # fast path: float32 matmuls on bf16 units, float32 accumulation
 
     def __post_init__(self) -> None:
         self.hidden = tuple(self.hidden)
@@ -136,16 +138,14 @@ def _q_frozen(q: MLP, x: torch.Tensor) -> torch.Tensor:
 
 def stages(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) -> list[Stage]:
     q, q_t, v, actor = nets["q"], nets["q_target"], nets["v"], nets["actor"]
-    opt = bl.adam(cfg.lr, q, v, actor)
     sample = bl.value_actor_sampler(data, cfg)
 
-    def update(b: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    def loss(b: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         lc, ic = critic_losses(q, q_t, v, b, cfg)  # type: ignore[arg-type]
         la, ia = actor_loss(q, q_t, v, actor, b, cfg)  # type: ignore[arg-type]
-        bl.step(opt, lc + la)
-        soft_update(q_t, q, cfg.target_tau)
-        return {**ic, **ia}
+        return lc + la, {**ic, **ia}
 
+    update, opt = bl.updater(cfg, loss, [q, v, actor], targets=[(q_t, q)])
     return [Stage("gciql", cfg.steps, sample, update, optimizers={"adam": opt})]
 
 

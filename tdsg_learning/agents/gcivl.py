@@ -29,7 +29,7 @@ from torch import nn
 
 from tdsg_learning.agents import _baseline as bl
 from tdsg_learning.losses import awr_weights
-from tdsg_learning.nets import MLP, GaussianHead, gaussian_log_prob, soft_update
+from tdsg_learning.nets import MLP, GaussianHead, gaussian_log_prob
 from tdsg_learning.sampling import GCDataset
 from tdsg_learning.td_repr import ensemble_value_loss
 from tdsg_learning.trainer import Stage
@@ -54,6 +54,8 @@ class Config:
     actor_p_trajectory: float = 1.0  # actor goals: later state of the trajectory (stitch: 0.5)
     actor_p_random: float = 0.0  # actor goals: random state (stitch: 0.5)
     actor_geom_sample: bool = False  # actor goals uniform over the rest of the trajectory
+    fast: bool = True  # compiled fused update (trainer.make_update); False: the eager reference path
+    bf16_matmul: bool = True  # fast path: float32 matmuls on bf16 units, float32 accumulation
 
     def __post_init__(self) -> None:
         self.hidden = tuple(self.hidden)
@@ -110,16 +112,14 @@ def actor_loss(
 
 def stages(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) -> list[Stage]:
     value, value_t, actor = nets["value"], nets["value_target"], nets["actor"]
-    opt = bl.adam(cfg.lr, value, actor)
     sample = bl.value_actor_sampler(data, cfg)
 
-    def update(b: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    def loss(b: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         lv, iv = value_loss(value, value_t, b["s"], b["s_next"], b["vg"], b["reward"], b["mask"], cfg)  # type: ignore[arg-type]
         la, ia = actor_loss(value, actor, b["s"], b["a"], b["s_next"], b["ag"], cfg)  # type: ignore[arg-type]
-        bl.step(opt, lv + la)
-        soft_update(value_t, value, cfg.target_tau)
-        return {**iv, **ia}
+        return lv + la, {**iv, **ia}
 
+    update, opt = bl.updater(cfg, loss, [value, actor], targets=[(value_t, value)])
     return [Stage("gcivl", cfg.steps, sample, update, optimizers={"adam": opt})]
 
 

@@ -32,7 +32,7 @@ from torch import nn
 from tdsg_learning import rundir
 from tdsg_learning.agents import _baseline as bl
 from tdsg_learning.losses import awr_weights, expectile_loss, intrinsic_reward, td_value, unit
-from tdsg_learning.nets import MLP, GaussianHead, gaussian_log_prob, soft_update
+from tdsg_learning.nets import MLP, GaussianHead, gaussian_log_prob
 from tdsg_learning.policy import BasePolicy
 from tdsg_learning.sampling import GCDataset
 from tdsg_learning.td_repr import ensemble_value_loss
@@ -55,6 +55,8 @@ class Config:
     skill_temperature: float = 10.0  # skill actor AWR inverse temperature
     skill_discount: float = 0.99  # γ of the skill critics
     awr_max_weight: float = 100.0  # clip of exp(β·A)
+    fast: bool = True  # compiled fused update (trainer.make_update); False: the eager reference path
+    bf16_matmul: bool = True  # fast path: float32 matmuls on bf16 units, float32 accumulation
 
     def __post_init__(self) -> None:
         self.hidden = tuple(self.hidden)
@@ -128,7 +130,6 @@ def skill_losses(nets: dict[str, nn.Module], b: dict[str, torch.Tensor], cfg: Co
 
 def stages(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) -> list[Stage]:
     train_nets = [nets[k] for k in ("phi", "skill_q", "skill_v", "skill_actor")]
-    opt = bl.adam(cfg.lr, *train_nets)
     mix = bl.goal_mix(0.0, cfg.p_trajectory, cfg.p_random, True)
     obs, act = data.observations, data.actions
 
@@ -147,14 +148,13 @@ def stages(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) -> list[Sta
             "z": data.uniform_directions(n, cfg.phi_dim),
         }
 
-    def update(b: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    def loss(b: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         lp, ip = phi_loss(nets["phi"], nets["phi_target"], b, cfg)  # type: ignore[arg-type]
         ls, is_ = skill_losses(nets, b, cfg)
-        bl.step(opt, lp + ls)
-        soft_update(nets["phi_target"], nets["phi"], cfg.target_tau)
-        soft_update(nets["skill_q_target"], nets["skill_q"], cfg.target_tau)
-        return {**ip, **is_}
+        return lp + ls, {**ip, **is_}
 
+    targets = [(nets["phi_target"], nets["phi"]), (nets["skill_q_target"], nets["skill_q"])]
+    update, opt = bl.updater(cfg, loss, train_nets, targets=targets)
     return [Stage("hilp", cfg.steps, sample, update, optimizers={"adam": opt})]
 
 

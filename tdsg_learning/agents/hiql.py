@@ -40,7 +40,7 @@ from torch import nn
 from tdsg_learning import rundir
 from tdsg_learning.agents import _baseline as bl
 from tdsg_learning.losses import awr_weights
-from tdsg_learning.nets import MLP, GaussianHead, gaussian_log_prob, soft_update
+from tdsg_learning.nets import MLP, GaussianHead, gaussian_log_prob
 from tdsg_learning.policy import BasePolicy
 from tdsg_learning.sampling import GCDataset
 from tdsg_learning.td_repr import ensemble_value_loss
@@ -69,6 +69,8 @@ class Config:
     actor_p_trajectory: float = 1.0  # high-level goals: later state of the trajectory (stitch: 0.5)
     actor_p_random: float = 0.0  # high-level goals: random state (stitch: 0.5)
     actor_geom_sample: bool = False  # trajectory goals uniform over the rest of the trajectory
+    fast: bool = True  # compiled fused update (trainer.make_update); False: the eager reference path
+    bf16_matmul: bool = True  # fast path: float32 matmuls on bf16 units, float32 accumulation
 
     def __post_init__(self) -> None:
         self.hidden = tuple(self.hidden)
@@ -170,7 +172,6 @@ def high_actor_loss(value: Value, high: GaussianHead, b: dict[str, torch.Tensor]
 
 def stages(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) -> list[Stage]:
     value, value_t, high, low = nets["value"], nets["value_target"], nets["high_actor"], nets["low_actor"]
-    opt = bl.adam(cfg.lr, value, high, low)
     vmix = bl.goal_mix(cfg.value_p_current, cfg.value_p_trajectory, cfg.value_p_random, True)
     traj_only = bl.goal_mix(0.0, 1.0, 0.0, cfg.actor_geom_sample)
     obs, act = data.observations, data.actions
@@ -202,14 +203,13 @@ def stages(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) -> list[Sta
             "ht": obs[ht],
         }
 
-    def update(b: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    def loss(b: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         lv, iv = value_loss(value, value_t, b, cfg)  # type: ignore[arg-type]
         ll, il = low_actor_loss(value, low, b, cfg)  # type: ignore[arg-type]
         lh, ih = high_actor_loss(value, high, b, cfg)  # type: ignore[arg-type]
-        bl.step(opt, lv + ll + lh)
-        soft_update(value_t, value, cfg.target_tau)
-        return {**iv, **il, **ih}
+        return lv + ll + lh, {**iv, **il, **ih}
 
+    update, opt = bl.updater(cfg, loss, [value, high, low], targets=[(value_t, value)])
     return [Stage("hiql", cfg.steps, sample, update, optimizers={"adam": opt})]
 
 

@@ -28,13 +28,13 @@ import numpy as np
 import torch
 from torch import nn
 
-from tdsg_learning import presets, rundir
+from tdsg_learning import presets, rundir, trainer
 from tdsg_learning.losses import awr_weights, expectile_loss, intrinsic_reward, unit
-from tdsg_learning.nets import MLP, GaussianHead, gaussian_log_prob, soft_update
+from tdsg_learning.nets import MLP, GaussianHead, gaussian_log_prob
 from tdsg_learning.policy import BasePolicy
 from tdsg_learning.sampling import GCDataset, GoalMix, TDSubgoalSampler
 from tdsg_learning.td_repr import build_psi, ensemble_value_loss, precompute, psi_loss
-from tdsg_learning.trainer import Stage
+from tdsg_learning.trainer import Batch, Info, Stage
 from tdsg_learning.vae import SubgoalVAE
 
 DIRECTIONS = ("policy", "dataset", "uniform")
@@ -48,7 +48,9 @@ class Config:
     lr: float = 3e-4  # Adam, every network
     discount: float = 0.99  # γ for ψ, the high-level value and the low-level critics
     target_tau: float = 0.005  # soft target update coefficient (Table 5)
-    compile: bool = False  # wrap the loss computations in torch.compile
+    compile: bool = False  # reference path only: wrap the losses (not the step) in torch.compile
+    fast: bool = True  # compiled fused update (trainer.make_update); False: the eager reference path
+    bf16_matmul: bool = True  # fast path: float32 matmuls on bf16 units, float32 accumulation
     # -- ψ: temporal distance representation (Eq. 3-4, §7.1) ----------------------------------------
     psi_steps: int = 200_000
     psi_dim: int = 32  # TD representation dimension (Table 5)
@@ -131,6 +133,7 @@ def config_for(preset: str, env: str, **overrides: Any) -> Config:
         low_beta=hp.beta_low,
         subgoal_distance=hp.subgoal_distance,
         anchor_delta=hp.anchor_delta,
+        fast=sc.fast,
     )
     if preset in ("cpu", "demo"):
         # Looking 200 steps ahead covers the window (d + w = 20 TD units; measured ≈ 1.2 TD units
@@ -171,19 +174,24 @@ def build_networks(cfg: Config, obs_dim: int, act_dim: int) -> dict[str, nn.Modu
     return nets
 
 
-def _adam(cfg: Config, *modules: nn.Module) -> torch.optim.Adam:
-    params = [p for m in modules for p in m.parameters() if p.requires_grad]
-    return torch.optim.Adam(params, lr=cfg.lr)
-
-
-def _maybe_compile(fn, enabled: bool):
-    return torch.compile(fn, dynamic=False) if enabled else fn
-
-
-def _step(opt: torch.optim.Optimizer, loss: torch.Tensor) -> None:
-    opt.zero_grad(set_to_none=True)
-    loss.backward()
-    opt.step()
+def _update(
+    cfg: Config,
+    loss_fn: trainer.LossFn,
+    modules: list[nn.Module],
+    targets: list[tuple[nn.Module, nn.Module]] | None = None,
+) -> tuple[Any, torch.optim.Adam]:
+    """A stage's update (trainer.make_update: fast or reference per cfg) and its Adam optimizer."""
+    opt = trainer.adam(cfg.lr, *modules, fast=cfg.fast)
+    update = trainer.make_update(
+        loss_fn,
+        opt,
+        targets or [],
+        cfg.target_tau,
+        fast=cfg.fast,
+        bf16_matmul=cfg.bf16_matmul,
+        compile_loss=cfg.compile,
+    )
+    return update, opt
 
 
 class _State:
@@ -217,43 +225,197 @@ def nearest_rows(points: torch.Tensor, centres: torch.Tensor, chunk: int = 65536
     return torch.cat(out)
 
 
+# -- losses: each a function of the networks and a batch, returning (loss, info) ----------------------
+# Batches are the dicts drawn in `stages` (keys documented there); info values are 0-d tensors.
+
+
+def psi_batch_loss(psi: MLP, psi_t: MLP, b: Batch, cfg: Config) -> tuple[torch.Tensor, Info]:
+    """ψ, Eq. 3-4 (td_repr.psi_loss) on a ψ batch (s, s_next, g, success)."""
+    return psi_loss(
+        psi,
+        psi_t,
+        b["s"],
+        b["s_next"],
+        b["g"],
+        b["success"],
+        cfg.discount,
+        cfg.psi_expectile,
+        cfg.psi_expectile_sign,
+    )
+
+
+def vae_batch_loss(vae: SubgoalVAE, b: Batch, cfg: Config) -> tuple[torch.Tensor, Info]:
+    """Subgoal encoder/decoder, Eq. 6-7, on a VAE batch (h_t, h_sub, h_g, eps, inside)."""
+    loss, info = vae.loss(b["h_t"], b["h_sub"], b["h_g"], cfg.vae_beta, cfg.vae_kappa, eps=b["eps"])
+    return loss, {**info, "subgoal_in_window": b["inside"].float().mean()}
+
+
+def high_value_loss(v: torch.Tensor, hv_t: MLP, b: Batch, cfg: Config) -> tuple[torch.Tensor, Info]:
+    """High-level value, Eq. 10: V(h_t, h_g) (`v` [E, B], the online ensemble) regresses with the
+    expectile τ_high on r + γ·mask·V̄(h_{t+1}, h_g); the reward is on environment states (the goal
+    is the state itself: r = 0, mask = 0)."""
+    h_g = b["h_g"]
+    with torch.no_grad():
+        if cfg.high_expectile_sign == "target_advantage":
+            n = h_g.shape[0]
+            rows = [torch.cat([b["h_next"], h_g], -1), torch.cat([b["h_t"], h_g], -1)]
+            both = hv_t(torch.cat(rows, 0)).squeeze(-1)
+            nv_t, v_t = both[:, :n], both[:, n:]
+        else:  # V̄(h_t, h_g) is only needed by the code's sign variant
+            nv_t = v_t = hv_t(torch.cat([b["h_next"], h_g], -1)).squeeze(-1)
+    success = b["success"]
+    loss = ensemble_value_loss(
+        v,
+        nv_t,
+        v_t,
+        success - 1.0,
+        1.0 - success,
+        cfg.discount,
+        cfg.high_expectile,
+        cfg.high_expectile_sign,
+    )
+    return loss, {"high_value_loss": loss.detach(), "high_v": v.detach().mean()}
+
+
+def high_actor_loss(
+    actor_out: tuple[torch.Tensor, torch.Tensor],
+    v: torch.Tensor,
+    hv: MLP,
+    vae: SubgoalVAE | None,
+    b: Batch,
+    cfg: Config,
+) -> tuple[torch.Tensor, Info]:
+    """High-level actor, Eq. 8-9: AWR of π^h (`actor_out` = its (mean, log_std) at (h_t, h_g))
+    toward the posterior mean z of the nearest anchor of the TD-aware subgoal (the anchor's h when
+    the VAE is off), weight exp(β_high·A), A = V(h_anchor, h_g) − V(h_t, h_g) (`v`, online)."""
+    h_t, h_g, h_a = b["h_t"], b["h_g"], b["h_sub_a"]
+    mean, log_std = actor_out
+    with torch.no_grad():
+        adv = hv(torch.cat([h_a, h_g], -1)).squeeze(-1).mean(0) - v.detach().mean(0)
+        w = awr_weights(adv, cfg.high_beta, cfg.awr_max_weight)
+        target = vae.encode(h_t, h_a, h_g)[0] if vae is not None else h_a
+    loss = -(w * gaussian_log_prob(target, mean, log_std)).mean()
+    return loss, {"high_actor_loss": loss.detach(), "high_adv": adv.mean()}
+
+
+@torch.no_grad()
+def low_directions(
+    actor_out: tuple[torch.Tensor, torch.Tensor], vae: SubgoalVAE | None, b: Batch, cfg: Config
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(the low-level actor's direction, the critics' direction), unit vectors in TD space.
+
+    Actor, by the strategy of Table 4: "policy" decodes a sample (Eq. 12) or the mean (Eq. 18) of
+    π^h; "dataset" points at the TD-aware subgoal (Eq. 17); "uniform" is random. Critics: toward
+    a random dataset state (§7.1)."""
+    h_t = b["h_t"]
+    if cfg.direction == "policy":
+        mean, log_std = actor_out[0].detach(), actor_out[1].detach()
+        z = mean + torch.exp(log_std) * b["eps"] if cfg.direction_sample else mean
+        h_hat = vae.decode(z, h_t, b["h_g"]) if vae is not None else z
+        dir_actor = unit(h_hat - h_t)
+    elif cfg.direction == "dataset":
+        dir_actor = unit(b["h_sub"] - h_t)
+    else:
+        dir_actor = b["dir_uniform"]
+    return dir_actor, unit(b["h_rand"] - h_t)
+
+
+@torch.no_grad()
+def low_targets(
+    lq_t: MLP, lv: MLP, b: Batch, dir_actor: torch.Tensor, dir_critic: torch.Tensor
+) -> dict[str, torch.Tensor]:
+    """Every no-gradient value the low level needs, in one call of the target Q and one of V:
+    min_i Q̄_i(s, a, ·) and V at the critics' direction (Q/V targets) and at the actor's (its
+    advantage), and the intrinsic reward along the critics' direction (Eq. 11)."""
+    s, a = b["s"], b["a"]
+    n = s.shape[0]
+    q = lq_t(torch.cat([torch.cat([s, a, dir_critic], -1), torch.cat([s, a, dir_actor], -1)], 0))
+    q = q.squeeze(-1).min(0).values
+    v = lv(torch.cat([torch.cat([b["s_next"], dir_critic], -1), torch.cat([s, dir_actor], -1)], 0))
+    v = v.squeeze(-1)
+    return {
+        "reward": intrinsic_reward(b["h_t"], b["h_next"], dir_critic),
+        "q_critic": q[:n],
+        "q_actor": q[n:],
+        "v_next": v[:n],
+        "v_actor": v[n:],
+    }
+
+
+def low_critic_loss(
+    lq: MLP, lv: MLP, b: Batch, dir_critic: torch.Tensor, tg: dict[str, torch.Tensor], cfg: Config
+) -> tuple[torch.Tensor, Info]:
+    """Low-level critics: V(s, dir) regresses with the expectile τ_low on min_i Q̄_i(s, a, dir)
+    (Eq. 15); each Q_i(s, a, dir) on r + γ·V(s′, dir) (Eq. 16). `tg` = low_targets(...)."""
+    s = b["s"]
+    v = lv(torch.cat([s, dir_critic], -1)).squeeze(-1)
+    loss_v = expectile_loss(tg["q_critic"] - v, cfg.low_expectile).mean()
+    q = lq(torch.cat([s, b["a"], dir_critic], -1)).squeeze(-1)
+    loss_q = (tg["reward"] + cfg.discount * tg["v_next"] - q).square().mean(-1).sum()
+    return loss_v + loss_q, {
+        "low_v_loss": loss_v.detach(),
+        "low_q_loss": loss_q.detach(),
+        "intrinsic_reward": tg["reward"].mean(),
+    }
+
+
+def low_actor_loss(
+    la: GaussianHead, b: Batch, dir_actor: torch.Tensor, tg: dict[str, torch.Tensor], cfg: Config
+) -> tuple[torch.Tensor, Info]:
+    """Low-level actor, Eq. 13-14: AWR of π^ℓ(a | s, dir) with weight
+    exp(β_low·(min_i Q̄_i(s, a, dir) − V(s, dir))). `tg` = low_targets(...)."""
+    a = b["a"]
+    adv = tg["q_actor"] - tg["v_actor"]
+    w = awr_weights(adv, cfg.low_beta, cfg.awr_max_weight)
+    mean, log_std = la(torch.cat([b["s"], dir_actor], -1))
+    loss = -(w * gaussian_log_prob(a, mean, log_std)).mean()
+    return loss, {
+        "low_actor_loss": loss.detach(),
+        "low_adv": adv.mean(),
+        "low_actor_mse": (mean.detach() - a).square().mean(),
+    }
+
+
+def policies_loss(nets: dict[str, nn.Module], b: Batch, cfg: Config) -> tuple[torch.Tensor, Info]:
+    """The policies stage (Alg. 3): high level (Eq. 8-10) and low level (Eq. 11, 13-16) in one graph.
+
+    V(h_t, h_g) and π^h(h_t, h_g) are evaluated once and shared: the value by its loss and the
+    actor's advantage, the actor's output by its loss and the low level's direction."""
+    hv, hv_t, ha = nets["high_value"], nets["high_value_target"], nets["high_actor"]
+    vae: SubgoalVAE | None = nets.get("vae") if cfg.use_subgoal_vae else None  # type: ignore[assignment]
+    hg_in = torch.cat([b["h_t"], b["h_g"]], -1)
+    v = hv(hg_in).squeeze(-1)
+    actor_out = ha(hg_in)
+    l_hv, i_hv = high_value_loss(v, hv_t, b, cfg)  # type: ignore[arg-type]
+    l_ha, i_ha = high_actor_loss(actor_out, v, hv, vae, b, cfg)  # type: ignore[arg-type]
+    dir_actor, dir_critic = low_directions(actor_out, vae, b, cfg)
+    tg = low_targets(nets["low_q_target"], nets["low_v"], b, dir_actor, dir_critic)  # type: ignore[arg-type]
+    l_lc, i_lc = low_critic_loss(nets["low_q"], nets["low_v"], b, dir_critic, tg, cfg)  # type: ignore[arg-type]
+    l_la, i_la = low_actor_loss(nets["low_actor"], b, dir_actor, tg, cfg)  # type: ignore[arg-type]
+    info = {**i_hv, **i_ha, **i_lc, **i_la, "subgoal_in_window": b["inside"].float().mean()}
+    order = ("high_value_loss", "high_actor_loss", "low_v_loss", "low_q_loss", "low_actor_loss")
+    return l_hv + l_ha + l_lc + l_la, {**{k: info[k] for k in order}, **info}
+
+
 def stages(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) -> list[Stage]:
     st = _State()
     obs, act = data.observations, data.actions
     B = cfg.batch_size
     psi, psi_t = nets["psi"], nets["psi_target"]
     vae: SubgoalVAE | None = nets.get("vae")  # type: ignore[assignment]
-    hv, hv_t, ha = nets["high_value"], nets["high_value_target"], nets["high_actor"]
-    lq, lq_t, lv, la = nets["low_q"], nets["low_q_target"], nets["low_v"], nets["low_actor"]
 
     # -- ψ ---------------------------------------------------------------------------------------------
-    psi_opt = _adam(cfg, psi)
-
-    def psi_sample() -> dict[str, torch.Tensor]:
+    def psi_sample() -> Batch:
         idx = data.sample_indices(B)
         goal = data.sample_goals(idx, cfg.psi_goals, cfg.discount)
         return {"s": obs[idx], "s_next": obs[idx + 1], "g": obs[goal], "success": (idx == goal).float()}
 
-    psi_loss_fn = _maybe_compile(
-        lambda b: psi_loss(
-            psi,
-            psi_t,
-            b["s"],
-            b["s_next"],
-            b["g"],
-            b["success"],
-            cfg.discount,
-            cfg.psi_expectile,
-            cfg.psi_expectile_sign,
-        ),
-        cfg.compile,
+    psi_update, psi_opt = _update(
+        cfg,
+        lambda b: psi_batch_loss(psi, psi_t, b, cfg),  # type: ignore[arg-type]
+        [psi],
+        [(psi_t, psi)],
     )
-
-    def psi_update(b: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        loss, info = psi_loss_fn(b)
-        _step(psi_opt, loss)
-        soft_update(psi_t, psi, cfg.target_tau)
-        return info
 
     # -- precompute h and the subgoal table -------------------------------------------------------
     def run_precompute() -> dict[str, Any]:
@@ -286,33 +448,26 @@ def stages(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) -> list[Sta
             "pairs": s.pairs,
         }
 
-    # -- VAE ----------------------------------------------------------------------------------------------
     out: list[Stage] = [
         Stage("psi", cfg.psi_steps, psi_sample, psi_update, optimizers={"adam": psi_opt}),
         Stage("precompute_h", run=run_precompute),
         Stage("subgoals", run=run_subgoals),
     ]
-    if vae is not None:
-        vae_opt = _adam(cfg, vae)
 
-        def vae_sample() -> dict[str, torch.Tensor]:
+    # -- VAE ----------------------------------------------------------------------------------------------
+    if vae is not None:
+
+        def vae_sample() -> Batch:
             assert data.h is not None
             idx = data.sample_indices(B)
             sub, inside = _subgoals(cfg, data, st, idx)
             goal = data.sample_goals(idx, cfg.high_goals, cfg.discount)
-            return {"h_t": data.h[idx], "h_sub": data.h[sub], "h_g": data.h[goal], "inside": inside}
+            # The reparameterisation noise is drawn here, after the indices (the order it always had).
+            eps = torch.randn(B, cfg.z_dim, generator=data.generator, device=data.device)
+            h = data.h
+            return {"h_t": h[idx], "h_sub": h[sub], "h_g": h[goal], "inside": inside, "eps": eps}
 
-        vae_loss_fn = _maybe_compile(
-            lambda b: vae.loss(b["h_t"], b["h_sub"], b["h_g"], cfg.vae_beta, cfg.vae_kappa, data.generator),
-            cfg.compile,
-        )
-
-        def vae_update(b: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-            loss, info = vae_loss_fn(b)
-            _step(vae_opt, loss)
-            info["subgoal_in_window"] = b["inside"].float().mean()
-            return info
-
+        vae_update, vae_opt = _update(cfg, lambda b: vae_batch_loss(vae, b, cfg), [vae])
         out.append(Stage("vae", cfg.vae_steps, vae_sample, vae_update, optimizers={"adam": vae_opt}))
 
     # -- anchors ------------------------------------------------------------------------------------------
@@ -358,10 +513,7 @@ def stages(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) -> list[Sta
     out.append(Stage("anchors", run=run_anchors, artifacts=anchor_artifacts))
 
     # -- high + low level -----------------------------------------------------------------------------------
-    rl_opt = _adam(cfg, hv, ha, lq, lv, la)
-    d = cfg.psi_dim
-
-    def rl_sample() -> dict[str, torch.Tensor]:
+    def rl_sample() -> Batch:
         assert data.h is not None and st.nearest_anchor is not None
         h = data.h
         idx = data.sample_indices(B)
@@ -383,97 +535,18 @@ def stages(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) -> list[Sta
             "inside": inside,
         }
         if cfg.direction == "uniform":
-            b["dir_uniform"] = data.uniform_directions(B, d)
+            b["dir_uniform"] = data.uniform_directions(B, cfg.psi_dim)
         if cfg.direction == "policy" and cfg.direction_sample:
             b["eps"] = torch.randn(B, _high_out_dim(cfg), generator=data.generator, device=data.device)
         return b
 
-    def rl_loss(b: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        h_t, h_g = b["h_t"], b["h_g"]
-        # High-level value, Eq. 10: reward on environment states (the goal is the state itself).
-        hg_in = torch.cat([h_t, h_g], -1)
-        with torch.no_grad():
-            if cfg.high_expectile_sign == "target_advantage":
-                both = hv_t(torch.cat([torch.cat([b["h_next"], h_g], -1), hg_in], 0)).squeeze(-1)
-                nv_t, v_t = both[:, :B], both[:, B:]
-            else:  # V̄(h_t, h_g) is only needed by the code's sign variant
-                nv_t = v_t = hv_t(torch.cat([b["h_next"], h_g], -1)).squeeze(-1)
-        v = hv(hg_in).squeeze(-1)
-        success = b["success"]
-        loss_hv = ensemble_value_loss(
-            v,
-            nv_t,
-            v_t,
-            success - 1.0,
-            1.0 - success,
-            cfg.discount,
-            cfg.high_expectile,
-            cfg.high_expectile_sign,
-        )
-        # High-level actor, Eq. 8-9: AWR toward the posterior z of the nearest anchor.
-        with torch.no_grad():
-            adv_h = hv(torch.cat([b["h_sub_a"], h_g], -1)).squeeze(-1).mean(0) - v.detach().mean(0)
-            w_h = awr_weights(adv_h, cfg.high_beta, cfg.awr_max_weight)
-            target = vae.encode(h_t, b["h_sub_a"], h_g)[0] if vae is not None else b["h_sub_a"]
-        mean_h, log_std_h = ha(hg_in)
-        loss_ha = -(w_h * gaussian_log_prob(target, mean_h, log_std_h)).mean()
-        s, a, s_next = b["s"], b["a"], b["s_next"]
-        with torch.no_grad():
-            # The low-level actor's direction, by the strategy of Table 4 (Eq. 12/18, Eq. 17, uniform).
-            if cfg.direction == "policy":
-                m, ls = mean_h.detach(), log_std_h.detach()
-                out_h = m + torch.exp(ls) * b["eps"] if cfg.direction_sample else m
-                h_hat = vae.decode(out_h, h_t, h_g) if vae is not None else out_h
-                dir_a = unit(h_hat - h_t)
-            elif cfg.direction == "dataset":
-                dir_a = unit(b["h_sub"] - h_t)
-            else:
-                dir_a = b["dir_uniform"]
-            # The critics' direction: toward a random dataset state (§7.1); reward Eq. 11.
-            dir_c = unit(b["h_rand"] - h_t)
-            r = intrinsic_reward(h_t, b["h_next"], dir_c)
-            sa_c = torch.cat([s, a, dir_c], -1)
-            sa_a = torch.cat([s, a, dir_a], -1)
-            s_a = torch.cat([s, dir_a], -1)
-            q_t = lq_t(torch.cat([sa_c, sa_a], 0)).squeeze(-1).min(0).values  # one fused call
-            v_nt = lv(torch.cat([torch.cat([s_next, dir_c], -1), s_a], 0)).squeeze(-1)
-            q_target_v, q_a = q_t[:B], q_t[B:]
-            v_next, v_a = v_nt[:B], v_nt[B:]
-            adv_l = q_a - v_a
-            w_l = awr_weights(adv_l, cfg.low_beta, cfg.awr_max_weight)
-        # Low-level V (Eq. 15, expectile on the target Q's min) and Q (Eq. 16).
-        v_l = lv(torch.cat([s, dir_c], -1)).squeeze(-1)
-        loss_lv = expectile_loss(q_target_v - v_l, cfg.low_expectile).mean()
-        q = lq(sa_c).squeeze(-1)
-        loss_lq = (r + cfg.discount * v_next - q).square().mean(-1).sum()
-        # Low-level actor, Eq. 13-14.
-        mean_l, log_std_l = la(s_a)
-        loss_la = -(w_l * gaussian_log_prob(a, mean_l, log_std_l)).mean()
-        loss = loss_hv + loss_ha + loss_lv + loss_lq + loss_la
-        info = {
-            "high_value_loss": loss_hv.detach(),
-            "high_actor_loss": loss_ha.detach(),
-            "low_v_loss": loss_lv.detach(),
-            "low_q_loss": loss_lq.detach(),
-            "low_actor_loss": loss_la.detach(),
-            "high_adv": adv_h.mean(),
-            "high_v": v.detach().mean(),
-            "low_adv": adv_l.mean(),
-            "intrinsic_reward": r.detach().mean(),
-            "low_actor_mse": (mean_l.detach() - a).square().mean(),
-        }
-        return loss, info
-
-    rl_loss_fn = _maybe_compile(rl_loss, cfg.compile)
-
-    def rl_update(b: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        loss, info = rl_loss_fn(b)
-        _step(rl_opt, loss)
-        soft_update(hv_t, hv, cfg.target_tau)
-        soft_update(lq_t, lq, cfg.target_tau)
-        info["subgoal_in_window"] = b["inside"].float().mean()
-        return info
-
+    hv, lq = nets["high_value"], nets["low_q"]
+    rl_update, rl_opt = _update(
+        cfg,
+        lambda b: policies_loss(nets, b, cfg),
+        [hv, nets["high_actor"], lq, nets["low_v"], nets["low_actor"]],
+        [(nets["high_value_target"], hv), (nets["low_q_target"], lq)],
+    )
     out.append(Stage("policies", cfg.rl_steps, rl_sample, rl_update, optimizers={"adam": rl_opt}))
     return out
 
