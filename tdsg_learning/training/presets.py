@@ -62,6 +62,7 @@ class Scale:
     log_every: int  # steps between metric rows
     checkpoint_every: int  # steps between checkpoints
     minutes: float | None = None  # a time budget for the whole run (CPU-minutes); None: the step counts
+    fast: bool = True  # compiled fast update (trainer.make_update); tiny: off (compiling outlasts its steps)
 
 
 SCALES: dict[str, Scale] = {
@@ -112,6 +113,7 @@ SCALES: dict[str, Scale] = {
         flat_steps=200,
         log_every=50,
         checkpoint_every=100,
+        fast=False,
     ),
 }
 # CPU, equal compute: every method gets the same 30 CPU-minutes (TDSG split over its stages by
