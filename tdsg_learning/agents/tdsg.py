@@ -14,6 +14,10 @@ Ablations (Table 3), each with its fallback:
   use_subgoal_vae=False    → the high-level actor predicts h_sub directly in TD space
 Direction strategies for the low-level actor (Table 4): "policy" (Eq. 12/18, default),
 "dataset" (Eq. 17, the TD-aware sample), "uniform" (unit sphere).
+
+Long module: one file per agent (the OGBench layout this package follows), so the whole method
+reads top to bottom: its config (every field commented), one short loss function per equation,
+the stages that compose them, and the deployed Policy.
 """
 
 from __future__ import annotations

@@ -244,9 +244,9 @@ def check_stored(config_cls: type, stored: Any, where: str) -> dict[str, Any]:
 
 def resolve(method: str, preset: str, env: str, overrides: dict[str, Any], where: str = "--set") -> Any:
     """`agent.config_for(preset, env, **overrides)` with every value checked by type and range."""
-    from tdsg_learning.training import trainer
+    from tdsg_learning.agents import agent_module
 
-    agent = trainer.agent_module(method)
+    agent = agent_module(method)
     values = check_overrides(agent.Config, overrides, where)
     try:
         config = agent.config_for(preset, env, **values)
@@ -261,8 +261,7 @@ def check_record(record: Any, path: Any) -> dict[str, Any]:
 
     Returns the record with its `config` converted (lists → tuples stay lists: JSON form).
     """
-    from tdsg_learning.agents import METHODS
-    from tdsg_learning.training import trainer
+    from tdsg_learning.agents import METHODS, agent_module
 
     where = str(path)
     if not isinstance(record, dict):
@@ -286,5 +285,5 @@ def check_record(record: Any, path: Any) -> dict[str, Any]:
         raise ConfigError(
             f"{where}: 'observation_fields' has {len(fields)} names for obs_dim {record['obs_dim']}"
         )
-    check_stored(trainer.agent_module(method).Config, record.get("config"), where)
+    check_stored(agent_module(method).Config, record.get("config"), where)
     return record

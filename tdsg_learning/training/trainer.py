@@ -21,22 +21,17 @@ The checkpoint keeps the time used, so a resumed run spends only the rest; it
 is a valid run but not bit-identical to a straight one (how many steps fit in
 a minute depends on the machine's speed at the time).
 
-Every agent builds its gradient steps with `adam` and `make_update` (below): the reference path
-is plain eager PyTorch (zero_grad, backward, Adam.step); the fast path (`fast=True`, the default
-of the cpu/demo/paper presets) runs the same losses through torch.compile with ATen's GELU
-kernels, a direct fused-Adam step and, optionally, bf16 matrix products (see make_update).
+The gradient step itself (`adam`, `make_update`, the compiled fast path) is in
+`tdsg_learning.training.updates`; metrics.csv / TensorBoard in `tdsg_learning.training.metrics`.
 """
 
 from __future__ import annotations
 
-import csv
 import dataclasses
-import importlib
-import io
 import json
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -45,14 +40,12 @@ import numpy as np
 import torch
 from torch import nn
 
+from tdsg_learning.agents import agent_module  # noqa: F401 - trainer.agent_module is the API
 from tdsg_learning.data.sampling import GCDataset
-from tdsg_learning.nn.nets import soft_update
 from tdsg_learning.training import config_check, rundir
+from tdsg_learning.training.metrics import Metrics, to_floats
 from tdsg_learning.training.rundir import export_snapshot
-
-Batch = dict[str, torch.Tensor]
-Info = dict[str, torch.Tensor | float]
-LossFn = Callable[[Batch], tuple[torch.Tensor, Info]]
+from tdsg_learning.training.updates import Batch, Info, LossFn, adam, make_update  # noqa: F401 - agents' API
 
 
 @dataclass
@@ -133,275 +126,8 @@ def snapshot_dir(run_dir: Path, global_step: int) -> Path:
     return Path(run_dir) / rundir.SNAPSHOTS / f"step_{global_step}"
 
 
-# -- the gradient step shared by every agent ---------------------------------------------------------
-
-
-def adam(lr: float, *modules: nn.Module, fast: bool = False) -> torch.optim.Adam:
-    """Adam over the trainable parameters of `modules` (one parameter group).
-
-    `fast` selects torch's fused Adam kernel (one pass over all parameters); the reference path
-    keeps torch's default (on CPU the per-tensor loop). Both keep the same state layout
-    (`step`, `exp_avg`, `exp_avg_sq`), so checkpoints look alike.
-    """
-    params = [p for m in modules for p in m.parameters() if p.requires_grad]
-    if fast:
-        return torch.optim.Adam(params, lr=lr, fused=True)
-    return torch.optim.Adam(params, lr=lr)
-
-
-def make_update(
-    loss_fn: LossFn,
-    optimizer: torch.optim.Adam,
-    targets: Sequence[tuple[nn.Module, nn.Module]] = (),
-    tau: float = 0.0,
-    *,
-    fast: bool = False,
-    bf16_matmul: bool = False,
-    compile_loss: bool = False,
-) -> Callable[[Batch], Info]:
-    """A stage's `update(batch)`: one Adam step on `loss_fn(batch)`'s loss, then every
-    (target, online) pair in `targets` moves toward the online network by `tau` (soft update).
-
-    `loss_fn(batch) -> (loss, info)` computes every loss of the stage in one graph (their sum is
-    minimised); `info` holds 0-d tensors for logging.
-
-    Reference path (`fast=False`): eager zero_grad → backward → optimizer.step(), exactly the
-    loop every agent ran before the fast path existed; `compile_loss` wraps `loss_fn` alone in
-    torch.compile (TDSG's old `compile` option).
-
-    Fast path (`fast=True`, needs `adam(..., fast=True)`): `loss_fn` runs under torch.compile
-    (inductor, static shapes; see `_inductor_setup` for the two changes made to its defaults),
-    gradients come from `torch.autograd.grad` (no `.grad` bookkeeping), one fused Adam kernel
-    updates every parameter and one foreach lerp every target network; nothing in the step
-    reads a value back to the host. `bf16_matmul` additionally lets float32 matrix products run
-    on bf16 units with float32 accumulation (torch.set_float32_matmul_precision("medium"):
-    oneDNN/AMX on CPU), only inside the step: inputs are rounded to 8 significant bits, so
-    losses and gradients differ from float32 by ~1e-3 relative (see test/test_fast_path.py).
-    The first call compiles (seconds to a minute; bench/train.py reports it).
-    """
-    if not fast:
-        fn = torch.compile(loss_fn, dynamic=False) if compile_loss else loss_fn
-
-        def update(batch: Batch) -> Info:
-            loss, info = fn(batch)
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
-            for target, online in targets:
-                soft_update(target, online, tau)
-            return info
-
-        return update
-    target_params = [p for t, _ in targets for p in t.parameters()]
-    online_params = [p for _, o in targets for p in o.parameters()]
-    return _FastUpdate(loss_fn, optimizer, target_params, online_params, tau, bf16_matmul)
-
-
-class _FastUpdate:
-    """The fast path of `make_update` (a class only to keep its compiled function and lists)."""
-
-    def __init__(
-        self,
-        loss_fn: LossFn,
-        optimizer: torch.optim.Adam,
-        target_params: list[torch.Tensor],
-        online_params: list[torch.Tensor],
-        tau: float,
-        bf16_matmul: bool,
-    ) -> None:
-        if len(optimizer.param_groups) != 1 or not optimizer.param_groups[0].get("fused"):
-            raise ValueError("the fast update needs trainer.adam(..., fast=True) (one fused group)")
-        group = optimizer.param_groups[0]
-        if group["amsgrad"] or group["maximize"] or group["decoupled_weight_decay"]:
-            raise ValueError("the fast update implements plain Adam only")
-        _inductor_setup()
-        # Guards on the agent's modules are skipped: their structure never changes during a run
-        # (load_state_dict copies values in place), and checking ~100 module attributes per call
-        # cost a measurable fraction of a small step.
-        self.fn = torch.compile(
-            loss_fn,
-            dynamic=False,
-            options={"guard_filter_fn": torch.compiler.skip_guard_on_all_nn_modules_unsafe},
-        )
-        self.optimizer = optimizer
-        self.params: list[torch.Tensor] = list(group["params"])
-        self.target_params = target_params
-        self.online_params = online_params
-        self.tau = tau
-        self.precision = "medium" if bf16_matmul else None
-
-    def __call__(self, batch: Batch) -> Info:
-        prev = torch.get_float32_matmul_precision()
-        if self.precision is not None:
-            torch.set_float32_matmul_precision(self.precision)
-        try:
-            loss, info = self.fn(batch)
-            grads = torch.autograd.grad(loss, self.params, allow_unused=True)
-        finally:
-            torch.set_float32_matmul_precision(prev)
-        fused_adam_step(self.optimizer, self.params, grads)
-        if self.target_params:
-            with torch.no_grad():
-                torch._foreach_lerp_(self.target_params, self.online_params, self.tau)
-        return info
-
-
-@torch.no_grad()
-def fused_adam_step(
-    optimizer: torch.optim.Adam, params: list[torch.Tensor], grads: Sequence[torch.Tensor | None]
-) -> None:
-    """What `optimizer.step()` does for a one-group `Adam(fused=True)` whose gradients are `grads`
-    (parameters with None are skipped), without reading or writing `.grad`.
-
-    Same state (created as torch creates it), same kernel (`torch._fused_adam_`), so the result
-    equals `optimizer.step()` bit for bit (test/test_fast_path.py) and checkpoints load either way.
-    """
-    group = optimizer.param_groups[0]
-    state = optimizer.state
-    ps, gs, avgs, sqs, steps = [], [], [], [], []
-    for p, g in zip(params, grads, strict=True):
-        if g is None:
-            continue
-        s = state[p]
-        if not s:
-            s["step"] = torch.zeros((), dtype=torch.float32, device=p.device)
-            s["exp_avg"] = torch.zeros_like(p, memory_format=torch.preserve_format)
-            s["exp_avg_sq"] = torch.zeros_like(p, memory_format=torch.preserve_format)
-        ps.append(p)
-        gs.append(g)
-        avgs.append(s["exp_avg"])
-        sqs.append(s["exp_avg_sq"])
-        steps.append(s["step"])
-    if not ps:
-        return
-    beta1, beta2 = group["betas"]
-    torch._foreach_add_(steps, 1)
-    torch._fused_adam_(
-        ps,
-        gs,
-        avgs,
-        sqs,
-        [],
-        steps,
-        amsgrad=False,
-        lr=group["lr"],
-        beta1=beta1,
-        beta2=beta2,
-        weight_decay=group["weight_decay"],
-        eps=group["eps"],
-        maximize=False,
-        grad_scale=None,
-        found_inf=None,
-    )
-
-
-_INDUCTOR_READY = False
-
-
-def _inductor_setup() -> None:
-    """Two process-wide changes to inductor's defaults, made once before the first fast update.
-
-    Measured on the cpu preset (2×256 Linear-GELU-LayerNorm, batch 256, one thread):
-    1. GELU runs as ATen's kernel instead of inductor's generated code: inductor inlines the erf
-       into each of LayerNorm's three passes over a row (mean, variance, output), i.e. computes
-       it three times, and its compiled GELU + LayerNorm ran ~2.5× slower than eager.
-    2. The GELU outputs are saved for the backward pass instead of being recomputed there (the
-       min-cut partitioner treats GELU as cheap to recompute; it is the costliest pointwise op).
-    Neither changes what is computed, only which kernel computes it and when.
-    """
-    global _INDUCTOR_READY
-    if _INDUCTOR_READY:
-        return
-    from torch._inductor import config as inductor_config
-    from torch._inductor import decomposition, lowering
-
-    aten = torch.ops.aten
-    for op in (aten.gelu, aten.gelu_backward):
-        decomposition.decompositions.pop(op.default, None)
-        lowering.make_fallback(op, warn=False)
-    decomposition.fast_random_decomps.cache_clear()  # a cached copy of the table would keep GELU
-    passes = inductor_config.joint_custom_post_pass
-    passes = [] if passes is None else list(passes) if isinstance(passes, list | tuple) else [passes]
-    inductor_config.joint_custom_post_pass = [*passes, _save_gelu_pass()]
-    _INDUCTOR_READY = True
-
-
-def _save_gelu_pass() -> Any:
-    """A joint-graph pass marking every GELU output MUST_SAVE (kept for the backward pass)."""
-    from torch._inductor.custom_graph_pass import CustomGraphPass, get_hash_for_files
-    from torch.utils.checkpoint import CheckpointPolicy
-
-    class SaveGelu(CustomGraphPass):
-        def __call__(self, graph: torch.fx.Graph) -> None:
-            for node in graph.nodes:
-                if node.op == "call_function" and node.target is torch.ops.aten.gelu.default:
-                    node.meta["recompute"] = CheckpointPolicy.MUST_SAVE
-
-        def uuid(self) -> bytes:  # lets inductor's caches key on this pass
-            return get_hash_for_files((__file__,), "SaveGelu")
-
-    return SaveGelu()
-
-
-def agent_module(method: str):
-    from tdsg_learning.agents import METHODS
-
-    if method not in METHODS:  # e.g. "_baseline": a module of helpers, not a method
-        raise ValueError(f"unknown method '{method}' (known: {', '.join(METHODS)})")
-    return importlib.import_module(f"tdsg_learning.agents.{method}")
-
-
 def config_to_json(config: Any) -> dict[str, Any]:
     return json.loads(json.dumps(dataclasses.asdict(config)))
-
-
-class _Metrics:
-    """metrics.csv (long format) + TensorBoard, truncated to the checkpoint on resume."""
-
-    FIELDS = ["stage", "step", "global_step", "name", "value", "wall_s"]
-
-    def __init__(self, run_dir: Path, global_step: int, keep: Callable[[dict], bool] | None, tb: bool):
-        self.path = run_dir / rundir.METRICS
-        if keep is not None and self.path.exists():
-            with open(self.path, newline="") as f:
-                rows = [r for r in csv.DictReader(f) if keep(r)]
-            buf = io.StringIO()
-            w = csv.DictWriter(buf, self.FIELDS)
-            w.writeheader()
-            w.writerows(rows)
-            rundir.atomic_write_bytes(self.path, buf.getvalue().encode())
-        elif keep is None or not self.path.exists():
-            rundir.atomic_write_bytes(self.path, (",".join(self.FIELDS) + "\n").encode())
-        self.file = open(self.path, "a", newline="")  # noqa: SIM115 - closed in close()
-        self.writer = csv.writer(self.file)
-        self.tb = None
-        if tb:
-            from torch.utils.tensorboard import SummaryWriter
-
-            self.tb = SummaryWriter(str(run_dir / rundir.TB), purge_step=global_step if keep else None)
-        self.t0 = time.perf_counter()
-
-    def log(self, stage: str, step: int, global_step: int, values: dict[str, float]) -> None:
-        wall = round(time.perf_counter() - self.t0, 3)
-        for k, v in values.items():
-            self.writer.writerow([stage, step, global_step, k, f"{v:.6g}", wall])
-            if self.tb is not None:
-                self.tb.add_scalar(f"{stage}/{k}", v, global_step)
-        self.file.flush()
-
-    def close(self) -> None:
-        self.file.close()
-        if self.tb is not None:
-            self.tb.close()
-
-
-def _to_floats(info: Info) -> dict[str, float]:
-    keys = list(info)
-    vals = [v if isinstance(v, torch.Tensor) else torch.tensor(float(v)) for v in info.values()]
-    if not vals:
-        return {}
-    flat = torch.stack([v.detach().float().reshape(()) for v in vals]).cpu().tolist()
-    return dict(zip(keys, flat, strict=True))
 
 
 def _checkpoint(
@@ -547,7 +273,7 @@ def train(
         return i < start_stage or (i == start_stage and gradient and int(row["step"]) <= start_step)
 
     keep = keep_row if ckpt else None
-    metrics = _Metrics(run_dir, offset(start_stage) + start_step, keep, opts.tensorboard)
+    metrics = Metrics(run_dir, offset(start_stage) + start_step, keep, opts.tensorboard)
     remaining_calls = opts.stop_after
     tick = budget.now() if budget else 0.0
 
@@ -601,7 +327,7 @@ def train(
                 if budget and not done:
                     done = spend() - clock["stage0"] >= clock["allot"]
                 if step % opts.log_every == 0 or done:
-                    vals = _to_floats(info)
+                    vals = to_floats(info)
                     metrics.log(stage.name, step, offset(i) + step, vals)
                     bar.set_postfix({k: f"{v:.3g}" for k, v in list(vals.items())[:4]}, refresh=False)
                 if remaining_calls is not None:

@@ -26,10 +26,9 @@ import zlib
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, BinaryIO
+from typing import Any, BinaryIO
 
-if TYPE_CHECKING:
-    from tdsg_ros.bag.source import BagSource
+from tdsg_ros.bag.source import BagError, BagSource, resolve  # noqa: F401 - read.resolve/BagError: the API
 
 MAGIC = b"\x89MCAP0\r\n"
 _OP_HEADER, _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 1, 2, 3, 4, 5, 6
@@ -43,10 +42,6 @@ _HEAD = struct.Struct("<BQH")  # opcode, record length, first u16 of the body (a
 _TIME = struct.Struct("<Q")
 _CHUNK = struct.Struct("<QQQI")  # start, end, uncompressed size, uncompressed crc
 _MAX_HEADER = 2**16  # a Header record holds two short strings (profile, library)
-
-
-class BagError(Exception):
-    """A bag that cannot be read as asked; the message names the file and what is wrong."""
 
 
 @dataclass
@@ -372,10 +367,3 @@ class McapScanner:
         except _Corrupt as exc:
             self._corrupt(path, offset, start, end, str(exc))
             return None
-
-
-def resolve(path: str | Path) -> BagSource:
-    """Find the .mcap files, metadata.yaml and tdsg.json of a bag (see `tdsg_ros.bag.source`)."""
-    from tdsg_ros.bag.source import resolve as _resolve
-
-    return _resolve(path)

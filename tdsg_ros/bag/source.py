@@ -14,7 +14,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from tdsg_ros.bag.read import BagError
+
+class BagError(Exception):
+    """A bag that cannot be read as asked; the message names the file and what is wrong."""
 
 SIDECAR = "tdsg.json"
 
