@@ -8,8 +8,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from tdsg_learning.agents import METHODS
-
 TASK_SETS = ("suite", "random")
 
 @dataclass(frozen=True)
@@ -104,8 +102,6 @@ def load_config(path: str | Path) -> BenchConfig:
             m = {"method": m}
         mw = f"{where}: methods[{i}]"
         method = str(_require(m, "method", mw))
-        if method not in METHODS:
-            raise ValueError(f"{mw}.method: unknown method {method!r} (known: {', '.join(METHODS)})")
         overrides = m.get("overrides") or {}
         if not isinstance(overrides, dict):
             raise ValueError(f"{mw}.overrides: expected a mapping key: value")

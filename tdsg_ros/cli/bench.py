@@ -62,7 +62,10 @@ def check_overrides(cfg: BenchConfig, where: str) -> None:
     from tdsg_learning.training import config_check, trainer
 
     for m in cfg.methods:
-        agent = trainer.agent_module(m.method)
+        try:
+            agent = trainer.agent_module(m.method)
+        except ValueError as exc:
+            raise ValueError(f"{where}: method {m.label}: {exc}") from None
         for d in cfg.datasets:
             overrides = {**dict(m.overrides), **d.overrides_for(m.method)}
             at = f"{where}: method {m.label}, dataset {d.name}"

@@ -44,9 +44,10 @@ def run_record(run: Path) -> dict:
     """The checked config.json of a run directory (ValueError/FileNotFoundError naming the file)."""
     from tdsg_learning.training import config_check, rundir
 
-    if not run.is_dir():
-        raise FileNotFoundError(f"{run}: no such run directory")
-    return config_check.check_record(rundir.read_json(run / rundir.CONFIG), run / rundir.CONFIG)
+    path = run / rundir.CONFIG
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} not found (not a run directory)")
+    return config_check.check_record(rundir.read_json(path), path)
 
 
 def _main(args: argparse.Namespace) -> int:

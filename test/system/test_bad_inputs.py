@@ -370,3 +370,6 @@ def test_bench_config_with_a_bad_override_is_one_line(tmp_path: Path) -> None:
     )
     pattern = r"bench.yaml: method tdsg, dataset d: config field 'use_anchors'"
     error_line(run_cli("bench", str(cfg), "--dry-run"), 2, pattern)
+    cfg.write_text(cfg.read_text().replace("method: tdsg", "method: _baseline"))
+    pattern = r"bench.yaml: method _baseline: unknown method '_baseline'"
+    error_line(run_cli("bench", str(cfg), "--dry-run"), 2, pattern)
