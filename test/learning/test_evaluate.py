@@ -211,4 +211,4 @@ def test_tdsg_eval_cli_oracle_and_bad_run_dir(tmp_path):
     assert data["success"] == 1.0 and data["episodes"] == 5 and "success 100.0%" in ok.stdout
     assert (tmp_path / "o" / "figures" / f"{ENV}-figure4.png").exists()
     bad = subprocess.run([*cmd, str(tmp_path / "nothing")], capture_output=True, text=True, timeout=300)
-    assert bad.returncode == 2 and "no such run directory" in bad.stderr
+    assert bad.returncode == 2 and "config.json not found" in bad.stderr
