@@ -29,11 +29,11 @@ from pathlib import Path
 
 import numpy as np
 
+from tdsg_ros import topics as T
 from tdsg_ros.bag import messages as M
 from tdsg_ros.bag.write import BagWriter
 
 SHAPES = {"navigate": (1000, 1001), "stitch": (5000, 201)}  # trajectories x steps (OGBench)
-BAG_TOPICS = ["/clock", "/tdsg/observation", "/odom", "/tdsg/command", "/goal_pose", "/tdsg/episode"]
 
 
 @dataclass
@@ -138,7 +138,7 @@ def collect(
     cell_rng = np.random.default_rng(cell_seq)
     oracle = WaypointOracle(env, noise=cfg.noise, rng=np.random.default_rng(noise_seq))
     maze = env.maze
-    topics = BAG_TOPICS + (["/joint_states"] if env.body != "point" else [])
+    topics = [t.spec for t in T.collected(legged=env.body != "point")]
     custom = {
         "tdsg.env": cfg.env,
         "tdsg.collector": json.dumps(asdict(cfg), sort_keys=True),
@@ -178,14 +178,14 @@ def collect(
                 obs = env.reset(start_cell=start, goal_cell=goal)
                 env.set_goal_xy(np.array(maze.cell_to_xy(*goal)))
                 t_ns = env.sim_time_ns
-                write("/tdsg/episode", M.episode(e), t_ns)
-                write("/goal_pose", M.goal_pose(t_ns, env.goal_xy), t_ns)
+                write(T.EPISODE.name, M.episode(e), t_ns)
+                write(T.GOAL_POSE.name, M.goal_pose(t_ns, env.goal_xy), t_ns)
                 for _ in range(length):
                     t_ns = env.sim_time_ns
                     for topic, content in M.state_messages(env, t_ns):
                         write(topic, content, t_ns)
                     action = oracle.action(obs)
-                    write("/tdsg/command", M.command(action), t_ns)
+                    write(T.COMMAND.name, M.command(action), t_ns)
                     if on_step is not None:
                         on_step(e, obs, action)
                     res = env.step(action)
@@ -202,7 +202,7 @@ def collect(
                         )
                         env.set_goal_xy(np.array(maze.cell_to_xy(*goal)))
                         t_goal = env.sim_time_ns
-                        write("/goal_pose", M.goal_pose(t_goal, env.goal_xy), t_goal)
+                        write(T.GOAL_POSE.name, M.goal_pose(t_goal, env.goal_xy), t_goal)
                     if stop.flag:
                         raise KeyboardInterrupt
                 done_steps += length

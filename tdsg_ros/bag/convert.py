@@ -46,6 +46,7 @@ from typing import Any
 import numpy as np
 
 from tdsg_learning.data import dataset
+from tdsg_ros import topics as T
 from tdsg_ros.bag.fields import (
     DEFAULT_MAP,
     F32_MAX,
@@ -144,10 +145,10 @@ def _column_names(tm: TopicMap, dims: list[int], act_dim: int, sidecar: dict | N
     side = sidecar or {}
     obs_names: list[str] = []
     for k, (src, n) in enumerate(zip(tm.observation, dims, strict=True)):
-        default = side.get("observation_fields") if k == 0 and src.topic == "/tdsg/observation" else None
+        default = side.get("observation_fields") if k == 0 and src.topic == T.OBSERVATION.name else None
         obs_names += names(src, n, default)
     act_names = names(
-        tm.action, act_dim, side.get("action_fields") if tm.action.topic == "/tdsg/command" else None
+        tm.action, act_dim, side.get("action_fields") if tm.action.topic == T.COMMAND.name else None
     )
     return obs_names, act_names
 

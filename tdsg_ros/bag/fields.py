@@ -18,14 +18,13 @@ from typing import Any
 
 import numpy as np
 
+from tdsg_ros import topics as T
 from tdsg_ros.bag.read import Channel
 
 DEFAULT_MAP: dict[str, Any] = {
-    "observation": [
-        {"topic": "/tdsg/observation", "type": "std_msgs/msg/Float64MultiArray", "fields": ["data"]}
-    ],
-    "action": {"topic": "/tdsg/command", "type": "std_msgs/msg/Float64MultiArray", "fields": ["data"]},
-    "episode": "/tdsg/episode",
+    "observation": [{"topic": T.OBSERVATION.name, "type": T.OBSERVATION.msgtype, "fields": ["data"]}],
+    "action": {"topic": T.COMMAND.name, "type": T.COMMAND.msgtype, "fields": ["data"]},
+    "episode": T.EPISODE.name,
     "gap": 1.0,
     "staleness": 0.1,
     "min_length": 2,

@@ -16,75 +16,26 @@ from __future__ import annotations
 
 import importlib
 from collections.abc import Callable
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from tdsg_ros import topics as T
+
 # Re-exported: the fast CDR encoders of these contents (tdsg_ros.bag.cdr).
 from tdsg_ros.bag.cdr import encode_cdr, encode_cdr_generic, has_fast_encoder
+from tdsg_ros.topics import TopicSpec
 
-OBSERVATION_LABEL = "observation"  # layout dim label of /tdsg/observation
-COMMAND_LABEL = "command"  # layout dim label of /tdsg/command
+OBSERVATION_LABEL = T.label_of(T.OBSERVATION.name)  # layout dim label of /tdsg/observation
+COMMAND_LABEL = T.label_of(T.COMMAND.name)  # layout dim label of /tdsg/command
 ODOM_FRAME = "odom"
 BASE_FRAME = "base_link"
 MAP_FRAME = "map"
 
 Content = dict[str, Any]
 
-
-@dataclass(frozen=True)
-class TopicSpec:
-    """One topic of a bag: name, type and the QoS its publisher offers (recorded in metadata.yaml)."""
-
-    name: str  # topic name, e.g. "/odom"
-    msgtype: str  # ROS 2 type name, e.g. "nav_msgs/msg/Odometry"
-    reliability: str = "reliable"  # "reliable" or "best_effort" (or "system_default", "unknown", ...)
-    durability: str = "volatile"  # "volatile" or "transient_local" (or "system_default", "unknown", ...)
-    depth: int = 10  # keep-last history depth (0 when read from the graph: discovery does not carry it)
-    history: str = "keep_last"  # "keep_last" or "keep_all" (or "unknown" when read from the graph)
-
-    @classmethod
-    def from_qos(cls, name: str, msgtype: str, profile: Any) -> TopicSpec:
-        """From an rclpy `QoSProfile` (e.g. a publisher's offered profile from the graph).
-
-        Duck-typed (reads `.reliability.name` etc.), so this module needs no rclpy import.
-        """
-
-        def policy(value: Any) -> str:
-            return getattr(value, "name", str(value)).lower()
-
-        # Kept as reported: DDS discovery carries no history depth, so profiles read from the
-        # graph say depth 0 (history often "unknown"), and rosbag2 Jazzy records exactly that.
-        return cls(
-            name=name,
-            msgtype=msgtype,
-            reliability=policy(profile.reliability),
-            durability=policy(profile.durability),
-            depth=int(profile.depth),
-            history=policy(profile.history),
-        )
-
-
-# The contract of DESIGN §3 in rclpy-free form; mirrors tdsg_ros/nodes/qos.py (a test checks they agree).
-TOPICS: dict[str, TopicSpec] = {
-    spec.name: spec
-    for spec in (
-        TopicSpec("/clock", "rosgraph_msgs/msg/Clock"),
-        TopicSpec("/tdsg/observation", "std_msgs/msg/Float64MultiArray"),
-        TopicSpec("/odom", "nav_msgs/msg/Odometry"),
-        TopicSpec("/joint_states", "sensor_msgs/msg/JointState"),
-        TopicSpec("/goal_pose", "geometry_msgs/msg/PoseStamped"),
-        TopicSpec("/tdsg/goal", "std_msgs/msg/Float64MultiArray", durability="transient_local", depth=1),
-        TopicSpec("/tdsg/subgoal", "std_msgs/msg/Float32MultiArray"),
-        TopicSpec("/tdsg/command", "std_msgs/msg/Float64MultiArray"),
-        TopicSpec(
-            "/tdsg/markers", "visualization_msgs/msg/MarkerArray", durability="transient_local", depth=1
-        ),
-        TopicSpec("/tdsg/episode", "std_msgs/msg/UInt32", durability="transient_local", depth=1),
-        TopicSpec("/tdsg/success", "std_msgs/msg/Bool"),
-    )
-}
+# The contract of DESIGN §3 as bag specs, from the one table (tdsg_ros.topics).
+TOPICS: dict[str, TopicSpec] = {t.name: t.spec for t in T.TABLE}
 
 
 # -- builders --------------------------------------------------------------------------------------
@@ -183,13 +134,13 @@ def state_messages(env: Any, t_ns: int) -> list[tuple[str, Content]]:
     pos, quat = env.body_pose()
     lin, ang = env.body_twist()
     out = [
-        ("/clock", clock(t_ns)),
-        ("/tdsg/observation", observation(env.observation)),
-        ("/odom", odometry(t_ns, pos, quat, lin, ang)),
+        (T.CLOCK.name, clock(t_ns)),
+        (T.OBSERVATION.name, observation(env.observation)),
+        (T.ODOM.name, odometry(t_ns, pos, quat, lin, ang)),
     ]
     names, jpos, jvel = env.joint_state()
     if names:
-        out.append(("/joint_states", joint_states(t_ns, names, jpos, jvel)))
+        out.append((T.JOINT_STATES.name, joint_states(t_ns, names, jpos, jvel)))
     return out
 
 

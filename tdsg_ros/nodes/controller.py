@@ -25,6 +25,7 @@ import numpy as np
 from rclpy.node import Node
 from std_msgs.msg import Float32MultiArray, Float64MultiArray
 
+from tdsg_ros import topics as T
 from tdsg_ros.nodes import qos
 from tdsg_ros.nodes.common import LatencyStats, Timer, declare, load_policy, run_node
 from tdsg_ros.nodes.conversions import COMMAND_LABEL, from_array, to_float64_array
@@ -78,11 +79,11 @@ class Controller(Node):
         self._latest: np.ndarray | None = None
         self._latest_t = -np.inf
 
-        self.pub = self.create_publisher(Float64MultiArray, "/tdsg/command", qos.COMMAND)
+        self.pub = self.create_publisher(Float64MultiArray, T.COMMAND.name, qos.COMMAND)
         self.create_subscription(
-            Float64MultiArray, "/tdsg/observation", self._on_observation, qos.OBSERVATION
+            Float64MultiArray, T.OBSERVATION.name, self._on_observation, qos.OBSERVATION
         )
-        self.create_subscription(Float32MultiArray, "/tdsg/subgoal", self._on_subgoal, qos.SUBGOAL)
+        self.create_subscription(Float32MultiArray, T.SUBGOAL.name, self._on_subgoal, qos.SUBGOAL)
         if self.sync:
             self.create_timer(max(self.subgoal_timeout / 4, 0.005), self._watchdog)
         self.get_logger().info(
@@ -98,13 +99,13 @@ class Controller(Node):
                 throttle_duration_sec=WARN_PERIOD_S,
             )
             return None
-        dec = from_array(msg, self.cond_dim, "/tdsg/subgoal")
+        dec = from_array(msg, self.cond_dim, T.SUBGOAL.name)
         if dec.value is None:
             self.get_logger().warn(f"{dec.error}: zero command", throttle_duration_sec=WARN_PERIOD_S)
         return dec.value
 
     def _decode_observation(self, msg: Float64MultiArray) -> np.ndarray | None:
-        dec = from_array(msg, self.obs_dim, "/tdsg/observation")
+        dec = from_array(msg, self.obs_dim, T.OBSERVATION.name)
         if dec.value is None:
             self.get_logger().warn(
                 f"{dec.error} (run trained on {self.policy.observation_fields}): zero command",

@@ -13,10 +13,12 @@ from dataclasses import dataclass
 import numpy as np
 from std_msgs.msg import Float32MultiArray, Float64MultiArray, MultiArrayDimension
 
-OBSERVATION_LABEL = "observation"  # layout dim label of /tdsg/observation (DESIGN §3)
-GOAL_LABEL = "goal"  # layout dim label of /tdsg/goal
-SUBGOAL_LABEL = "subgoal"  # layout dim label of /tdsg/subgoal
-COMMAND_LABEL = "command"  # layout dim label of /tdsg/command
+from tdsg_ros import topics as T
+
+OBSERVATION_LABEL = T.label_of(T.OBSERVATION.name)  # layout dim labels, from the topic table
+GOAL_LABEL = T.label_of(T.GOAL.name)
+SUBGOAL_LABEL = T.label_of(T.SUBGOAL.name)
+COMMAND_LABEL = T.label_of(T.COMMAND.name)
 
 
 @dataclass(frozen=True)

@@ -24,6 +24,7 @@ from rclpy.node import Node
 from std_msgs.msg import Float32MultiArray, Float64MultiArray
 from visualization_msgs.msg import Marker, MarkerArray
 
+from tdsg_ros import topics as T
 from tdsg_ros.nodes import qos
 from tdsg_ros.nodes.common import LatencyStats, StartupError, Timer, declare, load_policy, run_node
 from tdsg_ros.nodes.conversions import SUBGOAL_LABEL, from_array, pose_xy, to_float32_array
@@ -75,18 +76,18 @@ class Planner(Node):
         self.steps = 0
         self.empty_answers = 0
 
-        self.pub = self.create_publisher(Float32MultiArray, "/tdsg/subgoal", qos.SUBGOAL)
+        self.pub = self.create_publisher(Float32MultiArray, T.SUBGOAL.name, qos.SUBGOAL)
         # Two latched publishers on one topic: anchors once, the current subgoal each step, so a
         # late RViz gets both and the per-step message stays small.
-        self.anchor_pub = self.create_publisher(MarkerArray, "/tdsg/markers", qos.MARKERS)
-        self.subgoal_marker_pub = self.create_publisher(MarkerArray, "/tdsg/markers", qos.MARKERS)
-        self.create_subscription(PoseStamped, "/goal_pose", self._on_goal_pose, qos.GOAL_POSE)
-        self.create_subscription(Float64MultiArray, "/tdsg/goal", self._on_goal, qos.GOAL)
+        self.anchor_pub = self.create_publisher(MarkerArray, T.MARKERS.name, qos.MARKERS)
+        self.subgoal_marker_pub = self.create_publisher(MarkerArray, T.MARKERS.name, qos.MARKERS)
+        self.create_subscription(PoseStamped, T.GOAL_POSE.name, self._on_goal_pose, qos.GOAL_POSE)
+        self.create_subscription(Float64MultiArray, T.GOAL.name, self._on_goal, qos.GOAL)
         # Created after the goal subscriptions on purpose: when a reset's goal and first observation
         # are both waiting, the executor takes ready subscriptions in creation order, so the new
         # goal is in place before the observation it belongs to is planned for.
         self.create_subscription(
-            Float64MultiArray, "/tdsg/observation", self._on_observation, qos.OBSERVATION
+            Float64MultiArray, T.OBSERVATION.name, self._on_observation, qos.OBSERVATION
         )
         self._subgoal_marker = _marker("subgoal", Marker.SPHERE, self.frame_id, 0.3, (1.0, 0.3, 0.1, 1.0))
         if self.markers:
@@ -142,7 +143,7 @@ class Planner(Node):
         self.get_logger().info(f"goal from /goal_pose: ({dec.value[0]:.2f}, {dec.value[1]:.2f})")
 
     def _on_goal(self, msg: Float64MultiArray) -> None:
-        dec = from_array(msg, self.obs_dim, "/tdsg/goal")
+        dec = from_array(msg, self.obs_dim, T.GOAL.name)
         if dec.value is None:
             self.get_logger().warn(f"/tdsg/goal rejected: {dec.error}", throttle_duration_sec=WARN_PERIOD_S)
             return
@@ -157,7 +158,7 @@ class Planner(Node):
     def _on_observation(self, msg: Float64MultiArray) -> None:
         with Timer(self.latency):
             self.steps += 1
-            dec = from_array(msg, self.obs_dim, "/tdsg/observation")
+            dec = from_array(msg, self.obs_dim, T.OBSERVATION.name)
             if dec.value is None:
                 self.get_logger().warn(
                     f"{dec.error} (run trained on {self.policy.observation_fields})",

@@ -62,23 +62,14 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from tdsg_ros.bag.messages import TopicSpec
+from tdsg_ros import topics as T
 from tdsg_ros.bag.write import BagWriter
 from tdsg_ros.nodes.common import StartupError, declare, run_node
 
 WARN_PERIOD_S = 2.0  # throttle of repeated warnings
-# What the sim bridge publishes (DESIGN §3 plus the latched /tdsg/goal) and the two loop topics.
-DEFAULT_TOPICS = [
-    "/clock",
-    "/tdsg/observation",
-    "/odom",
-    "/joint_states",
-    "/tdsg/episode",
-    "/tdsg/goal",
-    "/tdsg/success",
-    "/tdsg/subgoal",
-    "/tdsg/command",
-]
+# What the sim bridge publishes plus the loop's subgoal and command (the topic table's `record`
+# column), relative so a namespaced recorder records its namespace's loop (/clock stays global).
+DEFAULT_TOPICS = [t.node_name for t in T.recorded_by_default()]
 # Never recorded by all_topics: the log stream (our own warnings would feed it) and parameter noise.
 SKIPPED_IN_ALL = {"/rosout", "/parameter_events"}
 STAMP_SOURCES = ("reception", "callback")
@@ -226,7 +217,7 @@ class Recorder(Node):
         # /clock first.
         self._clock_recv: list[int] = []
         self._clock_sim: list[int] = []
-        self.clock_topic = expand_topic_name("/clock", self.get_name(), self.get_namespace())
+        self.clock_topic = expand_topic_name(T.CLOCK.node_name, self.get_name(), self.get_namespace())
         if self.use_sim_time:
             self.create_subscription(message_class("rosgraph_msgs/msg/Clock"), self.clock_topic,
                                      self._callback(self._on_clock), _CLOCK_QOS, raw=True)
@@ -255,7 +246,7 @@ class Recorder(Node):
         return path
 
     def _add_to_bag(self, writer: BagWriter, topic: str) -> None:
-        writer.add_topic(TopicSpec.from_qos(topic, self.subscribed[topic], self._offered[topic][0]))
+        writer.add_topic(T.TopicSpec.from_qos(topic, self.subscribed[topic], self._offered[topic][0]))
 
     def rotate(self, output: str | Path) -> Path:
         """Finalise the current bag and record on into a new one at `output` (must not exist)."""

@@ -39,6 +39,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, Float64MultiArray, UInt32
 from std_srvs.srv import Trigger
 
+from tdsg_ros import topics as T
 from tdsg_ros.bag import messages
 from tdsg_ros.nodes import qos
 from tdsg_ros.nodes.common import StartupError, declare, run_node
@@ -105,25 +106,25 @@ class SimBridge(Node):
         self._command = self.zero
         self._command_t = -np.inf
 
-        self.pub_clock = self.create_publisher(Clock, "/clock", qos.CLOCK)
-        self.pub_obs = self.create_publisher(Float64MultiArray, "/tdsg/observation", qos.OBSERVATION)
-        self.pub_odom = self.create_publisher(Odometry, "/odom", qos.ODOM)
+        self.pub_clock = self.create_publisher(Clock, T.CLOCK.name, qos.CLOCK)
+        self.pub_obs = self.create_publisher(Float64MultiArray, T.OBSERVATION.name, qos.OBSERVATION)
+        self.pub_odom = self.create_publisher(Odometry, T.ODOM.name, qos.ODOM)
         self.pub_joints = (
-            self.create_publisher(JointState, "/joint_states", qos.JOINT_STATES)
+            self.create_publisher(JointState, T.JOINT_STATES.name, qos.JOINT_STATES)
             if self.env.joint_state()[0]
             else None
         )
-        self.pub_episode = self.create_publisher(UInt32, "/tdsg/episode", qos.EPISODE)
-        self.pub_goal = self.create_publisher(Float64MultiArray, "/tdsg/goal", qos.GOAL)
-        self.pub_success = self.create_publisher(Bool, "/tdsg/success", qos.SUCCESS)
+        self.pub_episode = self.create_publisher(UInt32, T.EPISODE.name, qos.EPISODE)
+        self.pub_goal = self.create_publisher(Float64MultiArray, T.GOAL.name, qos.GOAL)
+        self.pub_success = self.create_publisher(Bool, T.SUCCESS.name, qos.SUCCESS)
         self._state_pubs = {
-            "/clock": self.pub_clock,
-            "/odom": self.pub_odom,
-            "/joint_states": self.pub_joints,
+            T.CLOCK.name: self.pub_clock,
+            T.ODOM.name: self.pub_odom,
+            T.JOINT_STATES.name: self.pub_joints,
         }
-        self.create_subscription(Float64MultiArray, "/tdsg/command", self._on_command, qos.COMMAND)
-        self.create_subscription(PoseStamped, "/goal_pose", self._on_goal_pose, qos.GOAL_POSE)
-        self.create_service(Trigger, "/sim_bridge/reset", self._on_reset)
+        self.create_subscription(Float64MultiArray, T.COMMAND.name, self._on_command, qos.COMMAND)
+        self.create_subscription(PoseStamped, T.GOAL_POSE.name, self._on_goal_pose, qos.GOAL_POSE)
+        self.create_service(Trigger, T.reset_service(), self._on_reset)
 
         if self.mode == "realtime":
             self._reset()
@@ -163,7 +164,7 @@ class SimBridge(Node):
         self.active = True
         self.last_success = False
         self._command, self._command_t = self.zero, -np.inf
-        self.pub_clock.publish(messages.to_rclpy("rosgraph_msgs/msg/Clock", messages.clock(self._now_ns())))
+        self.pub_clock.publish(messages.to_rclpy(T.CLOCK.msgtype, messages.clock(self._now_ns())))
         self.pub_episode.publish(UInt32(data=self.episode))
         self._publish_goal()
         self._publish_state(clock=False)
@@ -212,7 +213,7 @@ class SimBridge(Node):
 
     # -- stepping --------------------------------------------------------------------------------
     def _decode_command(self, msg: Float64MultiArray) -> np.ndarray:
-        dec = from_array(msg, self.env.act_dim, "/tdsg/command")
+        dec = from_array(msg, self.env.act_dim, T.COMMAND.name)
         if dec.value is None:
             self.get_logger().warn(
                 f"{dec.error}: stepping with a zero command", throttle_duration_sec=WARN_PERIOD_S
@@ -263,10 +264,10 @@ class SimBridge(Node):
         t_ns = self._now_ns()
         msgs = dict(messages.state_messages(env, t_ns))
         if clock:
-            self.pub_clock.publish(messages.to_rclpy("rosgraph_msgs/msg/Clock", msgs["/clock"]))
+            self.pub_clock.publish(messages.to_rclpy(T.CLOCK.msgtype, msgs[T.CLOCK.name]))
         self.pub_obs.publish(to_float64_array(env.observation, OBSERVATION_LABEL))
         for topic, content in msgs.items():
-            if topic in ("/tdsg/observation", "/clock"):
+            if topic in (T.OBSERVATION.name, T.CLOCK.name):
                 continue
             pub = self._state_pubs.get(topic)
             if pub is not None:

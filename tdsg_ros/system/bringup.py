@@ -20,6 +20,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
+from tdsg_ros import topics as T
+
 
 @dataclass
 class BringupConfig:
@@ -152,17 +154,17 @@ def stop(nodes: Sequence[NodeProcess], timeout: float = 15.0) -> dict[str, int]:
 def graph_ready(node, record: bool) -> tuple[bool, str]:
     """Is the lockstep loop wired? Returns (ready, what is still missing)."""
     need = {
-        ("sub", "/tdsg/observation"): 3 if record else 2,  # planner, controller (+ recorder)
-        ("pub", "/tdsg/observation"): 1,
-        ("sub", "/tdsg/goal"): 1,
-        ("pub", "/tdsg/subgoal"): 1,
-        ("sub", "/tdsg/subgoal"): 1,
-        ("pub", "/tdsg/command"): 1,
-        ("sub", "/tdsg/command"): 2 if record else 1,
+        ("sub", T.OBSERVATION.name): 3 if record else 2,  # planner, controller (+ recorder)
+        ("pub", T.OBSERVATION.name): 1,
+        ("sub", T.GOAL.name): 1,
+        ("pub", T.SUBGOAL.name): 1,
+        ("sub", T.SUBGOAL.name): 1,
+        ("pub", T.COMMAND.name): 1,
+        ("sub", T.COMMAND.name): 2 if record else 1,
     }
     if record:
-        need[("sub", "/tdsg/episode")] = 1
-        need[("sub", "/tdsg/success")] = 0
+        need[("sub", T.EPISODE.name)] = 1
+        need[("sub", T.SUCCESS.name)] = 0
     for (kind, topic), n in need.items():
         have = node.count_subscribers(topic) if kind == "sub" else node.count_publishers(topic)
         if have < n:
@@ -176,7 +178,7 @@ def wait_ready(
     """Spin `node` until the graph is wired and the reset service is up; raise naming what is missing."""
     from std_srvs.srv import Trigger
 
-    client = node.create_client(Trigger, "/sim_bridge/reset")
+    client = node.create_client(Trigger, T.reset_service())
     deadline = time.monotonic() + timeout
     missing = ""
     while time.monotonic() < deadline:
@@ -186,7 +188,7 @@ def wait_ready(
             break
         executor.spin_once(timeout_sec=0.1)
     else:
-        raise TimeoutError(f"the tdsg graph was not wired after {timeout}s: {missing or '/sim_bridge/reset'}")
+        raise TimeoutError(f"the tdsg graph was not wired after {timeout}s: {missing or T.reset_service()}")
     # Discovery is seen here; give every endpoint pair a moment to match before the first message.
     end = time.monotonic() + settle
     while time.monotonic() < end:
@@ -198,17 +200,17 @@ def call_reset(node, executor, timeout: float = 30.0) -> str:
     """Call /sim_bridge/reset and return its message; raise if it fails."""
     from std_srvs.srv import Trigger
 
-    client = node.create_client(Trigger, "/sim_bridge/reset")
+    client = node.create_client(Trigger, T.reset_service())
     try:
         if not client.wait_for_service(timeout_sec=timeout):
-            raise TimeoutError("/sim_bridge/reset is not available")
+            raise TimeoutError(f"{T.reset_service()} is not available")
         future = client.call_async(Trigger.Request())
         executor.spin_until_future_complete(future, timeout_sec=timeout)
         if not future.done():
-            raise TimeoutError(f"/sim_bridge/reset did not answer within {timeout}s")
+            raise TimeoutError(f"{T.reset_service()} did not answer within {timeout}s")
         response = future.result()
         if not response.success:
-            raise RuntimeError(f"/sim_bridge/reset failed: {response.message}")
+            raise RuntimeError(f"{T.reset_service()} failed: {response.message}")
         return response.message
     finally:
         node.destroy_client(client)

@@ -53,6 +53,7 @@ def evaluate(cfg: RosEvalConfig) -> dict[str, Any]:
 
     from tdsg_learning.envs import tasks
     from tdsg_learning.evaluation import evaluate as offline
+    from tdsg_ros import topics as T
     from tdsg_ros.nodes import qos
     from tdsg_ros.system import bringup
 
@@ -85,12 +86,12 @@ def evaluate(cfg: RosEvalConfig) -> dict[str, Any]:
     executor.add_node(driver)
     flags: list[bool] = []
     commands = [0]
-    driver.create_subscription(Bool, "/tdsg/success", lambda m: flags.append(bool(m.data)), qos.SUCCESS)
+    driver.create_subscription(Bool, T.SUCCESS.name, lambda m: flags.append(bool(m.data)), qos.SUCCESS)
 
     def on_command(msg: Float64MultiArray) -> None:
         commands[0] += 1
 
-    driver.create_subscription(Float64MultiArray, "/tdsg/command", on_command, qos.COMMAND)
+    driver.create_subscription(Float64MultiArray, T.COMMAND.name, on_command, qos.COMMAND)
     params = AsyncParameterClient(driver, "sim_bridge")
     results = []
     t_loop, steps_total = 0.0, 0

@@ -265,11 +265,15 @@ def test_sigkill_leaves_convertible_bag(graph, tmp_path):
 
 
 def test_defaults_and_qos_matching():
+    from tdsg_ros import topics as T
     from tdsg_ros.nodes.recorder import DEFAULT_TOPICS, matches, subscription_qos
 
-    # The default list is the sim bridge's topics plus the loop's: all contract topics.
-    assert set(DEFAULT_TOPICS) <= set(qos.TOPICS)
-    assert {"/tdsg/observation", "/tdsg/command", "/tdsg/episode", "/tdsg/subgoal"} <= set(DEFAULT_TOPICS)
+    # The default list is the table's `record` column: the sim bridge's topics plus the loop's,
+    # relative (so a namespaced recorder records its namespace) except the global /clock.
+    assert {T.resolve(t) for t in DEFAULT_TOPICS} <= set(qos.TOPICS)
+    wanted = {T.OBSERVATION, T.COMMAND, T.EPISODE, T.SUBGOAL, T.GOAL, T.SUCCESS, T.CLOCK, T.ODOM}
+    assert {t.node_name for t in wanted} <= set(DEFAULT_TOPICS)
+    assert "/clock" in DEFAULT_TOPICS and "tdsg/observation" in DEFAULT_TOPICS
     latched = subscription_qos([qos.EPISODE], depth=100)
     assert latched.durability == DurabilityPolicy.TRANSIENT_LOCAL
     assert latched.reliability == ReliabilityPolicy.RELIABLE

@@ -64,3 +64,26 @@ def test_cli_help_works_without_rclpy():
     )
     assert result.returncode == 0, result.stderr
     assert "usage: tdsg" in result.stdout
+
+
+def test_topic_table_and_bag_tools_import_without_rclpy():
+    """The topic table and every module of tdsg_ros.bag are ROS-graph-free (rosbags/mcap, no rclpy)."""
+    result = _run(
+        """
+        import importlib, pkgutil
+        import tdsg_ros.bag
+        from tdsg_ros import topics
+        names = ["tdsg_ros.bag." + m.name for m in pkgutil.iter_modules(tdsg_ros.bag.__path__)]
+        for name in names:
+            importlib.import_module(name)
+        assert "rclpy" not in sys.modules
+        assert len(names) >= 8, names
+        # The bag specs and the converter's default map come from the same table.
+        from tdsg_ros.bag import fields, messages
+        assert set(messages.TOPICS) == {t.name for t in topics.TABLE}
+        assert fields.DEFAULT_MAP["observation"][0]["topic"] == topics.OBSERVATION.name
+        print("imported", len(names), "bag modules")
+        """
+    )
+    assert result.returncode == 0, result.stderr
+    assert "imported" in result.stdout
