@@ -1,7 +1,8 @@
 # ROS parameters of the tdsg nodes (ros2 run ... --ros-args --params-file config/tdsg.yaml,
 # `tdsg ros up --params-file`, or launch/tdsg.launch.py). Values here are the defaults; the
-# run directory and env are usually given on the command line instead.
-sim_bridge:
+# run directory and env are usually given on the command line instead. Keys are `/**/NODE` so
+# the file applies under any namespace (`-r __ns:=/robot1`).
+/**/sim_bridge:
   ros__parameters:
     env: pointmaze-medium     # maze env to simulate
     mode: lockstep            # lockstep: one step per command; realtime: fixed-rate timer
@@ -10,18 +11,18 @@ sim_bridge:
     max_steps: 0              # steps per episode (0: 2000 on giant, 1000 elsewhere)
     rate_hz: 0.0              # realtime step rate (0: 1/dt, sim time = wall time)
     command_timeout: 0.2      # realtime: seconds before a missing command becomes zero
-planner:
+/**/planner:
   ros__parameters:
     run: ""                   # run directory from `tdsg train` (required)
     env: ""                   # env for /goal_pose conversion (default: the run's env)
     frame_id: map             # frame of the RViz markers
     markers: true             # publish /tdsg/markers
     marker_every: 1           # subgoal marker every N steps
-controller:
+/**/controller:
   ros__parameters:
     run: ""                   # run directory from `tdsg train` (required)
     sync: true                # lockstep pairing (k-th subgoal with k-th observation); false for realtime
     subgoal_timeout: 0.5      # seconds before a subgoal is stale (zero command)
-recorder:
+/**/recorder:
   ros__parameters:
     output: ""                # new bag directory (required)

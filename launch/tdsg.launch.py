@@ -16,18 +16,23 @@ from launch import LaunchDescription
 
 def generate_launch_description() -> LaunchDescription:
     params = [FindPackageShare("tdsg_ros"), "/config/tdsg.yaml"]
-    run, env, mode, record = (LaunchConfiguration(n) for n in ("run", "env", "mode", "record"))
+    run, env, mode, record, ns = (
+        LaunchConfiguration(n) for n in ("run", "env", "mode", "record", "namespace")
+    )
     lockstep = PythonExpression(["'", mode, "' == 'lockstep'"])
     return LaunchDescription([
         DeclareLaunchArgument("run", description="run directory from `tdsg train`"),
         DeclareLaunchArgument("env", default_value="pointmaze-medium", description="maze env"),
         DeclareLaunchArgument("mode", default_value="realtime", description="lockstep or realtime"),
         DeclareLaunchArgument("record", default_value="", description="bag directory (empty: none)"),
-        Node(package="tdsg_ros", executable="sim_bridge", name="sim_bridge",
+        DeclareLaunchArgument("namespace", default_value="", description="namespace of every node (robot1)"),
+        Node(package="tdsg_ros", executable="sim_bridge", name="sim_bridge", namespace=ns,
              parameters=[params, {"env": env, "mode": mode}]),
-        Node(package="tdsg_ros", executable="planner", name="planner", parameters=[params, {"run": run}]),
-        Node(package="tdsg_ros", executable="controller", name="controller",
+        Node(package="tdsg_ros", executable="planner", name="planner", namespace=ns,
+             parameters=[params, {"run": run}]),
+        Node(package="tdsg_ros", executable="controller", name="controller", namespace=ns,
              parameters=[params, {"run": run, "sync": lockstep}]),
-        Node(package="tdsg_ros", executable="recorder", name="recorder", parameters=[{"output": record}],
+        Node(package="tdsg_ros", executable="recorder", name="recorder", namespace=ns,
+             parameters=[{"output": record}],
              condition=IfCondition(PythonExpression(["'", record, "' != ''"]))),
     ])

@@ -54,6 +54,8 @@ from tdsg_ros.bag.fields import (
     FieldDecoder,
     Source,
     TopicMap,
+    bag_namespace,
+    default_map,
     load_map,
     parse_map,
     typestore_for,
@@ -145,10 +147,12 @@ def _column_names(tm: TopicMap, dims: list[int], act_dim: int, sidecar: dict | N
     side = sidecar or {}
     obs_names: list[str] = []
     for k, (src, n) in enumerate(zip(tm.observation, dims, strict=True)):
-        default = side.get("observation_fields") if k == 0 and src.topic == T.OBSERVATION.name else None
+        default = (
+            side.get("observation_fields") if k == 0 and src.topic.endswith(T.OBSERVATION.name) else None
+        )
         obs_names += names(src, n, default)
     act_names = names(
-        tm.action, act_dim, side.get("action_fields") if tm.action.topic == T.COMMAND.name else None
+        tm.action, act_dim, side.get("action_fields") if tm.action.topic.endswith(T.COMMAND.name) else None
     )
     return obs_names, act_names
 
@@ -160,15 +164,27 @@ def convert(
     env: str | None = None,
     strict: bool = False,
     progress: bool = False,
+    namespace: str | None = None,
 ) -> Report:
-    """Convert `bag` (directory or .mcap) into the dataset `out` (.npz); see the module docstring."""
+    """Convert `bag` (directory or .mcap) into the dataset `out` (.npz); see the module docstring.
+
+    Without a topic map the default one is used, under `namespace` (None: the bag's own, found from
+    metadata.yaml, so a bag recorded under `-r __ns:=/robot1` converts like one from the root)."""
     t_start = time.perf_counter()
-    tm = topic_map if isinstance(topic_map, TopicMap) else parse_map(topic_map)
     out = Path(out)
     try:
         source = resolve(bag)
     except BagError as exc:
         raise ConvertError(str(exc)) from None
+    if topic_map is None:
+        if namespace is None:
+            listed = [
+                t["topic_metadata"]["name"]
+                for t in (source.metadata or {}).get("topics_with_message_count") or []
+            ]
+            namespace = bag_namespace(listed)
+        topic_map = default_map(namespace)
+    tm = topic_map if isinstance(topic_map, TopicMap) else parse_map(topic_map)
     bag_name = str(source.path)
     scanner = McapScanner(source.files, strict=strict)
     report = Report(out=str(out), bag=bag_name)

@@ -21,14 +21,32 @@ import numpy as np
 from tdsg_ros import topics as T
 from tdsg_ros.bag.read import Channel
 
-DEFAULT_MAP: dict[str, Any] = {
-    "observation": [{"topic": T.OBSERVATION.name, "type": T.OBSERVATION.msgtype, "fields": ["data"]}],
-    "action": {"topic": T.COMMAND.name, "type": T.COMMAND.msgtype, "fields": ["data"]},
-    "episode": T.EPISODE.name,
-    "gap": 1.0,
-    "staleness": 0.1,
-    "min_length": 2,
-}
+
+def default_map(namespace: str = "/") -> dict[str, Any]:
+    """The topic map of our own bags; `namespace` for a graph recorded under `-r __ns:=/robot1`."""
+    return {
+        "observation": [
+            {"topic": T.OBSERVATION.resolve(namespace), "type": T.OBSERVATION.msgtype, "fields": ["data"]}
+        ],
+        "action": {"topic": T.COMMAND.resolve(namespace), "type": T.COMMAND.msgtype, "fields": ["data"]},
+        "episode": T.EPISODE.resolve(namespace),
+        "gap": 1.0,
+        "staleness": 0.1,
+        "min_length": 2,
+    }
+
+
+def bag_namespace(topics: list[str]) -> str:
+    """The namespace of our loop in a bag's topic list: '/' when /tdsg/observation is there, else the one
+    prefix `NS` with an `NS/tdsg/observation` topic ('/' when there is none or several: ambiguous)."""
+    suffix = "/" + T.OBSERVATION.node_name
+    if T.OBSERVATION.name in topics:
+        return "/"
+    found = [t[: -len(suffix)] for t in topics if t.endswith(suffix) and len(t) > len(suffix)]
+    return found[0] if len(found) == 1 else "/"
+
+
+DEFAULT_MAP: dict[str, Any] = default_map()
 _MAP_KEYS = {"observation", "action", "episode", "gap", "staleness", "min_length", "env"}
 _SOURCE_KEYS = {"topic", "type", "fields", "field", "names"}
 _NUMERIC = {

@@ -35,6 +35,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--params-file", default=None, help="ROS params YAML passed to every node (config/tdsg.yaml)"
     )
     up.add_argument("--in-process", action="store_true", help="all nodes in one process and one executor")
+    up.add_argument(
+        "--namespace", default="/", help="namespace of every node, e.g. /robot1 (/clock stays global)"
+    )
     up.set_defaults(func=_up)
 
     ev = sub.add_parser(
@@ -50,6 +53,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     ev.add_argument("--max-steps", type=int, default=None, help="step limit (default: 2000 giant, 1000 else)")
     ev.add_argument("--record", default=None, help="bag directory (default: RUN/ros-eval-bag; '' = none)")
     ev.add_argument("--out", default=None, help="JSON path (default: RUN/eval-ros.json)")
+    ev.add_argument("--namespace", default="/", help="namespace of the evaluated nodes, e.g. /robot1")
     ev.set_defaults(func=_eval)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
 
@@ -79,6 +83,7 @@ def _up(args: argparse.Namespace) -> int:
         task_id=args.task,
         record=args.record,
         params_file=args.params_file,
+        namespace=args.namespace,
     )
     return bringup.up(cfg, in_process=args.in_process)
 
@@ -94,6 +99,7 @@ def _eval(args: argparse.Namespace) -> int:
         max_steps=args.max_steps,
         record=args.record,
         out=args.out,
+        namespace=args.namespace,
     )
     try:
         s = ros_eval.evaluate(cfg)

@@ -79,11 +79,11 @@ class Controller(Node):
         self._latest: np.ndarray | None = None
         self._latest_t = -np.inf
 
-        self.pub = self.create_publisher(Float64MultiArray, T.COMMAND.name, qos.COMMAND)
+        self.pub = self.create_publisher(Float64MultiArray, T.COMMAND.node_name, qos.COMMAND)
         self.create_subscription(
-            Float64MultiArray, T.OBSERVATION.name, self._on_observation, qos.OBSERVATION
+            Float64MultiArray, T.OBSERVATION.node_name, self._on_observation, qos.OBSERVATION
         )
-        self.create_subscription(Float32MultiArray, T.SUBGOAL.name, self._on_subgoal, qos.SUBGOAL)
+        self.create_subscription(Float32MultiArray, T.SUBGOAL.node_name, self._on_subgoal, qos.SUBGOAL)
         if self.sync:
             self.create_timer(max(self.subgoal_timeout / 4, 0.005), self._watchdog)
         self.get_logger().info(

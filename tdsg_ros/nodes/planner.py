@@ -76,18 +76,18 @@ class Planner(Node):
         self.steps = 0
         self.empty_answers = 0
 
-        self.pub = self.create_publisher(Float32MultiArray, T.SUBGOAL.name, qos.SUBGOAL)
+        self.pub = self.create_publisher(Float32MultiArray, T.SUBGOAL.node_name, qos.SUBGOAL)
         # Two latched publishers on one topic: anchors once, the current subgoal each step, so a
         # late RViz gets both and the per-step message stays small.
-        self.anchor_pub = self.create_publisher(MarkerArray, T.MARKERS.name, qos.MARKERS)
-        self.subgoal_marker_pub = self.create_publisher(MarkerArray, T.MARKERS.name, qos.MARKERS)
-        self.create_subscription(PoseStamped, T.GOAL_POSE.name, self._on_goal_pose, qos.GOAL_POSE)
-        self.create_subscription(Float64MultiArray, T.GOAL.name, self._on_goal, qos.GOAL)
+        self.anchor_pub = self.create_publisher(MarkerArray, T.MARKERS.node_name, qos.MARKERS)
+        self.subgoal_marker_pub = self.create_publisher(MarkerArray, T.MARKERS.node_name, qos.MARKERS)
+        self.create_subscription(PoseStamped, T.GOAL_POSE.node_name, self._on_goal_pose, qos.GOAL_POSE)
+        self.create_subscription(Float64MultiArray, T.GOAL.node_name, self._on_goal, qos.GOAL)
         # Created after the goal subscriptions on purpose: when a reset's goal and first observation
         # are both waiting, the executor takes ready subscriptions in creation order, so the new
         # goal is in place before the observation it belongs to is planned for.
         self.create_subscription(
-            Float64MultiArray, T.OBSERVATION.name, self._on_observation, qos.OBSERVATION
+            Float64MultiArray, T.OBSERVATION.node_name, self._on_observation, qos.OBSERVATION
         )
         self._subgoal_marker = _marker("subgoal", Marker.SPHERE, self.frame_id, 0.3, (1.0, 0.3, 0.1, 1.0))
         if self.markers:

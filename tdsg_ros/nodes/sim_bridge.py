@@ -106,25 +106,25 @@ class SimBridge(Node):
         self._command = self.zero
         self._command_t = -np.inf
 
-        self.pub_clock = self.create_publisher(Clock, T.CLOCK.name, qos.CLOCK)
-        self.pub_obs = self.create_publisher(Float64MultiArray, T.OBSERVATION.name, qos.OBSERVATION)
-        self.pub_odom = self.create_publisher(Odometry, T.ODOM.name, qos.ODOM)
+        self.pub_clock = self.create_publisher(Clock, T.CLOCK.node_name, qos.CLOCK)
+        self.pub_obs = self.create_publisher(Float64MultiArray, T.OBSERVATION.node_name, qos.OBSERVATION)
+        self.pub_odom = self.create_publisher(Odometry, T.ODOM.node_name, qos.ODOM)
         self.pub_joints = (
-            self.create_publisher(JointState, T.JOINT_STATES.name, qos.JOINT_STATES)
+            self.create_publisher(JointState, T.JOINT_STATES.node_name, qos.JOINT_STATES)
             if self.env.joint_state()[0]
             else None
         )
-        self.pub_episode = self.create_publisher(UInt32, T.EPISODE.name, qos.EPISODE)
-        self.pub_goal = self.create_publisher(Float64MultiArray, T.GOAL.name, qos.GOAL)
-        self.pub_success = self.create_publisher(Bool, T.SUCCESS.name, qos.SUCCESS)
+        self.pub_episode = self.create_publisher(UInt32, T.EPISODE.node_name, qos.EPISODE)
+        self.pub_goal = self.create_publisher(Float64MultiArray, T.GOAL.node_name, qos.GOAL)
+        self.pub_success = self.create_publisher(Bool, T.SUCCESS.node_name, qos.SUCCESS)
         self._state_pubs = {
             T.CLOCK.name: self.pub_clock,
             T.ODOM.name: self.pub_odom,
             T.JOINT_STATES.name: self.pub_joints,
         }
-        self.create_subscription(Float64MultiArray, T.COMMAND.name, self._on_command, qos.COMMAND)
-        self.create_subscription(PoseStamped, T.GOAL_POSE.name, self._on_goal_pose, qos.GOAL_POSE)
-        self.create_service(Trigger, T.reset_service(), self._on_reset)
+        self.create_subscription(Float64MultiArray, T.COMMAND.node_name, self._on_command, qos.COMMAND)
+        self.create_subscription(PoseStamped, T.GOAL_POSE.node_name, self._on_goal_pose, qos.GOAL_POSE)
+        self.create_service(Trigger, T.RESET_SERVICE, self._on_reset)
 
         if self.mode == "realtime":
             self._reset()

@@ -39,6 +39,10 @@ class BringupConfig:
     report_latency: bool = False  # planner/controller print latency percentiles on exit
     log_dir: str | None = None  # where each node's stdout/stderr goes (None: inherit the terminal)
     extra: dict[str, dict[str, Any]] = field(default_factory=dict)  # more -p params per node
+    namespace: str = "/"  # every node's namespace (`-r __ns:=`); /clock stays global
+
+    def __post_init__(self) -> None:
+        self.namespace = T.normalize_namespace(self.namespace)
 
 
 def _value(v: Any) -> str:
@@ -75,8 +79,12 @@ def node_params(cfg: BringupConfig) -> dict[str, dict[str, Any]]:
     return params
 
 
-def command_line(node: str, params: dict[str, Any], params_file: str | None = None) -> list[str]:
+def command_line(
+    node: str, params: dict[str, Any], params_file: str | None = None, namespace: str = "/"
+) -> list[str]:
     args = [sys.executable, "-m", f"tdsg_ros.nodes.{node}", "--ros-args"]
+    if namespace != "/":
+        args += ["-r", f"__ns:={namespace}"]
     if params_file:
         args += ["--params-file", params_file]
     for k, v in params.items():
@@ -108,7 +116,7 @@ def start(cfg: BringupConfig) -> list[NodeProcess]:
             path = Path(cfg.log_dir) / f"{name}.log"
             log = open(path, "w")  # noqa: SIM115 - closed in stop()
         proc = subprocess.Popen(
-            command_line(name, params[name], cfg.params_file),
+            command_line(name, params[name], cfg.params_file, cfg.namespace),
             env=env,
             stdout=log,
             stderr=subprocess.STDOUT if log else None,
@@ -152,7 +160,10 @@ def stop(nodes: Sequence[NodeProcess], timeout: float = 15.0) -> dict[str, int]:
 
 
 def graph_ready(node, record: bool) -> tuple[bool, str]:
-    """Is the lockstep loop wired? Returns (ready, what is still missing)."""
+    """Is the lockstep loop wired? Returns (ready, what is still missing).
+
+    Topic names are the nodes' relative ones, so they resolve in `node`'s namespace: a probe
+    created in the loop's namespace checks that loop only."""
     need = {
         ("sub", T.OBSERVATION.name): 3 if record else 2,  # planner, controller (+ recorder)
         ("pub", T.OBSERVATION.name): 1,
@@ -165,7 +176,8 @@ def graph_ready(node, record: bool) -> tuple[bool, str]:
     if record:
         need[("sub", T.EPISODE.name)] = 1
         need[("sub", T.SUCCESS.name)] = 0
-    for (kind, topic), n in need.items():
+    for (kind, row), n in need.items():
+        topic = T.resolve(T.BY_NAME[row].node_name, node.get_namespace())
         have = node.count_subscribers(topic) if kind == "sub" else node.count_publishers(topic)
         if have < n:
             return False, f"{topic}: {have} {'subscribers' if kind == 'sub' else 'publishers'} of {n}"
@@ -178,7 +190,7 @@ def wait_ready(
     """Spin `node` until the graph is wired and the reset service is up; raise naming what is missing."""
     from std_srvs.srv import Trigger
 
-    client = node.create_client(Trigger, T.reset_service())
+    client = node.create_client(Trigger, T.reset_service(node.get_namespace()))
     deadline = time.monotonic() + timeout
     missing = ""
     while time.monotonic() < deadline:
@@ -188,7 +200,8 @@ def wait_ready(
             break
         executor.spin_once(timeout_sec=0.1)
     else:
-        raise TimeoutError(f"the tdsg graph was not wired after {timeout}s: {missing or T.reset_service()}")
+        what = missing or T.reset_service(node.get_namespace())
+        raise TimeoutError(f"the tdsg graph was not wired after {timeout}s: {what}")
     # Discovery is seen here; give every endpoint pair a moment to match before the first message.
     end = time.monotonic() + settle
     while time.monotonic() < end:
@@ -200,17 +213,18 @@ def call_reset(node, executor, timeout: float = 30.0) -> str:
     """Call /sim_bridge/reset and return its message; raise if it fails."""
     from std_srvs.srv import Trigger
 
-    client = node.create_client(Trigger, T.reset_service())
+    service = T.reset_service(node.get_namespace())
+    client = node.create_client(Trigger, service)
     try:
         if not client.wait_for_service(timeout_sec=timeout):
-            raise TimeoutError(f"{T.reset_service()} is not available")
+            raise TimeoutError(f"{service} is not available")
         future = client.call_async(Trigger.Request())
         executor.spin_until_future_complete(future, timeout_sec=timeout)
         if not future.done():
-            raise TimeoutError(f"{T.reset_service()} did not answer within {timeout}s")
+            raise TimeoutError(f"{service} did not answer within {timeout}s")
         response = future.result()
         if not response.success:
-            raise RuntimeError(f"{T.reset_service()} failed: {response.message}")
+            raise RuntimeError(f"{service} failed: {response.message}")
         return response.message
     finally:
         node.destroy_client(client)
@@ -225,7 +239,7 @@ def up(cfg: BringupConfig, in_process: bool = False, until: Callable[[], bool] |
 
     nodes = start(cfg)
     rclpy.init()
-    probe = rclpy.create_node("tdsg_bringup")
+    probe = rclpy.create_node("tdsg_bringup", namespace=cfg.namespace)
     executor = SingleThreadedExecutor()
     executor.add_node(probe)
     rc = 0
@@ -278,22 +292,24 @@ def up_in_process(cfg: BringupConfig, until: Callable[[], bool] | None = None) -
         def overrides(name: str) -> list[Parameter]:
             return [Parameter(k, value=v) for k, v in params[name].items() if name != "recorder"]
 
-        built.append(SimBridge(parameter_overrides=overrides("sim_bridge")))
+        ns = cfg.namespace
+        built.append(SimBridge(parameter_overrides=overrides("sim_bridge"), namespace=ns))
         from tdsg_ros.nodes.common import load_policy
 
         policy = load_policy(cfg.run, "planner")  # one policy object serves both levels
-        built.append(Planner(policy=policy, parameter_overrides=overrides("planner")))
-        built.append(Controller(policy=policy, parameter_overrides=overrides("controller")))
+        built.append(Planner(policy=policy, parameter_overrides=overrides("planner"), namespace=ns))
+        built.append(Controller(policy=policy, parameter_overrides=overrides("controller"), namespace=ns))
         if cfg.record:
             from tdsg_ros.nodes.recorder import Recorder
 
             sim_time = Parameter("use_sim_time", value=bool(params["recorder"]["use_sim_time"]))
             built.append(
-                Recorder(output=cfg.record, topics=cfg.record_topics, parameter_overrides=[sim_time])
+                Recorder(output=cfg.record, topics=cfg.record_topics, parameter_overrides=[sim_time],
+                         namespace=ns)
             )
         for n in built:
             executor.add_node(n)
-        probe = rclpy.create_node("tdsg_bringup")
+        probe = rclpy.create_node("tdsg_bringup", namespace=ns)
         executor.add_node(probe)
         built.append(probe)
         wait_ready(probe, executor, bool(cfg.record), [])

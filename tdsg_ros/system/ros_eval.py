@@ -40,6 +40,7 @@ class RosEvalConfig:
     progress: bool = True  # tqdm bar over episodes
     report_latency: bool = False  # planner/controller write latency percentiles into their logs
     node_params: dict[str, dict[str, Any]] | None = None  # extra -p parameters per node (bench options)
+    namespace: str = "/"  # namespace of the evaluated graph (`-r __ns:=`), e.g. /robot1
 
 
 def evaluate(cfg: RosEvalConfig) -> dict[str, Any]:
@@ -78,21 +79,22 @@ def evaluate(cfg: RosEvalConfig) -> dict[str, Any]:
         report_latency=cfg.report_latency,
         # No RViz in an evaluation: the per-step subgoal marker would cost ~1 ms of planner time.
         extra={"planner": {"markers": False}, **(cfg.node_params or {})},
+        namespace=cfg.namespace,
     )
     nodes = bringup.start(bcfg)
     rclpy.init()
-    driver = rclpy.create_node("tdsg_ros_eval")
+    driver = rclpy.create_node("tdsg_ros_eval", namespace=bcfg.namespace)
     executor = SingleThreadedExecutor()
     executor.add_node(driver)
     flags: list[bool] = []
     commands = [0]
-    driver.create_subscription(Bool, T.SUCCESS.name, lambda m: flags.append(bool(m.data)), qos.SUCCESS)
+    driver.create_subscription(Bool, T.SUCCESS.node_name, lambda m: flags.append(bool(m.data)), qos.SUCCESS)
 
     def on_command(msg: Float64MultiArray) -> None:
         commands[0] += 1
 
-    driver.create_subscription(Float64MultiArray, T.COMMAND.name, on_command, qos.COMMAND)
-    params = AsyncParameterClient(driver, "sim_bridge")
+    driver.create_subscription(Float64MultiArray, T.COMMAND.node_name, on_command, qos.COMMAND)
+    params = AsyncParameterClient(driver, T.resolve(T.SIM_BRIDGE, bcfg.namespace))
     results = []
     t_loop, steps_total = 0.0, 0
     try:

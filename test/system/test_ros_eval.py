@@ -110,14 +110,19 @@ def _tdsg(*args: str) -> subprocess.Popen:
 def test_ros_up_runs_the_loop_records_and_stops_cleanly(tiny_run, tmp_path, in_process):
     from std_msgs.msg import Bool, Float64MultiArray
 
+    from tdsg_ros import topics as T
+
     bag = tmp_path / "up-bag"
-    args = ["ros", "up", "--run", str(tiny_run), "--record", str(bag), "--task", "2"]
+    # The processes variant runs under a namespace (`-r __ns:=/robot1` on every node); the bag then
+    # holds /robot1/tdsg/... and converts with the default map all the same.
+    ns = "/" if in_process else "/robot1"
+    args = ["ros", "up", "--run", str(tiny_run), "--record", str(bag), "--task", "2", "--namespace", ns]
     proc = _tdsg(*args, *(["--in-process"] if in_process else []))
     graph = Graph()
     try:
         probe = graph.add(Probe())
-        success = probe.listen("/tdsg/success", Bool, qos.SUCCESS)
-        commands = probe.listen("/tdsg/command", Float64MultiArray, qos.COMMAND)
+        success = probe.listen(T.SUCCESS.resolve(ns), Bool, qos.SUCCESS)
+        commands = probe.listen(T.COMMAND.resolve(ns), Float64MultiArray, qos.COMMAND)
         wait_for(lambda: len(success) >= 50 or proc.poll() is not None, 90, "50 lockstep steps")
         assert proc.poll() is None, proc.communicate()[0]
         assert any(np.abs(np.asarray(c.data)).max() > 0 for c in commands), "only zero commands"
@@ -133,5 +138,9 @@ def test_ros_up_runs_the_loop_records_and_stops_cleanly(tiny_run, tmp_path, in_p
 
     report = convert(bag, tmp_path / "up.npz")
     assert report.rows >= 50
+    from tdsg_ros.bag.read import resolve
+
+    recorded = {t["topic_metadata"]["name"] for t in resolve(bag).metadata["topics_with_message_count"]}
+    assert T.OBSERVATION.resolve(ns) in recorded and "/clock" in recorded
     if not in_process:
         assert "stopped controller, planner, sim_bridge, recorder" in out, out
