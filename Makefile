@@ -10,7 +10,9 @@ export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
 
 .PHONY: setup build test test-all lint demo demo-fast bench clean
 
-setup: $(STAMP) install/.built
+TF2 := $(VENV)/.tf2_msgs
+
+setup: $(STAMP) $(TF2) install/.built
 
 # Reinstall only when the requirements change: a no-op `make setup` takes well under a second.
 $(STAMP): requirements.txt setup.py setup.cfg
@@ -18,6 +20,11 @@ $(STAMP): requirements.txt setup.py setup.cfg
 	touch $(VENV)/COLCON_IGNORE
 	$(PY) -m pip install --quiet -r requirements.txt
 	$(PY) -m pip install --quiet --no-deps --no-build-isolation -e .
+	touch $@
+
+# tf2_msgs (/tf, /tf_static) is not among the ROS wheels: built from its .msg with the wheels' rosidl.
+$(TF2): $(STAMP) tools/tf2_msgs/build.py tools/tf2_msgs/TFMessage.msg
+	$(PY) tools/tf2_msgs/build.py
 	touch $@
 
 # colcon puts the node executables where `ros2 run tdsg_ros <exe>` looks: install/tdsg_ros/lib/tdsg_ros/.
