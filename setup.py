@@ -1,5 +1,6 @@
 """ament_python build for tdsg_ros: ships the `tdsg_ros` nodes and the ROS-free `tdsg_learning` library."""
 
+import os
 from glob import glob
 
 from setuptools import find_packages, setup
@@ -14,7 +15,8 @@ setup(
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
         (f"share/{PACKAGE}/launch", glob("launch/*")),
-        (f"share/{PACKAGE}/config", glob("config/*")),
+        (f"share/{PACKAGE}/config", [f for f in glob("config/*") if os.path.isfile(f)]),  # .yaml, .rviz
+        (f"share/{PACKAGE}/config/maps", glob("config/maps/*")),
     ],
     install_requires=["setuptools"],
     zip_safe=True,

@@ -11,11 +11,13 @@
     max_steps: 0              # steps per episode (0: 2000 on giant, 1000 elsewhere)
     rate_hz: 0.0              # realtime step rate (0: 1/dt, sim time = wall time)
     command_timeout: 0.2      # realtime: seconds before a missing command becomes zero
+    frame_prefix: ""          # prefix of the TF frames map/odom/base_link (robot1/ for several robots)
 /**/planner:
   ros__parameters:
     run: ""                   # run directory from `tdsg train` (required)
     env: ""                   # env for /goal_pose conversion (default: the run's env)
-    frame_id: map             # frame of the RViz markers
+    frame_prefix: ""          # as the sim bridge's
+    frame_id: ""              # frame of the RViz markers ("": <frame_prefix>map)
     markers: true             # publish /tdsg/markers
     marker_every: 1           # subgoal marker every N steps
 /**/controller:

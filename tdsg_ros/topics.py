@@ -148,9 +148,18 @@ EPISODE = Topic("/tdsg/episode", "std_msgs/msg/UInt32", "episode index, on every
                 durability=LATCHED, depth=1, collect=True, record=True)
 SUCCESS = Topic("/tdsg/success", "std_msgs/msg/Bool", "goal reached?, after every step (sim_bridge)",
                 record=True)
+# Latched like map_server's: RViz and late nodes get the maze whenever they join.
+MAP = Topic("/map", "nav_msgs/msg/OccupancyGrid", "the maze as an occupancy grid in map (sim_bridge)",
+            durability=LATCHED, depth=1, record=True)
+# tf2's QoS: /tf reliable volatile depth 100, /tf_static reliable transient local depth 1.
+TF = Topic("/tf", "tf2_msgs/msg/TFMessage", "odom -> base_link, every step (sim_bridge)",
+           depth=100, record=True, global_name=True)
+TF_STATIC = Topic("/tf_static", "tf2_msgs/msg/TFMessage", "map -> odom, once (sim_bridge)",
+                  durability=LATCHED, depth=1, record=True, global_name=True)
 
 TABLE: tuple[Topic, ...] = (
-    CLOCK, OBSERVATION, ODOM, JOINT_STATES, GOAL_POSE, GOAL, SUBGOAL, COMMAND, MARKERS, EPISODE, SUCCESS,
+    CLOCK, OBSERVATION, ODOM, JOINT_STATES, GOAL_POSE, GOAL, SUBGOAL, COMMAND, MARKERS, EPISODE, SUCCESS, MAP,
+    TF, TF_STATIC,
 )  # fmt: skip
 BY_NAME: dict[str, Topic] = {t.name: t for t in TABLE}
 
@@ -184,7 +193,7 @@ def label_of(name: str) -> str:
 
 
 __all__ = [
-    "BY_NAME", "CLOCK", "COMMAND", "EPISODE", "GOAL", "GOAL_POSE", "JOINT_STATES", "MARKERS",
-    "OBSERVATION", "ODOM", "RESET_SERVICE", "SUBGOAL", "SUCCESS", "TABLE", "Topic", "TopicSpec", "collected",
-    "label_of", "normalize_namespace", "recorded_by_default", "reset_service", "resolve",
+    "BY_NAME", "CLOCK", "COMMAND", "EPISODE", "GOAL", "GOAL_POSE", "JOINT_STATES", "MAP", "MARKERS", "TF",
+    "TF_STATIC", "OBSERVATION", "ODOM", "RESET_SERVICE", "SUBGOAL", "SUCCESS", "TABLE", "Topic", "TopicSpec",
+    "collected", "label_of", "normalize_namespace", "recorded_by_default", "reset_service", "resolve",
 ]  # fmt: skip

@@ -80,6 +80,9 @@ class MazeGeometry:
 
     maze_map: list[list[int]]  # rows of 0 (free) / 1 (wall); anything other than 1 counts as free
     scale: float = 1.0  # world metres per cell: 1 for PointMaze, 4 for AntMaze
+    # Map-frame (x, y) of the maze's lower-left corner, as a ROS map's `origin`; None: the maze is
+    # centred on the map frame's origin like the sim world (map -> odom is then the identity).
+    origin: tuple[float, float] | None = None
     _free: np.ndarray = field(init=False, repr=False)  # bool [rows, cols], True where free
     _bfs_cache: dict[Cell, np.ndarray] = field(init=False, repr=False, default_factory=dict)
 
@@ -101,6 +104,22 @@ class MazeGeometry:
     def free_mask(self) -> np.ndarray:
         """bool [rows, cols], True on free cells (a copy)."""
         return self._free.copy()
+
+    @property
+    def odom_in_map(self) -> tuple[float, float]:
+        """The map -> odom translation: where the sim world's origin (the maze centre) is in `map`."""
+        if self.origin is None:
+            return 0.0, 0.0
+        return (
+            float(self.origin[0] + self.cols * self.scale / 2),
+            float(self.origin[1] + self.rows * self.scale / 2),
+        )
+
+    @property
+    def map_origin(self) -> tuple[float, float]:
+        """Map-frame (x, y) of the lower-left corner (what an OccupancyGrid's `info.origin` holds)."""
+        ox, oy = self.odom_in_map
+        return ox - self.cols * self.scale / 2, oy - self.rows * self.scale / 2
 
     def _x_centre(self) -> float:
         return self.cols / 2 * self.scale

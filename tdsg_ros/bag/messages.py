@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import importlib
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -36,6 +37,29 @@ Content = dict[str, Any]
 
 # The contract of DESIGN §3 as bag specs, from the one table (tdsg_ros.topics).
 TOPICS: dict[str, TopicSpec] = {t.name: t.spec for t in T.TABLE}
+
+
+@dataclass(frozen=True)
+class Frames:
+    """The TF frame names of one robot: `map` -> `odom` -> `base_link`, with an optional prefix.
+
+    Two robots on one /tf need distinct frames (`robot1/odom`, ...), as with `frame_prefix`
+    in robot_state_publisher; the default is the plain REP 105 names.
+    """
+
+    prefix: str = ""  # e.g. "robot1/"
+
+    @property
+    def map(self) -> str:
+        return self.prefix + MAP_FRAME
+
+    @property
+    def odom(self) -> str:
+        return self.prefix + ODOM_FRAME
+
+    @property
+    def base(self) -> str:
+        return self.prefix + BASE_FRAME
 
 
 # -- builders --------------------------------------------------------------------------------------
@@ -76,13 +100,19 @@ def _xyz(v: np.ndarray) -> Content:
 
 
 def odometry(
-    t_ns: int, position: np.ndarray, quat_xyzw: np.ndarray, linear: np.ndarray, angular: np.ndarray
+    t_ns: int,
+    position: np.ndarray,
+    quat_xyzw: np.ndarray,
+    linear: np.ndarray,
+    angular: np.ndarray,
+    frames: Frames | None = None,
 ) -> Content:
     """nav_msgs/Odometry: pose in `odom`, twist in `base_link`, zero covariances."""
     q = quat_xyzw
+    f = frames or Frames()
     return {
-        "header": header(t_ns, ODOM_FRAME),
-        "child_frame_id": BASE_FRAME,
+        "header": header(t_ns, f.odom),
+        "child_frame_id": f.base,
         "pose": {
             "pose": {
                 "position": _xyz(position),
@@ -94,14 +124,58 @@ def odometry(
     }
 
 
-def joint_states(t_ns: int, names: list[str], positions: np.ndarray, velocities: np.ndarray) -> Content:
+def joint_states(
+    t_ns: int, names: list[str], positions: np.ndarray, velocities: np.ndarray, frame: str = BASE_FRAME
+) -> Content:
     """sensor_msgs/JointState (no efforts)."""
     return {
-        "header": header(t_ns, BASE_FRAME),
+        "header": header(t_ns, frame),
         "name": list(names),
         "position": np.asarray(positions, dtype=np.float64),
         "velocity": np.asarray(velocities, dtype=np.float64),
         "effort": np.zeros(0),
+    }
+
+
+def transform(t_ns: int, parent: str, child: str, xyz: np.ndarray, quat_xyzw: np.ndarray) -> Content:
+    """geometry_msgs/TransformStamped: `child`'s pose in `parent`."""
+    q = quat_xyzw
+    return {
+        "header": header(t_ns, parent),
+        "child_frame_id": child,
+        "transform": {
+            "translation": _xyz(xyz),
+            "rotation": {"x": float(q[0]), "y": float(q[1]), "z": float(q[2]), "w": float(q[3])},
+        },
+    }
+
+
+def tf_message(transforms: list[Content]) -> Content:
+    """tf2_msgs/TFMessage (/tf, /tf_static)."""
+    return {"transforms": list(transforms)}
+
+
+def occupancy_grid(maze: Any, t_ns: int, frame: str = MAP_FRAME) -> Content:
+    """nav_msgs/OccupancyGrid of a `MazeGeometry`: one grid cell per maze cell, 100 = wall, 0 = free.
+
+    Grid row 0 is the bottom row (smallest y, at `info.origin`), so grid row i is maze row
+    rows-1-i (maze row 0 is the top). The origin is the maze's lower-left corner in `map`.
+    """
+    free = np.asarray(maze.free_mask, dtype=bool)[::-1]
+    ox, oy = maze.map_origin
+    return {
+        "header": header(t_ns, frame),
+        "info": {
+            "map_load_time": stamp(t_ns),
+            "resolution": float(maze.scale),
+            "width": int(free.shape[1]),
+            "height": int(free.shape[0]),
+            "origin": {
+                "position": {"x": float(ox), "y": float(oy), "z": 0.0},
+                "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0},
+            },
+        },
+        "data": np.where(free, 0, 100).astype(np.int8).ravel(),
     }
 
 
@@ -126,21 +200,22 @@ def success(flag: bool) -> Content:
     return {"data": bool(flag)}
 
 
-def state_messages(env: Any, t_ns: int) -> list[tuple[str, Content]]:
+def state_messages(env: Any, t_ns: int, frames: Frames | None = None) -> list[tuple[str, Content]]:
     """Everything the sim bridge publishes about the body after each step, in publishing order.
 
-    `env` is a `tdsg_learning.envs.MazeEnv`. /joint_states only for legged bodies.
+    `env` is a `tdsg_learning.envs.MazeEnv`. /joint_states only for legged bodies. (/tf carries the
+    same pose as /odom; the bridge builds it itself, on its fast path.)
     """
     pos, quat = env.body_pose()
     lin, ang = env.body_twist()
     out = [
         (T.CLOCK.name, clock(t_ns)),
         (T.OBSERVATION.name, observation(env.observation)),
-        (T.ODOM.name, odometry(t_ns, pos, quat, lin, ang)),
+        (T.ODOM.name, odometry(t_ns, pos, quat, lin, ang, frames)),
     ]
     names, jpos, jvel = env.joint_state()
     if names:
-        out.append((T.JOINT_STATES.name, joint_states(t_ns, names, jpos, jvel)))
+        out.append((T.JOINT_STATES.name, joint_states(t_ns, names, jpos, jvel, (frames or Frames()).base)))
     return out
 
 
@@ -226,7 +301,8 @@ def to_rclpy(msgtype: str, content: Content) -> Any:
 
 
 __all__ = [
-    "TOPICS", "Content", "TopicSpec", "clock", "command", "encode_cdr", "encode_cdr_generic", "episode",
-    "goal_pose", "has_fast_encoder", "joint_states", "multi_array", "observation", "odometry", "rclpy_class",
-    "state_messages", "success", "to_rclpy", "to_rosbags",
+    "TOPICS", "Content", "Frames", "TopicSpec", "clock", "command", "encode_cdr", "encode_cdr_generic",
+    "episode", "goal_pose", "has_fast_encoder", "joint_states", "multi_array", "observation",
+    "occupancy_grid", "odometry", "rclpy_class", "state_messages", "success", "tf_message", "to_rclpy",
+    "to_rosbags", "transform",
 ]  # fmt: skip

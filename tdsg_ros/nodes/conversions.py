@@ -78,3 +78,20 @@ def pose_xy(pose_msg) -> Decoded:
     if not np.all(np.isfinite(xy)):
         return Decoded(None, f"goal pose position is not finite: ({p.x}, {p.y})")
     return Decoded(xy)
+
+
+def goal_xy_in_odom(pose_msg, frames, odom_in_map: tuple[float, float]) -> Decoded:
+    """The (x, y) of a goal PoseStamped in the sim's `odom` frame (where observations live).
+
+    A pose in `map` (or with an empty frame_id, as tools that know only one frame send it) is
+    shifted by the map -> odom translation; a pose already in `odom` is taken as is; any other
+    frame is rejected (there is no TF listener here to transform it)."""
+    dec = pose_xy(pose_msg)
+    if dec.value is None:
+        return dec
+    frame = pose_msg.header.frame_id.lstrip("/")
+    if frame in ("", frames.map):
+        return Decoded(dec.value - np.asarray(odom_in_map, dtype=np.float64))
+    if frame == frames.odom:
+        return dec
+    return Decoded(None, f"goal pose in frame {frame!r}: expected {frames.map!r} or {frames.odom!r}")

@@ -10,8 +10,9 @@ The planner answers every observation with exactly one subgoal message; when
 it has no subgoal (bad observation, no goal yet, policy failure) the message
 is empty, so the controller can pair answers with observations in lockstep.
 
-Markers: the run's anchors once (latched), and each `marker_every` steps the
-observation-space point that stands for the current subgoal.
+Markers (in `map`, the sim bridge's map -> odom shift applied): the run's anchors
+once (latched), and each `marker_every` steps the observation-space point that stands
+for the current subgoal. /goal_pose may be in `map` (RViz) or `odom`.
 """
 
 from __future__ import annotations
@@ -25,9 +26,10 @@ from std_msgs.msg import Float32MultiArray, Float64MultiArray
 from visualization_msgs.msg import Marker, MarkerArray
 
 from tdsg_ros import topics as T
+from tdsg_ros.bag import messages
 from tdsg_ros.nodes import qos
 from tdsg_ros.nodes.common import LatencyStats, StartupError, Timer, declare, load_policy, run_node
-from tdsg_ros.nodes.conversions import SUBGOAL_LABEL, from_array, pose_xy, to_float32_array
+from tdsg_ros.nodes.conversions import SUBGOAL_LABEL, from_array, goal_xy_in_odom, to_float32_array
 
 WARN_PERIOD_S = 2.0  # throttle of repeated warnings
 EMPTY = np.zeros(0, dtype=np.float32)
@@ -61,7 +63,12 @@ class Planner(Node):
             "maze env for /goal_pose conversion and checks (default: the env the run was trained on)",
             read_only=True,
         )
-        self.frame_id = declare(self, "frame_id", "map", "frame of the markers (the maze world frame)")
+        prefix = declare(
+            self, "frame_prefix", "", "prefix of the TF frames, as the sim bridge's (robot1/)", read_only=True
+        )
+        self.frames = messages.Frames(prefix)
+        self.frame_id = declare(self, "frame_id", "", "frame of the markers (default: <frame_prefix>map)")
+        self.frame_id = self.frame_id or self.frames.map
         self.markers = bool(declare(self, "markers", True, "publish RViz markers on /tdsg/markers"))
         self.marker_every = int(declare(self, "marker_every", 1, "publish the subgoal marker every N steps"))
         self.report_latency = bool(
@@ -69,6 +76,8 @@ class Planner(Node):
         )
         self.policy = policy if policy is not None else load_policy(run, "planner")
         self.env = self._make_env(env_name or self.policy.env_name)
+        # Markers are in `map`; observations (anchors, subgoals) in the sim's `odom`: map -> odom shift.
+        self._offset = self.env.maze.odom_in_map
         self.obs_dim = int(self.policy.obs_dim)
         self.cond_dim = int(self.policy.cond_dim)
         self.goal: np.ndarray | None = None
@@ -119,17 +128,18 @@ class Planner(Node):
         if anchors is None or len(anchors) == 0:
             return
         m = _marker("anchors", Marker.SPHERE_LIST, self.frame_id, 0.15, (0.2, 0.6, 1.0, 0.8))
-        m.points = [Point(x=float(a[0]), y=float(a[1]), z=0.0) for a in np.asarray(anchors)]
+        ox, oy = self._offset
+        m.points = [Point(x=float(a[0]) + ox, y=float(a[1]) + oy, z=0.0) for a in np.asarray(anchors)]
         m.header.stamp = self.get_clock().now().to_msg()
         self.anchor_pub.publish(MarkerArray(markers=[m]))
 
     # -- goals -----------------------------------------------------------------------------------
     def _on_goal_pose(self, msg: PoseStamped) -> None:
-        dec = pose_xy(msg)
+        maze = self.env.maze
+        dec = goal_xy_in_odom(msg, self.frames, maze.odom_in_map)
         if dec.value is None:
             self.get_logger().warn(f"/goal_pose rejected: {dec.error}", throttle_duration_sec=WARN_PERIOD_S)
             return
-        maze = self.env.maze
         cell = maze.xy_to_cell(*dec.value)
         if not maze.is_free(cell):
             self.get_logger().warn(
@@ -196,7 +206,8 @@ class Planner(Node):
         if point is None:
             return
         m = self._subgoal_marker
-        m.pose.position.x, m.pose.position.y = float(point[0]), float(point[1])
+        ox, oy = self._offset
+        m.pose.position.x, m.pose.position.y = float(point[0]) + ox, float(point[1]) + oy
         m.header.stamp = self.get_clock().now().to_msg()
         self.subgoal_marker_pub.publish(MarkerArray(markers=[m]))
 

@@ -33,6 +33,9 @@ COMMAND = profile(T.COMMAND)
 MARKERS = profile(T.MARKERS)
 EPISODE = profile(T.EPISODE)
 SUCCESS = profile(T.SUCCESS)
+MAP = profile(T.MAP)
+TF = profile(T.TF)
+TF_STATIC = profile(T.TF_STATIC)
 # The planner has two latched writers on /tdsg/markers (anchors once, the subgoal each step), each
 # keeping its last message: a subscriber needs depth >= 2 to receive both histories when it joins.
 MARKERS_SUBSCRIBER = QoSProfile(

@@ -2,8 +2,12 @@
 
 Publishes /clock (sim time), /tdsg/observation, /odom, /joint_states (legged
 bodies), /tdsg/episode (latched, on every reset), /tdsg/goal (latched full goal
-observation, on every reset and goal change) and /tdsg/success (after every
-step); consumes /tdsg/command and /goal_pose; serves /sim_bridge/reset.
+observation, on every reset and goal change), /tdsg/success (after every
+step), and for RViz /map (latched occupancy grid of the maze), /tf_static
+(map -> odom) and /tf (odom -> base_link after every step); consumes
+/tdsg/command and /goal_pose (in `map` or `odom`); serves ~/reset. Names are
+relative (`__ns:=` moves them) except /clock, /tf, /tf_static; `frame_prefix`
+prefixes the frames for several robots on one /tf.
 
 Modes (`mode` parameter):
 - `lockstep`: one physics step per received command, then the next state is
@@ -30,7 +34,7 @@ import time
 
 import numpy as np
 from geometry_msgs.msg import PoseStamped
-from nav_msgs.msg import Odometry
+from nav_msgs.msg import OccupancyGrid, Odometry
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -43,7 +47,13 @@ from tdsg_ros import topics as T
 from tdsg_ros.bag import messages
 from tdsg_ros.nodes import qos
 from tdsg_ros.nodes.common import StartupError, declare, run_node
-from tdsg_ros.nodes.conversions import GOAL_LABEL, OBSERVATION_LABEL, from_array, pose_xy, to_float64_array
+from tdsg_ros.nodes.conversions import (
+    GOAL_LABEL,
+    OBSERVATION_LABEL,
+    from_array,
+    goal_xy_in_odom,
+    to_float64_array,
+)
 
 WARN_PERIOD_S = 2.0  # throttle of repeated warnings
 MODES = ("lockstep", "realtime")
@@ -82,6 +92,10 @@ class SimBridge(Node):
                 "realtime: seconds after which the last command is replaced by zero",
             )
         )
+        prefix = declare(
+            self, "frame_prefix", "", "prefix of the TF frames map, odom, base_link (robot1/)", read_only=True
+        )
+        self.frames = messages.Frames(prefix)
         if self.mode not in MODES:
             raise StartupError(f"sim_bridge: parameter 'mode' = {self.mode!r}: expected one of {MODES}")
         if not env_name:
@@ -122,10 +136,13 @@ class SimBridge(Node):
             T.ODOM.name: self.pub_odom,
             T.JOINT_STATES.name: self.pub_joints,
         }
+        self.pub_map = self.create_publisher(OccupancyGrid, T.MAP.node_name, qos.MAP)
+        self.pub_tf, self.pub_tf_static, self._tf = self._tf_publishers()
         self.create_subscription(Float64MultiArray, T.COMMAND.node_name, self._on_command, qos.COMMAND)
         self.create_subscription(PoseStamped, T.GOAL_POSE.node_name, self._on_goal_pose, qos.GOAL_POSE)
         self.create_service(Trigger, T.RESET_SERVICE, self._on_reset)
 
+        self._publish_map()
         if self.mode == "realtime":
             self._reset()
             period = 1.0 / rate_hz if rate_hz > 0 else self.env.dt
@@ -133,6 +150,51 @@ class SimBridge(Node):
             self.get_logger().info(f"sim_bridge: {env_name} realtime at {1 / period:.1f} Hz")
         else:
             self.get_logger().info(f"sim_bridge: {env_name} lockstep; waiting for /sim_bridge/reset")
+
+    # -- map and TF ------------------------------------------------------------------------------
+    def _tf_publishers(self):
+        """(/tf, /tf_static publishers, the reused odom -> base_link TFMessage); Nones without tf2_msgs."""
+        try:
+            from tf2_msgs.msg import TFMessage
+        except ImportError:
+            self.get_logger().warn(
+                "tf2_msgs is not installed (run `make setup`, which builds it with tools/tf2_msgs/build.py): "
+                "no /tf and /tf_static"
+            )
+            return None, None, None
+        identity = np.array([0.0, 0.0, 0.0, 1.0])
+        body = messages.transform(0, self.frames.odom, self.frames.base, np.zeros(3), identity)
+        tf = messages.to_rclpy(T.TF.msgtype, messages.tf_message([body]))
+        return (
+            self.create_publisher(TFMessage, T.TF.node_name, qos.TF),
+            self.create_publisher(TFMessage, T.TF_STATIC.node_name, qos.TF_STATIC),
+            tf,
+        )
+
+    def _publish_map(self) -> None:
+        """The latched /map and /tf_static (map -> odom), once: neither changes while the node runs."""
+        t_ns = self._now_ns()
+        maze = self.env.maze
+        grid = messages.occupancy_grid(maze, t_ns, self.frames.map)
+        self.pub_map.publish(messages.to_rclpy(T.MAP.msgtype, grid))
+        if self.pub_tf_static is not None:
+            x, y = maze.odom_in_map
+            static = messages.transform(
+                t_ns, self.frames.map, self.frames.odom, np.array([x, y, 0.0]), np.array([0, 0, 0, 1.0])
+            )
+            self.pub_tf_static.publish(messages.to_rclpy(T.TF_STATIC.msgtype, messages.tf_message([static])))
+
+    def _publish_tf(self, t_ns: int) -> None:
+        """odom -> base_link: the body pose of /odom, in one reused message (this runs every step)."""
+        if self.pub_tf is None:
+            return
+        tr = self._tf.transforms[0]
+        tr.header.stamp.sec, tr.header.stamp.nanosec = divmod(t_ns, 1_000_000_000)
+        pos, quat = self.env.body_pose()
+        t, r = tr.transform.translation, tr.transform.rotation
+        t.x, t.y, t.z = float(pos[0]), float(pos[1]), float(pos[2])
+        r.x, r.y, r.z, r.w = float(quat[0]), float(quat[1]), float(quat[2]), float(quat[3])
+        self.pub_tf.publish(self._tf)
 
     # -- parameters ------------------------------------------------------------------------------
     def _check_parameters(self, params: list[Parameter]) -> SetParametersResult:
@@ -186,7 +248,7 @@ class SimBridge(Node):
         self.pub_goal.publish(to_float64_array(self.env.goal_observation(), GOAL_LABEL))
 
     def _on_goal_pose(self, msg: PoseStamped) -> None:
-        dec = pose_xy(msg)
+        dec = goal_xy_in_odom(msg, self.frames, self.env.maze.odom_in_map)
         if dec.value is None:
             self.get_logger().warn(f"/goal_pose rejected: {dec.error}", throttle_duration_sec=WARN_PERIOD_S)
             return
@@ -262,7 +324,7 @@ class SimBridge(Node):
         """
         env = self.env
         t_ns = self._now_ns()
-        msgs = dict(messages.state_messages(env, t_ns))
+        msgs = dict(messages.state_messages(env, t_ns, self.frames))
         if clock:
             self.pub_clock.publish(messages.to_rclpy(T.CLOCK.msgtype, msgs[T.CLOCK.name]))
         self.pub_obs.publish(to_float64_array(env.observation, OBSERVATION_LABEL))
@@ -272,6 +334,7 @@ class SimBridge(Node):
             pub = self._state_pubs.get(topic)
             if pub is not None:
                 pub.publish(messages.to_rclpy(messages.TOPICS[topic].msgtype, content))
+        self._publish_tf(t_ns)
 
 
 def main(args: list[str] | None = None) -> int:

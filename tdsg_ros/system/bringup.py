@@ -66,6 +66,11 @@ def node_params(cfg: BringupConfig) -> dict[str, dict[str, Any]]:
         "planner": {"run": cfg.run, "report_latency": cfg.report_latency},
         "controller": {"run": cfg.run, "sync": cfg.mode == "lockstep", "report_latency": cfg.report_latency},
     }
+    if cfg.namespace != "/":
+        # Two robots share /tf: their frames are told apart by the namespace (robot1/odom, ...).
+        prefix = cfg.namespace.strip("/") + "/"
+        params["sim_bridge"]["frame_prefix"] = prefix
+        params["planner"]["frame_prefix"] = prefix
     if cfg.record:
         # Receive-time stamps (system time): in a lockstep loop receive order is causal order
         # (observation k, its command k, observation k+1), which the converter pairs on. Sim-time

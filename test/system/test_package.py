@@ -53,7 +53,7 @@ def test_package_xml_is_ament_python_format3():
     assert "@" in email and "." in email.split("@")[1], email
     deps = {e.text for e in root.findall("exec_depend")}
     assert {"rclpy", "std_msgs", "geometry_msgs", "sensor_msgs", "nav_msgs", "visualization_msgs",
-            "rosgraph_msgs", "std_srvs"} <= deps
+            "rosgraph_msgs", "std_srvs", "tf2_msgs"} <= deps
 
 
 def _resolve_like_ros2_run(install: Path, executable: str) -> Path:
@@ -82,6 +82,23 @@ def test_executables_resolve_like_ros2_run(colcon_install):
     assert (share / "package.xml").is_file()
     assert any((share / "launch").glob("*.launch.py")), "launch file not installed"
     assert any((share / "config").glob("*.yaml")), "params YAML not installed"
+    # The RViz layout: fixed frame map and the topics of the table, with the table's durability.
+    import yaml
+
+    from tdsg_ros import topics as T
+
+    rviz = yaml.safe_load((share / "config" / "tdsg.rviz").read_text())
+    manager = rviz["Visualization Manager"]
+    assert manager["Global Options"]["Fixed Frame"] == "map"
+    shown = {d["Topic"]["Value"]: d["Topic"] for d in manager["Displays"] if "Topic" in d}
+    assert {T.MAP.name, T.MARKERS.name, T.ODOM.name, T.GOAL_POSE.name} <= set(shown)
+    for name, topic in shown.items():
+        latched = T.BY_NAME[name].latched
+        assert topic["Durability Policy"] == ("Transient Local" if latched else "Volatile"), name
+    classes = {d["Class"] for d in manager["Displays"]}
+    assert {"rviz_default_plugins/TF", "rviz_default_plugins/Map"} <= classes
+    goal_tool = next(t for t in manager["Tools"] if t["Class"] == "rviz_default_plugins/SetGoal")
+    assert goal_tool["Topic"]["Value"] == T.GOAL_POSE.name
 
 
 @pytest.mark.ros
