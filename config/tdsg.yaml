@@ -4,7 +4,8 @@
 # the file applies under any namespace (`-r __ns:=/robot1`).
 /**/sim_bridge:
   ros__parameters:
-    env: pointmaze-medium     # maze env to simulate
+    env: pointmaze-medium     # maze env to simulate (with `map`: the family, pointmaze or antmaze)
+    map: ""                   # a ROS map (config/maps/office.yaml) or text grid as the maze
     mode: lockstep            # lockstep: one step per command; realtime: fixed-rate timer
     seed: 0                   # reset seed of the next episode (advanced by one per reset)
     task_id: 0                # 0: random start and goal; 1..5: the env's evaluation task

@@ -16,18 +16,19 @@ from launch import LaunchDescription
 
 def generate_launch_description() -> LaunchDescription:
     params = [FindPackageShare("tdsg_ros"), "/config/tdsg.yaml"]
-    run, env, mode, record, ns = (
-        LaunchConfiguration(n) for n in ("run", "env", "mode", "record", "namespace")
+    run, env, mode, record, ns, map_file = (
+        LaunchConfiguration(n) for n in ("run", "env", "mode", "record", "namespace", "map")
     )
     lockstep = PythonExpression(["'", mode, "' == 'lockstep'"])
     return LaunchDescription([
         DeclareLaunchArgument("run", description="run directory from `tdsg train`"),
         DeclareLaunchArgument("env", default_value="pointmaze-medium", description="maze env"),
+        DeclareLaunchArgument("map", default_value="", description="ROS map YAML / text grid (env: family)"),
         DeclareLaunchArgument("mode", default_value="realtime", description="lockstep or realtime"),
         DeclareLaunchArgument("record", default_value="", description="bag directory (empty: none)"),
         DeclareLaunchArgument("namespace", default_value="", description="namespace of every node (robot1)"),
         Node(package="tdsg_ros", executable="sim_bridge", name="sim_bridge", namespace=ns,
-             parameters=[params, {"env": env, "mode": mode}]),
+             parameters=[params, {"env": env, "mode": mode, "map": map_file}]),
         Node(package="tdsg_ros", executable="planner", name="planner", namespace=ns,
              parameters=[params, {"run": run}]),
         Node(package="tdsg_ros", executable="controller", name="controller", namespace=ns,

@@ -31,8 +31,8 @@ from typing import Any
 
 import numpy as np
 
-from tdsg_learning.envs.maze import Cell, MazeGeometry, geometry
-from tdsg_learning.envs.registry import parse_name
+from tdsg_learning.envs.maze import Cell, MazeGeometry
+from tdsg_learning.envs.registry import maze_geometry, parse_name
 from tdsg_learning.envs.tasks import max_steps
 
 _ANT_JOINTS = ("hip_1", "ankle_1", "hip_2", "ankle_2", "hip_3", "ankle_3", "hip_4", "ankle_4")
@@ -80,11 +80,11 @@ class MazeEnv:
     """One named maze environment (see the module docstring for observation layouts)."""
 
     def __init__(self, name: str, seed: int | None = None, render_mode: str | None = None) -> None:
-        body, maze_name = parse_name(name)
+        body, _ = parse_name(name)
         _Env = simulator_class(body)
         self.name = name
         self.body = body  # "point" or "ant"
-        self.maze: MazeGeometry = geometry(maze_name, scale=1.0 if body == "point" else 4.0)
+        self.maze: MazeGeometry = maze_geometry(name)  # a named maze or a map file's (envs.maps)
         self._env = _Env(
             maze_map=[list(r) for r in self.maze.maze_map],
             render_mode=render_mode,

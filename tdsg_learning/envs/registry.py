@@ -1,6 +1,13 @@
-"""The environment names this project knows, and how a name splits into body and maze."""
+"""The environment names this project knows, and how a name splits into body and maze.
+
+Two kinds of names: the named mazes (`pointmaze-medium`, ...: `ENV_NAMES`) and a maze from a
+ROS map file, `pointmaze@PATH` / `antmaze@PATH` (`tdsg_learning.envs.maps`; `with_map` builds
+one from `--env` + `--map`).
+"""
 
 from __future__ import annotations
+
+from pathlib import Path
 
 ENV_NAMES: tuple[str, ...] = (
     "pointmaze-umaze",
@@ -10,11 +17,85 @@ ENV_NAMES: tuple[str, ...] = (
     "antmaze-medium",
     "antmaze-large",
 )
+FAMILIES = ("pointmaze", "antmaze")
+SCALES = {"point": 1.0, "ant": 4.0}  # metres per maze cell in the simulator
+MAP_HELP = "a ROS map (map_server .yaml + PGM/PNG, or a text grid) as the maze; --env then names the family"
+
+
+def is_map_env(name: str) -> bool:
+    """Is `name` a maze from a map file (`pointmaze@PATH`)?"""
+    return "@" in name
 
 
 def parse_name(name: str) -> tuple[str, str]:
-    """'pointmaze-medium' -> ('point', 'medium'); clear error on unknown names."""
+    """'pointmaze-medium' -> ('point', 'medium'); 'pointmaze@maps/a.yaml' -> ('point', 'maps/a.yaml')."""
+    if is_map_env(name):
+        family, _, path = name.partition("@")
+        if family not in FAMILIES or not path:
+            raise ValueError(
+                f"unknown environment {name!r}: a map env is {' or '.join(f + '@MAP' for f in FAMILIES)}"
+            )
+        return family.removesuffix("maze"), path
     if name not in ENV_NAMES:
-        raise ValueError(f"unknown environment {name!r}; expected one of {', '.join(ENV_NAMES)}")
+        raise ValueError(
+            f"unknown environment {name!r}; expected one of {', '.join(ENV_NAMES)} or pointmaze@MAP.yaml"
+        )
     body, maze = name.split("-", 1)
     return body.removesuffix("maze"), maze
+
+
+def with_map(env: str, map_path: str | None) -> str:
+    """`--env` + `--map` as one env name: ('pointmaze', 'maps/a.yaml') -> 'pointmaze@/abs/maps/a.yaml'.
+
+    Without a map the name is returned as is (a map env's path made absolute). `env` may be the
+    family (`pointmaze`) or any env of it (`pointmaze-medium`: its maze is replaced)."""
+    if not map_path:
+        return canonical(env) if is_map_env(env) else env
+    family = env.split("@", 1)[0].split("-", 1)[0]
+    if family not in FAMILIES:
+        raise ValueError(f"--map needs a maze family as --env ({' or '.join(FAMILIES)}), got {env!r}")
+    return f"{family}@{Path(map_path).expanduser().resolve()}"
+
+
+def canonical(name: str) -> str:
+    """The recorded form of a name: map paths absolute, named mazes unchanged."""
+    if not is_map_env(name):
+        return name
+    family, _, path = name.partition("@")
+    return f"{family}@{Path(path).expanduser().resolve()}"
+
+
+def hparams_name(name: str) -> str:
+    """The name the per-env hyperparameter tables know (`pointmaze-map` for a map env's family)."""
+    if not is_map_env(name):
+        return name
+    return name.split("@", 1)[0] + "-map"
+
+
+def maze_geometry(name: str):
+    """The `MazeGeometry` of any env name, at its body's simulator scale."""
+    from tdsg_learning.envs.maze import geometry
+
+    body, maze = parse_name(name)
+    if is_map_env(name):
+        from tdsg_learning.envs import maps
+
+        return maps.load(maze).geometry(SCALES[body])
+    return geometry(maze, scale=SCALES[body])
+
+
+def same_env(a: str, b: str) -> bool:
+    """Is `a` the env `b` names? Equal names, or map envs (either) with the same body and layout."""
+    if a == b:
+        return True
+    if not (is_map_env(a) or is_map_env(b)):
+        return False
+    return parse_name(a)[0] == parse_name(b)[0] and same_maze(a, b)
+
+
+def same_maze(a: str, b: str) -> bool:
+    """Do two env names simulate the same layout? (Named mazes by name; maps by their layout hash.)"""
+    if not (is_map_env(a) or is_map_env(b)):
+        return parse_name(a)[1] == parse_name(b)[1]
+    ga, gb = maze_geometry(a), maze_geometry(b)
+    return ga.maze_map == gb.maze_map

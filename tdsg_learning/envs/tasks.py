@@ -3,6 +3,10 @@
 Cells are (row, col) map indices, identical in OGBench and gymnasium-robotics
 (see `tdsg_learning.envs.maze`). AntMaze uses the tasks of the maze of the same
 name. OGBench has no U maze; its 5 tasks here are this project's own choice.
+
+A maze from a map file (`pointmaze@PATH`) gets 5 far-apart tasks derived from its layout
+alone (`derived_suite`, deterministic), a step limit from its BFS diameter, and random pairs
+at least min(6, diameter // 2) cells apart.
 """
 
 from __future__ import annotations
@@ -11,8 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tdsg_learning.envs.maze import Cell, geometry
-from tdsg_learning.envs.registry import parse_name
+from tdsg_learning.envs.maze import Cell, MazeGeometry
+from tdsg_learning.envs.registry import is_map_env, maze_geometry, parse_name
 
 SUCCESS_RADIUS = 0.45  # gymnasium-robotics' success distance (world units)
 
@@ -37,19 +41,62 @@ def _maze_of(env_name: str) -> str:
     return parse_name(env_name)[1]
 
 
+def derived_suite(maze: MazeGeometry) -> list[Task]:
+    """5 far-apart tasks of a layout, deterministically: landmarks by farthest-point sampling over BFS
+    distance (from one end of the maze's diameter), each task from a landmark to the free cell
+    farthest from it (ties: row-major order), no (start, goal) pair twice."""
+    cells = maze.free_cells()
+    dist = {c: maze.bfs_distances(c) for c in cells}
+
+    def farthest(ds: list) -> Cell:
+        return max(cells, key=lambda c: (min(int(d[c]) for d in ds), -cells.index(c)))
+
+    landmarks = [farthest([dist[cells[0]]])]  # one end of a diameter
+    while len(landmarks) < min(len(cells), 10):
+        nxt = farthest([dist[c] for c in landmarks])
+        if nxt in landmarks:
+            break
+        landmarks.append(nxt)
+    out: list[Task] = []
+    seen: set[tuple[Cell, Cell]] = set()
+    for start in landmarks:
+        ranked = sorted(cells, key=lambda c, s=start: (-int(dist[s][c]), cells.index(c)))
+        for goal in ranked:
+            if goal != start and (start, goal) not in seen:
+                seen.add((start, goal))
+                out.append(Task(len(out) + 1, start, goal))
+                break
+        if len(out) == 5:
+            break
+    return out
+
+
+def diameter(maze: MazeGeometry) -> int:
+    """The longest shortest path between two free cells, in cell steps."""
+    cells = maze.free_cells()
+    a = max(cells, key=lambda c: int(maze.bfs_distances(cells[0])[c]))
+    return int(maze.bfs_distances(a).max())
+
+
 def suite(env_name: str) -> list[Task]:
-    """OGBench's 5 tasks for the maze of `env_name` (ids 1..5)."""
+    """The 5 tasks for the maze of `env_name` (ids 1..5): OGBench's, or a map's `derived_suite`."""
+    if is_map_env(env_name):
+        return derived_suite(maze_geometry(env_name))
     return [Task(i + 1, s, g) for i, (s, g) in enumerate(_SUITES[_maze_of(env_name)])]
 
 
 def max_steps(env_name: str) -> int:
-    """Evaluation step limit: 2000 on giant, 1000 elsewhere."""
+    """Evaluation step limit: 2000 on giant, 1000 elsewhere; a map: 1000 per 30 cells of diameter."""
+    if is_map_env(env_name):
+        return 1000 * max(1, -(-diameter(maze_geometry(env_name)) // 30))
     return 2000 if _maze_of(env_name) == "giant" else 1000
 
 
 def random_pairs(env_name: str, n: int = 50, seed: int = 0, min_bfs: int = 6) -> list[Task]:
     """`n` random (start, goal) free-cell pairs at least `min_bfs` cell steps apart (ids 1..n)."""
-    maze = geometry(_maze_of(env_name))
+    maze = maze_geometry(env_name)
+    if is_map_env(env_name):
+        min_bfs = max(1, min(min_bfs, diameter(maze) // 2))
     cells = maze.free_cells()
     rng = np.random.default_rng(seed)
     far = [(s, g) for g in cells for s in cells if maze.bfs_distances(g)[s] >= min_bfs]

@@ -133,6 +133,9 @@ def collect(
     out = Path(out)
     if out.exists():
         raise FileExistsError(f"bag output {out} exists already; choose a new path or delete it")
+    from tdsg_learning.envs import map_runs, registry
+
+    cfg.env = registry.canonical(cfg.env)  # a map's path absolute, as datasets and runs record it
     env = envs.make(cfg.env, seed=cfg.seed)
     cell_seq, noise_seq = np.random.SeedSequence(cfg.seed).spawn(2)
     cell_rng = np.random.default_rng(cell_seq)
@@ -151,6 +154,9 @@ def collect(
         "dt": env.dt,
         "collector": asdict(cfg),
     }
+    if registry.is_map_env(cfg.env):  # which map file (and layout) the bag was recorded in
+        sidecar["map"] = map_runs.describe(cfg.env)
+        custom["tdsg.map_layout_sha256"] = sidecar["map"]["layout_sha256"]
     assert cfg.steps is not None and cfg.episode_steps is not None
     lengths = [cfg.episode_steps] * (cfg.steps // cfg.episode_steps)
     if cfg.steps % cfg.episode_steps:

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from tdsg_learning.envs.registry import MAP_HELP
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
@@ -18,6 +20,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         ),
     )
     p.add_argument("--env", default="pointmaze-medium", help="environment (default: pointmaze-medium)")
+    p.add_argument("--map", default=None, help=MAP_HELP)
     p.add_argument("--kind", choices=["navigate", "stitch"], default="navigate", help="dataset recipe")
     p.add_argument("--steps", type=int, default=None, help="total steps (default: the recipe's full size)")
     p.add_argument("--episode-steps", type=int, default=None, help="steps per trajectory (1001 / 201)")
@@ -29,10 +32,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from tdsg_learning.envs import registry
     from tdsg_ros.bag.collect import CollectConfig, collect
 
+    try:
+        env = registry.with_map(args.env, args.map)
+    except ValueError as exc:
+        print(f"tdsg collect: error: {exc}", file=sys.stderr)
+        return 2
     cfg = CollectConfig(
-        env=args.env,
+        env=env,
         kind=args.kind,
         steps=args.steps,
         episode_steps=args.episode_steps,

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from tdsg_learning.envs.registry import MAP_HELP
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
@@ -24,6 +26,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--out", default=None, help="output directory (default: runs/demo, or runs/demo-fast)")
     p.add_argument("--seed", type=int, default=0, help="seed of collection, training and evaluation (0)")
+    p.add_argument("--env", default="pointmaze-medium", help="maze env (default); with --map: the family")
+    p.add_argument("--map", default=None, help=MAP_HELP)
     p.set_defaults(func=_main)
 
 
@@ -41,12 +45,20 @@ def _main(args: argparse.Namespace) -> int:
     out = Path(args.out or ("runs/demo-fast" if args.fast else "runs/demo"))
     out.mkdir(parents=True, exist_ok=True)
     start = time.monotonic()
+    from tdsg_learning.envs import registry
+
     try:
-        stages = demo.run_stages(demo.pipeline(out, demo.SIZES[size_name], args.seed), out)
+        env = registry.with_map(args.env, args.map)
+        plan = demo.pipeline(out, demo.SIZES[size_name], args.seed, env)
+    except ValueError as exc:
+        print(f"tdsg demo: error: {exc}", file=sys.stderr)
+        return 2
+    try:
+        stages = demo.run_stages(plan, out)
     except demo.StageError as exc:
         print(f"tdsg demo: {exc}; finished stages are kept, a re-run resumes after them", file=sys.stderr)
         return 1
-    path = report.build(out, stages, size_name, demo.ENV)
+    path = report.build(out, stages, size_name, env)
     print(
         f"[demo] finished in {time.monotonic() - start:.1f} s; "
         f"report: {path} (and {path.with_suffix('.html')})"

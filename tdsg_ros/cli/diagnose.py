@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from tdsg_learning.envs.registry import MAP_HELP
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
@@ -19,6 +21,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("runs", nargs="+", metavar="RUN", help="run directories (`tdsg train` or bench snapshots)")
     p.add_argument("--env", default=None, help="env name (default: the run's env)")
+    p.add_argument("--map", default=None, help=MAP_HELP)
     p.add_argument("--tasks", choices=("suite", "random"), default="random", help="task set (random)")
     p.add_argument("--episodes", type=int, default=50, help="suite: episodes per task; random: pairs (50)")
     p.add_argument("--k", type=int, default=2, help="waypoint distance in BFS cells ahead (2)")
@@ -55,11 +58,18 @@ def _main(args: argparse.Namespace) -> int:
         if not (run / "config.json").exists():
             print(f"tdsg diagnose: {run}/config.json not found (not a run directory)", file=sys.stderr)
             return 2
-        env_name = args.env or json.loads((run / "config.json").read_text()).get("env")
-        if not env_name:
+        from tdsg_learning.envs import map_runs, registry
+
+        trained = json.loads((run / "config.json").read_text()).get("env")
+        if not (args.env or args.map or trained):
             print(f"tdsg diagnose: {run}/config.json names no env; pass --env", file=sys.stderr)
             return 2
         try:
+            given = args.env or args.map
+            env_name = registry.with_map(args.env or trained, args.map) if given else trained
+            if trained:
+                env_name = map_runs.env_for_run(run, env_name) if env_name == trained else env_name
+                map_runs.check_run_env(run, trained, env_name)
             report = diagnose.diagnose(
                 run,
                 env_name,

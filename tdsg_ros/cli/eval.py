@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from tdsg_learning.envs.registry import MAP_HELP
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
@@ -19,6 +21,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("run", help="run directory (runs/NAME) written by `tdsg train`")
     p.add_argument("--env", default=None, help="env name, e.g. pointmaze-large (default: the run's env)")
+    p.add_argument("--map", default=None, help=MAP_HELP)
     p.add_argument("--episodes", type=int, default=50, help="suite: episodes per task; random: pairs (50)")
     p.add_argument("--workers", type=int, default=2, help="worker processes for the episodes (2)")
     p.add_argument("--tasks", choices=("suite", "random"), default="suite", help="task set (suite)")
@@ -58,11 +61,18 @@ def _main(args: argparse.Namespace) -> int:
         return 2
     else:
         factory = functools.partial(evaluate.load_policy, str(run), args.device)
-    env_name = args.env or json.loads((run / "config.json").read_text()).get("env")
-    if not env_name:
-        print(f"tdsg eval: {run}/config.json names no env; pass --env", file=sys.stderr)
-        return 2
+    from tdsg_learning.envs import map_runs, registry
+
+    trained = None if args.oracle else json.loads((run / "config.json").read_text()).get("env")
     try:
+        given = args.env or args.map
+        env_name = registry.with_map(args.env or trained or "pointmaze", args.map) if given else trained
+        if not env_name:
+            print(f"tdsg eval: {run}/config.json names no env; pass --env", file=sys.stderr)
+            return 2
+        if trained:  # the run's own copy of its map; another maze is refused, naming both
+            env_name = map_runs.env_for_run(run, env_name) if env_name == trained else env_name
+            map_runs.check_run_env(run, trained, env_name)
         import torch
 
         torch.set_num_threads(int(os.environ.get("TDSG_NUM_THREADS", "1")))

@@ -69,7 +69,10 @@ def _env_of(run: str, env: str | None) -> str:
     cfg = Path(run) / "config.json"
     if not cfg.is_file():
         raise SystemExit(f"tdsg ros: --run {run}: no config.json (not a run directory)")
-    return json.loads(cfg.read_text())["env"]
+    from tdsg_learning.envs import map_runs
+
+    trained = json.loads(cfg.read_text())["env"]
+    return map_runs.env_for_run(run, trained)  # a map: the run's own copy
 
 
 def _up(args: argparse.Namespace) -> int:

@@ -7,6 +7,8 @@ import json
 import sys
 from typing import Any
 
+from tdsg_learning.envs.registry import MAP_HELP
+
 
 def _parse_override(text: str) -> tuple[str, Any]:
     if "=" not in text:
@@ -38,6 +40,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--dataset", required=True, help="dataset file (.npz, OGBench .npz, D4RL .hdf5, Minari dir)"
     )
     p.add_argument("--env", required=True, help="environment name, e.g. pointmaze-medium")
+    p.add_argument("--map", default=None, help=MAP_HELP)
     p.add_argument(
         "--preset",
         default="cpu",
@@ -79,6 +82,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
     import torch
 
     from tdsg_learning.data import dataset as dataset_lib
@@ -88,12 +93,17 @@ def _run(args: argparse.Namespace) -> int:
         torch.set_num_threads(args.threads)
     if args.device.startswith("cuda") and not torch.cuda.is_available():
         raise SystemExit("--device cuda: no CUDA device available to torch")
+    from tdsg_learning.envs import map_runs, registry
+
+    env = registry.with_map(args.env, args.map)
     agent = trainer.agent_module(args.method)
-    config = agent.config_for(args.preset, args.env, **dict(args.overrides))
+    config = agent.config_for(args.preset, registry.hparams_name(env), **dict(args.overrides))
     data = dataset_lib.load(args.dataset)
     recorded_env = (data.metadata or {}).get("env")
-    if recorded_env and recorded_env != args.env:
-        raise ValueError(f"{args.dataset} was recorded on '{recorded_env}', not --env '{args.env}'")
+    if recorded_env and not registry.same_env(recorded_env, env):
+        raise ValueError(f"{args.dataset} was recorded on '{recorded_env}', not --env '{env}'")
+    if not args.resume and not (Path(args.out) / "config.json").exists():
+        map_runs.record_in_run(args.out, env)  # RUN/map/: the planner and evaluation use this copy
     sc = presets.scale(args.preset)
     opts = trainer.TrainOptions(
         log_every=sc.log_every, checkpoint_every=sc.checkpoint_every, progress=not args.no_progress
@@ -103,7 +113,7 @@ def _run(args: argparse.Namespace) -> int:
         args.method,
         config,
         data,
-        args.env,
+        env,
         args.preset,
         device=args.device,
         seed=args.seed,

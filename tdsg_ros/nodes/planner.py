@@ -75,7 +75,7 @@ class Planner(Node):
             declare(self, "report_latency", False, "print per-step compute latency percentiles on shutdown")
         )
         self.policy = policy if policy is not None else load_policy(run, "planner")
-        self.env = self._make_env(env_name or self.policy.env_name)
+        self.env = self._make_env(env_name, run)
         # Markers are in `map`; observations (anchors, subgoals) in the sim's `odom`: map -> odom shift.
         self._offset = self.env.maze.odom_in_map
         self.obs_dim = int(self.policy.obs_dim)
@@ -107,10 +107,20 @@ class Planner(Node):
             f"{0 if anchors is None else len(anchors)} anchors"
         )
 
-    def _make_env(self, name: str):
-        from tdsg_learning import envs
+    def _make_env(self, name: str, run: str):
+        """The env for /goal_pose checks: `env`, else the run's (a map: the run's own copy of it).
 
+        A run trained on a map refuses another maze (StartupError naming both)."""
+        from tdsg_learning import envs
+        from tdsg_learning.envs import map_runs
+
+        trained = self.policy.env_name
         try:
+            if run and trained:
+                if name:
+                    map_runs.check_run_env(run, trained, name)
+                trained = map_runs.env_for_run(run, trained)
+            name = name or trained
             env = envs.make(name)
         except ValueError as exc:
             raise StartupError(f"planner: parameter 'env' = {name!r}: {exc}") from exc

@@ -65,6 +65,10 @@ class SimBridge(Node):
     def __init__(self, **kwargs) -> None:
         super().__init__("sim_bridge", **kwargs)
         env_name = declare(self, "env", "", "maze env to simulate, e.g. pointmaze-medium", read_only=True)
+        map_file = declare(
+            self, "map", "", "a ROS map (.yaml + image, or text grid) as the maze; env then names the family",
+            read_only=True,
+        )
         self.mode = declare(
             self,
             "mode",
@@ -101,10 +105,13 @@ class SimBridge(Node):
         if not env_name:
             raise StartupError("sim_bridge: parameter 'env' is required, e.g. -p env:=pointmaze-medium")
         from tdsg_learning import envs
-        from tdsg_learning.envs import tasks
+        from tdsg_learning.envs import maps, registry, tasks
 
         try:
+            env_name = registry.with_map(env_name, map_file)
             self.env = envs.make(env_name)
+        except maps.MapError as exc:
+            raise StartupError(f"sim_bridge: parameter 'map' = {map_file!r}: {exc}") from exc
         except ValueError as exc:
             raise StartupError(f"sim_bridge: parameter 'env' = {env_name!r}: {exc}") from exc
         self.suite = {t.task_id: t for t in tasks.suite(env_name)}

@@ -146,8 +146,14 @@ def run_stages(stages: Iterable[Stage], out: Path, log: Callable[[str], None] = 
     return records
 
 
-def pipeline(out: Path, size: DemoSize, seed: int = 0) -> list[Stage]:
-    """The demo's stages: collect → bag info → convert → train → eval → closed loop over DDS → convert."""
+def pipeline(out: Path, size: DemoSize, seed: int = 0, env: str = ENV) -> list[Stage]:
+    """The demo's stages: collect → bag info → convert → train → eval → closed loop over DDS → convert.
+
+    `env` may be a map env (`pointmaze@maps/office.yaml`): its files are inputs of the collect stage."""
+    from tdsg_learning.envs import maps, registry
+
+    env = registry.canonical(env)
+    map_files = list(maps.load(registry.parse_name(env)[1]).files) if registry.is_map_env(env) else []
     bag, dataset, run = out / "bag", out / "dataset.npz", out / "run"
     closed_json, closed_bag = out / "closed_loop.json", out / "closed_loop_bag"
     closed_npz = out / "closed_loop.npz"
@@ -157,27 +163,27 @@ def pipeline(out: Path, size: DemoSize, seed: int = 0) -> list[Stage]:
     seed_arg = ["--seed", str(seed)]
     return [
         Stage("collect",
-              ["collect", "--env", ENV, "--kind", "navigate", "--steps", str(steps),
+              ["collect", "--env", env, "--kind", "navigate", "--steps", str(steps),
                "--episode-steps", str(size.episode_steps), *seed_arg, "--out", str(bag)],
-              outputs=[bag / "metadata.yaml"], clean=[bag]),
+              inputs=map_files, outputs=[bag / "metadata.yaml"], clean=[bag]),
         Stage("bag_info", ["bag", "info", str(bag)], inputs=[bag], outputs=[out / "bag_info.txt"],
               stdout_to=out / "bag_info.txt"),
-        Stage("convert", ["bag", "convert", str(bag), "--env", ENV, "--out", str(dataset)],
+        Stage("convert", ["bag", "convert", str(bag), "--env", env, "--out", str(dataset)],
               inputs=[bag], outputs=[dataset]),
         Stage("train",
-              ["train", "--dataset", str(dataset), "--env", ENV, "--preset", size.preset, *seed_arg,
+              ["train", "--dataset", str(dataset), "--env", env, "--preset", size.preset, *seed_arg,
                *threads, "--out", str(run)],
               inputs=[dataset], outputs=weights, clean=[run]),
-        Stage("eval", ["eval", str(run), "--env", ENV, "--episodes", str(size.eval_episodes), *seed_arg],
+        Stage("eval", ["eval", str(run), "--env", env, "--episodes", str(size.eval_episodes), *seed_arg],
               inputs=weights, outputs=[run / "eval.json"]),
         Stage("closed_loop",
-              ["ros", "eval", "--run", str(run), "--env", ENV, "--episodes", str(size.closed_loop_episodes),
+              ["ros", "eval", "--run", str(run), "--env", env, "--episodes", str(size.closed_loop_episodes),
                *seed_arg, "--record", str(closed_bag), "--out", str(closed_json)],
               inputs=weights, outputs=[closed_json, closed_bag / "metadata.yaml"],
               clean=[closed_json, closed_bag]),
         # Lockstep: a command answers its observation whenever the busy machine gets to it, so the
         # real-robot staleness limit (0.1 s) would drop rows that are in fact paired correctly.
         Stage("closed_loop_convert",
-              ["bag", "convert", str(closed_bag), "--env", ENV, "--staleness", "5", "--out", str(closed_npz)],
+              ["bag", "convert", str(closed_bag), "--env", env, "--staleness", "5", "--out", str(closed_npz)],
               inputs=[closed_bag], outputs=[closed_npz]),
     ]  # fmt: skip

@@ -28,7 +28,7 @@ class BringupConfig:
     """What `tdsg ros up` / `tdsg ros eval` start."""
 
     run: str  # run directory (planner and controller load its policy)
-    env: str  # maze env of the sim bridge, e.g. pointmaze-medium
+    env: str  # maze env of the sim bridge, e.g. pointmaze-medium or pointmaze@maps/office.yaml
     mode: str = "lockstep"  # sim bridge mode: lockstep or realtime
     seed: int = 0  # reset seed of the first episode (advanced by one per reset)
     task_id: int = 0  # 0: random start and goal; 1..5: the env's evaluation task
@@ -63,9 +63,13 @@ def node_params(cfg: BringupConfig) -> dict[str, dict[str, Any]]:
             "task_id": cfg.task_id,
             "max_steps": cfg.max_steps,
         },
-        "planner": {"run": cfg.run, "report_latency": cfg.report_latency},
+        # The planner checks the env against the run (a map-trained run refuses another maze).
+        "planner": {"run": cfg.run, "report_latency": cfg.report_latency, "env": cfg.env},
         "controller": {"run": cfg.run, "sync": cfg.mode == "lockstep", "report_latency": cfg.report_latency},
     }
+    if "@" in cfg.env:  # a map env: the sim bridge's `env` names the family, `map` the file
+        family, _, path = cfg.env.partition("@")
+        params["sim_bridge"].update(env=family, map=str(Path(path).resolve()))
     if cfg.namespace != "/":
         # Two robots share /tf: their frames are told apart by the namespace (robot1/odom, ...).
         prefix = cfg.namespace.strip("/") + "/"

@@ -60,9 +60,15 @@ def evaluate(cfg: RosEvalConfig) -> dict[str, Any]:
 
     run = Path(cfg.run)
     config = json.loads((run / "config.json").read_text()) if (run / "config.json").is_file() else {}
-    env_name = cfg.env or config.get("env")
+    from tdsg_learning.envs import map_runs
+
+    trained = config.get("env")
+    env_name = cfg.env or trained
     if not env_name:
         raise ValueError(f"--env is required: {run}/config.json names no env")
+    if trained:  # the run's own copy of its map; another maze is refused, naming both
+        map_runs.check_run_env(run, trained, env_name)
+        env_name = map_runs.env_for_run(run, env_name) if env_name == trained else env_name
     limit = int(cfg.max_steps or tasks.max_steps(env_name))
     specs = offline.episode_specs(env_name, "suite", cfg.episodes, cfg.seed)
     record = str(run / "ros-eval-bag") if cfg.record is None else (cfg.record or None)

@@ -6,7 +6,7 @@ import time
 
 import numpy as np
 import pytest
-from ros_harness import Graph, Probe, start_node, stop_node, wait_for
+from ros_harness import Graph, Probe, ros_msg_pose, start_node, stop_node, wait_for
 
 from tdsg_ros import topics as T
 from tdsg_ros.nodes import qos
@@ -92,3 +92,65 @@ def test_map_and_tf_match_the_maze_and_the_observations(graph):
     finally:
         rc, out = stop_node(proc)
     assert rc == 0, out
+
+
+def test_bridge_on_a_ros_map_keeps_its_frame_and_takes_goals_in_map(graph):
+    """`map:=config/maps/office.yaml`: /map in the YAML's frame, map -> odom = where the sim's centred
+    world sits in it, and a /goal_pose in `map` lands on the same cell in the sim."""
+    from geometry_msgs.msg import PoseStamped
+    from nav_msgs.msg import OccupancyGrid
+    from std_msgs.msg import Float64MultiArray
+    from std_srvs.srv import Trigger
+    from tf2_msgs.msg import TFMessage
+
+    from tdsg_learning.envs import maps, registry
+
+    office = "config/maps/office.yaml"
+    proc = start_node("sim_bridge", {"env": "pointmaze", "map": office, "task_id": 1})
+    try:
+        probe = graph.add(Probe())
+        grids = probe.listen(T.MAP.name, OccupancyGrid, qos.MAP)
+        static = probe.listen(T.TF_STATIC.name, TFMessage, qos.TF_STATIC)
+        goals = probe.listen(T.GOAL.name, Float64MultiArray, qos.GOAL)
+        pose_pub = probe.create_publisher(PoseStamped, T.GOAL_POSE.name, qos.GOAL_POSE)
+        client = probe.create_client(Trigger, T.reset_service())
+        assert client.wait_for_service(timeout_sec=30)
+        wait_for(lambda: grids and static and pose_pub.get_subscription_count() >= 1, 20, "/map, /tf_static")
+        future = client.call_async(Trigger.Request())
+        wait_for(future.done, 20, "the reset")
+        assert future.result().success, future.result().message
+        wait_for(lambda: len(goals) >= 1, 10, "the episode's goal")
+
+        geo = registry.maze_geometry(f"pointmaze@{office}")
+        grid, (tr,) = grids[0], static[0].transforms
+        assert (grid.info.origin.position.x, grid.info.origin.position.y) == (-2.0, -1.0)  # the YAML's
+        assert (grid.info.width, grid.info.height, grid.info.resolution) == (12, 9, 1.0)
+        cells = np.asarray(grid.data, dtype=np.int8).reshape(9, 12)[::-1]
+        np.testing.assert_array_equal(cells == 100, np.array(maps.load(office).cells) == 1)
+        assert (tr.transform.translation.x, tr.transform.translation.y) == geo.odom_in_map == (4.0, 3.5)
+
+        # RViz's 2D Goal Pose at the centre of cell (7, 2), in map coordinates.
+        x, y = geo.cell_to_xy(7, 2)
+        pose = ros_msg_pose(x + 4.0, y + 3.5)
+        pose_pub.publish(pose)
+        wait_for(lambda: len(goals) >= 2, 10, "the new goal")
+        np.testing.assert_allclose(np.asarray(goals[-1].data)[:2], [x, y])
+        # A pose in another frame is refused (no TF listener here); the goal stays.
+        pose.header.frame_id = "base_link"
+        pose_pub.publish(pose)
+        time.sleep(0.5)
+        assert len(goals) == 2
+    finally:
+        rc, out = stop_node(proc)
+    assert rc == 0, out
+    assert "goal pose in frame 'base_link'" in out
+
+
+def test_bad_map_parameter_exits_2_naming_parameter_and_field(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("image: x.pgm\nresolution: 0.05\norigin: [0, 0, 0]\noccupied_thresh: 2\nfree_thresh: 0.1")
+    proc = start_node("sim_bridge", {"env": "pointmaze", "map": str(bad)})
+    out, _ = proc.communicate(timeout=60)
+    rc = proc.returncode
+    assert rc == 2, out
+    assert f"parameter 'map' = '{bad}'" in out and "field 'occupied_thresh'" in out
