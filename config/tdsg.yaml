@@ -13,6 +13,8 @@
     rate_hz: 0.0              # realtime step rate (0: 1/dt, sim time = wall time)
     command_timeout: 0.2      # realtime: seconds before a missing command becomes zero
     frame_prefix: ""          # prefix of the TF frames map/odom/base_link (robot1/ for several robots)
+    max_speed: 1.0            # cmd_vel: desired speed limit per axis, m/s
+    velocity_gain: 5.0        # cmd_vel: force per m/s of velocity error
 /**/planner:
   ros__parameters:
     run: ""                   # run directory from `tdsg train` (required)
@@ -26,6 +28,7 @@
     run: ""                   # run directory from `tdsg train` (required)
     sync: true                # lockstep pairing (k-th subgoal with k-th observation); false for realtime
     subgoal_timeout: 0.5      # seconds before a subgoal is stale (zero command)
+    command_interface: array  # array: tdsg/command; twist: cmd_vel (runs trained on /cmd_vel logs)
 /**/recorder:
   ros__parameters:
     output: ""                # new bag directory (required)

@@ -16,14 +16,16 @@ from launch import LaunchDescription
 
 def generate_launch_description() -> LaunchDescription:
     params = [FindPackageShare("tdsg_ros"), "/config/tdsg.yaml"]
-    run, env, mode, record, ns, map_file = (
-        LaunchConfiguration(n) for n in ("run", "env", "mode", "record", "namespace", "map")
+    run, env, mode, record, ns, map_file, interface = (
+        LaunchConfiguration(n)
+        for n in ("run", "env", "mode", "record", "namespace", "map", "command_interface")
     )
     lockstep = PythonExpression(["'", mode, "' == 'lockstep'"])
     return LaunchDescription([
         DeclareLaunchArgument("run", description="run directory from `tdsg train`"),
         DeclareLaunchArgument("env", default_value="pointmaze-medium", description="maze env"),
         DeclareLaunchArgument("map", default_value="", description="ROS map YAML / text grid (env: family)"),
+        DeclareLaunchArgument("command_interface", default_value="array", description="array or twist"),
         DeclareLaunchArgument("mode", default_value="realtime", description="lockstep or realtime"),
         DeclareLaunchArgument("record", default_value="", description="bag directory (empty: none)"),
         DeclareLaunchArgument("namespace", default_value="", description="namespace of every node (robot1)"),
@@ -32,7 +34,7 @@ def generate_launch_description() -> LaunchDescription:
         Node(package="tdsg_ros", executable="planner", name="planner", namespace=ns,
              parameters=[params, {"run": run}]),
         Node(package="tdsg_ros", executable="controller", name="controller", namespace=ns,
-             parameters=[params, {"run": run, "sync": lockstep}]),
+             parameters=[params, {"run": run, "sync": lockstep, "command_interface": interface}]),
         Node(package="tdsg_ros", executable="recorder", name="recorder", namespace=ns,
              parameters=[{"output": record}],
              condition=IfCondition(PythonExpression(["'", record, "' != ''"]))),

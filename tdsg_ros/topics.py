@@ -137,6 +137,9 @@ SUBGOAL = Topic("/tdsg/subgoal", "std_msgs/msg/Float32MultiArray",
 COMMAND = Topic("/tdsg/command", "std_msgs/msg/Float64MultiArray",
                 "action, ros2_control forward-command shape (controller -> sim_bridge)",
                 label="command", collect=True, record=True)
+CMD_VEL = Topic("/cmd_vel", "geometry_msgs/msg/Twist",
+                "desired planar velocity of the point mass: tdsg/command as Twist (controller -> sim_bridge)",
+                record=True)
 # Latched so RViz opened late still shows the anchors and the last subgoal. The planner has two
 # writers on this topic (anchors once, subgoal each step), each keeping its last message; a
 # subscriber needs depth >= 2 to receive both histories when it joins (qos.MARKERS_SUBSCRIBER).
@@ -158,8 +161,8 @@ TF_STATIC = Topic("/tf_static", "tf2_msgs/msg/TFMessage", "map -> odom, once (si
                   durability=LATCHED, depth=1, record=True, global_name=True)
 
 TABLE: tuple[Topic, ...] = (
-    CLOCK, OBSERVATION, ODOM, JOINT_STATES, GOAL_POSE, GOAL, SUBGOAL, COMMAND, MARKERS, EPISODE, SUCCESS, MAP,
-    TF, TF_STATIC,
+    CLOCK, OBSERVATION, ODOM, JOINT_STATES, GOAL_POSE, GOAL, SUBGOAL, COMMAND, CMD_VEL, MARKERS, EPISODE,
+    SUCCESS, MAP, TF, TF_STATIC,
 )  # fmt: skip
 BY_NAME: dict[str, Topic] = {t.name: t for t in TABLE}
 
@@ -174,9 +177,11 @@ def reset_service(namespace: str = "/") -> str:
     return resolve(f"{SIM_BRIDGE}/reset", namespace)
 
 
-def collected(legged: bool) -> list[Topic]:
-    """The topics `tdsg collect` writes for a body (with /joint_states only for legged ones)."""
-    return [t for t in TABLE if t.collect and (legged or not t.legged_only)]
+def collected(legged: bool, twist: bool = False) -> list[Topic]:
+    """The topics `tdsg collect` writes for a body (with /joint_states only for legged ones);
+    `twist`: the command as /cmd_vel instead of /tdsg/command."""
+    out = [t for t in TABLE if t.collect and (legged or not t.legged_only)]
+    return [CMD_VEL if (twist and t is COMMAND) else t for t in out]
 
 
 def recorded_by_default() -> list[Topic]:
@@ -193,7 +198,8 @@ def label_of(name: str) -> str:
 
 
 __all__ = [
-    "BY_NAME", "CLOCK", "COMMAND", "EPISODE", "GOAL", "GOAL_POSE", "JOINT_STATES", "MAP", "MARKERS", "TF",
-    "TF_STATIC", "OBSERVATION", "ODOM", "RESET_SERVICE", "SUBGOAL", "SUCCESS", "TABLE", "Topic", "TopicSpec",
-    "collected", "label_of", "normalize_namespace", "recorded_by_default", "reset_service", "resolve",
+    "BY_NAME", "CLOCK", "CMD_VEL", "COMMAND", "EPISODE", "GOAL", "GOAL_POSE", "JOINT_STATES", "MAP",
+    "MARKERS", "OBSERVATION", "ODOM", "RESET_SERVICE", "SUBGOAL", "SUCCESS", "TABLE", "TF", "TF_STATIC",
+    "Topic", "TopicSpec", "collected", "label_of", "normalize_namespace", "recorded_by_default",
+    "reset_service", "resolve",
 ]  # fmt: skip

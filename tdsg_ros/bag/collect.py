@@ -9,6 +9,11 @@ stamp = step index × dt):
                   bodies), then /tdsg/command (the action applied next)
   on arrival:     /goal_pose (the new goal), before the next step's messages
 
+With `command="twist"` the command is a velocity, as a wheeled robot's log has it: /cmd_vel
+(geometry_msgs/Twist, the oracle's desired velocity) instead of /tdsg/command, applied through
+`tdsg_learning.envs.velocity.VelocityLoop`, the sim bridge's /cmd_vel law; convert such a bag
+with config/bag_map_cmd_vel.yaml (/odom + /cmd_vel).
+
 Recipe (DESIGN §4, OGBench): "navigate" starts each trajectory in a random
 free cell with a random goal cell and picks a new random goal cell on
 arrival; "stitch" uses goals `stitch_distance` BFS steps away. Deterministic
@@ -34,6 +39,7 @@ from tdsg_ros.bag import messages as M
 from tdsg_ros.bag.write import BagWriter
 
 SHAPES = {"navigate": (1000, 1001), "stitch": (5000, 201)}  # trajectories x steps (OGBench)
+COMMANDS = ("array", "twist")
 
 
 @dataclass
@@ -47,6 +53,7 @@ class CollectConfig:
     noise: float = 0.5  # std of the Gaussian action noise
     seed: int = 0  # seeds the env, the start/goal choice and the noise
     stitch_distance: int = 4  # BFS cell steps from a stitch goal's start to the goal
+    command: str = "array"  # "array": /tdsg/command (force); "twist": /cmd_vel (desired velocity)
 
     def resolved(self) -> CollectConfig:
         if self.kind not in SHAPES:
@@ -62,7 +69,11 @@ class CollectConfig:
             raise ValueError(f"--noise must be a finite value >= 0, got {self.noise}")
         if self.stitch_distance < 1:
             raise ValueError(f"stitch_distance must be >= 1, got {self.stitch_distance}")
-        return CollectConfig(self.env, self.kind, steps, ep, self.noise, self.seed, self.stitch_distance)
+        if self.command not in COMMANDS:
+            raise ValueError(f"--command must be one of {COMMANDS}, got {self.command!r}")
+        return CollectConfig(
+            self.env, self.kind, steps, ep, self.noise, self.seed, self.stitch_distance, self.command
+        )
 
 
 @dataclass
@@ -134,6 +145,7 @@ def collect(
     if out.exists():
         raise FileExistsError(f"bag output {out} exists already; choose a new path or delete it")
     from tdsg_learning.envs import map_runs, registry
+    from tdsg_learning.envs.velocity import VelocityLoop, oracle_velocity
 
     cfg.env = registry.canonical(cfg.env)  # a map's path absolute, as datasets and runs record it
     env = envs.make(cfg.env, seed=cfg.seed)
@@ -141,7 +153,12 @@ def collect(
     cell_rng = np.random.default_rng(cell_seq)
     oracle = WaypointOracle(env, noise=cfg.noise, rng=np.random.default_rng(noise_seq))
     maze = env.maze
-    topics = [t.spec for t in T.collected(legged=env.body != "point")]
+    twist = cfg.command == "twist"
+    if twist and env.body != "point":
+        raise ValueError(f"--command twist drives the point mass only; {cfg.env} has a legged body")
+    loop = VelocityLoop()  # the sim bridge's /cmd_vel law (defaults of its max_speed, velocity_gain)
+    noise_rng = oracle.rng
+    topics = [t.spec for t in T.collected(legged=env.body != "point", twist=twist)]
     custom = {
         "tdsg.env": cfg.env,
         "tdsg.collector": json.dumps(asdict(cfg), sort_keys=True),
@@ -190,8 +207,13 @@ def collect(
                     t_ns = env.sim_time_ns
                     for topic, content in M.state_messages(env, t_ns):
                         write(topic, content, t_ns)
-                    action = oracle.action(obs)
-                    write(T.COMMAND.name, M.command(action), t_ns)
+                    if twist:  # the oracle's desired velocity on /cmd_vel; the base loop makes the force
+                        v_des = loop.command(oracle_velocity(oracle, obs, noise_rng, cfg.noise))
+                        write(T.CMD_VEL.name, M.twist([v_des[0], v_des[1], 0.0]), t_ns)
+                        action = loop.action(obs, v_des)
+                    else:
+                        action = oracle.action(obs)
+                        write(T.COMMAND.name, M.command(action), t_ns)
                     if on_step is not None:
                         on_step(e, obs, action)
                     res = env.step(action)

@@ -95,6 +95,11 @@ def command(action: np.ndarray) -> Content:
     return multi_array(action, COMMAND_LABEL)
 
 
+def twist(linear: np.ndarray, angular: np.ndarray | None = None) -> Content:
+    """geometry_msgs/Twist (/cmd_vel): linear and angular velocity (m/s, rad/s) of the base."""
+    return {"linear": _xyz(linear), "angular": _xyz(np.zeros(3) if angular is None else angular)}
+
+
 def _xyz(v: np.ndarray) -> Content:
     return {"x": float(v[0]), "y": float(v[1]), "z": float(v[2])}
 
@@ -304,5 +309,5 @@ __all__ = [
     "TOPICS", "Content", "Frames", "TopicSpec", "clock", "command", "encode_cdr", "encode_cdr_generic",
     "episode", "goal_pose", "has_fast_encoder", "joint_states", "multi_array", "observation",
     "occupancy_grid", "odometry", "rclpy_class", "state_messages", "success", "tf_message", "to_rclpy",
-    "to_rosbags", "transform",
+    "to_rosbags", "transform", "twist",
 ]  # fmt: skip

@@ -22,6 +22,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--env", default="pointmaze-medium", help="environment (default: pointmaze-medium)")
     p.add_argument("--map", default=None, help=MAP_HELP)
     p.add_argument("--kind", choices=["navigate", "stitch"], default="navigate", help="dataset recipe")
+    p.add_argument(
+        "--command",
+        choices=["array", "twist"],
+        default="array",
+        help="array: /tdsg/command (force); twist: /cmd_vel (desired velocity, as a robot base log)",
+    )
     p.add_argument("--steps", type=int, default=None, help="total steps (default: the recipe's full size)")
     p.add_argument("--episode-steps", type=int, default=None, help="steps per trajectory (1001 / 201)")
     p.add_argument("--noise", type=float, default=0.5, help="std of the Gaussian action noise (default 0.5)")
@@ -47,6 +53,7 @@ def run(args: argparse.Namespace) -> int:
         episode_steps=args.episode_steps,
         noise=args.noise,
         seed=args.seed,
+        command=args.command,
     )
     try:
         res = collect(cfg, args.out, progress=not args.no_progress)

@@ -13,6 +13,11 @@ validates them and keeps the command stream alive:
 
 Bad input (observation or subgoal of the wrong length, NaN, an empty
 subgoal) gives a zero command and a throttled warning; the node keeps running.
+
+`command_interface`: `array` publishes the action on tdsg/command (Float64MultiArray, the
+force of the point / the ant's torques); `twist` publishes it on cmd_vel as
+geometry_msgs/Twist (linear.x, linear.y = the action's 2 values, a desired velocity), for
+runs trained on /cmd_vel logs (config/bag_map_cmd_vel.yaml); a zero command is zero velocity.
 """
 
 from __future__ import annotations
@@ -22,15 +27,17 @@ import sys
 import time
 
 import numpy as np
+from geometry_msgs.msg import Twist
 from rclpy.node import Node
 from std_msgs.msg import Float32MultiArray, Float64MultiArray
 
 from tdsg_ros import topics as T
 from tdsg_ros.nodes import qos
-from tdsg_ros.nodes.common import LatencyStats, Timer, declare, load_policy, run_node
+from tdsg_ros.nodes.common import LatencyStats, StartupError, Timer, declare, load_policy, run_node
 from tdsg_ros.nodes.conversions import COMMAND_LABEL, from_array, to_float64_array
 
 WARN_PERIOD_S = 2.0  # throttle of repeated warnings
+INTERFACES = ("array", "twist")
 
 
 class Controller(Node):
@@ -62,6 +69,16 @@ class Controller(Node):
         self.report_latency = bool(
             declare(self, "report_latency", False, "print per-step compute latency percentiles on shutdown")
         )
+        self.interface = declare(
+            self, "command_interface", "array",
+            "array: the action on tdsg/command; twist: as a Twist (desired vx, vy) on cmd_vel",
+            read_only=True,
+        )  # fmt: skip
+        if self.interface not in INTERFACES:
+            raise StartupError(
+                f"controller: parameter 'command_interface' = {self.interface!r}: "
+                f"expected one of {INTERFACES}"
+            )
         self.policy = policy if policy is not None else load_policy(run, "controller")
         self.obs_dim = int(self.policy.obs_dim)
         self.cond_dim = int(self.policy.cond_dim)
@@ -79,7 +96,15 @@ class Controller(Node):
         self._latest: np.ndarray | None = None
         self._latest_t = -np.inf
 
-        self.pub = self.create_publisher(Float64MultiArray, T.COMMAND.node_name, qos.COMMAND)
+        if self.interface == "twist":
+            if self.zero.size != 2:
+                raise StartupError(
+                    f"controller: parameter 'command_interface' = 'twist' needs a 2-d action "
+                    f"(desired vx, vy); the run acts in {self.zero.size} dimensions"
+                )
+            self.pub = self.create_publisher(Twist, T.CMD_VEL.node_name, qos.CMD_VEL)
+        else:
+            self.pub = self.create_publisher(Float64MultiArray, T.COMMAND.node_name, qos.COMMAND)
         self.create_subscription(
             Float64MultiArray, T.OBSERVATION.node_name, self._on_observation, qos.OBSERVATION
         )
@@ -127,7 +152,12 @@ class Controller(Node):
                 action = self.zero
         if action is self.zero:
             self.zero_commands += 1
-        self.pub.publish(to_float64_array(action, COMMAND_LABEL))
+        if self.interface == "twist":
+            msg = Twist()
+            msg.linear.x, msg.linear.y = float(action[0]), float(action[1])
+            self.pub.publish(msg)
+        else:
+            self.pub.publish(to_float64_array(action, COMMAND_LABEL))
         self.commands_sent += 1
 
     # -- callbacks -------------------------------------------------------------------------------

@@ -34,7 +34,7 @@ import time
 
 import numpy as np
 from geometry_msgs.msg import PoseStamped
-from nav_msgs.msg import OccupancyGrid, Odometry
+from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -54,6 +54,7 @@ from tdsg_ros.nodes.conversions import (
     goal_xy_in_odom,
     to_float64_array,
 )
+from tdsg_ros.nodes.world import WorldPublisher
 
 WARN_PERIOD_S = 2.0  # throttle of repeated warnings
 MODES = ("lockstep", "realtime")
@@ -100,6 +101,11 @@ class SimBridge(Node):
             self, "frame_prefix", "", "prefix of the TF frames map, odom, base_link (robot1/)", read_only=True
         )
         self.frames = messages.Frames(prefix)
+        from tdsg_learning.envs.velocity import VelocityLoop
+
+        speed = declare(self, "max_speed", 1.0, "cmd_vel: speed limit per axis, m/s", read_only=True)
+        gain = declare(self, "velocity_gain", 5.0, "cmd_vel: force per m/s of velocity error", read_only=True)
+        self.loop = VelocityLoop(max_speed=float(speed), gain=float(gain))
         if self.mode not in MODES:
             raise StartupError(f"sim_bridge: parameter 'mode' = {self.mode!r}: expected one of {MODES}")
         if not env_name:
@@ -126,6 +132,7 @@ class SimBridge(Node):
         self.zero = np.zeros(self.env.act_dim)
         self._command = self.zero
         self._command_t = -np.inf
+        self._velocity: np.ndarray | None = None  # realtime: the held /cmd_vel (None: a force is held)
 
         self.pub_clock = self.create_publisher(Clock, T.CLOCK.node_name, qos.CLOCK)
         self.pub_obs = self.create_publisher(Float64MultiArray, T.OBSERVATION.node_name, qos.OBSERVATION)
@@ -143,13 +150,16 @@ class SimBridge(Node):
             T.ODOM.name: self.pub_odom,
             T.JOINT_STATES.name: self.pub_joints,
         }
-        self.pub_map = self.create_publisher(OccupancyGrid, T.MAP.node_name, qos.MAP)
-        self.pub_tf, self.pub_tf_static, self._tf = self._tf_publishers()
+        self.world = WorldPublisher(self, self.frames)  # /map, /tf_static, /tf for RViz
         self.create_subscription(Float64MultiArray, T.COMMAND.node_name, self._on_command, qos.COMMAND)
+        if self.env.body == "point":  # a velocity interface needs a base that tracks velocity
+            from geometry_msgs.msg import Twist
+
+            self.create_subscription(Twist, T.CMD_VEL.node_name, self._on_cmd_vel, qos.CMD_VEL)
         self.create_subscription(PoseStamped, T.GOAL_POSE.node_name, self._on_goal_pose, qos.GOAL_POSE)
         self.create_service(Trigger, T.RESET_SERVICE, self._on_reset)
 
-        self._publish_map()
+        self.world.publish_static(self.env.maze, self._now_ns())
         if self.mode == "realtime":
             self._reset()
             period = 1.0 / rate_hz if rate_hz > 0 else self.env.dt
@@ -157,51 +167,6 @@ class SimBridge(Node):
             self.get_logger().info(f"sim_bridge: {env_name} realtime at {1 / period:.1f} Hz")
         else:
             self.get_logger().info(f"sim_bridge: {env_name} lockstep; waiting for /sim_bridge/reset")
-
-    # -- map and TF ------------------------------------------------------------------------------
-    def _tf_publishers(self):
-        """(/tf, /tf_static publishers, the reused odom -> base_link TFMessage); Nones without tf2_msgs."""
-        try:
-            from tf2_msgs.msg import TFMessage
-        except ImportError:
-            self.get_logger().warn(
-                "tf2_msgs is not installed (run `make setup`, which builds it with tools/tf2_msgs/build.py): "
-                "no /tf and /tf_static"
-            )
-            return None, None, None
-        identity = np.array([0.0, 0.0, 0.0, 1.0])
-        body = messages.transform(0, self.frames.odom, self.frames.base, np.zeros(3), identity)
-        tf = messages.to_rclpy(T.TF.msgtype, messages.tf_message([body]))
-        return (
-            self.create_publisher(TFMessage, T.TF.node_name, qos.TF),
-            self.create_publisher(TFMessage, T.TF_STATIC.node_name, qos.TF_STATIC),
-            tf,
-        )
-
-    def _publish_map(self) -> None:
-        """The latched /map and /tf_static (map -> odom), once: neither changes while the node runs."""
-        t_ns = self._now_ns()
-        maze = self.env.maze
-        grid = messages.occupancy_grid(maze, t_ns, self.frames.map)
-        self.pub_map.publish(messages.to_rclpy(T.MAP.msgtype, grid))
-        if self.pub_tf_static is not None:
-            x, y = maze.odom_in_map
-            static = messages.transform(
-                t_ns, self.frames.map, self.frames.odom, np.array([x, y, 0.0]), np.array([0, 0, 0, 1.0])
-            )
-            self.pub_tf_static.publish(messages.to_rclpy(T.TF_STATIC.msgtype, messages.tf_message([static])))
-
-    def _publish_tf(self, t_ns: int) -> None:
-        """odom -> base_link: the body pose of /odom, in one reused message (this runs every step)."""
-        if self.pub_tf is None:
-            return
-        tr = self._tf.transforms[0]
-        tr.header.stamp.sec, tr.header.stamp.nanosec = divmod(t_ns, 1_000_000_000)
-        pos, quat = self.env.body_pose()
-        t, r = tr.transform.translation, tr.transform.rotation
-        t.x, t.y, t.z = float(pos[0]), float(pos[1]), float(pos[2])
-        r.x, r.y, r.z, r.w = float(quat[0]), float(quat[1]), float(quat[2]), float(quat[3])
-        self.pub_tf.publish(self._tf)
 
     # -- parameters ------------------------------------------------------------------------------
     def _check_parameters(self, params: list[Parameter]) -> SetParametersResult:
@@ -232,7 +197,7 @@ class SimBridge(Node):
         self.steps = 0
         self.active = True
         self.last_success = False
-        self._command, self._command_t = self.zero, -np.inf
+        self._command, self._command_t, self._velocity = self.zero, -np.inf, None
         self.pub_clock.publish(messages.to_rclpy(T.CLOCK.msgtype, messages.clock(self._now_ns())))
         self.pub_episode.publish(UInt32(data=self.episode))
         self._publish_goal()
@@ -293,14 +258,33 @@ class SimBridge(Node):
     def _on_command(self, msg: Float64MultiArray) -> None:
         action = self._decode_command(msg)
         if self.mode == "realtime":
-            self._command, self._command_t = action, time.monotonic()
+            self._command, self._command_t, self._velocity = action, time.monotonic(), None
             return
         if not self.active:
             return  # the answer to an episode's final observation, or a command before any reset
         self._step(action)
 
+    def _on_cmd_vel(self, msg) -> None:
+        """/cmd_vel: the desired (vx, vy); the velocity loop turns it into the force (angular ignored)."""
+        v = np.array([msg.linear.x, msg.linear.y], dtype=np.float64)
+        if not np.all(np.isfinite(v)):
+            self.get_logger().warn(
+                f"/cmd_vel is not finite ({v[0]}, {v[1]}): commanding zero velocity",
+                throttle_duration_sec=WARN_PERIOD_S,
+            )
+            v = np.zeros(2)
+        if self.mode == "realtime":
+            self._velocity, self._command_t = v, time.monotonic()
+            return
+        if self.active:
+            self._step(self.loop.action(self.env.observation, v))
+
     def _on_tick(self) -> None:
+        if self._velocity is not None and time.monotonic() - self._command_t <= self.command_timeout:
+            self._step(self.loop.action(self.env.observation, self._velocity))
+            return
         if time.monotonic() - self._command_t > self.command_timeout:
+            self._velocity = None
             if self._command_t > -np.inf:
                 self.get_logger().warn(
                     f"no command for {self.command_timeout}s: holding zero",
@@ -341,7 +325,7 @@ class SimBridge(Node):
             pub = self._state_pubs.get(topic)
             if pub is not None:
                 pub.publish(messages.to_rclpy(messages.TOPICS[topic].msgtype, content))
-        self._publish_tf(t_ns)
+        self.world.publish_tf(t_ns, *env.body_pose())
 
 
 def main(args: list[str] | None = None) -> int:

@@ -40,9 +40,38 @@ class BringupConfig:
     log_dir: str | None = None  # where each node's stdout/stderr goes (None: inherit the terminal)
     extra: dict[str, dict[str, Any]] = field(default_factory=dict)  # more -p params per node
     namespace: str = "/"  # every node's namespace (`-r __ns:=`); /clock stays global
+    command_interface: str = "auto"  # array | twist (cmd_vel) | auto: twist if the run learned /cmd_vel
 
     def __post_init__(self) -> None:
         self.namespace = T.normalize_namespace(self.namespace)
+        if self.command_interface == "auto":
+            self.command_interface = command_interface_of(self.run)
+
+
+def command_topic(cfg: BringupConfig) -> str:
+    """The topic the controller commands the sim bridge on (root-namespace name)."""
+    return T.CMD_VEL.name if cfg.command_interface == "twist" else T.COMMAND.name
+
+
+def command_interface_of(run: str | Path) -> str:
+    """`twist` if the run's dataset was converted with /cmd_vel as its action topic, else `array`.
+
+    Read from the dataset's embedded metadata (its topic map), as config.json names the dataset."""
+    import json
+
+    try:
+        record = json.loads((Path(run) / "config.json").read_text())
+        path = (record.get("dataset") or {}).get("path")
+        if not path or not Path(path).is_file():
+            return "array"
+        import numpy as np
+
+        with np.load(path, allow_pickle=False) as z:
+            meta = json.loads(str(z["metadata_json"])) if "metadata_json" in z.files else {}
+    except (OSError, ValueError, KeyError):
+        return "array"
+    action = ((meta.get("topic_map") or {}).get("action") or {}).get("topic", "")
+    return "twist" if action.rstrip("/").endswith(T.CMD_VEL.node_name) else "array"
 
 
 def _value(v: Any) -> str:
@@ -65,7 +94,12 @@ def node_params(cfg: BringupConfig) -> dict[str, dict[str, Any]]:
         },
         # The planner checks the env against the run (a map-trained run refuses another maze).
         "planner": {"run": cfg.run, "report_latency": cfg.report_latency, "env": cfg.env},
-        "controller": {"run": cfg.run, "sync": cfg.mode == "lockstep", "report_latency": cfg.report_latency},
+        "controller": {
+            "run": cfg.run,
+            "sync": cfg.mode == "lockstep",
+            "report_latency": cfg.report_latency,
+            "command_interface": cfg.command_interface,
+        },
     }
     if "@" in cfg.env:  # a map env: the sim bridge's `env` names the family, `map` the file
         family, _, path = cfg.env.partition("@")
@@ -168,7 +202,7 @@ def stop(nodes: Sequence[NodeProcess], timeout: float = 15.0) -> dict[str, int]:
     return codes
 
 
-def graph_ready(node, record: bool) -> tuple[bool, str]:
+def graph_ready(node, record: bool, command: str = T.COMMAND.name) -> tuple[bool, str]:
     """Is the lockstep loop wired? Returns (ready, what is still missing).
 
     Topic names are the nodes' relative ones, so they resolve in `node`'s namespace: a probe
@@ -179,8 +213,8 @@ def graph_ready(node, record: bool) -> tuple[bool, str]:
         ("sub", T.GOAL.name): 1,
         ("pub", T.SUBGOAL.name): 1,
         ("sub", T.SUBGOAL.name): 1,
-        ("pub", T.COMMAND.name): 1,
-        ("sub", T.COMMAND.name): 2 if record else 1,
+        ("pub", command): 1,
+        ("sub", command): 2 if record else 1,
     }
     if record:
         need[("sub", T.EPISODE.name)] = 1
@@ -194,7 +228,13 @@ def graph_ready(node, record: bool) -> tuple[bool, str]:
 
 
 def wait_ready(
-    node, executor, record: bool, nodes: Sequence[NodeProcess], timeout: float = 120.0, settle: float = 0.5
+    node,
+    executor,
+    record: bool,
+    nodes: Sequence[NodeProcess],
+    timeout: float = 120.0,
+    settle: float = 0.5,
+    command: str = T.COMMAND.name,
 ) -> None:
     """Spin `node` until the graph is wired and the reset service is up; raise naming what is missing."""
     from std_srvs.srv import Trigger
@@ -204,7 +244,7 @@ def wait_ready(
     missing = ""
     while time.monotonic() < deadline:
         check_alive(nodes)
-        ok, missing = graph_ready(node, record)
+        ok, missing = graph_ready(node, record, command)
         if ok and client.service_is_ready():
             break
         executor.spin_once(timeout_sec=0.1)
@@ -253,7 +293,7 @@ def up(cfg: BringupConfig, in_process: bool = False, until: Callable[[], bool] |
     executor.add_node(probe)
     rc = 0
     try:
-        wait_ready(probe, executor, bool(cfg.record), nodes)
+        wait_ready(probe, executor, bool(cfg.record), nodes, command=command_topic(cfg))
         if cfg.mode == "lockstep":
             print(f"tdsg ros up: {call_reset(probe, executor)}", flush=True)
         print("tdsg ros up: running (Ctrl-C stops all nodes)", flush=True)
@@ -321,7 +361,7 @@ def up_in_process(cfg: BringupConfig, until: Callable[[], bool] | None = None) -
         probe = rclpy.create_node("tdsg_bringup", namespace=ns)
         executor.add_node(probe)
         built.append(probe)
-        wait_ready(probe, executor, bool(cfg.record), [])
+        wait_ready(probe, executor, bool(cfg.record), [], command=command_topic(cfg))
         if cfg.mode == "lockstep":
             print(f"tdsg ros up: {call_reset(probe, executor)}", flush=True)
         print("tdsg ros up: running in one process (Ctrl-C stops)", flush=True)

@@ -41,6 +41,7 @@ class RosEvalConfig:
     report_latency: bool = False  # planner/controller write latency percentiles into their logs
     node_params: dict[str, dict[str, Any]] | None = None  # extra -p parameters per node (bench options)
     namespace: str = "/"  # namespace of the evaluated graph (`-r __ns:=`), e.g. /robot1
+    command_interface: str = "auto"  # array | twist | auto (twist if the run learned /cmd_vel)
 
 
 def evaluate(cfg: RosEvalConfig) -> dict[str, Any]:
@@ -86,6 +87,7 @@ def evaluate(cfg: RosEvalConfig) -> dict[str, Any]:
         # No RViz in an evaluation: the per-step subgoal marker would cost ~1 ms of planner time.
         extra={"planner": {"markers": False}, **(cfg.node_params or {})},
         namespace=cfg.namespace,
+        command_interface=cfg.command_interface,
     )
     nodes = bringup.start(bcfg)
     rclpy.init()
@@ -96,15 +98,20 @@ def evaluate(cfg: RosEvalConfig) -> dict[str, Any]:
     commands = [0]
     driver.create_subscription(Bool, T.SUCCESS.node_name, lambda m: flags.append(bool(m.data)), qos.SUCCESS)
 
-    def on_command(msg: Float64MultiArray) -> None:
+    def on_command(msg: Any) -> None:
         commands[0] += 1
 
-    driver.create_subscription(Float64MultiArray, T.COMMAND.node_name, on_command, qos.COMMAND)
+    if bcfg.command_interface == "twist":
+        from geometry_msgs.msg import Twist
+
+        driver.create_subscription(Twist, T.CMD_VEL.node_name, on_command, qos.CMD_VEL)
+    else:
+        driver.create_subscription(Float64MultiArray, T.COMMAND.node_name, on_command, qos.COMMAND)
     params = AsyncParameterClient(driver, T.resolve(T.SIM_BRIDGE, bcfg.namespace))
     results = []
     t_loop, steps_total = 0.0, 0
     try:
-        bringup.wait_ready(driver, executor, bool(record), nodes)
+        bringup.wait_ready(driver, executor, bool(record), nodes, command=bringup.command_topic(bcfg))
         if not params.wait_for_services(timeout_sec=30):
             raise TimeoutError("the sim bridge's parameter services are not available")
         bar = tqdm(specs, desc=f"ros eval {env_name}", unit="ep", disable=not cfg.progress)
@@ -182,6 +189,7 @@ def evaluate(cfg: RosEvalConfig) -> dict[str, Any]:
         "episodes_per_task": cfg.episodes,
         "max_steps": limit,
         "transport": "ros2-dds-lockstep",
+        "command_interface": bcfg.command_interface,
         "overall": rate(results),
         "per_task": per_task,
         "episodes": results,
