@@ -22,7 +22,8 @@
     frame_prefix: ""          # as the sim bridge's
     frame_id: ""              # frame of the RViz markers ("": <frame_prefix>map)
     markers: true             # publish /tdsg/markers
-    marker_every: 1           # subgoal marker every N steps
+    marker_rate_hz: 10.0      # subgoal marker rate (wall time, off the per-step callback)
+    marker_every: 1           # with marker_rate_hz 0: subgoal marker every N steps
 /**/controller:
   ros__parameters:
     run: ""                   # run directory from `tdsg train` (required)

@@ -52,14 +52,19 @@ def load_policy(run: str, node_name: str):
 
 
 class LatencyStats:
-    """Per-callback compute time, kept in a bounded ring so a long run does not grow memory."""
+    """Per-callback compute time, kept in a bounded ring so a long run does not grow memory.
+
+    Two clocks per callback: wall time (what the loop waits for; includes being preempted on a
+    busy machine) and the thread's CPU time (the compute itself)."""
 
     def __init__(self, capacity: int = 200_000) -> None:
         self._buf = np.zeros(capacity)
+        self._cpu = np.zeros(capacity)
         self._n = 0
 
-    def add(self, seconds: float) -> None:
+    def add(self, seconds: float, cpu_seconds: float = float("nan")) -> None:
         self._buf[self._n % self._buf.size] = seconds
+        self._cpu[self._n % self._cpu.size] = cpu_seconds
         self._n += 1
 
     @property
@@ -71,12 +76,16 @@ class LatencyStats:
         if self._n == 0:
             return {}
         vals = self._buf[: min(self._n, self._buf.size)] * 1e3
-        return {
+        out = {
             "n": float(self._n),
             "p50_ms": float(np.percentile(vals, 50)),
             "p99_ms": float(np.percentile(vals, 99)),
             "max_ms": float(vals.max()),
         }
+        cpu = self._cpu[: min(self._n, self._cpu.size)] * 1e3
+        if np.isfinite(cpu).all():
+            out.update(cpu_p50_ms=float(np.percentile(cpu, 50)), cpu_p99_ms=float(np.percentile(cpu, 99)))
+        return out
 
     def line(self, name: str) -> str:
         """One machine-readable line for benchmarks/ros_loop.py: `LATENCY <name> n=.. p50_ms=.. ...`."""
@@ -89,37 +98,74 @@ class Timer:
 
     def __init__(self, stats: LatencyStats) -> None:
         self._stats = stats
-        self._t0 = 0.0
+        self._t0 = self._c0 = 0.0
 
     def __enter__(self) -> Timer:
-        self._t0 = time.perf_counter()
+        self._t0, self._c0 = time.perf_counter(), time.thread_time()
         return self
 
     def __exit__(self, *exc: object) -> None:
-        self._stats.add(time.perf_counter() - self._t0)
+        self._stats.add(time.perf_counter() - self._t0, time.thread_time() - self._c0)
+
+
+EXECUTORS = ("single", "events")
 
 
 def make_executor(kind: str = "single"):
-    """The executor a node spins in.
+    """The executor a node spins in: `single` (SingleThreadedExecutor) or `events` (EventsExecutor).
 
-    `single` (SingleThreadedExecutor) is the default: it idles at ~0% CPU and stops on
-    SIGINT/SIGTERM. `events` (rclpy.experimental.EventsExecutor) has lower per-message latency,
-    but in these Jazzy wheels its spin() burns ~20% of a core while idle and does not return
-    when a signal shuts the context down, so it is only offered for in-process benchmarks.
+    `events` (rclpy.experimental) dispatches from a C++ event queue instead of rebuilding a wait
+    set of every entity in Python per message: measured in benchmarks/ros_loop.py it carries the
+    3-process lockstep loop ~2.5x faster on these 2-core machines. Its blocking spin() burns CPU
+    while idle and does not return when a signal shuts the context down, so `spin` below drives
+    it with spin_once(timeout) instead (idle ~0% CPU, SIGINT/SIGTERM stop it). It cannot deliver
+    message-info callbacks, so the recorder stays on `single`.
     """
     if kind == "events":
         from rclpy.experimental import EventsExecutor
 
         return EventsExecutor()
     if kind != "single":
-        raise ValueError(f"executor must be 'single' or 'events', got {kind!r}")
+        raise ValueError(f"executor must be one of {EXECUTORS}, got {kind!r}")
     from rclpy.executors import SingleThreadedExecutor
 
     return SingleThreadedExecutor()
 
 
-def run_node(factory: Callable[[], Node], name: str, args: list[str] | None = None) -> int:
-    """Init rclpy, build the node, spin until SIGINT/SIGTERM, shut down; 0 on a clean stop."""
+def spin(executor, kind: str) -> None:
+    """Spin until the context shuts down (SIGINT/SIGTERM raise or end it)."""
+    if kind == "events":
+        while rclpy.ok():
+            executor.spin_once(timeout_sec=0.1)
+    else:
+        executor.spin()
+
+
+def freeze_startup_objects() -> None:
+    """Move everything built at startup (torch, MuJoCo, the node) out of the garbage collector's view.
+
+    A node's steady state allocates only short-lived objects, but each full collection would walk
+    the ~170k objects of the loaded libraries: a pause of several ms in a per-step callback.
+    `gc.freeze()` (the CPython idiom for a pre-forked/long-running steady state) removes it."""
+    import gc
+
+    gc.collect()
+    gc.freeze()
+
+
+def run_node(
+    factory: Callable[[], Node], name: str, args: list[str] | None = None, executor: str = "single"
+) -> int:
+    """Init rclpy, build the node, spin until SIGINT/SIGTERM, shut down; 0 on a clean stop.
+
+    `executor`: the node's default (`make_executor`); the environment variable TDSG_EXECUTOR
+    (single|events) overrides it for every node, e.g. to rule the EventsExecutor out."""
+    import os
+
+    executor_kind = os.environ.get("TDSG_EXECUTOR", executor)
+    if executor_kind not in EXECUTORS:
+        print(f"{name}: TDSG_EXECUTOR={executor_kind!r}: expected one of {EXECUTORS}", file=sys.stderr)
+        return 2
     if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
         # A shell without job control starts `node &` with SIGINT ignored; a node must still
         # stop on Ctrl-C / `kill -INT` like `ros2 run` does.
@@ -135,10 +181,11 @@ def run_node(factory: Callable[[], Node], name: str, args: list[str] | None = No
     except (KeyboardInterrupt, ExternalShutdownException):
         rclpy.try_shutdown()
         return 0
-    executor = make_executor()
+    freeze_startup_objects()
+    executor = make_executor(executor_kind)
     executor.add_node(node)
     try:
-        executor.spin()
+        spin(executor, executor_kind)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:

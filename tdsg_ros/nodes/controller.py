@@ -218,7 +218,7 @@ class Controller(Node):
 
 
 def main(args: list[str] | None = None) -> int:
-    return run_node(Controller, "controller", args)
+    return run_node(Controller, "controller", args, executor="events")  # the lockstep loop's latency
 
 
 if __name__ == "__main__":

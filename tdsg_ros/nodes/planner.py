@@ -11,8 +11,9 @@ it has no subgoal (bad observation, no goal yet, policy failure) the message
 is empty, so the controller can pair answers with observations in lockstep.
 
 Markers (in `map`, the sim bridge's map -> odom shift applied): the run's anchors
-once (latched), and each `marker_every` steps the observation-space point that stands
-for the current subgoal. /goal_pose may be in `map` (RViz) or `odom`.
+once (latched), and at `marker_rate_hz` (wall time, off the per-step callback, so a
+lockstep loop does not pay for RViz) the observation-space point that stands for the
+current subgoal. /goal_pose may be in `map` (RViz) or `odom`.
 """
 
 from __future__ import annotations
@@ -70,7 +71,11 @@ class Planner(Node):
         self.frame_id = declare(self, "frame_id", "", "frame of the markers (default: <frame_prefix>map)")
         self.frame_id = self.frame_id or self.frames.map
         self.markers = bool(declare(self, "markers", True, "publish RViz markers on /tdsg/markers"))
-        self.marker_every = int(declare(self, "marker_every", 1, "publish the subgoal marker every N steps"))
+        rate_help = "subgoal marker rate, Hz of wall time, off the step (0: every marker_every steps)"
+        self.marker_rate_hz = float(declare(self, "marker_rate_hz", 10.0, rate_help))
+        every_help = "with marker_rate_hz 0: publish the subgoal marker every N steps"
+        self.marker_every = int(declare(self, "marker_every", 1, every_help))
+        self._marker_obs: np.ndarray | None = None  # the latest planned observation, for the marker timer
         self.report_latency = bool(
             declare(self, "report_latency", False, "print per-step compute latency percentiles on shutdown")
         )
@@ -101,6 +106,11 @@ class Planner(Node):
         self._subgoal_marker = _marker("subgoal", Marker.SPHERE, self.frame_id, 0.3, (1.0, 0.3, 0.1, 1.0))
         if self.markers:
             self._publish_anchors()
+            if self.marker_rate_hz > 0:
+                from rclpy.clock import Clock, ClockType
+
+                steady = Clock(clock_type=ClockType.STEADY_TIME)  # runs with sim time paused, too
+                self.create_timer(1.0 / self.marker_rate_hz, self._on_marker_timer, clock=steady)
         anchors = self.policy.anchor_observations
         self.get_logger().info(
             f"planner: {self.policy.method} run for {self.policy.env_name}, cond_dim {self.cond_dim}, "
@@ -204,8 +214,17 @@ class Planner(Node):
                 self._answer(EMPTY)
                 return
             self._answer(cond)
-            if self.markers and self.marker_every > 0 and self.steps % self.marker_every == 0:
+            if not self.markers:
+                return
+            if self.marker_rate_hz > 0:
+                self._marker_obs = obs  # the timer publishes it: RViz needs ~10 Hz, not every step
+            elif self.marker_every > 0 and self.steps % self.marker_every == 0:
                 self._publish_subgoal_marker(obs)
+
+    def _on_marker_timer(self) -> None:
+        obs, self._marker_obs = self._marker_obs, None
+        if obs is not None and self.goal is not None:
+            self._publish_subgoal_marker(obs)
 
     def _publish_subgoal_marker(self, obs: np.ndarray) -> None:
         try:
@@ -227,7 +246,7 @@ class Planner(Node):
 
 
 def main(args: list[str] | None = None) -> int:
-    return run_node(Planner, "planner", args)
+    return run_node(Planner, "planner", args, executor="events")  # the lockstep loop's latency
 
 
 if __name__ == "__main__":

@@ -335,7 +335,7 @@ def main(args: list[str] | None = None) -> int:
         envs.simulator_class("point")  # MuJoCo loads before the node shows on the graph
     except KeyboardInterrupt:
         return 0
-    return run_node(SimBridge, "sim_bridge", args)
+    return run_node(SimBridge, "sim_bridge", args, executor="events")  # the lockstep loop's latency
 
 
 if __name__ == "__main__":

@@ -361,6 +361,9 @@ def up_in_process(cfg: BringupConfig, until: Callable[[], bool] | None = None) -
         probe = rclpy.create_node("tdsg_bringup", namespace=ns)
         executor.add_node(probe)
         built.append(probe)
+        from tdsg_ros.nodes.common import freeze_startup_objects
+
+        freeze_startup_objects()
         wait_ready(probe, executor, bool(cfg.record), [], command=command_topic(cfg))
         if cfg.mode == "lockstep":
             print(f"tdsg ros up: {call_reset(probe, executor)}", flush=True)
