@@ -66,3 +66,23 @@ def test_missing_input_names_the_stage(tmp_path: Path):
     stage = demo.Stage("convert", ["bag", "convert", "x"], inputs=[tmp_path / "absent"])
     with pytest.raises(FileNotFoundError, match="stage 'convert': input .*absent does not exist"):
         demo.stage_key(stage)
+
+
+def test_demo_on_a_map_passes_the_map_env_to_every_stage_and_keys_collect_on_the_map(tmp_path: Path):
+    office = Path(__file__).resolve().parents[2] / "config" / "maps" / "office.yaml"
+    stages = {s.name: s for s in demo.pipeline(tmp_path, demo.SIZES["fast"], 0, f"pointmaze@{office}")}
+    env = f"pointmaze@{office.resolve()}"
+    for name in ("collect", "convert", "train", "eval", "closed_loop"):
+        argv = stages[name].argv
+        assert argv[argv.index("--env") + 1] == env, name
+    assert {p.name for p in stages["collect"].inputs} == {"office.yaml", "office.pgm"}
+    # Editing the map changes the collect stage's key, so a re-run collects again.
+    copy = tmp_path / "maps"
+    copy.mkdir()
+    for f in ("office.yaml", "office.pgm"):
+        (copy / f).write_bytes((office.parent / f).read_bytes())
+    plan = demo.pipeline(tmp_path, demo.SIZES["fast"], 0, f"pointmaze@{copy}/office.yaml")
+    moved = {s.name: s for s in plan}
+    before = demo.stage_key(moved["collect"])
+    (copy / "office.pgm").write_bytes((copy / "office.pgm").read_bytes()[:-1] + b"\x07")
+    assert demo.stage_key(moved["collect"]) != before
