@@ -15,8 +15,23 @@ from typing import Any
 import numpy as np
 import rclpy
 from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.event_handler import PublisherEventCallbacks
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
+
+# Publishers without rclpy's default QoS-event handlers: each one is an entity the executor polls on
+# every wait (the per-step cost grows with them). The subscriptions keep theirs, so a publisher
+# offering incompatible QoS is still reported where it matters: at the node whose input it is.
+PUBLISHER_EVENTS = PublisherEventCallbacks(use_default_callbacks=False)
+
+
+def publisher(node: Node, msg_type: type, topic: Any):
+    """A publisher on a row of the topic table (`tdsg_ros.topics`): its relative name and QoS profile,
+    without default QoS-event handlers (`PUBLISHER_EVENTS`)."""
+    from tdsg_ros.nodes import qos
+
+    profile = qos.profile(topic)
+    return node.create_publisher(msg_type, topic.node_name, profile, event_callbacks=PUBLISHER_EVENTS)
 
 
 class StartupError(RuntimeError):
@@ -112,14 +127,16 @@ EXECUTORS = ("single", "events")
 
 
 def make_executor(kind: str = "single"):
-    """The executor a node spins in: `single` (SingleThreadedExecutor) or `events` (EventsExecutor).
+    """The executor a node spins in: `single` (SingleThreadedExecutor, the default) or `events`.
 
-    `events` (rclpy.experimental) dispatches from a C++ event queue instead of rebuilding a wait
-    set of every entity in Python per message: measured in benchmarks/ros_loop.py it carries the
-    3-process lockstep loop ~2.5x faster on these 2-core machines. Its blocking spin() burns CPU
-    while idle and does not return when a signal shuts the context down, so `spin` below drives
-    it with spin_once(timeout) instead (idle ~0% CPU, SIGINT/SIGTERM stop it). It cannot deliver
-    message-info callbacks, so the recorder stays on `single`.
+    `events` (rclpy.experimental.EventsExecutor) dispatches from a C++ event queue instead of
+    rebuilding a wait set of every entity in Python per message: in benchmarks/ros_loop.py it
+    carried the 3-process lockstep loop ~1.7x faster on these loaded 2-core machines (242-289 vs
+    91-177 steps/s, 2026-12-15). But in 5 evaluations of 7,500 steps one lockstep loop stalled
+    (a message never handled; the single-threaded executor: 0 stalls in 5), so it is opt-in:
+    TDSG_EXECUTOR=events. Its blocking spin() burns CPU while idle and does not return when a
+    signal shuts the context down, so `spin` below drives it with spin_once(timeout) (idle ~0%
+    CPU, SIGINT/SIGTERM stop it). It cannot deliver message-info callbacks (the recorder's stamps).
     """
     if kind == "events":
         from rclpy.experimental import EventsExecutor

@@ -33,7 +33,15 @@ from std_msgs.msg import Float32MultiArray, Float64MultiArray
 
 from tdsg_ros import topics as T
 from tdsg_ros.nodes import qos
-from tdsg_ros.nodes.common import LatencyStats, StartupError, Timer, declare, load_policy, run_node
+from tdsg_ros.nodes.common import (
+    LatencyStats,
+    StartupError,
+    Timer,
+    declare,
+    load_policy,
+    publisher,
+    run_node,
+)
 from tdsg_ros.nodes.conversions import COMMAND_LABEL, from_array, to_float64_array
 
 WARN_PERIOD_S = 2.0  # throttle of repeated warnings
@@ -102,9 +110,9 @@ class Controller(Node):
                     f"controller: parameter 'command_interface' = 'twist' needs a 2-d action "
                     f"(desired vx, vy); the run acts in {self.zero.size} dimensions"
                 )
-            self.pub = self.create_publisher(Twist, T.CMD_VEL.node_name, qos.CMD_VEL)
+            self.pub = publisher(self, Twist, T.CMD_VEL)
         else:
-            self.pub = self.create_publisher(Float64MultiArray, T.COMMAND.node_name, qos.COMMAND)
+            self.pub = publisher(self, Float64MultiArray, T.COMMAND)
         self.create_subscription(
             Float64MultiArray, T.OBSERVATION.node_name, self._on_observation, qos.OBSERVATION
         )
@@ -218,7 +226,7 @@ class Controller(Node):
 
 
 def main(args: list[str] | None = None) -> int:
-    return run_node(Controller, "controller", args, executor="events")  # the lockstep loop's latency
+    return run_node(Controller, "controller", args)
 
 
 if __name__ == "__main__":

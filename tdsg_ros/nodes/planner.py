@@ -29,7 +29,15 @@ from visualization_msgs.msg import Marker, MarkerArray
 from tdsg_ros import topics as T
 from tdsg_ros.bag import messages
 from tdsg_ros.nodes import qos
-from tdsg_ros.nodes.common import LatencyStats, StartupError, Timer, declare, load_policy, run_node
+from tdsg_ros.nodes.common import (
+    LatencyStats,
+    StartupError,
+    Timer,
+    declare,
+    load_policy,
+    publisher,
+    run_node,
+)
 from tdsg_ros.nodes.conversions import SUBGOAL_LABEL, from_array, goal_xy_in_odom, to_float32_array
 
 WARN_PERIOD_S = 2.0  # throttle of repeated warnings
@@ -90,11 +98,11 @@ class Planner(Node):
         self.steps = 0
         self.empty_answers = 0
 
-        self.pub = self.create_publisher(Float32MultiArray, T.SUBGOAL.node_name, qos.SUBGOAL)
+        self.pub = publisher(self, Float32MultiArray, T.SUBGOAL)
         # Two latched publishers on one topic: anchors once, the current subgoal each step, so a
         # late RViz gets both and the per-step message stays small.
-        self.anchor_pub = self.create_publisher(MarkerArray, T.MARKERS.node_name, qos.MARKERS)
-        self.subgoal_marker_pub = self.create_publisher(MarkerArray, T.MARKERS.node_name, qos.MARKERS)
+        self.anchor_pub = publisher(self, MarkerArray, T.MARKERS)
+        self.subgoal_marker_pub = publisher(self, MarkerArray, T.MARKERS)
         self.create_subscription(PoseStamped, T.GOAL_POSE.node_name, self._on_goal_pose, qos.GOAL_POSE)
         self.create_subscription(Float64MultiArray, T.GOAL.node_name, self._on_goal, qos.GOAL)
         # Created after the goal subscriptions on purpose: when a reset's goal and first observation
@@ -246,7 +254,7 @@ class Planner(Node):
 
 
 def main(args: list[str] | None = None) -> int:
-    return run_node(Planner, "planner", args, executor="events")  # the lockstep loop's latency
+    return run_node(Planner, "planner", args)
 
 
 if __name__ == "__main__":

@@ -46,7 +46,7 @@ from std_srvs.srv import Trigger
 from tdsg_ros import topics as T
 from tdsg_ros.bag import messages
 from tdsg_ros.nodes import qos
-from tdsg_ros.nodes.common import StartupError, declare, run_node
+from tdsg_ros.nodes.common import StartupError, declare, publisher, run_node
 from tdsg_ros.nodes.conversions import (
     GOAL_LABEL,
     OBSERVATION_LABEL,
@@ -134,17 +134,17 @@ class SimBridge(Node):
         self._command_t = -np.inf
         self._velocity: np.ndarray | None = None  # realtime: the held /cmd_vel (None: a force is held)
 
-        self.pub_clock = self.create_publisher(Clock, T.CLOCK.node_name, qos.CLOCK)
-        self.pub_obs = self.create_publisher(Float64MultiArray, T.OBSERVATION.node_name, qos.OBSERVATION)
-        self.pub_odom = self.create_publisher(Odometry, T.ODOM.node_name, qos.ODOM)
+        self.pub_clock = publisher(self, Clock, T.CLOCK)
+        self.pub_obs = publisher(self, Float64MultiArray, T.OBSERVATION)
+        self.pub_odom = publisher(self, Odometry, T.ODOM)
         self.pub_joints = (
-            self.create_publisher(JointState, T.JOINT_STATES.node_name, qos.JOINT_STATES)
+            publisher(self, JointState, T.JOINT_STATES)
             if self.env.joint_state()[0]
             else None
         )
-        self.pub_episode = self.create_publisher(UInt32, T.EPISODE.node_name, qos.EPISODE)
-        self.pub_goal = self.create_publisher(Float64MultiArray, T.GOAL.node_name, qos.GOAL)
-        self.pub_success = self.create_publisher(Bool, T.SUCCESS.node_name, qos.SUCCESS)
+        self.pub_episode = publisher(self, UInt32, T.EPISODE)
+        self.pub_goal = publisher(self, Float64MultiArray, T.GOAL)
+        self.pub_success = publisher(self, Bool, T.SUCCESS)
         self._state_pubs = {
             T.CLOCK.name: self.pub_clock,
             T.ODOM.name: self.pub_odom,
@@ -335,7 +335,7 @@ def main(args: list[str] | None = None) -> int:
         envs.simulator_class("point")  # MuJoCo loads before the node shows on the graph
     except KeyboardInterrupt:
         return 0
-    return run_node(SimBridge, "sim_bridge", args, executor="events")  # the lockstep loop's latency
+    return run_node(SimBridge, "sim_bridge", args)
 
 
 if __name__ == "__main__":

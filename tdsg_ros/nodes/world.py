@@ -14,7 +14,7 @@ from rclpy.node import Node
 
 from tdsg_ros import topics as T
 from tdsg_ros.bag import messages
-from tdsg_ros.nodes import qos
+from tdsg_ros.nodes.common import publisher
 
 IDENTITY = np.array([0.0, 0.0, 0.0, 1.0])  # quaternion x y z w
 
@@ -25,7 +25,7 @@ class WorldPublisher:
     def __init__(self, node: Node, frames: messages.Frames) -> None:
         self.node = node
         self.frames = frames
-        self.pub_map = node.create_publisher(OccupancyGrid, T.MAP.node_name, qos.MAP)
+        self.pub_map = publisher(node, OccupancyGrid, T.MAP)
         self.pub_tf = self.pub_tf_static = self._tf = None
         try:
             from tf2_msgs.msg import TFMessage
@@ -37,8 +37,8 @@ class WorldPublisher:
             return
         body = messages.transform(0, frames.odom, frames.base, np.zeros(3), IDENTITY)
         self._tf = messages.to_rclpy(T.TF.msgtype, messages.tf_message([body]))
-        self.pub_tf = node.create_publisher(TFMessage, T.TF.node_name, qos.TF)
-        self.pub_tf_static = node.create_publisher(TFMessage, T.TF_STATIC.node_name, qos.TF_STATIC)
+        self.pub_tf = publisher(node, TFMessage, T.TF)
+        self.pub_tf_static = publisher(node, TFMessage, T.TF_STATIC)
 
     def publish_static(self, maze, t_ns: int) -> None:
         """The maze as an OccupancyGrid in `map` and the map -> odom transform (`maze.odom_in_map`)."""
