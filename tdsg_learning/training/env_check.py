@@ -32,7 +32,9 @@ def check_dataset(data: Any, env_name: str, path: Any) -> None:
     fields, act_dim = check_env(env_name)
     meta = dict(getattr(data, "metadata", None) or {})
     recorded = meta.get("env")
-    if recorded and recorded != env_name:
+    from tdsg_learning.envs import registry
+
+    if recorded and not registry.same_env(recorded, env_name):
         raise ValueError(f"{path} was recorded on '{recorded}', not --env '{env_name}'")
     obs_dim = int(np.shape(data.observations)[1])
     if obs_dim != len(fields):

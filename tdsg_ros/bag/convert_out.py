@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from tdsg_learning.util.atomic import tmp_beside
+from tdsg_ros import topics as T
 from tdsg_ros.bag.fields import ConvertError, Source, TopicMap
 
 
@@ -100,10 +101,12 @@ def column_names(tm: TopicMap, dims: list[int], act_dim: int, sidecar: dict | No
     side = sidecar or {}
     obs_names: list[str] = []
     for k, (src, n) in enumerate(zip(tm.observation, dims, strict=True)):
-        default = side.get("observation_fields") if k == 0 and src.topic == "/tdsg/observation" else None
+        default = (
+            side.get("observation_fields") if k == 0 and src.topic.endswith(T.OBSERVATION.name) else None
+        )
         obs_names += names(src, n, default)
     act_names = names(
-        tm.action, act_dim, side.get("action_fields") if tm.action.topic == "/tdsg/command" else None
+        tm.action, act_dim, side.get("action_fields") if tm.action.topic.endswith(T.COMMAND.name) else None
     )
     return obs_names, act_names
 

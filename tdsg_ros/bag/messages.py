@@ -21,70 +21,45 @@ from typing import Any
 
 import numpy as np
 
+from tdsg_ros import topics as T
+
 # Re-exported: the fast CDR encoders of these contents (tdsg_ros.bag.cdr).
 from tdsg_ros.bag.cdr import encode_cdr, encode_cdr_generic, has_fast_encoder
+from tdsg_ros.topics import TopicSpec
 
-OBSERVATION_LABEL = "observation"  # layout dim label of /tdsg/observation
-COMMAND_LABEL = "command"  # layout dim label of /tdsg/command
+OBSERVATION_LABEL = T.label_of(T.OBSERVATION.name)  # layout dim label of /tdsg/observation
+COMMAND_LABEL = T.label_of(T.COMMAND.name)  # layout dim label of /tdsg/command
 ODOM_FRAME = "odom"
 BASE_FRAME = "base_link"
 MAP_FRAME = "map"
 
 Content = dict[str, Any]
 
+# The contract of DESIGN §3 as bag specs, from the one table (tdsg_ros.topics).
+TOPICS: dict[str, TopicSpec] = {t.name: t.spec for t in T.TABLE}
+
 
 @dataclass(frozen=True)
-class TopicSpec:
-    """One topic of a bag: name, type and the QoS its publisher offers (recorded in metadata.yaml)."""
+class Frames:
+    """The TF frame names of one robot: `map` -> `odom` -> `base_link`, with an optional prefix.
 
-    name: str  # topic name, e.g. "/odom"
-    msgtype: str  # ROS 2 type name, e.g. "nav_msgs/msg/Odometry"
-    reliability: str = "reliable"  # "reliable" or "best_effort" (or "system_default", "unknown", ...)
-    durability: str = "volatile"  # "volatile" or "transient_local" (or "system_default", "unknown", ...)
-    depth: int = 10  # keep-last history depth (0 when read from the graph: discovery does not carry it)
-    history: str = "keep_last"  # "keep_last" or "keep_all" (or "unknown" when read from the graph)
+    Two robots on one /tf need distinct frames (`robot1/odom`, ...), as with `frame_prefix`
+    in robot_state_publisher; the default is the plain REP 105 names.
+    """
 
-    @classmethod
-    def from_qos(cls, name: str, msgtype: str, profile: Any) -> TopicSpec:
-        """From an rclpy `QoSProfile` (e.g. a publisher's offered profile from the graph).
+    prefix: str = ""  # e.g. "robot1/"
 
-        Duck-typed (reads `.reliability.name` etc.), so this module needs no rclpy import.
-        """
+    @property
+    def map(self) -> str:
+        return self.prefix + MAP_FRAME
 
-        def policy(value: Any) -> str:
-            return getattr(value, "name", str(value)).lower()
+    @property
+    def odom(self) -> str:
+        return self.prefix + ODOM_FRAME
 
-        # Kept as reported: DDS discovery carries no history depth, so profiles read from the
-        # graph say depth 0 (history often "unknown"), and rosbag2 Jazzy records exactly that.
-        return cls(
-            name=name,
-            msgtype=msgtype,
-            reliability=policy(profile.reliability),
-            durability=policy(profile.durability),
-            depth=int(profile.depth),
-            history=policy(profile.history),
-        )
-
-
-# The contract of DESIGN §3 in rclpy-free form; mirrors tdsg_ros/nodes/qos.py (a test checks they agree).
-TOPICS: dict[str, TopicSpec] = {
-    spec.name: spec
-    for spec in (
-        TopicSpec("/clock", "rosgraph_msgs/msg/Clock"),
-        TopicSpec("/tdsg/observation", "std_msgs/msg/Float64MultiArray"),
-        TopicSpec("/odom", "nav_msgs/msg/Odometry"),
-        TopicSpec("/joint_states", "sensor_msgs/msg/JointState"),
-        TopicSpec("/goal_pose", "geometry_msgs/msg/PoseStamped"),
-        TopicSpec("/tdsg/goal", "std_msgs/msg/Float64MultiArray", durability="transient_local", depth=1),
-        TopicSpec("/tdsg/subgoal", "std_msgs/msg/Float32MultiArray"),
-        TopicSpec("/tdsg/command", "std_msgs/msg/Float64MultiArray"),
-        TopicSpec(
-            "/tdsg/markers", "visualization_msgs/msg/MarkerArray", durability="transient_local", depth=1
-        ),
-        TopicSpec("/tdsg/episode", "std_msgs/msg/UInt32", durability="transient_local", depth=1),
-        TopicSpec("/tdsg/success", "std_msgs/msg/Bool"),
-    )
-}
+    @property
+    def base(self) -> str:
+        return self.prefix + BASE_FRAME
 
 
 # -- builders --------------------------------------------------------------------------------------
@@ -120,18 +95,29 @@ def command(action: np.ndarray) -> Content:
     return multi_array(action, COMMAND_LABEL)
 
 
+def twist(linear: np.ndarray, angular: np.ndarray | None = None) -> Content:
+    """geometry_msgs/Twist (/cmd_vel): linear and angular velocity (m/s, rad/s) of the base."""
+    return {"linear": _xyz(linear), "angular": _xyz(np.zeros(3) if angular is None else angular)}
+
+
 def _xyz(v: np.ndarray) -> Content:
     return {"x": float(v[0]), "y": float(v[1]), "z": float(v[2])}
 
 
 def odometry(
-    t_ns: int, position: np.ndarray, quat_xyzw: np.ndarray, linear: np.ndarray, angular: np.ndarray
+    t_ns: int,
+    position: np.ndarray,
+    quat_xyzw: np.ndarray,
+    linear: np.ndarray,
+    angular: np.ndarray,
+    frames: Frames | None = None,
 ) -> Content:
     """nav_msgs/Odometry: pose in `odom`, twist in `base_link`, zero covariances."""
     q = quat_xyzw
+    f = frames or Frames()
     return {
-        "header": header(t_ns, ODOM_FRAME),
-        "child_frame_id": BASE_FRAME,
+        "header": header(t_ns, f.odom),
+        "child_frame_id": f.base,
         "pose": {
             "pose": {
                 "position": _xyz(position),
@@ -143,14 +129,58 @@ def odometry(
     }
 
 
-def joint_states(t_ns: int, names: list[str], positions: np.ndarray, velocities: np.ndarray) -> Content:
+def joint_states(
+    t_ns: int, names: list[str], positions: np.ndarray, velocities: np.ndarray, frame: str = BASE_FRAME
+) -> Content:
     """sensor_msgs/JointState (no efforts)."""
     return {
-        "header": header(t_ns, BASE_FRAME),
+        "header": header(t_ns, frame),
         "name": list(names),
         "position": np.asarray(positions, dtype=np.float64),
         "velocity": np.asarray(velocities, dtype=np.float64),
         "effort": np.zeros(0),
+    }
+
+
+def transform(t_ns: int, parent: str, child: str, xyz: np.ndarray, quat_xyzw: np.ndarray) -> Content:
+    """geometry_msgs/TransformStamped: `child`'s pose in `parent`."""
+    q = quat_xyzw
+    return {
+        "header": header(t_ns, parent),
+        "child_frame_id": child,
+        "transform": {
+            "translation": _xyz(xyz),
+            "rotation": {"x": float(q[0]), "y": float(q[1]), "z": float(q[2]), "w": float(q[3])},
+        },
+    }
+
+
+def tf_message(transforms: list[Content]) -> Content:
+    """tf2_msgs/TFMessage (/tf, /tf_static)."""
+    return {"transforms": list(transforms)}
+
+
+def occupancy_grid(maze: Any, t_ns: int, frame: str = MAP_FRAME) -> Content:
+    """nav_msgs/OccupancyGrid of a `MazeGeometry`: one grid cell per maze cell, 100 = wall, 0 = free.
+
+    Grid row 0 is the bottom row (smallest y, at `info.origin`), so grid row i is maze row
+    rows-1-i (maze row 0 is the top). The origin is the maze's lower-left corner in `map`.
+    """
+    free = np.asarray(maze.free_mask, dtype=bool)[::-1]
+    ox, oy = maze.map_origin
+    return {
+        "header": header(t_ns, frame),
+        "info": {
+            "map_load_time": stamp(t_ns),
+            "resolution": float(maze.scale),
+            "width": int(free.shape[1]),
+            "height": int(free.shape[0]),
+            "origin": {
+                "position": {"x": float(ox), "y": float(oy), "z": 0.0},
+                "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0},
+            },
+        },
+        "data": np.where(free, 0, 100).astype(np.int8).ravel(),
     }
 
 
@@ -175,21 +205,22 @@ def success(flag: bool) -> Content:
     return {"data": bool(flag)}
 
 
-def state_messages(env: Any, t_ns: int) -> list[tuple[str, Content]]:
+def state_messages(env: Any, t_ns: int, frames: Frames | None = None) -> list[tuple[str, Content]]:
     """Everything the sim bridge publishes about the body after each step, in publishing order.
 
-    `env` is a `tdsg_learning.envs.MazeEnv`. /joint_states only for legged bodies.
+    `env` is a `tdsg_learning.envs.MazeEnv`. /joint_states only for legged bodies. (/tf carries the
+    same pose as /odom; the bridge builds it itself, on its fast path.)
     """
     pos, quat = env.body_pose()
     lin, ang = env.body_twist()
     out = [
-        ("/clock", clock(t_ns)),
-        ("/tdsg/observation", observation(env.observation)),
-        ("/odom", odometry(t_ns, pos, quat, lin, ang)),
+        (T.CLOCK.name, clock(t_ns)),
+        (T.OBSERVATION.name, observation(env.observation)),
+        (T.ODOM.name, odometry(t_ns, pos, quat, lin, ang, frames)),
     ]
     names, jpos, jvel = env.joint_state()
     if names:
-        out.append(("/joint_states", joint_states(t_ns, names, jpos, jvel)))
+        out.append((T.JOINT_STATES.name, joint_states(t_ns, names, jpos, jvel, (frames or Frames()).base)))
     return out
 
 
@@ -275,7 +306,8 @@ def to_rclpy(msgtype: str, content: Content) -> Any:
 
 
 __all__ = [
-    "TOPICS", "Content", "TopicSpec", "clock", "command", "encode_cdr", "encode_cdr_generic", "episode",
-    "goal_pose", "has_fast_encoder", "joint_states", "multi_array", "observation", "odometry", "rclpy_class",
-    "state_messages", "success", "to_rclpy", "to_rosbags",
+    "TOPICS", "Content", "Frames", "TopicSpec", "clock", "command", "encode_cdr", "encode_cdr_generic",
+    "episode", "goal_pose", "has_fast_encoder", "joint_states", "multi_array", "observation",
+    "occupancy_grid", "odometry", "rclpy_class", "state_messages", "success", "tf_message", "to_rclpy",
+    "to_rosbags", "transform", "twist",
 ]  # fmt: skip

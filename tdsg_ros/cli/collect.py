@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 
+from tdsg_learning.envs.registry import MAP_HELP
 from tdsg_ros.cli import errors
 
 
@@ -19,7 +20,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         ),
     )
     p.add_argument("--env", default="pointmaze-medium", help="environment (default: pointmaze-medium)")
+    p.add_argument("--map", default=None, help=MAP_HELP)
     p.add_argument("--kind", choices=["navigate", "stitch"], default="navigate", help="dataset recipe")
+    p.add_argument(
+        "--command",
+        choices=["array", "twist"],
+        default="array",
+        help="array: /tdsg/command (force); twist: /cmd_vel (desired velocity, as a robot base log)",
+    )
     p.add_argument("--steps", type=int, default=None, help="total steps (default: the recipe's full size)")
     p.add_argument("--episode-steps", type=int, default=None, help="steps per trajectory (1001 / 201)")
     p.add_argument("--noise", type=float, default=0.5, help="std of the Gaussian action noise (default 0.5)")
@@ -30,15 +38,21 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from tdsg_learning.envs import registry
     from tdsg_ros.bag.collect import CollectConfig, collect
 
+    try:
+        env = registry.with_map(args.env, args.map)
+    except ValueError as exc:
+        return errors.fail("tdsg collect", exc)
     cfg = CollectConfig(
-        env=args.env,
+        env=env,
         kind=args.kind,
         steps=args.steps,
         episode_steps=args.episode_steps,
         noise=args.noise,
         seed=args.seed,
+        command=args.command,
     )
     try:
         errors.check_min(("--seed", args.seed, 0))

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from tdsg_learning.envs.registry import MAP_HELP
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
@@ -19,6 +21,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("runs", nargs="+", metavar="RUN", help="run directories (`tdsg train` or bench snapshots)")
     p.add_argument("--env", default=None, help="env name (default: the run's env)")
+    p.add_argument("--map", default=None, help=MAP_HELP)
     p.add_argument("--tasks", choices=("suite", "random"), default="random", help="task set (random)")
     p.add_argument("--episodes", type=int, default=50, help="suite: episodes per task; random: pairs (50)")
     p.add_argument("--k", type=int, default=2, help="waypoint distance in BFS cells ahead (2)")
@@ -60,8 +63,14 @@ def _main(args: argparse.Namespace) -> int:
     reports = []
     for name in args.runs:
         run = Path(name)
+        from tdsg_learning.envs import map_runs, registry
+
         try:
-            env_name = args.env or run_record(run)["env"]
+            trained = run_record(run)["env"]
+            given = args.env or args.map
+            env_name = registry.with_map(args.env or trained, args.map) if given else trained
+            env_name = map_runs.env_for_run(run, env_name) if env_name == trained else env_name
+            map_runs.check_run_env(run, trained, env_name)
             env_check.check_env(env_name)
             report = diagnose.diagnose(
                 run,

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from tdsg_learning.envs.registry import MAP_HELP
 from tdsg_ros.cli import errors
 
 
@@ -22,6 +23,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("run", help="run directory (runs/NAME) written by `tdsg train`")
     p.add_argument("--env", default=None, help="env name, e.g. pointmaze-large (default: the run's env)")
+    p.add_argument("--map", default=None, help=MAP_HELP)
     p.add_argument("--episodes", type=int, default=50, help="suite: episodes per task; random: pairs (50)")
     p.add_argument("--workers", type=int, default=2, help="worker processes for the episodes (2)")
     p.add_argument("--tasks", choices=("suite", "random", "far"), default="suite", help="task set (suite)")
@@ -63,6 +65,8 @@ def _main(args: argparse.Namespace) -> int:
     from tdsg_learning.evaluation import evaluate, oracle_policy, rollouts
 
     run = Path(args.run)
+    from tdsg_learning.envs import map_runs, registry
+
     try:
         errors.check_min(("--episodes", args.episodes, 1), ("--workers", args.workers, 1),
                          ("--max-steps", args.max_steps, 1), ("--seed", args.seed, 0),
@@ -70,14 +74,18 @@ def _main(args: argparse.Namespace) -> int:
         if args.min_bfs is not None and args.tasks == "suite":
             return errors.fail("tdsg eval", "--min-bfs applies to --tasks random|far")
         if args.oracle:
-            if not args.env:
+            if not (args.env or args.map):
                 return errors.fail("tdsg eval", "--oracle needs --env")
-            factory = functools.partial(oracle_policy.OraclePolicy, args.env)
-            env_name = args.env
+            env_name = registry.with_map(args.env or "pointmaze", args.map)
+            factory = functools.partial(oracle_policy.OraclePolicy, env_name)
         else:
-            record = run_record(run)
+            trained = run_record(run)["env"]
             factory = functools.partial(rollouts.load_policy, str(run), args.device)
-            env_name = args.env or record["env"]
+            given = args.env or args.map
+            env_name = registry.with_map(args.env or trained, args.map) if given else trained
+            # The run's own copy of its map; another maze is refused, naming both.
+            env_name = map_runs.env_for_run(run, env_name) if env_name == trained else env_name
+            map_runs.check_run_env(run, trained, env_name)
         env_check.check_env(env_name)
         import torch
 

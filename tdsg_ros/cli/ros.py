@@ -37,6 +37,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--params-file", default=None, help="ROS params YAML passed to every node (config/tdsg.yaml)"
     )
     up.add_argument("--in-process", action="store_true", help="all nodes in one process and one executor")
+    up.add_argument(
+        "--namespace", default="/", help="namespace of every node, e.g. /robot1 (/clock stays global)"
+    )
     up.set_defaults(func=_up)
 
     ev = sub.add_parser(
@@ -52,6 +55,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     ev.add_argument("--max-steps", type=int, default=None, help="step limit (default: 2000 giant, 1000 else)")
     ev.add_argument("--record", default=None, help="bag directory (default: RUN/ros-eval-bag; '' = none)")
     ev.add_argument("--out", default=None, help="JSON path (default: RUN/eval-ros.json)")
+    ev.add_argument("--namespace", default="/", help="namespace of the evaluated nodes, e.g. /robot1")
     ev.set_defaults(func=_eval)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
 
@@ -60,13 +64,15 @@ def _env_of(run: str, env: str | None) -> str:
     """The env to run: --env, else the run's (its config.json checked); ValueError/OSError naming it."""
     from pathlib import Path
 
+    from tdsg_learning.envs import map_runs
     from tdsg_learning.training import env_check
     from tdsg_ros.cli.eval import run_record
 
     try:
-        name = env or run_record(Path(run))["env"]
+        trained = run_record(Path(run))["env"]
     except (ValueError, OSError) as exc:
         raise ValueError(f"--run {run}: {exc}") from None
+    name = env or map_runs.env_for_run(run, trained)  # a map: the run's own copy
     env_check.check_env(name)
     return name
 
@@ -89,6 +95,7 @@ def _up(args: argparse.Namespace) -> int:
         task_id=args.task,
         record=args.record,
         params_file=args.params_file,
+        namespace=args.namespace,
     )
     return bringup.up(cfg, in_process=args.in_process)
 
@@ -111,6 +118,7 @@ def _eval(args: argparse.Namespace) -> int:
         max_steps=args.max_steps,
         record=args.record,
         out=args.out,
+        namespace=args.namespace,
     )
     try:
         s = ros_eval.evaluate(cfg)

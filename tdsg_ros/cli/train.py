@@ -6,6 +6,7 @@ import argparse
 import json
 from typing import Any
 
+from tdsg_learning.envs.registry import MAP_HELP
 from tdsg_ros.cli import errors
 
 
@@ -39,6 +40,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--dataset", required=True, help="dataset file (.npz, OGBench .npz, D4RL .hdf5, Minari dir)"
     )
     p.add_argument("--env", required=True, help="environment name, e.g. pointmaze-medium")
+    p.add_argument("--map", default=None, help=MAP_HELP)
     p.add_argument(
         "--preset",
         default="cpu",
@@ -94,6 +96,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
     import torch
 
     from tdsg_learning.data import dataset as dataset_lib
@@ -104,14 +108,19 @@ def _run(args: argparse.Namespace) -> int:
         torch.set_num_threads(args.threads)
     if args.device.startswith("cuda") and not torch.cuda.is_available():
         raise SystemExit("--device cuda: no CUDA device available to torch")
+    from tdsg_learning.envs import map_runs, registry
+
+    env = registry.with_map(args.env, args.map)
     # Everything is checked before the run directory is touched: env, config values, dataset.
     try:
-        env_check.check_env(args.env)
+        env_check.check_env(env)
     except ValueError as exc:
         raise ValueError(f"--env: {exc}") from None
-    config = config_check.resolve(args.method, args.preset, args.env, dict(args.overrides))
+    config = config_check.resolve(args.method, args.preset, registry.hparams_name(env), dict(args.overrides))
     data = dataset_lib.load(args.dataset)
-    env_check.check_dataset(data, args.env, args.dataset)
+    env_check.check_dataset(data, env, args.dataset)
+    if not args.resume and not (Path(args.out) / "config.json").exists():
+        map_runs.record_in_run(args.out, env)  # RUN/map/: the planner and evaluation use this copy
     sc = presets.scale(args.preset)
     opts = trainer.TrainOptions(
         log_every=sc.log_every, checkpoint_every=sc.checkpoint_every, progress=not args.no_progress
@@ -123,7 +132,7 @@ def _run(args: argparse.Namespace) -> int:
         args.method,
         config,
         data,
-        args.env,
+        env,
         args.preset,
         device=args.device,
         seed=args.seed,

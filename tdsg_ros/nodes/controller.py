@@ -13,6 +13,11 @@ validates them and keeps the command stream alive:
 
 Bad input (observation or subgoal of the wrong length, NaN, an empty
 subgoal) gives a zero command and a throttled warning; the node keeps running.
+
+`command_interface`: `array` publishes the action on tdsg/command (Float64MultiArray, the
+force of the point / the ant's torques); `twist` publishes it on cmd_vel as
+geometry_msgs/Twist (linear.x, linear.y = the action's 2 values, a desired velocity), for
+runs trained on /cmd_vel logs (config/bag_map_cmd_vel.yaml); a zero command is zero velocity.
 """
 
 from __future__ import annotations
@@ -23,14 +28,26 @@ import sys
 import time
 
 import numpy as np
+from geometry_msgs.msg import Twist
 from rclpy.node import Node
 from std_msgs.msg import Float32MultiArray, Float64MultiArray
 
+from tdsg_ros import topics as T
 from tdsg_ros.nodes import qos
-from tdsg_ros.nodes.common import LatencyStats, Timer, declare, load_policy, require, run_node
+from tdsg_ros.nodes.common import (
+    LatencyStats,
+    StartupError,
+    Timer,
+    declare,
+    load_policy,
+    publisher,
+    require,
+    run_node,
+)
 from tdsg_ros.nodes.conversions import COMMAND_LABEL, from_array, to_float64_array
 
 WARN_PERIOD_S = 2.0  # throttle of repeated warnings
+INTERFACES = ("array", "twist")
 
 
 class Controller(Node):
@@ -64,6 +81,16 @@ class Controller(Node):
         )
         timeout = self.subgoal_timeout
         require("controller", "subgoal_timeout", timeout, 0 < timeout < math.inf, "a finite time > 0 (s)")
+        self.interface = declare(
+            self, "command_interface", "array",
+            "array: the action on tdsg/command; twist: as a Twist (desired vx, vy) on cmd_vel",
+            read_only=True,
+        )  # fmt: skip
+        if self.interface not in INTERFACES:
+            raise StartupError(
+                f"controller: parameter 'command_interface' = {self.interface!r}: "
+                f"expected one of {INTERFACES}"
+            )
         self.policy = policy if policy is not None else load_policy(run, "controller")
         self.obs_dim = int(self.policy.obs_dim)
         self.cond_dim = int(self.policy.cond_dim)
@@ -81,11 +108,19 @@ class Controller(Node):
         self._latest: np.ndarray | None = None
         self._latest_t = -np.inf
 
-        self.pub = self.create_publisher(Float64MultiArray, "/tdsg/command", qos.COMMAND)
+        if self.interface == "twist":
+            if self.zero.size != 2:
+                raise StartupError(
+                    f"controller: parameter 'command_interface' = 'twist' needs a 2-d action "
+                    f"(desired vx, vy); the run acts in {self.zero.size} dimensions"
+                )
+            self.pub = publisher(self, Twist, T.CMD_VEL)
+        else:
+            self.pub = publisher(self, Float64MultiArray, T.COMMAND)
         self.create_subscription(
-            Float64MultiArray, "/tdsg/observation", self._on_observation, qos.OBSERVATION
+            Float64MultiArray, T.OBSERVATION.node_name, self._on_observation, qos.OBSERVATION
         )
-        self.create_subscription(Float32MultiArray, "/tdsg/subgoal", self._on_subgoal, qos.SUBGOAL)
+        self.create_subscription(Float32MultiArray, T.SUBGOAL.node_name, self._on_subgoal, qos.SUBGOAL)
         if self.sync:
             self.create_timer(max(self.subgoal_timeout / 4, 0.005), self._watchdog)
         self.get_logger().info(
@@ -101,13 +136,13 @@ class Controller(Node):
                 throttle_duration_sec=WARN_PERIOD_S,
             )
             return None
-        dec = from_array(msg, self.cond_dim, "/tdsg/subgoal")
+        dec = from_array(msg, self.cond_dim, T.SUBGOAL.name)
         if dec.value is None:
             self.get_logger().warn(f"{dec.error}: zero command", throttle_duration_sec=WARN_PERIOD_S)
         return dec.value
 
     def _decode_observation(self, msg: Float64MultiArray) -> np.ndarray | None:
-        dec = from_array(msg, self.obs_dim, "/tdsg/observation")
+        dec = from_array(msg, self.obs_dim, T.OBSERVATION.name)
         if dec.value is None:
             self.get_logger().warn(
                 f"{dec.error} (run trained on {self.policy.observation_fields}): zero command",
@@ -129,7 +164,12 @@ class Controller(Node):
                 action = self.zero
         if action is self.zero:
             self.zero_commands += 1
-        self.pub.publish(to_float64_array(action, COMMAND_LABEL))
+        if self.interface == "twist":
+            msg = Twist()
+            msg.linear.x, msg.linear.y = float(action[0]), float(action[1])
+            self.pub.publish(msg)
+        else:
+            self.pub.publish(to_float64_array(action, COMMAND_LABEL))
         self.commands_sent += 1
 
     # -- callbacks -------------------------------------------------------------------------------

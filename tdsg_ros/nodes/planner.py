@@ -10,8 +10,10 @@ The planner answers every observation with exactly one subgoal message; when
 it has no subgoal (bad observation, no goal yet, policy failure) the message
 is empty, so the controller can pair answers with observations in lockstep.
 
-Markers: the run's anchors once (latched), and each `marker_every` steps the
-observation-space point that stands for the current subgoal.
+Markers (in `map`, the sim bridge's map -> odom shift applied): the run's anchors
+once (latched), and at `marker_rate_hz` (wall time, off the per-step callback, so a
+lockstep loop does not pay for RViz) the observation-space point that stands for the
+current subgoal. /goal_pose may be in `map` (RViz) or `odom`.
 """
 
 from __future__ import annotations
@@ -24,9 +26,20 @@ from rclpy.node import Node
 from std_msgs.msg import Float32MultiArray, Float64MultiArray
 from visualization_msgs.msg import Marker, MarkerArray
 
+from tdsg_ros import topics as T
+from tdsg_ros.bag import messages
 from tdsg_ros.nodes import qos
-from tdsg_ros.nodes.common import LatencyStats, StartupError, Timer, declare, load_policy, require, run_node
-from tdsg_ros.nodes.conversions import SUBGOAL_LABEL, from_array, pose_xy, to_float32_array
+from tdsg_ros.nodes.common import (
+    LatencyStats,
+    StartupError,
+    Timer,
+    declare,
+    load_policy,
+    publisher,
+    require,
+    run_node,
+)
+from tdsg_ros.nodes.conversions import SUBGOAL_LABEL, from_array, goal_xy_in_odom, to_float32_array
 
 WARN_PERIOD_S = 2.0  # throttle of repeated warnings
 EMPTY = np.zeros(0, dtype=np.float32)
@@ -60,15 +73,27 @@ class Planner(Node):
             "maze env for /goal_pose conversion and checks (default: the env the run was trained on)",
             read_only=True,
         )
-        self.frame_id = declare(self, "frame_id", "map", "frame of the markers (the maze world frame)")
+        prefix = declare(
+            self, "frame_prefix", "", "prefix of the TF frames, as the sim bridge's (robot1/)", read_only=True
+        )
+        self.frames = messages.Frames(prefix)
+        self.frame_id = declare(self, "frame_id", "", "frame of the markers (default: <frame_prefix>map)")
+        self.frame_id = self.frame_id or self.frames.map
         self.markers = bool(declare(self, "markers", True, "publish RViz markers on /tdsg/markers"))
-        self.marker_every = int(declare(self, "marker_every", 1, "publish the subgoal marker every N steps"))
+        rate_help = "subgoal marker rate, Hz of wall time, off the step (0: every marker_every steps)"
+        self.marker_rate_hz = float(declare(self, "marker_rate_hz", 10.0, rate_help))
+        every_help = "with marker_rate_hz 0: publish the subgoal marker every N steps"
+        self.marker_every = int(declare(self, "marker_every", 1, every_help))
+        self._marker_obs: np.ndarray | None = None  # the latest planned observation, for the marker timer
         require("planner", "marker_every", self.marker_every, self.marker_every >= 0, ">= 0 (0: never)")
+        require("planner", "marker_rate_hz", self.marker_rate_hz, self.marker_rate_hz >= 0, ">= 0 (0: off)")
         self.report_latency = bool(
             declare(self, "report_latency", False, "print per-step compute latency percentiles on shutdown")
         )
         self.policy = policy if policy is not None else load_policy(run, "planner")
-        self.env = self._make_env(env_name or self.policy.env_name)
+        self.env = self._make_env(env_name, run)
+        # Markers are in `map`; observations (anchors, subgoals) in the sim's `odom`: map -> odom shift.
+        self._offset = self.env.maze.odom_in_map
         self.obs_dim = int(self.policy.obs_dim)
         self.cond_dim = int(self.policy.cond_dim)
         self.goal: np.ndarray | None = None
@@ -76,32 +101,47 @@ class Planner(Node):
         self.steps = 0
         self.empty_answers = 0
 
-        self.pub = self.create_publisher(Float32MultiArray, "/tdsg/subgoal", qos.SUBGOAL)
+        self.pub = publisher(self, Float32MultiArray, T.SUBGOAL)
         # Two latched publishers on one topic: anchors once, the current subgoal each step, so a
         # late RViz gets both and the per-step message stays small.
-        self.anchor_pub = self.create_publisher(MarkerArray, "/tdsg/markers", qos.MARKERS)
-        self.subgoal_marker_pub = self.create_publisher(MarkerArray, "/tdsg/markers", qos.MARKERS)
-        self.create_subscription(PoseStamped, "/goal_pose", self._on_goal_pose, qos.GOAL_POSE)
-        self.create_subscription(Float64MultiArray, "/tdsg/goal", self._on_goal, qos.GOAL)
+        self.anchor_pub = publisher(self, MarkerArray, T.MARKERS)
+        self.subgoal_marker_pub = publisher(self, MarkerArray, T.MARKERS)
+        self.create_subscription(PoseStamped, T.GOAL_POSE.node_name, self._on_goal_pose, qos.GOAL_POSE)
+        self.create_subscription(Float64MultiArray, T.GOAL.node_name, self._on_goal, qos.GOAL)
         # Created after the goal subscriptions on purpose: when a reset's goal and first observation
         # are both waiting, the executor takes ready subscriptions in creation order, so the new
         # goal is in place before the observation it belongs to is planned for.
         self.create_subscription(
-            Float64MultiArray, "/tdsg/observation", self._on_observation, qos.OBSERVATION
+            Float64MultiArray, T.OBSERVATION.node_name, self._on_observation, qos.OBSERVATION
         )
         self._subgoal_marker = _marker("subgoal", Marker.SPHERE, self.frame_id, 0.3, (1.0, 0.3, 0.1, 1.0))
         if self.markers:
             self._publish_anchors()
+            if self.marker_rate_hz > 0:
+                from rclpy.clock import Clock, ClockType
+
+                steady = Clock(clock_type=ClockType.STEADY_TIME)  # runs with sim time paused, too
+                self.create_timer(1.0 / self.marker_rate_hz, self._on_marker_timer, clock=steady)
         anchors = self.policy.anchor_observations
         self.get_logger().info(
             f"planner: {self.policy.method} run for {self.policy.env_name}, cond_dim {self.cond_dim}, "
             f"{0 if anchors is None else len(anchors)} anchors"
         )
 
-    def _make_env(self, name: str):
-        from tdsg_learning import envs
+    def _make_env(self, name: str, run: str):
+        """The env for /goal_pose checks: `env`, else the run's (a map: the run's own copy of it).
 
+        A run trained on a map refuses another maze (StartupError naming both)."""
+        from tdsg_learning import envs
+        from tdsg_learning.envs import map_runs
+
+        trained = self.policy.env_name
         try:
+            if run and trained:
+                if name:
+                    map_runs.check_run_env(run, trained, name)
+                trained = map_runs.env_for_run(run, trained)
+            name = name or trained
             env = envs.make(name)
         except ValueError as exc:
             raise StartupError(f"planner: parameter 'env' = {name!r}: {exc}") from exc
@@ -119,17 +159,18 @@ class Planner(Node):
         if anchors is None or len(anchors) == 0:
             return
         m = _marker("anchors", Marker.SPHERE_LIST, self.frame_id, 0.15, (0.2, 0.6, 1.0, 0.8))
-        m.points = [Point(x=float(a[0]), y=float(a[1]), z=0.0) for a in np.asarray(anchors)]
+        ox, oy = self._offset
+        m.points = [Point(x=float(a[0]) + ox, y=float(a[1]) + oy, z=0.0) for a in np.asarray(anchors)]
         m.header.stamp = self.get_clock().now().to_msg()
         self.anchor_pub.publish(MarkerArray(markers=[m]))
 
     # -- goals -----------------------------------------------------------------------------------
     def _on_goal_pose(self, msg: PoseStamped) -> None:
-        dec = pose_xy(msg)
+        maze = self.env.maze
+        dec = goal_xy_in_odom(msg, self.frames, maze.odom_in_map)
         if dec.value is None:
             self.get_logger().warn(f"/goal_pose rejected: {dec.error}", throttle_duration_sec=WARN_PERIOD_S)
             return
-        maze = self.env.maze
         cell = maze.xy_to_cell(*dec.value)
         if not maze.is_free(cell):
             self.get_logger().warn(
@@ -143,7 +184,7 @@ class Planner(Node):
         self.get_logger().info(f"goal from /goal_pose: ({dec.value[0]:.2f}, {dec.value[1]:.2f})")
 
     def _on_goal(self, msg: Float64MultiArray) -> None:
-        dec = from_array(msg, self.obs_dim, "/tdsg/goal")
+        dec = from_array(msg, self.obs_dim, T.GOAL.name)
         if dec.value is None:
             self.get_logger().warn(f"/tdsg/goal rejected: {dec.error}", throttle_duration_sec=WARN_PERIOD_S)
             return
@@ -158,7 +199,7 @@ class Planner(Node):
     def _on_observation(self, msg: Float64MultiArray) -> None:
         with Timer(self.latency):
             self.steps += 1
-            dec = from_array(msg, self.obs_dim, "/tdsg/observation")
+            dec = from_array(msg, self.obs_dim, T.OBSERVATION.name)
             if dec.value is None:
                 self.get_logger().warn(
                     f"{dec.error} (run trained on {self.policy.observation_fields})",
@@ -184,8 +225,17 @@ class Planner(Node):
                 self._answer(EMPTY)
                 return
             self._answer(cond)
-            if self.markers and self.marker_every > 0 and self.steps % self.marker_every == 0:
+            if not self.markers:
+                return
+            if self.marker_rate_hz > 0:
+                self._marker_obs = obs  # the timer publishes it: RViz needs ~10 Hz, not every step
+            elif self.marker_every > 0 and self.steps % self.marker_every == 0:
                 self._publish_subgoal_marker(obs)
+
+    def _on_marker_timer(self) -> None:
+        obs, self._marker_obs = self._marker_obs, None
+        if obs is not None and self.goal is not None:
+            self._publish_subgoal_marker(obs)
 
     def _publish_subgoal_marker(self, obs: np.ndarray) -> None:
         try:
@@ -196,7 +246,8 @@ class Planner(Node):
         if point is None:
             return
         m = self._subgoal_marker
-        m.pose.position.x, m.pose.position.y = float(point[0]), float(point[1])
+        ox, oy = self._offset
+        m.pose.position.x, m.pose.position.y = float(point[0]) + ox, float(point[1]) + oy
         m.header.stamp = self.get_clock().now().to_msg()
         self.subgoal_marker_pub.publish(MarkerArray(markers=[m]))
 

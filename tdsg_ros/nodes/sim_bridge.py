@@ -2,8 +2,12 @@
 
 Publishes /clock (sim time), /tdsg/observation, /odom, /joint_states (legged
 bodies), /tdsg/episode (latched, on every reset), /tdsg/goal (latched full goal
-observation, on every reset and goal change) and /tdsg/success (after every
-step); consumes /tdsg/command and /goal_pose; serves /sim_bridge/reset.
+observation, on every reset and goal change), /tdsg/success (after every
+step), and for RViz /map (latched occupancy grid of the maze), /tf_static
+(map -> odom) and /tf (odom -> base_link after every step); consumes
+/tdsg/command and /goal_pose (in `map` or `odom`); serves ~/reset. Names are
+relative (`__ns:=` moves them) except /clock, /tf, /tf_static; `frame_prefix`
+prefixes the frames for several robots on one /tf.
 
 Modes (`mode` parameter):
 - `lockstep`: one physics step per received command, then the next state is
@@ -40,10 +44,18 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, Float64MultiArray, UInt32
 from std_srvs.srv import Trigger
 
+from tdsg_ros import topics as T
 from tdsg_ros.bag import messages
 from tdsg_ros.nodes import qos
-from tdsg_ros.nodes.common import StartupError, declare, require, run_node
-from tdsg_ros.nodes.conversions import GOAL_LABEL, OBSERVATION_LABEL, from_array, pose_xy, to_float64_array
+from tdsg_ros.nodes.common import StartupError, declare, publisher, require, run_node
+from tdsg_ros.nodes.conversions import (
+    GOAL_LABEL,
+    OBSERVATION_LABEL,
+    from_array,
+    goal_xy_in_odom,
+    to_float64_array,
+)
+from tdsg_ros.nodes.world import WorldPublisher
 
 WARN_PERIOD_S = 2.0  # throttle of repeated warnings
 MODES = ("lockstep", "realtime")
@@ -55,6 +67,10 @@ class SimBridge(Node):
     def __init__(self, **kwargs) -> None:
         super().__init__("sim_bridge", **kwargs)
         env_name = declare(self, "env", "", "maze env to simulate, e.g. pointmaze-medium", read_only=True)
+        map_file = declare(
+            self, "map", "", "a ROS map (.yaml + image, or text grid) as the maze; env then names the family",
+            read_only=True,
+        )
         self.mode = declare(
             self,
             "mode",
@@ -82,6 +98,15 @@ class SimBridge(Node):
                 "realtime: seconds after which the last command is replaced by zero",
             )
         )
+        prefix = declare(
+            self, "frame_prefix", "", "prefix of the TF frames map, odom, base_link (robot1/)", read_only=True
+        )
+        self.frames = messages.Frames(prefix)
+        from tdsg_learning.envs.velocity import VelocityLoop
+
+        speed = declare(self, "max_speed", 1.0, "cmd_vel: speed limit per axis, m/s", read_only=True)
+        gain = declare(self, "velocity_gain", 5.0, "cmd_vel: force per m/s of velocity error", read_only=True)
+        self.loop = VelocityLoop(max_speed=float(speed), gain=float(gain))
         if self.mode not in MODES:
             raise StartupError(f"sim_bridge: parameter 'mode' = {self.mode!r}: expected one of {MODES}")
         seed = self.get_parameter("seed").value
@@ -93,10 +118,13 @@ class SimBridge(Node):
         if not env_name:
             raise StartupError("sim_bridge: parameter 'env' is required, e.g. -p env:=pointmaze-medium")
         from tdsg_learning import envs
-        from tdsg_learning.envs import tasks
+        from tdsg_learning.envs import maps, registry, tasks
 
         try:
+            env_name = registry.with_map(env_name, map_file)
             self.env = envs.make(env_name)
+        except maps.MapError as exc:
+            raise StartupError(f"sim_bridge: parameter 'map' = {map_file!r}: {exc}") from exc
         except ValueError as exc:
             raise StartupError(f"sim_bridge: parameter 'env' = {env_name!r}: {exc}") from exc
         self.suite = {t.task_id: t for t in tasks.suite(env_name)}
@@ -114,27 +142,34 @@ class SimBridge(Node):
         self.zero = np.zeros(self.env.act_dim)
         self._command = self.zero
         self._command_t = -np.inf
+        self._velocity: np.ndarray | None = None  # realtime: the held /cmd_vel (None: a force is held)
 
-        self.pub_clock = self.create_publisher(Clock, "/clock", qos.CLOCK)
-        self.pub_obs = self.create_publisher(Float64MultiArray, "/tdsg/observation", qos.OBSERVATION)
-        self.pub_odom = self.create_publisher(Odometry, "/odom", qos.ODOM)
+        self.pub_clock = publisher(self, Clock, T.CLOCK)
+        self.pub_obs = publisher(self, Float64MultiArray, T.OBSERVATION)
+        self.pub_odom = publisher(self, Odometry, T.ODOM)
         self.pub_joints = (
-            self.create_publisher(JointState, "/joint_states", qos.JOINT_STATES)
+            publisher(self, JointState, T.JOINT_STATES)
             if self.env.joint_state()[0]
             else None
         )
-        self.pub_episode = self.create_publisher(UInt32, "/tdsg/episode", qos.EPISODE)
-        self.pub_goal = self.create_publisher(Float64MultiArray, "/tdsg/goal", qos.GOAL)
-        self.pub_success = self.create_publisher(Bool, "/tdsg/success", qos.SUCCESS)
+        self.pub_episode = publisher(self, UInt32, T.EPISODE)
+        self.pub_goal = publisher(self, Float64MultiArray, T.GOAL)
+        self.pub_success = publisher(self, Bool, T.SUCCESS)
         self._state_pubs = {
-            "/clock": self.pub_clock,
-            "/odom": self.pub_odom,
-            "/joint_states": self.pub_joints,
+            T.CLOCK.name: self.pub_clock,
+            T.ODOM.name: self.pub_odom,
+            T.JOINT_STATES.name: self.pub_joints,
         }
-        self.create_subscription(Float64MultiArray, "/tdsg/command", self._on_command, qos.COMMAND)
-        self.create_subscription(PoseStamped, "/goal_pose", self._on_goal_pose, qos.GOAL_POSE)
-        self.create_service(Trigger, "/sim_bridge/reset", self._on_reset)
+        self.world = WorldPublisher(self, self.frames)  # /map, /tf_static, /tf for RViz
+        self.create_subscription(Float64MultiArray, T.COMMAND.node_name, self._on_command, qos.COMMAND)
+        if self.env.body == "point":  # a velocity interface needs a base that tracks velocity
+            from geometry_msgs.msg import Twist
 
+            self.create_subscription(Twist, T.CMD_VEL.node_name, self._on_cmd_vel, qos.CMD_VEL)
+        self.create_subscription(PoseStamped, T.GOAL_POSE.node_name, self._on_goal_pose, qos.GOAL_POSE)
+        self.create_service(Trigger, T.RESET_SERVICE, self._on_reset)
+
+        self.world.publish_static(self.env.maze, self._now_ns())
         if self.mode == "realtime":
             self._reset()
             period = 1.0 / rate_hz if rate_hz > 0 else self.env.dt
@@ -172,8 +207,8 @@ class SimBridge(Node):
         self.steps = 0
         self.active = True
         self.last_success = False
-        self._command, self._command_t = self.zero, -np.inf
-        self.pub_clock.publish(messages.to_rclpy("rosgraph_msgs/msg/Clock", messages.clock(self._now_ns())))
+        self._command, self._command_t, self._velocity = self.zero, -np.inf, None
+        self.pub_clock.publish(messages.to_rclpy(T.CLOCK.msgtype, messages.clock(self._now_ns())))
         self.pub_episode.publish(UInt32(data=self.episode))
         self._publish_goal()
         self._publish_state(clock=False)
@@ -195,7 +230,7 @@ class SimBridge(Node):
         self.pub_goal.publish(to_float64_array(self.env.goal_observation(), GOAL_LABEL))
 
     def _on_goal_pose(self, msg: PoseStamped) -> None:
-        dec = pose_xy(msg)
+        dec = goal_xy_in_odom(msg, self.frames, self.env.maze.odom_in_map)
         if dec.value is None:
             self.get_logger().warn(f"/goal_pose rejected: {dec.error}", throttle_duration_sec=WARN_PERIOD_S)
             return
@@ -222,7 +257,7 @@ class SimBridge(Node):
 
     # -- stepping --------------------------------------------------------------------------------
     def _decode_command(self, msg: Float64MultiArray) -> np.ndarray:
-        dec = from_array(msg, self.env.act_dim, "/tdsg/command")
+        dec = from_array(msg, self.env.act_dim, T.COMMAND.name)
         if dec.value is None:
             self.get_logger().warn(
                 f"{dec.error}: stepping with a zero command", throttle_duration_sec=WARN_PERIOD_S
@@ -233,14 +268,33 @@ class SimBridge(Node):
     def _on_command(self, msg: Float64MultiArray) -> None:
         action = self._decode_command(msg)
         if self.mode == "realtime":
-            self._command, self._command_t = action, time.monotonic()
+            self._command, self._command_t, self._velocity = action, time.monotonic(), None
             return
         if not self.active:
             return  # the answer to an episode's final observation, or a command before any reset
         self._step(action)
 
+    def _on_cmd_vel(self, msg) -> None:
+        """/cmd_vel: the desired (vx, vy); the velocity loop turns it into the force (angular ignored)."""
+        v = np.array([msg.linear.x, msg.linear.y], dtype=np.float64)
+        if not np.all(np.isfinite(v)):
+            self.get_logger().warn(
+                f"/cmd_vel is not finite ({v[0]}, {v[1]}): commanding zero velocity",
+                throttle_duration_sec=WARN_PERIOD_S,
+            )
+            v = np.zeros(2)
+        if self.mode == "realtime":
+            self._velocity, self._command_t = v, time.monotonic()
+            return
+        if self.active:
+            self._step(self.loop.action(self.env.observation, v))
+
     def _on_tick(self) -> None:
+        if self._velocity is not None and time.monotonic() - self._command_t <= self.command_timeout:
+            self._step(self.loop.action(self.env.observation, self._velocity))
+            return
         if time.monotonic() - self._command_t > self.command_timeout:
+            self._velocity = None
             if self._command_t > -np.inf:
                 self.get_logger().warn(
                     f"no command for {self.command_timeout}s: holding zero",
@@ -271,16 +325,17 @@ class SimBridge(Node):
         """
         env = self.env
         t_ns = self._now_ns()
-        msgs = dict(messages.state_messages(env, t_ns))
+        msgs = dict(messages.state_messages(env, t_ns, self.frames))
         if clock:
-            self.pub_clock.publish(messages.to_rclpy("rosgraph_msgs/msg/Clock", msgs["/clock"]))
+            self.pub_clock.publish(messages.to_rclpy(T.CLOCK.msgtype, msgs[T.CLOCK.name]))
         self.pub_obs.publish(to_float64_array(env.observation, OBSERVATION_LABEL))
         for topic, content in msgs.items():
-            if topic in ("/tdsg/observation", "/clock"):
+            if topic in (T.OBSERVATION.name, T.CLOCK.name):
                 continue
             pub = self._state_pubs.get(topic)
             if pub is not None:
                 pub.publish(messages.to_rclpy(messages.TOPICS[topic].msgtype, content))
+        self.world.publish_tf(t_ns, *env.body_pose())
 
 
 def main(args: list[str] | None = None) -> int:

@@ -20,13 +20,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
+from tdsg_ros import topics as T
+
 
 @dataclass
 class BringupConfig:
     """What `tdsg ros up` / `tdsg ros eval` start."""
 
     run: str  # run directory (planner and controller load its policy)
-    env: str  # maze env of the sim bridge, e.g. pointmaze-medium
+    env: str  # maze env of the sim bridge, e.g. pointmaze-medium or pointmaze@maps/office.yaml
     mode: str = "lockstep"  # sim bridge mode: lockstep or realtime
     seed: int = 0  # reset seed of the first episode (advanced by one per reset)
     task_id: int = 0  # 0: random start and goal; 1..5: the env's evaluation task
@@ -37,6 +39,39 @@ class BringupConfig:
     report_latency: bool = False  # planner/controller print latency percentiles on exit
     log_dir: str | None = None  # where each node's stdout/stderr goes (None: inherit the terminal)
     extra: dict[str, dict[str, Any]] = field(default_factory=dict)  # more -p params per node
+    namespace: str = "/"  # every node's namespace (`-r __ns:=`); /clock stays global
+    command_interface: str = "auto"  # array | twist (cmd_vel) | auto: twist if the run learned /cmd_vel
+
+    def __post_init__(self) -> None:
+        self.namespace = T.normalize_namespace(self.namespace)
+        if self.command_interface == "auto":
+            self.command_interface = command_interface_of(self.run)
+
+
+def command_topic(cfg: BringupConfig) -> str:
+    """The topic the controller commands the sim bridge on (root-namespace name)."""
+    return T.CMD_VEL.name if cfg.command_interface == "twist" else T.COMMAND.name
+
+
+def command_interface_of(run: str | Path) -> str:
+    """`twist` if the run's dataset was converted with /cmd_vel as its action topic, else `array`.
+
+    Read from the dataset's embedded metadata (its topic map), as config.json names the dataset."""
+    import json
+
+    try:
+        record = json.loads((Path(run) / "config.json").read_text())
+        path = (record.get("dataset") or {}).get("path")
+        if not path or not Path(path).is_file():
+            return "array"
+        import numpy as np
+
+        with np.load(path, allow_pickle=False) as z:
+            meta = json.loads(str(z["metadata_json"])) if "metadata_json" in z.files else {}
+    except (OSError, ValueError, KeyError):
+        return "array"
+    action = ((meta.get("topic_map") or {}).get("action") or {}).get("topic", "")
+    return "twist" if action.rstrip("/").endswith(T.CMD_VEL.node_name) else "array"
 
 
 def _value(v: Any) -> str:
@@ -57,9 +92,23 @@ def node_params(cfg: BringupConfig) -> dict[str, dict[str, Any]]:
             "task_id": cfg.task_id,
             "max_steps": cfg.max_steps,
         },
-        "planner": {"run": cfg.run, "report_latency": cfg.report_latency},
-        "controller": {"run": cfg.run, "sync": cfg.mode == "lockstep", "report_latency": cfg.report_latency},
+        # The planner checks the env against the run (a map-trained run refuses another maze).
+        "planner": {"run": cfg.run, "report_latency": cfg.report_latency, "env": cfg.env},
+        "controller": {
+            "run": cfg.run,
+            "sync": cfg.mode == "lockstep",
+            "report_latency": cfg.report_latency,
+            "command_interface": cfg.command_interface,
+        },
     }
+    if "@" in cfg.env:  # a map env: the sim bridge's `env` names the family, `map` the file
+        family, _, path = cfg.env.partition("@")
+        params["sim_bridge"].update(env=family, map=str(Path(path).resolve()))
+    if cfg.namespace != "/":
+        # Two robots share /tf: their frames are told apart by the namespace (robot1/odom, ...).
+        prefix = cfg.namespace.strip("/") + "/"
+        params["sim_bridge"]["frame_prefix"] = prefix
+        params["planner"]["frame_prefix"] = prefix
     if cfg.record:
         # Receive-time stamps (system time): in a lockstep loop receive order is causal order
         # (observation k, its command k, observation k+1), which the converter pairs on. Sim-time
@@ -73,8 +122,12 @@ def node_params(cfg: BringupConfig) -> dict[str, dict[str, Any]]:
     return params
 
 
-def command_line(node: str, params: dict[str, Any], params_file: str | None = None) -> list[str]:
+def command_line(
+    node: str, params: dict[str, Any], params_file: str | None = None, namespace: str = "/"
+) -> list[str]:
     args = [sys.executable, "-m", f"tdsg_ros.nodes.{node}", "--ros-args"]
+    if namespace != "/":
+        args += ["-r", f"__ns:={namespace}"]
     if params_file:
         args += ["--params-file", params_file]
     for k, v in params.items():
@@ -106,7 +159,7 @@ def start(cfg: BringupConfig) -> list[NodeProcess]:
             path = Path(cfg.log_dir) / f"{name}.log"
             log = open(path, "w")  # noqa: SIM115 - closed in stop()
         proc = subprocess.Popen(
-            command_line(name, params[name], cfg.params_file),
+            command_line(name, params[name], cfg.params_file, cfg.namespace),
             env=env,
             stdout=log,
             stderr=subprocess.STDOUT if log else None,
@@ -149,21 +202,25 @@ def stop(nodes: Sequence[NodeProcess], timeout: float = 15.0) -> dict[str, int]:
     return codes
 
 
-def graph_ready(node, record: bool) -> tuple[bool, str]:
-    """Is the lockstep loop wired? Returns (ready, what is still missing)."""
+def graph_ready(node, record: bool, command: str = T.COMMAND.name) -> tuple[bool, str]:
+    """Is the lockstep loop wired? Returns (ready, what is still missing).
+
+    Topic names are the nodes' relative ones, so they resolve in `node`'s namespace: a probe
+    created in the loop's namespace checks that loop only."""
     need = {
-        ("sub", "/tdsg/observation"): 3 if record else 2,  # planner, controller (+ recorder)
-        ("pub", "/tdsg/observation"): 1,
-        ("sub", "/tdsg/goal"): 1,
-        ("pub", "/tdsg/subgoal"): 1,
-        ("sub", "/tdsg/subgoal"): 1,
-        ("pub", "/tdsg/command"): 1,
-        ("sub", "/tdsg/command"): 2 if record else 1,
+        ("sub", T.OBSERVATION.name): 3 if record else 2,  # planner, controller (+ recorder)
+        ("pub", T.OBSERVATION.name): 1,
+        ("sub", T.GOAL.name): 1,
+        ("pub", T.SUBGOAL.name): 1,
+        ("sub", T.SUBGOAL.name): 1,
+        ("pub", command): 1,
+        ("sub", command): 2 if record else 1,
     }
     if record:
-        need[("sub", "/tdsg/episode")] = 1
-        need[("sub", "/tdsg/success")] = 0
-    for (kind, topic), n in need.items():
+        need[("sub", T.EPISODE.name)] = 1
+        need[("sub", T.SUCCESS.name)] = 0
+    for (kind, row), n in need.items():
+        topic = T.resolve(T.BY_NAME[row].node_name, node.get_namespace())
         have = node.count_subscribers(topic) if kind == "sub" else node.count_publishers(topic)
         if have < n:
             return False, f"{topic}: {have} {'subscribers' if kind == 'sub' else 'publishers'} of {n}"
@@ -171,22 +228,29 @@ def graph_ready(node, record: bool) -> tuple[bool, str]:
 
 
 def wait_ready(
-    node, executor, record: bool, nodes: Sequence[NodeProcess], timeout: float = 120.0, settle: float = 0.5
+    node,
+    executor,
+    record: bool,
+    nodes: Sequence[NodeProcess],
+    timeout: float = 120.0,
+    settle: float = 0.5,
+    command: str = T.COMMAND.name,
 ) -> None:
     """Spin `node` until the graph is wired and the reset service is up; raise naming what is missing."""
     from std_srvs.srv import Trigger
 
-    client = node.create_client(Trigger, "/sim_bridge/reset")
+    client = node.create_client(Trigger, T.reset_service(node.get_namespace()))
     deadline = time.monotonic() + timeout
     missing = ""
     while time.monotonic() < deadline:
         check_alive(nodes)
-        ok, missing = graph_ready(node, record)
+        ok, missing = graph_ready(node, record, command)
         if ok and client.service_is_ready():
             break
         executor.spin_once(timeout_sec=0.1)
     else:
-        raise TimeoutError(f"the tdsg graph was not wired after {timeout}s: {missing or '/sim_bridge/reset'}")
+        what = missing or T.reset_service(node.get_namespace())
+        raise TimeoutError(f"the tdsg graph was not wired after {timeout}s: {what}")
     # Discovery is seen here; give every endpoint pair a moment to match before the first message.
     end = time.monotonic() + settle
     while time.monotonic() < end:
@@ -198,17 +262,18 @@ def call_reset(node, executor, timeout: float = 30.0) -> str:
     """Call /sim_bridge/reset and return its message; raise if it fails."""
     from std_srvs.srv import Trigger
 
-    client = node.create_client(Trigger, "/sim_bridge/reset")
+    service = T.reset_service(node.get_namespace())
+    client = node.create_client(Trigger, service)
     try:
         if not client.wait_for_service(timeout_sec=timeout):
-            raise TimeoutError("/sim_bridge/reset is not available")
+            raise TimeoutError(f"{service} is not available")
         future = client.call_async(Trigger.Request())
         executor.spin_until_future_complete(future, timeout_sec=timeout)
         if not future.done():
-            raise TimeoutError(f"/sim_bridge/reset did not answer within {timeout}s")
+            raise TimeoutError(f"{service} did not answer within {timeout}s")
         response = future.result()
         if not response.success:
-            raise RuntimeError(f"/sim_bridge/reset failed: {response.message}")
+            raise RuntimeError(f"{service} failed: {response.message}")
         return response.message
     finally:
         node.destroy_client(client)
@@ -223,12 +288,12 @@ def up(cfg: BringupConfig, in_process: bool = False, until: Callable[[], bool] |
 
     nodes = start(cfg)
     rclpy.init()
-    probe = rclpy.create_node("tdsg_bringup")
+    probe = rclpy.create_node("tdsg_bringup", namespace=cfg.namespace)
     executor = SingleThreadedExecutor()
     executor.add_node(probe)
     rc = 0
     try:
-        wait_ready(probe, executor, bool(cfg.record), nodes)
+        wait_ready(probe, executor, bool(cfg.record), nodes, command=command_topic(cfg))
         if cfg.mode == "lockstep":
             print(f"tdsg ros up: {call_reset(probe, executor)}", flush=True)
         print("tdsg ros up: running (Ctrl-C stops all nodes)", flush=True)
@@ -276,25 +341,30 @@ def up_in_process(cfg: BringupConfig, until: Callable[[], bool] | None = None) -
         def overrides(name: str) -> list[Parameter]:
             return [Parameter(k, value=v) for k, v in params[name].items() if name != "recorder"]
 
-        built.append(SimBridge(parameter_overrides=overrides("sim_bridge")))
+        ns = cfg.namespace
+        built.append(SimBridge(parameter_overrides=overrides("sim_bridge"), namespace=ns))
         from tdsg_ros.nodes.common import load_policy
 
         policy = load_policy(cfg.run, "planner")  # one policy object serves both levels
-        built.append(Planner(policy=policy, parameter_overrides=overrides("planner")))
-        built.append(Controller(policy=policy, parameter_overrides=overrides("controller")))
+        built.append(Planner(policy=policy, parameter_overrides=overrides("planner"), namespace=ns))
+        built.append(Controller(policy=policy, parameter_overrides=overrides("controller"), namespace=ns))
         if cfg.record:
             from tdsg_ros.nodes.recorder import Recorder
 
             sim_time = Parameter("use_sim_time", value=bool(params["recorder"]["use_sim_time"]))
             built.append(
-                Recorder(output=cfg.record, topics=cfg.record_topics, parameter_overrides=[sim_time])
+                Recorder(output=cfg.record, topics=cfg.record_topics, parameter_overrides=[sim_time],
+                         namespace=ns)
             )
         for n in built:
             executor.add_node(n)
-        probe = rclpy.create_node("tdsg_bringup")
+        probe = rclpy.create_node("tdsg_bringup", namespace=ns)
         executor.add_node(probe)
         built.append(probe)
-        wait_ready(probe, executor, bool(cfg.record), [])
+        from tdsg_ros.nodes.common import freeze_startup_objects
+
+        freeze_startup_objects()
+        wait_ready(probe, executor, bool(cfg.record), [], command=command_topic(cfg))
         if cfg.mode == "lockstep":
             print(f"tdsg ros up: {call_reset(probe, executor)}", flush=True)
         print("tdsg ros up: running in one process (Ctrl-C stops)", flush=True)

@@ -40,6 +40,8 @@ class RosEvalConfig:
     progress: bool = True  # tqdm bar over episodes
     report_latency: bool = False  # planner/controller write latency percentiles into their logs
     node_params: dict[str, dict[str, Any]] | None = None  # extra -p parameters per node (bench options)
+    namespace: str = "/"  # namespace of the evaluated graph (`-r __ns:=`), e.g. /robot1
+    command_interface: str = "auto"  # array | twist | auto (twist if the run learned /cmd_vel)
 
 
 def evaluate(cfg: RosEvalConfig) -> dict[str, Any]:
@@ -53,14 +55,21 @@ def evaluate(cfg: RosEvalConfig) -> dict[str, Any]:
 
     from tdsg_learning.envs import tasks
     from tdsg_learning.evaluation import rollouts, stats
+    from tdsg_ros import topics as T
     from tdsg_ros.nodes import qos
     from tdsg_ros.system import bringup
 
     run = Path(cfg.run)
     config = json.loads((run / "config.json").read_text()) if (run / "config.json").is_file() else {}
-    env_name = cfg.env or config.get("env")
+    from tdsg_learning.envs import map_runs
+
+    trained = config.get("env")
+    env_name = cfg.env or trained
     if not env_name:
         raise ValueError(f"--env is required: {run}/config.json names no env")
+    if trained:  # the run's own copy of its map; another maze is refused, naming both
+        map_runs.check_run_env(run, trained, env_name)
+        env_name = map_runs.env_for_run(run, env_name) if env_name == trained else env_name
     limit = int(cfg.max_steps or tasks.max_steps(env_name))
     specs = rollouts.episode_specs(env_name, "suite", cfg.episodes, cfg.seed)
     record = str(run / "ros-eval-bag") if cfg.record is None else (cfg.record or None)
@@ -77,25 +86,32 @@ def evaluate(cfg: RosEvalConfig) -> dict[str, Any]:
         report_latency=cfg.report_latency,
         # No RViz in an evaluation: the per-step subgoal marker would cost ~1 ms of planner time.
         extra={"planner": {"markers": False}, **(cfg.node_params or {})},
+        namespace=cfg.namespace,
+        command_interface=cfg.command_interface,
     )
     nodes = bringup.start(bcfg)
     rclpy.init()
-    driver = rclpy.create_node("tdsg_ros_eval")
+    driver = rclpy.create_node("tdsg_ros_eval", namespace=bcfg.namespace)
     executor = SingleThreadedExecutor()
     executor.add_node(driver)
     flags: list[bool] = []
     commands = [0]
-    driver.create_subscription(Bool, "/tdsg/success", lambda m: flags.append(bool(m.data)), qos.SUCCESS)
+    driver.create_subscription(Bool, T.SUCCESS.node_name, lambda m: flags.append(bool(m.data)), qos.SUCCESS)
 
-    def on_command(msg: Float64MultiArray) -> None:
+    def on_command(msg: Any) -> None:
         commands[0] += 1
 
-    driver.create_subscription(Float64MultiArray, "/tdsg/command", on_command, qos.COMMAND)
-    params = AsyncParameterClient(driver, "sim_bridge")
+    if bcfg.command_interface == "twist":
+        from geometry_msgs.msg import Twist
+
+        driver.create_subscription(Twist, T.CMD_VEL.node_name, on_command, qos.CMD_VEL)
+    else:
+        driver.create_subscription(Float64MultiArray, T.COMMAND.node_name, on_command, qos.COMMAND)
+    params = AsyncParameterClient(driver, T.resolve(T.SIM_BRIDGE, bcfg.namespace))
     results = []
     t_loop, steps_total = 0.0, 0
     try:
-        bringup.wait_ready(driver, executor, bool(record), nodes)
+        bringup.wait_ready(driver, executor, bool(record), nodes, command=bringup.command_topic(bcfg))
         if not params.wait_for_services(timeout_sec=30):
             raise TimeoutError("the sim bridge's parameter services are not available")
         bar = tqdm(specs, desc=f"ros eval {env_name}", unit="ep", disable=not cfg.progress)
@@ -173,6 +189,7 @@ def evaluate(cfg: RosEvalConfig) -> dict[str, Any]:
         "episodes_per_task": cfg.episodes,
         "max_steps": limit,
         "transport": "ros2-dds-lockstep",
+        "command_interface": bcfg.command_interface,
         "overall": rate(results),
         "per_task": per_task,
         "episodes": results,
