@@ -1,7 +1,8 @@
 """Recorder node: topics on the ROS graph -> a rosbag2 bag (MCAP, zstd chunks, offered QoS in metadata).
 
-Recorder node (issue 5, item 4); written by helper E2 at the lead's request — helper C: use this,
-do not rewrite it.
+Long module: one node that stands in for `ros2 bag record` (graph discovery, QoS matching, raw
+CDR recording, /clock stamping, periodic chunk flushes, parameters); its helpers are small
+functions at the top and the rest is the Node's state, which would scatter if split.
 
 What it does, in the manner of `ros2 bag record` (which is not obtainable here):
 
