@@ -92,7 +92,7 @@ def test_another_map_is_refused_naming_both(map_run, capsys, tmp_path):
     # Over ROS: `tdsg ros eval` refuses before starting a node.
     other = f"pointmaze@{OFFICE}"
     rc, _, err = _tdsg(capsys, "ros", "eval", "--run", str(run), "--env", other, "--episodes", "1")
-    assert rc == 1 and "gen.yaml" in err and "office.yaml" in err
+    assert rc == 2 and "gen.yaml" in err and "office.yaml" in err  # bad input: exit 2 (issue 13)
 
 
 @pytest.mark.ros
