@@ -1,15 +1,20 @@
-"""Gradient steps per second of every training stage, per preset, and single-step policy latency.
+"""Gradient steps per second of every training stage, old (reference) and new (fast) path, and policy latency.
 
-    .venv/bin/python bench/train.py                     # cpu and paper presets, pointmaze-medium data
+    .venv/bin/python bench/train.py                     # cpu and paper presets, TDSG, pointmaze-medium data
+    .venv/bin/python bench/train.py --presets cpu --methods all --steps 200
     .venv/bin/python bench/train.py --presets cpu --steps 200 --dataset data/pointmaze-medium.npz
 
-For each preset: builds the agent's stages on the dataset (an oracle-collected
-pointmaze dataset when --dataset is not given), runs the one-shot stages
-(timed) and times `--steps` updates of each gradient stage after `--warmup`
-untimed ones (networks are not trained to convergence: speed only). Then
-trains a run directory with the preset's sizes but a handful of steps and
-times `policy(obs, goal)` on one observation. Figures depend on the machine
-load: the script prints `uptime`'s load average next to them.
+For each preset and method: builds the agent twice on the same dataset and seed, once with the
+reference update (`fast=False`: eager zero_grad/backward/Adam.step, the path every agent used
+before the fast one) and once with the preset's default (`fast=True` except for `tiny`: the
+compiled update of trainer.make_update), runs the one-shot stages (timed) and then, per gradient
+stage, times the first update of each path (the fast path compiles there: reported as compile
+time), `--warmup` untimed updates, and `--steps` timed updates of each path in `--rounds`
+alternating rounds, so that changes in the machine's load hit both paths alike. It prints
+old steps/s, new steps/s and their ratio (wall clock and per CPU-second of this process).
+Networks are not trained to convergence: speed only. Then trains a run directory with the
+preset's sizes but a handful of steps and times `policy(obs, goal)` on one observation.
+Figures depend on the machine load: the script prints `uptime`'s load average next to them.
 """
 
 from __future__ import annotations
@@ -42,47 +47,90 @@ def oracle_dataset(env_name: str, trajectories: int, steps: int, seed: int = 0):
     return maze_dataset(env_name, trajectories=trajectories, steps=steps, seed=seed)
 
 
-def bench_stages(method: str, preset: str, env: str, data_obj, device: str, steps: int, warmup: int) -> dict:
+def _sync(info: dict, device: str) -> None:
+    """Wait for the step's work (the trainer syncs like this at log time)."""
+    if info:
+        float(next(iter(info.values())))
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+
+
+def bench_stages(
+    method: str,
+    preset: str,
+    env: str,
+    data_obj,
+    device: str,
+    steps: int,
+    warmup: int,
+    rounds: int = 5,
+    compare: bool = True,
+) -> dict:
+    """Per stage: one-shot seconds, or old/new steps per second of the gradient stage (see module doc)."""
     from tdsg_learning import trainer
     from tdsg_learning.sampling import GCDataset
 
     agent = trainer.agent_module(method)
-    cfg = agent.config_for(preset, env)
-    torch.manual_seed(0)
-    data = GCDataset(data_obj.observations, data_obj.actions, data_obj.terminals, device=device, seed=0)
-    nets = {k: v.to(device) for k, v in agent.build_networks(cfg, data.obs_dim, data.act_dim).items()}
+    new_cfg = agent.config_for(preset, env)
+    cfgs = {"new": new_cfg}
+    if compare:
+        cfgs = {"old": dataclasses.replace(new_cfg, fast=False), **cfgs}
+    built = {}
+    for path, cfg in cfgs.items():
+        torch.manual_seed(0)
+        data = GCDataset(data_obj.observations, data_obj.actions, data_obj.terminals, device=device, seed=0)
+        nets = {k: v.to(device) for k, v in agent.build_networks(cfg, data.obs_dim, data.act_dim).items()}
+        built[path] = agent.stages(cfg, data, nets)
     out: dict[str, dict] = {}
-    for stage in agent.stages(cfg, data, nets):
+    per_round = max(1, steps // rounds)
+    for i, stage in enumerate(built["new"]):
+        twins = {path: stages[i] for path, stages in built.items()}
         if stage.steps == 0:
-            t0 = time.perf_counter()
-            stage.run()
-            out[stage.name] = {"one_shot_s": round(time.perf_counter() - t0, 3)}
+            secs = {}
+            for path, s in twins.items():
+                t0 = time.perf_counter()
+                s.run()
+                secs[path] = time.perf_counter() - t0
+            out[stage.name] = {"one_shot_s": round(secs["new"], 3)}
             continue
-        for _ in range(warmup):
-            stage.update(stage.sample())
-        if device.startswith("cuda"):
-            torch.cuda.synchronize()
-        t0 = time.perf_counter()
-        c0 = time.process_time()
-        t_sample = 0.0
-        for _ in range(steps):
-            ts = time.perf_counter()
-            batch = stage.sample()
-            t_sample += time.perf_counter() - ts
-            info = stage.update(batch)
-        float(next(iter(info.values())))  # sync once, as the trainer does at log time
-        wall = time.perf_counter() - t0
-        cpu = time.process_time() - c0
-        out[stage.name] = {
-            "steps_per_s": round(steps / wall, 2),
-            # Steps per second of this process's CPU time: what an otherwise idle machine would give
-            # with --threads 1 (the wall-clock figure suffers from other users of the cores).
-            "steps_per_cpu_s": round(steps / max(cpu, 1e-9), 2),
-            "sample_ms": round(1000 * t_sample / steps, 3),
-            "planned_steps": stage.steps,
-            "planned_minutes": round(stage.steps / (steps / wall) / 60, 1),
-            "planned_cpu_minutes": round(stage.steps / (steps / max(cpu, 1e-9)) / 60, 1),
-        }
+        r: dict = {"planned_steps": stage.steps, "fast": bool(getattr(new_cfg, "fast", False))}
+        for path, s in twins.items():
+            t0 = time.perf_counter()
+            _sync(s.update(s.sample()), device)  # the fast path compiles here
+            r[f"{path}_first_step_s"] = round(time.perf_counter() - t0, 2)
+            for _ in range(warmup):
+                info = s.update(s.sample())
+            _sync(info if warmup else {}, device)
+        wall = dict.fromkeys(twins, 0.0)
+        cpu = dict.fromkeys(twins, 0.0)
+        sample = dict.fromkeys(twins, 0.0)
+        for _ in range(rounds):
+            for path, s in twins.items():
+                t0, c0 = time.perf_counter(), time.process_time()
+                for _ in range(per_round):
+                    ts = time.perf_counter()
+                    batch = s.sample()
+                    sample[path] += time.perf_counter() - ts
+                    info = s.update(batch)
+                _sync(info, device)
+                wall[path] += time.perf_counter() - t0
+                cpu[path] += time.process_time() - c0
+        n = per_round * rounds
+        for path in twins:
+            r[f"{path}_steps_per_s"] = round(n / wall[path], 2)
+            # Per second of this process's CPU time: what an otherwise idle machine would give with
+            # --threads 1 (the wall-clock figure suffers from other users of the cores).
+            r[f"{path}_steps_per_cpu_s"] = round(n / max(cpu[path], 1e-9), 2)
+            r[f"{path}_sample_ms"] = round(1000 * sample[path] / n, 3)
+        if compare:
+            r["ratio"] = round(wall["old"] / wall["new"], 2)
+            r["ratio_cpu"] = round(cpu["old"] / max(cpu["new"], 1e-9), 2)
+        # The first fast step minus an ordinary one: the compile warm-up (inductor's on-disk cache
+        # makes repeated runs much shorter than the first one on a machine).
+        r["compile_s"] = round(max(0.0, r["new_first_step_s"] - 1.0 / r["new_steps_per_s"]), 2)
+        rate = r["new_steps_per_s"]
+        r["planned_minutes"] = round((stage.steps / rate + r["compile_s"]) / 60, 1)
+        out[stage.name] = r
     return out
 
 
@@ -92,7 +140,8 @@ def bench_latency(method: str, preset: str, env: str, data_obj, repeats: int) ->
     agent = trainer.agent_module(method)
     cfg = agent.config_for(preset, env)
     short = {f: 5 for f in ("psi_steps", "vae_steps", "rl_steps", "steps") if hasattr(cfg, f)}
-    cfg = dataclasses.replace(cfg, **short)
+    # The update path does not matter for the policy's latency: no compiling for 5 steps.
+    cfg = dataclasses.replace(cfg, fast=False, **short)
     with tempfile.TemporaryDirectory() as tmp:
         run = Path(tmp) / "run"
         opts = trainer.TrainOptions(log_every=5, checkpoint_every=1000, progress=False, tensorboard=False)
@@ -123,21 +172,32 @@ def bench_latency(method: str, preset: str, env: str, data_obj, repeats: int) ->
 
 
 def main() -> int:
+    from tdsg_learning.agents import METHODS
+
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--presets", nargs="+", default=["cpu", "paper"])
-    ap.add_argument("--method", default="tdsg")
+    ap.add_argument("--methods", "--method", nargs="+", default=["tdsg"], help=f"'all' or of {METHODS}")
     ap.add_argument("--env", default="pointmaze-medium")
     ap.add_argument("--dataset", help="dataset file (default: collect a small one with the oracle)")
     ap.add_argument("--trajectories", type=int, default=40, help="oracle trajectories when no --dataset")
     ap.add_argument("--traj-steps", type=int, default=1001, help="steps per oracle trajectory")
-    ap.add_argument("--steps", type=int, default=100, help="timed updates per gradient stage")
-    ap.add_argument("--warmup", type=int, default=10, help="untimed updates first")
+    ap.add_argument("--steps", type=int, default=100, help="timed updates per gradient stage and path")
+    ap.add_argument("--warmup", type=int, default=10, help="untimed updates first (after the compiling one)")
+    ap.add_argument("--rounds", type=int, default=5, help="alternating old/new rounds the steps are split in")
+    ap.add_argument("--no-compare", action="store_true", help="time only the preset's default path")
+    ap.add_argument("--cold-compile", action="store_true", help="bypass inductor's caches (first-run times)")
+    ap.add_argument("--no-latency", action="store_true", help="skip the policy latency measurement")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--threads", type=int, default=1, help="torch CPU threads (1: best on a shared machine)")
     ap.add_argument("--latency-repeats", type=int, default=2000)
     args = ap.parse_args()
+    methods = list(METHODS) if args.methods == ["all"] else args.methods
     torch.set_num_threads(args.threads)
     os.environ.setdefault("MUJOCO_GL", "egl")
+    if args.cold_compile:
+        from torch._inductor import config as inductor_config
+
+        inductor_config.force_disable_caches = True
     if args.dataset:
         from tdsg_learning import dataset as dataset_lib
 
@@ -150,37 +210,55 @@ def main() -> int:
         f"dataset: {source} ({data_obj.observations.shape[0]} states); device {args.device}; "
         f"threads {args.threads}; torch {torch.__version__}"
     )
-    results = {}
+    results: dict = {}
     for preset in args.presets:
-        load_before = load_average()
-        stages = bench_stages(args.method, preset, args.env, data_obj, args.device, args.steps, args.warmup)
-        lat = (
-            bench_latency(args.method, preset, args.env, data_obj, args.latency_repeats)
-            if args.device == "cpu"
-            else {}
-        )
-        results[preset] = {
-            "stages": stages,
-            "latency": lat,
-            "load_before": load_before,
-            "load_after": load_average(),
-        }
-        print(f"\n== {args.method} preset={preset}  (load avg before {load_before}, after {load_average()})")
-        for name, r in stages.items():
-            if "steps_per_s" in r:
-                print(
-                    f"  {name:14s} {r['steps_per_s']:8.1f} grad steps/s wall, "
-                    f"{r['steps_per_cpu_s']:8.1f} per CPU-s "
-                    f"(sampling {r['sample_ms']:.2f} ms/batch; {r['planned_steps']} steps ≈ "
-                    f"{r['planned_minutes']} min wall, {r['planned_cpu_minutes']} min CPU)"
-                )
-            else:
-                print(f"  {name:14s} one-shot {r['one_shot_s']:.2f} s")
-        if lat:
-            print(
-                f"  policy latency: single step median {lat['single_step_ms_median']} ms "
-                f"(p90 {lat['single_step_ms_p90']} ms), batch of 64 {lat['batch64_ms_median']} ms"
+        for method in methods:
+            load_before = load_average()
+            stages = bench_stages(
+                method,
+                preset,
+                args.env,
+                data_obj,
+                args.device,
+                args.steps,
+                args.warmup,
+                args.rounds,
+                compare=not args.no_compare,
             )
+            lat = (
+                bench_latency(method, preset, args.env, data_obj, args.latency_repeats)
+                if args.device == "cpu" and not args.no_latency
+                else {}
+            )
+            results.setdefault(preset, {})[method] = {
+                "stages": stages,
+                "latency": lat,
+                "load_before": load_before,
+                "load_after": load_average(),
+            }
+            print(f"\n== {method} preset={preset}  (load avg before {load_before}, after {load_average()})")
+            for name, r in stages.items():
+                if "new_steps_per_s" not in r:
+                    print(f"  {name:14s} one-shot {r['one_shot_s']:.2f} s")
+                    continue
+                line = f"  {name:14s} "
+                if "ratio" in r:
+                    line += (
+                        f"old {r['old_steps_per_s']:7.1f} steps/s, new {r['new_steps_per_s']:7.1f} steps/s, "
+                        f"ratio {r['ratio']:5.2f} (per CPU-s: old {r['old_steps_per_cpu_s']:.1f}, "
+                        f"new {r['new_steps_per_cpu_s']:.1f}, ratio {r['ratio_cpu']:.2f}); "
+                    )
+                else:
+                    line += f"{r['new_steps_per_s']:7.1f} steps/s ({r['new_steps_per_cpu_s']:.1f}/CPU-s); "
+                print(
+                    line + f"compile {r['compile_s']:.1f} s; sampling {r['new_sample_ms']:.2f} ms/batch; "
+                    f"{r['planned_steps']} steps ≈ {r['planned_minutes']} min"
+                )
+            if lat:
+                print(
+                    f"  policy latency: single step median {lat['single_step_ms_median']} ms "
+                    f"(p90 {lat['single_step_ms_p90']} ms), batch of 64 {lat['batch64_ms_median']} ms"
+                )
     print("\n" + json.dumps(results))
     return 0
 

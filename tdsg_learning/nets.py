@@ -79,7 +79,10 @@ class MLP(nn.Module):
             lead = x.shape[:-1]
             y = x.reshape(-1, x.shape[-1])
             for i in range(self.n_layers):
-                y = torch.addmm(self.biases[i][0], y, self.weights[i][0])
+                if torch.compiler.is_compiling():  # see the ensemble branch below
+                    y = torch.mm(y, self.weights[i][0]) + self.biases[i][0]
+                else:
+                    y = torch.addmm(self.biases[i][0], y, self.weights[i][0])
                 if self._activated(i):
                     y = F.gelu(y)
                     if self.layer_norm:
@@ -90,7 +93,13 @@ class MLP(nn.Module):
         if y.shape[0] != e:
             raise ValueError(f"ensemble input has {y.shape[0]} members, expected {e}")
         for i in range(self.n_layers):
-            y = torch.baddbmm(self.biases[i], y, self.weights[i])
+            if torch.compiler.is_compiling():
+                # Compiled (trainer's fast update): the bias is its own add, which inductor fuses
+                # with its neighbours; baddbmm/addmm first copy the broadcast bias into the output
+                # (~4% of a compiled GC-IQL step). Same values up to rounding.
+                y = torch.matmul(y, self.weights[i]) + self.biases[i]
+            else:
+                y = torch.baddbmm(self.biases[i], y, self.weights[i])
             if self._activated(i):
                 y = F.gelu(y)
                 if self.layer_norm:

@@ -106,7 +106,7 @@ def make_update(
     fast: bool = False,
     bf16_matmul: bool = False,
     compile_loss: bool = False,
-) -> Callable[[Batch], Info]:
+) -> Update:
     """A stage's `update(batch)`: one Adam step on `loss_fn(batch)`'s loss, then every
     (target, online) pair in `targets` moves toward the online network by `tau` (soft update).
 
@@ -127,66 +127,79 @@ def make_update(
     losses and gradients differ from float32 by ~1e-3 relative (see test/test_fast_path.py).
     The first call compiles (seconds to a minute; bench/train.py reports it).
     """
-    if not fast:
-        fn = torch.compile(loss_fn, dynamic=False) if compile_loss else loss_fn
-
-        def update(batch: Batch) -> Info:
-            loss, info = fn(batch)
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
-            for target, online in targets:
-                soft_update(target, online, tau)
-            return info
-
-        return update
-    target_params = [p for t, _ in targets for p in t.parameters()]
-    online_params = [p for _, o in targets for p in o.parameters()]
-    return _FastUpdate(loss_fn, optimizer, target_params, online_params, tau, bf16_matmul)
+    if fast:
+        return _FastUpdate(loss_fn, optimizer, targets, tau, bf16_matmul)
+    return _ReferenceUpdate(loss_fn, optimizer, targets, tau, compile_loss)
 
 
-class _FastUpdate:
-    """The fast path of `make_update` (a class only to keep its compiled function and lists)."""
+class Update:
+    """`update(batch) -> info`, plus `loss_and_grads(batch)` (the same loss and gradients without
+    any parameter change: what test/test_fast_path.py compares between the two paths)."""
 
     def __init__(
         self,
         loss_fn: LossFn,
         optimizer: torch.optim.Adam,
-        target_params: list[torch.Tensor],
-        online_params: list[torch.Tensor],
+        targets: Sequence[tuple[nn.Module, nn.Module]],
         tau: float,
-        bf16_matmul: bool,
     ) -> None:
-        if len(optimizer.param_groups) != 1 or not optimizer.param_groups[0].get("fused"):
-            raise ValueError("the fast update needs trainer.adam(..., fast=True) (one fused group)")
-        group = optimizer.param_groups[0]
-        if group["amsgrad"] or group["maximize"] or group["decoupled_weight_decay"]:
-            raise ValueError("the fast update implements plain Adam only")
-        _inductor_setup()
-        # Guards on the agent's modules are skipped: their structure never changes during a run
-        # (load_state_dict copies values in place), and checking ~100 module attributes per call
-        # cost a measurable fraction of a small step.
-        self.fn = torch.compile(
-            loss_fn,
-            dynamic=False,
-            options={"guard_filter_fn": torch.compiler.skip_guard_on_all_nn_modules_unsafe},
-        )
+        if len(optimizer.param_groups) != 1:
+            raise ValueError("an update takes an optimizer with one parameter group (trainer.adam)")
+        self.loss_fn = loss_fn
         self.optimizer = optimizer
-        self.params: list[torch.Tensor] = list(group["params"])
-        self.target_params = target_params
-        self.online_params = online_params
+        self.params: list[torch.Tensor] = list(optimizer.param_groups[0]["params"])
+        self.targets = list(targets)
         self.tau = tau
-        self.precision = "medium" if bf16_matmul else None
+
+    def loss_and_grads(self, batch: Batch) -> tuple[torch.Tensor, Info, tuple[torch.Tensor | None, ...]]:
+        loss, info = self.loss_fn(batch)
+        return loss, info, torch.autograd.grad(loss, self.params, allow_unused=True)
 
     def __call__(self, batch: Batch) -> Info:
+        raise NotImplementedError
+
+
+class _ReferenceUpdate(Update):
+    def __init__(self, loss_fn, optimizer, targets, tau, compile_loss: bool) -> None:
+        super().__init__(
+            torch.compile(loss_fn, dynamic=False) if compile_loss else loss_fn, optimizer, targets, tau
+        )
+
+    def __call__(self, batch: Batch) -> Info:
+        loss, info = self.loss_fn(batch)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        self.optimizer.step()
+        for target, online in self.targets:
+            soft_update(target, online, self.tau)
+        return info
+
+
+class _FastUpdate(Update):
+    def __init__(self, loss_fn, optimizer, targets, tau, bf16_matmul: bool) -> None:
+        group = optimizer.param_groups[0]
+        if not group.get("fused") or group["amsgrad"] or group["maximize"] or group["decoupled_weight_decay"]:
+            raise ValueError("the fast update needs trainer.adam(..., fast=True): plain fused Adam")
+        _inductor_setup()
+        # Dynamo's guards stay on (skipping those on the modules saved ~6% on GC-IQL, but would let
+        # another agent built in the same process reuse a graph traced for different networks).
+        super().__init__(torch.compile(loss_fn, dynamic=False), optimizer, targets, tau)
+        self.target_params = [p for t, _ in self.targets for p in t.parameters()]
+        self.online_params = [p for _, o in self.targets for p in o.parameters()]
+        self.precision = "medium" if bf16_matmul else None
+
+    def loss_and_grads(self, batch: Batch) -> tuple[torch.Tensor, Info, tuple[torch.Tensor | None, ...]]:
+        if self.precision is None:
+            return super().loss_and_grads(batch)
         prev = torch.get_float32_matmul_precision()
-        if self.precision is not None:
-            torch.set_float32_matmul_precision(self.precision)
+        torch.set_float32_matmul_precision(self.precision)
         try:
-            loss, info = self.fn(batch)
-            grads = torch.autograd.grad(loss, self.params, allow_unused=True)
+            return super().loss_and_grads(batch)
         finally:
             torch.set_float32_matmul_precision(prev)
+
+    def __call__(self, batch: Batch) -> Info:
+        _, info, grads = self.loss_and_grads(batch)
         fused_adam_step(self.optimizer, self.params, grads)
         if self.target_params:
             with torch.no_grad():
