@@ -65,6 +65,7 @@ def bench_stages(
     warmup: int,
     rounds: int = 5,
     compare: bool = True,
+    also_fp32: bool = False,
 ) -> dict:
     """Per stage: one-shot seconds, or old/new steps per second of the gradient stage (see module doc)."""
     from tdsg_learning import trainer
@@ -75,6 +76,8 @@ def bench_stages(
     cfgs = {"new": new_cfg}
     if compare:
         cfgs = {"old": dataclasses.replace(new_cfg, fast=False), **cfgs}
+    if also_fp32 and getattr(new_cfg, "bf16_matmul", False):
+        cfgs["fp32"] = dataclasses.replace(new_cfg, bf16_matmul=False)  # the fast path, float32 matmuls
     built = {}
     for path, cfg in cfgs.items():
         torch.manual_seed(0)
@@ -123,8 +126,11 @@ def bench_stages(
             r[f"{path}_steps_per_cpu_s"] = round(n / max(cpu[path], 1e-9), 2)
             r[f"{path}_sample_ms"] = round(1000 * sample[path] / n, 3)
         if compare:
-            r["ratio"] = round(wall["old"] / wall["new"], 2)
-            r["ratio_cpu"] = round(cpu["old"] / max(cpu["new"], 1e-9), 2)
+            for path in twins:
+                if path != "old":
+                    suffix = "" if path == "new" else f"_{path}"
+                    r[f"ratio{suffix}"] = round(wall["old"] / wall[path], 2)
+                    r[f"ratio_cpu{suffix}"] = round(cpu["old"] / max(cpu[path], 1e-9), 2)
         # The first fast step minus an ordinary one: the compile warm-up (inductor's on-disk cache
         # makes repeated runs much shorter than the first one on a machine).
         r["compile_s"] = round(max(0.0, r["new_first_step_s"] - 1.0 / r["new_steps_per_s"]), 2)
@@ -187,6 +193,7 @@ def main() -> int:
     ap.add_argument("--no-compare", action="store_true", help="time only the preset's default path")
     ap.add_argument("--cold-compile", action="store_true", help="bypass inductor's caches (first-run times)")
     ap.add_argument("--no-latency", action="store_true", help="skip the policy latency measurement")
+    ap.add_argument("--also-fp32", action="store_true", help="also time the fast path with float32 matmuls")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--threads", type=int, default=1, help="torch CPU threads (1: best on a shared machine)")
     ap.add_argument("--latency-repeats", type=int, default=2000)
@@ -224,6 +231,7 @@ def main() -> int:
                 args.warmup,
                 args.rounds,
                 compare=not args.no_compare,
+                also_fp32=args.also_fp32,
             )
             lat = (
                 bench_latency(method, preset, args.env, data_obj, args.latency_repeats)
@@ -250,6 +258,8 @@ def main() -> int:
                     )
                 else:
                     line += f"{r['new_steps_per_s']:7.1f} steps/s ({r['new_steps_per_cpu_s']:.1f}/CPU-s); "
+                if "ratio_fp32" in r:
+                    line += f"fast fp32 {r['fp32_steps_per_s']:.1f} steps/s, ratio {r['ratio_fp32']:.2f}; "
                 print(
                     line + f"compile {r['compile_s']:.1f} s; sampling {r['new_sample_ms']:.2f} ms/batch; "
                     f"{r['planned_steps']} steps ≈ {r['planned_minutes']} min"

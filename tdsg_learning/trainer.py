@@ -124,7 +124,9 @@ def make_update(
     reads a value back to the host. `bf16_matmul` additionally lets float32 matrix products run
     on bf16 units with float32 accumulation (torch.set_float32_matmul_precision("medium"):
     oneDNN/AMX on CPU), only inside the step: inputs are rounded to 8 significant bits, so
-    losses and gradients differ from float32 by ~1e-3 relative (see test/test_fast_path.py).
+    losses differ from float32 by ~1e-3 relative (up to ~1e-2 where an AWR weight exp(α·A)
+    with a large α amplifies value differences) and the whole gradient by ~1e-2
+    (test/test_fast_path.py states the tolerances).
     The first call compiles (seconds to a minute; bench/train.py reports it).
     """
     if fast:
