@@ -158,6 +158,12 @@ def config_for(preset: str, env: str, **overrides: Any) -> Config:
         # per env step on pointmaze, so ≈ 17 steps of straight motion) with room for detours;
         # scanning to the trajectory end (1000 offsets on 1M states) costs minutes on 2 cores.
         cfg = dataclasses.replace(cfg, subgoal_max_offset=200)
+    if preset == "cpu":
+        # The cpu recipe's low level: π^h's mean as the actor's direction and a softer AWR β_low = 3
+        # (OGBench HIQL's α). docs/results/low-level-ablation, 12 CPU-minutes on medium-navigate:
+        # suite / random 84 / 83% against the paper recipe's (sampled directions, β_low 10) 67 / 70%.
+        # cpu-steps and demo keep the paper's recipe (the table1-quick and demo results used it).
+        cfg = dataclasses.replace(cfg, direction_sample=False, low_beta=3.0)
     bad = set(overrides) - {f.name for f in dataclasses.fields(Config)}
     if bad:
         raise ValueError(f"unknown TDSG config field(s): {', '.join(sorted(bad))}")

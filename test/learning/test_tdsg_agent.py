@@ -198,3 +198,12 @@ def test_hindsight_directions_point_at_the_samples_own_subgoal(small):
     pol = _run_stages(tdsg.config_for("tiny", ENV), small, rl_steps=1)[3]["policies"]
     assert hind["low_actor_loss"] == data["low_actor_loss"] and hind["low_adv"] == data["low_adv"]
     assert pol["low_actor_loss"] != hind["low_actor_loss"]
+
+
+def test_cpu_recipe_is_the_measured_low_level_default():
+    """docs/results/low-level-ablation: π^h's mean and β_low 3 for the cpu preset; paper keeps Table 5."""
+    cpu, paper, steps = (tdsg.config_for(p, ENV) for p in ("cpu", "paper", "cpu-steps"))
+    assert (cpu.direction_sample, cpu.low_beta) == (False, 3.0)
+    assert (paper.direction_sample, paper.low_beta) == (True, 10.0)
+    assert (steps.direction_sample, steps.low_beta) == (True, 10.0)
+    assert tdsg.config_for("cpu", ENV, low_beta=10.0).low_beta == 10.0  # overrides still win
