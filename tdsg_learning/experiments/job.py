@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import json
 import sys
-import time
 from pathlib import Path
 from typing import Any
 
@@ -52,7 +51,6 @@ def train_job(
     point: the trainer resumes from its checkpoint; a finished job is never redone.
     Returns [(global step, snapshot dir)], oldest first.
     """
-    import shutil
 
     from tdsg_learning.data import dataset as dataset_lib
     from tdsg_learning.training import presets, rundir, trainer
@@ -66,16 +64,11 @@ def train_job(
     sc = presets.scale(preset)
     minutes = sc.minutes if minutes is None else minutes
     budget = trainer.TimeBudget(minutes, clock) if minutes else None
-    ckpt = run_dir / rundir.CHECKPOINTS / rundir.LATEST
-    if (run_dir / rundir.CONFIG).exists() and not ckpt.exists():
-        # Killed before the first checkpoint: nothing to resume from; keep the remains aside.
-        aside = run_dir.with_name(f"{run_dir.name}.incomplete-{int(time.time())}")
-        shutil.move(str(run_dir), aside)
-        print(f"{run_dir}: no checkpoint to resume from; moved to {aside}", file=sys.stderr)
     opts = trainer.TrainOptions(
         log_every=sc.log_every, checkpoint_every=sc.checkpoint_every, progress=progress,
         snapshot_every=snapshot_every or sc.checkpoint_every,
     )  # fmt: skip
+    # A start killed before its first checkpoint is started over by the trainer (rundir.check_run_dir).
     resume = (run_dir / rundir.CONFIG).exists()
     trainer.train(run_dir, method, config, data, env, preset, seed=seed, resume=resume, options=opts,
                   dataset_path=str(dataset_path), budget=budget)  # fmt: skip
