@@ -35,6 +35,34 @@ def publisher(node: Node, msg_type: type, topic: Any):
     return node.create_publisher(msg_type, topic.node_name, profile, event_callbacks=PUBLISHER_EVENTS)
 
 
+MATCH_TIMEOUT_S = 10.0  # longest wait for subscribers to match before a lockstep message goes anyway
+MATCH_HELP = (
+    "lockstep start-up: before the first {what}, wait up to 10 s until this many subscriptions have "
+    "matched it (tdsg ros up sets it; 0: publish at once)"
+)
+
+
+def wait_for_subscribers(node: Node, pub: Any, count: int, timeout_s: float = MATCH_TIMEOUT_S) -> bool:
+    """Block until `pub` has matched `count` subscriptions; False (with a warning) after `timeout_s`.
+
+    Seeing every node on the graph (what `tdsg ros up` waits for) does not mean this publisher has
+    matched its readers: a reliable, volatile message published before the match is dropped, and
+    in a lockstep loop one dropped message stalls the loop for good. DDS matches endpoints on its
+    own threads, so polling here, even inside a callback, sees the match happen."""
+    if count <= 0 or pub.get_subscription_count() >= count:
+        return True
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        time.sleep(0.005)
+        if pub.get_subscription_count() >= count:
+            return True
+    node.get_logger().warn(
+        f"{pub.topic_name}: {pub.get_subscription_count()} of {count} subscribers matched after "
+        f"{timeout_s:.0f}s; publishing anyway"
+    )
+    return False
+
+
 class StartupError(RuntimeError):
     """A node cannot start (bad parameter, missing run directory, unknown env); exits non-zero."""
 

@@ -35,6 +35,7 @@ from std_msgs.msg import Float32MultiArray, Float64MultiArray
 from tdsg_ros import topics as T
 from tdsg_ros.nodes import qos
 from tdsg_ros.nodes.common import (
+    MATCH_HELP,
     LatencyStats,
     StartupError,
     Timer,
@@ -43,6 +44,7 @@ from tdsg_ros.nodes.common import (
     publisher,
     require,
     run_node,
+    wait_for_subscribers,
 )
 from tdsg_ros.nodes.conversions import COMMAND_LABEL, from_array, to_float64_array
 
@@ -78,6 +80,9 @@ class Controller(Node):
         )
         self.report_latency = bool(
             declare(self, "report_latency", False, "print per-step compute latency percentiles on shutdown")
+        )
+        self.wait_subscribers = int(
+            declare(self, "wait_for_subscribers", 0, MATCH_HELP.format(what="command"))
         )
         timeout = self.subgoal_timeout
         require("controller", "subgoal_timeout", timeout, 0 < timeout < math.inf, "a finite time > 0 (s)")
@@ -164,6 +169,9 @@ class Controller(Node):
                 action = self.zero
         if action is self.zero:
             self.zero_commands += 1
+        if self.wait_subscribers:
+            wait_for_subscribers(self, self.pub, self.wait_subscribers)
+            self.wait_subscribers = 0
         if self.interface == "twist":
             msg = Twist()
             msg.linear.x, msg.linear.y = float(action[0]), float(action[1])

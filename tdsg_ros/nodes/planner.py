@@ -30,6 +30,7 @@ from tdsg_ros import topics as T
 from tdsg_ros.bag import messages
 from tdsg_ros.nodes import qos
 from tdsg_ros.nodes.common import (
+    MATCH_HELP,
     LatencyStats,
     StartupError,
     Timer,
@@ -38,6 +39,7 @@ from tdsg_ros.nodes.common import (
     publisher,
     require,
     run_node,
+    wait_for_subscribers,
 )
 from tdsg_ros.nodes.conversions import SUBGOAL_LABEL, from_array, goal_xy_in_odom, to_float32_array
 
@@ -89,6 +91,9 @@ class Planner(Node):
         require("planner", "marker_rate_hz", self.marker_rate_hz, self.marker_rate_hz >= 0, ">= 0 (0: off)")
         self.report_latency = bool(
             declare(self, "report_latency", False, "print per-step compute latency percentiles on shutdown")
+        )
+        self.wait_subscribers = int(
+            declare(self, "wait_for_subscribers", 0, MATCH_HELP.format(what="subgoal"))
         )
         self.policy = policy if policy is not None else load_policy(run, "planner")
         self.env = self._make_env(env_name, run)
@@ -194,6 +199,9 @@ class Planner(Node):
     def _answer(self, cond: np.ndarray) -> None:
         if cond.size == 0:
             self.empty_answers += 1
+        if self.wait_subscribers:
+            wait_for_subscribers(self, self.pub, self.wait_subscribers)
+            self.wait_subscribers = 0  # matched once, the controller stays matched
         self.pub.publish(to_float32_array(cond, SUBGOAL_LABEL))
 
     def _on_observation(self, msg: Float64MultiArray) -> None:

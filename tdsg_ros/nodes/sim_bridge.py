@@ -47,7 +47,15 @@ from std_srvs.srv import Trigger
 from tdsg_ros import topics as T
 from tdsg_ros.bag import messages
 from tdsg_ros.nodes import qos
-from tdsg_ros.nodes.common import StartupError, declare, publisher, require, run_node
+from tdsg_ros.nodes.common import (
+    MATCH_HELP,
+    StartupError,
+    declare,
+    publisher,
+    require,
+    run_node,
+    wait_for_subscribers,
+)
 from tdsg_ros.nodes.conversions import (
     GOAL_LABEL,
     OBSERVATION_LABEL,
@@ -68,7 +76,10 @@ class SimBridge(Node):
         super().__init__("sim_bridge", **kwargs)
         env_name = declare(self, "env", "", "maze env to simulate, e.g. pointmaze-medium", read_only=True)
         map_file = declare(
-            self, "map", "", "a ROS map (.yaml + image, or text grid) as the maze; env then names the family",
+            self,
+            "map",
+            "",
+            "a ROS map (.yaml + image, or text grid) as the maze; env then names the family",
             read_only=True,
         )
         self.mode = declare(
@@ -100,6 +111,9 @@ class SimBridge(Node):
         )
         prefix = declare(
             self, "frame_prefix", "", "prefix of the TF frames map, odom, base_link (robot1/)", read_only=True
+        )
+        self.wait_subscribers = int(
+            declare(self, "wait_for_subscribers", 0, MATCH_HELP.format(what="observation of an episode"))
         )
         self.frames = messages.Frames(prefix)
         from tdsg_learning.envs.velocity import VelocityLoop
@@ -147,11 +161,7 @@ class SimBridge(Node):
         self.pub_clock = publisher(self, Clock, T.CLOCK)
         self.pub_obs = publisher(self, Float64MultiArray, T.OBSERVATION)
         self.pub_odom = publisher(self, Odometry, T.ODOM)
-        self.pub_joints = (
-            publisher(self, JointState, T.JOINT_STATES)
-            if self.env.joint_state()[0]
-            else None
-        )
+        self.pub_joints = publisher(self, JointState, T.JOINT_STATES) if self.env.joint_state()[0] else None
         self.pub_episode = publisher(self, UInt32, T.EPISODE)
         self.pub_goal = publisher(self, Float64MultiArray, T.GOAL)
         self.pub_success = publisher(self, Bool, T.SUCCESS)
@@ -211,6 +221,8 @@ class SimBridge(Node):
         self.pub_clock.publish(messages.to_rclpy(T.CLOCK.msgtype, messages.clock(self._now_ns())))
         self.pub_episode.publish(UInt32(data=self.episode))
         self._publish_goal()
+        if self.mode == "lockstep":
+            wait_for_subscribers(self, self.pub_obs, self.wait_subscribers)
         self._publish_state(clock=False)
         where = f"task {task_id} {tuple(start)}->{tuple(goal)}" if task else "random start and goal"
         return f"episode {self.episode}: {where}, seed {seed}"

@@ -145,10 +145,33 @@ class NodeProcess:
     log_path: Path | None  # where its output goes, for error messages
 
 
+def subscriber_counts(cfg: BringupConfig) -> dict[str, int]:
+    """`wait_for_subscribers` of each lockstep publisher: how many readers its topic has in this graph.
+
+    Set only for separate processes: in one executor (`up_in_process`) a blocked callback would keep
+    the recorder from creating its subscriptions, and there every endpoint matches at creation."""
+    if cfg.mode != "lockstep":
+        return {}
+    names = cfg.record_topics or [t.node_name for t in T.recorded_by_default()]
+    recorded = {n.lstrip("/") for n in names}
+
+    def readers(topic: T.Topic, consumers: int) -> int:
+        return consumers + int(bool(cfg.record) and topic.node_name in recorded)
+
+    command = T.CMD_VEL if cfg.command_interface == "twist" else T.COMMAND
+    return {
+        "sim_bridge": readers(T.OBSERVATION, 2),  # planner and controller
+        "planner": readers(T.SUBGOAL, 1),  # controller
+        "controller": readers(command, 1),  # sim bridge
+    }
+
+
 def start(cfg: BringupConfig) -> list[NodeProcess]:
     """Start every node of `cfg` as its own process (recorder first, so it misses nothing)."""
     order = ["recorder", "sim_bridge", "planner", "controller"]
     params = node_params(cfg)
+    for name, count in subscriber_counts(cfg).items():
+        params[name].setdefault("wait_for_subscribers", count)
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     env.setdefault("MUJOCO_GL", "egl")
     out: list[NodeProcess] = []
@@ -353,8 +376,9 @@ def up_in_process(cfg: BringupConfig, until: Callable[[], bool] | None = None) -
 
             sim_time = Parameter("use_sim_time", value=bool(params["recorder"]["use_sim_time"]))
             built.append(
-                Recorder(output=cfg.record, topics=cfg.record_topics, parameter_overrides=[sim_time],
-                         namespace=ns)
+                Recorder(
+                    output=cfg.record, topics=cfg.record_topics, parameter_overrides=[sim_time], namespace=ns
+                )
             )
         for n in built:
             executor.add_node(n)

@@ -65,7 +65,9 @@ def test_lockstep_trajectory_over_dds_equals_in_process(graph):
     from tdsg_ros.nodes.conversions import to_float64_array
 
     steps = 120
-    proc = start_node("sim_bridge", {"env": ENV, "seed": 7, "task_id": 2, "max_steps": steps})
+    proc = start_node(
+        "sim_bridge", {"env": ENV, "seed": 7, "task_id": 2, "max_steps": steps, "wait_for_subscribers": 1}
+    )
     try:
         probe = graph.add(Probe())
         box = _listen_all(probe)
@@ -310,3 +312,27 @@ def test_legged_body_publishes_joint_states(graph):
     finally:
         rc, out = stop_node(proc)
     assert rc == 0, out
+
+
+def test_first_observation_waits_for_its_subscribers(graph):
+    """`wait_for_subscribers`: a reset before the observation's reader has matched still delivers the
+    episode's first state (without it, a reliable volatile message sent before the match is lost and a
+    lockstep loop never starts; CI saw exactly that)."""
+    from std_msgs.msg import Float64MultiArray
+    from std_srvs.srv import Trigger
+
+    proc = start_node("sim_bridge", {"env": ENV, "seed": 3, "task_id": 1, "wait_for_subscribers": 1})
+    try:
+        probe = graph.add(Probe())
+        client = probe.create_client(Trigger, "/sim_bridge/reset")
+        assert client.wait_for_service(timeout_sec=30), "/sim_bridge/reset never appeared"
+        future = client.call_async(Trigger.Request())  # no observation reader exists yet
+        time.sleep(1.0)
+        assert not future.done(), "the reset answered before any subscriber matched its observation"
+        obs = probe.listen("/tdsg/observation", Float64MultiArray, qos.OBSERVATION)
+        wait_for(future.done, 30, "the reset response")
+        assert future.result().success, future.result().message
+        wait_for(lambda: len(obs) >= 1, 10, "the episode's first observation")
+        assert len(obs) == 1 and len(obs[0].data) == 4
+    finally:
+        stop_node(proc)
