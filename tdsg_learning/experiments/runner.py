@@ -263,14 +263,27 @@ def _ensure_dataset(d: DatasetSpec, paths: Paths, threads: int, dataset_cmds: Da
         raise RuntimeError(f"collection exited 0 but {d.path} is missing (see {log})")
 
 
-def plan(cfg: BenchConfig, dataset_cmds: DatasetCommands) -> list[str]:
+def select_jobs(cfg: BenchConfig, only: str | None = None) -> list[Job]:
+    """The jobs of `cfg` whose id contains any of the comma-separated `only` substrings (all: None),
+    in the order `only` names them, so the jobs a session can afford run first."""
+    wanted = [w for w in (only or "").split(",") if w]
+    jobs = [j for w in wanted for j in jobs_of(cfg) if w in j.job_id] if wanted else jobs_of(cfg)
+    first: dict[str, Job] = {}
+    for j in jobs:
+        first.setdefault(j.job_id, j)
+    if not first:
+        raise ValueError(f"{cfg.source}: no jobs" + (f" match --only {only!r}" if only else ""))
+    return list(first.values())
+
+
+def plan(cfg: BenchConfig, dataset_cmds: DatasetCommands, only: str | None = None) -> list[str]:
     """Human-readable list of what `run` would do now (skips finished steps)."""
     paths = paths_of(cfg)
     lines = []
     for d in cfg.datasets:
         if not Path(d.path).exists():
             lines += [f"collect {d.name}: {shlex.join(c)}" for c in dataset_cmds(d)]
-    for j in jobs_of(cfg):
+    for j in select_jobs(cfg, only):
         rd = paths.run_dir(j)
         status = "trained" if train_done(rd) else "train"
         lines.append(f"{j.job_id}: {status} -> {rd}")
@@ -289,9 +302,7 @@ def run(
 
     paths = paths_of(cfg)
     paths.root.mkdir(parents=True, exist_ok=True)
-    jobs = [j for j in jobs_of(cfg) if only is None or only in j.job_id]
-    if not jobs:
-        raise ValueError(f"{cfg.source}: no jobs" + (f" match --only {only!r}" if only else ""))
+    jobs = select_jobs(cfg, only)
     kept = update_state(paths.root, lambda s: None)
     recorded = [j for j in jobs if recorded_done(cfg, paths, j, kept)]
     if recorded:

@@ -27,7 +27,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         ),
     )
     p.add_argument("config", help="bench YAML, e.g. configs/bench/table1-quick.yaml")
-    p.add_argument("--only", default=None, help="run only jobs whose id (dataset/label/seedN) contains this")
+    p.add_argument(
+        "--only",
+        default=None,
+        help="run only jobs whose id (dataset/label/seedN) contains this; comma-separated: any of them, "
+        "in that order",
+    )
     p.add_argument("--parallel", default=None, help="jobs side by side (overrides the config; 'auto' or N)")
     p.add_argument("--preset", default=None, choices=PRESETS, help="override the config's preset")
     p.add_argument("--dry-run", action="store_true", help="print what would run, run nothing")
@@ -94,7 +99,7 @@ def _main(args: argparse.Namespace) -> int:
     command = "tdsg bench " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if len(sys.argv) > 2 else ""
     command = command or f"tdsg bench {args.config}"
     if args.dry_run:
-        for line in runner.plan(cfg, dataset_commands):
+        for line in runner.plan(cfg, dataset_commands, only=args.only):
             print(line)
         return 0
     paths = state.paths_of(cfg)

@@ -81,10 +81,27 @@ def test_shipped_configs_parse_and_plan_the_issue_jobs():
     assert len(config.jobs_of(cfgs["table1"])) == 6 * 7 * 3
 
 
+def test_only_selects_jobs_in_the_order_named():
+    from tdsg_learning.experiments import runner
+
+    cfg = config.load_config(Path(__file__).parents[2] / "configs" / "bench" / "table1-equal-time.yaml")
+    picked = [
+        j.job_id for j in runner.select_jobs(cfg, "giant-navigate/gcbc/seed0,large-stitch/tdsg,gcbc/seed0")
+    ]
+    assert picked == [
+        "pointmaze-giant-navigate/gcbc/seed0",  # first named first; a later match does not repeat it
+        "pointmaze-large-stitch/tdsg/seed0",
+        "pointmaze-large-stitch/tdsg/seed1",
+        "pointmaze-medium-navigate/gcbc/seed0",
+        "pointmaze-large-stitch/gcbc/seed0",
+    ]
+    assert len(runner.select_jobs(cfg, None)) == len(config.jobs_of(cfg))
+    with pytest.raises(ValueError, match="no jobs match --only"):
+        runner.select_jobs(cfg, "antmaze")
+
+
 def test_snapshotted_training_equals_a_straight_run_and_snapshots_load(data_path, tmp_path):
-    snaps = job.train_job(
-        "gcbc", str(data_path), ENV, "tiny", 0, tmp_path / "seg", {}, 3, 60, progress=False
-    )
+    snaps = job.train_job("gcbc", str(data_path), ENV, "tiny", 0, tmp_path / "seg", {}, 3, 60, progress=False)
     assert [s for s, _ in snaps] == [120, 180, 200]  # every 60 steps of the stage, and its end
     cfg = gcbc.config_for("tiny", ENV)
     straight = trainer.train(tmp_path / "straight", "gcbc", cfg, dataset.load(data_path), ENV, "tiny",
@@ -103,9 +120,7 @@ def test_snapshotted_training_equals_a_straight_run_and_snapshots_load(data_path
     assert policy.load(snaps[0][1]).act(obs, obs).shape == (3, 2)
     # Called again, nothing is retrained (the snapshots are reused as they are).
     mtime = (tmp_path / "seg" / rundir.WEIGHTS).stat().st_mtime_ns
-    again = job.train_job(
-        "gcbc", str(data_path), ENV, "tiny", 0, tmp_path / "seg", {}, 3, 60, progress=False
-    )
+    again = job.train_job("gcbc", str(data_path), ENV, "tiny", 0, tmp_path / "seg", {}, 3, 60, progress=False)
     assert again == snaps and (tmp_path / "seg" / rundir.WEIGHTS).stat().st_mtime_ns == mtime
 
 
