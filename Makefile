@@ -8,11 +8,18 @@ SOURCES := $(shell find tdsg_ros tdsg_learning launch config -type f \( -name '*
 export MUJOCO_GL ?= egl
 export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
 
-.PHONY: setup build test test-all lint demo demo-fast bench clean
+.PHONY: setup setup-cluster build test test-all lint demo demo-fast bench clean
 
 TF2 := $(VENV)/.tf2_msgs
 
 setup: $(STAMP) $(TF2) install/.built
+
+# Optional extras (Ray for `tdsg bench --backend ray`); the tests exercise them, the demo does not.
+CLUSTER := $(VENV)/.cluster
+setup-cluster: $(CLUSTER)
+$(CLUSTER): $(STAMP) requirements-cluster.txt
+	$(PY) -m pip install --quiet -r requirements-cluster.txt
+	touch $@
 
 # Reinstall only when the requirements change: a no-op `make setup` takes well under a second.
 $(STAMP): requirements.txt setup.py setup.cfg
@@ -34,11 +41,11 @@ install/.built: $(STAMP) $(SOURCES)
 
 build: install/.built
 
-test: setup
+test: setup setup-cluster
 	$(VENV)/bin/ruff check .
 	$(PY) -m pytest -q -m "not slow" test
 
-test-all: setup
+test-all: setup setup-cluster
 	$(PY) -m pytest -q test
 
 lint: setup

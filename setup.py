@@ -19,6 +19,7 @@ setup(
         (f"share/{PACKAGE}/config/maps", glob("config/maps/*")),
     ],
     install_requires=["setuptools"],
+    extras_require={"cluster": ["ray==2.60.0"]},  # tdsg bench --backend ray (requirements-cluster.txt)
     zip_safe=True,
     maintainer="tdsg_ros developers",
     maintainer_email="tdsg-dev@example.com",

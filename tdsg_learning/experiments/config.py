@@ -26,6 +26,9 @@ class DatasetSpec:
         return dict(dict(self.overrides).get(method, ()))
 
 
+BACKENDS = ("local", "ray")  # where `tdsg bench` runs jobs: its own subprocesses, or Ray tasks
+
+
 @dataclass(frozen=True)
 class MethodSpec:
     """One row of the table: a method with its config overrides."""
@@ -72,6 +75,8 @@ class BenchConfig:
     results_root: str = "results"  # parent of results/<name>/
     runs_root: str = ""  # where run directories go; default results/<name>/runs
     source: str = ""  # path of the YAML file
+    gpus_per_job: float = 0.0  # --backend ray: GPUs each job asks Ray for (train_args picks --device)
+    retries: int = 3  # --backend ray: how often a job whose worker died is started again (resuming)
 
 
 @dataclass(frozen=True)
@@ -180,7 +185,15 @@ def load_config(path: str | Path) -> BenchConfig:
         minutes=_minutes(raw.get("minutes"), where),
         clock=clock,
         source=str(path),
+        gpus_per_job=_non_negative(raw.get("gpus_per_job", 0.0), "gpus_per_job", where),
+        retries=int(_non_negative(raw.get("retries", 3), "retries", where)),
     )
+
+
+def _non_negative(value: Any, name: str, where: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float) or value < 0:
+        raise ValueError(f"{where}: {name} must be a number >= 0, got {value!r}")
+    return float(value)
 
 
 def _minutes(value: Any, where: str) -> float | None:

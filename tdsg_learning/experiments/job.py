@@ -122,6 +122,9 @@ def main(argv: list[str] | None = None) -> int:
     e.add_argument("--spec", required=True, help="JSON: env, episodes per task set, workers, seed, items")
     e.add_argument("--threads", type=int, default=1)
     args = p.parse_args(argv)
+    from tdsg_learning.util.process import exit_with_parent
+
+    exit_with_parent()  # a killed bench worker takes its job's process with it (then retries it)
     import torch
 
     torch.set_num_threads(args.threads)

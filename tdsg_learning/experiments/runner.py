@@ -43,6 +43,7 @@ from typing import Any
 import numpy as np
 
 from tdsg_learning.experiments.config import (
+    BACKENDS,
     BenchConfig,
     DatasetSpec,
     EvalSpec,
@@ -54,7 +55,7 @@ from tdsg_learning.experiments.config import (
 from tdsg_learning.experiments.job import DONE, finished_snapshots, train_done
 from tdsg_learning.experiments.state import Paths, paths_of, update_state
 from tdsg_learning.experiments.tables import write_tables
-from tdsg_learning.util import atomic
+from tdsg_learning.util import atomic, process
 from tdsg_learning.util.hardware import hardware
 
 
@@ -63,7 +64,7 @@ def _child_env(threads: int) -> dict[str, str]:
     for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "TDSG_NUM_THREADS"):
         env[k] = str(threads)
     env.setdefault("MUJOCO_GL", "egl")
-    return env
+    return process.child_env(env)
 
 
 def _run_logged(cmd: list[str], log: Path, threads: int) -> None:
@@ -296,8 +297,19 @@ def run(
     command: str = "",
     only: str | None = None,
     show_progress: bool = True,
+    backend: str = "local",
+    address: str | None = None,
 ) -> dict[str, Any]:
-    """Run every unfinished job of `cfg` (resuming), then write the tables. Returns a summary."""
+    """Run every unfinished job of `cfg` (resuming), then write the tables. Returns a summary.
+
+    `backend`: "local" (subprocesses of this process, `parallel` at a time) or "ray" (each job a
+    Ray task; `address` None starts Ray on this machine, "auto"/"HOST:PORT" joins a cluster)."""
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    if backend == "ray":
+        from tdsg_learning.experiments import ray_backend
+
+        ray_backend.require_ray()  # before any session is recorded
     from tqdm import tqdm
 
     paths = paths_of(cfg)
@@ -315,6 +327,7 @@ def run(
         "id": f"{started:.3f}-{os.getpid()}",
         "start": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(started)),
         "parallel": n_par,
+        "backend": backend if address is None else f"{backend} ({address})",
         "hardware": hardware(),
         "command": command,
     }
@@ -341,20 +354,30 @@ def run(
                     errors[f"collect {futs[f]}"] = str(e)
         jobs = [j for j in jobs if f"collect {j.dataset.name}" not in errors]
         bar = tqdm(total=len(jobs), desc=f"bench {cfg.name}", unit="job", disable=not show_progress)
-        with cf.ThreadPoolExecutor(max_workers=n_par) as ex:
-            futs = {ex.submit(run_job, cfg, paths, j): j for j in jobs}
-            for f in cf.as_completed(futs):
-                j = futs[f]
-                try:
-                    r = f.result()
-                    bar.set_postfix_str(
-                        f"{j.job_id}: suite {100 * r['suite']:.0f}% random {100 * r['random']:.0f}%"
-                    )
-                except Exception as e:  # noqa: BLE001 - one failed job must not stop the bench
-                    errors[j.job_id] = str(e)
-                    bar.write(f"FAILED {j.job_id}: {str(e).splitlines()[0]}")
-                bar.update(1)
-                update_state(paths.root, close_session)  # a killed run still leaves its wall clock
+
+        def on_done(j: Job, r: dict[str, Any] | None, error: str | None) -> None:
+            if r is not None:
+                bar.set_postfix_str(
+                    f"{j.job_id}: suite {100 * r['suite']:.0f}% random {100 * r['random']:.0f}%"
+                )
+            else:  # one failed job must not stop the bench
+                errors[j.job_id] = error or "failed"
+                bar.write(f"FAILED {j.job_id}: {errors[j.job_id].splitlines()[0]}")
+            bar.update(1)
+            update_state(paths.root, close_session)  # a killed run still leaves its wall clock
+
+        if backend == "ray":
+            from tdsg_learning.experiments import ray_backend
+
+            ray_backend.run_jobs(run_job, cfg, paths, jobs, on_done, address, n_par)
+        else:
+            with cf.ThreadPoolExecutor(max_workers=n_par) as ex:
+                futs = {ex.submit(run_job, cfg, paths, j): j for j in jobs}
+                for f in cf.as_completed(futs):
+                    try:
+                        on_done(futs[f], f.result(), None)
+                    except Exception as e:  # noqa: BLE001 - reported as the job's failure
+                        on_done(futs[f], None, str(e))
         bar.close()
     finally:
 

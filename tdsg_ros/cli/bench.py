@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from tdsg_learning.experiments.config import BACKENDS
 from tdsg_ros.cli import errors
 
 if TYPE_CHECKING:
@@ -32,6 +33,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=None,
         help="run only jobs whose id (dataset/label/seedN) contains this; comma-separated: any of them, "
         "in that order",
+    )
+    p.add_argument(
+        "--backend",
+        default="local",
+        choices=BACKENDS,
+        help="local: subprocesses of this command; ray: each job a Ray task (pip install '.[cluster]')",
+    )
+    p.add_argument(
+        "--address",
+        default=None,
+        help="--backend ray: the cluster to join ('auto' or HOST:PORT; default: start Ray on this machine)",
     )
     p.add_argument("--parallel", default=None, help="jobs side by side (overrides the config; 'auto' or N)")
     p.add_argument("--preset", default=None, choices=PRESETS, help="override the config's preset")
@@ -107,7 +119,14 @@ def _main(args: argparse.Namespace) -> int:
         out = tables.write_tables(cfg, paths, command)
         print(f"wrote {', '.join(str(p) for p in out.values())}")
         return 0
-    summary = runner.run(cfg, dataset_commands, command=command, only=args.only)
+    if args.address is not None and args.backend != "ray":
+        return errors.fail("tdsg bench", ValueError("--address needs --backend ray"))
+    try:
+        summary = runner.run(
+            cfg, dataset_commands, command=command, only=args.only, backend=args.backend, address=args.address
+        )
+    except ImportError as e:
+        return errors.fail("tdsg bench", e)
     for k, e in summary["errors"].items():
         print(f"FAILED {k}: {e.splitlines()[0]}", file=sys.stderr)
     print(f"results in {summary['root']}: {', '.join(summary['tables'].values())}")

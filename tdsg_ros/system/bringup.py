@@ -14,13 +14,13 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 from tdsg_ros import topics as T
+from tdsg_ros.system.graph import NodeProcess, call_reset, check_alive, subscriber_counts, wait_ready
 
 
 @dataclass
@@ -135,42 +135,12 @@ def command_line(
     return args
 
 
-@dataclass
-class NodeProcess:
-    """One started node."""
-
-    name: str  # node name (= module name)
-    proc: subprocess.Popen  # the process
-    log: IO[str] | None  # its log file, if any
-    log_path: Path | None  # where its output goes, for error messages
-
-
-def subscriber_counts(cfg: BringupConfig) -> dict[str, int]:
-    """`wait_for_subscribers` of each lockstep publisher: how many readers its topic has in this graph.
-
-    Set only for separate processes: in one executor (`up_in_process`) a blocked callback would keep
-    the recorder from creating its subscriptions, and there every endpoint matches at creation."""
-    if cfg.mode != "lockstep":
-        return {}
-    names = cfg.record_topics or [t.node_name for t in T.recorded_by_default()]
-    recorded = {n.lstrip("/") for n in names}
-
-    def readers(topic: T.Topic, consumers: int) -> int:
-        return consumers + int(bool(cfg.record) and topic.node_name in recorded)
-
-    command = T.CMD_VEL if cfg.command_interface == "twist" else T.COMMAND
-    return {
-        "sim_bridge": readers(T.OBSERVATION, 2),  # planner and controller
-        "planner": readers(T.SUBGOAL, 1),  # controller
-        "controller": readers(command, 1),  # sim bridge
-    }
-
-
 def start(cfg: BringupConfig) -> list[NodeProcess]:
     """Start every node of `cfg` as its own process (recorder first, so it misses nothing)."""
     order = ["recorder", "sim_bridge", "planner", "controller"]
     params = node_params(cfg)
-    for name, count in subscriber_counts(cfg).items():
+    counts = subscriber_counts(cfg.mode, cfg.record, cfg.record_topics, cfg.command_interface == "twist")
+    for name, count in counts.items():
         params[name].setdefault("wait_for_subscribers", count)
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     env.setdefault("MUJOCO_GL", "egl")
@@ -192,19 +162,6 @@ def start(cfg: BringupConfig) -> list[NodeProcess]:
     return out
 
 
-def check_alive(nodes: Sequence[NodeProcess]) -> None:
-    """Raise naming the first node process that has exited (with the tail of its log)."""
-    for n in nodes:
-        rc = n.proc.poll()
-        if rc is not None:
-            tail = ""
-            if n.log_path and n.log_path.exists():
-                if n.log:
-                    n.log.flush()
-                tail = "\n" + "\n".join(n.log_path.read_text().splitlines()[-10:])
-            raise RuntimeError(f"node {n.name} exited with code {rc}{tail}")
-
-
 def stop(nodes: Sequence[NodeProcess], timeout: float = 15.0) -> dict[str, int]:
     """SIGINT every node (controller first, recorder last, so it records the end), escalate if needed."""
     codes: dict[str, int] = {}
@@ -223,83 +180,6 @@ def stop(nodes: Sequence[NodeProcess], timeout: float = 15.0) -> dict[str, int]:
         if n.log:
             n.log.close()
     return codes
-
-
-def graph_ready(node, record: bool, command: str = T.COMMAND.name) -> tuple[bool, str]:
-    """Is the lockstep loop wired? Returns (ready, what is still missing).
-
-    Topic names are the nodes' relative ones, so they resolve in `node`'s namespace: a probe
-    created in the loop's namespace checks that loop only."""
-    need = {
-        ("sub", T.OBSERVATION.name): 3 if record else 2,  # planner, controller (+ recorder)
-        ("pub", T.OBSERVATION.name): 1,
-        ("sub", T.GOAL.name): 1,
-        ("pub", T.SUBGOAL.name): 1,
-        ("sub", T.SUBGOAL.name): 1,
-        ("pub", command): 1,
-        ("sub", command): 2 if record else 1,
-    }
-    if record:
-        need[("sub", T.EPISODE.name)] = 1
-        need[("sub", T.SUCCESS.name)] = 0
-    for (kind, row), n in need.items():
-        topic = T.resolve(T.BY_NAME[row].node_name, node.get_namespace())
-        have = node.count_subscribers(topic) if kind == "sub" else node.count_publishers(topic)
-        if have < n:
-            return False, f"{topic}: {have} {'subscribers' if kind == 'sub' else 'publishers'} of {n}"
-    return True, ""
-
-
-def wait_ready(
-    node,
-    executor,
-    record: bool,
-    nodes: Sequence[NodeProcess],
-    timeout: float = 120.0,
-    settle: float = 0.5,
-    command: str = T.COMMAND.name,
-) -> None:
-    """Spin `node` until the graph is wired and the reset service is up; raise naming what is missing."""
-    from std_srvs.srv import Trigger
-
-    client = node.create_client(Trigger, T.reset_service(node.get_namespace()))
-    deadline = time.monotonic() + timeout
-    missing = ""
-    while time.monotonic() < deadline:
-        check_alive(nodes)
-        ok, missing = graph_ready(node, record, command)
-        if ok and client.service_is_ready():
-            break
-        executor.spin_once(timeout_sec=0.1)
-    else:
-        what = missing or T.reset_service(node.get_namespace())
-        raise TimeoutError(f"the tdsg graph was not wired after {timeout}s: {what}")
-    # Discovery is seen here; give every endpoint pair a moment to match before the first message.
-    end = time.monotonic() + settle
-    while time.monotonic() < end:
-        executor.spin_once(timeout_sec=0.05)
-    node.destroy_client(client)
-
-
-def call_reset(node, executor, timeout: float = 30.0) -> str:
-    """Call /sim_bridge/reset and return its message; raise if it fails."""
-    from std_srvs.srv import Trigger
-
-    service = T.reset_service(node.get_namespace())
-    client = node.create_client(Trigger, service)
-    try:
-        if not client.wait_for_service(timeout_sec=timeout):
-            raise TimeoutError(f"{service} is not available")
-        future = client.call_async(Trigger.Request())
-        executor.spin_until_future_complete(future, timeout_sec=timeout)
-        if not future.done():
-            raise TimeoutError(f"{service} did not answer within {timeout}s")
-        response = future.result()
-        if not response.success:
-            raise RuntimeError(f"{service} failed: {response.message}")
-        return response.message
-    finally:
-        node.destroy_client(client)
 
 
 def up(cfg: BringupConfig, in_process: bool = False, until: Callable[[], bool] | None = None) -> int:

@@ -57,7 +57,7 @@ def evaluate(cfg: RosEvalConfig) -> dict[str, Any]:
     from tdsg_learning.evaluation import rollouts, stats
     from tdsg_ros import topics as T
     from tdsg_ros.nodes import qos
-    from tdsg_ros.system import bringup
+    from tdsg_ros.system import bringup, graph
 
     run = Path(cfg.run)
     config = json.loads((run / "config.json").read_text()) if (run / "config.json").is_file() else {}
@@ -111,7 +111,7 @@ def evaluate(cfg: RosEvalConfig) -> dict[str, Any]:
     results = []
     t_loop, steps_total = 0.0, 0
     try:
-        bringup.wait_ready(driver, executor, bool(record), nodes, command=bringup.command_topic(bcfg))
+        graph.wait_ready(driver, executor, bool(record), nodes, command=bringup.command_topic(bcfg))
         if not params.wait_for_services(timeout_sec=30):
             raise TimeoutError("the sim bridge's parameter services are not available")
         bar = tqdm(specs, desc=f"ros eval {env_name}", unit="ep", disable=not cfg.progress)
@@ -125,14 +125,14 @@ def evaluate(cfg: RosEvalConfig) -> dict[str, Any]:
             flags.clear()
             commands[0] = 0
             t0 = time.perf_counter()
-            bringup.call_reset(driver, executor)
+            graph.call_reset(driver, executor)
             last_n, last_t = 0, time.monotonic()
             while not (flags and flags[-1]) and len(flags) < limit:
                 executor.spin_once(timeout_sec=0.1)
                 if len(flags) != last_n:
                     last_n, last_t = len(flags), time.monotonic()
                 elif time.monotonic() - last_t > cfg.stall_timeout:
-                    bringup.check_alive(nodes)
+                    graph.check_alive(nodes)
                     raise TimeoutError(
                         f"episode {spec.index}: no /tdsg/success for {cfg.stall_timeout}s "
                         f"after {len(flags)} steps (node logs in {bcfg.log_dir})"
