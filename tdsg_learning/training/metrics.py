@@ -63,3 +63,11 @@ def to_floats(info: Info) -> dict[str, float]:
     return dict(zip(keys, flat, strict=True))
 
 
+class NullMetrics:
+    """What a data-parallel rank other than 0 logs to: nothing (rank 0 writes metrics.csv and tb/)."""
+
+    def log(self, stage: str, step: int, global_step: int, values: dict[str, float]) -> None:
+        pass
+
+    def close(self) -> None:
+        pass

@@ -21,6 +21,10 @@ The checkpoint keeps the time used, so a resumed run spends only the rest; it
 is a valid run but not bit-identical to a straight one (how many steps fit in
 a minute depends on the machine's speed at the time).
 
+Data-parallel runs (`dist=`, torchrun): every rank runs this same loop on its own batches with
+gradients averaged over ranks; rank 0 alone touches the run directory and its clock decides when
+a time-budgeted stage ends (`tdsg_learning.training.distributed` says how and why).
+
 The gradient step itself (`adam`, `make_update`, the compiled fast path) is in
 `tdsg_learning.training.updates`; metrics.csv / TensorBoard in `tdsg_learning.training.metrics`.
 """
@@ -38,14 +42,21 @@ from typing import Any
 
 import numpy as np
 import torch
-from torch import nn
 
 from tdsg_learning.agents import agent_module  # noqa: F401 - trainer.agent_module is the API
 from tdsg_learning.data.sampling import GCDataset
-from tdsg_learning.training import config_check, rundir
-from tdsg_learning.training.metrics import Metrics, to_floats
+from tdsg_learning.training import checkpoint, config_check, distributed, rundir
+from tdsg_learning.training.distributed import DistContext
+from tdsg_learning.training.metrics import Metrics, NullMetrics, to_floats
 from tdsg_learning.training.rundir import export_snapshot
-from tdsg_learning.training.updates import Batch, Info, LossFn, adam, make_update  # noqa: F401 - agents' API
+from tdsg_learning.training.updates import (  # noqa: F401 - Batch ... make_update: the agents' API
+    Batch,
+    Info,
+    LossFn,
+    adam,
+    make_update,
+    set_gradient_sync,
+)
 
 
 @dataclass
@@ -130,34 +141,6 @@ def config_to_json(config: Any) -> dict[str, Any]:
     return json.loads(json.dumps(dataclasses.asdict(config)))
 
 
-def _checkpoint(
-    path: Path,
-    stage_idx: int,
-    step: int,
-    nets: dict[str, nn.Module],
-    stages: list[Stage],
-    data: GCDataset,
-    clock: dict[str, Any],
-) -> None:
-    rundir.torch_save(
-        path,
-        {
-            "stage": stage_idx,
-            "step": step,
-            # Time budgets: seconds used so far, the current stage's allotment, steps each stage got.
-            "clock_used": torch.tensor(float(clock["used"]), dtype=torch.float64),
-            "clock_allot": torch.tensor(float(clock["allot"]), dtype=torch.float64),
-            "clock_stage0": torch.tensor(float(clock["stage0"]), dtype=torch.float64),
-            "stage_steps": torch.tensor(clock["stage_steps"], dtype=torch.int64),
-            "nets": {k: v.state_dict() for k, v in nets.items()},
-            "optimizers": {f"{s.name}/{k}": o.state_dict() for s in stages for k, o in s.optimizers.items()},
-            "data_rng": data.rng_state(),
-            "torch_rng": torch.get_rng_state(),
-            "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
-        },
-    )
-
-
 def train(
     run_dir: str | Path,
     method: str,
@@ -171,13 +154,15 @@ def train(
     options: TrainOptions | None = None,
     dataset_path: str | None = None,
     budget: TimeBudget | None = None,
+    dist: DistContext | None = None,
 ) -> Path:
     """Train `method` with `config` on `dataset` (observations/actions/terminals/metadata) into run_dir.
 
     Returns the run directory. With `resume`, continues from
     run_dir/checkpoints/latest.pt; the stored config, seed, time budget and
     dataset fingerprint must match. With `budget`, stages run for time, not
-    for their step counts (module docstring).
+    for their step counts (module docstring). With `dist` (one rank of a data-parallel run,
+    `distributed.init_from_env`), every rank calls this with the same arguments.
     """
     opts = options or TrainOptions()
     run_dir = Path(run_dir)
@@ -206,28 +191,31 @@ def train(
         "config": config_to_json(config),
         "budget": dataclasses.asdict(budget) if budget else None,
     }
+    world = dist.world_size if dist else 1
+    rank = dist.rank if dist else 0
+    main = rank == 0  # the one process that writes the run directory, metrics and progress
+    if world > 1:
+        record["distributed"] = {"world_size": world, "backend": dist.backend}  # type: ignore[union-attr]
     ckpt_path = run_dir / rundir.CHECKPOINTS / rundir.LATEST
-    ckpt = None
-    # A directory becomes a run with its first checkpoint: a start that crashed before it is redone.
-    started = rundir.check_run_dir(run_dir, resume)
-    if resume and started:
-        stored = rundir.read_json(run_dir / rundir.CONFIG)
-        for key in ("method", "seed", "obs_dim", "act_dim", "config", "budget"):
-            if stored.get(key) != record[key]:
-                raise ValueError(
-                    f"--resume: {run_dir / rundir.CONFIG} has a different '{key}' than this call"
-                )
-        if stored["dataset"]["fingerprint"] != record["dataset"]["fingerprint"]:
-            raise ValueError(f"--resume: dataset differs from the one in {run_dir / rundir.CONFIG}")
-        ckpt = rundir.load_checkpoint(ckpt_path, device)
-    else:
+
+    def open_run() -> Any:
+        """Check or create the run directory; the checkpoint to resume from, or None."""
+        # A directory becomes a run with its first checkpoint: a start that crashed before it is redone.
+        started = rundir.check_run_dir(run_dir, resume)
+        if resume and started:
+            checkpoint.check_resume(run_dir, record)
+            # Data-parallel: rank 0 loads to the CPU and sends it; each rank moves it to its device.
+            return rundir.load_checkpoint(ckpt_path, "cpu" if dist else device)
         rundir.clear_unstarted(run_dir)
         run_dir.mkdir(parents=True, exist_ok=True)
         rundir.write_json(run_dir / rundir.CONFIG, record)
+        return None
+
+    ckpt = dist.on_main(open_run) if dist else open_run()
 
     torch.manual_seed(seed)
     np.random.seed(seed)
-    data = GCDataset(obs, act, term, device=device, seed=seed)
+    data = GCDataset(obs, act, term, device=device, seed=distributed.sampler_seed(seed, rank))
     nets = {k: v.to(device) for k, v in agent.build_networks(config, data.obs_dim, data.act_dim).items()}
     stages = agent.stages(config, data, nets)
     names = [s.name for s in stages]
@@ -241,29 +229,22 @@ def train(
     # used: budget seconds spent so far; stage0: `used` when the current stage began; allot: its share.
     clock: dict[str, Any] = {"used": 0.0, "stage0": 0.0, "allot": 0.0,
                              "stage_steps": [0] * len(stages) if budget else list(caps)}  # fmt: skip
+    optimizers = {f"{s.name}/{k}": o for s in stages for k, o in s.optimizers.items()}
     if ckpt is not None:
-        start_stage, start_step = int(ckpt["stage"]), int(ckpt["step"])
-        for k, net in nets.items():
-            net.load_state_dict(ckpt["nets"][k])
-        for s in stages:
-            for k, o in s.optimizers.items():
-                o.load_state_dict(ckpt["optimizers"][f"{s.name}/{k}"])
-        data.set_rng_state(ckpt["data_rng"].cpu())
-        torch.set_rng_state(ckpt["torch_rng"].cpu())
-        if torch.cuda.is_available() and ckpt["cuda_rng"]:
-            torch.cuda.set_rng_state_all([t.cpu() for t in ckpt["cuda_rng"]])
-        if budget and "clock_used" in ckpt:
-            clock["used"] = float(ckpt["clock_used"])
-            clock["allot"] = float(ckpt["clock_allot"])
-            clock["stage0"] = float(ckpt["clock_stage0"])
-            clock["stage_steps"] = [int(x) for x in ckpt["stage_steps"].tolist()]
+        start_stage, start_step = checkpoint.restore(
+            ckpt, ckpt_path, nets, optimizers, data, clock if budget else None, world, rank
+        )
+    if dist:  # same seed or same checkpoint: the same weights on every rank, verified
+        dist.check_same("initial weights", distributed.nets_fingerprint(nets))
 
     def offset(i: int) -> int:
         """Global step at the start of stage i (steps the earlier stages got)."""
         return int(sum(clock["stage_steps"][:i]))
 
     summary_path = run_dir / rundir.STAGES
-    summary: dict[str, Any] = rundir.read_json(summary_path) if (resume and summary_path.exists()) else {}
+    summary: dict[str, Any] = {}
+    if main and resume and summary_path.exists():
+        summary = rundir.read_json(summary_path)
     last_gradient = max((i for i, s in enumerate(stages) if s.steps > 0), default=-1)
 
     def keep_row(row: dict) -> bool:
@@ -273,7 +254,8 @@ def train(
         return i < start_stage or (i == start_stage and gradient and int(row["step"]) <= start_step)
 
     keep = keep_row if ckpt else None
-    metrics = Metrics(run_dir, offset(start_stage) + start_step, keep, opts.tensorboard)
+    first = offset(start_stage) + start_step
+    metrics = Metrics(run_dir, first, keep, opts.tensorboard) if main else NullMetrics()
     remaining_calls = opts.stop_after
     tick = budget.now() if budget else 0.0
 
@@ -286,15 +268,29 @@ def train(
             tick = now
         return clock["used"]
 
+    def save_checkpoint(stage_idx: int, step: int) -> None:
+        rngs = None
+        if dist and dist.parallel:  # every rank's sampler state, and a check that no weights drifted
+            rngs = dist.gather_states(data.rng_state())
+            dist.check_same(f"weights at stage {stage_idx} step {step}", distributed.nets_fingerprint(nets))
+        if main:
+            checkpoint.save(ckpt_path, stage_idx, step, nets, optimizers, data, clock, rngs)
+
+    # Data-parallel: every update averages its gradients over the ranks (updates.gradient_sync).
+    sync_before = set_gradient_sync(dist.allreduce_mean if dist and dist.parallel else None)
     try:
         for i, stage in enumerate(stages):
             if stage.steps == 0:
                 # One-shot: always (re-)run, so resumed runs rebuild derived data (h, anchors).
                 t0 = time.perf_counter()
                 result = stage.run() or {}
+                if dist:  # deterministic by contract: every rank must have derived the same
+                    derived = [data.h] if data.h is not None else []
+                    dist.check_same(f"stage {stage.name}", distributed.result_fingerprint(result, derived))
                 entry = {"kind": "one-shot", "wall_s": round(time.perf_counter() - t0, 3), **result}
                 if i >= start_stage:
                     spend()  # a re-run one-shot stage after a resume is paid for again: it did run
+                if i >= start_stage and main:
                     summary[stage.name] = entry
                     scalars = {k: float(v) for k, v in result.items() if isinstance(v, int | float)}
                     metrics.log(stage.name, 0, offset(i), scalars)
@@ -317,7 +313,7 @@ def train(
             from tqdm import tqdm
 
             bar = tqdm(total=caps[i] if not budget else None, initial=step, desc=stage.name, unit="step",
-                       disable=not opts.progress, dynamic_ncols=True, mininterval=1.0)  # fmt: skip
+                       disable=not (opts.progress and main), dynamic_ncols=True, mininterval=1.0)  # fmt: skip
             t0, s0 = time.perf_counter(), step
             while True:
                 info = stage.update(stage.sample())
@@ -326,42 +322,62 @@ def train(
                 done = step >= caps[i]
                 if budget and not done:
                     done = spend() - clock["stage0"] >= clock["allot"]
+                    if dist:  # rank 0's clock decides, so every rank leaves the loop at the same step
+                        done = dist.decide(done)
                 if step % opts.log_every == 0 or done:
                     vals = to_floats(info)
+                    if dist:
+                        vals = dist.mean_values(vals)  # the combined batch's means
                     metrics.log(stage.name, step, offset(i) + step, vals)
                     bar.set_postfix({k: f"{v:.3g}" for k, v in list(vals.items())[:4]}, refresh=False)
                 if remaining_calls is not None:
                     remaining_calls -= 1
                 if budget:
                     clock["stage_steps"][i] = step
-                if i == last_gradient and opts.snapshot_every and (step % opts.snapshot_every == 0 or done):
+                snapshot = opts.snapshot_every and (step % opts.snapshot_every == 0 or done)
+                if main and snapshot and i == last_gradient:
                     export_snapshot(run_dir, snapshot_dir(run_dir, offset(i) + step), nets)
                 if done or step % opts.checkpoint_every == 0 or remaining_calls == 0:
                     nxt = (i + 1, 0) if done else (i, step)
-                    _checkpoint(ckpt_path, nxt[0], nxt[1], nets, stages, data, clock)
+                    save_checkpoint(*nxt)
                 if done:
                     break
                 if remaining_calls == 0:
                     bar.close()
                     return run_dir
             bar.close()
+            if not main:
+                continue
             wall = time.perf_counter() - t0
             summary[stage.name] = {
                 "kind": "gradient",
                 "steps": step,
                 "wall_s": round(wall, 3),
                 "steps_per_s": round((step - s0) / max(wall, 1e-9), 2),
-                **({"clock": budget.clock, "clock_s": round(spend() - clock["stage0"], 3),
-                    "allot_s": round(clock["allot"], 3)} if budget else {}),  # fmt: skip
+                **(
+                    {
+                        "clock": budget.clock,
+                        "clock_s": round(spend() - clock["stage0"], 3),
+                        "allot_s": round(clock["allot"], 3),
+                    }
+                    if budget
+                    else {}
+                ),  # fmt: skip
             }
             rundir.write_json(summary_path, summary)
             if stage.artifacts is not None:
                 stage.artifacts(run_dir)
-        if budget:
-            summary["budget"] = {**dataclasses.asdict(budget), "used_s": round(spend(), 3)}
-        rundir.write_json(summary_path, summary)
-        rundir.save_weights(run_dir / rundir.WEIGHTS, nets)
+        if main:
+            if budget:
+                summary["budget"] = {**dataclasses.asdict(budget), "used_s": round(spend(), 3)}
+            rundir.write_json(summary_path, summary)
+            rundir.save_weights(run_dir / rundir.WEIGHTS, nets)
     finally:
+        set_gradient_sync(sync_before)
         metrics.close()
-    print(f"trained {method} ({preset}) → {run_dir} (weights: {run_dir / rundir.WEIGHTS})", file=sys.stderr)
+    if dist:
+        dist.barrier()  # every rank returns once the run directory is complete
+    if main:
+        print(f"trained {method} ({preset}) → {run_dir} (weights: {run_dir / rundir.WEIGHTS})",
+              file=sys.stderr)  # fmt: skip
     return run_dir

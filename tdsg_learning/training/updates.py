@@ -4,11 +4,16 @@ The reference path is plain eager PyTorch (zero_grad, backward, Adam.step); the 
 (`fast=True`, the default of the cpu/demo/paper presets) runs the same losses through
 torch.compile with ATen's GELU kernels, a direct fused-Adam step and, optionally, bf16 matrix
 products (see make_update).
+
+Data-parallel runs (tdsg_learning.training.distributed) average every update's gradients over the
+ranks between the backward pass and the optimizer step: the trainer installs that all-reduce with
+`gradient_sync` for the duration of a run, so the agents build their updates unchanged.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from typing import Any
 
 import torch
@@ -19,6 +24,38 @@ from tdsg_learning.nn.nets import soft_update
 Batch = dict[str, torch.Tensor]
 Info = dict[str, torch.Tensor | float]
 LossFn = Callable[[Batch], tuple[torch.Tensor, Info]]
+Grads = list[torch.Tensor | None]
+GradSync = Callable[[Grads], Grads]
+
+# The all-reduce of a data-parallel run, or None (one process: gradients are used as computed).
+_GRAD_SYNC: GradSync | None = None
+
+
+def set_gradient_sync(sync: GradSync | None) -> GradSync | None:
+    """From now on every update passes its gradients through `sync` before the optimizer step
+    (None: no sync); returns the previous one (to restore).
+
+    Process-wide rather than per update because agents build their updates (and may wrap them,
+    e.g. TDSG's actor EMA) without knowing about ranks; the trainer sets it for one run.
+    """
+    global _GRAD_SYNC
+    before, _GRAD_SYNC = _GRAD_SYNC, sync
+    return before
+
+
+@contextmanager
+def gradient_sync(sync: GradSync | None) -> Iterator[None]:
+    """`set_gradient_sync(sync)` for the duration of a `with` block."""
+    before = set_gradient_sync(sync)
+    try:
+        yield
+    finally:
+        set_gradient_sync(before)
+
+
+def synced(grads: Sequence[torch.Tensor | None]) -> Grads:
+    """`grads` as the optimizer step applies them: averaged over ranks when a sync is installed."""
+    return _GRAD_SYNC(list(grads)) if _GRAD_SYNC is not None else list(grads)
 
 
 # -- the gradient step shared by every agent ---------------------------------------------------------
@@ -97,6 +134,11 @@ class Update:
         loss, info = self.loss_fn(batch)
         return loss, info, torch.autograd.grad(loss, self.params, allow_unused=True)
 
+    def step_grads(self, batch: Batch) -> tuple[Info, Grads]:
+        """The gradients one update applies: `loss_and_grads`, then averaged over ranks (if any)."""
+        _, info, grads = self.loss_and_grads(batch)
+        return info, synced(grads)
+
     def __call__(self, batch: Batch) -> Info:
         raise NotImplementedError
 
@@ -111,6 +153,9 @@ class _ReferenceUpdate(Update):
         loss, info = self.loss_fn(batch)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
+        if _GRAD_SYNC is not None:
+            for p, g in zip(self.params, _GRAD_SYNC([p.grad for p in self.params]), strict=True):
+                p.grad = g
         self.optimizer.step()
         for target, online in self.targets:
             soft_update(target, online, self.tau)
@@ -141,7 +186,7 @@ class _FastUpdate(Update):
             torch.set_float32_matmul_precision(prev)
 
     def __call__(self, batch: Batch) -> Info:
-        _, info, grads = self.loss_and_grads(batch)
+        info, grads = self.step_grads(batch)
         fused_adam_step(self.optimizer, self.params, grads)
         if self.target_params:
             with torch.no_grad():
@@ -244,5 +289,3 @@ def _save_gelu_pass() -> Any:
             return get_hash_for_files((__file__,), "SaveGelu")
 
     return SaveGelu()
-
-

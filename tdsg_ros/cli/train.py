@@ -1,9 +1,15 @@
-"""`tdsg train`: train a method (TDSG or a baseline) on a dataset into a run directory."""
+"""`tdsg train`: train a method (TDSG or a baseline) on a dataset into a run directory.
+
+Data-parallel: `torchrun --nproc-per-node N -m tdsg_ros.cli train ...` runs N ranks of this
+command (detected from torchrun's environment; `--ddp` insists on it). Every rank checks the
+input; the first rank that finds an error prints its one line, and all ranks exit with its code.
+"""
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 from typing import Any
 
 from tdsg_learning.envs.registry import MAP_HELP
@@ -84,43 +90,77 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="what --minutes counts: this process's CPU time (default: fair on a shared machine) or wall",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument(
+        "--ddp",
+        action="store_true",
+        help="data-parallel: this process is one rank of `torchrun --nproc-per-node N -m tdsg_ros.cli "
+        "train ...` (automatic under torchrun; with --ddp, its absence is an error)",
+    )
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    from tdsg_learning.training import distributed
+
+    rank = os.environ.get("RANK", "0") if distributed.launched() else "0"
+    prog = "tdsg train" if rank == "0" else f"tdsg train (rank {rank})"
     try:
         return _run(args)
+    except distributed.PeerFailed as e:
+        return 2 if e.bad_input else 1  # the rank that failed printed the line
     except (ValueError, KeyError, OSError) as e:
         # Bad input (dataset file, config field, run directory): one clear line, no traceback.
-        return errors.fail("tdsg train", e)
+        return errors.fail(prog, e)
 
 
 def _run(args: argparse.Namespace) -> int:
+    from tdsg_learning.training import distributed
+
+    ctx = distributed.init_from_env(args.device) if (args.ddp or distributed.launched()) else None
+    try:
+        return _train(args, ctx)
+    finally:
+        distributed.close(ctx)
+
+
+def _train(args: argparse.Namespace, ctx: Any) -> int:
     from pathlib import Path
 
     import torch
 
     from tdsg_learning.data import dataset as dataset_lib
+    from tdsg_learning.envs import map_runs, registry
     from tdsg_learning.training import config_check, env_check, presets, trainer
 
-    errors.check_min(("--threads", args.threads, 1), ("--seed", args.seed, 0))
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    if args.device.startswith("cuda") and not torch.cuda.is_available():
-        raise SystemExit("--device cuda: no CUDA device available to torch")
-    from tdsg_learning.envs import map_runs, registry
+    def prepare() -> tuple[str, Any, Any]:
+        """Everything checked before the run directory is touched: env, config values, dataset."""
+        errors.check_min(("--threads", args.threads, 1), ("--seed", args.seed, 0))
+        if args.threads:
+            torch.set_num_threads(args.threads)
+        if ctx is None and args.device.startswith("cuda") and not torch.cuda.is_available():
+            raise SystemExit("--device cuda: no CUDA device available to torch")
+        env = registry.with_map(args.env, args.map)
+        try:
+            env_check.check_env(env)
+        except ValueError as exc:
+            raise ValueError(f"--env: {exc}") from None
+        overrides = dict(args.overrides)
+        config = config_check.resolve(args.method, args.preset, registry.hparams_name(env), overrides)
+        data = dataset_lib.load(args.dataset)
+        env_check.check_dataset(data, env, args.dataset)
+        return env, config, data
 
-    env = registry.with_map(args.env, args.map)
-    # Everything is checked before the run directory is touched: env, config values, dataset.
-    try:
-        env_check.check_env(env)
-    except ValueError as exc:
-        raise ValueError(f"--env: {exc}") from None
-    config = config_check.resolve(args.method, args.preset, registry.hparams_name(env), dict(args.overrides))
-    data = dataset_lib.load(args.dataset)
-    env_check.check_dataset(data, env, args.dataset)
-    if not args.resume and not (Path(args.out) / "config.json").exists():
-        map_runs.record_in_run(args.out, env)  # RUN/map/: the planner and evaluation use this copy
+    # Data-parallel: every rank checks; a failure on any rank stops all of them (one line printed).
+    env, config, data = ctx.agree(prepare) if ctx else prepare()
+
+    def record_map() -> None:
+        if not args.resume and not (Path(args.out) / "config.json").exists():
+            map_runs.record_in_run(args.out, env)  # RUN/map/: the planner and evaluation use this copy
+
+    if ctx:
+        ctx.on_main(record_map)  # rank 0 owns the run directory
+    else:
+        record_map()
     sc = presets.scale(args.preset)
     opts = trainer.TrainOptions(
         log_every=sc.log_every, checkpoint_every=sc.checkpoint_every, progress=not args.no_progress
@@ -134,12 +174,14 @@ def _run(args: argparse.Namespace) -> int:
         data,
         env,
         args.preset,
-        device=args.device,
+        device=ctx.device if ctx else args.device,
         seed=args.seed,
         resume=args.resume,
         options=opts,
         dataset_path=str(args.dataset),
         budget=budget,
+        dist=ctx,
     )
-    print(f"run directory: {out}")
+    if ctx is None or ctx.is_main:
+        print(f"run directory: {out}")
     return 0
