@@ -27,9 +27,11 @@ what DDP does with a single bucket, without overlapping the communication with t
 
 What averaging means: each rank's loss is a mean over its own batch, so the averaged gradient is
 the gradient of the mean loss over the N·B combined batch, for every loss that is a mean of
-per-sample terms (all default losses). Two options use batch statistics and therefore normalise
-per rank, as DDP does (like BatchNorm without SyncBatchNorm): GC-IQL's ddpgbc actor scale
-λ = 1/mean|Q| and TDSG's `low_adv_norm`.
+per-sample terms (TDSG's, HIQL's, GCBC's, GCIVL's, HILP's; test/learning/test_ddp.py checks TDSG,
+HIQL and GCBC). Two losses use a batch statistic, which each rank takes over its own batch, as
+DDP would (like BatchNorm without SyncBatchNorm), so their averaged gradient is close to but not
+exactly the combined batch's: GC-IQL's ddpgbc actor (its default) scales its Q term by
+λ = 1/mean|Q|, and TDSG's optional `low_adv_norm` divides advantages by their batch std.
 
 Backends: NCCL for the gradients on GPUs (one GPU per rank, cuda:LOCAL_RANK), gloo on CPU; the
 host-side agreement (stop decisions, errors, RNG states, fingerprints) always runs on a gloo group.

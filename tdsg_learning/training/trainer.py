@@ -194,6 +194,8 @@ def train(
     world = dist.world_size if dist else 1
     rank = dist.rank if dist else 0
     main = rank == 0  # the one process that writes the run directory, metrics and progress
+    if dist and torch.device(device) != torch.device(dist.device):
+        raise ValueError(f"device {device!r}: this rank trains on {dist.device!r} (DistContext.device)")
     if world > 1:
         record["distributed"] = {"world_size": world, "backend": dist.backend}  # type: ignore[union-attr]
     ckpt_path = run_dir / rundir.CHECKPOINTS / rundir.LATEST
