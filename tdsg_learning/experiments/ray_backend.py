@@ -26,6 +26,8 @@ from typing import Any
 from tdsg_learning.experiments.config import BenchConfig, Job
 from tdsg_learning.experiments.state import Paths
 
+WORKER_NICENESS = "RAY_worker_niceness"  # read by the raylet at ray.init (ray_constants)
+
 # What the driver does when a job ends: (job, its result or None, the error text or None).
 OnDone = Callable[[Job, dict[str, Any] | None, str | None], None]
 
@@ -69,6 +71,9 @@ def run_jobs(
     ray = require_ray()
     started_here = not ray.is_initialized()
     if started_here:
+        # Ray runs its workers at nice 15 unless told otherwise; a bench job is the work itself, and on
+        # a machine with other load a niced job starves (the local backend's jobs run at nice 0).
+        os.environ.setdefault(WORKER_NICENESS, "0")
         init: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False}
         if address is None:
             init["num_cpus"] = max(1, n_par * cfg.threads)

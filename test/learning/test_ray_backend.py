@@ -7,6 +7,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import re
 import signal
 import threading
 import time
@@ -36,9 +37,17 @@ def data_path(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def local_ray():
+    from tdsg_learning.experiments.ray_backend import WORKER_NICENESS
+
+    before = os.environ.get(WORKER_NICENESS)
+    os.environ[WORKER_NICENESS] = "0"  # as ray_backend starts its own instance
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     yield
     ray.shutdown()
+    if before is None:
+        os.environ.pop(WORKER_NICENESS, None)
+    else:
+        os.environ[WORKER_NICENESS] = before
 
 
 def _config(tmp_path: Path, data: Path, name: str, methods: str) -> config.BenchConfig:
@@ -63,7 +72,8 @@ eval: {{evaluations: 2, table_last: 2, snapshot_every: 100, suite_episodes: 1, r
 def _numbers(root: Path) -> list[dict[str, str]]:
     """runs.csv without its clock columns: what the table says about the methods."""
     rows = list(csv.DictReader(open(root / "runs.csv")))
-    return [{k: v for k, v in r.items() if not k.endswith("_s") and "wall" not in k} for r in rows]
+    clocks = re.compile(r"_s(_|$)|wall")  # train_s_total, eval_s_total, wall_s ...
+    return [{k: v for k, v in r.items() if not clocks.search(k)} for r in rows]
 
 
 def _no_datasets(_d):
