@@ -14,7 +14,7 @@ import sys
 from typing import NoReturn
 
 # Order is the order shown by `tdsg --help`.
-SUBCOMMANDS: list[str] = ["collect", "bag", "train", "eval", "diagnose", "bench", "demo", "ros"]
+SUBCOMMANDS: list[str] = ["collect", "bag", "train", "eval", "diagnose", "bench", "demo", "ros", "expert"]
 
 
 class _Parser(argparse.ArgumentParser):
@@ -39,7 +39,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _prog(args: argparse.Namespace) -> str:
-    words = [getattr(args, k, None) for k in ("command", "bag_command", "ros_command")]
+    words = [getattr(args, k, None) for k in ("command", "bag_command", "ros_command", "expert_command")]
     return " ".join(["tdsg", *[w for w in words if w]])
 
 
