@@ -49,8 +49,9 @@ def ant_xml_path() -> str:
     return os.path.join(os.path.dirname(sys.modules[ant_v4.__name__].__file__), "assets", "ant.xml")
 
 
-def reward(xy_velocity: np.ndarray, direction: np.ndarray, action: np.ndarray, healthy: bool,
-           cfg: ArenaConfig) -> float:  # fmt: skip
+def reward(
+    xy_velocity: np.ndarray, direction: np.ndarray, action: np.ndarray, healthy: bool, cfg: ArenaConfig
+) -> float:
     """One step's reward (see `ArenaConfig`)."""
     return (
         float(np.dot(xy_velocity, direction))

@@ -58,8 +58,14 @@ def speed(expert: Expert, episodes: int, steps: int = 500, seed: int = 0) -> dic
     }
 
 
-def waypoints(expert: Expert, env_name: str, episodes: int, max_steps: int = 200, radius_cells: float = 0.5,
-              seed: int = 0) -> dict[str, Any]:  # fmt: skip
+def waypoints(
+    expert: Expert,
+    env_name: str,
+    episodes: int,
+    max_steps: int = 200,
+    radius_cells: float = 0.5,
+    seed: int = 0,
+) -> dict[str, Any]:
     from tdsg_learning import envs
 
     env = envs.make(env_name)
@@ -92,8 +98,14 @@ def waypoints(expert: Expert, env_name: str, episodes: int, max_steps: int = 200
     }
 
 
-def evaluate(expert: Expert | str | Path, env_name: str, episodes: int = 50, speed_episodes: int | None = None,
-             seed: int = 0, out: str | Path | None = None) -> dict[str, Any]:  # fmt: skip
+def evaluate(
+    expert: Expert | str | Path,
+    env_name: str,
+    episodes: int = 50,
+    speed_episodes: int | None = None,
+    seed: int = 0,
+    out: str | Path | None = None,
+) -> dict[str, Any]:
     """Both measurements; writes the report to `out` (default: EXPERT/eval.json) and returns it."""
     expert = expert if isinstance(expert, Expert) else Expert(expert)
     expert.check_body(env_name)

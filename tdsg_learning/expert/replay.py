@@ -28,8 +28,9 @@ class ReplayBuffer:
         self.size = 0  # rows filled
         self.pos = 0  # next row to write
 
-    def add(self, obs: np.ndarray, action: np.ndarray, reward: float, next_obs: np.ndarray,
-            terminal: bool) -> None:  # fmt: skip
+    def add(
+        self, obs: np.ndarray, action: np.ndarray, reward: float, next_obs: np.ndarray, terminal: bool
+    ) -> None:
         i = self.pos
         self.obs[i] = obs
         self.action[i] = action

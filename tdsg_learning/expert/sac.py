@@ -75,8 +75,9 @@ class Critic(nn.Module):
         return self.net(torch.cat([obs, action], dim=-1)).squeeze(-1)
 
 
-def squashed_sample(mean: torch.Tensor, log_std: torch.Tensor, noise: torch.Tensor
-                    ) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
+def squashed_sample(
+    mean: torch.Tensor, log_std: torch.Tensor, noise: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
     """a = tanh(mean + σ·noise) and its log density (the Gaussian's, corrected for the tanh).
 
     log|d tanh(u)/du| = log(1 − tanh²u) = 2·(log 2 − u − softplus(−2u)), stable for large |u|."""
@@ -86,9 +87,15 @@ def squashed_sample(mean: torch.Tensor, log_std: torch.Tensor, noise: torch.Tens
     return torch.tanh(u), log_prob
 
 
-def critic_loss(actor: Actor, critic: Critic, target: Critic, batch: dict[str, torch.Tensor],
-                noise_next: torch.Tensor, alpha: torch.Tensor, discount: float
-                ) -> tuple[torch.Tensor, Info]:  # fmt: skip
+def critic_loss(
+    actor: Actor,
+    critic: Critic,
+    target: Critic,
+    batch: dict[str, torch.Tensor],
+    noise_next: torch.Tensor,
+    alpha: torch.Tensor,
+    discount: float,
+) -> tuple[torch.Tensor, Info]:
     """Σ over both critics of the mean squared soft TD error.
 
     y = r + γ·(1 − terminal)·(min_i Q̄_i(s', a') − α·log π(a'|s')), a' ~ π(·|s')."""
@@ -101,8 +108,9 @@ def critic_loss(actor: Actor, critic: Critic, target: Critic, batch: dict[str, t
     return loss, {"critic_loss": loss.detach(), "q_mean": q.detach().mean(), "target_mean": y.mean()}
 
 
-def actor_loss(actor: Actor, critic: Critic, batch: dict[str, torch.Tensor], noise: torch.Tensor,
-               alpha: torch.Tensor) -> tuple[torch.Tensor, Info]:  # fmt: skip
+def actor_loss(
+    actor: Actor, critic: Critic, batch: dict[str, torch.Tensor], noise: torch.Tensor, alpha: torch.Tensor
+) -> tuple[torch.Tensor, Info]:
     """E[α·log π(a|s) − min_i Q_i(s, a)], a ~ π(·|s) reparameterised (the critic is not trained here)."""
     action, log_prob = squashed_sample(*actor(batch["obs"]), noise)
     q = critic(batch["obs"], action).min(dim=0).values
@@ -114,8 +122,9 @@ def actor_loss(actor: Actor, critic: Critic, batch: dict[str, torch.Tensor], noi
     }
 
 
-def alpha_loss(log_alpha: torch.Tensor, log_prob: torch.Tensor, target_entropy: float
-               ) -> tuple[torch.Tensor, Info]:  # fmt: skip
+def alpha_loss(
+    log_alpha: torch.Tensor, log_prob: torch.Tensor, target_entropy: float
+) -> tuple[torch.Tensor, Info]:
     """−log α · E[log π + H̄]: raises α while the policy's entropy is below the target H̄."""
     loss = -(log_alpha * (log_prob.detach() + target_entropy)).mean()
     return loss, {"alpha_loss": loss.detach(), "alpha": log_alpha.detach().exp()}

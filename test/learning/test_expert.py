@@ -1,0 +1,269 @@
+"""The AntMaze locomotion expert (tdsg_learning.expert, `tdsg expert train|eval`): tiny configs only."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from cli_harness import error_line, run_cli
+from safetensors.torch import load_file
+
+from tdsg_learning.expert import features as F
+from tdsg_learning.expert import sac as S
+from tdsg_learning.expert.arena import AntArena, ArenaConfig, _quat_mul
+from tdsg_learning.expert.model import Expert
+from tdsg_learning.expert.replay import ReplayBuffer
+from tdsg_learning.expert.train import CHECKPOINT, Budget, TrainConfig, train
+
+TINY_SAC = S.SACConfig(hidden=(32, 32), batch_size=32, replay_capacity=300)  # 300 < steps: the ring wraps
+
+
+def tiny_train(steps: int = 400) -> TrainConfig:
+    arena = ArenaConfig(episode_steps=150, direction_every=50)
+    return TrainConfig(steps=steps, start_steps=100, update_after=100, log_every=50, checkpoint_every=100,
+                       seed=3, arena=arena)  # fmt: skip
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+# -- features and arena --------------------------------------------------------------------------
+def test_features_do_not_depend_on_heading_or_position():
+    rng = np.random.default_rng(0)
+    obs = rng.normal(size=29)
+    obs[3:7] /= np.linalg.norm(obs[3:7])
+    d = np.array([0.6, 0.8])
+    yaw = 1.1
+    qz = np.array([math.cos(yaw / 2), 0, 0, math.sin(yaw / 2)])
+    rz = np.array([[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]])
+    turned = obs.copy()
+    turned[:2] += (5.0, -3.0)  # elsewhere ...
+    turned[3:7] = _quat_mul(qz, obs[3:7])  # ... turned by yaw, moving and commanded likewise
+    turned[15:17] = rz @ obs[15:17]
+    np.testing.assert_allclose(F.features(turned, rz @ d), F.features(obs, d), atol=1e-5)
+    assert F.features(obs, d).shape == (29,) and F.features(obs[None], d[None]).shape == (1, 29)
+    # Standing upright, facing +x: up is +z in the torso frame and the command is unchanged.
+    upright = np.zeros(29)
+    upright[3] = 1.0
+    f = F.features(upright, d)
+    np.testing.assert_allclose(f[1:4], [0, 0, 1])
+    np.testing.assert_allclose(f[26:29], [0.6, 0.8, 0], atol=1e-7)
+
+
+def test_arena_steps_like_the_antmaze_env():
+    """Same state and actions: the arena's ant and antmaze-medium's ant move the same (away from walls)."""
+    from tdsg_learning import envs
+
+    env = envs.make("antmaze-medium", seed=0)
+    obs = env.reset(start_cell=(4, 4))
+    arena = AntArena()
+    arena.reset(np.random.default_rng(0))
+    arena.data.qpos[:] = obs[:15]
+    arena.data.qvel[:] = obs[15:]
+    rng = np.random.default_rng(1)
+    for _ in range(20):
+        a = rng.uniform(-1, 1, 8)
+        obs = env.step(a).obs
+        mine = arena.step(a)[0]
+    env.close()
+    np.testing.assert_allclose(mine, obs, atol=1e-6)
+
+
+def test_arena_state_round_trip_is_exact():
+    rng = np.random.default_rng(0)
+    a, b = AntArena(), AntArena()
+    a.reset(rng)
+    for _ in range(30):
+        a.step(rng.uniform(-1, 1, 8))
+    b.set_state(a.get_state())
+    acts = rng.uniform(-1, 1, (30, 8))
+    out_a = [a.step(x)[0] for x in acts]
+    out_b = [b.step(x)[0] for x in acts]
+    assert np.array_equal(np.array(out_a), np.array(out_b)) and np.array_equal(a.direction, b.direction)
+
+
+# -- replay buffer --------------------------------------------------------------------------------
+def test_replay_round_trip_and_ring():
+    rng = np.random.default_rng(0)
+    rb = ReplayBuffer(5, 3, 2)
+    rows = [
+        (rng.normal(size=3), rng.normal(size=2), float(i), rng.normal(size=3), i % 3 == 0) for i in range(7)
+    ]
+    for r in rows:
+        rb.add(*r)
+    assert rb.size == 5 and rb.pos == 2
+    np.testing.assert_array_equal(rb.reward, [5, 6, 2, 3, 4])  # rows 0 and 1 overwritten by 5 and 6
+    np.testing.assert_array_equal(rb.terminal, [0, 1, 0, 1, 0])
+    other = ReplayBuffer(5, 3, 2)
+    other.load_state_dict(rb.state_dict())
+    for k in ReplayBuffer.FIELDS:
+        np.testing.assert_array_equal(getattr(other, k), getattr(rb, k))
+    assert (other.size, other.pos) == (rb.size, rb.pos)
+    s1, s2 = rb.sample(8, np.random.default_rng(4)), other.sample(8, np.random.default_rng(4))
+    assert all(np.array_equal(s1[k], s2[k]) for k in ReplayBuffer.FIELDS)
+    with pytest.raises(ValueError, match="capacity"):
+        ReplayBuffer(6, 3, 2).load_state_dict(rb.state_dict())
+
+
+# -- SAC losses against a hand computation --------------------------------------------------------
+def _np(t: torch.Tensor) -> np.ndarray:
+    return t.detach().double().numpy()
+
+
+def _hand_sample(mean: np.ndarray, log_std: np.ndarray, noise: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """tanh Gaussian sample and log density, written out in float64."""
+    u = mean + np.exp(log_std) * noise
+    log_n = -0.5 * ((u - mean) / np.exp(log_std)) ** 2 - log_std - 0.5 * np.log(2 * np.pi)
+    return np.tanh(u), (log_n - np.log(1.0 - np.tanh(u) ** 2)).sum(-1)
+
+
+def test_sac_losses_match_a_hand_computation():
+    cfg = S.SACConfig(hidden=(4,), batch_size=5)
+    agent = S.SAC(cfg, 3, 2, seed=0)
+    g = torch.Generator().manual_seed(7)
+    with torch.no_grad():  # targets differ from the critics, as they do after a few updates
+        for p in agent.target.parameters():
+            p.add_(0.1 * torch.randn(p.shape, generator=g))
+    batch = {
+        "obs": torch.randn(5, 3, generator=g),
+        "action": torch.rand(5, 2, generator=g) * 2 - 1,
+        "reward": torch.randn(5, generator=g),
+        "next_obs": torch.randn(5, 3, generator=g),
+        "terminal": torch.tensor([0.0, 1.0, 0.0, 0.0, 1.0]),
+    }
+    noise_next, noise = torch.randn(5, 2, generator=g), torch.randn(5, 2, generator=g)
+    alpha, gamma = torch.tensor(0.3), 0.9
+
+    def q(net: S.Critic, o: np.ndarray, a: np.ndarray) -> np.ndarray:  # the shared MLP, tested elsewhere
+        return _np(net(torch.tensor(o, dtype=torch.float32), torch.tensor(a, dtype=torch.float32)))
+
+    b = {k: _np(v) for k, v in batch.items()}
+    m, ls = (_np(t) for t in agent.actor(batch["next_obs"]))
+    a2, lp2 = _hand_sample(m, ls, _np(noise_next))
+    y = b["reward"] + gamma * (1 - b["terminal"]) * (q(agent.target, b["next_obs"], a2).min(0) - 0.3 * lp2)
+    q_now = q(agent.critic, b["obs"], b["action"])
+    want_critic = ((q_now[0] - y) ** 2).mean() + ((q_now[1] - y) ** 2).mean()
+    loss, info = S.critic_loss(agent.actor, agent.critic, agent.target, batch, noise_next, alpha, gamma)
+    assert float(loss.detach()) == pytest.approx(want_critic, rel=1e-5)
+    assert float(info["target_mean"]) == pytest.approx(y.mean(), rel=1e-5, abs=1e-6)
+
+    m, ls = (_np(t) for t in agent.actor(batch["obs"]))
+    a1, lp1 = _hand_sample(m, ls, _np(noise))
+    want_actor = (0.3 * lp1 - q(agent.critic, b["obs"], a1).min(0)).mean()
+    loss, info = S.actor_loss(agent.actor, agent.critic, batch, noise, alpha)
+    assert float(loss.detach()) == pytest.approx(want_actor, rel=1e-5)
+    np.testing.assert_allclose(_np(info["log_prob"]), lp1, rtol=1e-5, atol=1e-5)
+
+    log_alpha = torch.tensor(math.log(0.3), requires_grad=True)
+    loss, _ = S.alpha_loss(log_alpha, info["log_prob"], -2.0)
+    assert float(loss.detach()) == pytest.approx(-(math.log(0.3) * (lp1 - 2.0)).mean(), rel=1e-5)
+    loss.backward()  # d/dlogα = −E[log π + H̄]: α grows when the entropy is below the target
+    assert float(log_alpha.grad) == pytest.approx(-(lp1 - 2.0).mean(), rel=1e-5)
+
+
+def test_update_trains_the_actor_without_touching_critics_through_the_actor_loss():
+    agent = S.SAC(S.SACConfig(hidden=(8,), batch_size=4), 3, 2, seed=0)
+    rng = np.random.default_rng(0)
+    batch = {
+        "obs": rng.normal(size=(4, 3)).astype(np.float32),
+        "action": rng.uniform(-1, 1, (4, 2)).astype(np.float32),
+        "reward": rng.normal(size=4).astype(np.float32),
+        "next_obs": rng.normal(size=(4, 3)).astype(np.float32),
+        "terminal": np.zeros(4, np.float32),
+    }
+    before = {k: v.clone() for k, v in agent.target.state_dict().items()}
+    info = agent.update(batch)
+    assert set(info) >= {"critic_loss", "actor_loss", "alpha_loss", "alpha", "entropy", "q_mean"}
+    assert all(p.requires_grad for p in agent.critic.parameters())
+    after = agent.target.state_dict()
+    assert any(not torch.equal(before[k], after[k]) for k in before)  # Polyak step happened
+
+
+# -- training: checkpoints, kill, resume ---------------------------------------------------------
+def _weights(path) -> dict[str, torch.Tensor]:
+    return load_file(str(path / "weights.safetensors"))
+
+
+def test_killed_and_budget_stopped_runs_resume_to_the_uninterrupted_weights(tmp_path):
+    straight = train(
+        tmp_path / "a", "antmaze-medium", tiny_train(), TINY_SAC, progress=False, tensorboard=False
+    )
+    b = tmp_path / "b"
+    train(b, "antmaze-medium", tiny_train(), TINY_SAC, progress=False, tensorboard=False, stop_after=230)
+    assert not (b / "weights.safetensors").exists()  # "killed": only the periodic checkpoint at 200
+    assert int(torch.load(b / CHECKPOINT, weights_only=True)["step"]) == 200
+    # A call whose time budget runs out part-way writes a checkpoint where it stopped ...
+    train(b, "antmaze-medium", tiny_train(), TINY_SAC, resume=True, progress=False, tensorboard=False,
+          budget=Budget(0.2 / 60, "wall"))  # fmt: skip
+    import json
+
+    status = json.loads((b / "status.json").read_text())
+    assert status["calls"][-1]["stopped"] == "budget" and 200 < status["steps_done"] < 400
+    # ... and the next one finishes the run: the same weights, bit for bit, as the straight run.
+    train(b, "antmaze-medium", tiny_train(), TINY_SAC, resume=True, progress=False, tensorboard=False)
+    wa, wb = _weights(straight), _weights(b)
+    assert wa.keys() == wb.keys()
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+    steps = [int(r.split(",")[2]) for r in (b / "metrics.csv").read_text().splitlines()[1:]]
+    assert steps == sorted(steps) and steps[-1] == 400  # rows after the checkpoint were truncated
+    # The loaded expert acts as the trained actor does (deterministic: tanh of the mean).
+    ex = Expert(b)
+    obs, d = np.zeros((2, 29)), np.array([[1.0, 0.0], [0.0, 2.0]])
+    obs[:, 2], obs[:, 3] = 0.75, 1.0
+    a = ex.act(obs, d)
+    assert a.shape == (2, 8) and np.all(np.abs(a) <= 1)
+    np.testing.assert_allclose(ex.act(obs[0], d[0]), a[0], rtol=1e-6)
+    with pytest.raises(ValueError, match="ant"):
+        ex.check_body("pointmaze-medium")
+
+
+# -- the CLI --------------------------------------------------------------------------------------
+def test_cli_train_and_eval_end_to_end(tmp_path):
+    out = tmp_path / "ant"
+    p = run_cli(
+        "expert", "train", "--env", "antmaze-medium", "--out", str(out), "--steps", "300", "--no-progress"
+    )
+    assert p.returncode == 0, p.stderr
+    assert f"expert: {out}" in p.stdout.strip().splitlines()[-1]
+    for name in ("config.json", "weights.safetensors", "status.json", "metrics.csv", "checkpoints/latest.pt"):
+        assert (out / name).exists(), name
+    assert any((out / "tb").iterdir())
+    p = run_cli("expert", "train", "--env", "antmaze-medium", "--out", str(out), "--steps", "400", "--resume",
+                "--no-progress")  # fmt: skip
+    assert p.returncode == 0, p.stderr
+    assert "400 / 400 steps, finished" in p.stdout
+    p = run_cli("expert", "eval", "--expert", str(out), "--env", "antmaze-medium", "--episodes", "2",
+                "--speed-episodes", "1")  # fmt: skip
+    assert p.returncode == 0, p.stderr
+    assert "m/s" in p.stdout and "one-cell waypoints in antmaze-medium" in p.stdout
+    import json
+
+    report = json.loads((out / "eval.json").read_text())
+    assert report["waypoints"]["episodes"] == 2 and "speed_along" in report["speed"]
+
+
+def test_cli_bad_input_is_one_line_exit_2(tmp_path):
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "notes.txt").write_text("x")
+    cases = [
+        (
+            ["train", "--env", "pointmaze-medium", "--out", str(tmp_path / "x")],
+            r"--env pointmaze-medium: a point env",
+        ),
+        (["train", "--env", "antmaze-huge", "--out", str(tmp_path / "x")], r"--env: unknown environment"),
+        (["train", "--env", "antmaze-medium", "--out", str(other)], r"--out .*holds other files"),
+        (["train", "--env", "antmaze-medium", "--out", str(tmp_path / "x"), "--steps", "0"], r"--steps 0"),
+        (["train", "--env", "antmaze-medium", "--out", str(tmp_path / "x"), "--minutes", "0"], r"--minutes"),
+        (["eval", "--expert", str(tmp_path / "none"), "--env", "antmaze-medium"], r"--expert .*none"),
+        (["eval", "--expert", str(other), "--env", "pointmaze-large"], r"--env pointmaze-large"),
+    ]
+    for args, pattern in cases:
+        error_line(run_cli("expert", *args, timeout=120), 2, pattern)
