@@ -17,7 +17,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from tdsg_learning.nn.nets import MLP, gaussian_log_prob, soft_update
+from tdsg_learning.nn.nets import MLP, gaussian_log_prob
+from tdsg_learning.training.updates import adam, make_update
 
 Info = dict[str, torch.Tensor]
 
@@ -40,6 +41,8 @@ class SACConfig:
     critic_layer_norm: bool = True  # LayerNorm in the critics: keeps Q from blowing up early on
     actor_layer_norm: bool = False  # the actor works as well without it, and is cheaper to run
     replay_capacity: int = 1_000_000  # transitions kept (OGBench's 1M: the whole 400k-step run)
+    fast: bool = True  # losses + gradients under torch.compile (training.updates' fast path)
+    bf16_matmul: bool = False  # matrix products on bf16 units (AMX) inside the update; ~1e-3 off
 
     def __post_init__(self) -> None:
         self.hidden = tuple(int(h) for h in self.hidden)
@@ -147,9 +150,25 @@ class SAC:
         self.target.load_state_dict(self.critic.state_dict())
         self.target.requires_grad_(False)
         self.log_alpha = torch.tensor(math.log(cfg.init_alpha), device=self.device, requires_grad=True)
-        self.opt_actor = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr)
-        self.opt_critic = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr)
+        # The project's gradient step (training.updates): fused Adam, and with `fast` the losses
+        # and their gradients under torch.compile (compiled on the first update).
+        self.opt_actor = adam(cfg.actor_lr, self.actor, fast=True)
+        self.opt_critic = adam(cfg.critic_lr, self.critic, fast=True)
         self.opt_alpha = torch.optim.Adam([self.log_alpha], lr=cfg.alpha_lr)
+        fast = {"fast": cfg.fast, "bf16_matmul": cfg.bf16_matmul}
+        gamma = cfg.discount
+        self._critic_step = make_update(
+            lambda b: critic_loss(
+                self.actor, self.critic, self.target, b, b["noise_next"], b["alpha"], gamma
+            ),
+            self.opt_critic,
+            [(self.target, self.critic)],
+            cfg.tau,
+            **fast,
+        )
+        self._actor_step = make_update(
+            lambda b: actor_loss(self.actor, self.critic, b, b["noise"], b["alpha"]), self.opt_actor, **fast
+        )
         self.generator = torch.Generator(self.device).manual_seed(seed + 1)
 
     def _noise(self, rows: int) -> torch.Tensor:
@@ -167,31 +186,18 @@ class SAC:
         return out[0] if single else out
 
     def update(self, batch_np: dict[str, np.ndarray]) -> Info:
-        """One SAC step: critics, then actor (on the updated critics), then α, then the targets."""
+        """One SAC step: critics (then their targets), actor (on the updated critics), then α."""
         batch = {k: torch.as_tensor(v, device=self.device) for k, v in batch_np.items()}
         b = batch["obs"].shape[0]
-        alpha = self.log_alpha.detach().exp()
-        noise_next, noise = self._noise(b), self._noise(b)
-        loss_c, info = critic_loss(
-            self.actor, self.critic, self.target, batch, noise_next, alpha, self.cfg.discount
-        )
-        self.opt_critic.zero_grad(set_to_none=True)
-        loss_c.backward()
-        self.opt_critic.step()
-
-        self.critic.requires_grad_(False)  # the actor's gradient must not reach (or cost) critic weights
-        loss_a, info_a = actor_loss(self.actor, self.critic, batch, noise, alpha)
-        self.opt_actor.zero_grad(set_to_none=True)
-        loss_a.backward()
-        self.opt_actor.step()
-        self.critic.requires_grad_(True)
-
+        batch["alpha"] = self.log_alpha.detach().exp()
+        batch["noise_next"], batch["noise"] = self._noise(b), self._noise(b)
+        info = dict(self._critic_step(batch))
+        # The actor's step differentiates its own parameters only (the critics are inputs here).
+        info_a = dict(self._actor_step(batch))
         loss_t, info_t = alpha_loss(self.log_alpha, info_a.pop("log_prob"), self.target_entropy)
         self.opt_alpha.zero_grad(set_to_none=True)
         loss_t.backward()
         self.opt_alpha.step()
-
-        soft_update(self.target, self.critic, self.cfg.tau)
         return {**info, **info_a, **info_t}
 
     # -- checkpoints ---------------------------------------------------------------------------

@@ -17,7 +17,10 @@ from tdsg_learning.expert.model import Expert
 from tdsg_learning.expert.replay import ReplayBuffer
 from tdsg_learning.expert.train import CHECKPOINT, Budget, TrainConfig, train
 
-TINY_SAC = S.SACConfig(hidden=(32, 32), batch_size=32, replay_capacity=300)  # 300 < steps: the ring wraps
+# Eager updates (fast=False): no compile time; test_fast_path_resume covers the compiled path.
+TINY_SAC = S.SACConfig(
+    hidden=(32, 32), batch_size=32, replay_capacity=300, fast=False
+)  # 300 < steps: ring wraps
 
 
 def tiny_train(steps: int = 400) -> TrainConfig:
@@ -168,8 +171,9 @@ def test_sac_losses_match_a_hand_computation():
     assert float(log_alpha.grad) == pytest.approx(-(lp1 - 2.0).mean(), rel=1e-5)
 
 
-def test_update_trains_the_actor_without_touching_critics_through_the_actor_loss():
-    agent = S.SAC(S.SACConfig(hidden=(8,), batch_size=4), 3, 2, seed=0)
+@pytest.mark.parametrize("fast", [False, True])
+def test_update_steps_every_network(fast):
+    agent = S.SAC(S.SACConfig(hidden=(8,), batch_size=4, fast=fast), 3, 2, seed=0)
     rng = np.random.default_rng(0)
     batch = {
         "obs": rng.normal(size=(4, 3)).astype(np.float32),
@@ -182,6 +186,7 @@ def test_update_trains_the_actor_without_touching_critics_through_the_actor_loss
     info = agent.update(batch)
     assert set(info) >= {"critic_loss", "actor_loss", "alpha_loss", "alpha", "entropy", "q_mean"}
     assert all(p.requires_grad for p in agent.critic.parameters())
+    assert float(agent.log_alpha.detach()) != 0.0  # the temperature moved (init_alpha 1)
     after = agent.target.state_dict()
     assert any(not torch.equal(before[k], after[k]) for k in before)  # Polyak step happened
 
@@ -222,6 +227,18 @@ def test_killed_and_budget_stopped_runs_resume_to_the_uninterrupted_weights(tmp_
     np.testing.assert_allclose(ex.act(obs[0], d[0]), a[0], rtol=1e-6)
     with pytest.raises(ValueError, match="ant"):
         ex.check_body("pointmaze-medium")
+
+
+@pytest.mark.slow
+def test_fast_path_resume_is_bit_identical_too(tmp_path):
+    """The compiled update (the default) resumes exactly as well (~1-2 min: two compilations)."""
+    sac = S.SACConfig(hidden=(32, 32), batch_size=32, replay_capacity=300, fast=True)
+    kw = {"progress": False, "tensorboard": False}
+    train(tmp_path / "a", "antmaze-medium", tiny_train(250), sac, **kw)
+    train(tmp_path / "b", "antmaze-medium", tiny_train(250), sac, stop_after=150, **kw)
+    train(tmp_path / "b", "antmaze-medium", tiny_train(250), sac, resume=True, **kw)
+    wa, wb = _weights(tmp_path / "a"), _weights(tmp_path / "b")
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
 
 
 # -- the CLI --------------------------------------------------------------------------------------
