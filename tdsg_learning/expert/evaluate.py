@@ -10,6 +10,10 @@
   direction to the neighbour's centre from the torso, recomputed every step; success when the
   torso comes within `radius_cells` × cell size of that centre within `waypoint_steps` steps.
   This is the step the BFS waypoint oracle repeats to cross a maze.
+- Suite (the issue's acceptance figure): the maze's evaluation tasks (`envs.tasks.suite`, 1000
+  steps, success = the env's own <= 0.45 m), the expert driven by BFS waypoints: the centre of
+  the neighbouring cell one step closer to the goal cell, the goal itself once in its cell (the
+  point oracle's waypoint rule, `envs.oracle`), noise-free.
 """
 
 from __future__ import annotations
@@ -98,15 +102,63 @@ def waypoints(
     }
 
 
+def bfs_waypoint(maze, xy: np.ndarray, goal_xy: np.ndarray) -> np.ndarray:
+    """The next BFS cell's centre on the way to `goal_xy` (the goal itself in the goal cell)."""
+    goal_cell = maze.xy_to_cell(goal_xy[0], goal_xy[1])
+    dist = maze.bfs_distances(goal_cell)
+    cell = maze.xy_to_cell(xy[0], xy[1])
+    if not maze.is_free(cell) or dist[cell] < 0:
+        cell = maze.nearest_free_cell(xy, dist)  # pushed into a wall cell's square: back out
+    if cell == goal_cell:
+        return np.asarray(goal_xy, dtype=np.float64)
+    nxt = min((n for n in maze.neighbours(cell) if dist[n] >= 0), key=lambda n: dist[n], default=cell)
+    return np.array(maze.cell_to_xy(*nxt))
+
+
+def suite(expert: Expert, env_name: str, episodes_per_task: int, seed: int = 0) -> dict[str, Any]:
+    from tdsg_learning import envs
+    from tdsg_learning.envs import tasks
+
+    env = envs.make(env_name)
+    limit = tasks.max_steps(env_name)
+    per_task: dict[str, float] = {}
+    steps_to: list[int] = []
+    for task in tasks.suite(env_name):
+        wins = 0
+        for k in range(episodes_per_task):
+            obs = env.reset(start_cell=task.start_cell, goal_cell=task.goal_cell, seed=seed * 100003 + k)
+            goal = env.goal_xy
+            for t in range(1, limit + 1):
+                step = env.step(expert.act_toward(obs, bfs_waypoint(env.maze, obs[:2], goal)))
+                obs = step.obs
+                if step.success:
+                    wins += 1
+                    steps_to.append(t)
+                    break
+        per_task[str(task.task_id)] = wins / episodes_per_task
+    env.close()
+    n, won = episodes_per_task * len(per_task), len(steps_to)
+    lo, hi = wilson_interval(won, n)
+    return {
+        "episodes": n,
+        "success": won / max(n, 1),
+        "ci95": [lo, hi],
+        "per_task": per_task,
+        "mean_steps": float(np.mean(steps_to)) if steps_to else None,
+        "max_steps": limit,
+    }
+
+
 def evaluate(
     expert: Expert | str | Path,
     env_name: str,
     episodes: int = 50,
     speed_episodes: int | None = None,
+    suite_episodes: int = 2,
     seed: int = 0,
     out: str | Path | None = None,
 ) -> dict[str, Any]:
-    """Both measurements; writes the report to `out` (default: EXPERT/eval.json) and returns it."""
+    """Speed, waypoints and (suite_episodes > 0) the suite, written to `out` (default EXPERT/eval.json)."""
     expert = expert if isinstance(expert, Expert) else Expert(expert)
     expert.check_body(env_name)
     t0 = time.perf_counter()
@@ -117,6 +169,8 @@ def evaluate(
         "speed": speed(expert, speed_episodes or max(1, episodes // 5), seed=seed),
         "waypoints": waypoints(expert, env_name, episodes, seed=seed),
     }
+    if suite_episodes > 0:
+        report["suite"] = suite(expert, env_name, suite_episodes, seed=seed)
     report["seconds"] = round(time.perf_counter() - t0, 2)
     write_json(Path(out) if out else expert.path / EVAL, report)
     return report

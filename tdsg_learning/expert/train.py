@@ -168,6 +168,7 @@ class _Run:
         rb = self.buffer.state_dict()
         return {
             "format": FORMAT,
+            "device_type": self.agent.device.type,
             "step": self.step,
             "episodes": self.episodes,
             "episode": torch.from_numpy(self.episode.copy()),
@@ -180,6 +181,11 @@ class _Run:
         }
 
     def load_state_dict(self, s: dict[str, Any]) -> None:
+        if s.get("device_type", "cpu") != self.agent.device.type:
+            raise ValueError(
+                f"--device {self.agent.device.type}: the checkpoint was written on {s.get('device_type')} "
+                "(random generators are per device); resume on that device"
+            )
         self.step, self.episodes = int(s["step"]), int(s["episodes"])
         self.episode = s["episode"].numpy().copy()
         self.window = s["window"].numpy().copy()

@@ -58,6 +58,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     pe.add_argument(
         "--speed-episodes", type=int, default=None, help="500-step arena episodes (default episodes/5)"
     )
+    pe.add_argument(
+        "--suite-episodes",
+        type=int,
+        default=2,
+        help="episodes per suite task, the expert driven by BFS waypoints (default 2; 0: skip)",
+    )
     pe.add_argument("--seed", type=int, default=0, help="seed of cells, directions and resets")
     pe.add_argument("--out", default=None, help="report file (default EXPERT/eval.json)")
     pe.set_defaults(func=run_eval)
@@ -109,14 +115,20 @@ def run_eval(args: argparse.Namespace) -> int:
 
     prog = "tdsg expert eval"
     try:
-        errors.check_min(("--episodes", args.episodes, 1), ("--speed-episodes", args.speed_episodes, 1),
-                         ("--seed", args.seed, 0))  # fmt: skip
+        errors.check_min(
+            ("--episodes", args.episodes, 1),
+            ("--speed-episodes", args.speed_episodes, 1),
+            ("--suite-episodes", args.suite_episodes, 0),
+            ("--seed", args.seed, 0),
+        )
         T.check_env(args.env)
         try:
             expert = E.Expert(args.expert)
         except (ValueError, OSError) as exc:
             raise ValueError(f"--expert {errors.message(exc)}") from None
-        report = E.evaluate(expert, args.env, args.episodes, args.speed_episodes, args.seed, args.out)
+        report = E.evaluate(
+            expert, args.env, args.episodes, args.speed_episodes, args.suite_episodes, args.seed, args.out
+        )
     except (ValueError, KeyError, OSError) as exc:
         return errors.fail(prog, exc)
     s, w = report["speed"], report["waypoints"]
@@ -130,5 +142,12 @@ def run_eval(args: argparse.Namespace) -> int:
         f"(95% CI {100 * w['ci95'][0]:.0f}-{100 * w['ci95'][1]:.0f}%) within {w['radius_m']:.1f} m "
         f"in {w['max_steps']} steps"
     )
+    if "suite" in report:
+        u = report["suite"]
+        tasks = ", ".join(f"{k}: {100 * v:.0f}%" for k, v in u["per_task"].items())
+        print(
+            f"suite of {args.env}, BFS waypoints driving the expert: {100 * u['success']:.0f}% of "
+            f"{u['episodes']} (95% CI {100 * u['ci95'][0]:.0f}-{100 * u['ci95'][1]:.0f}%; per task {tasks})"
+        )
     print(f"report: {Path(args.out) if args.out else Path(args.expert) / E.EVAL}")
     return 0

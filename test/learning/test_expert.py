@@ -257,13 +257,15 @@ def test_cli_train_and_eval_end_to_end(tmp_path):
     assert p.returncode == 0, p.stderr
     assert "400 / 400 steps, finished" in p.stdout
     p = run_cli("expert", "eval", "--expert", str(out), "--env", "antmaze-medium", "--episodes", "2",
-                "--speed-episodes", "1")  # fmt: skip
+                "--speed-episodes", "1", "--suite-episodes", "1")  # fmt: skip
     assert p.returncode == 0, p.stderr
     assert "m/s" in p.stdout and "one-cell waypoints in antmaze-medium" in p.stdout
     import json
 
     report = json.loads((out / "eval.json").read_text())
     assert report["waypoints"]["episodes"] == 2 and "speed_along" in report["speed"]
+    assert report["suite"]["episodes"] == 5 and set(report["suite"]["per_task"]) == {"1", "2", "3", "4", "5"}
+    assert "suite of antmaze-medium" in p.stdout
 
 
 def test_cli_bad_input_is_one_line_exit_2(tmp_path):
