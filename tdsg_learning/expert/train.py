@@ -15,7 +15,8 @@ replay buffer's filled rows, both numpy generators (env/exploration, replay samp
 full MuJoCo integration state (`mj_getState`, warm start included) and the episode counters; a
 checkpoint is also written wherever a call stops (budget or steps), so a chain of time-limited
 calls ends with the same weights, bit for bit, as one uninterrupted run of the same `steps`
-(on the same machine and torch build). A killed process leaves the last periodic checkpoint.
+(on the same machine and torch build). SIGINT (Ctrl-C) or SIGTERM stops a call the same clean
+way; SIGKILL (or a crash) leaves the last periodic checkpoint.
 
 `--minutes` is this call's budget (process CPU time or wall time), not the run's: training that
 takes hours is a series of `--resume` calls, each stopping cleanly at its budget.
@@ -24,7 +25,9 @@ takes hours is a series of `--resume` calls, each stopping cleanly at its budget
 from __future__ import annotations
 
 import json
+import signal
 import sys
+import threading
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -278,12 +281,17 @@ def train(
     stopped = "steps"
     from tqdm import tqdm
 
+    stop = _StopRequest()
     bar = tqdm(total=tc.steps, initial=run.step, desc="expert sac", unit="step", disable=not progress,
                dynamic_ncols=True, mininterval=1.0)  # fmt: skip
     try:
+        stop.install()
         while run.step < tc.steps:
             if budget and budget.now() - clock0 >= budget.minutes * 60.0:
                 stopped = "budget"
+                break
+            if stop.signal is not None:
+                stopped = stop.signal
                 break
             run.env_step()
             if run.step >= tc.update_after:
@@ -301,6 +309,7 @@ def train(
             if stop_after is not None and run.step - step0 >= stop_after:
                 return out  # as if killed: no stop-time checkpoint, no weights
     finally:
+        stop.restore()
         bar.close()
         metrics.close()
     rundir.torch_save(out / CHECKPOINT, run.state_dict())
@@ -323,6 +332,30 @@ def train(
     )
     write_json(out / STATUS, status)
     return out
+
+
+class _StopRequest:
+    """SIGINT / SIGTERM stop the loop between two steps (then checkpoint + weights, as at a budget's
+    end); a second signal acts as usual (KeyboardInterrupt / termination). Main thread only."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self) -> None:
+        self.signal: str | None = None  # "SIGINT" / "SIGTERM" once one arrived
+        self._previous: dict[int, Any] = {}
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        self.signal = signal.Signals(signum).name
+        self.restore()  # the next one is not caught
+
+    def install(self) -> None:
+        if threading.current_thread() is threading.main_thread():
+            self._previous = {s: signal.signal(s, self._handle) for s in self.SIGNALS}
+
+    def restore(self) -> None:
+        for s, handler in self._previous.items():
+            signal.signal(s, handler)
+        self._previous = {}
 
 
 def _train_config(d: dict) -> TrainConfig:

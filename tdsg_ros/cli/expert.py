@@ -99,12 +99,13 @@ def run_train(args: argparse.Namespace) -> int:
     except (ValueError, KeyError, OSError) as exc:
         return errors.fail(prog, exc)
     call = status["calls"][-1]
-    state = "finished" if status["finished"] else f"stopped at {call['stopped']}; continue with --resume"
+    why = {"budget": "at the --minutes budget"}.get(call["stopped"], f"by {call['stopped']}")
+    state = "finished" if status["finished"] else f"stopped {why}; continue with --resume"
     print(
         f"expert: {out} ({status['steps_done']} / {status['steps_target']} steps, {state}; "
         f"{call['steps_per_s']} steps/s this call)"
     )
-    return 0
+    return 130 if call["stopped"] == "SIGINT" else 0
 
 
 def run_eval(args: argparse.Namespace) -> int:

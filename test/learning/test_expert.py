@@ -229,6 +229,27 @@ def test_killed_and_budget_stopped_runs_resume_to_the_uninterrupted_weights(tmp_
         ex.check_body("pointmaze-medium")
 
 
+def test_sigint_stops_cleanly_with_a_checkpoint_at_the_last_step(tmp_path):
+    import json
+    import os
+    import signal
+    import threading
+
+    timer = threading.Timer(1.5, lambda: os.kill(os.getpid(), signal.SIGINT))
+    timer.start()
+    try:
+        train(
+            tmp_path / "a", "antmaze-medium", tiny_train(10**6), TINY_SAC, progress=False, tensorboard=False
+        )
+    finally:
+        timer.cancel()
+    status = json.loads((tmp_path / "a" / "status.json").read_text())
+    assert status["calls"][-1]["stopped"] == "SIGINT" and 0 < status["steps_done"] < 10**6
+    assert int(torch.load(tmp_path / "a" / CHECKPOINT, weights_only=True)["step"]) == status["steps_done"]
+    assert (tmp_path / "a" / "weights.safetensors").exists()
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handler restored
+
+
 @pytest.mark.slow
 def test_fast_path_resume_is_bit_identical_too(tmp_path):
     """The compiled update (the default) resumes exactly as well (~1-2 min: two compilations)."""
