@@ -92,6 +92,18 @@ def test_arena_state_round_trip_is_exact():
     assert np.array_equal(np.array(out_a), np.array(out_b)) and np.array_equal(a.direction, b.direction)
 
 
+def test_bfs_waypoint_is_the_next_cell_centre_then_the_goal():
+    from tdsg_learning.envs.maze import geometry
+    from tdsg_learning.expert.evaluate import bfs_waypoint
+
+    maze = geometry("medium", scale=4.0)
+    goal = np.array(maze.cell_to_xy(6, 6)) + 0.3
+    path = maze.shortest_path((1, 1), (6, 6))
+    xy = np.array(maze.cell_to_xy(1, 1)) + 0.5
+    np.testing.assert_allclose(bfs_waypoint(maze, xy, goal), maze.cell_to_xy(*path[1]))
+    np.testing.assert_allclose(bfs_waypoint(maze, np.array(maze.cell_to_xy(6, 6)), goal), goal)
+
+
 # -- replay buffer --------------------------------------------------------------------------------
 def test_replay_round_trip_and_ring():
     rng = np.random.default_rng(0)
