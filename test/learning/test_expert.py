@@ -216,9 +216,10 @@ def test_killed_and_budget_stopped_runs_resume_to_the_uninterrupted_weights(tmp_
     train(b, "antmaze-medium", tiny_train(), TINY_SAC, progress=False, tensorboard=False, stop_after=230)
     assert not (b / "weights.safetensors").exists()  # "killed": only the periodic checkpoint at 200
     assert int(torch.load(b / CHECKPOINT, weights_only=True)["step"]) == 200
-    # A call whose time budget runs out part-way writes a checkpoint where it stopped ...
+    # A call whose time budget (20 ms: a few steps anywhere) runs out part-way writes a checkpoint
+    # where it stopped ...
     train(b, "antmaze-medium", tiny_train(), TINY_SAC, resume=True, progress=False, tensorboard=False,
-          budget=Budget(0.2 / 60, "wall"))  # fmt: skip
+          budget=Budget(0.02 / 60, "wall"))  # fmt: skip
     import json
 
     status = json.loads((b / "status.json").read_text())
@@ -246,15 +247,25 @@ def test_sigint_stops_cleanly_with_a_checkpoint_at_the_last_step(tmp_path):
     import os
     import signal
     import threading
+    import time
 
-    timer = threading.Timer(1.5, lambda: os.kill(os.getpid(), signal.SIGINT))
-    timer.start()
+    metrics = tmp_path / "a" / "metrics.csv"
+    done = threading.Event()
+
+    def interrupt() -> None:  # once the loop logged a row (its handler is installed by then)
+        while not done.is_set():
+            if metrics.exists() and len(metrics.read_text().splitlines()) > 1:
+                os.kill(os.getpid(), signal.SIGINT)
+                return
+            time.sleep(0.02)
+
+    threading.Thread(target=interrupt, daemon=True).start()
     try:
         train(
             tmp_path / "a", "antmaze-medium", tiny_train(10**6), TINY_SAC, progress=False, tensorboard=False
         )
     finally:
-        timer.cancel()
+        done.set()
     status = json.loads((tmp_path / "a" / "status.json").read_text())
     assert status["calls"][-1]["stopped"] == "SIGINT" and 0 < status["steps_done"] < 10**6
     assert int(torch.load(tmp_path / "a" / CHECKPOINT, weights_only=True)["step"]) == status["steps_done"]
