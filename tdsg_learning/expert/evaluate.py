@@ -1,0 +1,176 @@
+"""How good an expert is: speed toward commanded directions, and one-cell waypoint success in a maze.
+
+- Speed (open arena, the training world): episodes of `speed_steps` steps with a new random
+  direction every 100 steps, deterministic actions. `speed_along` = mean of v·d (m/s, v the
+  torso's xy velocity, d the unit command); `alignment` = Σ v·d / Σ |v|: the fraction of the
+  distance walked that went the commanded way (1 = straight along it); `fall_rate` = falls per
+  episode (an episode ends on a fall).
+- Waypoints (the maze env, e.g. antmaze-medium, walls and all): a random free cell with a free
+  neighbour, reset there (gymnasium-robotics adds ±0.25 cell of position noise), then the
+  direction to the neighbour's centre from the torso, recomputed every step; success when the
+  torso comes within `radius_cells` × cell size of that centre within `waypoint_steps` steps.
+  This is the step the BFS waypoint oracle repeats to cross a maze.
+- Suite (the issue's acceptance figure): the maze's evaluation tasks (`envs.tasks.suite`, 1000
+  steps, success = the env's own <= 0.45 m), the expert driven by BFS waypoints: the centre of
+  the neighbouring cell one step closer to the goal cell, the goal itself once in its cell (the
+  point oracle's waypoint rule, `envs.oracle`), noise-free.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tdsg_learning.evaluation.stats import wilson_interval
+from tdsg_learning.expert.arena import AntArena, ArenaConfig
+from tdsg_learning.expert.model import Expert
+from tdsg_learning.util.atomic import write_json
+
+EVAL = "eval.json"
+
+
+def speed(expert: Expert, episodes: int, steps: int = 500, seed: int = 0) -> dict[str, Any]:
+    arena = AntArena(ArenaConfig(episode_steps=steps))
+    rng = np.random.default_rng([seed, 11])
+    along = total = 0.0
+    n = falls = 0
+    for _ in range(episodes):
+        obs = arena.reset(rng)
+        while True:
+            if arena.due_new_direction():
+                arena.new_direction(rng)
+            d = arena.direction
+            xy0 = obs[:2].copy()
+            obs, _, fell, done = arena.step(expert.act(obs, d))
+            v = (obs[:2] - xy0) / arena.dt
+            along += float(v @ d)
+            total += float(np.linalg.norm(v))
+            n += 1
+            if fell or done:
+                falls += int(fell)
+                break
+    return {
+        "episodes": episodes,
+        "steps": n,
+        "speed_along": along / max(n, 1),
+        "speed": total / max(n, 1),
+        "alignment": along / total if total > 0 else 0.0,
+        "fall_rate": falls / max(episodes, 1),
+    }
+
+
+def waypoints(
+    expert: Expert,
+    env_name: str,
+    episodes: int,
+    max_steps: int = 200,
+    radius_cells: float = 0.5,
+    seed: int = 0,
+) -> dict[str, Any]:
+    from tdsg_learning import envs
+
+    env = envs.make(env_name)
+    rng = np.random.default_rng([seed, 12])
+    maze = env.maze
+    starts = [c for c in maze.free_cells() if maze.neighbours(c)]
+    radius = radius_cells * maze.scale
+    successes, steps_to = 0, []
+    for k in range(episodes):
+        cell = starts[int(rng.integers(len(starts)))]
+        nbrs = maze.neighbours(cell)
+        target_cell = nbrs[int(rng.integers(len(nbrs)))]
+        target = np.array(maze.cell_to_xy(*target_cell))
+        obs = env.reset(start_cell=cell, goal_cell=target_cell, seed=seed * 100003 + k)
+        for t in range(1, max_steps + 1):
+            obs = env.step(expert.act_toward(obs, target)).obs
+            if np.linalg.norm(obs[:2] - target) <= radius:
+                successes += 1
+                steps_to.append(t)
+                break
+    env.close()
+    lo, hi = wilson_interval(successes, episodes)
+    return {
+        "episodes": episodes,
+        "success": successes / max(episodes, 1),
+        "ci95": [lo, hi],
+        "mean_steps": float(np.mean(steps_to)) if steps_to else None,  # of the successes
+        "max_steps": max_steps,
+        "radius_m": radius,
+    }
+
+
+def bfs_waypoint(maze, xy: np.ndarray, goal_xy: np.ndarray) -> np.ndarray:
+    """The next BFS cell's centre on the way to `goal_xy` (the goal itself in the goal cell)."""
+    goal_cell = maze.xy_to_cell(goal_xy[0], goal_xy[1])
+    dist = maze.bfs_distances(goal_cell)
+    cell = maze.xy_to_cell(xy[0], xy[1])
+    if not maze.is_free(cell) or dist[cell] < 0:
+        cell = maze.nearest_free_cell(xy, dist)  # pushed into a wall cell's square: back out
+    if cell == goal_cell:
+        return np.asarray(goal_xy, dtype=np.float64)
+    nxt = min((n for n in maze.neighbours(cell) if dist[n] >= 0), key=lambda n: dist[n], default=cell)
+    return np.array(maze.cell_to_xy(*nxt))
+
+
+def suite(expert: Expert, env_name: str, episodes_per_task: int, seed: int = 0) -> dict[str, Any]:
+    from tdsg_learning import envs
+    from tdsg_learning.envs import tasks
+
+    env = envs.make(env_name)
+    limit = tasks.max_steps(env_name)
+    per_task: dict[str, float] = {}
+    steps_to: list[int] = []
+    for task in tasks.suite(env_name):
+        wins = 0
+        for k in range(episodes_per_task):
+            obs = env.reset(start_cell=task.start_cell, goal_cell=task.goal_cell, seed=seed * 100003 + k)
+            goal = env.goal_xy
+            for t in range(1, limit + 1):
+                step = env.step(expert.act_toward(obs, bfs_waypoint(env.maze, obs[:2], goal)))
+                obs = step.obs
+                if step.success:
+                    wins += 1
+                    steps_to.append(t)
+                    break
+        per_task[str(task.task_id)] = wins / episodes_per_task
+    env.close()
+    n, won = episodes_per_task * len(per_task), len(steps_to)
+    lo, hi = wilson_interval(won, n)
+    return {
+        "episodes": n,
+        "success": won / max(n, 1),
+        "ci95": [lo, hi],
+        "per_task": per_task,
+        "mean_steps": float(np.mean(steps_to)) if steps_to else None,
+        "max_steps": limit,
+    }
+
+
+def evaluate(
+    expert: Expert | str | Path,
+    env_name: str,
+    episodes: int = 50,
+    speed_episodes: int | None = None,
+    suite_episodes: int = 2,
+    seed: int = 0,
+    out: str | Path | None = None,
+) -> dict[str, Any]:
+    """Speed, waypoints and (suite_episodes > 0) the suite, written to `out` (default EXPERT/eval.json)."""
+    expert = expert if isinstance(expert, Expert) else Expert(expert)
+    expert.check_body(env_name)
+    t0 = time.perf_counter()
+    report = {
+        "expert": str(expert.path),
+        "env": env_name,
+        "seed": seed,
+        "speed": speed(expert, speed_episodes or max(1, episodes // 5), seed=seed),
+        "waypoints": waypoints(expert, env_name, episodes, seed=seed),
+    }
+    if suite_episodes > 0:
+        report["suite"] = suite(expert, env_name, suite_episodes, seed=seed)
+    report["seconds"] = round(time.perf_counter() - t0, 2)
+    write_json(Path(out) if out else expert.path / EVAL, report)
+    return report
