@@ -48,6 +48,16 @@ def maze_dataset(
     )
 
 
+def saved_maze_dataset(path, env_name: str = "pointmaze-umaze", trajectories: int = 20, steps: int = 200,
+                       seed: int = 1):  # fmt: skip
+    """`maze_dataset` written to `path` (.npz) with `dataset.save`; returns the path."""
+    from tdsg_learning.data import dataset
+
+    ds = maze_dataset(env_name, trajectories=trajectories, steps=steps, seed=seed)
+    dataset.save(Dataset(ds.observations, ds.actions, ds.terminals, ds.metadata), path)
+    return path
+
+
 def sequential_alg2(h: np.ndarray, delta: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Alg. 2 line by line: one state at a time against every anchor so far, then one cluster at a time.
 

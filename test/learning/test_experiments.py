@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from tdsg_fixtures import maze_dataset
+from tdsg_fixtures import saved_maze_dataset
 
 from tdsg_learning.agents import gcbc
 from tdsg_learning.data import dataset
@@ -26,10 +26,7 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 @pytest.fixture(scope="module")
 def data_path(tmp_path_factory) -> Path:
-    ds = maze_dataset(ENV, trajectories=20, steps=200, seed=1)
-    path = tmp_path_factory.mktemp("data") / "umaze.npz"
-    dataset.save(dataset.Dataset(ds.observations, ds.actions, ds.terminals, ds.metadata), path)
-    return path
+    return saved_maze_dataset(tmp_path_factory.mktemp("data") / "umaze.npz", ENV)
 
 
 def _write(tmp_path: Path, text: str) -> Path:

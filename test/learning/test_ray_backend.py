@@ -14,9 +14,8 @@ import time
 from pathlib import Path
 
 import pytest
-from tdsg_fixtures import maze_dataset
+from tdsg_fixtures import saved_maze_dataset
 
-from tdsg_learning.data import dataset
 from tdsg_learning.experiments import config, runner
 from tdsg_learning.experiments.job import train_done
 from tdsg_learning.training import rundir
@@ -29,10 +28,7 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 @pytest.fixture(scope="module")
 def data_path(tmp_path_factory) -> Path:
-    ds = maze_dataset(ENV, trajectories=20, steps=200, seed=1)
-    path = tmp_path_factory.mktemp("data") / "umaze.npz"
-    dataset.save(dataset.Dataset(ds.observations, ds.actions, ds.terminals, ds.metadata), path)
-    return path
+    return saved_maze_dataset(tmp_path_factory.mktemp("data") / "umaze.npz", ENV)
 
 
 @pytest.fixture(scope="module")
