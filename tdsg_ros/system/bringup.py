@@ -235,6 +235,9 @@ def up_in_process(cfg: BringupConfig, until: Callable[[], bool] | None = None) -
     from tdsg_ros.nodes.sim_bridge import SimBridge
 
     params = node_params(cfg)
+    # The lockstep hops wait for their readers here too (the recorder's excluded: see subscriber_counts).
+    for name, count in subscriber_counts(cfg.mode, None, None, cfg.command_interface == "twist").items():
+        params[name].setdefault("wait_for_subscribers", count)
     rclpy.init()
     executor = SingleThreadedExecutor()
     built = []

@@ -28,8 +28,9 @@ def subscriber_counts(
 ) -> dict[str, int]:
     """`wait_for_subscribers` of each lockstep publisher: how many readers its topic has in this graph.
 
-    Set only for separate processes: in one executor (`up_in_process`) a blocked callback would keep
-    the recorder from creating its subscriptions, and there every endpoint matches at creation."""
+    In one executor (`up_in_process`) pass `record=None`: a blocked callback there would keep the
+    recorder from creating its subscriptions (the other nodes' exist from construction on, and DDS
+    matches them on its own threads, so waiting for those is safe)."""
     if mode != "lockstep":
         return {}
     names = record_topics or [t.node_name for t in T.recorded_by_default()]
