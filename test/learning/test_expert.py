@@ -259,6 +259,7 @@ def test_sigint_stops_cleanly_with_a_checkpoint_at_the_last_step(tmp_path):
                 return
             time.sleep(0.02)
 
+    before = signal.getsignal(signal.SIGINT)  # SIG_IGN when the suite runs as a background job
     threading.Thread(target=interrupt, daemon=True).start()
     try:
         train(
@@ -270,7 +271,7 @@ def test_sigint_stops_cleanly_with_a_checkpoint_at_the_last_step(tmp_path):
     assert status["calls"][-1]["stopped"] == "SIGINT" and 0 < status["steps_done"] < 10**6
     assert int(torch.load(tmp_path / "a" / CHECKPOINT, weights_only=True)["step"]) == status["steps_done"]
     assert (tmp_path / "a" / "weights.safetensors").exists()
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handler restored
+    assert signal.getsignal(signal.SIGINT) == before  # the caller's handler is back
 
 
 @pytest.mark.slow
