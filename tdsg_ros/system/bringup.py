@@ -135,13 +135,20 @@ def command_line(
     return args
 
 
+def with_wait_counts(params: dict[str, dict[str, Any]], cfg: BringupConfig, recorder: bool) -> dict:
+    """`params` plus each lockstep publisher's `wait_for_subscribers` (the recorder's reader counted
+    only if `recorder`: in one executor it cannot be waited for)."""
+    record = cfg.record if recorder else None
+    counts = subscriber_counts(cfg.mode, record, cfg.record_topics, cfg.command_interface == "twist")
+    for name, count in counts.items():
+        params[name].setdefault("wait_for_subscribers", count)
+    return params
+
+
 def start(cfg: BringupConfig) -> list[NodeProcess]:
     """Start every node of `cfg` as its own process (recorder first, so it misses nothing)."""
     order = ["recorder", "sim_bridge", "planner", "controller"]
-    params = node_params(cfg)
-    counts = subscriber_counts(cfg.mode, cfg.record, cfg.record_topics, cfg.command_interface == "twist")
-    for name, count in counts.items():
-        params[name].setdefault("wait_for_subscribers", count)
+    params = with_wait_counts(node_params(cfg), cfg, recorder=True)
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     env.setdefault("MUJOCO_GL", "egl")
     out: list[NodeProcess] = []
@@ -234,10 +241,7 @@ def up_in_process(cfg: BringupConfig, until: Callable[[], bool] | None = None) -
     from tdsg_ros.nodes.planner import Planner
     from tdsg_ros.nodes.sim_bridge import SimBridge
 
-    params = node_params(cfg)
-    # The lockstep hops wait for their readers here too (the recorder's excluded: see subscriber_counts).
-    for name, count in subscriber_counts(cfg.mode, None, None, cfg.command_interface == "twist").items():
-        params[name].setdefault("wait_for_subscribers", count)
+    params = with_wait_counts(node_params(cfg), cfg, recorder=False)  # see subscriber_counts
     rclpy.init()
     executor = SingleThreadedExecutor()
     built = []
