@@ -5,9 +5,10 @@ three processes over DDS (FastDDS, localhost), one step per command. Prints the 
 (steps/s across the three processes; target >= 200) and the planner's and controller's
 compute time per callback, p50/p99 (target p99 <= 2 ms), next to the machine load.
 
-    python benchmarks/ros_loop.py [--run RUN] [--steps-per-episode 300]
+    python benchmarks/ros_loop.py [--run RUN | --preset cpu --env pointmaze-giant] [--steps-per-episode 300]
 
-Without --run a tiny-preset TDSG run is trained first on a small oracle dataset (~10 s).
+Without --run a TDSG run is trained first on a small oracle dataset: the tiny preset (~10 s), or
+with --preset the networks of that preset for a few hundred steps (latency depends on sizes only).
 The planner publishes its RViz markers unless --no-markers (as in `tdsg ros eval`, which
 turns them off).
 """
@@ -20,8 +21,12 @@ import re
 import tempfile
 from pathlib import Path
 
+# Steps per stage of the run --preset trains when no --run is given: latency depends on the
+# network sizes only, so a few hundred steps at the preset's sizes stand in for a trained run.
+PRESET_STEPS = 300
 
-def tiny_run(out: Path, env_name: str) -> Path:
+
+def tiny_run(out: Path, env_name: str, preset: str = "tiny") -> Path:
     import numpy as np
     import torch
 
@@ -49,14 +54,16 @@ def tiny_run(out: Path, env_name: str) -> Path:
         np.array(term_l, np.float32),
         {"env": env_name, "observation_fields": env.observation_fields},
     )
-    cfg = tdsg.config_for("tiny", env_name, anchor_delta=3.0)
+    n = PRESET_STEPS
+    steps = {} if preset == "tiny" else dict(psi_steps=n, vae_steps=n, rl_steps=n)
+    cfg = tdsg.config_for(preset, env_name, anchor_delta=3.0, **steps)
     trainer.train(
         out,
         "tdsg",
         cfg,
         data,
         env_name,
-        "tiny",
+        preset,
         options=trainer.TrainOptions(progress=False, tensorboard=False, log_every=100),
     )
     return out
@@ -135,7 +142,10 @@ def compare(run: Path, other: Path, repeats: int, steps: int, markers: bool) -> 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--run", default=None, help="run directory (default: train a tiny one)")
-    parser.add_argument("--env", default="pointmaze-medium", help="env (with the tiny run)")
+    parser.add_argument("--env", default="pointmaze-medium", help="env (without --run)")
+    parser.add_argument("--preset", default="tiny",
+                        help="without --run: the network sizes of the run trained first (tiny; cpu = the "
+                        f"cpu preset's 2x256 nets, {PRESET_STEPS} steps per stage)")  # fmt: skip
     parser.add_argument("--steps-per-episode", type=int, default=300, help="step limit per episode (300)")
     parser.add_argument("--no-markers", action="store_true", help="planner without RViz markers")
     parser.add_argument("--compare", default=None, metavar="TREE",
@@ -150,7 +160,7 @@ def main() -> None:
 
     markers = not args.no_markers
     with tempfile.TemporaryDirectory() as tmp:
-        run = Path(args.run) if args.run else tiny_run(Path(tmp) / "tiny", args.env)
+        run = Path(args.run) if args.run else tiny_run(Path(tmp) / "tiny", args.env, args.preset)
         if args.trial:
             import json
 

@@ -33,7 +33,8 @@ import torch
 from torch import nn
 
 from tdsg_learning.data.sampling import GCDataset, GoalMix, TDSubgoalSampler
-from tdsg_learning.nn.losses import awr_weights, expectile_loss, intrinsic_reward, unit
+from tdsg_learning.nn.inference import NumpyMLP
+from tdsg_learning.nn.losses import UNIT_EPS, awr_weights, expectile_loss, intrinsic_reward, unit
 from tdsg_learning.nn.nets import MLP, GaussianHead, gaussian_log_prob, soft_update
 from tdsg_learning.nn.td_repr import build_psi, ensemble_value_loss, precompute, psi_loss
 from tdsg_learning.nn.vae import SubgoalVAE
@@ -626,6 +627,44 @@ class Policy(BasePolicy):
         # (obs, goal, h_t, h_hat) of the last call: the planner asks for the direction and then for
         # the subgoal's observation on the same input, which would otherwise run every net twice.
         self._last: tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor] | None = None
+        if self.device.type == "cpu":
+            self._init_single_numpy()
+
+    def _init_single_numpy(self) -> None:
+        """Numpy copies of the deployed nets for one observation per call (the nodes' path).
+
+        The goal's share of every first layer that reads ψ(g) is cached per goal: a planner keeps
+        one goal for a whole episode, so a step costs ψ(s) and the rest of each net."""
+        d = self.config.psi_dim
+        self._np_psi = NumpyMLP(self.psi)
+        self._np_high = NumpyMLP(self.high_actor.trunk, split=(d, d))
+        self._np_decoder = None
+        if self.vae is not None:
+            z_dim = self.vae.decoder.weights[0].shape[1] - 2 * d
+            self._np_decoder = NumpyMLP(self.vae.decoder, split=(d, d, z_dim))
+        self._np_low = NumpyMLP(self.low_actor.trunk)
+        self._goal_key: bytes | None = None
+        self._goal_parts: tuple[np.ndarray, np.ndarray | None] = (np.empty(0), None)
+        self.single_numpy = True
+
+    def _subgoal_one(self, obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        key = goal.tobytes()
+        if key != self._goal_key:
+            h_g = self._np_psi(goal)
+            dec = self._np_decoder
+            self._goal_parts = (self._np_high.partial(1, h_g), None if dec is None else dec.partial(1, h_g))
+            self._goal_key = key
+        high_g, dec_g = self._goal_parts
+        h_t = self._np_psi(obs)
+        h_hat = self._np_high.first([self._np_high.partial(0, h_t), high_g])  # the mean, as _subgoal
+        if self._np_decoder is not None:
+            dec = self._np_decoder
+            h_hat = dec.first([dec.partial(0, h_t), dec_g, dec.partial(2, h_hat)])
+        v = h_hat - h_t
+        return v / max(float(np.sqrt(np.dot(v[0], v[0]))), UNIT_EPS)  # = losses.unit
+
+    def _act_one(self, obs: np.ndarray, cond: np.ndarray) -> np.ndarray:
+        return np.clip(self._np_low(np.concatenate([obs, cond], -1)), -1.0, 1.0)
 
     def _subgoal_h(self, obs: torch.Tensor, goal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         last = self._last

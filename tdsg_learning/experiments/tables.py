@@ -65,19 +65,32 @@ def aggregate(cfg: BenchConfig, results: list[dict[str, Any]]) -> list[dict[str,
     return rows
 
 
+def _epoch(session: dict[str, Any]) -> float:
+    import calendar
+
+    return float(calendar.timegm(time.strptime(session["start"], "%Y-%m-%dT%H:%M:%SZ")))
+
+
+def job_cpu(sessions: list[dict[str, Any]], result: dict[str, Any]) -> str:
+    """The CPU a finished job trained on: that of the latest session started before the job's
+    last start ("?" for jobs recorded before they were timestamped). A job resumed in a later
+    session on another machine counts as that machine's; its train time is split between them."""
+    if "started_at" not in result:
+        return "?"
+    before = [x for x in sessions if "start" in x and _epoch(x) <= result["started_at"] + 1.0]
+    if not before:
+        return "?"
+    return str(max(before, key=_epoch).get("hardware", {}).get("cpu", "?"))
+
+
 def wall_clock(sessions: list[dict[str, Any]], results: list[dict[str, Any]]) -> tuple[float, int]:
     """(seconds from the first session's start to the last session end or job finish, the most jobs
     that ran at once). Concurrency counts overlapping job intervals where jobs recorded them, and
     falls back to the sessions' own `parallel` for runs from before jobs were timestamped."""
-    import calendar
-
-    def epoch(x: dict[str, Any]) -> float:
-        return float(calendar.timegm(time.strptime(x["start"], "%Y-%m-%dT%H:%M:%SZ")))
-
     timed = [x for x in sessions if "start" in x]
     if not timed:
         return 0.0, 1
-    starts = [epoch(x) for x in timed]
+    starts = [_epoch(x) for x in timed]
     ends = [t + x.get("wall_s", 0.0) for t, x in zip(starts, timed, strict=True)]
     ends += [r["finished_at"] for r in results if "finished_at" in r]
     events = sorted(
@@ -91,6 +104,22 @@ def wall_clock(sessions: list[dict[str, Any]], results: list[dict[str, Any]]) ->
         most = max(most, running)
     most = max(most, max((x.get("parallel", 1) for x in sessions), default=1))
     return max(ends) - min(starts), most
+
+
+def _hardware_lines(cpus: dict[str, str]) -> list[str]:
+    """Which jobs ran on which CPU, when the finished jobs span more than one: a time budget buys
+    a different number of steps on each, so only jobs on one CPU compare at equal compute."""
+    kinds = sorted(set(cpus.values()))
+    if len(kinds) < 2:
+        return []
+    lines = [
+        "- **jobs ran on different CPUs** (equal CPU-minutes are equal compute only on one CPU; "
+        "compare methods within a CPU):"
+    ]
+    for cpu in kinds:
+        jobs = sorted(j for j, c in cpus.items() if c == cpu)
+        lines.append(f"  - {cpu}: {len(jobs)} job(s): " + ", ".join(f"`{j}`" for j in jobs))
+    return lines
 
 
 # Bins of BFS cell distance for the random set's breakdown: [6, 10), [10, 15), [15, ∞). A stitch
@@ -218,14 +247,15 @@ def write_tables(cfg: BenchConfig, paths: Paths, command: str) -> dict[str, Path
         "train_s_total",
         "eval_s_total",
     ]
-    w = csv.DictWriter(buf, fieldnames=rfields, extrasaction="ignore")
+    sessions = state.get("sessions", [])
+    cpus = {r["job"]: job_cpu(sessions, r) for r in results}
+    w = csv.DictWriter(buf, fieldnames=[*rfields, "cpu"], extrasaction="ignore")
     w.writeheader()
     for r in sorted(results, key=lambda r: r["job"]):
-        w.writerow(r)
+        w.writerow({**r, "cpu": cpus[r["job"]]})
     out["runs"] = paths.root / "runs.csv"
     atomic.atomic_write_text(out["runs"], buf.getvalue())
 
-    sessions = state.get("sessions", [])
     elapsed, side_by_side = wall_clock(sessions, results)
     job_s = sum(r.get("train_s_total", 0.0) + r.get("eval_s_total", 0.0) for r in results)
     hw = sessions[-1].get("hardware", hardware()) if sessions else hardware()
@@ -251,6 +281,7 @@ def write_tables(cfg: BenchConfig, paths: Paths, command: str) -> dict[str, Path
         f"cuda {hw.get('cuda', '?')}; {cfg.threads} thread(s) per job, "
         f"up to {side_by_side} jobs side by side; "
         f"load average at the last session start {hw.get('load_avg', '?')}",
+        *_hardware_lines(cpus),
         f"- wall clock: {elapsed / 3600:.2f} h from the first session's start to the last finish, over "
         f"{len(sessions)} session(s); {job_s / 3600:.2f} h of job time (train + eval, summed over jobs)",
         "",

@@ -57,7 +57,10 @@ def awr_weights(advantage: torch.Tensor, beta: float, max_weight: float = 100.0)
     return torch.exp(advantage.detach() * beta).clamp(max=max_weight)
 
 
-def unit(v: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
+UNIT_EPS = 1e-6  # below this norm a direction is not scaled up (a zero vector stays zero)
+
+
+def unit(v: torch.Tensor, eps: float = UNIT_EPS) -> torch.Tensor:
     """v / ‖v‖ along the last dimension (a zero vector stays zero)."""
     return v / torch.clamp(v.norm(dim=-1, keepdim=True), min=eps)
 

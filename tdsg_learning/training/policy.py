@@ -5,7 +5,9 @@ builds its `Policy` from the safetensors weights (no pickle anywhere).
 Every Policy takes one observation [obs_dim] or a batch [B, obs_dim] of
 numpy arrays and returns numpy float32 arrays of the matching shape.
 Agents subclass `BasePolicy` and implement the torch-level `_subgoal` and
-`_act` on [B, ·] float32 tensors (and optionally `_subgoal_observation`).
+`_act` on [B, ·] float32 tensors (and optionally `_subgoal_observation`); an agent
+may also answer single observations in numpy (`single_numpy`, `_subgoal_one`/`_act_one`),
+the per-step path of the deployed nodes.
 """
 
 from __future__ import annotations
@@ -35,6 +37,10 @@ class BasePolicy:
         self.observation_fields: list[str] = list(record["observation_fields"])
         self.cond_dim: int = self.obs_dim  # flat methods condition on the goal itself
         self.anchor_observations: np.ndarray | None = None
+        # True when the method answers single observations through numpy (`nn/inference.py`),
+        # as the deployed planner and controller call it: _subgoal_one/_act_one on [1, ·] rows.
+        # Batched calls keep the torch path.
+        self.single_numpy = False
 
     # -- numpy boundary ----------------------------------------------------------------------------------
     def _tensor(self, x: np.ndarray, dim: int, what: str) -> tuple[torch.Tensor, bool]:
@@ -46,6 +52,14 @@ class BasePolicy:
             raise ValueError(f"{what}: expected shape [{dim}] or [B, {dim}], got {list(np.shape(x))}")
         return torch.from_numpy(a).to(self.device), single
 
+    def _row(self, x: np.ndarray, what: str, dim: int | None = None) -> np.ndarray:
+        """One observation-like vector as a [1, dim] float32 row (the single_numpy path's input)."""
+        dim = self.obs_dim if dim is None else dim
+        a = np.asarray(x, dtype=np.float32)
+        if a.shape != (dim,):
+            raise ValueError(f"{what}: expected shape [{dim}] or [B, {dim}], got {list(np.shape(x))}")
+        return a.reshape(1, dim)
+
     @staticmethod
     def _numpy(t: torch.Tensor, single: bool) -> np.ndarray:
         a = t.detach().to("cpu", torch.float32).numpy()
@@ -53,6 +67,8 @@ class BasePolicy:
 
     def subgoal(self, obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
         """The low level's conditioning vector for (obs, goal): [cond_dim] or [B, cond_dim]."""
+        if self.single_numpy and np.ndim(obs) == 1 and np.ndim(goal) == 1:
+            return self._subgoal_one(self._row(obs, "obs"), self._row(goal, "goal"))[0]
         o, single = self._tensor(obs, self.obs_dim, "obs")
         g, single_g = self._tensor(goal, self.obs_dim, "goal")
         if g.shape[0] != o.shape[0]:
@@ -63,6 +79,8 @@ class BasePolicy:
 
     def act(self, obs: np.ndarray, cond: np.ndarray) -> np.ndarray:
         """Deterministic action in [-1, 1] for (obs, conditioning vector)."""
+        if self.single_numpy and np.ndim(obs) == 1 and np.ndim(cond) == 1:
+            return self._act_one(self._row(obs, "obs"), self._row(cond, "cond", self.cond_dim))[0]
         o, single = self._tensor(obs, self.obs_dim, "obs")
         c, _ = self._tensor(cond, self.cond_dim, "cond")
         if c.shape[0] != o.shape[0]:
@@ -70,6 +88,9 @@ class BasePolicy:
         return self._numpy(self._act(o, c), single)
 
     def __call__(self, obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        if self.single_numpy and np.ndim(obs) == 1 and np.ndim(goal) == 1:
+            o = self._row(obs, "obs")
+            return self._act_one(o, self._subgoal_one(o, self._row(goal, "goal")))[0]
         o, single = self._tensor(obs, self.obs_dim, "obs")
         g, _ = self._tensor(goal, self.obs_dim, "goal")
         if g.shape[0] != o.shape[0]:
@@ -95,6 +116,12 @@ class BasePolicy:
 
     def _subgoal_observation(self, obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor | None:
         return None
+
+    def _subgoal_one(self, obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    def _act_one(self, obs: np.ndarray, cond: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
 
 
 def load(run_dir: str | Path, device: str = "cpu") -> BasePolicy:

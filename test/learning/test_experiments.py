@@ -248,6 +248,23 @@ def test_wall_clock_spans_sessions_and_counts_overlapping_jobs():
     assert wall_clock([], []) == (0.0, 1)
 
 
+def test_jobs_are_attributed_to_the_cpu_of_their_session():
+    from tdsg_learning.experiments.tables import _hardware_lines, job_cpu
+
+    sessions = [
+        {"start": "2026-01-01T00:00:00Z", "hardware": {"cpu": "Intel Xeon"}},
+        {"start": "2026-01-02T00:00:00Z", "hardware": {"cpu": "AMD EPYC"}},
+    ]
+    t0 = 1767225600.0  # 2026-01-01T00:00:00Z
+    assert job_cpu(sessions, {"started_at": t0 + 10}) == "Intel Xeon"
+    assert job_cpu(sessions, {"started_at": t0 + 86400 + 10}) == "AMD EPYC"
+    assert job_cpu(sessions, {"suite": 1.0}) == "?"  # from before jobs were timestamped
+    assert _hardware_lines({"a": "Intel Xeon", "b": "Intel Xeon"}) == []
+    lines = _hardware_lines({"b": "AMD EPYC", "a": "Intel Xeon", "c": "AMD EPYC"})
+    assert "different CPUs" in lines[0]
+    assert lines[1:] == ["  - AMD EPYC: 2 job(s): `b`, `c`", "  - Intel Xeon: 1 job(s): `a`"]
+
+
 def _bfs_cells(free: np.ndarray, start: tuple[int, int], goal: tuple[int, int]) -> int:
     """Reference 4-neighbour BFS on the free-cell mask, independent of MazeGeometry."""
     from collections import deque

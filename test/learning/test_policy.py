@@ -113,20 +113,42 @@ def test_drives_the_real_env_in_a_batch(run):
 
 
 def test_repeated_input_reuses_the_forward_pass_and_new_input_does_not(run):
-    """The planner asks for subgoal() then subgoal_observation() on one input: one forward pass."""
+    """The planner's marker asks for subgoal_observation() twice on one input: one forward pass."""
     out, data = run
     p, fresh = policy.load(out), policy.load(out)
     calls = []
     original = p.psi.forward
     p.psi.forward = lambda x: calls.append(1) or original(x)
     o, g = data.observations[3], data.observations[-1]
-    first = p.subgoal(o, g)
     point = p.subgoal_observation(o, g)
-    assert len(calls) == 1
+    assert np.array_equal(p.subgoal_observation(o, g), point) and len(calls) == 1
     assert np.array_equal(point, fresh.subgoal_observation(o, g))
-    # A new observation (or goal) is computed, never served from the previous step.
+    # A new observation (or goal) is computed, never served from the previous call.
     o2 = data.observations[40]
-    assert np.array_equal(p.subgoal(o2, g), fresh.subgoal(o2, g)) and len(calls) == 2
-    assert not np.allclose(p.subgoal(o2, g), first)
-    assert np.array_equal(p.subgoal(o2, data.observations[-2]), fresh.subgoal(o2, data.observations[-2]))
+    assert np.array_equal(p.subgoal_observation(o2, g), fresh.subgoal_observation(o2, g)) and len(calls) == 2
+    g2 = data.observations[-60]
+    assert np.array_equal(p.subgoal_observation(o2, g2), fresh.subgoal_observation(o2, g2))
     assert len(calls) == 3
+
+
+def test_single_observations_take_the_numpy_path_and_match_torch(run):
+    """One observation per call (the nodes) runs in numpy, not torch; it equals the batched torch answer."""
+    out, data = run
+    p = policy.load(out)
+    assert p.single_numpy
+    calls = []
+    for net in (p.psi, p.high_actor.trunk, p.low_actor.trunk):
+        original = net.forward
+        net.forward = lambda x, original=original: calls.append(1) or original(x)
+    obs, goals = data.observations[:6], data.observations[[-1, -1, -90, -90, -1, -1]]
+    singles = [p.subgoal(o, g) for o, g in zip(obs, goals, strict=True)]
+    acts = [p.act(o, c) for o, c in zip(obs, singles, strict=True)]
+    assert calls == []  # no torch forward for single observations
+    batch = p.subgoal(obs, goals)  # torch
+    np.testing.assert_allclose(np.stack(singles), batch, atol=1e-5)
+    np.testing.assert_allclose(np.stack(acts), p.act(obs, batch), atol=1e-5)
+    # The goal cache follows the goal: alternating goals give each goal's own answer.
+    fresh = policy.load(out)
+    for k in (0, 2, 4):
+        np.testing.assert_array_equal(singles[k], fresh.subgoal(obs[k], goals[k]))
+    assert singles[0].dtype == np.float32 and acts[0].dtype == np.float32
