@@ -172,11 +172,15 @@ class Timer:
         self._stats.add(time.perf_counter() - self._t0, time.thread_time() - self._c0)
 
 
-EXECUTORS = ("single", "events")
+EXECUTORS = ("hot", "single", "events")
 
 
-def make_executor(kind: str = "single"):
-    """The executor a node spins in: `single` (SingleThreadedExecutor, the default) or `events`.
+def make_executor(kind: str = "hot"):
+    """The executor a node spins in: `hot` (the default), `single` or `events`.
+
+    `hot` is a SingleThreadedExecutor whose node's subscriptions are dispatched by `hot_spin`'s
+    lean loop (~3x less CPU per message; the executor still serves services, timers and events).
+    `single` is the plain SingleThreadedExecutor.
 
     `events` (rclpy.experimental.EventsExecutor) dispatches from a C++ event queue instead of
     rebuilding a wait set of every entity in Python per message: in benchmarks/ros_loop.py it
@@ -191,16 +195,20 @@ def make_executor(kind: str = "single"):
         from rclpy.experimental import EventsExecutor
 
         return EventsExecutor()
-    if kind != "single":
+    if kind not in EXECUTORS:
         raise ValueError(f"executor must be one of {EXECUTORS}, got {kind!r}")
     from rclpy.executors import SingleThreadedExecutor
 
     return SingleThreadedExecutor()
 
 
-def spin(executor, kind: str) -> None:
+def spin(executor, kind: str, node: Node | None = None) -> None:
     """Spin until the context shuts down (SIGINT/SIGTERM raise or end it)."""
-    if kind == "events":
+    if kind == "hot" and node is not None:
+        from tdsg_ros.nodes.hot_spin import HotSpinner
+
+        HotSpinner(executor, node).spin()
+    elif kind == "events":
         while rclpy.ok():
             executor.spin_once(timeout_sec=0.1)
     else:
@@ -220,12 +228,13 @@ def freeze_startup_objects() -> None:
 
 
 def run_node(
-    factory: Callable[[], Node], name: str, args: list[str] | None = None, executor: str = "single"
+    factory: Callable[[], Node], name: str, args: list[str] | None = None, executor: str = "hot"
 ) -> int:
     """Init rclpy, build the node, spin until SIGINT/SIGTERM, shut down; 0 on a clean stop.
 
     `executor`: the node's default (`make_executor`); the environment variable TDSG_EXECUTOR
-    (single|events) overrides it for every node, e.g. to rule the EventsExecutor out."""
+    (hot|single|events) overrides it for every node, e.g. TDSG_EXECUTOR=single to rule the lean
+    dispatch loop out."""
     import os
 
     executor_kind = os.environ.get("TDSG_EXECUTOR", executor)
@@ -247,18 +256,21 @@ def run_node(
     except (KeyboardInterrupt, ExternalShutdownException):
         rclpy.try_shutdown()
         return 0
-    freeze_startup_objects()
-    executor = make_executor(executor_kind)
-    executor.add_node(node)
+    executor = None
     try:
-        spin(executor, executor_kind)
+        # Inside the try: the node is on the graph already, so a SIGINT may come at any point now.
+        freeze_startup_objects()
+        executor = make_executor(executor_kind)
+        executor.add_node(node)
+        spin(executor, executor_kind, node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
         finish = getattr(node, "on_shutdown", None)
         if finish is not None:
             finish()
-        executor.shutdown()
+        if executor is not None:
+            executor.shutdown()
         node.destroy_node()
         rclpy.try_shutdown()
     return 0

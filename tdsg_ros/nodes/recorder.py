@@ -417,7 +417,8 @@ class Recorder(Node):
 
 
 def main(args: list[str] | None = None) -> int:
-    return run_node(Recorder, "recorder", args)
+    # The plain executor: the recorder subscribes as topics appear and must never fall behind.
+    return run_node(Recorder, "recorder", args, executor="single")
 
 
 if __name__ == "__main__":

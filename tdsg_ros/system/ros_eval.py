@@ -57,6 +57,7 @@ def evaluate(cfg: RosEvalConfig) -> dict[str, Any]:
     from tdsg_learning.evaluation import rollouts, stats
     from tdsg_ros import topics as T
     from tdsg_ros.nodes import qos
+    from tdsg_ros.nodes.hot_spin import HotSpinner
     from tdsg_ros.system import bringup, graph
 
     run = Path(cfg.run)
@@ -94,6 +95,7 @@ def evaluate(cfg: RosEvalConfig) -> dict[str, Any]:
     driver = rclpy.create_node("tdsg_ros_eval", namespace=bcfg.namespace)
     executor = SingleThreadedExecutor()
     executor.add_node(driver)
+    spinner = HotSpinner(executor, driver)  # the per-step success/command messages
     flags: list[bool] = []
     commands = [0]
     driver.create_subscription(Bool, T.SUCCESS.node_name, lambda m: flags.append(bool(m.data)), qos.SUCCESS)
@@ -128,7 +130,7 @@ def evaluate(cfg: RosEvalConfig) -> dict[str, Any]:
             graph.call_reset(driver, executor)
             last_n, last_t = 0, time.monotonic()
             while not (flags and flags[-1]) and len(flags) < limit:
-                executor.spin_once(timeout_sec=0.1)
+                spinner.spin_once(0.1)
                 if len(flags) != last_n:
                     last_n, last_t = len(flags), time.monotonic()
                 elif time.monotonic() - last_t > cfg.stall_timeout:
@@ -142,7 +144,7 @@ def evaluate(cfg: RosEvalConfig) -> dict[str, Any]:
             # (and the recorder would file it under the next episode).
             end = time.monotonic() + cfg.stall_timeout
             while commands[0] < len(flags) + 1 and time.monotonic() < end:
-                executor.spin_once(timeout_sec=0.05)
+                spinner.spin_once(0.05)
             if commands[0] < len(flags) + 1:
                 raise TimeoutError(
                     f"episode {spec.index}: the controller did not answer the final "
