@@ -2,12 +2,14 @@
 
     .venv/bin/python benchmarks/data.py                  # the navigate recipe: 1000 x 1001 steps
     .venv/bin/python benchmarks/data.py --steps 100000   # quicker
+    .venv/bin/python benchmarks/data.py --env antmaze-medium --steps 20000 [--expert experts/ant]
     .venv/bin/python benchmarks/data.py --steps 200000 --crc-compare 3
         # chunk CRCs off/on, alternating in one run: collection steps/s and conversion msg/s of each
 
 Each phase runs in its own process (`tdsg collect`, then `tdsg bag convert`)
 so its peak RSS is its own. Targets (issue 3): >= 4,000 steps/s, >= 150,000
-msg/s, <= 1 GiB peak for a 1M-step bag. Figures on a shared machine are noisy:
+msg/s, <= 1 GiB peak for a 1M-step bag; the ant (issue 15, expert + bag writing on one
+core): >= 500 steps/s. Figures on a shared machine are noisy:
 the load average is printed next to them.
 """
 
@@ -32,8 +34,8 @@ if args.get("no_crc"):  # the writer as before issue 13: rosbags' chunks with CR
 t0, c0 = time.perf_counter(), time.process_time()
 if phase == "collect":
     from tdsg_ros.bag.collect import CollectConfig, collect
-    res = collect(CollectConfig(env=args["env"], kind=args["kind"], steps=args["steps"], seed=0),
-                  args["bag"], progress=True)
+    res = collect(CollectConfig(env=args["env"], kind=args["kind"], steps=args["steps"], seed=0,
+                                expert=args.get("expert")), args["bag"], progress=True)
     out = {"steps": res.steps, "messages": res.messages, "seconds": res.seconds}
 else:
     from tdsg_ros.bag.convert import convert
@@ -62,12 +64,25 @@ def _load() -> str:
     return f"load {one:.2f}/{five:.2f} (1/5 min) on {os.cpu_count()} cores"
 
 
+def _stand_in_expert(out: Path, env: str) -> str:
+    """An expert of the default network size after 10 random steps (no updates): as fast as a trained one."""
+    from tdsg_learning.expert.sac import SACConfig
+    from tdsg_learning.expert.train import TrainConfig, train
+
+    tc = TrainConfig(steps=10, start_steps=10, update_after=10**9, log_every=10, checkpoint_every=10)
+    train(out, env, tc, SACConfig(), progress=False, tensorboard=False)
+    return str(out)
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--steps", type=int, default=None, help="steps to collect (default: the recipe's, ~1M)")
     p.add_argument("--env", default="pointmaze-medium")
     p.add_argument("--kind", default="navigate", choices=["navigate", "stitch"])
     p.add_argument("--keep", default=None, help="keep the bag and dataset in this directory")
+    p.add_argument("--expert", default=None,
+                   help="antmaze: the expert that walks the ant (default: an untrained stand-in of the "
+                   "default size; the rate does not depend on how well it walks)")  # fmt: skip
     p.add_argument(
         "--crc-compare", type=int, default=0, metavar="N",
         help="N rounds of collect + convert without and with chunk CRCs, alternating (issue 13)",
@@ -84,7 +99,10 @@ def main() -> int:
     try:
         load_before = _load()
         t = time.time()
-        col = _phase("collect", {"env": a.env, "kind": a.kind, "steps": a.steps, "bag": str(bag)})
+        legged = a.env.startswith("antmaze")
+        expert = a.expert or (_stand_in_expert(work / "expert", a.env) if legged else None)
+        col = _phase("collect", {"env": a.env, "kind": a.kind, "steps": a.steps, "bag": str(bag),
+                                 "expert": expert})  # fmt: skip
         load_collect = _load()
         size = sum(f.stat().st_size for f in bag.iterdir())
         conv = _phase("convert", {"bag": str(bag), "out": str(out)})
@@ -101,7 +119,8 @@ def main() -> int:
             f"{conv['rows']} rows, {conv['seconds']:.1f} s), peak RSS {conv['peak_rss_mib']:.0f} MiB  "
             f"[{load_convert}]"
         )
-        print("targets: >= 4,000 steps/s, >= 150,000 msg/s, <= 1024 MiB peak")
+        rate = ">= 500 steps/s (ant)" if expert else ">= 4,000 steps/s"
+        print(f"targets: {rate}, >= 150,000 msg/s, <= 1024 MiB peak")
     finally:
         if not a.keep:
             shutil.rmtree(work, ignore_errors=True)

@@ -15,6 +15,7 @@ import torch
 from tdsg_learning.envs.registry import parse_name
 from tdsg_learning.expert.features import FEATURE_DIM, FEATURES_VERSION, OBS_DIM, features, unit
 from tdsg_learning.expert.sac import Actor, SACConfig
+from tdsg_learning.nn.inference import NumpyMLP
 from tdsg_learning.training import rundir
 
 KIND = "tdsg-expert"
@@ -44,6 +45,15 @@ class Expert:
         self.actor = Actor(FEATURE_DIM, int(record["act_dim"]), SACConfig(**record["sac"])).to(self.device)
         rundir.load_weights(self.path / rundir.WEIGHTS, {"actor": self.actor})
         self.actor.eval()
+        self.act_dim = self.actor.act_dim
+        # One observation per call (collection, evaluation) runs in numpy: ~5x less per step.
+        self._np_trunk = NumpyMLP(self.actor.trunk) if self.device.type == "cpu" else None
+
+    def weights_sha256(self) -> str:
+        """The hash of weights.safetensors (what a bag records as the expert that walked)."""
+        import hashlib
+
+        return hashlib.sha256((self.path / rundir.WEIGHTS).read_bytes()).hexdigest()
 
     def check_body(self, env_name: str) -> None:
         """ValueError unless `env_name` simulates the body this expert was trained for."""
@@ -59,8 +69,11 @@ class Expert:
         obs = np.asarray(obs, dtype=np.float64)
         if obs.shape[-1] != OBS_DIM:
             raise ValueError(f"expert observation has {obs.shape[-1]} numbers, expected {OBS_DIM}")
-        x = torch.as_tensor(features(obs, unit(direction)), device=self.device)
-        mean, _ = self.actor(x)
+        x = features(obs, unit(direction))
+        if self._np_trunk is not None and obs.ndim == 1:
+            y = self._np_trunk(np.asarray(x, dtype=np.float32)[None])[0, : self.act_dim]
+            return np.tanh(y.astype(np.float64))
+        mean, _ = self.actor(torch.as_tensor(x, device=self.device))
         return torch.tanh(mean).cpu().numpy().astype(np.float64)
 
     def act_toward(self, obs: np.ndarray, target_xy: np.ndarray) -> np.ndarray:

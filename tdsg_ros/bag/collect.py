@@ -7,6 +7,10 @@ stamp = step index × dt):
   at each reset:  /tdsg/episode (index), /goal_pose
   at each step:   /clock, /tdsg/observation, /odom (+ /joint_states for legged
                   bodies), then /tdsg/command (the action applied next)
+
+The point mass is driven by the noisy BFS + PD oracle (`envs.oracle`); a legged body (the
+AntMaze ant) by BFS waypoints and the trained locomotion expert with torque noise
+(`expert.oracle`, `expert=` the expert's directory).
   on arrival:     /goal_pose (the new goal), before the next step's messages
 
 With `command="twist"` the command is a velocity, as a wheeled robot's log has it: /cmd_vel
@@ -39,6 +43,7 @@ from tdsg_ros.bag import messages as M
 from tdsg_ros.bag.write import BagWriter
 
 SHAPES = {"navigate": (1000, 1001), "stitch": (5000, 201)}  # trajectories x steps (OGBench)
+POINT_NOISE = 0.5  # std of the PD oracle's force noise (OGBench's PointMaze datasets)
 COMMANDS = ("array", "twist")
 
 
@@ -50,12 +55,25 @@ class CollectConfig:
     kind: str = "navigate"  # "navigate" or "stitch" (OGBench dataset types)
     steps: int | None = None  # total steps; default trajectories x episode_steps of the kind
     episode_steps: int | None = None  # steps per trajectory; default 1001 navigate, 201 stitch
-    noise: float = 0.5  # std of the Gaussian action noise
+    noise: float | None = None  # std of the Gaussian action noise; default 0.5 point, 0.2 legged
     seed: int = 0  # seeds the env, the start/goal choice and the noise
     stitch_distance: int = 4  # BFS cell steps from a stitch goal's start to the goal
     command: str = "array"  # "array": /tdsg/command (force); "twist": /cmd_vel (desired velocity)
+    expert: str | None = None  # legged bodies: the locomotion expert's directory (tdsg expert train)
 
     def resolved(self) -> CollectConfig:
+        from tdsg_learning.envs.registry import parse_name
+        from tdsg_learning.expert.oracle import DEFAULT_NOISE
+
+        legged = parse_name(self.env)[0] != "point"
+        if legged and not self.expert:
+            raise ValueError(
+                f"collecting {self.env} needs --expert DIR: the ant walks with a trained locomotion "
+                "expert (tdsg expert train --env antmaze-medium --out experts/ant)"
+            )
+        if not legged and self.expert:
+            raise ValueError(f"--expert drives legged bodies; {self.env} is the point mass (PD oracle)")
+        noise = self.noise if self.noise is not None else (DEFAULT_NOISE if legged else POINT_NOISE)
         if self.kind not in SHAPES:
             raise ValueError(f"--kind must be one of {sorted(SHAPES)}, got {self.kind!r}")
         n_traj, ep = SHAPES[self.kind]
@@ -65,14 +83,14 @@ class CollectConfig:
             raise ValueError(f"--episode-steps must be >= 2, got {ep}")
         if steps < 1:
             raise ValueError(f"--steps must be >= 1, got {steps}")
-        if not (np.isfinite(self.noise) and self.noise >= 0):
-            raise ValueError(f"--noise must be a finite value >= 0, got {self.noise}")
+        if not (np.isfinite(noise) and noise >= 0):
+            raise ValueError(f"--noise must be a finite value >= 0, got {noise}")
         if self.stitch_distance < 1:
             raise ValueError(f"stitch_distance must be >= 1, got {self.stitch_distance}")
         if self.command not in COMMANDS:
             raise ValueError(f"--command must be one of {COMMANDS}, got {self.command!r}")
         return CollectConfig(
-            self.env, self.kind, steps, ep, self.noise, self.seed, self.stitch_distance, self.command
+            self.env, self.kind, steps, ep, noise, self.seed, self.stitch_distance, self.command, self.expert
         )
 
 
@@ -148,14 +166,26 @@ def collect(
     from tdsg_learning.envs.velocity import VelocityLoop, oracle_velocity
 
     cfg.env = registry.canonical(cfg.env)  # a map's path absolute, as datasets and runs record it
+    twist = cfg.command == "twist"
+    if twist and cfg.expert:
+        raise ValueError(f"--command twist drives the point mass only; {cfg.env} has a legged body")
+    expert = None
+    if cfg.expert:
+        from tdsg_learning.expert.model import Expert
+
+        expert = Expert(cfg.expert)  # errors name the directory
+        expert.check_body(cfg.env)
     env = envs.make(cfg.env, seed=cfg.seed)
     cell_seq, noise_seq = np.random.SeedSequence(cfg.seed).spawn(2)
     cell_rng = np.random.default_rng(cell_seq)
-    oracle = WaypointOracle(env, noise=cfg.noise, rng=np.random.default_rng(noise_seq))
+    assert cfg.noise is not None
+    if expert is not None:
+        from tdsg_learning.expert.oracle import ExpertOracle
+
+        oracle = ExpertOracle(env, expert, noise=cfg.noise, rng=np.random.default_rng(noise_seq))
+    else:
+        oracle = WaypointOracle(env, noise=cfg.noise, rng=np.random.default_rng(noise_seq))
     maze = env.maze
-    twist = cfg.command == "twist"
-    if twist and env.body != "point":
-        raise ValueError(f"--command twist drives the point mass only; {cfg.env} has a legged body")
     loop = VelocityLoop()  # the sim bridge's /cmd_vel law (defaults of its max_speed, velocity_gain)
     noise_rng = oracle.rng
     topics = [t.spec for t in T.collected(legged=env.body != "point", twist=twist)]
@@ -171,6 +201,8 @@ def collect(
         "dt": env.dt,
         "collector": asdict(cfg),
     }
+    if expert is not None:  # which expert walked: its directory and the hash of its weights
+        sidecar["expert"] = {"path": str(expert.path), "weights_sha256": expert.weights_sha256()}
     if registry.is_map_env(cfg.env):  # which map file (and layout) the bag was recorded in
         sidecar["map"] = map_runs.describe(cfg.env)
         custom["tdsg.map_layout_sha256"] = sidecar["map"]["layout_sha256"]

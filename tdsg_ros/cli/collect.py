@@ -13,8 +13,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "collect",
         help="record BFS+PD oracle rollouts as a rosbag2 bag (OGBench navigate/stitch recipe)",
         description=(
-            "Drive the noisy BFS+PD waypoint oracle through a PointMaze and record the sim bridge's "
-            "topics (/clock, /tdsg/observation, /odom, /tdsg/command, /goal_pose, /tdsg/episode) "
+            "Drive the noisy BFS+PD waypoint oracle through a PointMaze (or, with --expert, the ant's "
+            "locomotion expert to BFS waypoints through an AntMaze) and record the sim bridge's "
+            "topics (/clock, /tdsg/observation, /odom, /tdsg/command, /goal_pose, /tdsg/episode, and "
+            "/joint_states for the ant) "
             "in sim time into a rosbag2 directory (metadata.yaml + zstd MCAP). Defaults follow "
             "OGBench: navigate = 1000 x 1001 steps, stitch = 5000 x 201 steps."
         ),
@@ -30,7 +32,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--steps", type=int, default=None, help="total steps (default: the recipe's full size)")
     p.add_argument("--episode-steps", type=int, default=None, help="steps per trajectory (1001 / 201)")
-    p.add_argument("--noise", type=float, default=0.5, help="std of the Gaussian action noise (default 0.5)")
+    p.add_argument("--noise", type=float, default=None,
+                   help="std of the Gaussian action noise (default 0.5 point, 0.2 ant torques)")  # fmt: skip
+    p.add_argument("--expert", default=None,
+                   help="antmaze: the locomotion expert's directory (tdsg expert train), which walks "
+                   "the ant to BFS waypoints")  # fmt: skip
     p.add_argument("--seed", type=int, default=0, help="seed of the env, start/goal cells and noise")
     p.add_argument("--out", required=True, help="bag directory to create (must not exist)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -53,6 +59,7 @@ def run(args: argparse.Namespace) -> int:
         noise=args.noise,
         seed=args.seed,
         command=args.command,
+        expert=args.expert,
     )
     try:
         errors.check_min(("--seed", args.seed, 0))

@@ -193,6 +193,8 @@ def test_sigterm_finalizes_the_bag(tmp_path: Path) -> None:
     assert not report.truncated and report.rows > 0
 
 
-def test_antmaze_has_no_oracle(tmp_path: Path) -> None:
-    with pytest.raises(ValueError, match="point mass"):
+def test_antmaze_needs_an_expert(tmp_path: Path) -> None:
+    """The PD oracle drives only the point mass: the ant needs a walking expert (test_collect_ant.py)."""
+    with pytest.raises(ValueError, match="needs --expert"):
         collect(CollectConfig(env="antmaze-medium", steps=10), tmp_path / "ant")
+    assert not (tmp_path / "ant").exists()

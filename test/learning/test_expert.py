@@ -237,7 +237,8 @@ def test_killed_and_budget_stopped_runs_resume_to_the_uninterrupted_weights(tmp_
     obs[:, 2], obs[:, 3] = 0.75, 1.0
     a = ex.act(obs, d)
     assert a.shape == (2, 8) and np.all(np.abs(a) <= 1)
-    np.testing.assert_allclose(ex.act(obs[0], d[0]), a[0], rtol=1e-6)
+    # One observation goes through the numpy copy of the actor (nn/inference): same up to rounding.
+    np.testing.assert_allclose(ex.act(obs[0], d[0]), a[0], rtol=1e-5, atol=1e-6)
     with pytest.raises(ValueError, match="ant"):
         ex.check_body("pointmaze-medium")
 

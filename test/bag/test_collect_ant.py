@@ -1,0 +1,81 @@
+"""`tdsg collect` on the ant: BFS waypoints + the locomotion expert + torque noise, recorded as a bag."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from cli_harness import error_line, run_cli
+
+from tdsg_learning.data import dataset as ds
+from tdsg_learning.envs import registry
+from tdsg_learning.expert import sac as S
+from tdsg_learning.expert.arena import ArenaConfig
+from tdsg_learning.expert.model import Expert
+from tdsg_learning.expert.train import TrainConfig, train
+from tdsg_ros.bag.collect import CollectConfig, collect
+from tdsg_ros.bag.convert import convert
+
+ENV = "antmaze-medium"
+
+
+@pytest.fixture(scope="module")
+def expert_dir(tmp_path_factory) -> Path:
+    """A briefly trained expert: walking quality does not matter here, only the data path."""
+    torch.set_num_threads(1)
+    tc = TrainConfig(steps=150, start_steps=100, update_after=100, log_every=50, checkpoint_every=100,
+                     seed=3, arena=ArenaConfig(episode_steps=150, direction_every=50))  # fmt: skip
+    sac = S.SACConfig(hidden=(32, 32), batch_size=32, replay_capacity=300, fast=False)
+    out = tmp_path_factory.mktemp("expert") / "ant"
+    train(out, ENV, tc, sac, progress=False, tensorboard=False)
+    return out
+
+
+def test_ant_bag_round_trips_into_a_dataset(expert_dir: Path, tmp_path: Path) -> None:
+    rows: list[tuple[int, np.ndarray, np.ndarray]] = []
+    # noise=None: the default, the ant's torque noise.
+    cfg = CollectConfig(env=ENV, kind="navigate", steps=300, episode_steps=150, seed=2, noise=None,
+                        expert=str(expert_dir))  # fmt: skip
+    res = collect(cfg, tmp_path / "bag", on_step=lambda e, o, a: rows.append((e, o.copy(), a.copy())))
+    assert res.steps == 300 and res.trajectories == 2 and not res.interrupted
+    obs = np.array([o for _, o, _ in rows])
+    act = np.array([a for _, _, a in rows])
+    assert obs.shape == (300, 29) and act.shape == (300, 8)
+    assert np.all(np.abs(act) <= 1.0)
+    sidecar = json.loads((tmp_path / "bag" / "tdsg.json").read_text())
+    assert sidecar["collector"]["noise"] == 0.2  # the ant's default torque noise
+    assert sidecar["expert"]["weights_sha256"] == Expert(expert_dir).weights_sha256()
+
+    report = convert(tmp_path / "bag", tmp_path / "ant.npz")
+    assert report.rows == 300 and report.trajectories == 2 and not report.dropped
+    counts = report.topic_counts
+    assert counts["/joint_states"] == counts["/tdsg/observation"] == counts["/tdsg/command"] == 300
+    d = ds.load(tmp_path / "ant.npz")
+    np.testing.assert_array_equal(d.observations, obs.astype(np.float32))
+    np.testing.assert_array_equal(d.actions, act.astype(np.float32))
+    assert d.metadata["env"] == registry.canonical(ENV)
+
+    # The same collection without noise starts in the same state with the expert's clean torques;
+    # the noisy one's first action differs from them by one N(0, 0.2²) draw per joint.
+    clean_rows: list[np.ndarray] = []
+    quiet = CollectConfig(env=ENV, kind="navigate", steps=5, episode_steps=5, seed=2, noise=0.0,
+                          expert=str(expert_dir))  # fmt: skip
+    collect(quiet, tmp_path / "quiet", on_step=lambda e, o, a: clean_rows.append(np.r_[o, a]))
+    np.testing.assert_array_equal(clean_rows[0][:29], obs[0])
+    diff = act[0] - clean_rows[0][29:]
+    assert 0 < np.abs(diff).max() < 5 * 0.2
+
+
+def test_ant_collection_errors_are_one_line(expert_dir: Path, tmp_path: Path) -> None:
+    p = run_cli("collect", "--env", ENV, "--steps", "10", "--out", str(tmp_path / "a"))
+    error_line(p, 2, r"antmaze-medium needs --expert DIR")
+    p = run_cli("collect", "--env", ENV, "--steps", "10", "--expert", str(tmp_path / "nope"), "--out",
+                str(tmp_path / "b"))  # fmt: skip
+    error_line(p, 2, r"nope.*not an expert directory")
+    p = run_cli("collect", "--env", "pointmaze-medium", "--steps", "10", "--expert", str(expert_dir),
+                "--out", str(tmp_path / "c"))  # fmt: skip
+    error_line(p, 2, r"--expert drives legged bodies; pointmaze-medium")
+    assert not any((tmp_path / x).exists() for x in "abc")
