@@ -28,6 +28,13 @@ def _mean_std(xs: list[float]) -> tuple[float, float]:
     return float(a.mean()), float(a.std(ddof=1)) if len(a) > 1 else 0.0
 
 
+def suite_swing(result: dict[str, Any], last: int) -> float:
+    """How far a run's suite success moves between its last `last` snapshot evaluations (max − min,
+    0-1); nan without them. Issue 12's stability target reads this on the medium maze."""
+    evals = [e["success"] for e in result.get("evaluations", {}).get("suite", []) if "success" in e][-last:]
+    return float(max(evals) - min(evals)) if len(evals) >= 2 else math.nan
+
+
 def aggregate(cfg: BenchConfig, results: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """One row per (dataset, method label): mean ± std over seeds of each seed's last-K mean."""
     rows = []
@@ -60,6 +67,8 @@ def aggregate(cfg: BenchConfig, results: list[dict[str, Any]]) -> list[dict[str,
                     "suite_per_seed": " ".join(f"{100 * r['suite']:.0f}" for r in rs),
                     "random_per_seed": " ".join(f"{100 * r['random']:.0f}" for r in rs),
                     "far_per_seed": " ".join(f"{100 * r['far']:.0f}" for r in rs if "far" in r),
+                    # The largest over seeds: the target is on every run, not on the average run.
+                    "suite_swing": max((suite_swing(r, cfg.eval.table_last) for r in rs), default=math.nan),
                 }
             )
     return rows
@@ -207,6 +216,10 @@ def _wilson(lo: float, hi: float) -> str:
     return "" if math.isnan(lo) else f" [{100 * lo:.0f}–{100 * hi:.0f}]"
 
 
+def _points(x: float) -> str:
+    return "—" if math.isnan(x) else f"{100 * x:.0f}"
+
+
 def _pct(mean: float, std: float) -> str:
     if math.isnan(mean):
         return "—"
@@ -276,7 +289,8 @@ def write_tables(cfg: BenchConfig, paths: Paths, command: str) -> dict[str, Path
             else ""
         )
         + "table = mean ± std over seeds (%) [Wilson 95% interval of the episodes pooled over seeds "
-        "and those evaluations]",
+        "and those evaluations]; suite swing = the largest, over seeds, of max − min of a run's "
+        "suite success over those evaluations",
         f"- hardware: {hw.get('cpu', '?')}, {hw.get('cores', '?')} cores, torch {hw.get('torch', '?')}, "
         f"cuda {hw.get('cuda', '?')}; {cfg.threads} thread(s) per job, "
         f"up to {side_by_side} jobs side by side; "
@@ -289,8 +303,8 @@ def write_tables(cfg: BenchConfig, paths: Paths, command: str) -> dict[str, Path
         + " | ".join(f"{ts} success (%)" for ts in sets)
         + " | "
         + " | ".join(f"{ts} per seed" for ts in sets)
-        + " |",
-        "|---|---|---|" + "---|" * (2 * len(sets)),
+        + " | suite swing (pts) |",
+        "|---|---|---|" + "---|" * (2 * len(sets) + 1),
     ]
     for r in rows:
         cells = [
@@ -302,7 +316,7 @@ def write_tables(cfg: BenchConfig, paths: Paths, command: str) -> dict[str, Path
             + " | ".join(cells)
             + " | "
             + " | ".join(r[f"{ts}_per_seed"] or "—" for ts in sets)
-            + " |"
+            + f" | {_points(r['suite_swing'])} |"
         )
     by_dist = success_by_distance(cfg, paths, results)
     if by_dist:

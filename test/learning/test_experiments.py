@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import subprocess
 import sys
 from pathlib import Path
@@ -246,6 +247,15 @@ def test_wall_clock_spans_sessions_and_counts_overlapping_jobs():
     assert elapsed == 5400.0
     assert most == 2
     assert wall_clock([], []) == (0.0, 1)
+
+
+def test_suite_swing_is_the_spread_of_the_last_evaluations():
+    from tdsg_learning.experiments.tables import suite_swing
+
+    r = {"evaluations": {"suite": [{"success": x} for x in (0.2, 0.9, 0.7, 0.8)]}}
+    assert suite_swing(r, 3) == pytest.approx(0.2)  # 0.9, 0.7, 0.8: the first one is not among them
+    assert suite_swing(r, 4) == pytest.approx(0.7)
+    assert math.isnan(suite_swing({"evaluations": {"suite": [{"success": 1.0}]}}, 3))
 
 
 def test_jobs_are_attributed_to_the_cpu_of_their_session():
