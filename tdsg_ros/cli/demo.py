@@ -28,6 +28,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of collection, training and evaluation (0)")
     p.add_argument("--env", default="pointmaze-medium", help="maze env (default); with --map: the family")
     p.add_argument("--map", default=None, help=MAP_HELP)
+    p.add_argument("--expert", default=None,
+                   help="antmaze: the locomotion expert that walks the ant while collecting "
+                   "(tdsg expert train --env antmaze-medium --out experts/ant)")  # fmt: skip
     p.set_defaults(func=_main)
 
 
@@ -43,16 +46,16 @@ def _main(args: argparse.Namespace) -> int:
 
     size_name = "fast" if args.fast else "default"
     out = Path(args.out or ("runs/demo-fast" if args.fast else "runs/demo"))
-    out.mkdir(parents=True, exist_ok=True)
     start = time.monotonic()
     from tdsg_learning.envs import registry
 
     try:
         env = registry.with_map(args.env, args.map)
-        plan = demo.pipeline(out, demo.SIZES[size_name], args.seed, env)
+        plan = demo.pipeline(out, demo.SIZES[size_name], args.seed, env, args.expert)
     except ValueError as exc:
         print(f"tdsg demo: error: {exc}", file=sys.stderr)
         return 2
+    out.mkdir(parents=True, exist_ok=True)
     try:
         stages = demo.run_stages(plan, out)
     except demo.StageError as exc:

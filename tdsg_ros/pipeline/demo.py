@@ -146,14 +146,28 @@ def run_stages(stages: Iterable[Stage], out: Path, log: Callable[[str], None] = 
     return records
 
 
-def pipeline(out: Path, size: DemoSize, seed: int = 0, env: str = ENV) -> list[Stage]:
+def pipeline(
+    out: Path, size: DemoSize, seed: int = 0, env: str = ENV, expert: str | Path | None = None
+) -> list[Stage]:
     """The demo's stages: collect → bag info → convert → train → eval → closed loop over DDS → convert.
 
-    `env` may be a map env (`pointmaze@maps/office.yaml`): its files are inputs of the collect stage."""
+    `env` may be a map env (`pointmaze@maps/office.yaml`): its files are inputs of the collect stage.
+    A legged env (antmaze-*) needs `expert`, the locomotion expert that walks the ant during
+    collection (`tdsg expert train`); its weights are an input of the collect stage."""
     from tdsg_learning.envs import maps, registry
 
     env = registry.canonical(env)
     map_files = list(maps.load(registry.parse_name(env)[1]).files) if registry.is_map_env(env) else []
+    legged = registry.parse_name(env)[0] != "point"
+    if legged and not expert:
+        raise ValueError(f"the {env} demo needs --expert DIR (a locomotion expert: tdsg expert train)")
+    if expert and not legged:
+        raise ValueError(f"--expert drives legged bodies; {env} is the point mass")
+    expert_files = [Path(expert) / "config.json", Path(expert) / "weights.safetensors"] if expert else []
+    for f in expert_files:
+        if not f.is_file():
+            raise ValueError(f"--expert {expert}: not an expert directory ({f.name} missing)")
+    expert_args = ["--expert", str(expert)] if expert else []
     bag, dataset, run = out / "bag", out / "dataset.npz", out / "run"
     closed_json, closed_bag = out / "closed_loop.json", out / "closed_loop_bag"
     closed_npz = out / "closed_loop.npz"
@@ -164,8 +178,8 @@ def pipeline(out: Path, size: DemoSize, seed: int = 0, env: str = ENV) -> list[S
     return [
         Stage("collect",
               ["collect", "--env", env, "--kind", "navigate", "--steps", str(steps),
-               "--episode-steps", str(size.episode_steps), *seed_arg, "--out", str(bag)],
-              inputs=map_files, outputs=[bag / "metadata.yaml"], clean=[bag]),
+               "--episode-steps", str(size.episode_steps), *seed_arg, *expert_args, "--out", str(bag)],
+              inputs=map_files + expert_files, outputs=[bag / "metadata.yaml"], clean=[bag]),
         Stage("bag_info", ["bag", "info", str(bag)], inputs=[bag], outputs=[out / "bag_info.txt"],
               stdout_to=out / "bag_info.txt"),
         Stage("convert", ["bag", "convert", str(bag), "--env", env, "--out", str(dataset)],

@@ -86,3 +86,23 @@ def test_demo_on_a_map_passes_the_map_env_to_every_stage_and_keys_collect_on_the
     before = demo.stage_key(moved["collect"])
     (copy / "office.pgm").write_bytes((copy / "office.pgm").read_bytes()[:-1] + b"\x07")
     assert demo.stage_key(moved["collect"]) != before
+
+
+def test_ant_demo_collects_with_the_expert_and_keys_collect_on_its_weights(tmp_path: Path):
+    expert = tmp_path / "ant"
+    expert.mkdir()
+    (expert / "config.json").write_text("{}")
+    (expert / "weights.safetensors").write_bytes(b"w1")
+    plan = demo.pipeline(tmp_path / "o", demo.SIZES["fast"], 0, "antmaze-medium", expert)
+    stages = {s.name: s for s in plan}
+    argv = stages["collect"].argv
+    assert argv[argv.index("--expert") + 1] == str(expert)
+    before = demo.stage_key(stages["collect"])
+    (expert / "weights.safetensors").write_bytes(b"w2")  # a retrained expert: collect again
+    assert demo.stage_key(stages["collect"]) != before
+    with pytest.raises(ValueError, match="antmaze-medium demo needs --expert"):
+        demo.pipeline(tmp_path / "o", demo.SIZES["fast"], 0, "antmaze-medium")
+    with pytest.raises(ValueError, match="--expert drives legged bodies"):
+        demo.pipeline(tmp_path / "o", demo.SIZES["fast"], 0, "pointmaze-medium", expert)
+    with pytest.raises(ValueError, match="not an expert directory"):
+        demo.pipeline(tmp_path / "o", demo.SIZES["fast"], 0, "antmaze-medium", tmp_path / "none")
