@@ -158,7 +158,10 @@ def test_hilp_plan_waypoint_is_the_recursive_midpoint(trained):
         _, p_w = pol._plan(torch.as_tensor(obs)[None], torch.as_tensor(goal)[None])
         assert p_w[0, 0].item() == pytest.approx(expected, abs=0.06)
         np.testing.assert_allclose(pol.subgoal(obs, goal), [1, 0, 0, 0], atol=1e-6)
-        assert pol.subgoal_observation(obs, goal)[0] == pytest.approx(expected, abs=0.1)
+        # The candidate nearest p_w: within half the 0.1 spacing of p_w, so within 0.06 + 0.05 of the
+        # midpoint (the bare 0.1 failed on an AMD CPU, where p_w came out 0.05 below 25 and the
+        # float32 candidate 24.9 is 24.8999996).
+        assert pol.subgoal_observation(obs, goal)[0] == pytest.approx(expected, abs=0.06 + 0.05 + 1e-4)
 
 
 @pytest.mark.parametrize("method", ["hiql", "hilp_plan"])
