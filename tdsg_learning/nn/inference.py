@@ -102,10 +102,10 @@ class NumpyMLP:
         edges = np.cumsum((0, *split))
         self._blocks = [layers[0].weight[a:b] for a, b in zip(edges[:-1], edges[1:], strict=True)]
 
-    def _rest(self, y: np.ndarray, start: int) -> np.ndarray:
-        for k in range(start, len(self.layers)):
-            layer = self.layers[k]
-            if k > start:
+    def _rest(self, y: np.ndarray) -> np.ndarray:
+        """The forward pass from the first layer's pre-activation `y`."""
+        for k, layer in enumerate(self.layers):
+            if k > 0:
                 y = y @ layer.weight + layer.bias
             if layer.activated:
                 y = gelu(y)
@@ -117,7 +117,7 @@ class NumpyMLP:
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
         first = self.layers[0]
-        return self._rest(x @ first.weight + first.bias, 0)
+        return self._rest(x @ first.weight + first.bias)
 
     def partial(self, i: int, x: np.ndarray) -> np.ndarray:
         """Block i's share of the first layer's pre-activation (bias included with block 0)."""
@@ -129,4 +129,4 @@ class NumpyMLP:
         y = blocks[0]
         for b in blocks[1:]:
             y = y + b
-        return self._rest(y, 0)
+        return self._rest(y)

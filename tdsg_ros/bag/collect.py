@@ -173,8 +173,7 @@ def collect(
     if cfg.expert:
         from tdsg_learning.expert.model import Expert
 
-        expert = Expert(cfg.expert)  # errors name the directory
-        expert.check_body(cfg.env)
+        expert = Expert(cfg.expert)  # errors name the directory; ExpertOracle checks the body
     env = envs.make(cfg.env, seed=cfg.seed)
     cell_seq, noise_seq = np.random.SeedSequence(cfg.seed).spawn(2)
     cell_rng = np.random.default_rng(cell_seq)
