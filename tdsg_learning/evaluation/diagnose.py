@@ -193,11 +193,18 @@ def spearman(x: np.ndarray, y: np.ndarray) -> float:
 
 def distance_quality(policy: Any, env_name: str, pairs: int = 2000, seed: int = 0) -> dict[str, Any] | None:
     """Spearman(learned distance, BFS cell distance) over random free-cell pairs; None if no distance."""
-    from tdsg_learning import envs
-
     dist_fn = learned_distance(policy)
     if dist_fn is None:
         return None
+    return ranking_quality(dist_fn, env_name, pairs, seed)
+
+
+def ranking_quality(
+    dist_fn: Callable[[np.ndarray, np.ndarray], np.ndarray], env_name: str, pairs: int = 2000, seed: int = 0
+) -> dict[str, Any]:
+    """Spearman(dist_fn(s, g), BFS cell distance) over random free-cell pairs: all, near, far."""
+    from tdsg_learning import envs
+
     env = envs.make(env_name)
     env.reset(seed=seed)
     maze = env.maze

@@ -35,18 +35,16 @@ import time
 
 import numpy as np
 from geometry_msgs.msg import PoseStamped
-from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from rosgraph_msgs.msg import Clock
-from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, Float64MultiArray, UInt32
 from std_srvs.srv import Trigger
 
 from tdsg_ros import topics as T
 from tdsg_ros.bag import messages
 from tdsg_ros.nodes import qos
+from tdsg_ros.nodes.body_out import BodyPublisher
 from tdsg_ros.nodes.common import (
     MATCH_HELP,
     StartupError,
@@ -158,18 +156,11 @@ class SimBridge(Node):
         self._command_t = -np.inf
         self._velocity: np.ndarray | None = None  # realtime: the held /cmd_vel (None: a force is held)
 
-        self.pub_clock = publisher(self, Clock, T.CLOCK)
+        self.body = BodyPublisher(self, self.env, self.frames)  # /clock, /odom, /joint_states
         self.pub_obs = publisher(self, Float64MultiArray, T.OBSERVATION)
-        self.pub_odom = publisher(self, Odometry, T.ODOM)
-        self.pub_joints = publisher(self, JointState, T.JOINT_STATES) if self.env.joint_state()[0] else None
         self.pub_episode = publisher(self, UInt32, T.EPISODE)
         self.pub_goal = publisher(self, Float64MultiArray, T.GOAL)
         self.pub_success = publisher(self, Bool, T.SUCCESS)
-        self._state_pubs = {
-            T.CLOCK.name: self.pub_clock,
-            T.ODOM.name: self.pub_odom,
-            T.JOINT_STATES.name: self.pub_joints,
-        }
         self.world = WorldPublisher(self, self.frames)  # /map, /tf_static, /tf for RViz
         self.create_subscription(Float64MultiArray, T.COMMAND.node_name, self._on_command, qos.COMMAND)
         if self.env.body == "point":  # a velocity interface needs a base that tracks velocity
@@ -218,7 +209,7 @@ class SimBridge(Node):
         self.active = True
         self.last_success = False
         self._command, self._command_t, self._velocity = self.zero, -np.inf, None
-        self.pub_clock.publish(messages.to_rclpy(T.CLOCK.msgtype, messages.clock(self._now_ns())))
+        self.body.publish_clock(self._now_ns())
         self.pub_episode.publish(UInt32(data=self.episode))
         self._publish_goal()
         if self.mode == "lockstep":
@@ -329,25 +320,20 @@ class SimBridge(Node):
         return int(round((self.env.sim_time + self._reset_offset) * 1e9))
 
     def _publish_state(self, clock: bool = True) -> None:
-        """The messages of `tdsg_ros.bag.messages.state_messages` (the collector's bag content).
+        """The content of `tdsg_ros.bag.messages.state_messages` (the collector's bag content).
 
         /clock goes first, so a recorder stamping with sim time stamps the observation and the
         command that answers it with this state's time; the observation next, through the fast
         array conversion (same fields; a test checks it), as it starts the next loop iteration.
+        The body's messages are filled in place, and only when someone listens (`body_out`).
         """
         env = self.env
         t_ns = self._now_ns()
-        msgs = dict(messages.state_messages(env, t_ns, self.frames))
         if clock:
-            self.pub_clock.publish(messages.to_rclpy(T.CLOCK.msgtype, msgs[T.CLOCK.name]))
+            self.body.publish_clock(t_ns)
         self.pub_obs.publish(to_float64_array(env.observation, OBSERVATION_LABEL))
-        for topic, content in msgs.items():
-            if topic in (T.OBSERVATION.name, T.CLOCK.name):
-                continue
-            pub = self._state_pubs.get(topic)
-            if pub is not None:
-                pub.publish(messages.to_rclpy(messages.TOPICS[topic].msgtype, content))
-        self.world.publish_tf(t_ns, *env.body_pose())
+        self.body.publish_body(env, t_ns)
+        self.world.publish_tf(t_ns, env)
 
 
 def main(args: list[str] | None = None) -> int:

@@ -1,12 +1,15 @@
 """What RViz needs of the sim world: /map (latched), /tf_static map -> odom, /tf odom -> base_link.
 
 The sim bridge owns one `WorldPublisher`. /map and /tf_static are published once (neither changes
-while the node runs); /tf after every state, from one reused message (it runs every step).
+while the node runs); /tf after every state, from one reused message (it runs every step), when a subscription
+listens (`body_out.listened`).
 Without `tf2_msgs` (not among the ROS wheels; `make setup` builds it, tools/tf2_msgs/build.py)
 there is no /tf and /tf_static, with one warning, and the bridge runs on.
 """
 
 from __future__ import annotations
+
+from typing import Any
 
 import numpy as np
 from nav_msgs.msg import OccupancyGrid
@@ -14,6 +17,7 @@ from rclpy.node import Node
 
 from tdsg_ros import topics as T
 from tdsg_ros.bag import messages
+from tdsg_ros.nodes.body_out import listened
 from tdsg_ros.nodes.common import publisher
 
 IDENTITY = np.array([0.0, 0.0, 0.0, 1.0])  # quaternion x y z w
@@ -50,10 +54,11 @@ class WorldPublisher:
             static = messages.transform(t_ns, f.map, f.odom, np.array([x, y, 0.0]), IDENTITY)
             self.pub_tf_static.publish(messages.to_rclpy(T.TF_STATIC.msgtype, messages.tf_message([static])))
 
-    def publish_tf(self, t_ns: int, position: np.ndarray, quat_xyzw: np.ndarray) -> None:
-        """odom -> base_link at `t_ns`: the body pose /odom carries."""
-        if self.pub_tf is None:
+    def publish_tf(self, t_ns: int, env: Any) -> None:
+        """odom -> base_link at `t_ns`: the body pose /odom carries (`env.body_pose()`), when listened to."""
+        if self.pub_tf is None or not listened(self.pub_tf):
             return
+        position, quat_xyzw = env.body_pose()
         tr = self._tf.transforms[0]
         tr.header.stamp.sec, tr.header.stamp.nanosec = divmod(int(t_ns), 1_000_000_000)
         t, r = tr.transform.translation, tr.transform.rotation

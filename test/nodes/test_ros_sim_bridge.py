@@ -9,6 +9,8 @@ import numpy as np
 import pytest
 from ros_harness import Graph, Probe, node_endpoints, start_node, stop_node, wait_for
 
+from tdsg_ros import topics as T
+from tdsg_ros.bag import messages
 from tdsg_ros.nodes import qos
 
 pytestmark = pytest.mark.ros
@@ -51,7 +53,6 @@ def _listen_all(probe: Probe) -> dict[str, list]:
 
 def _wait_matched(pub, subs: int = 1, timeout: float = 30.0) -> None:
     wait_for(lambda: pub.get_subscription_count() >= subs, timeout, f"a subscriber on {pub.topic_name}")
-
 
 
 def test_lockstep_trajectory_over_dds_equals_in_process(graph):
@@ -103,10 +104,13 @@ def test_lockstep_trajectory_over_dds_equals_in_process(graph):
         ref = [ref_env.reset(start_cell=task.start_cell, goal_cell=task.goal_cell, seed=7)]
         ref_success = []
         ref_oracle = WaypointOracle(ref_env, noise=0.0)
+        # The collector's /odom content (bag.messages.state_messages), stamped as each /clock.
+        ref_odom = [messages.state_messages(ref_env, 0)]
         for _ in range(n - 1):
             r = ref_env.step(ref_oracle.clean_action(ref[-1]))
             ref.append(r.obs)
             ref_success.append(r.success)
+            ref_odom.append(messages.state_messages(ref_env, 0))
         np.testing.assert_array_equal(dds_obs, np.array(ref))
         assert dds_success == ref_success
         assert box["episode"][-1].data == 0
@@ -117,6 +121,13 @@ def test_lockstep_trajectory_over_dds_equals_in_process(graph):
         assert box["odom"][0].header.frame_id == "odom" and box["odom"][0].child_frame_id == "base_link"
         clock_s = [m.clock.sec + m.clock.nanosec * 1e-9 for m in box["clock"]]
         np.testing.assert_allclose(np.diff(clock_s), ref_env.dt, atol=2e-9)
+        # The bridge fills one reused Odometry in place (nodes/body_out.py): every message, every
+        # field, equals the collector's freshly built one stamped with that step's /clock.
+        assert len(box["odom"]) == len(box["clock"]) == n
+        for k, (msg, contents) in enumerate(zip(box["odom"], ref_odom, strict=True)):
+            want = messages.to_rclpy(T.ODOM.msgtype, dict(contents)[T.ODOM.name])
+            want.header.stamp = box["clock"][k].clock
+            assert msg == want, f"/odom {k}"
 
         # The next reset advances the seed (7 -> 8) and the episode index.
         _reset(probe, client)
@@ -275,6 +286,52 @@ def test_startup_errors_exit_nonzero_naming_the_parameter(params, needle):
     out, _ = proc.communicate(timeout=60)
     assert proc.returncode != 0
     assert needle in out, out
+
+
+def test_body_topics_reach_a_subscriber_that_joins_mid_episode(graph):
+    """/odom and /tf are filled only while someone listens (nodes/body_out.py): a subscriber that
+    joins after a few steps gets every later state, each equal to that step's observation."""
+    from nav_msgs.msg import Odometry
+    from std_msgs.msg import Bool, Float64MultiArray
+    from std_srvs.srv import Trigger
+    from tf2_msgs.msg import TFMessage
+
+    from tdsg_ros.nodes.conversions import to_float64_array
+
+    proc = start_node("sim_bridge", {"env": ENV, "seed": 3, "task_id": 1, "max_steps": 100})
+    try:
+        probe = graph.add(Probe())
+        obs = probe.listen(T.OBSERVATION.name, Float64MultiArray, qos.OBSERVATION)
+        success = probe.listen(T.SUCCESS.name, Bool, qos.SUCCESS)
+        cmd = probe.create_publisher(Float64MultiArray, T.COMMAND.name, qos.COMMAND)
+        client = probe.create_client(Trigger, T.reset_service())
+        _wait_matched(cmd)
+        time.sleep(0.3)
+        _reset(probe, client)
+
+        def step(k: int) -> None:
+            cmd.publish(to_float64_array(np.array([0.5, -0.3]), "command"))
+            wait_for(lambda: len(obs) >= k + 2 and len(success) >= k + 1, 10, f"state {k + 1}")
+
+        for k in range(5):
+            step(k)
+        odom = probe.listen(T.ODOM.name, Odometry, qos.ODOM)
+        tf = probe.listen(T.TF.name, TFMessage, qos.TF)
+        wait_for(lambda: probe.count_publishers(T.TF.name) > 0, 10, "the /tf publisher")
+        time.sleep(0.5)  # the bridge's side of the match
+        assert odom == [] and tf == []
+        for k in range(5, 10):
+            step(k)
+        wait_for(lambda: len(odom) == 5 and len(tf) == 5, 10, "odom and tf of the last 5 states")
+        later = np.array([m.data for m in obs[6:11]])
+        odom_xy = [[m.pose.pose.position.x, m.pose.pose.position.y] for m in odom]
+        np.testing.assert_array_equal(odom_xy, later[:, :2])
+        moved = [m.transforms[0].transform.translation for m in tf]
+        np.testing.assert_array_equal([[t.x, t.y] for t in moved], later[:, :2])
+        assert [m.header.stamp for m in odom] == [m.transforms[0].header.stamp for m in tf]
+    finally:
+        rc, out = stop_node(proc)
+    assert rc == 0, out
 
 
 def test_legged_body_publishes_joint_states(graph):

@@ -1,0 +1,120 @@
+"""How good TDSG's ψ gets per CPU-second: its ranking of maze distances along a CPU-time budget.
+
+Trains only TDSG's ψ stage (`agents.tdsg.stages(...)[0]`, the exact sample and update `tdsg
+train` runs) on a dataset, single-threaded, for `--cpu-seconds` of this process's CPU time
+(default 630 s: the ψ share, 35%, of the cpu preset's 30-minute budget). Every `--eval-every`
+CPU-seconds (not counted in the budget) it ranks ψ's distance ‖ψ₀(s) − ψ₀(g)‖ against the BFS
+cell distance over random free-cell pairs (`evaluation.diagnose.ranking_quality`: Spearman over
+all pairs, over the nearer half and over the farther half). The farther half is what guides
+TDSG to far goals: the large-stitch seed-1 run of docs/results/table1-equal-time failed with
+far Spearman −0.18.
+
+    .venv/bin/python benchmarks/psi_quality.py --dataset data/pointmaze-large-stitch.npz \\
+        --env pointmaze-large [--set target_tau=0.02] [--cpu-seconds 630] [--out FILE.json]
+
+Prints one row per evaluation (CPU-s, steps, Spearman all / near / far) and the CPU it ran on.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+
+def _cpu_name() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def _override(text: str) -> tuple[str, Any]:
+    if "=" not in text:
+        raise argparse.ArgumentTypeError(f"--set expects KEY=VALUE, got {text!r}")
+    key, raw = text.split("=", 1)
+    try:
+        return key.strip(), json.loads(raw)
+    except json.JSONDecodeError:
+        return key.strip(), raw
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--dataset", required=True, help="dataset file (.npz)")
+    p.add_argument("--env", required=True, help="its environment, e.g. pointmaze-large")
+    p.add_argument("--preset", default="cpu", help="TDSG preset for the sizes (cpu)")
+    p.add_argument("--set", dest="overrides", type=_override, action="append", default=[],
+                   metavar="KEY=VALUE", help="override a TDSG config field (JSON value)")  # fmt: skip
+    p.add_argument("--cpu-seconds", type=float, default=630.0, help="ψ's CPU budget (630 = 35%% of 30 min)")
+    p.add_argument("--eval-every", type=float, default=105.0, help="CPU-seconds between rankings")
+    p.add_argument("--pairs", type=int, default=2000, help="random free-cell pairs per ranking")
+    p.add_argument("--seed", type=int, default=0, help="initial weights and batch sampling")
+    p.add_argument("--out", default=None, help="also write the rows as JSON here")
+    args = p.parse_args(argv)
+
+    import numpy as np
+    import torch
+
+    from tdsg_learning.agents import tdsg
+    from tdsg_learning.data import dataset as dataset_io
+    from tdsg_learning.data.sampling import GCDataset
+    from tdsg_learning.evaluation.diagnose import ranking_quality
+
+    torch.set_num_threads(1)
+    cfg = tdsg.config_for(args.preset, args.env, **dict(args.overrides))
+    ds = dataset_io.load(args.dataset)
+    torch.manual_seed(args.seed)
+    np.random.seed(args.seed)
+    data = GCDataset(ds.observations, ds.actions, ds.terminals, seed=args.seed)
+    nets = tdsg.build_networks(cfg, data.obs_dim, data.act_dim)
+    stage = tdsg.stages(cfg, data, nets)[0]
+    assert stage.name == "psi" and stage.sample is not None and stage.update is not None
+    psi = nets["psi"]
+
+    def distance(s: np.ndarray, g: np.ndarray) -> np.ndarray:
+        net = psi.member(0)
+        with torch.inference_mode():
+            hs = net(torch.as_tensor(s, dtype=torch.float32))
+            hg = net(torch.as_tensor(g, dtype=torch.float32))
+            return (hs - hg).norm(dim=-1).numpy()
+
+    rows: list[dict[str, Any]] = []
+    print(f"ψ quality: {args.dataset} on {args.env}, preset {args.preset}, overrides "
+          f"{dict(args.overrides) or 'none'}, {args.cpu_seconds:.0f} CPU-s, CPU {_cpu_name()}")  # fmt: skip
+    print(f"{'cpu_s':>7} {'steps':>7} {'all':>6} {'near':>6} {'far':>6}")
+    spent, steps, next_eval = 0.0, 0, args.eval_every
+    while True:
+        t0 = time.process_time()
+        while spent + (time.process_time() - t0) < min(next_eval, args.cpu_seconds):
+            stage.update(stage.sample())
+            steps += 1
+        spent += time.process_time() - t0
+        q = ranking_quality(distance, args.env, pairs=args.pairs, seed=0)
+        row = {"cpu_s": round(spent, 1), "steps": steps, **{k: q[k] for k in
+               ("spearman", "spearman_near", "spearman_far")}}  # fmt: skip
+        rows.append(row)
+        print(f"{row['cpu_s']:7.0f} {steps:7d} {q['spearman']:6.3f} {q['spearman_near']:6.3f} "
+              f"{q['spearman_far']:6.3f}", flush=True)  # fmt: skip
+        if spent >= args.cpu_seconds:
+            break
+        next_eval += args.eval_every
+    if args.out:
+        record = {"dataset": args.dataset, "env": args.env, "preset": args.preset,
+                  "overrides": dict(args.overrides), "cpu_seconds": args.cpu_seconds, "seed": args.seed,
+                  "cpu": _cpu_name(), "rows": rows}  # fmt: skip
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps(record, indent=2) + "\n")
+        print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
