@@ -76,6 +76,20 @@ def simulator_class(body: str) -> type:
     return cls
 
 
+def _remove_model_file(path: str | None) -> None:
+    """Delete the maze model gymnasium-robotics wrote for this env, once MuJoCo has parsed it.
+
+    Its v4 mazes (point and ant) write every model to a new /tmp/ant_maze<time>.xml and never
+    delete it: the benchmarks, which make thousands of envs, left thousands of files. Only such
+    uniquely named files go; a shared fixed name may be another process's model being loaded."""
+    if not path:
+        return
+    name = os.path.basename(path)
+    if name.startswith("ant_maze") and name != "ant_maze.xml" and name.endswith(".xml"):
+        with contextlib.suppress(OSError):
+            os.remove(path)
+
+
 class MazeEnv:
     """One named maze environment (see the module docstring for observation layouts)."""
 
@@ -92,6 +106,7 @@ class MazeEnv:
             reset_target=False,
         )
         self._mj = self._env.point_env if body == "point" else self._env.ant_env
+        _remove_model_file(getattr(self._env, "tmp_xml_file_path", None))
         self.observation_fields: list[str] = list(POINT_FIELDS if body == "point" else ANT_FIELDS)
         self.obs_dim = len(self.observation_fields)
         self.act_dim = int(self._env.action_space.shape[0])

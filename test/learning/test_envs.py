@@ -111,6 +111,18 @@ def test_antmaze_observation_is_qpos_qvel() -> None:
         WaypointOracle(env)
 
 
+@pytest.mark.parametrize("name", ["pointmaze-medium", "antmaze-medium"])
+def test_making_an_env_leaves_no_model_file_behind(name: str, tmp_path, monkeypatch) -> None:
+    """gymnasium-robotics writes each maze model to a new temp file; the env deletes it once loaded."""
+    import tempfile
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))  # where its TemporaryDirectory lands
+    env = envs.make(name, seed=0)
+    assert list(tmp_path.iterdir()) == []
+    env.reset()
+    assert np.isfinite(env.step(np.zeros(env.act_dim)).obs).all()  # the loaded model still runs
+
+
 def test_unknown_env_name() -> None:
     with pytest.raises(ValueError, match="pointmaze-medium"):
         envs.make("pointmaze-huge")
