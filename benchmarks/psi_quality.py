@@ -2,7 +2,8 @@
 
 Trains only TDSG's ψ stage (`agents.tdsg.stages(...)[0]`, the exact sample and update `tdsg
 train` runs) on a dataset, single-threaded, for `--cpu-seconds` of this process's CPU time
-(default 630 s: the ψ share, 35%, of the cpu preset's 30-minute budget). Every `--eval-every`
+(630 s is the ψ share, 35%, of the cpu preset's 30-minute budget; the default 60 s with no
+--dataset, a small oracle dataset, is the quick check `make bench` runs). Every `--eval-every`
 CPU-seconds (not counted in the budget) it ranks ψ's distance ‖ψ₀(s) − ψ₀(g)‖ against the BFS
 cell distance over random free-cell pairs (`evaluation.diagnose.ranking_quality`: Spearman over
 all pairs, over the nearer half and over the farther half). The farther half is what guides
@@ -10,7 +11,7 @@ TDSG to far goals: the large-stitch seed-1 run of docs/results/table1-equal-time
 far Spearman −0.18.
 
     .venv/bin/python benchmarks/psi_quality.py --dataset data/pointmaze-large-stitch.npz \\
-        --env pointmaze-large [--set target_tau=0.02] [--cpu-seconds 630] [--out FILE.json]
+        --env pointmaze-large --cpu-seconds 630 --eval-every 105 [--set lr=0.001] [--out FILE.json]
 
 Prints one row per evaluation (CPU-s, steps, Spearman all / near / far) and the CPU it ran on.
 """
@@ -48,13 +49,13 @@ def _override(text: str) -> tuple[str, Any]:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--dataset", required=True, help="dataset file (.npz)")
-    p.add_argument("--env", required=True, help="its environment, e.g. pointmaze-large")
+    p.add_argument("--dataset", default=None, help="dataset file (.npz; default: a small oracle dataset)")
+    p.add_argument("--env", default="pointmaze-medium", help="its environment (pointmaze-medium)")
     p.add_argument("--preset", default="cpu", help="TDSG preset for the sizes (cpu)")
     p.add_argument("--set", dest="overrides", type=_override, action="append", default=[],
                    metavar="KEY=VALUE", help="override a TDSG config field (JSON value)")  # fmt: skip
-    p.add_argument("--cpu-seconds", type=float, default=630.0, help="ψ's CPU budget (630 = 35%% of 30 min)")
-    p.add_argument("--eval-every", type=float, default=105.0, help="CPU-seconds between rankings")
+    p.add_argument("--cpu-seconds", type=float, default=60.0, help="ψ's CPU budget (60; the cpu preset: 630)")
+    p.add_argument("--eval-every", type=float, default=20.0, help="CPU-seconds between rankings (20)")
     p.add_argument("--pairs", type=int, default=2000, help="random free-cell pairs per ranking")
     p.add_argument("--seed", type=int, default=0, help="initial weights and batch sampling")
     p.add_argument("--out", default=None, help="also write the rows as JSON here")
@@ -70,7 +71,13 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.set_num_threads(1)
     cfg = tdsg.config_for(args.preset, args.env, **dict(args.overrides))
-    ds = dataset_io.load(args.dataset)
+    if args.dataset:
+        ds = dataset_io.load(args.dataset)
+    else:  # the test fixtures' oracle collector: 60 x 300 steps, a few seconds
+        sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "test"))
+        from tdsg_fixtures import maze_dataset
+
+        ds = maze_dataset(args.env, trajectories=60, steps=300, seed=args.seed)
     torch.manual_seed(args.seed)
     np.random.seed(args.seed)
     data = GCDataset(ds.observations, ds.actions, ds.terminals, seed=args.seed)
@@ -87,7 +94,7 @@ def main(argv: list[str] | None = None) -> int:
             return (hs - hg).norm(dim=-1).numpy()
 
     rows: list[dict[str, Any]] = []
-    print(f"ψ quality: {args.dataset} on {args.env}, preset {args.preset}, overrides "
+    print(f"ψ quality: {args.dataset or 'oracle data'} on {args.env}, preset {args.preset}, overrides "
           f"{dict(args.overrides) or 'none'}, {args.cpu_seconds:.0f} CPU-s, CPU {_cpu_name()}")  # fmt: skip
     print(f"{'cpu_s':>7} {'steps':>7} {'all':>6} {'near':>6} {'far':>6}")
     spent, steps, next_eval = 0.0, 0, args.eval_every
