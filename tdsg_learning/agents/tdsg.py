@@ -68,6 +68,8 @@ class Config:
     psi_expectile_sign: str = "td_error"  # "td_error" (Eq. 4) | "target_advantage" (authors' code)
     psi_p_trajectory: float = 0.625  # geometric-future goals
     psi_p_random: float = 0.375  # uniformly random goals
+    psi_target_tau: float | None = None  # ψ's own target rate; None: target_tau. A faster target
+    # bootstraps further per step, which counts when a CPU budget buys ψ only ~20k steps (issue 12)
     # -- TD-aware subgoal sampling (Alg. 1) ------------------------------------------------------------
     td_aware_sampling: bool = True  # False: fixed-step subgoals (ablation)
     subgoal_distance: float = 15.0  # d: target TD distance of a subgoal
@@ -208,14 +210,16 @@ def _update(
     loss_fn: trainer.LossFn,
     modules: list[nn.Module],
     targets: list[tuple[nn.Module, nn.Module]] | None = None,
+    target_tau: float | None = None,
 ) -> tuple[Any, torch.optim.Adam]:
-    """A stage's update (trainer.make_update: fast or reference per cfg) and its Adam optimizer."""
+    """A stage's update (trainer.make_update: fast or reference per cfg) and its Adam optimizer;
+    `target_tau` replaces cfg.target_tau for this stage's targets."""
     opt = trainer.adam(cfg.lr, *modules, fast=cfg.fast)
     update = trainer.make_update(
         loss_fn,
         opt,
         targets or [],
-        cfg.target_tau,
+        cfg.target_tau if target_tau is None else target_tau,
         fast=cfg.fast,
         bf16_matmul=cfg.bf16_matmul,
         compile_loss=cfg.compile,
@@ -448,6 +452,7 @@ def stages(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) -> list[Sta
         lambda b: psi_batch_loss(psi, psi_t, b, cfg),  # type: ignore[arg-type]
         [psi],
         [(psi_t, psi)],
+        cfg.psi_target_tau,
     )
 
     # -- precompute h and the subgoal table -------------------------------------------------------

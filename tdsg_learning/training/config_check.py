@@ -80,6 +80,7 @@ _EXACT: dict[str, Check] = {
     "batch_size": _at_least(1),
     "lr": _above(0.0),
     "target_tau": _half_open_unit,
+    "psi_target_tau": _half_open_unit,
     "vae_kappa": _closed_unit,
     "awr_max_weight": _above(0.0),
     "anchor_delta": _above(0.0),

@@ -207,3 +207,22 @@ def test_cpu_recipe_is_the_measured_low_level_default():
     assert (paper.direction_sample, paper.low_beta) == (True, 10.0)
     assert (steps.direction_sample, steps.low_beta) == (True, 10.0)
     assert tdsg.config_for("cpu", ENV, low_beta=10.0).low_beta == 10.0  # overrides still win
+
+
+@pytest.mark.parametrize("psi_tau", [None, 0.5])
+def test_psi_target_tau_moves_only_psis_target(small, psi_tau):
+    """After one ψ step, ψ's target is the Polyak mix at psi_target_tau (default: target_tau)."""
+    cfg = tdsg.config_for("tiny", ENV, target_tau=0.1, psi_target_tau=psi_tau)
+    data = GCDataset(small.observations, small.actions, small.terminals, seed=0)
+    nets = tdsg.build_networks(cfg, data.obs_dim, data.act_dim)
+    psi_stage = tdsg.stages(cfg, data, nets)[0]
+    before = [p.detach().clone() for p in nets["psi_target"].parameters()]
+    psi_stage.update(psi_stage.sample())
+    tau = 0.1 if psi_tau is None else psi_tau
+    pairs = zip(nets["psi_target"].parameters(), nets["psi"].parameters(), strict=True)
+    for old, (new, online) in zip(before, pairs, strict=True):
+        torch.testing.assert_close(new, old + tau * (online.detach() - old), rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="psi_target_tau"):
+        from tdsg_learning.training import config_check
+
+        config_check.check_config(tdsg.config_for("tiny", ENV, psi_target_tau=0.0), "tdsg config")
