@@ -26,6 +26,7 @@ runner) or from the run's own networks; nothing is estimated.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import time
@@ -235,6 +236,37 @@ def ranking_quality(
     }
 
 
+def steps_trained(run_dir: str | Path) -> dict[str, int]:
+    """The gradient steps each stage of a run (or of one of its snapshots) really got.
+
+    A time budget makes a stage's configured steps a cap, so the figures come from the run's
+    `stages.json`. A snapshot `RUN/snapshots/step_N` was taken N global steps in, during the
+    last gradient stage (stage order: `metrics.csv`), which then had N minus the earlier stages'
+    steps. Empty when the run has no stages.json (an older run: the caller falls back to caps).
+    """
+    run_dir = Path(run_dir)
+    snapshot = run_dir.parent.name == "snapshots" and run_dir.name.startswith("step_")
+    root = run_dir.parent.parent if snapshot else run_dir
+    try:
+        record = json.loads((root / "stages.json").read_text())
+    except (OSError, ValueError):
+        return {}
+    gradient = {
+        k: int(v["steps"]) for k, v in record.items() if isinstance(v, dict) and v.get("kind") == "gradient"
+    }
+    order: list[str] = []
+    with contextlib.suppress(OSError):
+        for line in (root / "metrics.csv").read_text().splitlines()[1:]:
+            name = line.split(",", 1)[0]
+            if name in gradient and name not in order:
+                order.append(name)
+    order += [k for k in gradient if k not in order]
+    if snapshot and order:
+        earlier = sum(gradient[k] for k in order[:-1])
+        gradient[order[-1]] = max(int(run_dir.name.removeprefix("step_")) - earlier, 0)
+    return {k: gradient[k] for k in order}
+
+
 # --------------------------------------------------------------------------- the whole diagnosis
 
 
@@ -268,7 +300,8 @@ def diagnose(
         "run": str(run_dir),
         "method": probe.method,
         # Gradient steps per stage, to read the distance figures against the training budget.
-        "train_steps": {k: trained[k] for k in TRAIN_STEP_FIELDS if isinstance(trained.get(k), int)},
+        "train_steps": steps_trained(run_dir)
+        or {k: trained[k] for k in TRAIN_STEP_FIELDS if isinstance(trained.get(k), int)},
         "env": env_name,
         "tasks": task_set,
         "episodes": len(specs),

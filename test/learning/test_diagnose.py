@@ -171,3 +171,27 @@ def test_cli_table_over_two_methods(runs, tmp_path):
         assert cells[7] == f"{rep['distance']['spearman']:.2f}"
     assert "ψ 200, vae 100, rl 200" in rows[0] and "steps 200" in rows[1]  # the tiny preset's budgets
     assert "command: `tdsg diagnose" in table.read_text()
+
+
+def test_steps_trained_reads_the_budgeted_steps_of_a_run_and_of_its_snapshots(tmp_path):
+    """Under a time budget the configured steps are caps; the diagnosis reports what each stage got."""
+    import json
+
+    from tdsg_learning.evaluation.diagnose import steps_trained
+
+    run = tmp_path / "run"
+    (run / "snapshots" / "step_32000").mkdir(parents=True)
+    stages = {  # stages.json is written with sorted keys: the order comes from metrics.csv
+        "anchors": {"kind": "one-shot"},
+        "budget": {"clock": "cpu", "minutes": 30.0},
+        "policies": {"kind": "gradient", "steps": 15000},
+        "psi": {"kind": "gradient", "steps": 20000},
+        "vae": {"kind": "gradient", "steps": 7000},
+    }
+    (run / "stages.json").write_text(json.dumps(stages, sort_keys=True))
+    rows = ["stage,step,global_step,name,value,wall_s", "psi,500,500,loss,1,1", "vae,500,20500,loss,1,2"]
+    (run / "metrics.csv").write_text("\n".join([*rows, "policies,500,27500,loss,1,3"]) + "\n")
+    assert steps_trained(run) == {"psi": 20000, "vae": 7000, "policies": 15000}
+    assert list(steps_trained(run)) == ["psi", "vae", "policies"]
+    assert steps_trained(run / "snapshots" / "step_32000") == {"psi": 20000, "vae": 7000, "policies": 5000}
+    assert steps_trained(tmp_path / "no-such-run") == {}
