@@ -14,6 +14,8 @@ far Spearman −0.18.
         --env pointmaze-large --cpu-seconds 630 --eval-every 105 [--set lr=0.001] [--out FILE.json]
 
 Prints one row per evaluation (CPU-s, steps, Spearman all / near / far) and the CPU it ran on.
+`--summarize A.json B.json ... [--out table.md]` writes a markdown table of such files instead:
+one row per file with its overrides, its last ranking and the steps it took to get there.
 """
 
 from __future__ import annotations
@@ -47,6 +49,23 @@ def _override(text: str) -> tuple[str, Any]:
         return key.strip(), raw
 
 
+def summarize(files: list[str]) -> str:
+    """A markdown table of psi_quality JSON outputs: the last ranking of each, by file."""
+    lines = [
+        "| file | dataset | overrides | CPU-s | ψ steps | Spearman all | near | far | CPU |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for f in files:
+        r = json.loads(Path(f).read_text())
+        last = r["rows"][-1]
+        over = ", ".join(f"{k}={v}" for k, v in r["overrides"].items()) or "none (the cpu preset)"
+        ranks = " | ".join(f"{last[k]:.3f}" for k in ("spearman", "spearman_near", "spearman_far"))
+        data = Path(r["dataset"]).stem if r["dataset"] else "oracle data"
+        cells = [f"`{Path(f).name}`", data, over, f"{last['cpu_s']:.0f}", str(last["steps"]), ranks, r["cpu"]]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--dataset", default=None, help="dataset file (.npz; default: a small oracle dataset)")
@@ -58,8 +77,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--eval-every", type=float, default=20.0, help="CPU-seconds between rankings (20)")
     p.add_argument("--pairs", type=int, default=2000, help="random free-cell pairs per ranking")
     p.add_argument("--seed", type=int, default=0, help="initial weights and batch sampling")
-    p.add_argument("--out", default=None, help="also write the rows as JSON here")
+    p.add_argument("--out", default=None, help="also write the rows as JSON here (--summarize: the table)")
+    p.add_argument("--summarize", nargs="+", default=None, metavar="JSON",
+                   help="write a markdown table of earlier --out files instead of training")  # fmt: skip
     args = p.parse_args(argv)
+    if args.summarize:
+        table = summarize(args.summarize)
+        if args.out:
+            Path(args.out).write_text(table)
+            print(f"wrote {args.out}")
+        else:
+            print(table, end="")
+        return 0
 
     import numpy as np
     import torch
