@@ -7,7 +7,9 @@ step), and for RViz /map (latched occupancy grid of the maze), /tf_static
 (map -> odom) and /tf (odom -> base_link after every step); consumes
 /tdsg/command and /goal_pose (in `map` or `odom`); serves ~/reset. Names are
 relative (`__ns:=` moves them) except /clock, /tf, /tf_static; `frame_prefix`
-prefixes the frames for several robots on one /tf.
+prefixes the frames for several robots on one /tf. The per-step body topics (/clock, /odom,
+/joint_states, /tf) go out only while a subscription listens (`body_out`: rclpy serialises a
+message even for nobody, and a headless loop would pay for three unread messages per step).
 
 Modes (`mode` parameter):
 - `lockstep`: one physics step per received command, then the next state is
