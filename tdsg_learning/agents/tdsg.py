@@ -673,8 +673,13 @@ class Policy(BasePolicy):
 
     def _subgoal_h(self, obs: torch.Tensor, goal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         last = self._last
-        if (last is not None and last[0].shape == obs.shape and last[1].shape == goal.shape
-                and torch.equal(last[0], obs) and torch.equal(last[1], goal)):
+        if (
+            last is not None
+            and last[0].shape == obs.shape
+            and last[1].shape == goal.shape
+            and torch.equal(last[0], obs)
+            and torch.equal(last[1], goal)
+        ):
             return last[2], last[3]
         n = obs.shape[0]
         hh = self.psi(torch.cat([obs, goal], 0))
