@@ -169,7 +169,8 @@ def test_cli_table_over_two_methods(runs, tmp_path):
         cells = [c.strip() for c in row.strip("|").split("|")]
         assert cells[4:7] == [f"{100 * rep['modes'][m]['success']:.0f}" for m in diagnose.MODES]
         assert cells[7] == f"{rep['distance']['spearman']:.2f}"
-    assert "ψ 200, vae 100, rl 200" in rows[0] and "steps 200" in rows[1]  # the tiny preset's budgets
+    # The steps each stage ran (stages.json), by stage name: the tiny preset's fixed counts.
+    assert "ψ 200, vae 100, policies 200" in rows[0] and "hiql 200" in rows[1]
     assert "command: `tdsg diagnose" in table.read_text()
 
 
