@@ -68,8 +68,8 @@ class Config:
     psi_expectile_sign: str = "td_error"  # "td_error" (Eq. 4) | "target_advantage" (authors' code)
     psi_p_trajectory: float = 0.625  # geometric-future goals
     psi_p_random: float = 0.375  # uniformly random goals
-    psi_target_tau: float | None = None  # ψ's own target rate; None: target_tau. A faster target
-    # bootstraps further per step, which counts when a CPU budget buys ψ only ~20k steps (issue 12)
+    psi_target_tau: float | None = None  # ψ's own target rate; None: target_tau. 0.02 ranks distances
+    # better at ~20k ψ steps but did not raise success (docs/results/psi-ablation), so not a default
     # -- TD-aware subgoal sampling (Alg. 1) ------------------------------------------------------------
     td_aware_sampling: bool = True  # False: fixed-step subgoals (ablation)
     subgoal_distance: float = 15.0  # d: target TD distance of a subgoal
