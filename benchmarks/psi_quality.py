@@ -22,31 +22,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
-
-def _cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
-
-
-def _override(text: str) -> tuple[str, Any]:
-    if "=" not in text:
-        raise argparse.ArgumentTypeError(f"--set expects KEY=VALUE, got {text!r}")
-    key, raw = text.split("=", 1)
-    try:
-        return key.strip(), json.loads(raw)
-    except json.JSONDecodeError:
-        return key.strip(), raw
+from tdsg_learning.util.hardware import hardware
+from tdsg_ros.cli.train import _parse_override  # `tdsg train --set`'s parser
 
 
 def summarize(files: list[str]) -> str:
@@ -71,7 +53,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--dataset", default=None, help="dataset file (.npz; default: a small oracle dataset)")
     p.add_argument("--env", default="pointmaze-medium", help="its environment (pointmaze-medium)")
     p.add_argument("--preset", default="cpu", help="TDSG preset for the sizes (cpu)")
-    p.add_argument("--set", dest="overrides", type=_override, action="append", default=[],
+    p.add_argument("--set", dest="overrides", type=_parse_override, action="append", default=[],
                    metavar="KEY=VALUE", help="override a TDSG config field (JSON value)")  # fmt: skip
     p.add_argument("--cpu-seconds", type=float, default=60.0, help="ψ's CPU budget (60; the cpu preset: 630)")
     p.add_argument("--eval-every", type=float, default=20.0, help="CPU-seconds between rankings (20)")
@@ -123,8 +105,9 @@ def main(argv: list[str] | None = None) -> int:
             return (hs - hg).norm(dim=-1).numpy()
 
     rows: list[dict[str, Any]] = []
+    cpu = hardware()["cpu"]
     print(f"ψ quality: {args.dataset or 'oracle data'} on {args.env}, preset {args.preset}, overrides "
-          f"{dict(args.overrides) or 'none'}, {args.cpu_seconds:.0f} CPU-s, CPU {_cpu_name()}")  # fmt: skip
+          f"{dict(args.overrides) or 'none'}, {args.cpu_seconds:.0f} CPU-s, CPU {cpu}")  # fmt: skip
     print(f"{'cpu_s':>7} {'steps':>7} {'all':>6} {'near':>6} {'far':>6}")
     spent, steps, next_eval = 0.0, 0, args.eval_every
     while True:
@@ -145,7 +128,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.out:
         record = {"dataset": args.dataset, "env": args.env, "preset": args.preset,
                   "overrides": dict(args.overrides), "cpu_seconds": args.cpu_seconds, "seed": args.seed,
-                  "cpu": _cpu_name(), "rows": rows}  # fmt: skip
+                  "cpu": cpu, "rows": rows}  # fmt: skip
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(json.dumps(record, indent=2) + "\n")
         print(f"wrote {args.out}")

@@ -30,7 +30,7 @@ from tdsg_ros.nodes.common import publisher
 
 NS_PER_S = 1_000_000_000
 _ZERO3 = np.zeros(3)
-_IDENTITY = np.array([0.0, 0.0, 0.0, 1.0])
+IDENTITY = np.array([0.0, 0.0, 0.0, 1.0])  # quaternion x y z w
 
 
 def listened(pub: Publisher) -> bool:
@@ -38,12 +38,16 @@ def listened(pub: Publisher) -> bool:
     return pub.get_subscription_count() > 0
 
 
-def _set_stamp(stamp: Any, t_ns: int) -> None:
+def set_stamp(stamp: Any, t_ns: int) -> None:
     stamp.sec, stamp.nanosec = divmod(int(t_ns), NS_PER_S)
 
 
-def _set_xyz(v: Any, xyz: np.ndarray) -> None:
+def set_xyz(v: Any, xyz: np.ndarray) -> None:
     v.x, v.y, v.z = float(xyz[0]), float(xyz[1]), float(xyz[2])
+
+
+def set_quat(q: Any, xyzw: np.ndarray) -> None:
+    q.x, q.y, q.z, q.w = float(xyzw[0]), float(xyzw[1]), float(xyzw[2]), float(xyzw[3])
 
 
 class BodyPublisher:
@@ -55,7 +59,7 @@ class BodyPublisher:
         names = env.joint_state()[0]
         self.pub_joints = publisher(node, JointState, T.JOINT_STATES) if names else None
         self._clock = Clock()
-        odom = messages.odometry(0, _ZERO3, _IDENTITY, _ZERO3, _ZERO3, frames)
+        odom = messages.odometry(0, _ZERO3, IDENTITY, _ZERO3, _ZERO3, frames)
         self._odom = messages.to_rclpy(T.ODOM.msgtype, odom)
         self._joints = None
         if names:
@@ -65,7 +69,7 @@ class BodyPublisher:
 
     def publish_clock(self, t_ns: int) -> None:
         if listened(self.pub_clock):
-            _set_stamp(self._clock.clock, t_ns)
+            set_stamp(self._clock.clock, t_ns)
             self.pub_clock.publish(self._clock)
 
     def publish_body(self, env: Any, t_ns: int) -> None:
@@ -74,18 +78,17 @@ class BodyPublisher:
             pos, quat = env.body_pose()
             lin, ang = env.body_twist()
             m = self._odom
-            _set_stamp(m.header.stamp, t_ns)
+            set_stamp(m.header.stamp, t_ns)
             pose = m.pose.pose
-            _set_xyz(pose.position, pos)
-            o = pose.orientation
-            o.x, o.y, o.z, o.w = float(quat[0]), float(quat[1]), float(quat[2]), float(quat[3])
-            _set_xyz(m.twist.twist.linear, lin)
-            _set_xyz(m.twist.twist.angular, ang)
+            set_xyz(pose.position, pos)
+            set_quat(pose.orientation, quat)
+            set_xyz(m.twist.twist.linear, lin)
+            set_xyz(m.twist.twist.angular, ang)
             self.pub_odom.publish(m)
         if self.pub_joints is not None and listened(self.pub_joints):
             _, jpos, jvel = env.joint_state()
             j = self._joints
-            _set_stamp(j.header.stamp, t_ns)
+            set_stamp(j.header.stamp, t_ns)
             j.position = array.array("d", np.ascontiguousarray(jpos, dtype=np.float64).tobytes())
             j.velocity = array.array("d", np.ascontiguousarray(jvel, dtype=np.float64).tobytes())
             self.pub_joints.publish(j)

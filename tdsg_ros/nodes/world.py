@@ -1,8 +1,8 @@
 """What RViz needs of the sim world: /map (latched), /tf_static map -> odom, /tf odom -> base_link.
 
 The sim bridge owns one `WorldPublisher`. /map and /tf_static are published once (neither changes
-while the node runs); /tf after every state, from one reused message (it runs every step), when a subscription
-listens (`body_out.listened`).
+while the node runs); /tf after every state, from one reused message (it runs every step), and
+only while a subscription listens (`body_out.listened`).
 Without `tf2_msgs` (not among the ROS wheels; `make setup` builds it, tools/tf2_msgs/build.py)
 there is no /tf and /tf_static, with one warning, and the bridge runs on.
 """
@@ -17,10 +17,8 @@ from rclpy.node import Node
 
 from tdsg_ros import topics as T
 from tdsg_ros.bag import messages
-from tdsg_ros.nodes.body_out import listened
+from tdsg_ros.nodes.body_out import IDENTITY, listened, set_quat, set_stamp, set_xyz
 from tdsg_ros.nodes.common import publisher
-
-IDENTITY = np.array([0.0, 0.0, 0.0, 1.0])  # quaternion x y z w
 
 
 class WorldPublisher:
@@ -60,8 +58,7 @@ class WorldPublisher:
             return
         position, quat_xyzw = env.body_pose()
         tr = self._tf.transforms[0]
-        tr.header.stamp.sec, tr.header.stamp.nanosec = divmod(int(t_ns), 1_000_000_000)
-        t, r = tr.transform.translation, tr.transform.rotation
-        t.x, t.y, t.z = float(position[0]), float(position[1]), float(position[2])
-        r.x, r.y, r.z, r.w = (float(v) for v in quat_xyzw[:4])
+        set_stamp(tr.header.stamp, t_ns)
+        set_xyz(tr.transform.translation, position)
+        set_quat(tr.transform.rotation, quat_xyzw)
         self.pub_tf.publish(self._tf)
