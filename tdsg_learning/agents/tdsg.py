@@ -112,6 +112,11 @@ class Config:
     low_adv_norm: bool = False  # divide the low-level advantage by its batch std before exp(β·A)
     actor_ema: float = 0.0  # > 0: Polyak averages of both actors (rate 1 − actor_ema per step), used
     # by the Policy (evaluation and deployment) instead of the last weights
+    # -- deployment -----------------------------------------------------------------------------------------
+    direct_goal_within: float | None = None  # ‖ψ(g) − ψ(s)‖ ≤ this: the low level heads for the goal
+    # itself (h_sub = ψ(g)) instead of π^h's subgoal, which is trained to lie ~d away and overshoots a
+    # nearer goal. None: always the high level (the paper). Only the Policy reads it, so it can be
+    # changed on a trained run without retraining.
 
     def __post_init__(self) -> None:
         self.hidden = tuple(self.hidden)
@@ -125,6 +130,8 @@ class Config:
             raise ValueError(f"low_hindsight must be in [0, 1], got {self.low_hindsight!r}")
         if not 0.0 <= self.actor_ema < 1.0:
             raise ValueError(f"actor_ema must be in [0, 1), got {self.actor_ema!r}")
+        if self.direct_goal_within is not None and not self.direct_goal_within >= 0:
+            raise ValueError(f"direct_goal_within must be ≥ 0 or None, got {self.direct_goal_within!r}")
         if self.subgoal_window <= 0 or self.subgoal_distance - self.subgoal_window < 0:
             raise ValueError("need subgoal_window > 0 and subgoal_distance ≥ subgoal_window")
 
@@ -650,6 +657,7 @@ class Policy(BasePolicy):
         self._np_low = NumpyMLP(self.low_actor.trunk)
         self._goal_key: bytes | None = None
         self._goal_parts: tuple[np.ndarray, np.ndarray | None] = (np.empty(0), None)
+        self._goal_h = np.empty(0, dtype=np.float32)
         self.single_numpy = True
 
     def _subgoal_one(self, obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
@@ -658,9 +666,14 @@ class Policy(BasePolicy):
             h_g = self._np_psi(goal)
             dec = self._np_decoder
             self._goal_parts = (self._np_high.partial(1, h_g), None if dec is None else dec.partial(1, h_g))
+            self._goal_h = h_g
             self._goal_key = key
         high_g, dec_g = self._goal_parts
         h_t = self._np_psi(obs)
+        within = self.config.direct_goal_within
+        if within is not None and float(np.linalg.norm(self._goal_h - h_t)) <= within:
+            v = self._goal_h - h_t
+            return v / max(float(np.sqrt(np.dot(v[0], v[0]))), UNIT_EPS)
         h_hat = self._np_high.first([self._np_high.partial(0, h_t), high_g])  # the mean, as _subgoal
         if self._np_decoder is not None:
             dec = self._np_decoder
@@ -686,6 +699,10 @@ class Policy(BasePolicy):
         h_t, h_g = hh[:n], hh[n:]
         out = self.high_actor.trunk(torch.cat([h_t, h_g], -1))  # the deterministic mean
         h_hat = self.vae.decode(out, h_t, h_g) if self.vae is not None else out
+        within = self.config.direct_goal_within
+        if within is not None:
+            near = (h_g - h_t).norm(dim=-1, keepdim=True) <= within
+            h_hat = torch.where(near, h_g, h_hat)
         self._last = (obs.clone(), goal.clone(), h_t, h_hat)
         return h_t, h_hat
 

@@ -152,3 +152,31 @@ def test_single_observations_take_the_numpy_path_and_match_torch(run):
     for k in (0, 2, 4):
         np.testing.assert_array_equal(singles[k], fresh.subgoal(obs[k], goals[k]))
     assert singles[0].dtype == np.float32 and acts[0].dtype == np.float32
+
+
+def test_direct_goal_within_heads_for_near_goals_and_keeps_far_ones(run):
+    """direct_goal_within: a goal nearer than the threshold in ψ is the subgoal itself; a farther one
+    keeps the high level's subgoal. Checked on both paths against ψ computed here."""
+    out, data = run
+    obs, goals = data.observations[:40], data.observations[::-1][:40].copy()
+    goals[:10] = obs[:10] + 0.2  # some goals next to their start
+    plain = policy.load(out)
+    with torch.no_grad():
+        h_t = plain.psi(torch.as_tensor(obs)).numpy()
+        h_g = plain.psi(torch.as_tensor(goals)).numpy()
+    dist = np.linalg.norm(h_g - h_t, axis=1)
+    within = float(np.sort(dist)[19:21].mean())  # halfway between two pairs: no pair on the edge
+    near = dist <= within
+    assert 0 < near.sum() < len(near)
+    toward_goal = (h_g - h_t) / np.linalg.norm(h_g - h_t, axis=1, keepdims=True)
+    for batched in (True, False):
+        p = policy.load(out)
+        p.config.direct_goal_within = within
+        if batched:
+            cond = p.subgoal(obs, goals)
+        else:
+            cond = np.stack([p.subgoal(o, g) for o, g in zip(obs, goals, strict=True)])
+        np.testing.assert_allclose(cond[near], toward_goal[near], atol=1e-4)
+        np.testing.assert_allclose(cond[~near], plain.subgoal(obs[~near], goals[~near]), atol=1e-5)
+    with pytest.raises(ValueError, match="direct_goal_within"):
+        tdsg.config_for("tiny", ENV, direct_goal_within=-1.0)
