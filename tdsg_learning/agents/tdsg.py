@@ -46,6 +46,8 @@ DIRECTIONS = ("policy", "dataset", "uniform")
 # Shares of a time budget (`tdsg train --minutes`) per gradient stage. From the cpu-steps preset's
 # measured stage times at HIQL's budget (table1-quick's tdsg-equal-time row, the best TDSG there):
 # ψ 60k steps ≈ 39%, VAE 10k ≈ 5%, policies 40k ≈ 56%; the VAE gets a little more room here.
+# Config fields only the Policy reads: `tdsg eval --set` may change them on a trained run.
+DEPLOYMENT_FIELDS = ("direct_goal",)
 TIME_SHARES = {"psi": 0.35, "vae": 0.10, "policies": 0.55}
 
 
@@ -113,10 +115,10 @@ class Config:
     actor_ema: float = 0.0  # > 0: Polyak averages of both actors (rate 1 − actor_ema per step), used
     # by the Policy (evaluation and deployment) instead of the last weights
     # -- deployment -----------------------------------------------------------------------------------------
-    direct_goal_within: float | None = None  # ‖ψ(g) − ψ(s)‖ ≤ this: the low level heads for the goal
-    # itself (h_sub = ψ(g)) instead of π^h's subgoal, which is trained to lie ~d away and overshoots a
-    # nearer goal. None: always the high level (the paper). Only the Policy reads it, so it can be
-    # changed on a trained run without retraining.
+    direct_goal: bool = True  # ‖ψ(g) − ψ(s)‖ ≤ d: the low level heads for the goal itself (h_sub =
+    # ψ(g)) instead of π^h's subgoal, which is trained to lie ~d away and misleads near a nearer
+    # goal. False: always the high level (the paper). Only the Policy reads it (DEPLOYMENT_FIELDS),
+    # so `tdsg eval --set direct_goal=false` changes it on a trained run (docs/results/direct-goal)
 
     def __post_init__(self) -> None:
         self.hidden = tuple(self.hidden)
@@ -130,8 +132,6 @@ class Config:
             raise ValueError(f"low_hindsight must be in [0, 1], got {self.low_hindsight!r}")
         if not 0.0 <= self.actor_ema < 1.0:
             raise ValueError(f"actor_ema must be in [0, 1), got {self.actor_ema!r}")
-        if self.direct_goal_within is not None and not self.direct_goal_within >= 0:
-            raise ValueError(f"direct_goal_within must be ≥ 0 or None, got {self.direct_goal_within!r}")
         if self.subgoal_window <= 0 or self.subgoal_distance - self.subgoal_window < 0:
             raise ValueError("need subgoal_window > 0 and subgoal_distance ≥ subgoal_window")
 
@@ -670,8 +670,8 @@ class Policy(BasePolicy):
             self._goal_key = key
         high_g, dec_g = self._goal_parts
         h_t = self._np_psi(obs)
-        within = self.config.direct_goal_within
-        if within is not None and float(np.linalg.norm(self._goal_h - h_t)) <= within:
+        cfg = self.config
+        if cfg.direct_goal and float(np.linalg.norm(self._goal_h - h_t)) <= cfg.subgoal_distance:
             v = self._goal_h - h_t
             return v / max(float(np.sqrt(np.dot(v[0], v[0]))), UNIT_EPS)
         h_hat = self._np_high.first([self._np_high.partial(0, h_t), high_g])  # the mean, as _subgoal
@@ -699,9 +699,8 @@ class Policy(BasePolicy):
         h_t, h_g = hh[:n], hh[n:]
         out = self.high_actor.trunk(torch.cat([h_t, h_g], -1))  # the deterministic mean
         h_hat = self.vae.decode(out, h_t, h_g) if self.vae is not None else out
-        within = self.config.direct_goal_within
-        if within is not None:
-            near = (h_g - h_t).norm(dim=-1, keepdim=True) <= within
+        if self.config.direct_goal:
+            near = (h_g - h_t).norm(dim=-1, keepdim=True) <= self.config.subgoal_distance
             h_hat = torch.where(near, h_g, h_hat)
         self._last = (obs.clone(), goal.clone(), h_t, h_hat)
         return h_t, h_hat

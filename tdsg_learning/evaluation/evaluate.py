@@ -54,14 +54,16 @@ def evaluate(
     max_steps: int | None = None,
     show_progress: bool = True,
     min_bfs: int | None = None,
+    deploy: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Evaluate the run in `run_dir` and write eval.json (+ videos and the Figure-4 plot).
 
     `policy_factory` (picklable, no arguments) replaces `policy.load(run_dir)`,
-    e.g. for scripted reference policies. `out` overrides the JSON path.
+    e.g. for scripted reference policies. `out` overrides the JSON path. `deploy`: deployment
+    settings over the run's config (`policy.load`'s); recorded in the report either way.
     """
     run_dir = Path(run_dir)
-    factory = policy_factory or functools.partial(load_policy, str(run_dir))
+    factory = policy_factory or functools.partial(load_policy, str(run_dir), "cpu", deploy)
     specs = episode_specs(env_name, task_set, episodes, seed, min_bfs)
     t0 = time.monotonic()
     results = run_parallel(factory, env_name, specs, workers, batch, max_steps, show_progress)
@@ -77,6 +79,7 @@ def evaluate(
         "min_bfs": None if task_set == "suite" else (tasks.MIN_BFS[task_set] if min_bfs is None else min_bfs),
         "max_steps": int(max_steps) if max_steps is not None else None,
         "workers": workers,
+        "deploy": dict(deploy or {}),
         "wall_s": round(wall, 2),
         **summary,
         "episodes_detail": [asdict(r) for r in results],

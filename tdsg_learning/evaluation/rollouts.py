@@ -205,7 +205,7 @@ def run_parallel(
     return sorted(results, key=lambda r: r.index)
 
 
-def load_policy(run_dir: str, device: str = "cpu") -> Policy:
+def load_policy(run_dir: str, device: str = "cpu", deploy: dict[str, Any] | None = None) -> Policy:
     from tdsg_learning.training import policy
 
-    return policy.load(run_dir, device=device)
+    return policy.load(run_dir, device=device, deploy=deploy)

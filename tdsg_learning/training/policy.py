@@ -124,12 +124,25 @@ class BasePolicy:
         raise NotImplementedError
 
 
-def load(run_dir: str | Path, device: str = "cpu") -> BasePolicy:
-    """Load the trained policy of a run directory (dispatches on config.json["method"])."""
+def load(run_dir: str | Path, device: str = "cpu", deploy: dict[str, Any] | None = None) -> BasePolicy:
+    """Load the trained policy of a run directory (dispatches on config.json["method"]).
+
+    `deploy` overrides config fields that only the policy reads (the method's DEPLOYMENT_FIELDS,
+    e.g. TDSG's direct_goal); anything else is a ValueError naming the field."""
     from tdsg_learning.training import config_check
 
     run_dir = Path(run_dir)
     # Method, dims, fields and every config value checked first, so a bad file is one clear error.
     record = config_check.check_record(rundir.read_json(run_dir / rundir.CONFIG), run_dir / rundir.CONFIG)
     module = importlib.import_module(f"tdsg_learning.agents.{record['method']}")
+    if deploy:
+        allowed = getattr(module, "DEPLOYMENT_FIELDS", ())
+        for key in deploy:
+            if key not in allowed:
+                can = ", ".join(allowed) if allowed else "none"
+                raise ValueError(
+                    f"--set {key}: not a deployment setting of {record['method']} (those: {can})"
+                )
+        values = config_check.check_overrides(module.Config, deploy, "--set")
+        record = {**record, "config": {**record["config"], **values}}
     return module.Policy(run_dir, record, device=device)

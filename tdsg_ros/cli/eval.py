@@ -7,6 +7,7 @@ from pathlib import Path
 
 from tdsg_learning.envs.registry import MAP_HELP
 from tdsg_ros.cli import errors
+from tdsg_ros.cli.train import parse_override
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -42,6 +43,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="evaluate the noise-free BFS+PD waypoint controller instead (a reference upper bound; "
         "RUN is then only the output directory; point mazes)",
     )
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        type=parse_override,
+        metavar="KEY=VALUE",
+        help="change a deployment setting of the run (JSON value), e.g. --set direct_goal=false "
+        "(TDSG); written into the eval JSON's 'deploy'",
+    )
     p.set_defaults(func=_main)
 
 
@@ -67,6 +78,10 @@ def _main(args: argparse.Namespace) -> int:
     run = Path(args.run)
     from tdsg_learning.envs import map_runs, registry
 
+    deploy = dict(args.overrides)
+    if deploy and args.oracle:
+        return errors.fail("tdsg eval", "--set applies to a trained run, not --oracle")
+
     try:
         errors.check_min(("--episodes", args.episodes, 1), ("--workers", args.workers, 1),
                          ("--max-steps", args.max_steps, 1), ("--seed", args.seed, 0),
@@ -80,7 +95,7 @@ def _main(args: argparse.Namespace) -> int:
             factory = functools.partial(oracle_policy.OraclePolicy, env_name)
         else:
             trained = run_record(run)["env"]
-            factory = functools.partial(rollouts.load_policy, str(run), args.device)
+            factory = functools.partial(rollouts.load_policy, str(run), args.device, deploy)
             given = args.env or args.map
             env_name = registry.with_map(args.env or trained, args.map) if given else trained
             # The run's own copy of its map; another maze is refused, naming both.
@@ -104,6 +119,7 @@ def _main(args: argparse.Namespace) -> int:
             out=args.out,
             max_steps=args.max_steps,
             min_bfs=args.min_bfs,
+            deploy=deploy,
         )
     except (ValueError, KeyError, OSError) as e:
         return errors.fail("tdsg eval", e)

@@ -16,7 +16,7 @@ from tdsg_learning.envs.registry import MAP_HELP
 from tdsg_ros.cli import errors
 
 
-def _parse_override(text: str) -> tuple[str, Any]:
+def parse_override(text: str) -> tuple[str, Any]:
     if "=" not in text:
         raise argparse.ArgumentTypeError(f"--set expects KEY=VALUE, got {text!r}")
     key, raw = text.split("=", 1)
@@ -63,7 +63,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         dest="overrides",
         action="append",
         default=[],
-        type=_parse_override,
+        type=parse_override,
         metavar="KEY=VALUE",
         help="override a config field (JSON value), e.g. --set use_anchors=false",
     )

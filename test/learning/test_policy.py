@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import pickle
 
 import numpy as np
@@ -154,29 +155,60 @@ def test_single_observations_take_the_numpy_path_and_match_torch(run):
     assert singles[0].dtype == np.float32 and acts[0].dtype == np.float32
 
 
-def test_direct_goal_within_heads_for_near_goals_and_keeps_far_ones(run):
-    """direct_goal_within: a goal nearer than the threshold in ψ is the subgoal itself; a farther one
-    keeps the high level's subgoal. Checked on both paths against ψ computed here."""
+def test_direct_goal_heads_for_goals_within_d_and_keeps_far_ones(run):
+    """direct_goal: a goal within d (subgoal_distance) in ψ is the subgoal itself; a farther one
+    keeps the high level's subgoal, which is also every answer with direct_goal=false. Both paths,
+    against ψ computed here."""
     out, data = run
     obs, goals = data.observations[:40], data.observations[::-1][:40].copy()
     goals[:10] = obs[:10] + 0.2  # some goals next to their start
-    plain = policy.load(out)
+    plain = policy.load(out, deploy={"direct_goal": False})
+    assert not plain.config.direct_goal
     with torch.no_grad():
         h_t = plain.psi(torch.as_tensor(obs)).numpy()
         h_g = plain.psi(torch.as_tensor(goals)).numpy()
     dist = np.linalg.norm(h_g - h_t, axis=1)
-    within = float(np.sort(dist)[19:21].mean())  # halfway between two pairs: no pair on the edge
-    near = dist <= within
+    d = float(np.sort(dist)[19:21].mean())  # halfway between two pairs: no pair on the edge
+    near = dist <= d
     assert 0 < near.sum() < len(near)
     toward_goal = (h_g - h_t) / np.linalg.norm(h_g - h_t, axis=1, keepdims=True)
+    high_level = plain.subgoal(obs, goals)
+    assert not np.allclose(high_level[near], toward_goal[near], atol=1e-2)  # the rule changes something
     for batched in (True, False):
         p = policy.load(out)
-        p.config.direct_goal_within = within
+        assert p.config.direct_goal  # the default
+        p.config.subgoal_distance = d
         if batched:
             cond = p.subgoal(obs, goals)
         else:
             cond = np.stack([p.subgoal(o, g) for o, g in zip(obs, goals, strict=True)])
         np.testing.assert_allclose(cond[near], toward_goal[near], atol=1e-4)
-        np.testing.assert_allclose(cond[~near], plain.subgoal(obs[~near], goals[~near]), atol=1e-5)
-    with pytest.raises(ValueError, match="direct_goal_within"):
-        tdsg.config_for("tiny", ENV, direct_goal_within=-1.0)
+        np.testing.assert_allclose(cond[~near], high_level[~near], atol=1e-5)
+
+
+def test_deploy_overrides_only_deployment_fields(run):
+    out, _ = run
+    with pytest.raises(
+        ValueError, match=r"--set lr: not a deployment setting of tdsg \(those: direct_goal\)"
+    ):
+        policy.load(out, deploy={"lr": 1e-3})
+    with pytest.raises(ValueError, match="direct_goal"):
+        policy.load(out, deploy={"direct_goal": "often"})
+
+
+def test_evaluate_records_and_applies_deploy(run, tmp_path):
+    """evaluate(deploy=...) loads the policy with it (same episodes as that policy's own factory)
+    and writes it into the report."""
+    import functools
+
+    from tdsg_learning.evaluation import evaluate, rollouts
+
+    out, _ = run
+    kw = {"episodes": 1, "workers": 1, "render": False, "figure": False, "show_progress": False}
+    off = {"direct_goal": False}
+    rep = evaluate.evaluate(out, ENV, out=tmp_path / "a.json", deploy=off, **kw)
+    factory = functools.partial(rollouts.load_policy, str(out), "cpu", off)
+    same = evaluate.evaluate(out, ENV, out=tmp_path / "b.json", policy_factory=factory, **kw)
+    assert json.loads((tmp_path / "a.json").read_text())["deploy"] == off
+    assert [e["steps"] for e in rep["episodes_detail"]] == [e["steps"] for e in same["episodes_detail"]]
+    assert evaluate.evaluate(out, ENV, out=tmp_path / "c.json", **kw)["deploy"] == {}

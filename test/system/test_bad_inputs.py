@@ -291,6 +291,12 @@ CASES: dict[str, Case] = {
     "eval-episodes-zero": lambda w, t: (
         _eval(w.run, "--episodes", "0", "--out", str(t / "e.json")),
         r"--episodes 0: must be >= 1", [t / "e.json"]),
+    "eval-set-not-deployment": lambda w, t: (
+        _eval(w.run, "--set", "lr=0.1", "--out", str(t / "e.json")),
+        r"--set lr: not a deployment setting of tdsg \(those: direct_goal\)", [t / "e.json"]),
+    "eval-set-bad-value": lambda w, t: (
+        _eval(w.run, "--set", "direct_goal=often", "--out", str(t / "e.json")),
+        r"direct_goal.*'often'.*true or false", [t / "e.json"]),
     "eval-seed-negative": lambda w, t: (
         _eval(w.run, "--seed", "-1", "--out", str(t / "e.json")), r"--seed -1: must be >= 0", [t / "e.json"]),
     "diagnose-k-zero": lambda w, t: (
