@@ -17,6 +17,8 @@ datasets:
     env: pointmaze-medium
     path: data/pointmaze-medium-navigate.npz
     collect: --env pointmaze-medium --kind navigate --seed 0              # 1000 x 1001 steps
+    overrides:          # the table's TDSG rows predate direct_goal (docs/results/direct-goal);
+      tdsg: {direct_goal: false}   # its last TDSG job (seed 1) is evaluated like seed 0 was
   - name: pointmaze-large-stitch
     env: pointmaze-large
     path: data/pointmaze-large-stitch.npz
