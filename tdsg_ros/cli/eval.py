@@ -7,7 +7,7 @@ from pathlib import Path
 
 from tdsg_learning.envs.registry import MAP_HELP
 from tdsg_ros.cli import errors
-from tdsg_ros.cli.train import parse_override
+from tdsg_ros.cli.train import add_set_argument
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -43,14 +43,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="evaluate the noise-free BFS+PD waypoint controller instead (a reference upper bound; "
         "RUN is then only the output directory; point mazes)",
     )
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        type=parse_override,
-        metavar="KEY=VALUE",
-        help="change a deployment setting of the run (JSON value), e.g. --set direct_goal=false "
+    add_set_argument(
+        p,
+        "change a deployment setting of the run (JSON value), e.g. --set direct_goal=false "
         "(TDSG); written into the eval JSON's 'deploy'",
     )
     p.set_defaults(func=_main)

@@ -27,6 +27,19 @@ def parse_override(text: str) -> tuple[str, Any]:
     return key.strip(), value
 
 
+def add_set_argument(p: argparse.ArgumentParser, help: str) -> None:
+    """`--set KEY=VALUE` (repeatable, JSON values) into `args.overrides` as (key, value) pairs."""
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        type=parse_override,
+        metavar="KEY=VALUE",
+        help=help,
+    )
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     # The registries, not hand-typed lists: both modules are torch-free, so --help stays fast.
     from tdsg_learning.agents import METHODS
@@ -58,15 +71,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--device", default="cpu", help="cpu or cuda (the dataset is moved onto it)")
     p.add_argument("--seed", type=int, default=0, help="seed for initialisation and batch sampling")
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoints/latest.pt")
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        type=parse_override,
-        metavar="KEY=VALUE",
-        help="override a config field (JSON value), e.g. --set use_anchors=false",
-    )
+    add_set_argument(p, "override a config field (JSON value), e.g. --set use_anchors=false")
     p.add_argument(
         "--threads",
         type=int,
