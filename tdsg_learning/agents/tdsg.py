@@ -46,9 +46,9 @@ DIRECTIONS = ("policy", "dataset", "uniform")
 # Shares of a time budget (`tdsg train --minutes`) per gradient stage. From the cpu-steps preset's
 # measured stage times at HIQL's budget (table1-quick's tdsg-equal-time row, the best TDSG there):
 # ψ 60k steps ≈ 39%, VAE 10k ≈ 5%, policies 40k ≈ 56%; the VAE gets a little more room here.
+TIME_SHARES = {"psi": 0.35, "vae": 0.10, "policies": 0.55}
 # Config fields only the Policy reads: `tdsg eval --set` may change them on a trained run.
 DEPLOYMENT_FIELDS = ("direct_goal",)
-TIME_SHARES = {"psi": 0.35, "vae": 0.10, "policies": 0.55}
 
 
 @dataclass
@@ -116,8 +116,8 @@ class Config:
     # by the Policy (evaluation and deployment) instead of the last weights
     # -- deployment -----------------------------------------------------------------------------------------
     direct_goal: bool = True  # ‖ψ(g) − ψ(s)‖ ≤ d: the low level heads for the goal itself (h_sub =
-    # ψ(g)) instead of π^h's subgoal, which is trained to lie ~d away and misleads near a nearer
-    # goal. False: always the high level (the paper). Only the Policy reads it (DEPLOYMENT_FIELDS),
+    # ψ(g)) instead of π^h's subgoal, which is trained to lie ~d away and misleads on goals nearer
+    # than that. False: always the high level (the paper). Only the Policy reads it (DEPLOYMENT_FIELDS),
     # so `tdsg eval --set direct_goal=false` changes it on a trained run (docs/results/direct-goal)
 
     def __post_init__(self) -> None:
