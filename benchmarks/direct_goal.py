@@ -42,13 +42,6 @@ def label(run: Path) -> str:
     return "/".join(parts[-3:]) if len(parts) >= 3 and parts[-1].startswith("seed") else run.name
 
 
-def task_sets(env: str) -> list[str]:
-    from tdsg_learning.envs import tasks
-
-    far = tasks.max_bfs(env) >= tasks.MIN_BFS["far"]
-    return ["suite", "random"] + (["far"] if far else [])
-
-
 def evaluate_once(snap: Path, env: str, task_set: str, direct: bool, out: Path) -> dict[str, Any]:
     from tdsg_learning.evaluation import evaluate
 
@@ -99,6 +92,7 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     torch.set_num_threads(1)
+    from tdsg_learning.envs import tasks
     from tdsg_learning.training import rundir
 
     rows = []
@@ -107,7 +101,7 @@ def main(argv: list[str] | None = None) -> int:
         if record.get("method") != "tdsg":
             raise SystemExit(f"{run / rundir.CONFIG}: method {record.get('method')!r}, not tdsg")
         env = record["env"]
-        for task_set in task_sets(env):
+        for task_set in tasks.task_sets_of(env):
             for direct in SETTINGS:
                 row = {
                     "run": label(run),

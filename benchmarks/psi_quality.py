@@ -28,7 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from tdsg_learning.util.hardware import hardware
-from tdsg_ros.cli.train import parse_override  # `tdsg train --set`'s parser
+from tdsg_ros.cli.train import add_set_argument  # `tdsg train --set`'s argument
 
 
 def summarize(files: list[str]) -> str:
@@ -53,8 +53,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--dataset", default=None, help="dataset file (.npz; default: a small oracle dataset)")
     p.add_argument("--env", default="pointmaze-medium", help="its environment (pointmaze-medium)")
     p.add_argument("--preset", default="cpu", help="TDSG preset for the sizes (cpu)")
-    p.add_argument("--set", dest="overrides", type=parse_override, action="append", default=[],
-                   metavar="KEY=VALUE", help="override a TDSG config field (JSON value)")  # fmt: skip
+    add_set_argument(p, "override a TDSG config field (JSON value)")
     p.add_argument("--cpu-seconds", type=float, default=60.0, help="ψ's CPU budget (60; the cpu preset: 630)")
     p.add_argument("--eval-every", type=float, default=20.0, help="CPU-seconds between rankings (20)")
     p.add_argument("--pairs", type=int, default=2000, help="random free-cell pairs per ranking")

@@ -103,6 +103,12 @@ def max_bfs(env_name: str) -> int:
     return int(max(max(maze.bfs_distances(g)[s] for s in cells) for g in cells))
 
 
+def task_sets_of(env_name: str) -> list[str]:
+    """The task sets the env has: the far set only where some pair is MIN_BFS["far"] cells apart."""
+    far = max_bfs(env_name) >= MIN_BFS["far"]
+    return [ts for ts in TASK_SETS if ts != "far" or far]
+
+
 def random_pairs(env_name: str, n: int = 50, seed: int = 0, min_bfs: int = 6) -> list[Task]:
     """`n` random (start, goal) free-cell pairs at least `min_bfs` cell steps apart (ids 1..n)."""
     maze = maze_geometry(env_name)

@@ -239,8 +239,7 @@ def task_sets_of(cfg: BenchConfig, env: str) -> list[str]:
     """The task sets a job on `env` is evaluated on: the far set only where asked and possible."""
     from tdsg_learning.envs import tasks
 
-    far = cfg.eval.far_pairs > 0 and tasks.max_bfs(env) >= tasks.MIN_BFS["far"]
-    return [ts for ts in tasks.TASK_SETS if ts != "far" or far]
+    return [ts for ts in tasks.task_sets_of(env) if ts != "far" or cfg.eval.far_pairs > 0]
 
 
 def _write_evals_csv(run_dir: Path, evals: dict[str, list[dict[str, Any]]]) -> None:
