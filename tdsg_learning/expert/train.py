@@ -18,6 +18,14 @@ calls ends with the same weights, bit for bit, as one uninterrupted run of the s
 (on the same machine and torch build). SIGINT (Ctrl-C) or SIGTERM stops a call the same clean
 way; SIGKILL (or a crash) leaves the last periodic checkpoint.
 
+Warm start (`init_from`): a new run that starts from another expert directory's weights (actor,
+critics, their targets = the critics) and last logged temperature, at that run's step count, with
+an empty replay buffer and fresh Adam states. It is how training continues when the source's
+checkpoint is gone (the replay buffer is ~100 MB and stays out of git; the weights are small and
+can be committed): not bit-identical to an uninterrupted run, and recorded as such in config.json
+(`init_from`). The policy acts from the first step; updates resume once the buffer again holds
+`update_after` transitions.
+
 `--minutes` is this call's budget (process CPU time or wall time), not the run's: training that
 takes hours is a series of `--resume` calls, each stopping cleanly at its budget.
 """
@@ -128,6 +136,45 @@ def check_out_dir(out: Path, resume: bool) -> bool:
     return has_ckpt
 
 
+def warm_start_source(src: Path, env: str) -> dict[str, Any]:
+    """What a warm start takes from expert directory `src`: its record, steps done and last α.
+
+    ValueError (naming --init-from) for a directory that is not a finished expert of this body and
+    feature layout."""
+    if not is_expert_dir(src):
+        raise ValueError(f"--init-from {src}: not an expert directory (no expert config.json)")
+    record = rundir.read_json(src / rundir.CONFIG)
+    if record.get("format") != FORMAT or record.get("features") != FEATURES_VERSION:
+        raise ValueError(f"--init-from {src}: written by another version (format/features differ)")
+    if parse_name(record["env"])[0] != parse_name(env)[0]:
+        raise ValueError(f"--init-from {src}: an expert for {record['env']}, not for {env}")
+    if not (src / rundir.WEIGHTS).exists():
+        raise ValueError(f"--init-from {src}: no {rundir.WEIGHTS} (its training never stopped cleanly)")
+    steps = int(_read_status(src).get("steps_done", 0))
+    alpha = _last_logged(src / rundir.METRICS, "alpha")
+    if steps <= 0 or alpha is None:
+        raise ValueError(f"--init-from {src}: no finished steps or no logged temperature (alpha)")
+    import hashlib
+
+    sha = hashlib.sha256((src / rundir.WEIGHTS).read_bytes()).hexdigest()
+    return {"record": record, "steps": steps, "alpha": alpha, "weights_sha256": sha}
+
+
+def _last_logged(metrics_csv: Path, name: str) -> float | None:
+    """The value of the last `name` row of a metrics.csv (None when there is none)."""
+    import csv
+
+    value = None
+    try:
+        with open(metrics_csv, newline="") as f:
+            for row in csv.DictReader(f):
+                if row["name"] == name and row["stage"] == STAGE:
+                    value = float(row["value"])
+    except OSError:
+        return None
+    return value
+
+
 def _record(env: str, body: str, tc: TrainConfig, sc: SACConfig) -> dict[str, Any]:
     return {
         "kind": KIND,
@@ -166,6 +213,15 @@ class _Run:
         self.episode = np.zeros(3)  # return, length, Σ speed along the direction (this episode)
         self.window = np.zeros(6)  # since the last log: episodes, Σreturn, Σlength, falls, Σalong, steps
         self.arena.reset(self.env_rng)
+
+    def warm_start(self, src: Path, source: dict[str, Any]) -> None:
+        """Networks and temperature from `src` (see the module doc), the step count from its status."""
+        agent = self.agent
+        rundir.load_weights(src / rundir.WEIGHTS, {"actor": agent.actor, "critic": agent.critic})
+        agent.target.load_state_dict(agent.critic.state_dict())
+        with torch.no_grad():
+            agent.log_alpha.fill_(float(np.log(source["alpha"])))
+        self.step = source["steps"]
 
     def state_dict(self) -> dict[str, Any]:
         rb = self.buffer.state_dict()
@@ -250,14 +306,27 @@ def train(
     progress: bool = True,
     tensorboard: bool = True,
     stop_after: int | None = None,
+    init_from: str | Path | None = None,
 ) -> Path:
     """Train (or continue) the expert in `out`; returns `out`. `stop_after=k` stops after k env
-    steps of this call without the stop-time checkpoint, as a killed process would (for tests)."""
+    steps of this call without the stop-time checkpoint, as a killed process would (for tests).
+    `init_from`: warm-start a new run from that expert directory (module doc)."""
     out = Path(out)
     body = check_env(env)
     tc, sc = tc or TrainConfig(), sc or SACConfig()
     has_ckpt = check_out_dir(out, resume)
-    if resume and not has_ckpt:
+    source = None
+    if init_from is not None and has_ckpt:
+        raise ValueError(f"--init-from: {out} already holds a checkpoint; --resume alone continues it")
+    if init_from is not None:
+        source = warm_start_source(Path(init_from), env)
+        if tc.steps <= source["steps"]:
+            raise ValueError(
+                f"--steps {tc.steps}: {init_from} has done {source['steps']} steps already; ask for more"
+            )
+        sc = SACConfig(**source["record"]["sac"])  # the weights' shapes
+        tc.arena = ArenaConfig(**source["record"]["train"]["arena"])  # the task they were trained on
+    elif resume and not has_ckpt:
         print(f"{out}: no checkpoint to resume; starting from scratch", file=sys.stderr)
     if has_ckpt:
         record = rundir.read_json(out / rundir.CONFIG)
@@ -266,12 +335,24 @@ def train(
         tc = _train_config(record["train"])
         tc.steps = steps  # the run's target may be raised (or lowered) on resume
         sc = SACConfig(**record["sac"])
+        init_record = record.get("init_from")
+    else:
+        init_record = None if source is None else {
+            "path": str(init_from),
+            "steps": source["steps"],
+            "alpha": source["alpha"],
+            "weights_sha256": source["weights_sha256"],
+        }
     record = _record(env, body, tc, sc)
+    if init_record is not None:
+        record["init_from"] = init_record
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / rundir.CONFIG, record)
     run = _Run(tc, sc, device)
     if has_ckpt:
         run.load_state_dict(rundir.load_checkpoint(out / CHECKPOINT, device))
+    elif source is not None:
+        run.warm_start(Path(init_from), source)
     status = _read_status(out) if has_ckpt else {"calls": []}
     metrics = Metrics(
         out, run.step, (lambda r: int(r["global_step"]) <= run.step) if has_ckpt else None, tensorboard
@@ -294,7 +375,7 @@ def train(
                 stopped = stop.signal
                 break
             run.env_step()
-            if run.step >= tc.update_after:
+            if run.buffer.size >= tc.update_after:  # = step in a run from scratch
                 for _ in range(tc.updates_per_step):
                     info = run.agent.update(run.buffer.sample(sc.batch_size, run.replay_rng))
             bar.update(1)

@@ -34,6 +34,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--clock", choices=("cpu", "wall"), default="cpu", help="what --minutes counts (default cpu)"
     )
     pt.add_argument("--resume", action="store_true", help="continue from OUT/checkpoints/latest.pt")
+    pt.add_argument("--init-from", default=None, metavar="EXPERT",
+                    help="start a new run in OUT from EXPERT's weights and step count, an empty "
+                    "replay buffer (resumes a run whose checkpoint is gone; not bit-exact)")  # fmt: skip
     pt.add_argument("--device", default="cpu", help="cpu or cuda (the networks and updates)")
     pt.add_argument("--seed", type=int, default=None, help="seed (default 0; a resume keeps the run's)")
     pt.add_argument(
@@ -94,7 +97,7 @@ def run_train(args: argparse.Namespace) -> int:
         elif args.resume and T.is_expert_dir(out):
             tc.seed = int(T.rundir.read_json(out / T.rundir.CONFIG)["train"]["seed"])
         T.train(out, args.env, tc, device=args.device, resume=args.resume, budget=budget,
-                progress=not args.no_progress)  # fmt: skip
+                progress=not args.no_progress, init_from=args.init_from)  # fmt: skip
         status = T.rundir.read_json(out / T.STATUS)
     except (ValueError, KeyError, OSError) as exc:
         return errors.fail(prog, exc)

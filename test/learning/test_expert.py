@@ -275,6 +275,40 @@ def test_sigint_stops_cleanly_with_a_checkpoint_at_the_last_step(tmp_path):
     assert signal.getsignal(signal.SIGINT) == before  # the caller's handler is back
 
 
+def test_warm_start_takes_weights_temperature_and_steps_then_trains_on(tmp_path):
+    import csv
+    import json
+
+    kw = {"progress": False, "tensorboard": False}
+    a = train(tmp_path / "a", "antmaze-medium", tiny_train(200), TINY_SAC, **kw)
+    with open(a / "metrics.csv", newline="") as f:
+        alpha_a = [float(r["value"]) for r in csv.DictReader(f) if r["name"] == "alpha"][-1]
+    # 250 steps: the new buffer holds 50 transitions < update_after (100), so nothing is updated
+    # yet and every network is still exactly the source's.
+    b = train(tmp_path / "b", "antmaze-medium", tiny_train(250), TINY_SAC, init_from=a, **kw)
+    wa, wb = _weights(a), _weights(b)
+    assert wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wa)
+    ckpt = torch.load(b / CHECKPOINT, weights_only=True)
+    assert int(ckpt["step"]) == 250 and int(ckpt["replay"]["size"]) == 50
+    assert math.isclose(float(ckpt["agent"]["log_alpha"].exp()), alpha_a, rel_tol=1e-5)
+    assert torch.equal(ckpt["agent"]["target"]["net.weights.0"], wa["critic.net.weights.0"])
+    status = json.loads((b / "status.json").read_text())
+    assert status["calls"][-1]["from_step"] == 200 and status["steps_done"] == 250
+    record = json.loads((b / "config.json").read_text())["init_from"]
+    assert record["steps"] == 200 and record["path"] == str(a)
+    # A warm-started run resumes like any other, and trains once its buffer has refilled.
+    train(b, "antmaze-medium", tiny_train(400), TINY_SAC, resume=True, **kw)
+    wb = _weights(b)
+    assert any(not torch.equal(wa[k], wb[k]) for k in wa)
+    assert json.loads((b / "config.json").read_text())["init_from"] == record  # kept on resume
+    with pytest.raises(ValueError, match="already holds a checkpoint"):
+        train(b, "antmaze-medium", tiny_train(600), TINY_SAC, resume=True, init_from=a, **kw)
+    with pytest.raises(ValueError, match=r"--steps 200: .* 200 steps already"):
+        train(tmp_path / "c", "antmaze-medium", tiny_train(200), TINY_SAC, init_from=a, **kw)
+    with pytest.raises(ValueError, match="--init-from .*not an expert"):
+        train(tmp_path / "c", "antmaze-medium", tiny_train(300), TINY_SAC, init_from=tmp_path, **kw)
+
+
 @pytest.mark.slow
 def test_fast_path_resume_is_bit_identical_too(tmp_path):
     """The compiled update (the default) resumes exactly as well (~1-2 min: two compilations)."""
@@ -327,6 +361,10 @@ def test_cli_bad_input_is_one_line_exit_2(tmp_path):
         (["train", "--env", "antmaze-medium", "--out", str(other)], r"--out .*holds other files"),
         (["train", "--env", "antmaze-medium", "--out", str(tmp_path / "x"), "--steps", "0"], r"--steps 0"),
         (["train", "--env", "antmaze-medium", "--out", str(tmp_path / "x"), "--minutes", "0"], r"--minutes"),
+        (
+            ["train", "--env", "antmaze-medium", "--out", str(tmp_path / "x"), "--init-from", str(other)],
+            r"--init-from .*not an expert directory",
+        ),
         (["eval", "--expert", str(tmp_path / "none"), "--env", "antmaze-medium"], r"--expert .*none"),
         (["eval", "--expert", str(other), "--env", "pointmaze-large"], r"--env pointmaze-large"),
     ]
