@@ -11,6 +11,8 @@ so an interrupted call continues where it stopped.
 
 Writes OUT/evals/<run label>/<snapshot>-<tasks>-direct_goal=<bool>.json and OUT/table.md (mean over
 the snapshots, Wilson 95% interval of the pooled episodes, the CPU it ran on), and prints the table.
+The table holds every evaluation under OUT/evals, so runs evaluated by earlier calls (whose run
+directories may be gone) stay in it; with no RUN the call only rebuilds it.
 """
 
 from __future__ import annotations
@@ -61,7 +63,8 @@ def table(rows: list[dict[str, Any]], hw: dict[str, Any], command: str) -> str:
         "# TDSG direct_goal on trained runs",
         "",
         f"- command: `{command}`",
-        "- protocol: each run's last snapshots, evaluated with `direct_goal` false and true; suite ="
+        "- every evaluation under evals/ (earlier calls' included);"
+        " protocol: each run's last snapshots, evaluated with `direct_goal` false and true; suite ="
         " 5 tasks × 20 episodes, random / far = 100 pairs ≥ 6 / ≥ 15 BFS cells apart (seed 0);"
         " success = mean over the snapshots [Wilson 95% interval of the pooled episodes]; per"
         " snapshot in the last column",
@@ -82,9 +85,58 @@ def table(rows: list[dict[str, Any]], hw: dict[str, Any], command: str) -> str:
     return "\n".join(lines) + "\n"
 
 
+TASK_ORDER = ("suite", "random", "far")
+
+
+def evaluate_runs(runs: list[Path], out: Path, last: int) -> None:
+    """Evaluate each run's last `last` snapshots both ways (existing evaluations are kept)."""
+    from tdsg_learning.envs import tasks
+    from tdsg_learning.training import rundir
+
+    for run in runs:
+        record = json.loads((run / rundir.CONFIG).read_text())
+        if record.get("method") != "tdsg":
+            raise SystemExit(f"{run / rundir.CONFIG}: method {record.get('method')!r}, not tdsg")
+        env = record["env"]
+        for task_set in tasks.task_sets_of(env):
+            for direct in SETTINGS:
+                for snap in snapshots(run, last):
+                    t0 = time.monotonic()
+                    name = f"{snap.name}-{task_set}-direct_goal={str(direct).lower()}.json"
+                    rep = evaluate_once(snap, env, task_set, direct, out / "evals" / label(run) / name)
+                    took = time.monotonic() - t0
+                    print(f"{label(run)} {snap.name} {task_set} direct_goal={direct}: "
+                          f"{100 * rep['success']:.0f}% ({took:.0f} s)", flush=True)  # fmt: skip
+
+
+def collect_rows(out: Path) -> list[dict[str, Any]]:
+    """One row per (run, task set, setting) from every evaluation under OUT/evals, this call's and
+    earlier ones' (whose run directories may be gone), snapshots in step order."""
+    groups: dict[tuple[str, str, bool], list[tuple[int, dict[str, Any]]]] = {}
+    root = out / "evals"
+    for f in root.rglob("step_*-direct_goal=*.json"):
+        snap, task_set, setting = f.stem.rsplit("-", 2)
+        direct = setting.split("=", 1)[1] == "true"
+        run = f.parent.relative_to(root).as_posix()
+        step = int(snap.split("_")[1])
+        groups.setdefault((run, task_set, direct), []).append((step, json.loads(f.read_text())))
+    rows = []
+    for (run, task_set, direct), evals in sorted(
+        groups.items(), key=lambda kv: (kv[0][0], TASK_ORDER.index(kv[0][1]), kv[0][2])
+    ):
+        evals.sort(key=lambda se: se[0])
+        rows.append({
+            "run": run, "tasks": task_set, "direct": direct,
+            "successes": [int(round(r["success"] * r["episodes"])) for _, r in evals],
+            "episodes": [int(r["episodes"]) for _, r in evals],
+        })  # fmt: skip
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("runs", nargs="+", type=Path, help="trained TDSG run directories (with snapshots/)")
+    p.add_argument("runs", nargs="*", type=Path,
+                   help="trained TDSG runs (with snapshots/); none: only rebuild the table")  # fmt: skip
     p.add_argument("--out", type=Path, required=True, help="output directory (evals/ and table.md)")
     p.add_argument("--snapshots", type=int, default=3, help="last snapshots per run (3, the table's)")
     args = p.parse_args(argv)
@@ -92,41 +144,9 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     torch.set_num_threads(1)
-    from tdsg_learning.envs import tasks
-    from tdsg_learning.training import rundir
-
-    rows = []
-    for run in args.runs:
-        record = json.loads((run / rundir.CONFIG).read_text())
-        if record.get("method") != "tdsg":
-            raise SystemExit(f"{run / rundir.CONFIG}: method {record.get('method')!r}, not tdsg")
-        env = record["env"]
-        for task_set in tasks.task_sets_of(env):
-            for direct in SETTINGS:
-                row = {
-                    "run": label(run),
-                    "tasks": task_set,
-                    "direct": direct,
-                    "successes": [],
-                    "episodes": [],
-                }
-                for snap in snapshots(run, args.snapshots):
-                    t0 = time.monotonic()
-                    out = (
-                        args.out
-                        / "evals"
-                        / label(run)
-                        / f"{snap.name}-{task_set}-direct_goal={str(direct).lower()}.json"
-                    )
-                    rep = evaluate_once(snap, env, task_set, direct, out)
-                    row["successes"].append(int(round(rep["success"] * rep["episodes"])))
-                    row["episodes"].append(int(rep["episodes"]))
-                    took = time.monotonic() - t0
-                    print(f"{label(run)} {snap.name} {task_set} direct_goal={direct}: "
-                          f"{100 * rep['success']:.0f}% ({took:.0f} s)", flush=True)  # fmt: skip
-                rows.append(row)
+    evaluate_runs(args.runs, args.out, args.snapshots)
     command = "python benchmarks/direct_goal.py " + " ".join(sys.argv[1:] if argv is None else argv)
-    text = table(rows, hardware(), command)
+    text = table(collect_rows(args.out), hardware(), command)
     (args.out / "table.md").write_text(text)
     print(text)
     print(f"wrote {args.out / 'table.md'}")
