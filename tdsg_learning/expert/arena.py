@@ -10,7 +10,7 @@ for the same state and actions.
 
 Episodes follow OGBench's expert recipe: a new uniformly random direction every
 `direction_every` steps, `episode_steps` steps at most, ended early when the torso leaves the
-healthy height range (gymnasium's Ant rule: it has fallen or flipped over).
+healthy height range (gymnasium's Ant rule) or rolls past horizontal (`healthy_up_min`): it has fallen.
 """
 
 from __future__ import annotations
@@ -40,6 +40,11 @@ class ArenaConfig:
     ctrl_cost: float = 0.5  # weight of Σ a² (gymnasium Ant's 0.5)
     healthy_z_min: float = 0.2  # torso below this: fallen (episode ends, a true terminal)
     healthy_z_max: float = 1.0  # above this: jumped / flipped (episode ends)
+    # The torso's up axis (its world z component) below this: rolled past horizontal, a true end.
+    # Gymnasium's height rule alone misses an ant lying on its back (torso z ~0.3, in range): a
+    # 220k-step expert flipped that way in its maze suite failures and was never penalised for it.
+    # None: the height rule only (what runs written before this field trained with).
+    healthy_up_min: float | None = 0.0
 
 
 def ant_xml_path() -> str:
@@ -47,6 +52,19 @@ def ant_xml_path() -> str:
     from gymnasium.envs.mujoco import ant_v4
 
     return os.path.join(os.path.dirname(sys.modules[ant_v4.__name__].__file__), "assets", "ant.xml")
+
+
+def up_z(quat: np.ndarray) -> float:
+    """World z component of the torso's up axis for orientation (w, x, y, z): 1 upright, -1 on its back."""
+    _, x, y, _ = quat
+    return float(1.0 - 2.0 * (x * x + y * y))
+
+
+def is_healthy(qpos: np.ndarray, cfg: ArenaConfig) -> bool:
+    """Torso height in [healthy_z_min, healthy_z_max], upright enough, and a finite state."""
+    if not np.isfinite(qpos).all() or not cfg.healthy_z_min <= qpos[2] <= cfg.healthy_z_max:
+        return False
+    return cfg.healthy_up_min is None or up_z(qpos[3:7]) >= cfg.healthy_up_min
 
 
 def reward(
@@ -111,8 +129,7 @@ class AntArena:
         self._mujoco.mj_step(self.model, d, nstep=FRAME_SKIP)
         self.t += 1
         xy_velocity = (d.qpos[:2] - xy_before) / self.dt
-        z = d.qpos[2]
-        healthy = bool(self.cfg.healthy_z_min <= z <= self.cfg.healthy_z_max and np.isfinite(d.qpos).all())
+        healthy = is_healthy(d.qpos, self.cfg)
         r = reward(xy_velocity, self.direction, a, healthy, self.cfg)
         return self.observation(), r, not healthy, self.t >= self.cfg.episode_steps
 

@@ -325,7 +325,9 @@ def train(
                 f"--steps {tc.steps}: {init_from} has done {source['steps']} steps already; ask for more"
             )
         sc = SACConfig(**source["record"]["sac"])  # the weights' shapes
-        tc.arena = ArenaConfig(**source["record"]["train"]["arena"])  # the task they were trained on
+        # The task the weights were trained on; arena rules the source predates take today's
+        # defaults (e.g. healthy_up_min), and config.json records the arena this run uses.
+        tc.arena = ArenaConfig(**source["record"]["train"]["arena"])
     elif resume and not has_ckpt:
         print(f"{out}: no checkpoint to resume; starting from scratch", file=sys.stderr)
     if has_ckpt:
@@ -440,8 +442,9 @@ class _StopRequest:
 
 
 def _train_config(d: dict) -> TrainConfig:
+    """The TrainConfig a run recorded; arena fields it predates keep their old behaviour (off)."""
     d = dict(d)
-    d["arena"] = ArenaConfig(**d["arena"])
+    d["arena"] = ArenaConfig(**{"healthy_up_min": None, **d["arena"]})
     return TrainConfig(**d)
 
 

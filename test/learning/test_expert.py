@@ -12,7 +12,7 @@ from safetensors.torch import load_file
 
 from tdsg_learning.expert import features as F
 from tdsg_learning.expert import sac as S
-from tdsg_learning.expert.arena import AntArena, ArenaConfig, _quat_mul
+from tdsg_learning.expert.arena import AntArena, ArenaConfig, _quat_mul, is_healthy, up_z
 from tdsg_learning.expert.model import Expert
 from tdsg_learning.expert.replay import ReplayBuffer
 from tdsg_learning.expert.train import CHECKPOINT, Budget, TrainConfig, train
@@ -90,6 +90,32 @@ def test_arena_state_round_trip_is_exact():
     out_a = [a.step(x)[0] for x in acts]
     out_b = [b.step(x)[0] for x in acts]
     assert np.array_equal(np.array(out_a), np.array(out_b)) and np.array_equal(a.direction, b.direction)
+
+
+def test_an_ant_on_its_back_is_a_fall_unless_the_run_predates_the_rule():
+    from tdsg_learning.expert.train import _train_config
+
+    qpos = np.zeros(15)
+    qpos[2], qpos[3] = 0.3, 1.0  # upright, low: in gymnasium's height range
+    assert is_healthy(qpos, ArenaConfig())
+    for degrees, upright in ((60, True), (120, False), (180, False)):  # rolled about the x axis
+        h = math.radians(degrees) / 2
+        qpos[3:7] = [math.cos(h), math.sin(h), 0.0, 0.0]
+        assert math.isclose(up_z(qpos[3:7]), math.cos(math.radians(degrees)), abs_tol=1e-12)
+        assert is_healthy(qpos, ArenaConfig()) is upright
+        assert is_healthy(qpos, ArenaConfig(healthy_up_min=None))  # the height rule alone
+    # In the arena: an ant set down on its back ends the episode as a fall (a true terminal).
+    for cfg, fell in ((ArenaConfig(), True), (ArenaConfig(healthy_up_min=None), False)):
+        arena = AntArena(cfg)
+        arena.reset(np.random.default_rng(0))
+        arena.data.qpos[2], arena.data.qpos[3:7] = 0.4, [0.0, 1.0, 0.0, 0.0]
+        arena.data.qvel[:] = 0.0
+        assert arena.step(np.zeros(8))[2] is fell
+    # A run recorded before the rule existed resumes without it (its training is reproduced).
+    d = TrainConfig().to_json()
+    del d["arena"]["healthy_up_min"]
+    assert _train_config(d).arena.healthy_up_min is None
+    assert _train_config(TrainConfig().to_json()).arena.healthy_up_min == 0.0
 
 
 def test_bfs_waypoint_is_the_next_cell_centre_then_the_goal():
