@@ -37,6 +37,11 @@ class ArenaConfig:
     # The alive bonus is what keeps a falling episode from being the cheap way out of the control
     # cost; the control cost keeps the gait smooth enough to survive action noise in collection.
     healthy_reward: float = 1.0  # per step while the torso height is in healthy_z
+    # Velocity along the direction is rewarded up to this (m/s). Uncapped, SAC kept trading
+    # stability for speed: 2.2 -> 3.5 m/s from 220k to 300k steps while falls per 500-step
+    # episode rose 0.33 -> 0.6, and in a maze every fall is a failed episode. None: uncapped
+    # (what runs written before this field trained with).
+    speed_reward_cap: float | None = 1.5
     ctrl_cost: float = 0.5  # weight of Σ a² (gymnasium Ant's 0.5)
     healthy_z_min: float = 0.2  # torso below this: fallen (episode ends, a true terminal)
     healthy_z_max: float = 1.0  # above this: jumped / flipped (episode ends)
@@ -71,8 +76,11 @@ def reward(
     xy_velocity: np.ndarray, direction: np.ndarray, action: np.ndarray, healthy: bool, cfg: ArenaConfig
 ) -> float:
     """One step's reward (see `ArenaConfig`)."""
+    along = float(np.dot(xy_velocity, direction))
+    if cfg.speed_reward_cap is not None:
+        along = min(along, cfg.speed_reward_cap)
     return (
-        float(np.dot(xy_velocity, direction))
+        along
         + (cfg.healthy_reward if healthy else 0.0)
         - cfg.ctrl_cost * float(np.dot(action, action))
     )

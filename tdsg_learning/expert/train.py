@@ -326,7 +326,7 @@ def train(
             )
         sc = SACConfig(**source["record"]["sac"])  # the weights' shapes
         # The task the weights were trained on; arena rules the source predates take today's
-        # defaults (e.g. healthy_up_min), and config.json records the arena this run uses.
+        # defaults (healthy_up_min, speed_reward_cap), and config.json records the arena this run uses.
         tc.arena = ArenaConfig(**source["record"]["train"]["arena"])
     elif resume and not has_ckpt:
         print(f"{out}: no checkpoint to resume; starting from scratch", file=sys.stderr)
@@ -444,7 +444,7 @@ class _StopRequest:
 def _train_config(d: dict) -> TrainConfig:
     """The TrainConfig a run recorded; arena fields it predates keep their old behaviour (off)."""
     d = dict(d)
-    d["arena"] = ArenaConfig(**{"healthy_up_min": None, **d["arena"]})
+    d["arena"] = ArenaConfig(**{"healthy_up_min": None, "speed_reward_cap": None, **d["arena"]})
     return TrainConfig(**d)
 
 

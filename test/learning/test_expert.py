@@ -12,7 +12,7 @@ from safetensors.torch import load_file
 
 from tdsg_learning.expert import features as F
 from tdsg_learning.expert import sac as S
-from tdsg_learning.expert.arena import AntArena, ArenaConfig, _quat_mul, is_healthy, up_z
+from tdsg_learning.expert.arena import AntArena, ArenaConfig, _quat_mul, is_healthy, reward, up_z
 from tdsg_learning.expert.model import Expert
 from tdsg_learning.expert.replay import ReplayBuffer
 from tdsg_learning.expert.train import CHECKPOINT, Budget, TrainConfig, train
@@ -92,7 +92,7 @@ def test_arena_state_round_trip_is_exact():
     assert np.array_equal(np.array(out_a), np.array(out_b)) and np.array_equal(a.direction, b.direction)
 
 
-def test_an_ant_on_its_back_is_a_fall_unless_the_run_predates_the_rule():
+def test_an_ant_on_its_back_is_a_fall_unless_the_run_predates_the_rules():
     from tdsg_learning.expert.train import _train_config
 
     qpos = np.zeros(15)
@@ -111,11 +111,23 @@ def test_an_ant_on_its_back_is_a_fall_unless_the_run_predates_the_rule():
         arena.data.qpos[2], arena.data.qpos[3:7] = 0.4, [0.0, 1.0, 0.0, 0.0]
         arena.data.qvel[:] = 0.0
         assert arena.step(np.zeros(8))[2] is fell
-    # A run recorded before the rule existed resumes without it (its training is reproduced).
+    # A run recorded before these rules existed resumes without them (its training is reproduced).
     d = TrainConfig().to_json()
-    del d["arena"]["healthy_up_min"]
+    del d["arena"]["healthy_up_min"], d["arena"]["speed_reward_cap"]
     assert _train_config(d).arena.healthy_up_min is None
-    assert _train_config(TrainConfig().to_json()).arena.healthy_up_min == 0.0
+    assert _train_config(d).arena.speed_reward_cap is None
+    now = _train_config(TrainConfig().to_json()).arena
+    assert now.healthy_up_min == 0.0 and now.speed_reward_cap == 1.5
+
+
+def test_reward_caps_the_speed_it_pays_for():
+    a = np.full(8, 0.5)  # control cost 0.5 * 8 * 0.25 = 1.0
+    d = np.array([0.0, 1.0])
+    for vy, capped in ((3.0, 1.5), (1.0, 1.0), (-2.0, -2.0)):
+        v = np.array([0.0, vy])
+        assert math.isclose(reward(v, d, a, True, ArenaConfig()), capped + 1.0 - 1.0)
+        uncapped = ArenaConfig(speed_reward_cap=None)
+        assert math.isclose(reward(v, d, a, False, uncapped), vy - 1.0)
 
 
 def test_bfs_waypoint_is_the_next_cell_centre_then_the_goal():
