@@ -36,7 +36,7 @@ class ArenaConfig:
     # Reward = velocity along the direction + alive bonus - ctrl_cost · Σa², gymnasium Ant's terms.
     # The alive bonus is what keeps a falling episode from being the cheap way out of the control
     # cost; the control cost keeps the gait smooth enough to survive action noise in collection.
-    healthy_reward: float = 1.0  # per step while the torso height is in healthy_z
+    healthy_reward: float = 1.0  # per step while healthy (height in range and upright, is_healthy)
     # Velocity along the direction is rewarded up to this (m/s). Uncapped, SAC kept trading
     # stability for speed: 2.2 -> 3.5 m/s from 220k to 300k steps while falls per 500-step
     # episode rose 0.33 -> 0.6, and in a maze every fall is a failed episode. None: uncapped
