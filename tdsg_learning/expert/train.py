@@ -28,6 +28,9 @@ can be committed): not bit-identical to an uninterrupted run, and recorded as su
 
 `--minutes` is this call's budget (process CPU time or wall time), not the run's: training that
 takes hours is a series of `--resume` calls, each stopping cleanly at its budget.
+
+Long module: the loop, the state it checkpoints, and the three ways a run starts (fresh, exact
+resume, warm start) read the same record and must agree on it, so they stay in one file.
 """
 
 from __future__ import annotations
