@@ -8,9 +8,10 @@ the way of a commanded direction, and at ~3x the speed of the gymnasium wrapper 
 A test checks that the arena and `envs.make("antmaze-medium")` produce the same observations
 for the same state and actions.
 
-Episodes follow OGBench's expert recipe: a new uniformly random direction every
-`direction_every` steps, `episode_steps` steps at most, ended early when the torso leaves the
-healthy height range (gymnasium's Ant rule) or rolls past horizontal (`healthy_up_min`): it has fallen.
+Episodes follow OGBench's expert recipe: a new uniformly random direction every so often
+(`direction_every_min`..`direction_every` steps), `episode_steps` steps at most, ended early when
+the torso leaves the healthy height range (gymnasium's Ant rule) or rolls past horizontal
+(`healthy_up_min`): it has fallen.
 """
 
 from __future__ import annotations
@@ -30,7 +31,13 @@ class ArenaConfig:
     """Episodes and reward of the training arena (every field is JSON-able)."""
 
     episode_steps: int = 1000  # steps before a time-limit reset (gymnasium Ant's limit)
-    direction_every: int = 100  # steps between new random directions (OGBench's expert: 100)
+    direction_every: int = 100  # most steps between new random directions (OGBench's expert: 100)
+    # Fewest steps between new directions: each interval is uniform in [this, direction_every].
+    # A maze turns the command every cell (~30 steps at 2.5 m/s), and an expert trained on a turn
+    # every 100 steps fell 2.4x as often in the open when turned every 30 (1.3 vs 0.54 falls per
+    # 1000 steps). None: exactly every direction_every steps (what runs written before this field
+    # trained with).
+    direction_every_min: int | None = 20
     reset_noise: float = 0.1  # uniform qpos / Gaussian qvel noise at reset (gymnasium Ant's 0.1)
     random_yaw: bool = True  # start facing a random heading (the features do not see it anyway)
     # Reward = velocity along the direction + alive bonus - ctrl_cost · Σa², gymnasium Ant's terms.
@@ -102,6 +109,7 @@ class AntArena:
         self._spec = mujoco.mjtState.mjSTATE_INTEGRATION  # everything mj_step reads, warm start too
         self.direction = np.array([1.0, 0.0])
         self.t = 0  # steps in this episode
+        self.turn_at = self.cfg.direction_every  # the step of the next new direction
 
     # -- episodes ------------------------------------------------------------------------------
     def reset(self, rng: np.random.Generator) -> np.ndarray:
@@ -124,6 +132,9 @@ class AntArena:
     def new_direction(self, rng: np.random.Generator) -> None:
         angle = rng.uniform(-math.pi, math.pi)
         self.direction = np.array([math.cos(angle), math.sin(angle)])
+        lo, hi = self.cfg.direction_every_min, self.cfg.direction_every
+        # Drawn only when intervals vary, so a run from before the field replays its random stream.
+        self.turn_at = self.t + (hi if lo is None else int(rng.integers(lo, hi + 1)))
 
     def observation(self) -> np.ndarray:
         return np.concatenate([self.data.qpos, self.data.qvel])
@@ -142,23 +153,34 @@ class AntArena:
         return self.observation(), r, not healthy, self.t >= self.cfg.episode_steps
 
     def due_new_direction(self) -> bool:
-        return self.t > 0 and self.t % self.cfg.direction_every == 0
+        return self.t > 0 and self.t >= self.turn_at
 
     # -- exact resume --------------------------------------------------------------------------
     def get_state(self) -> np.ndarray:
-        """Everything the next steps depend on: MuJoCo's integration state + direction + step."""
+        """Everything the next steps depend on: MuJoCo's integration state, direction, next turn, step.
+
+        (Without `direction_every_min` the next turn follows from the step and is not stored: the
+        layout of checkpoints written before that field.)"""
         mj = self._mujoco
         s = np.empty(mj.mj_stateSize(self.model, self._spec))
         mj.mj_getState(self.model, self.data, s, self._spec)
-        return np.concatenate([s, self.direction, [float(self.t)]])
+        turn = [] if self.cfg.direction_every_min is None else [float(self.turn_at)]
+        return np.concatenate([s, self.direction, turn, [float(self.t)]])
 
     def set_state(self, state: np.ndarray) -> None:
         mj = self._mujoco
         s = np.asarray(state, dtype=np.float64)
-        mj.mj_setState(self.model, self.data, s[:-3].copy(), self._spec)
+        n = mj.mj_stateSize(self.model, self._spec)
+        extra = 3 if self.cfg.direction_every_min is None else 4
+        if s.shape != (n + extra,):
+            raise ValueError(f"arena state has {s.size} numbers, expected {n + extra} for this ArenaConfig")
+        mj.mj_setState(self.model, self.data, s[:n].copy(), self._spec)
         mj.mj_forward(self.model, self.data)
-        self.direction = s[-3:-1].copy()
+        self.direction = s[n : n + 2].copy()
         self.t = int(s[-1])
+        every = self.cfg.direction_every
+        # Old layout: checkpoints fall between steps, before the turn check of step t.
+        self.turn_at = int(s[n + 2]) if extra == 4 else max(1, -(-self.t // every)) * every
 
 
 def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -33,7 +33,8 @@ EVAL = "eval.json"
 
 
 def speed(expert: Expert, episodes: int, steps: int = 500, seed: int = 0) -> dict[str, Any]:
-    arena = AntArena(ArenaConfig(episode_steps=steps))
+    # A fixed protocol, whatever the training arena's defaults: a new direction every 100 steps.
+    arena = AntArena(ArenaConfig(episode_steps=steps, direction_every=100, direction_every_min=None))
     rng = np.random.default_rng([seed, 11])
     along = total = 0.0
     n = falls = 0

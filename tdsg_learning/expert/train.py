@@ -329,7 +329,8 @@ def train(
             )
         sc = SACConfig(**source["record"]["sac"])  # the weights' shapes
         # The task the weights were trained on; arena rules the source predates take today's
-        # defaults (healthy_up_min, speed_reward_cap), and config.json records the arena this run uses.
+        # defaults (healthy_up_min, speed_reward_cap, direction_every_min), and config.json
+        # records the arena this run uses.
         tc.arena = ArenaConfig(**source["record"]["train"]["arena"])
     elif resume and not has_ckpt:
         print(f"{out}: no checkpoint to resume; starting from scratch", file=sys.stderr)
@@ -447,7 +448,8 @@ class _StopRequest:
 def _train_config(d: dict) -> TrainConfig:
     """The TrainConfig a run recorded; arena fields it predates keep their old behaviour (off)."""
     d = dict(d)
-    d["arena"] = ArenaConfig(**{"healthy_up_min": None, "speed_reward_cap": None, **d["arena"]})
+    old = {"healthy_up_min": None, "speed_reward_cap": None, "direction_every_min": None}
+    d["arena"] = ArenaConfig(**{**old, **d["arena"]})
     return TrainConfig(**d)
 
 

@@ -18,7 +18,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description=(
             "Train a goal-direction controller for the AntMaze ant with SAC (online, MuJoCo): input the "
             "ant's proprioceptive state and a commanded direction, output the 8 torques. Reward = velocity "
-            "along the direction (new random direction every 100 steps) + alive bonus - control cost. "
+            "along the direction (a new random direction every 20-100 steps) + alive bonus - control cost. "
             "Writes OUT/config.json, OUT/weights.safetensors, OUT/status.json, OUT/metrics.csv, OUT/tb and "
             "OUT/checkpoints/latest.pt; --resume continues a run to the same weights an uninterrupted run "
             "of the same --steps gives."

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -113,11 +114,57 @@ def test_an_ant_on_its_back_is_a_fall_unless_the_run_predates_the_rules():
         assert arena.step(np.zeros(8))[2] is fell
     # A run recorded before these rules existed resumes without them (its training is reproduced).
     d = TrainConfig().to_json()
-    del d["arena"]["healthy_up_min"], d["arena"]["speed_reward_cap"]
+    del d["arena"]["healthy_up_min"], d["arena"]["speed_reward_cap"], d["arena"]["direction_every_min"]
     assert _train_config(d).arena.healthy_up_min is None
     assert _train_config(d).arena.speed_reward_cap is None
+    assert _train_config(d).arena.direction_every_min is None
     now = _train_config(TrainConfig().to_json()).arena
-    assert now.healthy_up_min == 0.0 and now.speed_reward_cap == 1.5
+    assert now.healthy_up_min == 0.0 and now.speed_reward_cap == 1.5 and now.direction_every_min == 20
+
+
+def _turn_steps(arena: AntArena, rng: np.random.Generator, steps: int) -> list[int]:
+    """The steps at which the training loop's rule (check, then step) gives a new direction."""
+    turns = []
+    for _ in range(steps):
+        if arena.due_new_direction():
+            arena.new_direction(rng)
+            turns.append(arena.t)
+        arena.step(np.zeros(8))
+    return turns
+
+
+def test_direction_intervals_vary_and_old_runs_keep_theirs():
+
+    cfg = ArenaConfig(episode_steps=10_000, healthy_z_min=-1e9, healthy_z_max=1e9, healthy_up_min=None)
+    # Varying: every interval in [min, max], not all equal.
+    arena = AntArena(cfg)
+    arena.reset(np.random.default_rng(1))
+    turns = _turn_steps(arena, np.random.default_rng(2), 2000)
+    gaps = np.diff([0, *turns])
+    assert gaps.min() >= 20 and gaps.max() <= 100 and len(set(gaps.tolist())) > 5
+    # A run from before the field: exactly every 100 steps, and the rng draws only the angle
+    # (so its random stream, and so its training, is what it was).
+    old = AntArena(replace(cfg, direction_every_min=None))
+    old.reset(np.random.default_rng(1))
+    rng = np.random.default_rng(2)
+    assert _turn_steps(old, rng, 450) == [100, 200, 300, 400]
+    ref = np.random.default_rng(2)
+    ref.uniform(size=4)
+    assert rng.uniform() == ref.uniform()
+    # Exact resume of both layouts, including a checkpoint taken at a turn step (before its check).
+    for c in (cfg, replace(cfg, direction_every_min=None)):
+        a = AntArena(c)
+        a.reset(np.random.default_rng(3))
+        r = np.random.default_rng(4)
+        _turn_steps(a, r, 100)
+        b = AntArena(c)
+        b.set_state(a.get_state())
+        state = r.bit_generator.state
+        r2 = np.random.default_rng()
+        r2.bit_generator.state = state
+        assert _turn_steps(a, r, 300) == _turn_steps(b, r2, 300)
+    with pytest.raises(ValueError, match="arena state has"):
+        AntArena(cfg).set_state(AntArena(replace(cfg, direction_every_min=None)).get_state())
 
 
 def test_reward_caps_the_speed_it_pays_for():
