@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from tdsg_learning.expert.arena import ArenaConfig, is_healthy
 from tdsg_learning.expert.evaluate import bfs_waypoint
 from tdsg_learning.expert.model import Expert
 
@@ -32,6 +33,7 @@ class ExpertOracle:
         self.noise = float(noise)
         self.rng = rng if rng is not None else np.random.default_rng()
         self._tables: dict[Cell, dict[Cell, np.ndarray]] = {}  # goal cell -> cell -> waypoint
+        self._fall_rule = ArenaConfig()  # today's rule, whatever the expert was trained with
 
     def waypoint(self, xy: np.ndarray) -> np.ndarray:
         """The point the expert walks toward from world position `xy` (cached per goal and cell)."""
@@ -48,6 +50,10 @@ class ExpertOracle:
             if maze.is_free(cell):  # a wall cell's answer depends on where in it the torso is
                 table[cell] = w
         return w
+
+    def fallen(self, obs: np.ndarray) -> bool:
+        """The ant has fallen by the training arena's rule (height out of range or rolled over)."""
+        return not is_healthy(np.asarray(obs[:15], dtype=np.float64), self._fall_rule)
 
     def clean_action(self, obs: np.ndarray) -> np.ndarray:
         """The expert's torques toward the waypoint, without noise."""

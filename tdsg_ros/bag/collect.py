@@ -21,7 +21,11 @@ with config/bag_map_cmd_vel.yaml (/odom + /cmd_vel).
 Recipe (DESIGN §4, OGBench): "navigate" starts each trajectory in a random
 free cell with a random goal cell and picks a new random goal cell on
 arrival; "stitch" uses goals `stitch_distance` BFS steps away. Deterministic
-for a seed. Messages stream to disk chunk by chunk (bounded memory).
+for a seed. A legged body that falls (the expert arena's rule: torso height out of range or
+rolled past horizontal) ends its trajectory there, and the steps it had left become a new
+trajectory from a fresh start: an ant on its back cannot get up, and its flailing is not data
+a goal-reaching policy should learn from. The total number of steps stays the same. Messages
+stream to disk chunk by chunk (bounded memory).
 
 Next to metadata.yaml the bag directory gets `tdsg.json` (written first, so it
 survives a killed run): env, observation fields, dt and these settings.
@@ -104,6 +108,7 @@ class CollectResult:
     messages: int
     seconds: float
     interrupted: bool  # stopped early by Ctrl-C / SIGTERM (the bag is finalized anyway)
+    falls: int = 0  # legged bodies: trajectories ended early by a fall
 
 
 def _goal_cell(
@@ -164,6 +169,7 @@ def collect(
         raise FileExistsError(f"bag output {out} exists already; choose a new path or delete it")
     from tdsg_learning.envs import map_runs, registry
     from tdsg_learning.envs.velocity import VelocityLoop, oracle_velocity
+    from tdsg_learning.expert.oracle import ExpertOracle
 
     cfg.env = registry.canonical(cfg.env)  # a map's path absolute, as datasets and runs record it
     twist = cfg.command == "twist"
@@ -209,6 +215,8 @@ def collect(
     lengths = [cfg.episode_steps] * (cfg.steps // cfg.episode_steps)
     if cfg.steps % cfg.episode_steps:
         lengths.append(cfg.steps % cfg.episode_steps)
+    fallen = oracle.fallen if isinstance(oracle, ExpertOracle) else None
+    falls = 0
 
     bar = None
     t0 = time.perf_counter()
@@ -226,7 +234,9 @@ def collect(
 
             bar = tqdm(total=cfg.steps, unit="step", desc=f"collect {cfg.env} {cfg.kind}", smoothing=0.05)
         try:
-            for e, length in enumerate(lengths):
+            e = 0
+            while e < len(lengths):
+                length = lengths[e]
                 start = maze.free_cells()[int(cell_rng.integers(len(maze.free_cells())))]
                 goal = _goal_cell(maze, cell_rng, start, cfg.kind, cfg.stitch_distance)
                 obs = env.reset(start_cell=start, goal_cell=goal)
@@ -234,7 +244,7 @@ def collect(
                 t_ns = env.sim_time_ns
                 write(T.EPISODE.name, M.episode(e), t_ns)
                 write(T.GOAL_POSE.name, M.goal_pose(t_ns, env.goal_xy), t_ns)
-                for _ in range(length):
+                for k in range(length):
                     t_ns = env.sim_time_ns
                     for topic, content in M.state_messages(env, t_ns):
                         write(topic, content, t_ns)
@@ -264,8 +274,15 @@ def collect(
                         write(T.GOAL_POSE.name, M.goal_pose(t_goal, env.goal_xy), t_goal)
                     if stop.flag:
                         raise KeyboardInterrupt
+                    left = length - k - 1
+                    if fallen is not None and fallen(obs) and left >= 2:
+                        falls += 1
+                        lengths[e] = length = k + 1
+                        lengths.insert(e + 1, left)  # the rest from a fresh start
+                        break
                 done_steps += length
                 n_traj += 1
+                e += 1
                 if bar is not None:
                     bar.update(length)
         except KeyboardInterrupt:
@@ -276,4 +293,4 @@ def collect(
     env.close()
     seconds = time.perf_counter() - t0
     started = n_traj + (1 if recorded > done_steps else 0)
-    return CollectResult(out, recorded, started, sum(bag.counts.values()), seconds, interrupted)
+    return CollectResult(out, recorded, started, sum(bag.counts.values()), seconds, interrupted, falls)

@@ -67,6 +67,8 @@ def run(args: argparse.Namespace) -> int:
     except (ValueError, OSError) as exc:  # bad settings, an --out that exists or cannot be created
         return errors.fail("tdsg collect", exc)
     note = " (interrupted; the bag is finalized and usable)" if res.interrupted else ""
+    if res.falls:
+        note = f", {res.falls} ended early by a fall{note}"
     print(
         f"wrote {res.bag}: {res.steps} steps in {res.trajectories} trajectories, {res.messages} messages, "
         f"{res.seconds:.1f} s ({res.steps / max(res.seconds, 1e-9):,.0f} steps/s){note}"

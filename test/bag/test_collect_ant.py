@@ -40,7 +40,7 @@ def test_ant_bag_round_trips_into_a_dataset(expert_dir: Path, tmp_path: Path) ->
     cfg = CollectConfig(env=ENV, kind="navigate", steps=300, episode_steps=150, seed=2, noise=None,
                         expert=str(expert_dir))  # fmt: skip
     res = collect(cfg, tmp_path / "bag", on_step=lambda e, o, a: rows.append((e, o.copy(), a.copy())))
-    assert res.steps == 300 and res.trajectories == 2 and not res.interrupted
+    assert res.steps == 300 and res.trajectories == 2 + res.falls and not res.interrupted
     obs = np.array([o for _, o, _ in rows])
     act = np.array([a for _, _, a in rows])
     assert obs.shape == (300, 29) and act.shape == (300, 8)
@@ -50,7 +50,7 @@ def test_ant_bag_round_trips_into_a_dataset(expert_dir: Path, tmp_path: Path) ->
     assert sidecar["expert"]["weights_sha256"] == Expert(expert_dir).weights_sha256()
 
     report = convert(tmp_path / "bag", tmp_path / "ant.npz")
-    assert report.rows == 300 and report.trajectories == 2 and not report.dropped
+    assert report.rows == 300 and report.trajectories == res.trajectories and not report.dropped
     counts = report.topic_counts
     assert counts["/joint_states"] == counts["/tdsg/observation"] == counts["/tdsg/command"] == 300
     d = ds.load(tmp_path / "ant.npz")
@@ -67,6 +67,45 @@ def test_ant_bag_round_trips_into_a_dataset(expert_dir: Path, tmp_path: Path) ->
     np.testing.assert_array_equal(clean_rows[0][:29], obs[0])
     diff = act[0] - clean_rows[0][29:]
     assert 0 < np.abs(diff).max() < 5 * 0.2
+
+
+def test_a_fall_ends_the_trajectory_and_its_steps_start_afresh(
+    expert_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from tdsg_learning.envs import make
+    from tdsg_learning.expert.oracle import ExpertOracle
+
+    # The rule itself, on the env's real observation: upright at reset, fallen on its back.
+    env = make(ENV)
+    oracle = ExpertOracle(env, Expert(expert_dir))
+    obs = env.reset(seed=0)
+    assert not oracle.fallen(obs)
+    on_back = obs.copy()
+    on_back[3:7] = [0.0, 1.0, 0.0, 0.0]  # rolled 180 degrees about x, height unchanged
+    assert oracle.fallen(on_back)
+    env.close()
+
+    # Bookkeeping: the ant "falls" on every 40th step the collector takes (120, 160 in the second).
+    calls = {"n": 0}
+
+    def fall_every_40(self, obs):
+        calls["n"] += 1
+        return calls["n"] % 40 == 0
+
+    monkeypatch.setattr(ExpertOracle, "fallen", fall_every_40)
+    traj: list[int] = []
+    cfg = CollectConfig(env=ENV, kind="navigate", steps=200, episode_steps=100, seed=2, noise=0.0,
+                        expert=str(expert_dir))  # fmt: skip
+    res = collect(cfg, tmp_path / "bag", on_step=lambda e, o, a: traj.append(e))
+    lengths = np.bincount(traj).tolist()
+    # 100 -> 40 + 60 -> 40 + 40 + 20; then 100 -> 20 + 80 -> 20 + 40 + 40 (the last 40 ends at step
+    # 200 with no steps left, so it is not split).
+    assert lengths == [40, 40, 20, 20, 40, 40] and res.steps == 200
+    assert res.falls == 4 and res.trajectories == 6
+    report = convert(tmp_path / "bag", tmp_path / "fall.npz")
+    assert report.rows == 200 and report.trajectories == 6
+    ends = np.flatnonzero(ds.load(tmp_path / "fall.npz").terminals)
+    assert (np.diff([-1, *ends]).tolist()) == lengths
 
 
 def test_ant_collection_errors_are_one_line(expert_dir: Path, tmp_path: Path) -> None:
