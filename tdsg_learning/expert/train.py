@@ -36,9 +36,7 @@ resume, warm start) read the same record and must agree on it, so they stay in o
 from __future__ import annotations
 
 import json
-import signal
 import sys
-import threading
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -55,6 +53,7 @@ from tdsg_learning.expert.sac import SAC, SACConfig
 from tdsg_learning.training import rundir
 from tdsg_learning.training.metrics import Metrics, to_floats
 from tdsg_learning.util.atomic import write_json
+from tdsg_learning.util.stop import StopRequest
 
 KIND = "tdsg-expert"  # config.json["kind"] of an expert directory
 FORMAT = 1
@@ -368,7 +367,7 @@ def train(
     stopped = "steps"
     from tqdm import tqdm
 
-    stop = _StopRequest()
+    stop = StopRequest()
     bar = tqdm(total=tc.steps, initial=run.step, desc="expert sac", unit="step", disable=not progress,
                dynamic_ncols=True, mininterval=1.0)  # fmt: skip
     try:
@@ -419,30 +418,6 @@ def train(
     )
     write_json(out / STATUS, status)
     return out
-
-
-class _StopRequest:
-    """SIGINT / SIGTERM stop the loop between two steps (then checkpoint + weights, as at a budget's
-    end); a second signal acts as usual (KeyboardInterrupt / termination). Main thread only."""
-
-    SIGNALS = (signal.SIGINT, signal.SIGTERM)
-
-    def __init__(self) -> None:
-        self.signal: str | None = None  # "SIGINT" / "SIGTERM" once one arrived
-        self._previous: dict[int, Any] = {}
-
-    def _handle(self, signum: int, frame: Any) -> None:
-        self.signal = signal.Signals(signum).name
-        self.restore()  # the next one is not caught
-
-    def install(self) -> None:
-        if threading.current_thread() is threading.main_thread():
-            self._previous = {s: signal.signal(s, self._handle) for s in self.SIGNALS}
-
-    def restore(self) -> None:
-        for s, handler in self._previous.items():
-            signal.signal(s, handler)
-        self._previous = {}
 
 
 def _train_config(d: dict) -> TrainConfig:

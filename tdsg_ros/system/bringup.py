@@ -14,12 +14,12 @@ import os
 import signal
 import subprocess
 import sys
-import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from tdsg_learning.util.stop import StopRequest
 from tdsg_ros import topics as T
 from tdsg_ros.system.graph import NodeProcess, call_reset, check_alive, subscriber_counts, wait_ready
 
@@ -280,18 +280,15 @@ def up_in_process(cfg: BringupConfig, until: Callable[[], bool] | None = None) -
         if cfg.mode == "lockstep":
             print(f"tdsg ros up: {call_reset(probe, executor)}", flush=True)
         print("tdsg ros up: running in one process (Ctrl-C stops)", flush=True)
-        # From here Ctrl-C only sets a flag that the loop checks between spins. Raised as
-        # KeyboardInterrupt it could land inside an rclpy call's argument conversion, which pybind
-        # reports as "Unable to convert call argument" instead: a clean stop exiting 1.
-        interrupted = threading.Event()
-        main = threading.current_thread() is threading.main_thread()  # signal.signal's condition
-        previous = signal.signal(signal.SIGINT, lambda *_: interrupted.set()) if main else None
+        # From here Ctrl-C is a flag the loop checks between spins: raised as KeyboardInterrupt
+        # inside an rclpy call, it made a clean stop exit 1 (see util.stop).
+        stop = StopRequest((signal.SIGINT,))
+        stop.install()
         try:
-            while not interrupted.is_set() and (until is None or not until()):
+            while stop.signal is None and (until is None or not until()):
                 executor.spin_once(timeout_sec=0.2)
         finally:
-            if main:  # None: a handler installed outside Python (rclpy's); Ctrl-C raises again
-                signal.signal(signal.SIGINT, signal.default_int_handler if previous is None else previous)
+            stop.restore()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except Exception as exc:
