@@ -169,7 +169,6 @@ def collect(
         raise FileExistsError(f"bag output {out} exists already; choose a new path or delete it")
     from tdsg_learning.envs import map_runs, registry
     from tdsg_learning.envs.velocity import VelocityLoop, oracle_velocity
-    from tdsg_learning.expert.oracle import ExpertOracle
 
     cfg.env = registry.canonical(cfg.env)  # a map's path absolute, as datasets and runs record it
     twist = cfg.command == "twist"
@@ -215,7 +214,7 @@ def collect(
     lengths = [cfg.episode_steps] * (cfg.steps // cfg.episode_steps)
     if cfg.steps % cfg.episode_steps:
         lengths.append(cfg.steps % cfg.episode_steps)
-    fallen = oracle.fallen if isinstance(oracle, ExpertOracle) else None
+    fallen = oracle.fallen if expert is not None else None  # legged bodies: the expert's fall rule
     falls = 0
 
     bar = None
