@@ -32,12 +32,34 @@ FRAME_SIZE = 240
 MAX_FRAMES = 100
 
 
-def _shrink_renderer(env: Any, size: int) -> None:
-    """Render at size × size: set gymnasium's MujocoRenderer size before its first frame (no viewer yet)."""
+# The ant's frames look straight down on the whole maze: gymnasium's Ant camera sits 4 m from the
+# maze centre at a low angle and, in a 32-48 m maze, sees only floor or the inside of a wall. The
+# ant is a few pixels across at this distance, so its frames are larger than the point's.
+ANT_FRAME_SIZE = 360
+# Camera distance per metre of the maze's longer side: MuJoCo's 45° field of view shows 0.83 m of
+# floor per metre of distance, so 1.25 fits the maze with a margin.
+OVERVIEW_DISTANCE = 1.25
+
+
+def _set_up_renderer(env: Any, size: int) -> None:
+    """Render at size × size (and the ant from above), set before the first frame (no viewer yet).
+
+    The settings go into gymnasium's MujocoRenderer, which applies them when it builds its viewer."""
     inner = getattr(env, "_mj", None)
     renderer = getattr(inner, "mujoco_renderer", None)
-    if renderer is not None and not getattr(renderer, "_viewers", {}):
-        renderer.width, renderer.height = size, size
+    if renderer is None or getattr(renderer, "_viewers", {}):
+        return
+    renderer.width, renderer.height = size, size
+    if getattr(env, "body", "point") == "ant":
+        maze = env.maze
+        rows, cols = np.asarray(maze.maze_map).shape
+        centre = (np.asarray(maze.cell_to_xy(0, 0)) + np.asarray(maze.cell_to_xy(rows - 1, cols - 1))) / 2
+        renderer.default_cam_config = {
+            "distance": OVERVIEW_DISTANCE * max(rows, cols) * float(maze.scale),
+            "elevation": -90.0,
+            "azimuth": 90.0,
+            "lookat": np.array([centre[0], centre[1], 0.0]),
+        }
 
 
 def record_rollouts(
@@ -56,7 +78,7 @@ def record_rollouts(
     pool = [envs.make(env_name, render_mode="rgb_array" if render else None) for _ in specs]
     if render:
         for e in pool:
-            _shrink_renderer(e, FRAME_SIZE)
+            _set_up_renderer(e, ANT_FRAME_SIZE if e.body == "ant" else FRAME_SIZE)
     obs = np.stack(
         [
             e.reset(start_cell=s.start_cell, goal_cell=s.goal_cell, seed=s.seed)
@@ -110,7 +132,9 @@ def record_rollout(
     return record_rollouts(policy, env_name, [spec], render=render, max_steps=max_steps)[0]
 
 
-def write_gif(frames: Sequence[np.ndarray], path: Path, fps: int = 20, max_side: int = 240) -> None:
+def write_gif(
+    frames: Sequence[np.ndarray], path: Path, fps: int = 20, max_side: int = ANT_FRAME_SIZE
+) -> None:
     """Write frames as a looping GIF, downscaled (nearest) so a 2000-step rollout stays a few MB."""
     import imageio.v2 as imageio
 

@@ -212,3 +212,31 @@ def test_tdsg_eval_cli_oracle_and_bad_run_dir(tmp_path):
     assert (tmp_path / "o" / "figures" / f"{ENV}-figure4.png").exists()
     bad = subprocess.run([*cmd, str(tmp_path / "nothing")], capture_output=True, text=True, timeout=300)
     assert bad.returncode == 2 and "config.json not found" in bad.stderr
+
+
+def test_ant_frames_show_the_whole_maze_from_above_with_the_ant_where_it_is():
+    # gymnasium's own Ant camera sees only floor in a maze; the overview camera must put the ant
+    # on screen at its world position (north up), for any start cell.
+    env = envs.make("antmaze-medium", render_mode="rgb_array")
+    media._set_up_renderer(env, media.ANT_FRAME_SIZE)
+    maze = env.maze
+    rows, cols = np.asarray(maze.maze_map).shape
+    distance = media.OVERVIEW_DISTANCE * max(rows, cols) * maze.scale
+    fovy = float(env._mj.model.vis.global_.fovy)
+    px_per_m = media.ANT_FRAME_SIZE / (2 * distance * math.tan(math.radians(fovy) / 2))
+    frames, where = [], []
+    for cell in [(1, 1), (6, 6)]:
+        env.reset(start_cell=cell, goal_cell=(3, 3), seed=0)
+        frames.append(np.asarray(env.render()).astype(int))
+        where.append(rollouts.body_xy(env))
+    assert frames[0].shape == (media.ANT_FRAME_SIZE, media.ANT_FRAME_SIZE, 3)
+    changed = np.abs(frames[0] - frames[1]).sum(-1) > 60
+    ys, xs = np.nonzero(changed)
+    half = media.ANT_FRAME_SIZE / 2
+    for xy in where:
+        px = half + px_per_m * xy[0], half - px_per_m * xy[1]  # the maze is centred on the origin
+        near = np.hypot(xs - px[0], ys - px[1]) < 2.0 * px_per_m  # the ant's legs span ~2 m
+        assert near.sum() > 20, f"no ant pixels near {xy} (pixel {px})"
+    # Only the ant moved between the two frames: walls and floor are the same picture.
+    assert changed.mean() < 0.02
+    env.close()
