@@ -151,6 +151,12 @@ EPISODE = Topic("/tdsg/episode", "std_msgs/msg/UInt32", "episode index, on every
                 durability=LATCHED, depth=1, collect=True, record=True)
 SUCCESS = Topic("/tdsg/success", "std_msgs/msg/Bool", "goal reached?, after every step (sim_bridge)",
                 record=True)
+# One message per lockstep episode, so an evaluator need not wake up on every step. Latched, so a
+# reader that matched late still gets it; it carries the episode index to tell it from the last one.
+EPISODE_END = Topic("/tdsg/episode_end", "std_msgs/msg/UInt32MultiArray",
+                    "[episode, steps, success 0/1] once a lockstep episode has ended and its final "
+                    "observation has been answered (sim_bridge)",
+                    durability=LATCHED, depth=1, label="episode_end")
 # Latched like map_server's: RViz and late nodes get the maze whenever they join.
 MAP = Topic("/map", "nav_msgs/msg/OccupancyGrid", "the maze as an occupancy grid in map (sim_bridge)",
             durability=LATCHED, depth=1, record=True)
@@ -162,7 +168,7 @@ TF_STATIC = Topic("/tf_static", "tf2_msgs/msg/TFMessage", "map -> odom, once (si
 
 TABLE: tuple[Topic, ...] = (
     CLOCK, OBSERVATION, ODOM, JOINT_STATES, GOAL_POSE, GOAL, SUBGOAL, COMMAND, CMD_VEL, MARKERS, EPISODE,
-    SUCCESS, MAP, TF, TF_STATIC,
+    SUCCESS, EPISODE_END, MAP, TF, TF_STATIC,
 )  # fmt: skip
 BY_NAME: dict[str, Topic] = {t.name: t for t in TABLE}
 

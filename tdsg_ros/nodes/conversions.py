@@ -11,7 +11,7 @@ import array
 from dataclasses import dataclass
 
 import numpy as np
-from std_msgs.msg import Float32MultiArray, Float64MultiArray, MultiArrayDimension
+from std_msgs.msg import Float32MultiArray, Float64MultiArray, MultiArrayDimension, UInt32MultiArray
 
 from tdsg_ros import topics as T
 
@@ -19,6 +19,7 @@ OBSERVATION_LABEL = T.label_of(T.OBSERVATION.name)  # layout dim labels, from th
 GOAL_LABEL = T.label_of(T.GOAL.name)
 SUBGOAL_LABEL = T.label_of(T.SUBGOAL.name)
 COMMAND_LABEL = T.label_of(T.COMMAND.name)
+EPISODE_END_LABEL = T.label_of(T.EPISODE_END.name)
 
 
 @dataclass(frozen=True)
@@ -54,6 +55,11 @@ def to_float64_array(values: np.ndarray, label: str) -> Float64MultiArray:
 def to_float32_array(values: np.ndarray, label: str) -> Float32MultiArray:
     """A 1-D vector as Float32MultiArray (the subgoal direction) with one layout dim named `label`."""
     return _to_array(Float32MultiArray, "f", np.float32, values, label)
+
+
+def to_uint32_array(values: np.ndarray, label: str) -> UInt32MultiArray:
+    """A 1-D vector of non-negative integers as UInt32MultiArray (/tdsg/episode_end)."""
+    return _to_array(UInt32MultiArray, "I", np.uint32, values, label)
 
 
 def from_array(msg: Float64MultiArray | Float32MultiArray, expected_len: int, what: str) -> Decoded:

@@ -3,13 +3,15 @@
 Publishes /clock (sim time), /tdsg/observation, /odom, /joint_states (legged
 bodies), /tdsg/episode (latched, on every reset), /tdsg/goal (latched full goal
 observation, on every reset and goal change), /tdsg/success (after every
-step), and for RViz /map (latched occupancy grid of the maze), /tf_static
-(map -> odom) and /tf (odom -> base_link after every step); consumes
-/tdsg/command and /goal_pose (in `map` or `odom`); serves ~/reset. Names are
-relative (`__ns:=` moves them) except /clock, /tf, /tf_static; `frame_prefix`
-prefixes the frames for several robots on one /tf. The per-step body topics (/clock, /odom,
-/joint_states, /tf) go out only while a subscription listens (`body_out`: rclpy serialises a
-message even for nobody, and a headless loop would pay for three unread messages per step).
+step), /tdsg/episode_end (latched; lockstep: once per episode, when the command
+answering its final observation has arrived), and for RViz /map (latched
+occupancy grid of the maze), /tf_static (map -> odom) and /tf (odom -> base_link
+after every step); consumes /tdsg/command and /goal_pose (in `map` or `odom`);
+serves ~/reset. Names are relative (`__ns:=` moves them) except /clock, /tf,
+/tf_static; `frame_prefix` prefixes the frames for several robots on one /tf.
+The per-step topics (/clock, /odom, /joint_states, /tf, /tdsg/success) go out
+only while a subscription listens (`body_out`: rclpy serialises a message even
+for nobody, and a headless loop would pay for unread messages every step).
 
 Modes (`mode` parameter):
 - `lockstep`: one physics step per received command, then the next state is
@@ -40,7 +42,7 @@ from geometry_msgs.msg import PoseStamped
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from std_msgs.msg import Bool, Float64MultiArray, UInt32
+from std_msgs.msg import Bool, Float64MultiArray, UInt32, UInt32MultiArray
 from std_srvs.srv import Trigger
 
 from tdsg_ros import topics as T
@@ -57,11 +59,13 @@ from tdsg_ros.nodes.common import (
     wait_for_subscribers,
 )
 from tdsg_ros.nodes.conversions import (
+    EPISODE_END_LABEL,
     GOAL_LABEL,
     OBSERVATION_LABEL,
     from_array,
     goal_xy_in_odom,
     to_float64_array,
+    to_uint32_array,
 )
 from tdsg_ros.nodes.world import WorldPublisher
 
@@ -153,6 +157,7 @@ class SimBridge(Node):
         self.steps = 0  # steps taken in the current episode
         self.active = False  # lockstep: commands are stepped only while an episode runs
         self.last_success = False
+        self._end_pending = False  # lockstep: the episode ended; /tdsg/episode_end awaits the final answer
         self.zero = np.zeros(self.env.act_dim)
         self._command = self.zero
         self._command_t = -np.inf
@@ -163,6 +168,7 @@ class SimBridge(Node):
         self.pub_episode = publisher(self, UInt32, T.EPISODE)
         self.pub_goal = publisher(self, Float64MultiArray, T.GOAL)
         self.pub_success = publisher(self, Bool, T.SUCCESS)
+        self.pub_episode_end = publisher(self, UInt32MultiArray, T.EPISODE_END)
         self.world = WorldPublisher(self, self.frames)  # /map, /tf_static, /tf for RViz
         self.create_subscription(Float64MultiArray, T.COMMAND.node_name, self._on_command, qos.COMMAND)
         if self.env.body == "point":  # a velocity interface needs a base that tracks velocity
@@ -210,6 +216,7 @@ class SimBridge(Node):
         self.steps = 0
         self.active = True
         self.last_success = False
+        self._end_pending = False
         self._command, self._command_t, self._velocity = self.zero, -np.inf, None
         self.body.publish_clock(self._now_ns())
         self.pub_episode.publish(UInt32(data=self.episode))
@@ -258,6 +265,7 @@ class SimBridge(Node):
         if self.mode == "lockstep" and not self.active:
             # The episode had ended: carry on from the current state toward the new goal.
             self.steps, self.active, self.last_success = 0, True, False
+            self._end_pending = False
             self._publish_state()
 
     # -- stepping --------------------------------------------------------------------------------
@@ -276,7 +284,8 @@ class SimBridge(Node):
             self._command, self._command_t, self._velocity = action, time.monotonic(), None
             return
         if not self.active:
-            return  # the answer to an episode's final observation, or a command before any reset
+            self._answered_final()  # or a command before any reset
+            return
         self._step(action)
 
     def _on_cmd_vel(self, msg) -> None:
@@ -293,6 +302,8 @@ class SimBridge(Node):
             return
         if self.active:
             self._step(self.loop.action(self.env.observation, v))
+        else:
+            self._answered_final()
 
     def _on_tick(self) -> None:
         if self._velocity is not None and time.monotonic() - self._command_t <= self.command_timeout:
@@ -313,9 +324,19 @@ class SimBridge(Node):
         self.steps += 1
         self.last_success = bool(result.success)
         if self.mode == "lockstep" and (result.success or self.steps >= self.max_steps):
-            self.active = False
+            self.active, self._end_pending = False, True
         self._publish_state()
-        self.pub_success.publish(Bool(data=self.last_success))
+        if self.pub_success.get_subscription_count():  # rclpy serialises even for nobody
+            self.pub_success.publish(Bool(data=self.last_success))
+
+    def _answered_final(self) -> None:
+        """A command after the episode ended: the answer to its final observation. Only now is
+        the episode over for a driver, which may reset without that answer reaching the new one."""
+        if not self._end_pending:
+            return
+        self._end_pending = False
+        end = np.array([self.episode, self.steps, int(self.last_success)])
+        self.pub_episode_end.publish(to_uint32_array(end, EPISODE_END_LABEL))
 
     def _now_ns(self) -> int:
         """Sim time of the current state: the env's clock plus one tick per reset."""

@@ -6,8 +6,9 @@ but run through the deployed graph: sim bridge (lockstep), planner and
 controller as separate processes, and a recorder writing every episode into
 one bag (episodes delimited by /tdsg/episode, which `tdsg bag convert` splits
 on). A driver node sets the bridge's `task_id`/`seed` parameters, calls
-/sim_bridge/reset, and counts /tdsg/success (one message per step) until
-success or the step limit.
+/sim_bridge/reset, and waits for the bridge's /tdsg/episode_end (once per
+episode, after the controller has answered the final observation). It takes
+no per-step message, so the loop's four processes are three on each step.
 
 Output: `RUN/eval-ros.json` (per-episode results, per-task and overall success
 with 95% Wilson intervals, loop rate) unless told otherwise, written atomically.
@@ -36,12 +37,16 @@ class RosEvalConfig:
     record: str | None = None  # bag directory (default: RUN/ros-eval-bag; "" disables recording)
     out: str | None = None  # JSON path (default: RUN/eval-ros.json)
     log_dir: str | None = None  # node logs (default: RUN/ros-eval-logs)
-    stall_timeout: float = 20.0  # seconds without a step before the loop is declared stalled
+    stall_timeout: float = 20.0  # seconds beyond limit / MIN_STEPS_PER_S before an episode is stalled
     progress: bool = True  # tqdm bar over episodes
     report_latency: bool = False  # planner/controller write latency percentiles into their logs
     node_params: dict[str, dict[str, Any]] | None = None  # extra -p parameters per node (bench options)
     namespace: str = "/"  # namespace of the evaluated graph (`-r __ns:=`), e.g. /robot1
     command_interface: str = "auto"  # array | twist | auto (twist if the run learned /cmd_vel)
+
+
+# The slowest loop an episode is waited for (steps/s), 1/20 of the 400 the deployed loop targets.
+MIN_STEPS_PER_S = 20.0
 
 
 def evaluate(cfg: RosEvalConfig) -> dict[str, Any]:
@@ -50,7 +55,7 @@ def evaluate(cfg: RosEvalConfig) -> dict[str, Any]:
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.parameter import Parameter
     from rclpy.parameter_client import AsyncParameterClient
-    from std_msgs.msg import Bool, Float64MultiArray
+    from std_msgs.msg import UInt32, UInt32MultiArray
     from tqdm import tqdm
 
     from tdsg_learning.envs import tasks
@@ -95,20 +100,19 @@ def evaluate(cfg: RosEvalConfig) -> dict[str, Any]:
     driver = rclpy.create_node("tdsg_ros_eval", namespace=bcfg.namespace)
     executor = SingleThreadedExecutor()
     executor.add_node(driver)
-    spinner = HotSpinner(executor, driver)  # the per-step success/command messages
-    flags: list[bool] = []
-    commands = [0]
-    driver.create_subscription(Bool, T.SUCCESS.node_name, lambda m: flags.append(bool(m.data)), qos.SUCCESS)
+    spinner = HotSpinner(executor, driver)
+    episode = [-1]  # the bridge's index of the current episode (latched /tdsg/episode)
+    ends: dict[int, tuple[int, bool]] = {}  # episode index -> (steps, success)
 
-    def on_command(msg: Any) -> None:
-        commands[0] += 1
+    def on_end(msg: Any) -> None:
+        if len(msg.data) == 3:
+            ends[int(msg.data[0])] = (int(msg.data[1]), bool(msg.data[2]))
 
-    if bcfg.command_interface == "twist":
-        from geometry_msgs.msg import Twist
+    def on_episode(msg: Any) -> None:
+        episode[0] = int(msg.data)
 
-        driver.create_subscription(Twist, T.CMD_VEL.node_name, on_command, qos.CMD_VEL)
-    else:
-        driver.create_subscription(Float64MultiArray, T.COMMAND.node_name, on_command, qos.COMMAND)
+    driver.create_subscription(UInt32, T.EPISODE.node_name, on_episode, qos.EPISODE)
+    driver.create_subscription(UInt32MultiArray, T.EPISODE_END.node_name, on_end, qos.EPISODE_END)
     params = AsyncParameterClient(driver, T.resolve(T.SIM_BRIDGE, bcfg.namespace))
     results = []
     t_loop, steps_total = 0.0, 0
@@ -124,35 +128,30 @@ def evaluate(cfg: RosEvalConfig) -> dict[str, Any]:
             executor.spin_until_future_complete(future, timeout_sec=30)
             if not future.done() or not all(r.successful for r in future.result().results):
                 raise RuntimeError(f"setting task_id={spec.task_id}, seed={spec.seed} on sim_bridge failed")
-            flags.clear()
-            commands[0] = 0
+            before = episode[0]
             t0 = time.perf_counter()
             graph.call_reset(driver, executor)
-            last_n, last_t = 0, time.monotonic()
-            while not (flags and flags[-1]) and len(flags) < limit:
-                spinner.spin_once(0.1)
-                if len(flags) != last_n:
-                    last_n, last_t = len(flags), time.monotonic()
-                elif time.monotonic() - last_t > cfg.stall_timeout:
-                    graph.check_alive(nodes)
-                    raise TimeoutError(
-                        f"episode {spec.index}: no /tdsg/success for {cfg.stall_timeout}s "
-                        f"after {len(flags)} steps (node logs in {bcfg.log_dir})"
-                    )
-            # The controller also answers the episode's final observation; wait for that command
-            # before the next reset, or it would reach the bridge as the new episode's first one
-            # (and the recorder would file it under the next episode).
+            # The bridge publishes the new index before it answers the reset; it may land a spin later.
             end = time.monotonic() + cfg.stall_timeout
-            while commands[0] < len(flags) + 1 and time.monotonic() < end:
+            while episode[0] == before and time.monotonic() < end:
                 spinner.spin_once(0.05)
-            if commands[0] < len(flags) + 1:
+            if episode[0] == before:
+                raise TimeoutError(f"episode {spec.index}: no /tdsg/episode after the reset")
+            current = episode[0]
+            wait = cfg.stall_timeout + limit / MIN_STEPS_PER_S
+            end = time.monotonic() + wait
+            while current not in ends and time.monotonic() < end:
+                spinner.spin_once(0.1)
+                graph.check_alive(nodes)
+            if current not in ends:
                 raise TimeoutError(
-                    f"episode {spec.index}: the controller did not answer the final "
-                    f"observation within {cfg.stall_timeout}s (logs in {bcfg.log_dir})"
+                    f"episode {spec.index}: no /tdsg/episode_end within {wait:.0f}s of the reset "
+                    f"(limit {limit} steps; the controller must also answer the final observation; "
+                    f"node logs in {bcfg.log_dir})"
                 )
             t_loop += time.perf_counter() - t0
-            steps_total += len(flags)
-            ok = bool(flags and flags[-1])
+            steps, ok = ends.pop(current)
+            steps_total += steps
             results.append(
                 {
                     "index": spec.index,
@@ -161,7 +160,7 @@ def evaluate(cfg: RosEvalConfig) -> dict[str, Any]:
                     "goal_cell": list(spec.goal_cell),
                     "seed": spec.seed,
                     "success": ok,
-                    "steps": len(flags),
+                    "steps": steps,
                 }
             )
             bar.set_postfix(success=f"{sum(r['success'] for r in results)}/{len(results)}")

@@ -13,12 +13,13 @@ def test_table_rows_are_the_design_contract():
     assert T.BY_NAME["/tdsg/observation"] is T.OBSERVATION
     # DESIGN §3: latched topics, and the volatile goal pose.
     latched = {t.name for t in T.TABLE if t.latched}
-    assert {"/tdsg/episode", "/tdsg/goal", "/tdsg/markers"} <= latched
+    assert {"/tdsg/episode", "/tdsg/goal", "/tdsg/markers", "/tdsg/episode_end"} <= latched
     assert not T.GOAL_POSE.latched and T.GOAL_POSE.reliability == "reliable"
     for t in T.TABLE:
         assert t.msgtype.count("/msg/") == 1 and t.comment, t
         assert t.depth >= 1
-    assert {t.label for t in T.TABLE if t.label} == {"observation", "goal", "subgoal", "command"}
+    labels = {t.label for t in T.TABLE if t.label}
+    assert labels == {"observation", "goal", "subgoal", "command", "episode_end"}
     assert T.label_of("/tdsg/command") == "command"
     with pytest.raises(KeyError):
         T.label_of("/odom")

@@ -39,7 +39,7 @@ def graph():
 def _listen_all(probe: Probe) -> dict[str, list]:
     from nav_msgs.msg import Odometry
     from rosgraph_msgs.msg import Clock
-    from std_msgs.msg import Bool, Float64MultiArray, UInt32
+    from std_msgs.msg import Bool, Float64MultiArray, UInt32, UInt32MultiArray
 
     return {
         "obs": probe.listen("/tdsg/observation", Float64MultiArray, qos.OBSERVATION),
@@ -48,6 +48,7 @@ def _listen_all(probe: Probe) -> dict[str, list]:
         "clock": probe.listen("/clock", Clock, qos.CLOCK),
         "episode": probe.listen("/tdsg/episode", UInt32, qos.EPISODE),
         "success": probe.listen("/tdsg/success", Bool, qos.SUCCESS),
+        "episode_end": probe.listen("/tdsg/episode_end", UInt32MultiArray, qos.EPISODE_END),
     }
 
 
@@ -91,10 +92,20 @@ def test_lockstep_trajectory_over_dds_equals_in_process(graph):
             if box["success"][-1].data:
                 break
         n = len(box["obs"])
-        # One more command after the episode ended is ignored: nothing new arrives.
+        # The episode has ended, but its final observation is not answered yet: no episode_end.
+        time.sleep(0.3)
+        assert box["episode_end"] == []
+        # One more command after the episode ended is not stepped (nothing new arrives); it is the
+        # final answer, and only now does /tdsg/episode_end say [episode, steps, success].
         cmd_pub.publish(to_float64_array(np.zeros(2), "command"))
+        wait_for(lambda: len(box["episode_end"]) == 1, 10, "/tdsg/episode_end")
         time.sleep(0.3)
         assert len(box["obs"]) == n
+        assert list(box["episode_end"][0].data) == [0, n - 1, int(box["success"][-1].data)]
+        assert box["episode_end"][0].layout.dim[0].label == "episode_end"
+        cmd_pub.publish(to_float64_array(np.zeros(2), "command"))  # a second one says nothing more
+        time.sleep(0.3)
+        assert len(box["episode_end"]) == 1
         dds_obs = np.array([m.data for m in box["obs"]])
         dds_success = [m.data for m in box["success"]]
 
@@ -161,7 +172,10 @@ def test_contract_topics_types_qos_and_bad_input(graph):
         _wait_matched(goal_pub)
         wait_for(lambda: probe.count_publishers("/tdsg/success") > 0, 30, "the success publisher")
 
-        published = {"/clock", "/tdsg/observation", "/odom", "/tdsg/episode", "/tdsg/goal", "/tdsg/success"}
+        published = {
+            "/clock", "/tdsg/observation", "/odom", "/tdsg/episode", "/tdsg/goal", "/tdsg/success",
+            "/tdsg/episode_end",
+        }  # fmt: skip
         for topic in published:
             infos = node_endpoints(probe.get_publishers_info_by_topic, topic, "sim_bridge")
             msgtype, profile = qos.TOPICS[topic]
@@ -169,7 +183,7 @@ def test_contract_topics_types_qos_and_bad_input(graph):
             assert infos[0].qos_profile.reliability == ReliabilityPolicy.RELIABLE, topic
             assert infos[0].qos_profile.durability == profile.durability, topic
         latched = {t for t in published if qos.TOPICS[t][1].durability == DurabilityPolicy.TRANSIENT_LOCAL}
-        assert latched == {"/tdsg/episode", "/tdsg/goal"}
+        assert latched == {"/tdsg/episode", "/tdsg/goal", "/tdsg/episode_end"}
         # The point has no joints: no /joint_states publisher.
         assert not [
             i for i in probe.get_publishers_info_by_topic("/joint_states") if i.node_name == "sim_bridge"
