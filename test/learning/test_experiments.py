@@ -98,6 +98,31 @@ def test_only_selects_jobs_in_the_order_named():
         runner.select_jobs(cfg, "antmaze")
 
 
+def test_dry_run_lists_only_the_collections_the_selected_jobs_need(tmp_path):
+    from tdsg_learning.experiments import runner
+
+    cfg = config.load_config(
+        _write(
+            tmp_path,
+            f"""
+name: t
+results_root: {tmp_path / "results"}
+runs_root: {tmp_path / "runs"}
+methods: [gcbc]
+datasets:
+  - {{name: a, env: pointmaze-medium, path: {tmp_path / "a.npz"}, collect: --env pointmaze-medium}}
+  - {{name: b, env: pointmaze-large, path: {tmp_path / "b.npz"}, collect: --env pointmaze-large}}
+""",
+        )
+    )
+
+    def cmds(d):
+        return [["collect", d.name]]
+
+    assert [x.split(":")[0] for x in runner.plan(cfg, cmds, only="b/")] == ["collect b", "b/gcbc/seed0"]
+    assert [x.split(":")[0] for x in runner.plan(cfg, cmds)][:2] == ["collect a", "collect b"]
+
+
 def test_snapshotted_training_equals_a_straight_run_and_snapshots_load(data_path, tmp_path):
     snaps = job.train_job("gcbc", str(data_path), ENV, "tiny", 0, tmp_path / "seg", {}, 3, 60, progress=False)
     assert [s for s, _ in snaps] == [120, 180, 200]  # every 60 steps of the stage, and its end
