@@ -279,9 +279,8 @@ def select_jobs(cfg: BenchConfig, only: str | None = None) -> list[Job]:
 def plan(cfg: BenchConfig, dataset_cmds: DatasetCommands, only: str | None = None) -> list[str]:
     """Human-readable list of what `run` would do now (skips finished steps)."""
     paths = paths_of(cfg)
-    jobs = select_jobs(cfg, only)
+    jobs, lines = select_jobs(cfg, only), []
     needed = {j.dataset.name for j in jobs}  # what `run` collects: only the selected jobs' datasets
-    lines = []
     for d in cfg.datasets:
         if d.name in needed and not Path(d.path).exists():
             lines += [f"collect {d.name}: {shlex.join(c)}" for c in dataset_cmds(d)]

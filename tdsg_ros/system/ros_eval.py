@@ -7,8 +7,12 @@ controller as separate processes, and a recorder writing every episode into
 one bag (episodes delimited by /tdsg/episode, which `tdsg bag convert` splits
 on). A driver node sets the bridge's `task_id`/`seed` parameters, calls
 /sim_bridge/reset, and waits for the bridge's /tdsg/episode_end (once per
-episode, after the controller has answered the final observation). It takes
-no per-step message, so the loop's four processes are three on each step.
+episode, after the controller has answered the final observation). Without a
+recording it takes no per-step message, so the loop's four processes are three
+on each step. With one, it also counts the commands until the final answer has
+reached it: the bridge having that answer does not mean the recorder has it
+yet, and the next reset must not overtake it (the bag would file it under the
+next episode).
 
 Output: `RUN/eval-ros.json` (per-episode results, per-task and overall success
 with 95% Wilson intervals, loop rate) unless told otherwise, written atomically.
@@ -113,6 +117,20 @@ def evaluate(cfg: RosEvalConfig) -> dict[str, Any]:
 
     driver.create_subscription(UInt32, T.EPISODE.node_name, on_episode, qos.EPISODE)
     driver.create_subscription(UInt32MultiArray, T.EPISODE_END.node_name, on_end, qos.EPISODE_END)
+    commands = [0]  # commands seen this episode (counted only while recording)
+    if record:
+
+        def on_command(msg: Any) -> None:
+            commands[0] += 1
+
+        if bcfg.command_interface == "twist":
+            from geometry_msgs.msg import Twist
+
+            driver.create_subscription(Twist, T.CMD_VEL.node_name, on_command, qos.CMD_VEL)
+        else:
+            from std_msgs.msg import Float64MultiArray
+
+            driver.create_subscription(Float64MultiArray, T.COMMAND.node_name, on_command, qos.COMMAND)
     params = AsyncParameterClient(driver, T.resolve(T.SIM_BRIDGE, bcfg.namespace))
     results = []
     t_loop, steps_total = 0.0, 0
@@ -129,6 +147,7 @@ def evaluate(cfg: RosEvalConfig) -> dict[str, Any]:
             if not future.done() or not all(r.successful for r in future.result().results):
                 raise RuntimeError(f"setting task_id={spec.task_id}, seed={spec.seed} on sim_bridge failed")
             before = episode[0]
+            commands[0] = 0
             t0 = time.perf_counter()
             graph.call_reset(driver, executor)
             # The bridge publishes the new index before it answers the reset; it may land a spin later.
@@ -149,8 +168,16 @@ def evaluate(cfg: RosEvalConfig) -> dict[str, Any]:
                     f"(limit {limit} steps; the controller must also answer the final observation; "
                     f"node logs in {bcfg.log_dir})"
                 )
-            t_loop += time.perf_counter() - t0
             steps, ok = ends.pop(current)
+            end = time.monotonic() + cfg.stall_timeout
+            while record and commands[0] < steps + 1 and time.monotonic() < end:
+                spinner.spin_once(0.05)
+            if record and commands[0] < steps + 1:
+                raise TimeoutError(
+                    f"episode {spec.index}: the final command did not reach the evaluator within "
+                    f"{cfg.stall_timeout}s ({commands[0]} of {steps + 1}; logs in {bcfg.log_dir})"
+                )
+            t_loop += time.perf_counter() - t0
             steps_total += steps
             results.append(
                 {
