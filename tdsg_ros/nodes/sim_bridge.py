@@ -48,7 +48,7 @@ from std_srvs.srv import Trigger
 from tdsg_ros import topics as T
 from tdsg_ros.bag import messages
 from tdsg_ros.nodes import qos
-from tdsg_ros.nodes.body_out import BodyPublisher
+from tdsg_ros.nodes.body_out import BodyPublisher, listened
 from tdsg_ros.nodes.common import (
     MATCH_HELP,
     StartupError,
@@ -326,7 +326,7 @@ class SimBridge(Node):
         if self.mode == "lockstep" and (result.success or self.steps >= self.max_steps):
             self.active, self._end_pending = False, True
         self._publish_state()
-        if self.pub_success.get_subscription_count():  # rclpy serialises even for nobody
+        if listened(self.pub_success):  # rclpy serialises even for nobody
             self.pub_success.publish(Bool(data=self.last_success))
 
     def _answered_final(self) -> None:
