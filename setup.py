@@ -30,6 +30,7 @@ setup(
             "sim_bridge = tdsg_ros.nodes.sim_bridge:main",
             "planner = tdsg_ros.nodes.planner:main",
             "controller = tdsg_ros.nodes.controller:main",
+            "agent = tdsg_ros.nodes.agent:main",
             "recorder = tdsg_ros.nodes.recorder:main",
             "tdsg = tdsg_ros.cli:main",
         ],

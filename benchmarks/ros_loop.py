@@ -1,16 +1,21 @@
-"""Closed-loop rate and per-step compute latency of the deployed nodes (lockstep, separate processes).
+"""Closed-loop rate and per-step compute latency of the deployed nodes (lockstep, over DDS).
 
-Runs `tdsg ros eval` machinery without recording: sim_bridge, planner and controller as
-three processes over DDS (FastDDS, localhost), one step per command. Prints the loop rate
-(steps/s across the three processes; target >= 200) and the planner's and controller's
-compute time per callback, p50/p99 (target p99 <= 2 ms), next to the machine load.
+Runs `tdsg ros eval` machinery without recording: the sim_bridge process and the planner
+and controller composed in one `agent` process (--separate: a process each), over DDS
+(FastDDS, localhost), one step per command, while the driver waits for the episode's end.
+Prints the loop rate (steps/s; issue 14's target >= 400) and the planner's and controller's
+time per callback, wall and thread CPU, p50/p99 (target planner wall p99 <= 1.5 ms), next
+to the machine's load, busy and steal share over the trial.
 
-    python benchmarks/ros_loop.py [--run RUN | --preset cpu --env pointmaze-giant] [--steps-per-episode 300]
+    python benchmarks/ros_loop.py [--run RUN | --preset cpu --env pointmaze-giant] [--trials N]
+    python benchmarks/ros_loop.py --run RUN --compare TREE [--repeats 3]
+    python benchmarks/ros_loop.py --run RUN --compare-layouts [--repeats 3]
 
 Without --run a TDSG run is trained first on a small oracle dataset: the tiny preset (~10 s), or
 with --preset the networks of that preset for a few hundred steps (latency depends on sizes only).
 The planner publishes its RViz markers unless --no-markers (as in `tdsg ros eval`, which
-turns them off).
+turns them off). One trial says little on a shared VM: --trials N prints the spread and how
+many trials met both targets.
 """
 
 from __future__ import annotations
@@ -24,6 +29,8 @@ from pathlib import Path
 # Steps per stage of the run --preset trains when no --run is given: latency depends on the
 # network sizes only, so a few hundred steps at the preset's sizes stand in for a trained run.
 PRESET_STEPS = 300
+TARGET_STEPS_PER_S = 400  # issue 14 item 5, on the 2-core VM
+TARGET_PLANNER_P99_MS = 1.5
 
 
 def tiny_run(out: Path, env_name: str, preset: str = "tiny") -> Path:
@@ -69,19 +76,41 @@ def tiny_run(out: Path, env_name: str, preset: str = "tiny") -> Path:
     return out
 
 
-def latency(log: Path) -> dict[str, float]:
-    for line in log.read_text().splitlines():
-        if line.startswith("LATENCY "):
-            return {k: float(v) for k, v in re.findall(r"(\w+)=([0-9.]+)", line)}
-    raise RuntimeError(f"no LATENCY line in {log}")
+def latency(logs: Path, node: str) -> dict[str, float]:
+    """The node's `LATENCY <node> ...` line, from its own log or the composed agent's."""
+    for name in (node, "agent"):
+        log = logs / f"{name}.log"
+        if not log.is_file():
+            continue
+        for line in log.read_text().splitlines():
+            if line.startswith(f"LATENCY {node} "):
+                return {k: float(v) for k, v in re.findall(r"(\w+)=([0-9.]+)", line)}
+    raise RuntimeError(f"no LATENCY {node} line in {logs}")
 
 
-def trial(run: Path, steps: int, markers: bool, tmp: Path) -> dict[str, float]:
+def cpu_jiffies() -> tuple[int, int, int] | None:
+    """(total, idle, steal) CPU time of the whole machine from /proc/stat (None off Linux).
+
+    Steal is time the hypervisor gave this VM's cores to someone else: a loop whose processes
+    wait for a core pays for it in wall time, so each trial reports it beside its figures."""
+    try:
+        fields = [int(v) for v in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
+    except (OSError, ValueError):
+        return None
+    idle = fields[3] + (fields[4] if len(fields) > 4 else 0)  # idle + iowait
+    steal = fields[7] if len(fields) > 7 else 0
+    return sum(fields[:8]), idle, steal
+
+
+def trial(run: Path, steps: int, markers: bool, tmp: Path, separate: bool = False) -> dict[str, float]:
     """One closed-loop measurement with the tdsg_ros on sys.path (this tree, or --compare's)."""
     from tdsg_ros.system import ros_eval
 
     logs = tmp / "logs"
+    # Only when asked: a tree from before the composed agent has no `compose` (and runs separate).
+    layout = {"compose": False} if separate else {}
     cfg = ros_eval.RosEvalConfig(
+        **layout,
         run=str(run),
         episodes=1,
         max_steps=steps,
@@ -92,10 +121,16 @@ def trial(run: Path, steps: int, markers: bool, tmp: Path) -> dict[str, float]:
         report_latency=True,
         node_params={"planner": {"markers": markers}},
     )
+    before = cpu_jiffies()
     summary = ros_eval.evaluate(cfg)
+    after = cpu_jiffies()
     out = {"steps_per_s": summary["steps_per_s"], "steps": summary["steps"], "load1": os.getloadavg()[0]}
+    if before and after and after[0] > before[0]:
+        total = after[0] - before[0]  # over the whole trial, node start-up included
+        out["busy_pct"] = 100.0 * (total - (after[1] - before[1])) / total
+        out["steal_pct"] = 100.0 * (after[2] - before[2]) / total
     for node in ("planner", "controller"):
-        for k, v in latency(logs / f"{node}.log").items():
+        for k, v in latency(logs, node).items():
             out[f"{node}_{k}"] = v
     return out
 
@@ -106,33 +141,58 @@ def _print(name: str, r: dict[str, float]) -> None:
         f"planner p50 {r['planner_p50_ms']:.3f} p99 {r['planner_p99_ms']:.3f} ms (target p99 <= 1.5)"
         + (f", cpu p99 {r['planner_cpu_p99_ms']:.3f}" if "planner_cpu_p99_ms" in r else "")
         + f"; controller p50 {r['controller_p50_ms']:.3f} p99 {r['controller_p99_ms']:.3f} ms; "
-        f"load {r['load1']:.2f}",
+        f"load {r['load1']:.2f}"
+        + (f", cpu busy {r['busy_pct']:.0f}% steal {r['steal_pct']:.1f}%" if "steal_pct" in r else ""),
         flush=True,
     )
 
 
-def compare(run: Path, other: Path, repeats: int, steps: int, markers: bool) -> None:
-    """Interleaved trials of `other` (an older checkout) and this tree, each in its own process."""
+def met(r: dict[str, float]) -> bool:
+    """Whether a trial meets issue 14's targets: >= 400 steps/s and planner wall p99 <= 1.5 ms."""
+    return r["steps_per_s"] >= TARGET_STEPS_PER_S and r["planner_p99_ms"] <= TARGET_PLANNER_P99_MS
+
+
+def repeat(run: Path, trials: int, steps: int, markers: bool, tmp: Path, separate: bool) -> None:
+    """`trials` measurements of this tree in a row, each with fresh nodes, and their spread."""
+    import statistics
+
+    rows = []
+    for k in range(trials):
+        (tmp / f"trial{k}").mkdir()
+        rows.append(trial(run, steps, markers, tmp / f"trial{k}", separate))
+        _print(f"[{k + 1}/{trials}] closed loop", rows[-1])
+    for key, unit in (("steps_per_s", "steps/s"), ("planner_p99_ms", "ms planner p99"),
+                      ("controller_p99_ms", "ms controller p99")):  # fmt: skip
+        vals = [r[key] for r in rows]
+        print(f"{unit}: median {statistics.median(vals):.3g}, min {min(vals):.3g}, max {max(vals):.3g}")
+    print(f"{sum(met(r) for r in rows)} of {trials} trials met both targets "
+          f"(>= {TARGET_STEPS_PER_S} steps/s, planner p99 <= {TARGET_PLANNER_P99_MS} ms)")  # fmt: skip
+
+
+Arm = tuple[str, Path, list[str]]  # name, tree, extra flags of its --trial runs
+
+
+def compare(run: Path, arms: list[Arm], repeats: int, steps: int, markers: bool) -> None:
+    """Interleaved trials of each arm (name, tree, extra --trial flags), each in its own process."""
     import json
     import statistics
     import subprocess
     import sys
 
-    here = Path(__file__).resolve().parents[1]
-    results: dict[str, list[dict[str, float]]] = {"before": [], "after": []}
+    results: dict[str, list[dict[str, float]]] = {name: [] for name, _, _ in arms}
     for k in range(repeats):
-        for name, tree in (("before", other), ("after", here)):
+        for name, tree, extra in arms:
             script = str(Path(__file__).resolve())
             args = [sys.executable, script, "--trial", "--run", str(run), "--steps-per-episode", str(steps)]
+            args += extra + (["--no-markers"] if not markers else [])
             # cwd too: the nodes start as `python -m tdsg_ros.nodes.X`, which puts the cwd first on sys.path.
             env = dict(os.environ, PYTHONPATH=str(tree))
-            res = subprocess.run(args + (["--no-markers"] if not markers else []), env=env, cwd=tree,
-                                 capture_output=True, text=True, timeout=600)  # fmt: skip
+            res = subprocess.run(args, env=env, cwd=tree, capture_output=True, text=True, timeout=600)
             if res.returncode != 0:
                 raise RuntimeError(f"{name} trial failed:\n{res.stdout[-2000:]}{res.stderr[-2000:]}")
             r = json.loads(res.stdout.strip().splitlines()[-1])
             results[name].append(r)
-            _print(f"[{k + 1}/{repeats}] {name:6s} ({tree})", r)
+            _print(f"[{k + 1}/{repeats}] {name:8s} ({tree})", r)
     print("median over the trials:")
     for name, rows in results.items():
         med = {key: statistics.median(r[key] for r in rows) for key in rows[0] if all(key in r for r in rows)}
@@ -151,7 +211,14 @@ def main() -> None:
     parser.add_argument("--compare", default=None, metavar="TREE",
                         help="also measure another checkout (e.g. `git archive BASE | tar -x -C TREE`), "
                         "interleaved with this one, and print both")  # fmt: skip
+    parser.add_argument("--compare-layouts", action="store_true",
+                        help="this tree twice, interleaved: planner and controller as two processes "
+                        "(--separate) and composed in one agent process (the default)")  # fmt: skip
+    parser.add_argument("--separate", action="store_true",
+                        help="this tree's planner and controller as two processes")  # fmt: skip
     parser.add_argument("--repeats", type=int, default=3, help="with --compare: trials per tree (3)")
+    parser.add_argument("--trials", type=int, default=1,
+                        help="without --compare: trials in a row, then their spread (1)")  # fmt: skip
     # One trial printing one JSON line (what --compare runs per tree).
     parser.add_argument("--trial", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -164,13 +231,22 @@ def main() -> None:
         if args.trial:
             import json
 
-            print(json.dumps(trial(run, args.steps_per_episode, markers, Path(tmp))))
+            print(json.dumps(trial(run, args.steps_per_episode, markers, Path(tmp), args.separate)))
             return
-        if args.compare:
-            compare(run, Path(args.compare).resolve(), args.repeats, args.steps_per_episode, markers)
+        here = Path(__file__).resolve().parents[1]
+        mine = ["--separate"] if args.separate else []
+        if args.compare or args.compare_layouts:
+            if args.compare_layouts:
+                arms = [("separate", here, ["--separate"]), ("composed", here, [])]
+            else:  # the other tree runs its own default layout
+                arms = [("before", Path(args.compare).resolve(), []), ("after", here, mine)]
+            compare(run, arms, args.repeats, args.steps_per_episode, markers)
+        elif args.trials > 1:
+            repeat(run, args.trials, args.steps_per_episode, markers, Path(tmp), args.separate)
         else:
-            r = trial(run, args.steps_per_episode, markers, Path(tmp))
-            _print(f"closed loop (lockstep, 3 processes over DDS, markers {'on' if markers else 'off'})", r)
+            r = trial(run, args.steps_per_episode, markers, Path(tmp), args.separate)
+            layout = "planner, controller" if args.separate else "agent (planner + controller)"
+            _print(f"closed loop (sim_bridge + {layout}, markers {'on' if markers else 'off'})", r)
         one, five, fifteen = os.getloadavg()
         print(f"machine load (1/5/15 min): {one:.2f} {five:.2f} {fifteen:.2f} on {os.cpu_count()} cores")
 

@@ -7,6 +7,8 @@ import sys
 
 from tdsg_ros.cli import errors
 
+SEPARATE_HELP = "planner and controller as two processes (default: composed in one agent process)"
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
@@ -20,7 +22,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "up",
         help="start all nodes until Ctrl-C",
         description="Start sim_bridge, planner, controller (and recorder with --record) as "
-        "separate processes (or in one with --in-process); Ctrl-C stops them all.",
+        "processes, the planner and controller composed in one `agent` process (--separate: a "
+        "process each; --in-process: all nodes in one); Ctrl-C stops them all.",
     )
     up.add_argument("--run", required=True, help="run directory (runs/NAME) from `tdsg train`")
     up.add_argument("--env", default=None, help="maze env for the sim bridge (default: the run's env)")
@@ -37,6 +40,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--params-file", default=None, help="ROS params YAML passed to every node (config/tdsg.yaml)"
     )
     up.add_argument("--in-process", action="store_true", help="all nodes in one process and one executor")
+    up.add_argument("--separate", action="store_true", help=SEPARATE_HELP)
     up.add_argument(
         "--namespace", default="/", help="namespace of every node, e.g. /robot1 (/clock stays global)"
     )
@@ -45,8 +49,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     ev = sub.add_parser(
         "eval",
         help="closed-loop evaluation over DDS (the 5 tasks, K episodes each)",
-        description="Evaluate RUN through the deployed nodes (separate processes, lockstep), "
-        "recording every episode; writes RUN/eval-ros.json.",
+        description="Evaluate RUN through the deployed nodes (lockstep, the sim bridge and the "
+        "composed planner + controller as processes), recording every episode; writes "
+        "RUN/eval-ros.json.",
     )
     ev.add_argument("--run", required=True, help="run directory (runs/NAME) from `tdsg train`")
     ev.add_argument("--env", default=None, help="env name (default: the run's env)")
@@ -56,6 +61,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     ev.add_argument("--record", default=None, help="bag directory (default: RUN/ros-eval-bag; '' = none)")
     ev.add_argument("--out", default=None, help="JSON path (default: RUN/eval-ros.json)")
     ev.add_argument("--namespace", default="/", help="namespace of the evaluated nodes, e.g. /robot1")
+    ev.add_argument("--separate", action="store_true", help=SEPARATE_HELP)
     ev.set_defaults(func=_eval)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
 
@@ -96,7 +102,10 @@ def _up(args: argparse.Namespace) -> int:
         record=args.record,
         params_file=args.params_file,
         namespace=args.namespace,
+        compose=not args.separate,
     )
+    if args.in_process and args.separate:
+        return errors.fail("tdsg ros up", "--in-process and --separate exclude each other")
     return bringup.up(cfg, in_process=args.in_process)
 
 
@@ -119,6 +128,7 @@ def _eval(args: argparse.Namespace) -> int:
         record=args.record,
         out=args.out,
         namespace=args.namespace,
+        compose=not args.separate,
     )
     try:
         s = ros_eval.evaluate(cfg)

@@ -9,7 +9,7 @@ from __future__ import annotations
 import signal
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -202,12 +202,12 @@ def make_executor(kind: str = "hot"):
     return SingleThreadedExecutor()
 
 
-def spin(executor, kind: str, node: Node | None = None) -> None:
+def spin(executor, kind: str, nodes: Sequence[Node] = ()) -> None:
     """Spin until the context shuts down (SIGINT/SIGTERM raise or end it)."""
-    if kind == "hot" and node is not None:
+    if kind == "hot" and nodes:
         from tdsg_ros.nodes.hot_spin import HotSpinner
 
-        HotSpinner(executor, node).spin()
+        HotSpinner(executor, nodes).spin()
     elif kind == "events":
         while rclpy.ok():
             executor.spin_once(timeout_sec=0.1)
@@ -228,13 +228,14 @@ def freeze_startup_objects() -> None:
 
 
 def run_node(
-    factory: Callable[[], Node], name: str, args: list[str] | None = None, executor: str = "hot"
+    factory: Callable[[], Node | list[Node]], name: str, args: list[str] | None = None, executor: str = "hot"
 ) -> int:
-    """Init rclpy, build the node, spin until SIGINT/SIGTERM, shut down; 0 on a clean stop.
+    """Init rclpy, build the node(s), spin until SIGINT/SIGTERM, shut down; 0 on a clean stop.
 
-    `executor`: the node's default (`make_executor`); the environment variable TDSG_EXECUTOR
-    (hot|single|events) overrides it for every node, e.g. TDSG_EXECUTOR=single to rule the lean
-    dispatch loop out."""
+    `factory` returns one node, or several that share this process and its executor (a composed
+    process, `tdsg_ros.nodes.agent`). `executor`: the default (`make_executor`); the environment
+    variable TDSG_EXECUTOR (hot|single|events) overrides it for every node, e.g.
+    TDSG_EXECUTOR=single to rule the lean dispatch loop out."""
     import os
 
     executor_kind = os.environ.get("TDSG_EXECUTOR", executor)
@@ -246,9 +247,8 @@ def run_node(
         # stop on Ctrl-C / `kill -INT` like `ros2 run` does.
         signal.signal(signal.SIGINT, signal.default_int_handler)
     rclpy.init(args=args)
-    node = None
     try:
-        node = factory()
+        built = factory()
     except StartupError as exc:
         print(str(exc), file=sys.stderr, flush=True)
         rclpy.try_shutdown()
@@ -256,21 +256,25 @@ def run_node(
     except (KeyboardInterrupt, ExternalShutdownException):
         rclpy.try_shutdown()
         return 0
+    nodes = [built] if isinstance(built, Node) else list(built)
     executor = None
     try:
-        # Inside the try: the node is on the graph already, so a SIGINT may come at any point now.
+        # Inside the try: the nodes are on the graph already, so a SIGINT may come at any point now.
         freeze_startup_objects()
         executor = make_executor(executor_kind)
-        executor.add_node(node)
-        spin(executor, executor_kind, node)
+        for node in nodes:
+            executor.add_node(node)
+        spin(executor, executor_kind, nodes)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
-        finish = getattr(node, "on_shutdown", None)
-        if finish is not None:
-            finish()
+        for node in nodes:
+            finish = getattr(node, "on_shutdown", None)
+            if finish is not None:
+                finish()
         if executor is not None:
             executor.shutdown()
-        node.destroy_node()
+        for node in nodes:
+            node.destroy_node()
         rclpy.try_shutdown()
     return 0

@@ -16,12 +16,16 @@ costs ~190 µs per message (3,100 round trips/s; measured 2026-12-17, rclpy Jazz
   once without waiting. So everything else the node owns (parameter services, QoS events, timers
   and services created after start-up) is served as before, within `full_every_s`.
 Async (coroutine) callbacks and nodes without subscriptions go through the executor unchanged.
+
+Several nodes of one process (`tdsg_ros.nodes.agent`: the planner and the controller) share
+one spinner: their subscriptions are taken node by node, in the order the nodes are given.
 """
 
 from __future__ import annotations
 
 import inspect
 import time
+from collections.abc import Sequence
 
 from rclpy.executors import ExternalShutdownException
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
@@ -29,32 +33,32 @@ from rclpy.node import Node
 from rclpy.subscription import Subscription
 
 FULL_EVERY_S = 0.02  # the longest a parameter call or an event waits behind a stream of messages
+ENTITY_LISTS = ("_subscriptions", "_services", "_timers")  # a change in one means a new snapshot
 
 
 class HotSpinner:
-    """spin_once/spin for one node in `executor`, with its subscriptions on the lean path."""
+    """spin_once/spin for the node(s) in `executor`, with their subscriptions on the lean path."""
 
-    def __init__(self, executor, node: Node, full_every_s: float = FULL_EVERY_S) -> None:
+    def __init__(self, executor, node: Node | Sequence[Node], full_every_s: float = FULL_EVERY_S) -> None:
         self.executor = executor
-        self.node = node
+        self.nodes = [node] if isinstance(node, Node) else list(node)
         self.full_every_s = full_every_s
-        self.context = node.context
+        self.context = self.nodes[0].context
         self._last_full = -float("inf")
         self._snapshot()
 
     def _counts(self) -> tuple[int, int, int]:
         # rclpy's Node keeps these lists (its properties are generators over them).
-        node = self.node
-        return len(node._subscriptions), len(node._services), len(node._timers)
+        return tuple(sum(len(getattr(n, kind)) for n in self.nodes) for kind in ENTITY_LISTS)
 
     def _snapshot(self) -> None:
-        """The node's entities now (again whenever the node creates or destroys one)."""
-        node = self.node
+        """The nodes' entities now (again whenever a node creates or destroys one)."""
+        nodes = self.nodes
         self._seen = self._counts()
-        self.subs = [s for s in node.subscriptions if not inspect.iscoroutinefunction(s.callback)]
+        self.subs = [s for n in nodes for s in n.subscriptions if not inspect.iscoroutinefunction(s.callback)]
         # Entities whose readiness hands the turn to the executor.
-        self.services = list(node.services)
-        self.timers = list(node.timers)
+        self.services = [srv for n in nodes for srv in n.services]
+        self.timers = [t for n in nodes for t in n.timers]
         self._wait_set = _rclpy.WaitSet(
             len(self.subs), 0, len(self.timers), 0, len(self.services), 0, self.context.handle
         )

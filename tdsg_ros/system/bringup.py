@@ -1,8 +1,10 @@
-"""Bringup without `launch`: the four tdsg nodes as separate processes (default) or in one executor.
+"""Bringup without `launch`: the four tdsg nodes as processes (default) or in one executor.
 
 `launch` / `launch_ros` are not obtainable here (DESIGN §2); users with a full
 ROS install can use `launch/tdsg.launch.py` instead. This module starts each
-node as `python -m tdsg_ros.nodes.<node> --ros-args -p ...`, waits until the graph is
+node as `python -m tdsg_ros.nodes.<node> --ros-args -p ...`, the planner and the
+controller composed in one `agent` process unless `compose` is off (the subgoal
+then stays inside that process: `tdsg_ros.nodes.agent`), waits until the graph is
 wired (every subscription the lockstep loop needs has its publisher), kicks the
 first episode in lockstep mode, and stops everything with SIGINT (then
 SIGTERM, then SIGKILL for a process that hangs).
@@ -42,6 +44,7 @@ class BringupConfig:
     extra: dict[str, dict[str, Any]] = field(default_factory=dict)  # more -p params per node
     namespace: str = "/"  # every node's namespace (`-r __ns:=`); /clock stays global
     command_interface: str = "auto"  # array | twist (cmd_vel) | auto: twist if the run learned /cmd_vel
+    compose: bool = True  # planner + controller in one `agent` process (False: a process each)
 
     def __post_init__(self) -> None:
         self.namespace = T.normalize_namespace(self.namespace)
@@ -146,21 +149,32 @@ def with_wait_counts(params: dict[str, dict[str, Any]], cfg: BringupConfig, reco
     return params
 
 
+def processes(cfg: BringupConfig, params: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """The processes to start, in start order (recorder first, so it misses nothing), and their -p
+    parameters. Composed, the `agent` gets each node's parameters as `-p planner:markers:=false`."""
+    names = ["recorder", "sim_bridge"] + (["agent"] if cfg.compose else ["planner", "controller"])
+    if cfg.compose:
+        params = dict(params)
+        params["agent"] = {
+            f"{node}:{k}": v for node in ("planner", "controller") for k, v in params[node].items()
+        }
+    return {name: params[name] for name in names if name in params}
+
+
 def start(cfg: BringupConfig) -> list[NodeProcess]:
-    """Start every node of `cfg` as its own process (recorder first, so it misses nothing)."""
-    order = ["recorder", "sim_bridge", "planner", "controller"]
+    """Start every process of `cfg` (`processes`), each with its log file in `cfg.log_dir`."""
     params = with_wait_counts(node_params(cfg), cfg, recorder=True)
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     env.setdefault("MUJOCO_GL", "egl")
     out: list[NodeProcess] = []
-    for name in [n for n in order if n in params]:
+    for name, args in processes(cfg, params).items():
         log, path = None, None
         if cfg.log_dir:
             Path(cfg.log_dir).mkdir(parents=True, exist_ok=True)
             path = Path(cfg.log_dir) / f"{name}.log"
             log = open(path, "w")  # noqa: SIM115 - closed in stop()
         proc = subprocess.Popen(
-            command_line(name, params[name], cfg.params_file, cfg.namespace),
+            command_line(name, args, cfg.params_file, cfg.namespace),
             env=env,
             stdout=log,
             stderr=subprocess.STDOUT if log else None,
@@ -171,7 +185,8 @@ def start(cfg: BringupConfig) -> list[NodeProcess]:
 
 
 def stop(nodes: Sequence[NodeProcess], timeout: float = 15.0) -> dict[str, int]:
-    """SIGINT every node (controller first, recorder last, so it records the end), escalate if needed."""
+    """SIGINT every process (controller or agent first, recorder last, so it records the end), escalate
+    if needed."""
     codes: dict[str, int] = {}
     for n in reversed(nodes):  # reverse start order: the recorder stops last
         if n.proc.poll() is None:

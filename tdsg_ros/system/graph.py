@@ -15,9 +15,9 @@ from tdsg_ros import topics as T
 
 @dataclass
 class NodeProcess:
-    """One started node."""
+    """One started node process."""
 
-    name: str  # node name (= module name)
+    name: str  # module name: the node's name, or `agent` (the planner and controller composed)
     proc: subprocess.Popen  # the process
     log: IO[str] | None  # its log file, if any
     log_path: Path | None  # where its output goes, for error messages

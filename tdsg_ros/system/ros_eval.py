@@ -1,18 +1,17 @@
 """Closed-loop evaluation over DDS: `tdsg ros eval --run RUN --env NAME --episodes K`.
 
 The same episodes as `tdsg eval` (`tdsg_learning.evaluation.rollouts.episode_specs`: the
-env's 5 tasks, K episodes each, episode k with reset seed `seed·100003 + k`),
-but run through the deployed graph: sim bridge (lockstep), planner and
-controller as separate processes, and a recorder writing every episode into
-one bag (episodes delimited by /tdsg/episode, which `tdsg bag convert` splits
-on). A driver node sets the bridge's `task_id`/`seed` parameters, calls
-/sim_bridge/reset, and waits for the bridge's /tdsg/episode_end (once per
-episode, after the controller has answered the final observation). Without a
-recording it takes no per-step message, so the loop's four processes are three
-on each step. With one, it also counts the commands until the final answer has
-reached it: the bridge having that answer does not mean the recorder has it
-yet, and the next reset must not overtake it (the bag would file it under the
-next episode).
+env's 5 tasks, K episodes each, episode k with reset seed `seed·100003 + k`), but run
+through the deployed graph: sim bridge (lockstep), the planner and controller (composed in
+one `agent` process unless `compose` is off), and a recorder writing every episode into
+one bag (episodes delimited by /tdsg/episode, which `tdsg bag convert` splits on). A
+driver node sets the bridge's `task_id`/`seed` parameters, calls /sim_bridge/reset, and
+waits for the bridge's /tdsg/episode_end (once per episode, after the controller has
+answered the final observation). Without a recording it takes no per-step message, so only
+the sim bridge and the agent wake on each step. With one, it also counts the commands until
+the final answer has reached it: the bridge having that answer does not mean the recorder
+has it yet, and the next reset must not overtake it (the bag would file it under the next
+episode).
 
 Output: `RUN/eval-ros.json` (per-episode results, per-task and overall success
 with 95% Wilson intervals, loop rate) unless told otherwise, written atomically.
@@ -47,6 +46,7 @@ class RosEvalConfig:
     node_params: dict[str, dict[str, Any]] | None = None  # extra -p parameters per node (bench options)
     namespace: str = "/"  # namespace of the evaluated graph (`-r __ns:=`), e.g. /robot1
     command_interface: str = "auto"  # array | twist | auto (twist if the run learned /cmd_vel)
+    compose: bool = True  # planner + controller in one `agent` process (False: a process each)
 
 
 # The slowest loop an episode is waited for (steps/s), 1/20 of the 400 the deployed loop targets.
@@ -98,6 +98,7 @@ def evaluate(cfg: RosEvalConfig) -> dict[str, Any]:
         extra={"planner": {"markers": False}, **(cfg.node_params or {})},
         namespace=cfg.namespace,
         command_interface=cfg.command_interface,
+        compose=cfg.compose,
     )
     nodes = bringup.start(bcfg)
     rclpy.init()
