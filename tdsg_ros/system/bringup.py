@@ -16,6 +16,7 @@ import os
 import signal
 import subprocess
 import sys
+import tempfile
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -127,16 +128,28 @@ def node_params(cfg: BringupConfig) -> dict[str, dict[str, Any]]:
 
 
 def command_line(
-    node: str, params: dict[str, Any], params_file: str | None = None, namespace: str = "/"
+    node: str, params: dict[str, Any], params_files: Sequence[str] = (), namespace: str = "/"
 ) -> list[str]:
     args = [sys.executable, "-m", f"tdsg_ros.nodes.{node}", "--ros-args"]
     if namespace != "/":
         args += ["-r", f"__ns:={namespace}"]
-    if params_file:
-        args += ["--params-file", params_file]
+    for path in params_files:  # a later file overrides an earlier one
+        args += ["--params-file", path]
     for k, v in params.items():
         args += ["-p", f"{k}:={_value(v)}"]
     return args
+
+
+def agent_params_file(params: dict[str, dict[str, Any]], path: Path) -> Path:
+    """The composed agent's parameters as a ROS params file: a section per node.
+
+    Not `-p planner:markers:=false`: rcl targets such a rule at a node of the root namespace
+    only, so under `__ns:=/robot1` it would reach no node. `/**/planner` matches in any."""
+    import yaml
+
+    sections = {f"/**/{node}": {"ros__parameters": dict(params[node])} for node in ("planner", "controller")}
+    path.write_text(yaml.safe_dump(sections, sort_keys=False))
+    return path
 
 
 def with_wait_counts(params: dict[str, dict[str, Any]], cfg: BringupConfig, recorder: bool) -> dict:
@@ -149,38 +162,32 @@ def with_wait_counts(params: dict[str, dict[str, Any]], cfg: BringupConfig, reco
     return params
 
 
-def processes(cfg: BringupConfig, params: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
-    """The processes to start, in start order (recorder first, so it misses nothing), and their -p
-    parameters. Composed, the `agent` gets each node's parameters as `-p planner:markers:=false`."""
-    names = ["recorder", "sim_bridge"] + (["agent"] if cfg.compose else ["planner", "controller"])
-    if cfg.compose:
-        params = dict(params)
-        params["agent"] = {
-            f"{node}:{k}": v for node in ("planner", "controller") for k, v in params[node].items()
-        }
-    return {name: params[name] for name in names if name in params}
-
-
 def start(cfg: BringupConfig) -> list[NodeProcess]:
-    """Start every process of `cfg` (`processes`), each with its log file in `cfg.log_dir`."""
+    """Start every process of `cfg`, recorder first (so it misses nothing), each with its log file
+    in `cfg.log_dir`. Composed, the planner and controller are one `agent` process whose
+    parameters go in a params file (`agent_params_file`), after the user's `params_file`."""
     params = with_wait_counts(node_params(cfg), cfg, recorder=True)
+    names = ["recorder", "sim_bridge"] + (["agent"] if cfg.compose else ["planner", "controller"])
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     env.setdefault("MUJOCO_GL", "egl")
+    user_files = [cfg.params_file] if cfg.params_file else []
     out: list[NodeProcess] = []
-    for name, args in processes(cfg, params).items():
-        log, path = None, None
+    for name in [n for n in names if n in params or n == "agent"]:  # the recorder only if recording
+        log, path, own_file = None, None, None
         if cfg.log_dir:
             Path(cfg.log_dir).mkdir(parents=True, exist_ok=True)
             path = Path(cfg.log_dir) / f"{name}.log"
             log = open(path, "w")  # noqa: SIM115 - closed in stop()
-        proc = subprocess.Popen(
-            command_line(name, args, cfg.params_file, cfg.namespace),
-            env=env,
-            stdout=log,
-            stderr=subprocess.STDOUT if log else None,
-            text=True,
-        )
-        out.append(NodeProcess(name, proc, log, path))
+        if name == "agent":
+            fd, tmp = tempfile.mkstemp(prefix="tdsg-agent-", suffix=".yaml")
+            os.close(fd)
+            own_file = agent_params_file(params, Path(tmp))
+            args = command_line(name, {}, [*user_files, str(own_file)], cfg.namespace)
+        else:
+            args = command_line(name, params[name], user_files, cfg.namespace)
+        err = subprocess.STDOUT if log else None
+        proc = subprocess.Popen(args, env=env, stdout=log, stderr=err, text=True)
+        out.append(NodeProcess(name, proc, log, path, own_file))
     return out
 
 
@@ -202,6 +209,8 @@ def stop(nodes: Sequence[NodeProcess], timeout: float = 15.0) -> dict[str, int]:
         codes[n.name] = n.proc.returncode
         if n.log:
             n.log.close()
+        if n.params_file:
+            n.params_file.unlink(missing_ok=True)
     return codes
 
 

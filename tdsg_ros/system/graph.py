@@ -21,6 +21,7 @@ class NodeProcess:
     proc: subprocess.Popen  # the process
     log: IO[str] | None  # its log file, if any
     log_path: Path | None  # where its output goes, for error messages
+    params_file: Path | None = None  # a params file made for this process (removed on stop)
 
 
 def subscriber_counts(

@@ -84,3 +84,34 @@ def test_messages_services_timers_and_late_subscriptions(context):
     rclpy.try_shutdown(context=context)
     with pytest.raises(ExternalShutdownException):
         spinner.spin_once(0.01)
+
+
+def test_two_nodes_of_one_process_share_a_spinner(context):
+    """The composed agent's case: node order is dispatch order, and a message one node publishes
+    to the other inside a callback is taken on a following turn, with nothing else arriving."""
+    first = rclpy.create_node("first", context=context)
+    second = rclpy.create_node("second", context=context)
+    outside = rclpy.create_node("outside", context=context)
+    executor = SingleThreadedExecutor(context=context)
+    for n in (first, second, outside):
+        executor.add_node(n)
+    order: list[str] = []
+    relay = first.create_publisher(UInt32, "relay", 10)
+
+    def on_first(m: UInt32) -> None:
+        order.append("first")
+        relay.publish(UInt32(data=m.data + 1))
+
+    first.create_subscription(UInt32, "step", on_first, 10)
+    second.create_subscription(UInt32, "step", lambda m: order.append("second"), 10)
+    relayed: list[int] = []
+    second.create_subscription(UInt32, "relay", lambda m: relayed.append(m.data), 10)
+    spinner = HotSpinner(executor, [first, second])
+    assert [s.topic_name for s in spinner.subs] == ["/step", "/step", "/relay"]
+    pub = outside.create_publisher(UInt32, "step", 10)
+    _spin_until(spinner, lambda: pub.get_subscription_count() == 2 and relay.get_subscription_count() == 1)
+
+    pub.publish(UInt32(data=41))
+    time.sleep(0.2)  # delivered to both before the next wait
+    _spin_until(spinner, lambda: relayed)
+    assert order == ["first", "second"] and relayed == [42]

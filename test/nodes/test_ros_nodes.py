@@ -295,7 +295,7 @@ def test_closed_loop_with_bridge_process_matches_in_process_rollout(graph):
     assert rc == 0, out
 
 
-@pytest.mark.parametrize("module", ["planner", "controller"])
+@pytest.mark.parametrize("module", ["planner", "controller", "agent"])
 def test_startup_errors_name_the_parameter(module, tmp_path, tiny_run):
     cases = [
         ({}, "parameter 'run' is required"),
@@ -305,11 +305,75 @@ def test_startup_errors_name_the_parameter(module, tmp_path, tiny_run):
     corrupt.mkdir()
     (corrupt / "config.json").write_text("{not json")
     cases.append(({"run": str(corrupt)}, f"parameter 'run' = '{corrupt}'"))
-    if module == "planner":
+    if module in ("planner", "agent"):
         cases.append(({"run": str(tiny_run), "env": "antmaze-medium"}, "observation fields"))
+    if module == "agent":  # one agent, one run: a second run for its controller is refused
+        cases.append(({"run": str(tiny_run), "controller:run": str(corrupt)}, "differs from the planner's"))
     for params, needle in cases:
         proc = start_node(module, params)
         out, _ = proc.communicate(timeout=90)
         assert proc.returncode != 0, (params, out)
         assert needle in out, (params, out)
     assert json.loads((tiny_run / "config.json").read_text())["env"] == ENV
+
+
+def test_agent_composes_both_nodes_with_their_own_parameters_under_a_namespace(tmp_path, tiny_run):
+    """`python -m tdsg_ros.nodes.agent`: /robot1/planner and /robot1/controller in one process, each
+    with its section of a params file, a plain -p reaching both, and the loop answering in it."""
+    from rclpy.parameter_client import AsyncParameterClient
+    from std_msgs.msg import Float64MultiArray
+
+    from tdsg_learning import envs
+    from tdsg_ros.nodes.conversions import from_array, to_float64_array
+
+    params = tmp_path / "agent.yaml"
+    params.write_text(
+        "/**/planner:\n  ros__parameters:\n    markers: false\n    marker_every: 3\n"
+        "/**/controller:\n  ros__parameters:\n    subgoal_timeout: 0.25\n"
+    )
+    proc = start_node("agent", {"run": str(tiny_run)}, ["-r", "__ns:=/robot1", "--params-file", str(params)])
+    graph = Graph()
+    try:
+        probe = graph.add(Probe())
+        wait_for(
+            lambda: {"/robot1/planner", "/robot1/controller"} <= set(probe.get_fully_qualified_node_names())
+            or proc.poll() is not None, 60, "both nodes of the agent",
+        )  # fmt: skip
+        assert proc.poll() is None, proc.communicate()[0]
+        got = {}
+        for node, names in (("planner", ["markers", "marker_every", "run"]),
+                            ("controller", ["subgoal_timeout", "run"])):  # fmt: skip
+            client = AsyncParameterClient(probe, f"/robot1/{node}")
+            assert client.wait_for_services(timeout_sec=20), node
+            future = client.get_parameters(names)
+            wait_for(future.done, 20, f"{node}'s parameters")
+            got[node] = dict(zip(names, future.result().values, strict=True))
+        assert got["planner"]["markers"].bool_value is False
+        assert got["planner"]["marker_every"].integer_value == 3
+        assert got["controller"]["subgoal_timeout"].double_value == 0.25
+        assert got["planner"]["run"].string_value == got["controller"]["run"].string_value == str(tiny_run)
+
+        # One observation and goal in, one command out: the subgoal went from planner to controller
+        # inside the process, and the command is the policy's.
+        commands = probe.listen("/robot1/tdsg/command", Float64MultiArray, qos.COMMAND)
+        obs_pub = probe.create_publisher(Float64MultiArray, "/robot1/tdsg/observation", qos.OBSERVATION)
+        goal_pub = probe.create_publisher(Float64MultiArray, "/robot1/tdsg/goal", qos.GOAL)
+        wait_for(lambda: obs_pub.get_subscription_count() >= 2 and goal_pub.get_subscription_count() >= 1,
+                 20, "the agent's subscriptions")  # fmt: skip
+        wait_for(lambda: probe.count_publishers("/robot1/tdsg/command") >= 1, 20, "the command publisher")
+        env = envs.make(ENV)
+        obs = env.reset(seed=1)
+        goal = env.goal_observation()
+        goal_pub.publish(to_float64_array(goal, "goal"))
+        time.sleep(0.3)
+        obs_pub.publish(to_float64_array(obs, "observation"))
+        wait_for(lambda: len(commands) >= 1, 20, "a command")
+        from tdsg_learning.training import policy as policy_api
+
+        policy = policy_api.load(tiny_run)
+        expected = policy.act(obs, policy.subgoal(obs, goal))
+        np.testing.assert_allclose(from_array(commands[0], len(expected), "cmd").value, expected, atol=1e-5)
+    finally:
+        graph.close()
+        rc, out = stop_node(proc)
+    assert rc == 0, out

@@ -106,18 +106,20 @@ def _tdsg(*args: str) -> subprocess.Popen:
     )
 
 
-@pytest.mark.parametrize("in_process", [False, True], ids=["processes", "one-process"])
-def test_ros_up_runs_the_loop_records_and_stops_cleanly(tiny_run, tmp_path, in_process):
+@pytest.mark.parametrize("layout", ["agent", "separate", "in-process"])
+def test_ros_up_runs_the_loop_records_and_stops_cleanly(tiny_run, tmp_path, layout):
     from std_msgs.msg import Bool, Float64MultiArray
 
     from tdsg_ros import topics as T
 
     bag = tmp_path / "up-bag"
-    # The processes variant runs under a namespace (`-r __ns:=/robot1` on every node); the bag then
+    # The process layouts run under a namespace (`-r __ns:=/robot1` on every process); the bag then
     # holds /robot1/tdsg/... and converts with the default map all the same.
+    in_process = layout == "in-process"
     ns = "/" if in_process else "/robot1"
     args = ["ros", "up", "--run", str(tiny_run), "--record", str(bag), "--task", "2", "--namespace", ns]
-    proc = _tdsg(*args, *(["--in-process"] if in_process else []))
+    flags = {"agent": [], "separate": ["--separate"], "in-process": ["--in-process"]}[layout]
+    proc = _tdsg(*args, *flags)
     graph = Graph()
     try:
         probe = graph.add(Probe())
@@ -125,6 +127,9 @@ def test_ros_up_runs_the_loop_records_and_stops_cleanly(tiny_run, tmp_path, in_p
         commands = probe.listen(T.COMMAND.resolve(ns), Float64MultiArray, qos.COMMAND)
         wait_for(lambda: len(success) >= 50 or proc.poll() is not None, 90, "50 lockstep steps")
         assert proc.poll() is None, proc.communicate()[0]
+        # Composed or not, the graph shows the same two nodes under the namespace.
+        names = set(probe.get_fully_qualified_node_names())
+        assert {f"{ns.rstrip('/')}/planner", f"{ns.rstrip('/')}/controller"} <= names, names
         assert any(np.abs(np.asarray(c.data)).max() > 0 for c in commands), "only zero commands"
     finally:
         graph.close()
@@ -142,5 +147,6 @@ def test_ros_up_runs_the_loop_records_and_stops_cleanly(tiny_run, tmp_path, in_p
 
     recorded = {t["topic_metadata"]["name"] for t in resolve(bag).metadata["topics_with_message_count"]}
     assert T.OBSERVATION.resolve(ns) in recorded and "/clock" in recorded
-    if not in_process:
-        assert "stopped controller, planner, sim_bridge, recorder" in out, out
+    stopped = {"agent": "agent, sim_bridge", "separate": "controller, planner, sim_bridge"}
+    if layout in stopped:
+        assert f"stopped {stopped[layout]}, recorder" in out, out
