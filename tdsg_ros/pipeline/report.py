@@ -141,16 +141,16 @@ def build(out: Path, stages: dict, size_name: str, env: str) -> Path:
         "## Success",
         "",
         f"Offline: `tdsg eval`, {offline['episodes_per_task']} episode(s) per task, deterministic policy, "
-        f"{offline.get('max_steps') or 1000}-step limit. Closed loop: `tdsg ros eval`, the sim bridge, "
-        "planner "
-        "and controller as separate processes over FastDDS (lockstep), every episode recorded to MCAP.",
+        f"{offline.get('max_steps') or 1000}-step limit. Closed loop: `tdsg ros eval`, the sim bridge "
+        "and the planner + controller (one composed agent process) over FastDDS (lockstep), every "
+        "episode recorded to MCAP.",
         "",
     ]
     lines += _success_rows(offline, closed)
     lines += [""]
     if closed is not None and closed.get("steps_per_s"):
         lines += [
-            f"Closed-loop rate over DDS: {closed['steps_per_s']:.0f} steps/s (lockstep, three processes).",
+            f"Closed-loop rate over DDS: {closed['steps_per_s']:.0f} steps/s (lockstep over DDS).",
             "",
         ]
     if closed_data is not None:
