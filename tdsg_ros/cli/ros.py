@@ -91,6 +91,8 @@ def _up(args: argparse.Namespace) -> int:
         if not 0 <= args.task <= 5:
             raise ValueError(f"--task {args.task}: expected 0 (random start and goal) or a task 1..5")
         errors.check_min(("--seed", args.seed, 0))
+        if args.in_process and args.separate:
+            raise ValueError("--in-process and --separate exclude each other")
     except (ValueError, OSError) as exc:
         return errors.fail("tdsg ros up", exc)
     cfg = bringup.BringupConfig(
@@ -104,8 +106,6 @@ def _up(args: argparse.Namespace) -> int:
         namespace=args.namespace,
         compose=not args.separate,
     )
-    if args.in_process and args.separate:
-        return errors.fail("tdsg ros up", "--in-process and --separate exclude each other")
     return bringup.up(cfg, in_process=args.in_process)
 
 

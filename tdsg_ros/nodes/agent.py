@@ -12,9 +12,10 @@ Both nodes keep their names (/planner, /controller), topics, parameters, QoS and
 nothing on the graph tells a composed agent from two processes. One policy object serves both
 levels, loaded once from the planner's `run`. Parameters:
 - `-p run:=RUN` (no node name) goes to both nodes;
-- `-p planner:markers:=false` / `-p controller:subgoal_timeout:=1.0` go to one node;
-- a params file's `/**/planner` and `/**/controller` sections (config/tdsg.yaml) apply as for
-  separate processes.
+- a params file's `/**/planner` and `/**/controller` sections (config/tdsg.yaml) go to one node
+  each, in any namespace, as for separate processes;
+- `-p planner:markers:=false` goes to one node too, but only in the root namespace (rcl matches
+  the node name of such a rule against /planner alone).
 A controller `run` that differs from the planner's is refused: one agent serves one run.
 """
 

@@ -18,7 +18,9 @@ costs ~190 µs per message (3,100 round trips/s; measured 2026-12-17, rclpy Jazz
 Async (coroutine) callbacks and nodes without subscriptions go through the executor unchanged.
 
 Several nodes of one process (`tdsg_ros.nodes.agent`: the planner and the controller) share
-one spinner: their subscriptions are taken node by node, in the order the nodes are given.
+one spinner: on the lean path their subscriptions are taken node by node, in the order the
+nodes are given; the executor's own turn may take one message in its order, so nodes must not
+depend on the order between them (the controller pairs by counting, not by arrival order).
 """
 
 from __future__ import annotations

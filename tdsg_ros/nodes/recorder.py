@@ -19,20 +19,26 @@ What it does, in the manner of `ros2 bag record` (which is not obtainable here):
   recorded with the messages published before the recorder started.
 - Subscriptions are `raw=True`: the CDR bytes go into the bag unchanged (`BagWriter.write_raw`);
   metadata.yaml and the MCAP channels carry the publisher's offered QoS as the graph reports it.
-- Log time (bag stamp) = receive time. By default the DDS reception timestamp of the sample
-  (system clock, `received_timestamp` of the rmw message info): it is taken when the sample
-  arrives, not when the executor gets round to it, so a backlog handled topic by topic does
-  not reorder stamps, and in a lockstep loop each command is stamped after the observation
-  it answers, which is what the converter pairs. With `use_sim_time:=true` the stamp is the
-  sim time of the last /clock sample that arrived before the message did (again by DDS
-  reception time, from the recorder's own /clock reader; 0 before the first /clock), so a
-  lagging recorder does not stamp an observation with the /clock of the step after it.
-  A recorded /clock message is stamped with its own time. `stamp_source:=callback` stamps with
-  the time the callback runs instead (rclpy's EventsExecutor in these wheels raises on
-  message-info callbacks, so in-process users of that executor need it).
+- Log time (bag stamp) = when the message was sent. By default (`stamp_source:=source`) the
+  DDS source timestamp of the sample: the publisher's system clock when it published, from the
+  rmw message info. On one host (or hosts with synchronised clocks) that is causal order: in a
+  lockstep loop the command is stamped after the observation it answers and the next
+  observation after that command, whatever order the samples reach the recorder in. Reception
+  order is not causal: a publisher hands a sample to each reader in turn, and a fast
+  subscriber's answer can reach the recorder before the question it answers did (measured:
+  ~3.7% of a lockstep loop's observation/command pairs by reception time, none by source
+  time). Messages wait in a buffer and are written in stamp order once `reorder_window`
+  seconds of newer data (or wall time) have passed, so the bag's file order is stamp order.
+  `stamp_source:=reception` stamps with the DDS reception timestamp (one clock, the
+  recorder's: for publishers on other hosts whose clocks are not synchronised), and
+  `stamp_source:=callback` with the time the callback runs (rclpy's EventsExecutor in these
+  wheels raises on message-info callbacks, so in-process users of that executor need it).
+  With `use_sim_time:=true` the stamp is the sim time of the last /clock sample sent (or
+  received, by the same rule) before the message, from the recorder's own /clock reader (0
+  before the first /clock). A recorded /clock message is stamped with its own time.
 - SIGINT/SIGTERM finalise the bag (summary, footer, metadata.yaml) and exit 0. Every
   `flush_period` seconds the pending chunk is closed and flushed, so a SIGKILL loses at most
-  that much: the bag (no metadata.yaml, no MCAP summary) is read by `tdsg bag info` /
+  that much plus the reorder buffer: the bag (no metadata.yaml, no MCAP summary) is read by `tdsg bag info` /
   `tdsg bag convert` up to its last complete chunk. `BagWriter` alone flushes only every
   1 MiB chunk, which at a low message rate can be minutes of data.
 - A message that cannot be stored (too short to be CDR, write error, a topic whose type is
@@ -47,7 +53,9 @@ recorded. All three may be called from another thread than the executor's.
 from __future__ import annotations
 
 import bisect
+import heapq
 import importlib
+import itertools
 import struct
 import sys
 import threading
@@ -73,10 +81,13 @@ WARN_PERIOD_S = 2.0  # throttle of repeated warnings
 DEFAULT_TOPICS = [t.node_name for t in T.recorded_by_default()]
 # Never recorded by all_topics: the log stream (our own warnings would feed it) and parameter noise.
 SKIPPED_IN_ALL = {"/rosout", "/parameter_events"}
-STAMP_SOURCES = ("reception", "callback")
+STAMP_SOURCES = ("source", "reception", "callback")
 _CDR_HEADER = 4  # every CDR message starts with a 4-byte encapsulation header
 _TIME = struct.Struct("<iI")  # builtin_interfaces/Time (sec, nanosec) after the CDR header
 _CLOCK_HISTORY = 4096  # /clock samples kept for stamping (trimmed by half when full)
+# Longest a message waits for older ones still on their way: DDS delivery on one host is well
+# under this; it bounds the buffer (and what a SIGKILL loses beyond the last flushed chunk).
+REORDER_WINDOW_S = 0.5
 # How the recorder's own /clock reader subscribes: like rclpy's TimeSource, best effort, so it
 # matches any /clock publisher.
 _CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
@@ -197,13 +208,25 @@ class Recorder(Node):
             raise StartupError(f"recorder: parameter 'topics': invalid topic name: {exc}") from exc
         self.use_sim_time = bool(self.get_parameter("use_sim_time").value)
         self.stamp_source = declare(
-            self, "stamp_source", "reception",
-            "reception: the DDS reception time of each sample (needs message-info callbacks, which "
-            "rclpy's EventsExecutor does not deliver in these wheels); callback: the time the callback "
-            "runs (any executor)", read_only=True)
+            self, "stamp_source", "source",
+            "source: the DDS source time of each sample (when it was published; causal order on "
+            "one host); reception: the DDS reception time (the recorder's clock); both need "
+            "message-info callbacks, which rclpy's EventsExecutor does not deliver in these wheels; "
+            "callback: the time the callback runs (any executor)", read_only=True)
         if self.stamp_source not in STAMP_SOURCES:
             raise StartupError(f"recorder: parameter 'stamp_source' = {self.stamp_source!r}: "
                                f"expected one of {STAMP_SOURCES}")
+        window = float(declare(
+            self, "reorder_window", REORDER_WINDOW_S,
+            "seconds a message waits so that later-arriving older ones are written before it",
+            read_only=True))
+        if not 0 <= window < 60:
+            raise StartupError(f"recorder: parameter 'reorder_window' = {window}: must be in [0, 60) s")
+        # Callback stamps are taken in write order already.
+        self._window_ns = 0 if self.stamp_source == "callback" else int(window * 1e9)
+        self._held: list[tuple[int, int, str, bytes, int]] = []  # heap of (key, seq, topic, cdr, stamp)
+        self._seq = itertools.count()
+        self._newest = 0  # the newest ordering key seen
 
         self._lock = threading.Lock()  # guards the writer against rotate()/close() from other threads
         self._writer: BagWriter | None = None
@@ -213,10 +236,10 @@ class Recorder(Node):
         self._offered: dict[str, list[QoSProfile]] = {}  # the profiles the subscription was chosen for
         self._skipped: dict[str, str] = {}  # topic -> why it is not recorded (warned once)
         self.dropped = 0  # messages not stored (bad CDR, write failure, bag closed)
-        # Sim-time stamping: (DDS reception time, sim time) of every /clock sample, in arrival order.
+        # Sim-time stamping: (ordering key, sim time) of every /clock sample, in arrival order.
         # Created before any recorded topic's reader, so when both are ready the executor takes
         # /clock first.
-        self._clock_recv: list[int] = []
+        self._clock_key: list[int] = []
         self._clock_sim: list[int] = []
         self.clock_topic = expand_topic_name(T.CLOCK.node_name, self.get_name(), self.get_namespace())
         if self.use_sim_time:
@@ -227,6 +250,8 @@ class Recorder(Node):
         self.create_timer(period, self._discover, clock=self._wall)
         if flush > 0:
             self.create_timer(flush, self._flush, clock=self._wall)
+        if self._window_ns:
+            self.create_timer(max(window / 2, 0.01), self._release_due, clock=self._wall)
         what = "all topics" if self.all_topics else ", ".join(sorted(self.wanted))
         stamps = "sim time (/clock)" if self.use_sim_time else "system time"
         self.get_logger().info(
@@ -256,6 +281,7 @@ class Recorder(Node):
             raise FileExistsError(f"recorder: bag output {path} exists already")
         with self._lock:
             if self._writer is not None:
+                self._release(None)
                 self._writer.close()
             self._writer = BagWriter(path, custom_data=self._writer_custom_data())
             for topic in self.subscribed:
@@ -270,7 +296,7 @@ class Recorder(Node):
 
     def _callback(self, fn: Any) -> Any:
         """`fn(data, info)` as the subscription callback the chosen stamp source needs."""
-        if self.stamp_source == "reception":
+        if self.stamp_source != "callback":
             return fn
         return lambda data: fn(data, None)
 
@@ -283,6 +309,8 @@ class Recorder(Node):
     def close(self) -> None:
         """Finalise the bag (idempotent); messages arriving later are dropped."""
         with self._lock:
+            if self._writer is not None:
+                self._release(None)
             writer, self._writer = self._writer, None
         if writer is not None:
             writer.close()
@@ -365,10 +393,11 @@ class Recorder(Node):
         self._offered[topic] = offered
 
     # -- messages --------------------------------------------------------------------------------
-    @staticmethod
-    def _received(info: dict | None) -> int:
-        received = info.get("received_timestamp", 0) if info else 0
-        return int(received) if received > 0 else time.time_ns()  # an rmw without the field: now
+    def _key(self, info: dict | None) -> int:
+        """The time a message is ordered by (system clock, ns): its DDS source or reception time."""
+        field = "source_timestamp" if self.stamp_source == "source" else "received_timestamp"
+        t = info.get(field, 0) if info else 0
+        return int(t) if t > 0 else time.time_ns()  # callback stamps, or an rmw without the field
 
     def _on_clock(self, data: bytes, info: dict | None) -> None:
         try:
@@ -377,35 +406,56 @@ class Recorder(Node):
             self.get_logger().warn("recorder: a /clock message too short to hold a time",
                                    throttle_duration_sec=WARN_PERIOD_S)
             return
-        if len(self._clock_recv) >= _CLOCK_HISTORY:
-            del self._clock_recv[: _CLOCK_HISTORY // 2], self._clock_sim[: _CLOCK_HISTORY // 2]
-        self._clock_recv.append(self._received(info))
+        if len(self._clock_key) >= _CLOCK_HISTORY:
+            del self._clock_key[: _CLOCK_HISTORY // 2], self._clock_sim[: _CLOCK_HISTORY // 2]
+        self._clock_key.append(self._key(info))
         self._clock_sim.append(value)
 
-    def _stamp(self, topic: str, data: bytes, info: dict | None) -> int:
-        received = self._received(info)
+    def _stamp(self, topic: str, data: bytes, key: int) -> int:
         if not self.use_sim_time:
-            return received
+            return key
         if topic == self.clock_topic:
             return clock_ns(data)
-        i = bisect.bisect_right(self._clock_recv, received) - 1
+        i = bisect.bisect_right(self._clock_key, key) - 1
         return self._clock_sim[i] if i >= 0 else 0
 
     def _on_message(self, topic: str, data: bytes, info: dict | None = None) -> None:
         try:
             if len(data) < _CDR_HEADER:
                 raise ValueError(f"{len(data)} bytes is not a CDR message")
-            stamp = self._stamp(topic, data, info)
+            key = self._key(info)
+            stamp = self._stamp(topic, data, key)
             with self._lock:
                 if self._writer is None:
                     self.dropped += 1
                     return
-                self._writer.write_raw(topic, data, stamp)
+                heapq.heappush(self._held, (key, next(self._seq), topic, data, stamp))
+                self._newest = max(self._newest, key)
+                self._release(self._newest - self._window_ns)
         except Exception as exc:  # one bad message must not stop the recording
             self.dropped += 1
             self.get_logger().error(
                 f"recorder: message on {topic} not stored: {exc} ({self.dropped} dropped so far)",
                 throttle_duration_sec=WARN_PERIOD_S)
+
+    def _release(self, upto: int | None) -> None:
+        """Write the held messages with key <= `upto` (None: all), oldest first. Holds the lock."""
+        held = self._held
+        while held and (upto is None or held[0][0] <= upto):
+            _, _, topic, data, stamp = heapq.heappop(held)
+            try:
+                self._writer.write_raw(topic, data, stamp)
+            except Exception as exc:  # a write error loses this message, not the recording
+                self.dropped += 1
+                self.get_logger().error(
+                    f"recorder: message on {topic} not stored: {exc} ({self.dropped} dropped so far)",
+                    throttle_duration_sec=WARN_PERIOD_S)
+
+    def _release_due(self) -> None:
+        """Timer: write what has waited a window by the wall clock too (a stream that stopped)."""
+        with self._lock:
+            if self._writer is not None:
+                self._release(max(self._newest, time.time_ns()) - self._window_ns)
 
     def _flush(self) -> None:
         try:

@@ -345,18 +345,21 @@ class SimBridge(Node):
     def _publish_state(self, clock: bool = True) -> None:
         """The content of `tdsg_ros.bag.messages.state_messages` (the collector's bag content).
 
-        /clock goes first, so a recorder stamping with sim time stamps the observation and the
-        command that answers it with this state's time; the observation next, through the fast
-        array conversion (same fields; a test checks it), as it starts the next loop iteration.
-        The body's messages are filled in place, and only when someone listens (`body_out`).
+        The observation goes last: it starts the next loop iteration, and the command answering
+        it can be sent within ~100 µs. Every other message of this state (/clock, /odom,
+        /joint_states, /tf) is sent before it, so a recorder stamping by send time files them
+        all before that command (a bag converted with /odom as the observation pairs each
+        /odom with the command that answers it). /clock goes first, so a recorder stamping
+        with sim time stamps this state's messages with this state's time. The body's messages
+        are filled in place, and only when someone listens (`body_out`).
         """
         env = self.env
         t_ns = self._now_ns()
         if clock:
             self.body.publish_clock(t_ns)
-        self.pub_obs.publish(to_float64_array(env.observation, OBSERVATION_LABEL))
         self.body.publish_body(env, t_ns)
         self.world.publish_tf(t_ns, env)
+        self.pub_obs.publish(to_float64_array(env.observation, OBSERVATION_LABEL))
 
 
 def main(args: list[str] | None = None) -> int:

@@ -115,10 +115,10 @@ def node_params(cfg: BringupConfig) -> dict[str, dict[str, Any]]:
         params["sim_bridge"]["frame_prefix"] = prefix
         params["planner"]["frame_prefix"] = prefix
     if cfg.record:
-        # Receive-time stamps (system time): in a lockstep loop receive order is causal order
-        # (observation k, its command k, observation k+1), which the converter pairs on. Sim-time
-        # stamps are not used: the bridge's /clock for step k+1 can reach the recorder before the
-        # command k that caused it, which would stamp that command one step late.
+        # Source-time stamps (the recorder's default, system time): on one host that is causal
+        # order (observation k, its command k, observation k+1), which the converter pairs on.
+        # Sim-time stamps are not used: /clock for step k+1 and command k are sent by different
+        # processes, and sim time cannot order a command within its step.
         params["recorder"] = {"output": cfg.record, "use_sim_time": False}
         if cfg.record_topics:
             params["recorder"]["topics"] = list(cfg.record_topics)

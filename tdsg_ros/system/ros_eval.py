@@ -9,9 +9,9 @@ driver node sets the bridge's `task_id`/`seed` parameters, calls /sim_bridge/res
 waits for the bridge's /tdsg/episode_end (once per episode, after the controller has
 answered the final observation). Without a recording it takes no per-step message, so only
 the sim bridge and the agent wake on each step. With one, it also counts the commands until
-the final answer has reached it: the bridge having that answer does not mean the recorder
-has it yet, and the next reset must not overtake it (the bag would file it under the next
-episode).
+the final answer has reached it, so that the final answer is out on the graph before the
+next reset. The recorder stamps each message with its send time and writes in that order,
+so the reset cannot overtake that answer in the bag even when it reaches the recorder late.
 
 Output: `RUN/eval-ros.json` (per-episode results, per-task and overall success
 with 95% Wilson intervals, loop rate) unless told otherwise, written atomically.

@@ -87,8 +87,10 @@ def test_messages_services_timers_and_late_subscriptions(context):
 
 
 def test_two_nodes_of_one_process_share_a_spinner(context):
-    """The composed agent's case: node order is dispatch order, and a message one node publishes
-    to the other inside a callback is taken on a following turn, with nothing else arriving."""
+    """The composed agent's case: both nodes' subscriptions are served, and a message one node
+    publishes to the other inside a callback is taken on a following turn, with nothing else
+    arriving. (Order between the nodes is not promised: the executor's own turn, every 20 ms, may
+    take a message in its order. Within a node, creation order holds.)"""
     first = rclpy.create_node("first", context=context)
     second = rclpy.create_node("second", context=context)
     outside = rclpy.create_node("outside", context=context)
@@ -114,4 +116,4 @@ def test_two_nodes_of_one_process_share_a_spinner(context):
     pub.publish(UInt32(data=41))
     time.sleep(0.2)  # delivered to both before the next wait
     _spin_until(spinner, lambda: relayed)
-    assert order == ["first", "second"] and relayed == [42]
+    assert sorted(order) == ["first", "second"] and relayed == [42]

@@ -337,5 +337,47 @@ def test_in_process_rotate_sim_time_and_bad_message(graph, tmp_path):
         assert (bag / "metadata.yaml").exists()
         got = _read_tdsg(bag)["/tdsg/observation"]
         assert [list(m.data) for _, m in got] == [_obs(i) for i in idx]
-        # use_sim_time: stamps are the /clock time at receipt.
+        # use_sim_time: stamps are the /clock time sent last before the message was.
         assert [t for t, _ in got] == [1_000_000_000 + i * 10_000_000 for i in idx]
+
+
+@pytest.mark.parametrize("source", ["source", "reception"])
+def test_messages_are_written_in_stamp_order_whatever_order_they_arrive_in(graph, tmp_path, source):
+    """A lockstep loop's samples reach the recorder out of send order (the answer before the
+    question, ~4% of pairs on the 2-core VM). The recorder stamps with the chosen DDS time and
+    writes through its reorder buffer, so the bag's file order is stamp order."""
+    from rclpy.parameter import Parameter
+    from rclpy.serialization import serialize_message
+
+    from tdsg_ros.nodes.recorder import Recorder
+
+    probe = graph.add(Probe("recorder_source"))
+    obs = probe.create_publisher(Float64MultiArray, "/tdsg/observation", qos.OBSERVATION)
+    cmd = probe.create_publisher(Float64MultiArray, "/tdsg/command", qos.COMMAND)
+    bag = tmp_path / "bag"
+    rec = graph.add(Recorder(output=str(bag), topics=["/tdsg/observation", "/tdsg/command"],
+                             parameter_overrides=[Parameter("stamp_source", value=source),
+                                                  Parameter("reorder_window", value=30.0)]))
+    wait_for(lambda: obs.get_subscription_count() >= 1 and cmd.get_subscription_count() >= 1, 20,
+             "the recorder's subscriptions")
+    t0 = time.time_ns()
+    topics = ("/tdsg/observation", "/tdsg/command")
+    sent = [(t0 + k * 1_000_000, topics[k % 2], k) for k in range(40)]
+    arrival = sent.copy()
+    for k in range(0, 40, 4):  # every other pair arrives swapped: the command before its observation
+        arrival[k], arrival[k + 1] = arrival[k + 1], arrival[k]
+    for i, (t, topic, k) in enumerate(arrival):
+        # The other field is what the other stamp source would read: arrival order, 0.1 ms apart.
+        other = t0 + i * 100_000
+        info = {"source_timestamp": t, "received_timestamp": other} if source == "source" else \
+            {"source_timestamp": other, "received_timestamp": t}
+        rec._on_message(topic, serialize_message(_array([k])), info)
+    assert sum(rec.counts.values()) == 0  # all within the (30 s) window: held until close()
+    rec.close()
+    got = _read_tdsg(bag)
+    merged = sorted((t, int(m.data[0])) for topic in got for t, m in got[topic])
+    assert merged == [(t, k) for t, _, k in sent]
+    # The file itself is in stamp order (the converter reads it as it comes).
+    scanner = McapScanner(sorted(bag.glob("*.mcap")))
+    stamps = [t for batch in scanner.batches() for t, _, _ in batch]
+    assert stamps == sorted(stamps) and len(stamps) == 40

@@ -25,22 +25,25 @@ def tiny_run(tmp_path_factory):
     return train_tiny_run(tmp_path_factory.mktemp("runs") / "tiny")
 
 
-def _reference_episode(policy, spec, limit: int) -> tuple[np.ndarray, bool]:
-    """The in-process loop the nodes implement: act(obs, subgoal(obs, goal)), one step per call."""
+def _reference_episode(policy, spec, limit: int) -> tuple[np.ndarray, np.ndarray, bool]:
+    """The in-process loop the nodes implement: act(obs, subgoal(obs, goal)), one step per call.
+    Returns the observations, the action answering each (the final one's too) and success."""
     from tdsg_learning import envs
 
     env = envs.make(ENV)
     o = env.reset(start_cell=spec.start_cell, goal_cell=spec.goal_cell, seed=spec.seed)
     goal = env.goal_observation()
-    obs, ok = [o], False
+    obs, acts, ok = [o], [], False
     for _ in range(limit):
-        r = env.step(policy.act(o, policy.subgoal(o, goal)))
+        acts.append(policy.act(o, policy.subgoal(o, goal)))
+        r = env.step(acts[-1])
         o = r.obs
         obs.append(o)
         if r.success:
             ok = True
             break
-    return np.array(obs), ok
+    acts.append(policy.act(o, policy.subgoal(o, goal)))
+    return np.array(obs), np.array(acts), ok
 
 
 def test_ros_eval_matches_in_process_and_offline_eval_and_bag_round_trips(tiny_run, tmp_path):
@@ -69,7 +72,7 @@ def test_ros_eval_matches_in_process_and_offline_eval_and_bag_round_trips(tiny_r
     # Each DDS episode is the in-process rollout, step for step.
     policy = policy_api.load(tiny_run)
     refs = [_reference_episode(policy, s, MAX_STEPS) for s in specs]
-    for e, (obs, ok) in zip(summary["episodes"], refs, strict=True):
+    for e, (obs, _, ok) in zip(summary["episodes"], refs, strict=True):
         assert e["success"] == ok and e["steps"] == len(obs) - 1, (e, len(obs), ok)
 
     # The recorded bag converts back into one trajectory per episode with exactly those observations.
@@ -82,8 +85,10 @@ def test_ros_eval_matches_in_process_and_offline_eval_and_bag_round_trips(tiny_r
     ds = load(tmp_path / "ds.npz")
     starts, ends = trajectory_bounds(ds.terminals)
     assert report.trajectories == len(specs)
-    for (s, e), (obs, _) in zip(zip(starts, ends, strict=True), refs, strict=True):
+    for (s, e), (obs, acts, _) in zip(zip(starts, ends, strict=True), refs, strict=True):
         np.testing.assert_array_equal(ds.observations[s : e + 1], obs.astype(np.float32))
+        # And each row's action is the command that answered that observation (send-time order).
+        np.testing.assert_allclose(ds.actions[s : e + 1], acts.astype(np.float32), atol=1e-5)
 
     # And the success rate agrees with the offline evaluator (batched policy calls) within noise.
     offline_results = rollouts.run_episodes(policy, ENV, specs, max_steps=MAX_STEPS)

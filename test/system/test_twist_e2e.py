@@ -16,6 +16,12 @@ MAX_STEPS = 100
 
 def _reference(policy, spec, limit: int) -> tuple[np.ndarray, bool]:
     """What the graph computes: the policy's action is a desired velocity, the bridge's loop the force."""
+    obs, _, ok = _reference_with_actions(policy, spec, limit)
+    return obs, ok
+
+
+def _reference_with_actions(policy, spec, limit: int) -> tuple[np.ndarray, np.ndarray, bool]:
+    """`_reference` plus the commanded velocity of every observation (the final one's answer too)."""
     from tdsg_learning import envs
     from tdsg_learning.envs.velocity import VelocityLoop
 
@@ -23,16 +29,18 @@ def _reference(policy, spec, limit: int) -> tuple[np.ndarray, bool]:
     env = envs.make(ENV)
     o = env.reset(start_cell=spec.start_cell, goal_cell=spec.goal_cell, seed=spec.seed)
     goal = env.goal_observation()
-    obs, ok = [o], False
+    obs, acts, ok = [o], [], False
     for _ in range(limit):
         v_des = policy.act(o, policy.subgoal(o, goal))
+        acts.append(v_des)
         r = env.step(loop.action(o, np.asarray(v_des, dtype=np.float64)))
         o = r.obs
         obs.append(o)
         if r.success:
             ok = True
             break
-    return np.array(obs), ok
+    acts.append(policy.act(o, policy.subgoal(o, goal)))
+    return np.array(obs), np.array(acts), ok
 
 
 def test_twist_collect_convert_train_and_close_the_loop(tmp_path):
@@ -88,16 +96,19 @@ def test_twist_collect_convert_train_and_close_the_loop(tmp_path):
     assert "/tdsg/command" not in recorded
     policy = policy_api.load(run)
     specs = offline.episode_specs(ENV, "suite", 1, 2)
-    refs = [_reference(policy, s, MAX_STEPS) for s in specs]
-    for e, (obs, ok) in zip(summary["episodes"], refs, strict=True):
+    refs = [_reference_with_actions(policy, s, MAX_STEPS) for s in specs]
+    for e, (obs, _, ok) in zip(summary["episodes"], refs, strict=True):
         assert e["success"] == ok and e["steps"] == len(obs) - 1, (e, len(obs), ok)
     # The loop's own bag converts back with the same map, to exactly those trajectories.
     report = convert(out_bag, tmp_path / "loop.npz", topic_map=dict(_raw_map(), staleness=5.0, gap=10.0))
     ds = load(tmp_path / "loop.npz")
     starts, ends = trajectory_bounds(ds.terminals)
     assert report.trajectories == len(specs)
-    for (s, e), (obs, _) in zip(zip(starts, ends, strict=True), refs, strict=True):
+    for (s, e), (obs, acts, _) in zip(zip(starts, ends, strict=True), refs, strict=True):
         np.testing.assert_array_equal(ds.observations[s : e + 1], obs.astype(np.float32))
+        # Each /odom row carries the command that answered it: the bag is in send order, and the
+        # bridge sends /odom before the observation the controller answers.
+        np.testing.assert_allclose(ds.actions[s : e + 1], acts.astype(np.float32), atol=1e-5)
 
 
 def _raw_map() -> dict:
