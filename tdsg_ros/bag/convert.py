@@ -20,11 +20,12 @@ min_length: 2                # trajectories shorter than this are dropped
 env: pointmaze-medium        # optional: recorded in the metadata
 ```
 
-Timing uses each message's log time (receive time; sim time in our bags).
+Timing uses each message's log time (our recorder: send time; `tdsg collect`: sim time;
+rosbag2: receive time).
 The first observation source is the primary: one dataset row per message on
 it. Other observation sources are sample-and-hold: their latest sample no
 older than `staleness`, else the row is dropped. Each row is paired with the
-first command received at or after it, within `staleness` (in a lockstep bag
+first command logged at or after it, within `staleness` (in a lockstep bag
 the command carries the observation's own stamp and follows it in the file).
 Observations faster than commands share the next command.
 A dropped row ends the trajectory it was in. Everything dropped is counted
