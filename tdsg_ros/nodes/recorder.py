@@ -25,9 +25,9 @@ What it does, in the manner of `ros2 bag record` (which is not obtainable here):
   lockstep loop the command is stamped after the observation it answers and the next
   observation after that command, whatever order the samples reach the recorder in. Reception
   order is not causal: a publisher hands a sample to each reader in turn, and a fast
-  subscriber's answer can reach the recorder before the question it answers did (measured:
-  ~3.7% of a lockstep loop's observation/command pairs by reception time, none by source
-  time). Messages wait in a buffer and are written in stamp order once `reorder_window`
+  subscriber's answer can reach the recorder before the question it answers did
+  (`benchmarks/bag_order.py`: 2.5-4.4% of a lockstep loop's observation/command pairs by
+  reception time, none by source time). Messages wait in a buffer and are written in stamp order once `reorder_window`
   seconds of newer data (or wall time) have passed, so the bag's file order is stamp order.
   `stamp_source:=reception` stamps with the DDS reception timestamp (one clock, the
   recorder's: for publishers on other hosts whose clocks are not synchronised), and
