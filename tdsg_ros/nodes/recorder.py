@@ -27,8 +27,9 @@ What it does, in the manner of `ros2 bag record` (which is not obtainable here):
   order is not causal: a publisher hands a sample to each reader in turn, and a fast
   subscriber's answer can reach the recorder before the question it answers did
   (`benchmarks/bag_order.py`: 2.5-4.4% of a lockstep loop's observation/command pairs by
-  reception time, none by source time). Messages wait in a buffer and are written in stamp order once `reorder_window`
-  seconds of newer data (or wall time) have passed, so the bag's file order is stamp order.
+  reception time, none by source time). Messages wait in a buffer and are written in stamp
+  order once `reorder_window` seconds of newer data (or wall time) have passed, so the bag's
+  file order is stamp order.
   `stamp_source:=reception` stamps with the DDS reception timestamp (one clock, the
   recorder's: for publishers on other hosts whose clocks are not synchronised), and
   `stamp_source:=callback` with the time the callback runs (rclpy's EventsExecutor in these
@@ -38,8 +39,8 @@ What it does, in the manner of `ros2 bag record` (which is not obtainable here):
   before the first /clock). A recorded /clock message is stamped with its own time.
 - SIGINT/SIGTERM finalise the bag (summary, footer, metadata.yaml) and exit 0. Every
   `flush_period` seconds the pending chunk is closed and flushed, so a SIGKILL loses at most
-  that much plus the reorder buffer: the bag (no metadata.yaml, no MCAP summary) is read by `tdsg bag info` /
-  `tdsg bag convert` up to its last complete chunk. `BagWriter` alone flushes only every
+  that much plus the reorder buffer: the bag (no metadata.yaml, no MCAP summary) is read by
+  `tdsg bag info` / `tdsg bag convert` up to its last complete chunk. `BagWriter` alone flushes only every
   1 MiB chunk, which at a low message rate can be minutes of data.
 - A message that cannot be stored (too short to be CDR, write error, a topic whose type is
   not a ROS 2 Jazzy type) is counted and logged (throttled); the node keeps recording.
