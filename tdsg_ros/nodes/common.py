@@ -268,6 +268,10 @@ def run_node(
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
+        # One SIGINT stops the node; a second one must not interrupt the clean-up (a recorder's
+        # bag being finalised). Ctrl-C in a terminal reaches the whole process group, and
+        # `tdsg ros up` then forwards its own SIGINT to each node as well. SIGTERM still ends it.
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
         for node in nodes:
             finish = getattr(node, "on_shutdown", None)
             if finish is not None:

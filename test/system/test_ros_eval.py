@@ -108,6 +108,7 @@ def _tdsg(*args: str) -> subprocess.Popen:
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,
+        start_new_session=True,  # its own process group, as a shell job has
     )
 
 
@@ -139,7 +140,12 @@ def test_ros_up_runs_the_loop_records_and_stops_cleanly(tiny_run, tmp_path, layo
     finally:
         graph.close()
         time.sleep(0.2)
-        proc.send_signal(signal.SIGINT)
+        if layout == "agent":
+            # Ctrl-C in a terminal: SIGINT to the whole process group, so every node gets one
+            # directly and another when `tdsg ros up` stops it. Both must end in a clean stop.
+            os.killpg(proc.pid, signal.SIGINT)
+        else:
+            proc.send_signal(signal.SIGINT)
         out, _ = proc.communicate(timeout=60)
     assert proc.returncode == 0, out
     assert f"bag written to {bag}" in out, out
