@@ -14,17 +14,26 @@ from typing import Any
 
 class StopRequest:
     """The first of `signals` sets `signal` (its name) and restores the previous handlers, so a
-    second one acts as usual (KeyboardInterrupt / termination). Main thread only: elsewhere
-    `install` does nothing and the signals keep their handlers."""
+    second one acts as usual (KeyboardInterrupt / termination); with `ignore_repeats` later ones
+    are ignored instead, until `restore()` (a process that is already stopping, e.g. a node
+    whose Ctrl-C reached it twice). Main thread only: elsewhere `install` does nothing and the
+    signals keep their handlers."""
 
-    def __init__(self, signals: tuple[signal.Signals, ...] = (signal.SIGINT, signal.SIGTERM)) -> None:
+    def __init__(
+        self,
+        signals: tuple[signal.Signals, ...] = (signal.SIGINT, signal.SIGTERM),
+        ignore_repeats: bool = False,
+    ) -> None:
         self.signals = signals
+        self.ignore_repeats = ignore_repeats
         self.signal: str | None = None  # "SIGINT" / "SIGTERM" once one arrived
         self._previous: dict[int, Any] = {}
 
     def _handle(self, signum: int, frame: Any) -> None:
-        self.signal = signal.Signals(signum).name
-        self.restore()  # the next one is not caught
+        if self.signal is None:
+            self.signal = signal.Signals(signum).name
+        if not self.ignore_repeats:
+            self.restore()  # the next one is not caught
 
     def install(self) -> None:
         if threading.current_thread() is threading.main_thread():

@@ -202,17 +202,16 @@ def make_executor(kind: str = "hot"):
     return SingleThreadedExecutor()
 
 
-def spin(executor, kind: str, nodes: Sequence[Node] = ()) -> None:
-    """Spin until the context shuts down (SIGINT/SIGTERM raise or end it)."""
+def spin(executor, kind: str, nodes: Sequence[Node] = (), until: Callable[[], bool] = lambda: False) -> None:
+    """Spin until the context shuts down (SIGTERM) or `until()` is true (a SIGINT flag)."""
     if kind == "hot" and nodes:
         from tdsg_ros.nodes.hot_spin import HotSpinner
 
-        HotSpinner(executor, nodes).spin()
-    elif kind == "events":
-        while rclpy.ok():
-            executor.spin_once(timeout_sec=0.1)
-    else:
-        executor.spin()
+        HotSpinner(executor, nodes).spin(until)
+        return
+    # events: its blocking spin() burns CPU while idle; single: spin() would not see `until`.
+    while rclpy.ok() and not until():
+        executor.spin_once(timeout_sec=0.1)
 
 
 def freeze_startup_objects() -> None:
@@ -257,21 +256,27 @@ def run_node(
         rclpy.try_shutdown()
         return 0
     nodes = [built] if isinstance(built, Node) else list(built)
+    # From here SIGINT is a flag the spin loop checks: raised as KeyboardInterrupt it can land
+    # inside an rclpy call (pybind then reports "Unable to convert call argument", exit 1), and
+    # a second one (Ctrl-C reaches the whole process group, and `tdsg ros up` forwards one
+    # more) would interrupt the clean-up, e.g. a recorder finalising its bag. So later SIGINTs
+    # are ignored. (Python's handler replaces rclpy's for SIGINT; SIGTERM keeps rclpy's, which
+    # shuts the context down.)
+    from tdsg_learning.util.stop import StopRequest
+
+    stop = StopRequest((signal.SIGINT,), ignore_repeats=True)
     executor = None
     try:
         # Inside the try: the nodes are on the graph already, so a SIGINT may come at any point now.
+        stop.install()
         freeze_startup_objects()
         executor = make_executor(executor_kind)
         for node in nodes:
             executor.add_node(node)
-        spin(executor, executor_kind, nodes)
+        spin(executor, executor_kind, nodes, until=lambda: stop.signal is not None)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
-        # One SIGINT stops the node; a second one must not interrupt the clean-up (a recorder's
-        # bag being finalised). Ctrl-C in a terminal reaches the whole process group, and
-        # `tdsg ros up` then forwards its own SIGINT to each node as well. SIGTERM still ends it.
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
         for node in nodes:
             finish = getattr(node, "on_shutdown", None)
             if finish is not None:

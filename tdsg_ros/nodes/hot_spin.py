@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import inspect
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 from rclpy.executors import ExternalShutdownException
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
@@ -103,7 +103,7 @@ class HotSpinner:
         if ws.get_ready_entities("service") or ws.get_ready_entities("timer"):
             self._full()
 
-    def spin(self) -> None:
-        """Until the context shuts down (SIGINT/SIGTERM)."""
-        while True:
+    def spin(self, until: Callable[[], bool] | None = None) -> None:
+        """Until the context shuts down (SIGTERM), or `until()` is true (checked every turn)."""
+        while until is None or not until():
             self.spin_once(self.full_every_s)
