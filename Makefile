@@ -57,8 +57,11 @@ demo: setup
 demo-fast: setup
 	$(VENV)/bin/tdsg demo --fast
 
+# Every benchmark that runs on its own; benchmarks/direct_goal.py evaluates trained runs given to it
+# (see its docstring), and benchmarks/ros_loop_all.sh takes a run and an older tree.
+BENCHES = anchors bag_order data expert psi_quality ros_loop subgoals train
 bench: setup
-	for b in benchmarks/*.py; do echo "== $$b"; $(PY) $$b || exit 1; done
+	for b in $(BENCHES); do echo "== benchmarks/$$b.py"; $(PY) benchmarks/$$b.py || exit 1; done
 
 clean:
 	rm -rf build install log $(VENV)

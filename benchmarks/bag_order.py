@@ -6,17 +6,18 @@ or two commands follow each other on /tdsg/observation + /tdsg/command: in a loc
 alternate, and each such repeat is a row the converter pairs with the wrong command. Also
 converts the bag and checks every episode has steps + 1 rows.
 
-    python benchmarks/bag_order.py --run RUN [--stamp-source source reception] [--separate]
+    python benchmarks/bag_order.py [--run RUN] [--stamp-source source reception] [--separate]
 
-RUN: any trained run (e.g. one `python benchmarks/ros_loop.py --preset cpu` trains, or a
-`tdsg train` output). Each stamp source is one evaluation of 5 tasks x `--episodes` episodes of
-`--max-steps` steps.
+RUN: any trained run (a `tdsg train` output); without it a tiny TDSG run is trained first
+(`ros_loop.tiny_run`, ~10 s). Each stamp source is one evaluation of 5 tasks x `--episodes`
+episodes of `--max-steps` steps.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import sys
 import tempfile
 from pathlib import Path
 
@@ -62,7 +63,7 @@ def check(run: Path, stamp_source: str, episodes: int, max_steps: int, separate:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--run", required=True, help="run directory to evaluate")
+    parser.add_argument("--run", default=None, help="run directory to evaluate (default: train a tiny one)")
     parser.add_argument("--stamp-source", nargs="+", default=["source", "reception"],
                         help="recorder stamp sources, one evaluation each (source reception)")  # fmt: skip
     parser.add_argument("--episodes", type=int, default=4, help="episodes per task (4: 20 episodes)")
@@ -71,9 +72,17 @@ def main() -> None:
     args = parser.parse_args()
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    for source in args.stamp_source:
-        with tempfile.TemporaryDirectory() as tmp:
-            print(check(Path(args.run), source, args.episodes, args.max_steps, args.separate, Path(tmp)),
+    with tempfile.TemporaryDirectory() as tmp:
+        if args.run:
+            run = Path(args.run)
+        else:
+            sys.path.insert(0, str(Path(__file__).resolve().parent))
+            from ros_loop import tiny_run
+
+            run = tiny_run(Path(tmp) / "tiny", "pointmaze-medium")
+        for k, source in enumerate(args.stamp_source):
+            (Path(tmp) / f"eval{k}").mkdir()
+            print(check(run, source, args.episodes, args.max_steps, args.separate, Path(tmp) / f"eval{k}"),
                   flush=True)  # fmt: skip
 
 
