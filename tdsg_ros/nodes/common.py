@@ -19,6 +19,7 @@ from rclpy.event_handler import PublisherEventCallbacks
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
+from rclpy.signals import SignalHandlerOptions
 
 # Publishers without rclpy's default QoS-event handlers: each one is an entity the executor polls on
 # every wait (the per-step cost grows with them). The subscriptions keep theirs, so a publisher
@@ -245,7 +246,10 @@ def run_node(
         # A shell without job control starts `node &` with SIGINT ignored; a node must still
         # stop on Ctrl-C / `kill -INT` like `ros2 run` does.
         signal.signal(signal.SIGINT, signal.default_int_handler)
-    rclpy.init(args=args)
+    # rclpy handles SIGTERM (context shutdown); SIGINT stays Python's: KeyboardInterrupt while the
+    # nodes are built, a flag once they spin (below). rclpy's own SIGINT handler, restored by
+    # rclpy's shutdown, let a second Ctrl-C kill the process in its clean-up.
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.SIGTERM)
     try:
         built = factory()
     except StartupError as exc:
@@ -260,8 +264,7 @@ def run_node(
     # inside an rclpy call (pybind then reports "Unable to convert call argument", exit 1), and
     # a second one (Ctrl-C reaches the whole process group, and `tdsg ros up` forwards one
     # more) would interrupt the clean-up, e.g. a recorder finalising its bag. So later SIGINTs
-    # are ignored. (Python's handler replaces rclpy's for SIGINT; SIGTERM keeps rclpy's, which
-    # shuts the context down.)
+    # are ignored.
     from tdsg_learning.util.stop import StopRequest
 
     stop = StopRequest((signal.SIGINT,), ignore_repeats=True)
@@ -286,4 +289,7 @@ def run_node(
         for node in nodes:
             node.destroy_node()
         rclpy.try_shutdown()
+        # Python's exit resets a Python-handled SIGINT to the default (terminate) for the rest of
+        # the teardown (DDS and torch take tens of ms), where a late second Ctrl-C gave exit 130.
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
     return 0

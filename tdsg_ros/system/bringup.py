@@ -220,19 +220,24 @@ def up(cfg: BringupConfig, in_process: bool = False, until: Callable[[], bool] |
         return up_in_process(cfg, until)
     import rclpy
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+    from rclpy.signals import SignalHandlerOptions
 
     nodes = start(cfg)
-    rclpy.init()
+    rclpy.init(signal_handler_options=SignalHandlerOptions.SIGTERM)  # SIGINT: Python's (see below)
     probe = rclpy.create_node("tdsg_bringup", namespace=cfg.namespace)
     executor = SingleThreadedExecutor()
     executor.add_node(probe)
     rc = 0
+    # Running, Ctrl-C is a flag the loop checks (a KeyboardInterrupt inside an rclpy call once left
+    # this process spinning in FastDDS's participant teardown); later ones are ignored.
+    interrupt = StopRequest((signal.SIGINT,), ignore_repeats=True)
     try:
         wait_ready(probe, executor, bool(cfg.record), nodes, command=command_topic(cfg))
         if cfg.mode == "lockstep":
             print(f"tdsg ros up: {call_reset(probe, executor)}", flush=True)
         print("tdsg ros up: running (Ctrl-C stops all nodes)", flush=True)
-        while until is None or not until():
+        interrupt.install()
+        while interrupt.signal is None and (until is None or not until()):
             check_alive(nodes)
             executor.spin_once(timeout_sec=0.2)
     except (KeyboardInterrupt, ExternalShutdownException):
@@ -241,9 +246,10 @@ def up(cfg: BringupConfig, in_process: bool = False, until: Callable[[], bool] |
         print(f"tdsg ros up: {exc}", file=sys.stderr, flush=True)
         rc = 1
     finally:
+        codes = stop(nodes)  # first: the nodes stop even if this process's own teardown hangs
         probe.destroy_node()
         rclpy.try_shutdown()
-        codes = stop(nodes)
+        interrupt.restore()
         bad = {k: v for k, v in codes.items() if v != 0}
         print(
             f"tdsg ros up: stopped {', '.join(codes)}" + (f" (non-zero exits: {bad})" if bad else ""),

@@ -133,9 +133,10 @@ def test_ros_up_runs_the_loop_records_and_stops_cleanly(tiny_run, tmp_path, layo
         commands = probe.listen(T.COMMAND.resolve(ns), Float64MultiArray, qos.COMMAND)
         wait_for(lambda: len(success) >= 50 or proc.poll() is not None, 90, "50 lockstep steps")
         assert proc.poll() is None, proc.communicate()[0]
-        # Composed or not, the graph shows the same two nodes under the namespace.
-        names = set(probe.get_fully_qualified_node_names())
-        assert {f"{ns.rstrip('/')}/planner", f"{ns.rstrip('/')}/controller"} <= names, names
+        # Composed or not, the graph shows the same two nodes under the namespace (node names
+        # come with DDS discovery, which may trail the data by a moment).
+        want = {f"{ns.rstrip('/')}/planner", f"{ns.rstrip('/')}/controller"}
+        wait_for(lambda: want <= set(probe.get_fully_qualified_node_names()), 20, f"nodes {want}")
         assert any(np.abs(np.asarray(c.data)).max() > 0 for c in commands), "only zero commands"
     finally:
         graph.close()
@@ -146,7 +147,12 @@ def test_ros_up_runs_the_loop_records_and_stops_cleanly(tiny_run, tmp_path, layo
             os.killpg(proc.pid, signal.SIGINT)
         else:
             proc.send_signal(signal.SIGINT)
-        out, _ = proc.communicate(timeout=60)
+        try:
+            out, _ = proc.communicate(timeout=60)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)  # a hung stop must not outlive the test
+            out, _ = proc.communicate()
+            pytest.fail(f"tdsg ros up did not stop within 60 s of SIGINT:\n{out}")
     assert proc.returncode == 0, out
     assert f"bag written to {bag}" in out, out
     assert (bag / "metadata.yaml").is_file(), out
