@@ -5,8 +5,9 @@ container): nodes that talk on every step share a process. Here the planner's su
 the controller without leaving the process: the planner publishes it, DDS hands it to the
 controller's reader on the same thread, and the lean dispatch loop (`hot_spin`) takes it on
 its next turn without sleeping. A lockstep step then wakes two processes instead of three.
-On the 2-core VM (benchmarks/ros_loop.py, interleaved trials) that ran the loop 1.3-1.5x
-faster than the planner and controller as separate processes.
+On the 2-core VM (`benchmarks/ros_loop.py --compare-layouts`, interleaved trials) that ran
+the loop 1.3x faster than the planner and controller as separate processes when idle, and 2x
+with one core busy (README, "The deployed loop over DDS").
 
 Both nodes keep their names (/planner, /controller), topics, parameters, QoS and log lines;
 nothing on the graph tells a composed agent from two processes. One policy object serves both
