@@ -127,6 +127,7 @@ def test_ros_up_runs_the_loop_records_and_stops_cleanly(tiny_run, tmp_path, layo
     flags = {"agent": [], "separate": ["--separate"], "in-process": ["--in-process"]}[layout]
     proc = _tdsg(*args, *flags)
     graph = Graph()
+    problem: AssertionError | None = None  # reported with the process's output, once it stopped
     try:
         probe = graph.add(Probe())
         success = probe.listen(T.SUCCESS.resolve(ns), Bool, qos.SUCCESS)
@@ -138,6 +139,8 @@ def test_ros_up_runs_the_loop_records_and_stops_cleanly(tiny_run, tmp_path, layo
         want = {f"{ns.rstrip('/')}/planner", f"{ns.rstrip('/')}/controller"}
         wait_for(lambda: want <= set(probe.get_fully_qualified_node_names()), 20, f"nodes {want}")
         assert any(np.abs(np.asarray(c.data)).max() > 0 for c in commands), "only zero commands"
+    except AssertionError as exc:
+        problem = exc
     finally:
         graph.close()
         time.sleep(0.2)
@@ -153,6 +156,8 @@ def test_ros_up_runs_the_loop_records_and_stops_cleanly(tiny_run, tmp_path, layo
             os.killpg(proc.pid, signal.SIGKILL)  # a hung stop must not outlive the test
             out, _ = proc.communicate()
             pytest.fail(f"tdsg ros up did not stop within 60 s of SIGINT:\n{out}")
+    if problem is not None:
+        pytest.fail(f"{problem}\n--- tdsg ros up's output ---\n{out}")
     assert proc.returncode == 0, out
     assert f"bag written to {bag}" in out, out
     assert (bag / "metadata.yaml").is_file(), out
