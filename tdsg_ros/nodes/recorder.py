@@ -434,10 +434,13 @@ class Recorder(Node):
                 self._newest = max(self._newest, key)
                 self._release(self._newest - self._window_ns)
         except Exception as exc:  # one bad message must not stop the recording
-            self.dropped += 1
-            self.get_logger().error(
-                f"recorder: message on {topic} not stored: {exc} ({self.dropped} dropped so far)",
-                throttle_duration_sec=WARN_PERIOD_S)
+            self._lost(topic, exc)
+
+    def _lost(self, topic: str, exc: Exception) -> None:
+        self.dropped += 1
+        self.get_logger().error(
+            f"recorder: message on {topic} not stored: {exc} ({self.dropped} dropped so far)",
+            throttle_duration_sec=WARN_PERIOD_S)
 
     def _release(self, upto: int | None) -> None:
         """Write the held messages with key <= `upto` (None: all), oldest first. Holds the lock."""
@@ -447,10 +450,7 @@ class Recorder(Node):
             try:
                 self._writer.write_raw(topic, data, stamp)
             except Exception as exc:  # a write error loses this message, not the recording
-                self.dropped += 1
-                self.get_logger().error(
-                    f"recorder: message on {topic} not stored: {exc} ({self.dropped} dropped so far)",
-                    throttle_duration_sec=WARN_PERIOD_S)
+                self._lost(topic, exc)
 
     def _release_due(self) -> None:
         """Timer: write what has waited a window by the wall clock too (a stream that stopped)."""

@@ -167,12 +167,13 @@ def start(cfg: BringupConfig) -> list[NodeProcess]:
     in `cfg.log_dir`. Composed, the planner and controller are one `agent` process whose
     parameters go in a params file (`agent_params_file`), after the user's `params_file`."""
     params = with_wait_counts(node_params(cfg), cfg, recorder=True)
-    names = ["recorder", "sim_bridge"] + (["agent"] if cfg.compose else ["planner", "controller"])
+    names = (["recorder"] if "recorder" in params else []) + ["sim_bridge"]
+    names += ["agent"] if cfg.compose else ["planner", "controller"]
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     env.setdefault("MUJOCO_GL", "egl")
     user_files = [cfg.params_file] if cfg.params_file else []
     out: list[NodeProcess] = []
-    for name in [n for n in names if n in params or n == "agent"]:  # the recorder only if recording
+    for name in names:
         log, path, own_file = None, None, None
         if cfg.log_dir:
             Path(cfg.log_dir).mkdir(parents=True, exist_ok=True)
