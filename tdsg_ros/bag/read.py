@@ -84,6 +84,9 @@ class CorruptChunk:
     start_ns: int  # the chunk header's message start time
     end_ns: int  # ... and end time
     reason: str  # what is wrong ("CRC mismatch", "does not decompress (...)")
+    # Intact data whose messages are on channels no readable record declared: the definitions
+    # were in a chunk skipped before it (rosbag2 writes them into the first chunk).
+    undeclared: bool = False
 
     def describe(self) -> str:
         return (
@@ -125,8 +128,16 @@ def _parse_channel(body: Any, where: str) -> tuple[int, int, str, str, dict[str,
     return cid, sid, topic, enc, meta
 
 
+class UndeclaredChannel(BagError):
+    """A message on a channel id that no record read so far declared."""
+
+
 class _Corrupt(Exception):
     """A chunk whose content is damaged (skippable), as opposed to a file that is not MCAP."""
+
+    def __init__(self, reason: str, undeclared: bool = False) -> None:
+        super().__init__(reason)
+        self.undeclared = undeclared
 
 
 def _decompress(kind: str, data: bytes, size: int, where: str) -> bytes:
@@ -172,8 +183,8 @@ class McapScanner:
         elif t > r[1]:
             r[1] = t
 
-    def _corrupt(self, path: Path, offset: int, start: int, end: int, reason: str) -> None:
-        chunk = CorruptChunk(path, offset, start, end, reason)
+    def _corrupt(self, path: Path, offset: int, start: int, end: int, reason: str, undeclared: bool) -> None:
+        chunk = CorruptChunk(path, offset, start, end, reason, undeclared)
         if self.strict:
             raise BagError(f"{chunk.describe()} (corrupt chunk)")
         self.state.corrupt.append(chunk)
@@ -233,7 +244,9 @@ class McapScanner:
             if op == _OP_MESSAGE:
                 w = want.get(cid)
                 if w is None:
-                    raise BagError(f"{path}: chunk at byte {base} has a message on undeclared channel {cid}")
+                    raise UndeclaredChannel(
+                        f"{path}: chunk at byte {base} has a message on undeclared channel {cid}"
+                    )
                 counts[cid] += 1
                 if w or track:
                     (log_time,) = unpack_time(buf, pos + 15)
@@ -325,7 +338,7 @@ class McapScanner:
             elif op == _OP_MESSAGE:
                 cid, _seq, log_time, _pub = _MSG.unpack_from(body, 0)
                 if cid not in self._want:
-                    raise BagError(f"{where}: message on undeclared channel {cid}")
+                    raise UndeclaredChannel(f"{where}: message on undeclared channel {cid}")
                 counts[cid] += 1
                 if self.track_times:
                     self._track(cid, log_time)
@@ -363,7 +376,11 @@ class McapScanner:
                 self.message_counts.clear()
                 self.message_counts.update(counts)
                 self.time_ranges = ranges
-                raise _Corrupt(str(exc).removeprefix(f"{path}: ")) from None
+                reason = str(exc).removeprefix(f"{path}: ")
+                undeclared = isinstance(exc, UndeclaredChannel)
+                if undeclared and self.state.corrupt:
+                    reason += " (declared in a corrupt chunk skipped before it)"
+                raise _Corrupt(reason, undeclared) from None
         except _Corrupt as exc:
-            self._corrupt(path, offset, start, end, str(exc))
+            self._corrupt(path, offset, start, end, str(exc), exc.undeclared)
             return None

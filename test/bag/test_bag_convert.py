@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -330,3 +331,36 @@ def test_per_message_compressed_bag(tmp_path: Path) -> None:
     report = convert(tmp_path / "zbag", tmp_path / "z.npz")
     assert report.rows == 40
     np.testing.assert_array_equal(ds.load(tmp_path / "z.npz").observations, obs.astype(np.float32))
+
+
+def test_corrupt_first_chunk_is_reported_as_corruption_not_as_a_missing_topic(tmp_path: Path) -> None:
+    """Issue 33: 16 bytes flipped inside the first zstd chunk of a collected bag. That chunk held the
+    schema and channel records, so the later (intact) chunks cannot be read either; convert must say
+    which chunks are corrupt and why, and that the channel definitions went with them."""
+    import shutil
+
+    bag = _small_bag(tmp_path, steps=3000)  # 3 chunks
+    bad = tmp_path / "bad"
+    shutil.copytree(bag, bad)  # metadata.yaml included: it still lists every topic
+    mcap = bad / "bag.mcap"
+    data = bytearray(mcap.read_bytes())
+    frame = data.find(b"\x28\xb5\x2f\xfd")  # the first zstd frame: inside the first chunk
+    data[frame + 40 : frame + 56] = bytes(x ^ 0xFF for x in data[frame + 40 : frame + 56])
+    mcap.write_bytes(bytes(data))
+    out = tmp_path / "out.npz"
+    for target in (bad, mcap):  # the bag directory, and the bare .mcap (no metadata.yaml)
+        res = subprocess.run(
+            [sys.executable, "-m", "tdsg_ros.cli", "bag", "convert", str(target), "--out", str(out),
+             "--no-progress"],
+            capture_output=True, text=True,
+        )  # fmt: skip
+        assert res.returncode == 2, res.stderr
+        (line,) = res.stderr.strip().splitlines()  # one line, no traceback
+        assert "topics: none" not in line and "is not in the bag" not in line
+        assert "3 corrupt chunk(s)" in line
+        first = r"chunk at byte 43, log time 0\.000000\.\.[\d.]+ s\): chunk does not decompress \(zstd"
+        assert re.search(first, line)
+        assert "channel definitions" in line and "lost with" in line
+        # The later chunks are named as unreadable for that reason, not as damaged themselves.
+        assert len(re.findall(r"message on undeclared channel \d+ \(declared in a corrupt chunk", line)) == 2
+        assert not out.exists()
