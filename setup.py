@@ -18,7 +18,9 @@ setup(
         (f"share/{PACKAGE}/config", [f for f in glob("config/*") if os.path.isfile(f)]),  # .yaml, .rviz
         (f"share/{PACKAGE}/config/maps", glob("config/maps/*")),
     ],
-    install_requires=["setuptools"],
+    # Only what has no rosdep key (package.xml declares the rest for `rosdep install`): pip resolves
+    # these, rosdep cannot. zstandard/lz4: MCAP chunk compression, read and written directly.
+    install_requires=["setuptools", "safetensors", "threadpoolctl>=3.1", "zstandard", "lz4"],
     extras_require={"cluster": ["ray==2.60.0"]},  # tdsg bench --backend ray (requirements-cluster.txt)
     zip_safe=True,
     maintainer="tdsg_ros developers",
