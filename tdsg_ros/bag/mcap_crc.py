@@ -10,11 +10,24 @@ attribute: rosbags' `write` and `close`, `BagWriter`'s fast path and the recorde
 flush. `tdsg_ros.bag.read` verifies the CRC.
 
 `zlib.crc32` is MCAP's CRC (CRC-32/ISO-HDLC, as in zip and PNG).
+
+The copy is pinned: rosbags offers no public way to write the CRC, so `requirements.txt` pins
+the rosbags that was checked (`TESTED_ROSBAGS`), and `UPSTREAM_SHA256` holds the SHA-256 of the
+source of each rosbags method this package mirrors: `close_chunk` (copied here) and the two
+`write` methods whose record `BagWriter`'s fast path appends itself. When another rosbags is
+installed and any of them differs, `install` leaves rosbags' own method in place (chunks with
+CRC 0, still valid MCAP that the reader accepts) and warns once; `upstream_unchanged` says so
+for the fast path too, and `test/system/test_pinned_surfaces.py` fails, naming the method.
 """
 
 from __future__ import annotations
 
+import functools
+import hashlib
+import importlib.metadata
+import inspect
 import types
+import warnings
 import zlib
 from collections import defaultdict
 from io import BytesIO
@@ -23,6 +36,55 @@ from typing import Any
 _REQUIRED = ("chunk", "bio", "chunks", "compression", "compressor", "close_chunk")
 _CHUNK_FIELDS = ("bio", "msgs", "message_start_time", "message_end_time")
 
+TESTED_ROSBAGS = "0.11.9"  # the version requirements.txt pins
+# `module:qualname` -> SHA-256 of `inspect.getsource` of that method in TESTED_ROSBAGS.
+UPSTREAM_SHA256 = {
+    "rosbags.rosbag2.storage_mcap:McapWriter.close_chunk": (
+        "faf624d27f70a5e8fcc45f5a8581692b83f346e2d59a47bf816c60b2d0ef6f5a"
+    ),
+    "rosbags.rosbag2.storage_mcap:McapWriter.write": (
+        "845bd07d48b08bba2c30f7727d3fd21f6078f13b41e4d95fd58795859eb2db41"
+    ),
+    "rosbags.rosbag2.writer:Writer.write": "726401bcefa08971e60b2154e11535c9d1a4ddf98633364ea948300866f5f5b5",
+}
+
+
+def upstream_sha256(name: str) -> str | None:
+    """SHA-256 of the installed source of `module:qualname`; None when it cannot be found or read."""
+    module_name, qualname = name.split(":")
+    try:
+        obj: Any = importlib.import_module(module_name)
+        for part in qualname.split("."):
+            obj = getattr(obj, part)
+        source = inspect.getsource(obj)
+    except (ImportError, AttributeError, OSError, TypeError):
+        return None
+    return hashlib.sha256(source.encode()).hexdigest()
+
+
+def changed_upstream() -> list[str]:
+    """The mirrored rosbags methods whose installed source differs from the tested one."""
+    return [name for name, digest in UPSTREAM_SHA256.items() if upstream_sha256(name) != digest]
+
+
+@functools.cache
+def upstream_unchanged() -> bool:
+    """Is the installed rosbags' code the code the copies here were checked against? (once per process)"""
+    changed = changed_upstream()
+    if changed:
+        try:
+            version = importlib.metadata.version("rosbags")
+        except importlib.metadata.PackageNotFoundError:
+            version = "unknown"
+        warnings.warn(
+            f"rosbags {version} differs from the tested {TESTED_ROSBAGS} in {', '.join(changed)}: "
+            "bags are written with rosbags' own code (chunk CRC 0, the slower write path); "
+            "see tdsg_ros/bag/mcap_crc.py",
+            RuntimeWarning,
+            stacklevel=2,
+        )
+    return not changed
+
 
 def supported(storage: Any) -> bool:
     """Is `storage` rosbags' McapWriter with the members `close_chunk` relies on?"""
@@ -30,6 +92,7 @@ def supported(storage: Any) -> bool:
         type(storage).__name__ == "McapWriter"
         and all(hasattr(storage, a) for a in _REQUIRED)
         and all(hasattr(storage.chunk, a) for a in _CHUNK_FIELDS)
+        and upstream_unchanged()
     )
 
 
@@ -42,7 +105,9 @@ def install(storage: Any) -> bool:
 
 
 def close_chunk(self: Any) -> None:
-    """rosbags' `McapWriter.close_chunk` with `uncompressed_crc` = CRC-32 of the chunk's records."""
+    """rosbags' `McapWriter.close_chunk` with `uncompressed_crc` = CRC-32 of the chunk's records.
+
+    Copied from rosbags 0.11.9 (`UPSTREAM_SHA256` pins its source); only the CRC line differs."""
     from rosbags.rosbag2.storage_mcap import (
         PendingChunk,
         write_record,

@@ -136,7 +136,8 @@ class BagWriter:
         The collector writes ~5 messages per step and rosbags' per-message path dominates its
         time. The shortcut appends exactly the record rosbags would (a test compares the files
         byte for byte) and leaves chunking, indexes, summary and metadata to rosbags; with an
-        unexpected rosbags layout it is not used.
+        unexpected rosbags layout, or a rosbags whose write methods differ from the pinned
+        version's (`mcap_crc.UPSTREAM_SHA256`), it is not used.
         """
         st = self._writer.storage
         chunk = getattr(st, "chunk", None)
@@ -146,6 +147,7 @@ class BagWriter:
             and all(hasattr(chunk, a) for a in ("bio", "msgs", "message_start_time", "message_end_time"))
             and hasattr(self._writer, "counts")
             and hasattr(self._writer, "min_timestamp")
+            and mcap_crc.upstream_unchanged()  # the rosbags whose write() this mirrors (pinned)
         )
 
     def _append(self, conn: Any, t: int, data: bytes | memoryview) -> None:

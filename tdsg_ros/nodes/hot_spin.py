@@ -21,12 +21,24 @@ Several nodes of one process (`tdsg_ros.nodes.agent`: the planner and the contro
 one spinner: on the lean path their subscriptions are taken node by node, in the order the
 nodes are given; the executor's own turn may take one message in its order, so nodes must not
 depend on the order between them (the controller pairs by counting, not by arrival order).
+
+rclpy has no public API for this loop: it builds rclpy's C wait set (`_rclpy.WaitSet`) and takes
+messages as `Executor._take_subscription` does (`handle.take_message`, `_callback_type`). So the
+lean path is pinned to the rclpy that was checked (`TESTED_RCLPY`, pinned in requirements.txt):
+`lean_path_ok` compares the pybind signatures of the C methods used (`PYBIND_SIGNATURES`) and
+the source of the executor method it mirrors (`MIRRORED_SHA256`). With another rclpy that
+differs, a HotSpinner warns once and hands every turn to the executor (correct, ~3x the CPU per
+message), and `test/system/test_pinned_surfaces.py` fails, naming what changed.
 """
 
 from __future__ import annotations
 
+import functools
+import hashlib
+import importlib.metadata
 import inspect
 import time
+import warnings
 from collections.abc import Callable, Sequence
 
 from rclpy.executors import ExternalShutdownException
@@ -35,23 +47,107 @@ from rclpy.node import Node
 from rclpy.subscription import Subscription
 
 FULL_EVERY_S = 0.02  # the longest a parameter call or an event waits behind a stream of messages
-ENTITY_LISTS = ("_subscriptions", "_services", "_timers")  # a change in one means a new snapshot
+ENTITY_KINDS = ("subscriptions", "services", "timers")  # a change in one means a new snapshot
+
+TESTED_RCLPY = "7.1.6"  # ros-jazzy-rclpy, the version requirements.txt pins
+# First docstring line (pybind11's signature) of each C method the lean path calls, in TESTED_RCLPY.
+PYBIND_SIGNATURES = {  # "rclpy._rclpy_pybind11." written "_rclpy."
+    "WaitSet.__init__": (
+        "__init__(self: _rclpy.WaitSet, arg0: typing.SupportsInt, arg1: typing.SupportsInt, "
+        "arg2: typing.SupportsInt, arg3: typing.SupportsInt, arg4: typing.SupportsInt, "
+        "arg5: typing.SupportsInt, arg6: _rclpy.Context) -> None"
+    ),
+    "WaitSet.clear_entities": "clear_entities(self: _rclpy.WaitSet) -> None",
+    "WaitSet.add_subscription": "add_subscription(self: _rclpy.WaitSet, arg0: _rclpy.Subscription) -> int",
+    "WaitSet.add_service": "add_service(self: _rclpy.WaitSet, arg0: _rclpy.Service) -> int",
+    "WaitSet.add_timer": "add_timer(self: _rclpy.WaitSet, arg0: _rclpy.Timer) -> int",
+    "WaitSet.wait": "wait(self: _rclpy.WaitSet, arg0: typing.SupportsInt) -> None",
+    "WaitSet.get_ready_entities": "get_ready_entities(self: _rclpy.WaitSet, arg0: str) -> list",
+    "Subscription.take_message": (
+        "take_message(self: _rclpy.Subscription, arg0: object, arg1: bool) -> object"
+    ),
+}
+# SHA-256 of `inspect.getsource` of the executor method whose take-and-call `spin_once` repeats.
+MIRRORED_SHA256 = {
+    "Executor._take_subscription": "d9315567752f4df7ff3a0b0d73df60fd6816e2503257d52120f234d15dbcbc68",
+}
+
+
+def pybind_signature(name: str) -> str | None:
+    """The installed signature line of `_rclpy.<name>`; None when the method is gone."""
+    obj = _rclpy
+    for part in name.split("."):
+        obj = getattr(obj, part, None)
+    doc = getattr(obj, "__doc__", None) if obj is not None else None
+    if not doc or not doc.strip():
+        return None
+    return doc.strip().splitlines()[0].replace("rclpy._rclpy_pybind11.", "_rclpy.")
+
+
+def mirrored_sha256(name: str) -> str | None:
+    """SHA-256 of the installed source of `rclpy.executors.<name>`; None when it cannot be read."""
+    import rclpy.executors
+
+    obj = rclpy.executors
+    try:
+        for part in name.split("."):
+            obj = getattr(obj, part)
+        source = inspect.getsource(obj)
+    except (AttributeError, OSError, TypeError):
+        return None
+    return hashlib.sha256(source.encode()).hexdigest()
+
+
+def changed_surfaces() -> list[str]:
+    """The private rclpy surfaces the lean path uses that differ from TESTED_RCLPY's."""
+    changed = [f"_rclpy.{n}" for n, sig in PYBIND_SIGNATURES.items() if pybind_signature(n) != sig]
+    changed += [f"rclpy.executors.{n}" for n, h in MIRRORED_SHA256.items() if mirrored_sha256(n) != h]
+    if getattr(getattr(Subscription, "CallbackType", None), "MessageOnly", None) is None:
+        changed.append("rclpy.subscription.Subscription.CallbackType.MessageOnly")
+    return changed
+
+
+@functools.cache
+def lean_path_ok() -> bool:
+    """May the lean path run on the installed rclpy? Checked once per process; warns when not."""
+    changed = changed_surfaces()
+    if changed:
+        try:
+            version = importlib.metadata.version("ros-jazzy-rclpy")
+        except importlib.metadata.PackageNotFoundError:
+            version = "unknown (not the PyPI wheel)"
+        warnings.warn(
+            f"rclpy {version} differs from the tested {TESTED_RCLPY} in {', '.join(changed)}: "
+            "HotSpinner falls back to the executor (correct, slower); see tdsg_ros/nodes/hot_spin.py",
+            RuntimeWarning,
+            stacklevel=2,
+        )
+    return not changed
 
 
 class HotSpinner:
     """spin_once/spin for the node(s) in `executor`, with their subscriptions on the lean path."""
 
-    def __init__(self, executor, node: Node | Sequence[Node], full_every_s: float = FULL_EVERY_S) -> None:
+    def __init__(
+        self,
+        executor,
+        node: Node | Sequence[Node],
+        full_every_s: float = FULL_EVERY_S,
+        lean: bool | None = None,
+    ) -> None:
         self.executor = executor
         self.nodes = [node] if isinstance(node, Node) else list(node)
         self.full_every_s = full_every_s
         self.context = self.nodes[0].context
+        # lean=None: the lean path where the installed rclpy is the one it was checked against.
+        self.lean = lean_path_ok() if lean is None else lean
         self._last_full = -float("inf")
-        self._snapshot()
+        if self.lean:
+            self._snapshot()
 
-    def _counts(self) -> tuple[int, int, int]:
-        # rclpy's Node keeps these lists (its properties are generators over them).
-        return tuple(sum(len(getattr(n, kind)) for n in self.nodes) for kind in ENTITY_LISTS)
+    def _counts(self) -> tuple[int, ...]:
+        # Node's public generators (a few hundred ns per turn against ~190 µs per message).
+        return tuple(sum(1 for n in self.nodes for _ in getattr(n, kind)) for kind in ENTITY_KINDS)
 
     def _snapshot(self) -> None:
         """The nodes' entities now (again whenever a node creates or destroys one)."""
@@ -73,6 +169,9 @@ class HotSpinner:
         """Handle what is ready within `timeout_sec` (at most `full_every_s` of waiting)."""
         if not self.context.ok():
             raise ExternalShutdownException()
+        if not self.lean:  # another rclpy: the executor does everything
+            self.executor.spin_once(timeout_sec=min(max(timeout_sec, 0.0), self.full_every_s))
+            return
         if time.monotonic() - self._last_full >= self.full_every_s or not self.subs:
             self._full()
         if self._counts() != self._seen:
