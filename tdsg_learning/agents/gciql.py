@@ -59,6 +59,7 @@ class Config:
     actor_geom_sample: bool = False  # actor goals uniform over the rest of the trajectory
     fast: bool = True  # compiled fused update (trainer.make_update); False: the eager reference path
     bf16_matmul: bool = True  # fast path: float32 matmuls on bf16 units, float32 accumulation
+    obs_norm: bool = False  # networks read (s − mean) / std from dataset statistics (data.normalization)
 
     def __post_init__(self) -> None:
         self.hidden = tuple(self.hidden)

@@ -62,7 +62,7 @@ def stages(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) -> list[Sta
 
     def save(run_dir: Path) -> None:
         idx = picked["idx"]
-        rundir.save_npz(run_dir / PLANNING, indices=idx, observations=data.observations[idx].cpu().numpy())
+        rundir.save_npz(run_dir / PLANNING, indices=idx, observations=data.raw_observations(idx))
 
     return [Stage("planning_states", run=run_pick, artifacts=save), *hilp.stages(cfg, data, nets)]
 
@@ -85,8 +85,9 @@ class Policy(hilp.Policy):
             raise FileNotFoundError(f"{path}: no planning states (was this run trained with hilp_plan?)")
         z = rundir.read_npz(path, ("observations",))  # errors name the file
         self._ex_obs = torch.as_tensor(z["observations"], dtype=torch.float32, device=self.device)
-        with torch.inference_mode():
-            self._ex_phi = torch.cat([self.phi(c) for c in self._ex_obs.split(65536)], 0)
+        with torch.inference_mode():  # the file holds raw observations; phi reads normalised ones
+            net_obs = self.normalize_tensor(self._ex_obs)
+            self._ex_phi = torch.cat([self.phi(c) for c in net_obs.split(65536)], 0)
 
     def _plan(self, obs: torch.Tensor, goal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         n = obs.shape[0]

@@ -62,6 +62,7 @@ class Config:
     compile: bool = False  # reference path only: wrap the losses (not the step) in torch.compile
     fast: bool = True  # compiled fused update (trainer.make_update); False: the eager reference path
     bf16_matmul: bool = True  # fast path: float32 matmuls on bf16 units, float32 accumulation
+    obs_norm: bool = False  # networks read (s − mean) / std from dataset statistics (data.normalization)
     # -- ψ: temporal distance representation (Eq. 3-4, §7.1) ----------------------------------------
     psi_steps: int = 200_000
     psi_dim: int = 32  # TD representation dimension (Table 5)
@@ -102,6 +103,8 @@ class Config:
     high_p_trajectory: float = 0.5  # goal = a Geom(1 − γ) future state
     high_p_random: float = 0.3  # goal = a random dataset state
     awr_max_weight: float = 100.0  # clip of exp(β·A)
+    high_cap_at_goal: bool = False  # a goal of the same trajectory nearer than the TD-aware subgoal is
+    # the target itself (HIQL caps its subgoal index at the goal's); False: the paper, which aims past it
     # -- low level (Eq. 11, 13-16) ---------------------------------------------------------------------------
     low_expectile: float = 0.9  # τ_low
     low_beta: float = 10.0  # β_low
@@ -252,6 +255,15 @@ def _subgoals(
         assert st.sampler is not None
         return st.sampler.sample(idx)
     return data.fixed_step_subgoals(idx, cfg.fixed_subgoal_steps), torch.ones_like(idx, dtype=torch.bool)
+
+
+def cap_at_goal(
+    data: GCDataset, idx: torch.Tensor, goal: torch.Tensor, sub: torch.Tensor, sub_a: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(sub, its target) with the goal in both wherever the goal is a state of idx's own trajectory
+    that comes before the subgoal: the high level then learns to stop at a near goal."""
+    before = (goal >= idx) & (goal <= data.ends[idx]) & (goal < sub)
+    return torch.where(before, goal, sub), torch.where(before, goal, sub_a)
 
 
 def nearest_rows(points: torch.Tensor, centres: torch.Tensor, chunk: int = 65536) -> torch.Tensor:
@@ -551,7 +563,7 @@ def stages(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) -> list[Sta
         anchors.save(
             run_dir / rundir.ANCHORS,
             st.anchor_result,
-            observations=obs[i].cpu().numpy(),
+            observations=data.raw_observations(i),
             h=data.h[i].cpu().numpy(),
         )
 
@@ -565,6 +577,8 @@ def stages(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) -> list[Sta
         goal = data.sample_goals(idx, cfg.high_goals, cfg.discount)
         sub, inside = _subgoals(cfg, data, st, idx)
         sub_a = st.nearest_anchor[sub]
+        if cfg.high_cap_at_goal:
+            sub, sub_a = cap_at_goal(data, idx, goal, sub, sub_a)
         rnd = data.sample_random_states(B)
         b = {
             "s": obs[idx],

@@ -88,6 +88,14 @@ class GCDataset:
         self.generator.manual_seed(seed)
         # TD states ψ(s) for every dataset state, set once ψ is trained (stage "precompute_h").
         self.h: torch.Tensor | None = None
+        # Set by the trainer when the observations above are normalised (data.normalization.ObsStats);
+        # stages that write observations to files use it to write them raw.
+        self.obs_stats = None
+
+    def raw_observations(self, idx: torch.Tensor | np.ndarray) -> np.ndarray:
+        """Observations at idx as numpy float32, in the dataset's own units (undoing obs_stats)."""
+        x = self.observations[torch.as_tensor(idx, device=self.device)].cpu().numpy()
+        return x if self.obs_stats is None else self.obs_stats.denormalize(x)
 
     # -- random primitives (all through self.generator) -------------------------------------------
     def _rand(self, n: int) -> torch.Tensor:

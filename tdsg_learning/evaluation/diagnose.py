@@ -110,21 +110,23 @@ def subgoal_conditioner(policy: Any) -> Conditioner | None:
     """cond(obs, subgoal_obs): the low level's conditioning for an explicit subgoal state, or None."""
     from tdsg_learning.nn.losses import unit
 
+    n = policy.normalize_tensor  # the networks read normalised observations under obs_norm
     if policy.method == "tdsg":
-        return _torch_fn(lambda s, w: unit(policy.psi(w) - policy.psi(s)))
+        return _torch_fn(lambda s, w: unit(policy.psi(n(w)) - policy.psi(n(s))))
     if policy.method == "hiql":
         value = _hiql_value(policy)
-        return _torch_fn(lambda s, w: value.rep(s, w))
+        return _torch_fn(lambda s, w: value.rep(n(s), n(w)))
     return None
 
 
 def learned_distance(policy: Any) -> Callable[[np.ndarray, np.ndarray], np.ndarray] | None:
     """d(obs, goal) >= 0 that should grow with the steps between them, or None for this method."""
+    n = policy.normalize_tensor
     if policy.method == "tdsg":
-        return _torch_fn(lambda s, g: (policy.psi(s) - policy.psi(g)).norm(dim=-1))
+        return _torch_fn(lambda s, g: (policy.psi(n(s)) - policy.psi(n(g))).norm(dim=-1))
     if policy.method == "hiql":
         value = _hiql_value(policy)
-        return _torch_fn(lambda s, g: -value(s, g).mean(0))
+        return _torch_fn(lambda s, g: -value(n(s), n(g)).mean(0))
     return None
 
 
@@ -330,8 +332,10 @@ def diagnose(
 
 def summary_lines(report: dict[str, Any]) -> list[str]:
     """Human-readable lines of a diagnose report."""
+    from tdsg_learning.envs.registry import label
+
     lines = [
-        f"{report['method']} on {report['env']} ({report['tasks']}, {report['episodes']} episodes, "
+        f"{report['method']} on {label(report['env'])} ({report['tasks']}, {report['episodes']} episodes, "
         f"waypoints {report['waypoint_cells_ahead']} cells ahead)"
     ]
     for mode, r in report["modes"].items():
@@ -351,6 +355,7 @@ def summary_lines(report: dict[str, Any]) -> list[str]:
 
 def table_markdown(reports: list[dict[str, Any]], command: str) -> str:
     """One markdown table over several diagnose reports, with the command and the machine."""
+    from tdsg_learning.envs.registry import label
     from tdsg_learning.util.hardware import hardware
 
     hw = hardware()
@@ -382,7 +387,7 @@ def table_markdown(reports: list[dict[str, Any]], command: str) -> str:
         budget = r.get("train_steps", {}).items()
         steps = ", ".join(f"{k.removesuffix('_steps').replace('psi', 'ψ')} {v}" for k, v in budget)
         lines.append(
-            f"| `{r['run']}` | {r['method']} | {steps} | {r['env']} | {pct(r, 'own')} | "
+            f"| `{r['run']}` | {r['method']} | {steps} | {label(r['env'])} | {pct(r, 'own')} | "
             f"{pct(r, 'waypoint')} | {pct(r, 'low_level')} | {' | '.join(fig)} |"
         )
     return "\n".join(lines) + "\n"

@@ -19,7 +19,12 @@ from typing import Any
 import numpy as np
 import torch
 
+from tdsg_learning.data import normalization
 from tdsg_learning.training import rundir
+
+# `what` names of the numpy boundary that are observations (normalised under obs_norm); "cond" is the
+# low level's conditioning vector, already in network space (a flat method's cond is subgoal()'s goal).
+OBSERVATION_INPUTS = ("obs", "goal")
 
 
 class BasePolicy:
@@ -41,6 +46,9 @@ class BasePolicy:
         # as the deployed planner and controller call it: _subgoal_one/_act_one on [1, ·] rows.
         # Batched calls keep the torch path.
         self.single_numpy = False
+        # obs_norm runs: observations and goals are normalised here, at the numpy boundary, before any
+        # network sees them (data.normalization); None: the networks read raw observations.
+        self.obs_stats = normalization.from_record(record, str(self.run_dir / rundir.CONFIG))
 
     # -- numpy boundary ----------------------------------------------------------------------------------
     def _tensor(self, x: np.ndarray, dim: int, what: str) -> tuple[torch.Tensor, bool]:
@@ -50,6 +58,8 @@ class BasePolicy:
             a = a[None]
         if a.ndim != 2 or a.shape[1] != dim:
             raise ValueError(f"{what}: expected shape [{dim}] or [B, {dim}], got {list(np.shape(x))}")
+        if what in OBSERVATION_INPUTS and self.obs_stats is not None:
+            a = self.obs_stats.normalize(a)
         return torch.from_numpy(a).to(self.device), single
 
     def _row(self, x: np.ndarray, what: str, dim: int | None = None) -> np.ndarray:
@@ -58,7 +68,14 @@ class BasePolicy:
         a = np.asarray(x, dtype=np.float32)
         if a.shape != (dim,):
             raise ValueError(f"{what}: expected shape [{dim}] or [B, {dim}], got {list(np.shape(x))}")
+        if what in OBSERVATION_INPUTS and self.obs_stats is not None:
+            a = self.obs_stats.normalize(a)
         return a.reshape(1, dim)
+
+    def normalize_tensor(self, x: torch.Tensor) -> torch.Tensor:
+        """Observations as the networks read them (identity unless the run has obs_norm); for callers
+        that feed a Policy's networks directly (diagnosis)."""
+        return x if self.obs_stats is None else self.obs_stats.normalize_tensor(x)
 
     @staticmethod
     def _numpy(t: torch.Tensor, single: bool) -> np.ndarray:
@@ -99,7 +116,8 @@ class BasePolicy:
             return self._numpy(self._act(o, self._subgoal(o, g)), single)
 
     def subgoal_observation(self, obs: np.ndarray, goal: np.ndarray) -> np.ndarray | None:
-        """An observation-space point showing the current subgoal (None if the method has none)."""
+        """An observation-space point showing the current subgoal (None if the method has none), in
+        raw observation units (`_subgoal_observation` returns states read from the run's files)."""
         o, single = self._tensor(obs, self.obs_dim, "obs")
         g, _ = self._tensor(goal, self.obs_dim, "goal")
         if g.shape[0] != o.shape[0]:

@@ -44,6 +44,7 @@ import numpy as np
 import torch
 
 from tdsg_learning.agents import agent_module  # noqa: F401 - trainer.agent_module is the API
+from tdsg_learning.data.normalization import ObsStats
 from tdsg_learning.data.sampling import GCDataset
 from tdsg_learning.training import checkpoint, config_check, distributed, rundir
 from tdsg_learning.training.distributed import DistContext
@@ -191,6 +192,11 @@ def train(
         "config": config_to_json(config),
         "budget": dataclasses.asdict(budget) if budget else None,
     }
+    # An agent config with `obs_norm` on trains on (s − mean) / std (data.normalization); the
+    # statistics travel in config.json, and the Policy applies them at its numpy boundary.
+    stats = ObsStats.fit(obs) if getattr(config, "obs_norm", False) else None
+    if stats is not None:
+        record["obs_stats"] = stats.to_json()
     world = dist.world_size if dist else 1
     rank = dist.rank if dist else 0
     main = rank == 0  # the one process that writes the run directory, metrics and progress
@@ -217,7 +223,9 @@ def train(
 
     torch.manual_seed(seed)
     np.random.seed(seed)
-    data = GCDataset(obs, act, term, device=device, seed=distributed.sampler_seed(seed, rank))
+    net_obs = stats.normalize(obs) if stats is not None else obs
+    data = GCDataset(net_obs, act, term, device=device, seed=distributed.sampler_seed(seed, rank))
+    data.obs_stats = stats
     nets = {k: v.to(device) for k, v in agent.build_networks(config, data.obs_dim, data.act_dim).items()}
     stages = agent.stages(config, data, nets)
     names = [s.name for s in stages]

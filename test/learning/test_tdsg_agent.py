@@ -226,3 +226,31 @@ def test_psi_target_tau_moves_only_psis_target(small, psi_tau):
         from tdsg_learning.training import config_check
 
         config_check.check_config(tdsg.config_for("tiny", ENV, psi_target_tau=0.0), "tdsg config")
+
+
+def test_cap_at_goal_brute_force():
+    """Only a goal of the state's own trajectory that precedes the subgoal replaces it (and its anchor)."""
+    from tdsg_learning.data.sampling import GCDataset
+
+    term = np.zeros(40)
+    term[[9, 24, 39]] = 1  # trajectories 0-9, 10-24, 25-39
+    data = GCDataset(np.zeros((40, 2)), np.zeros((40, 1)), term)
+    rng = np.random.default_rng(1)
+    idx = torch.as_tensor(rng.integers(0, 39, 500))
+    goal = torch.as_tensor(rng.integers(0, 40, 500))
+    sub = torch.minimum(idx + torch.as_tensor(rng.integers(1, 12, 500)), data.ends[idx])
+    sub_a = torch.as_tensor(rng.integers(100, 200, 500))
+    got_sub, got_a = tdsg.cap_at_goal(data, idx, goal, sub, sub_a)
+    ends = {i: next(e for e in (9, 24, 39) if e >= i) for i in range(40)}
+    for i, g, s, a, gs, ga in zip(idx.tolist(), goal.tolist(), sub.tolist(), sub_a.tolist(),
+                                  got_sub.tolist(), got_a.tolist(), strict=True):  # fmt: skip
+        capped = i <= g <= ends[i] and g < s
+        assert (gs, ga) == ((g, g) if capped else (s, a))
+    assert 0 < int((got_sub != sub).sum()) < 500
+
+
+def test_cap_at_goal_trains(small):
+    cfg = tdsg.config_for("tiny", ENV, subgoal_distance=4.0, subgoal_window=2.0, anchor_delta=2.0,
+                          high_cap_at_goal=True)  # fmt: skip
+    _, _, _, infos = _run_stages(cfg, small)
+    assert all(np.isfinite(v) for v in infos["policies"].values())
