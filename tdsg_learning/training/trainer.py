@@ -46,7 +46,7 @@ import torch
 from tdsg_learning.agents import agent_module  # noqa: F401 - trainer.agent_module is the API
 from tdsg_learning.data.normalization import ObsStats
 from tdsg_learning.data.sampling import GCDataset
-from tdsg_learning.training import checkpoint, config_check, distributed, rundir
+from tdsg_learning.training import checkpoint, config_check, distributed, rundir, runlock
 from tdsg_learning.training.distributed import DistContext
 from tdsg_learning.training.metrics import Metrics, NullMetrics, to_floats
 from tdsg_learning.training.rundir import export_snapshot
@@ -142,6 +142,7 @@ def config_to_json(config: Any) -> dict[str, Any]:
     return json.loads(json.dumps(dataclasses.asdict(config)))
 
 
+@runlock.one_writer  # RUN/.lock for the whole call: a second writer is refused (runlock)
 def train(
     run_dir: str | Path,
     method: str,

@@ -129,13 +129,11 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _train(args: argparse.Namespace, ctx: Any) -> int:
-    from pathlib import Path
-
     import torch
 
     from tdsg_learning.data import dataset as dataset_lib
-    from tdsg_learning.envs import map_runs, registry
-    from tdsg_learning.training import config_check, env_check, presets, trainer
+    from tdsg_learning.envs import registry
+    from tdsg_learning.training import config_check, env_check, runlock
 
     def prepare() -> tuple[str, Any, Any]:
         """Everything checked before the run directory is touched: env, config values, dataset."""
@@ -157,6 +155,17 @@ def _train(args: argparse.Namespace, ctx: Any) -> int:
 
     # Data-parallel: every rank checks; a failure on any rank stops all of them (one line printed).
     env, config, data = ctx.agree(prepare) if ctx else prepare()
+
+    # One writer per run directory from the map copy on (the trainer re-enters this lock).
+    with runlock.hold(args.out, ctx):
+        return _record_and_train(args, ctx, env, config, data)
+
+
+def _record_and_train(args: argparse.Namespace, ctx: Any, env: str, config: Any, data: Any) -> int:
+    from pathlib import Path
+
+    from tdsg_learning.envs import map_runs
+    from tdsg_learning.training import presets, trainer
 
     def record_map() -> None:
         if not args.resume and not (Path(args.out) / "config.json").exists():

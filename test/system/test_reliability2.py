@@ -1,0 +1,171 @@
+"""Issue 31, reliability second round: one case per item, each the item's reproduction on real files
+and real CLI subprocesses, then the expected one line / exit code / unchanged data.
+
+Items: run-directory lock, self-contained map copies (absolute and relative image paths),
+bag convert --env against the bag's env, far/min-bfs on small maps, the suite of large maps,
+strict bench configs.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+from cli_harness import REPO, error_line, run_cli
+
+ENV = "pointmaze-umaze"
+
+
+@dataclass
+class World:
+    root: Path
+    data: Path  # a small umaze dataset
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory) -> World:
+    from tdsg_fixtures import saved_maze_dataset
+
+    root = tmp_path_factory.mktemp("reliability2")
+    data = saved_maze_dataset(root / "data.npz", ENV, trajectories=4, steps=100)
+    return World(root, data)
+
+
+def _train(data: Path, out: Path, *extra: str, env: str = ENV) -> list[str]:
+    """A `tdsg train` of GCBC for a few steps (seconds): the plumbing, not the policy."""
+    return ["train", "--dataset", str(data), "--env", env, "--preset", "tiny", "--method", "gcbc",
+            "--set", "steps=20", "--steps-budget", "--out", str(out), "--no-progress", "--threads", "1",
+            *extra]  # fmt: skip
+
+
+HOLDER = """
+import sys, time
+from pathlib import Path
+from tdsg_learning.training import runlock
+run = Path(sys.argv[1])
+with runlock.hold(run):
+    # What a first `tdsg train` has written before its first checkpoint.
+    (run / "config.json").write_text('{"method": "gcbc", "writer": "first"}')
+    (run / "metrics.csv").write_text("stage,step,global_step,name,value,wall_s\\n")
+    print("held", flush=True)
+    sys.stdin.read()  # until the test closes stdin (or kills this process)
+"""
+
+
+def _holder(run: Path) -> subprocess.Popen:
+    proc = subprocess.Popen([sys.executable, "-c", HOLDER, str(run)], cwd=REPO, stdin=subprocess.PIPE,
+                            stdout=subprocess.PIPE, text=True)  # fmt: skip
+    assert proc.stdout is not None and proc.stdout.readline().strip() == "held"
+    return proc
+
+
+def case_run_lock(w: World, tmp: Path) -> None:
+    """Item 1: a second writer into a run being written is refused, naming the holder's PID; the
+    holder's files stay; once the holder is SIGKILLed its stale lock does not block."""
+    run = tmp / "run"
+    holder = _holder(run)
+    try:
+        before = {p.name: p.read_bytes() for p in run.iterdir()}
+        for extra in ((), ("--resume",)):
+            line = error_line(run_cli(*_train(w.data, run, *extra)), 2, rf"PID {holder.pid}\b")
+            assert str(run) in line and "another training process" in line, line
+        assert {p.name: p.read_bytes() for p in run.iterdir()} == before  # nothing deleted or rewritten
+    finally:
+        holder.send_signal(signal.SIGKILL)
+        holder.wait()
+    proc = run_cli(*_train(w.data, run))  # the killed holder's lock is stale: training proceeds
+    assert proc.returncode == 0, proc.stderr
+    assert (run / "weights.safetensors").is_file()
+
+
+MAZE = ["######", "#....#", "#.##.#", "#....#", "######"]
+OTHER = ["######", "#....#", "#....#", "#....#", "######"]
+
+
+def _map_with_image(tmp: Path, image_form: str) -> tuple[Path, Path]:
+    """A map_server YAML in tmp/maps whose `image:` has the given form; (yaml, image)."""
+    from PIL import Image
+
+    yaml_path = tmp / "maps" / "room.yaml"
+    image = {"absolute": tmp / "elsewhere" / "room.png", "subdir": tmp / "maps" / "img" / "room.png",
+             "parent": tmp / "room.png"}[image_form]  # fmt: skip
+    named = {"absolute": str(image), "subdir": "img/room.png", "parent": "../room.png"}[image_form]
+    for d in (yaml_path.parent, image.parent):
+        d.mkdir(parents=True, exist_ok=True)
+    _draw(image, MAZE)
+    yaml_path.write_text(f"image: {named}\nresolution: 0.1\norigin: [0.0, 0.0, 0.0]\n"
+                         "occupied_thresh: 0.65\nfree_thresh: 0.25\nnegate: 0\n")  # fmt: skip
+    assert Image.open(image).size == (60, 50)
+    return yaml_path, image
+
+
+def _draw(image: Path, layout: list[str]) -> None:
+    import numpy as np
+    from PIL import Image
+
+    occ = np.kron(np.array([[c == "#" for c in row] for row in layout]), np.ones((10, 10), dtype=bool))
+    Image.fromarray(np.where(occ, 0, 255).astype(np.uint8)).save(image)  # black occupied, white free
+
+
+def _map_copy_case(image_form: str) -> Callable[[World, Path], None]:
+    def case(w: World, tmp: Path) -> None:
+        """Items 2/3: a run's map copy names its own image, so after the original image changes (or
+        the originals are gone) the run still loads the maze it was trained on, checked by hash."""
+        import yaml
+
+        from tdsg_learning.envs import map_runs, maps, tasks
+
+        yaml_path, image = _map_with_image(tmp, image_form)
+        env = f"pointmaze@{yaml_path}"
+        suite = tasks.suite(env)
+        copy = map_runs.record_in_run(tmp / "run", env)
+        assert copy is not None and yaml.safe_load(copy.read_text())["image"] == "room.png"
+        assert (copy.parent / "room.png").read_bytes() == image.read_bytes()
+        _draw(image, OTHER)  # the original changes after training ...
+        if image_form != "absolute":
+            yaml_path.unlink()  # ... or is gone altogether
+        resolved = map_runs.env_for_run(tmp / "run", env)
+        assert resolved == f"pointmaze@{copy}"
+        assert maps.load(copy).sha256 == map_runs.run_record(tmp / "run")["layout_sha256"]
+        assert tasks.suite(resolved) == suite
+
+    return case
+
+
+def case_map_old_copy_refused(w: World, tmp: Path) -> None:
+    """Item 2, runs copied before the fix: the copy's YAML still names the original (absolute) image;
+    once that image changed, loading the run's map is refused naming the copy, not silently used."""
+    from tdsg_learning.envs import map_runs
+
+    yaml_path, image = _map_with_image(tmp, "absolute")
+    env = f"pointmaze@{yaml_path}"
+    map_runs.record_in_run(tmp / "run", env)
+    copy = tmp / "run" / "map" / "room.yaml"
+    record = map_runs.run_record(tmp / "run")
+    copy.write_text(yaml_path.read_text())  # what the old copy was: the YAML byte for byte
+    record["files"]["room.yaml"] = map_runs._sha256(copy)
+    (copy.parent / "map.json").write_text(json.dumps(record))
+    map_runs.env_for_run(tmp / "run", env)  # the original unchanged: still the trained maze
+    _draw(image, OTHER)
+    with pytest.raises(ValueError, match=r"room.yaml: loads a different maze than the run was trained on"):
+        map_runs.env_for_run(tmp / "run", env)
+
+
+CASES: dict[str, Callable[[World, Path], None]] = {
+    "run-lock": case_run_lock,
+    "map-image-absolute": _map_copy_case("absolute"),
+    "map-image-subdir": _map_copy_case("subdir"),
+    "map-image-parent": _map_copy_case("parent"),
+    "map-old-copy-refused": case_map_old_copy_refused,
+}
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_reliability_item(case: str, world: World, tmp_path: Path) -> None:
+    CASES[case](world, tmp_path)
