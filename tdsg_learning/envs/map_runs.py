@@ -46,6 +46,9 @@ def describe(env_name: str) -> dict[str, Any]:
 def record_in_run(run_dir: str | Path, env_name: str) -> Path | None:
     """Copy a map env's files into RUN/map/ (atomically, file by file) and write map.json.
 
+    The copy is self-contained: a YAML's image sits beside the copied YAML and the copied YAML
+    names it by that bare file name, whatever form (absolute, `img/x.pgm`, `../x.pgm`) the
+    original used. map.json records the copies' hashes and the layout hash (checked at load).
     Returns the copy of the map file; None for named mazes."""
     if not is_map_env(env_name):
         return None
@@ -53,11 +56,29 @@ def record_in_run(run_dir: str | Path, env_name: str) -> Path | None:
     grid = maps.load(parse_name(env_name)[1])
     dest = Path(run_dir) / MAP_DIR
     dest.mkdir(parents=True, exist_ok=True)
-    for f in grid.files:
-        atomic_write_bytes(dest / f.name, f.read_bytes())
-    # A YAML names its image relative to itself: the copy sits next to it under the same name.
+    copies = _copies(grid)
+    for name, data in copies.items():
+        atomic_write_bytes(dest / name, data)
+    info["files"] = {name: hashlib.sha256(data).hexdigest() for name, data in copies.items()}
     write_json(dest / RECORD, info)
-    return dest / grid.path.name
+    copy = dest / grid.path.name
+    if maps.load(copy).sha256 != grid.sha256:  # the copy must be the same maze (a bug otherwise)
+        raise ValueError(f"{copy}: the run's map copy does not reproduce the layout of {grid.path}")
+    return copy
+
+
+def _copies(grid: maps.GridMap) -> dict[str, bytes]:
+    """File name in RUN/map/ -> content: the map file (a YAML rewritten to name its image's copy)."""
+    if grid.path.suffix.lower() not in (".yaml", ".yml"):
+        return {grid.path.name: grid.path.read_bytes()}
+    import yaml
+
+    image = next(f for f in grid.files if f != grid.path)
+    if image.name == grid.path.name:
+        raise ValueError(f"{grid.path}: the image {image} has the map file's own name; rename one")
+    raw = yaml.safe_load(grid.path.read_text())
+    raw["image"] = image.name
+    return {grid.path.name: yaml.safe_dump(raw, sort_keys=False).encode(), image.name: image.read_bytes()}
 
 
 def run_record(run_dir: str | Path) -> dict[str, Any] | None:
@@ -79,6 +100,14 @@ def env_for_run(run_dir: str | Path, env_name: str) -> str:
             raise ValueError(f"{f}: the run's map copy is missing or changed (recorded sha256 {digest})")
     family = env_name.split("@", 1)[0]
     copy = dest / Path(record["source"]).name
+    # A run recorded before copies were self-contained may name a file outside RUN/map/ (an absolute
+    # image): the layout it loads now must still be the one trained on.
+    layout = maps.load(copy).sha256
+    if record.get("layout_sha256") not in (None, layout):
+        raise ValueError(
+            f"{copy}: loads a different maze than the run was trained on (layout {layout[:12]}, recorded "
+            f"{record['layout_sha256'][:12]}); its image is not the copied one"
+        )
     return f"{family}@{copy}"
 
 

@@ -25,7 +25,6 @@ Bad input raises `MapError` (a ValueError): one line naming the file and the fie
 
 from __future__ import annotations
 
-import functools
 import hashlib
 import json
 import math
@@ -287,21 +286,32 @@ def _finish(
     return GridMap(cells_t, cell_size, origin, path.resolve(), resolved, tuple(notes))
 
 
-@functools.lru_cache(maxsize=32)
-def _load_cached(path: str, mtime_ns: int, size: int) -> GridMap:
-    p = Path(path)
-    return load_yaml(p) if p.suffix.lower() in (".yaml", ".yml") else load_text(p)
+_CACHE: dict[str, tuple[tuple, GridMap]] = {}  # resolved path -> (its files' versions, the map)
+_CACHE_SIZE = 32
+
+
+def _versions(files: tuple[Path, ...]) -> tuple | None:
+    try:
+        return tuple((st.st_mtime_ns, st.st_size) for st in (f.stat() for f in files))
+    except OSError:
+        return None
 
 
 def load(path: str | Path) -> GridMap:
-    """A map file (`.yaml`/`.yml`: map_server; anything else: a text grid), cached per file version."""
+    """A map file (`.yaml`/`.yml`: map_server; anything else: a text grid), cached per file version.
+
+    The cache is keyed on every file of the map (the YAML and its image wherever it lies), so a
+    changed image is a changed map."""
     p = Path(path).expanduser().resolve()
-    try:
-        st = p.stat()
-    except FileNotFoundError:
-        raise MapError(f"{path}: map file does not exist") from None
-    # A change of the image also changes the map: key the cache on both files' versions.
-    extra = 0
-    if p.suffix.lower() in (".yaml", ".yml"):
-        extra = sum(f.stat().st_mtime_ns for f in p.parent.glob("*") if f.is_file())
-    return _load_cached(str(p), st.st_mtime_ns + extra, st.st_size)
+    if not p.exists():
+        raise MapError(f"{path}: map file does not exist")
+    hit = _CACHE.get(str(p))
+    if hit is not None and _versions(hit[1].files) == hit[0]:
+        return hit[1]
+    grid = load_yaml(p) if p.suffix.lower() in (".yaml", ".yml") else load_text(p)
+    versions = _versions(grid.files)
+    if versions is not None:
+        if len(_CACHE) >= _CACHE_SIZE:
+            _CACHE.pop(next(iter(_CACHE)))
+        _CACHE[str(p)] = (versions, grid)
+    return grid
