@@ -101,6 +101,44 @@ def _lost_with_corrupt_chunks(bag_name: str, topic: str, state: ScanState, metad
     )
 
 
+def recorded_env(source: Any) -> tuple[str | None, str]:
+    """The env a bag records and where: (name or None, 'tdsg.json' / 'metadata.yaml custom_data')."""
+    sidecar_env = (source.sidecar or {}).get("env")
+    if sidecar_env:
+        return str(sidecar_env), "tdsg.json"
+    custom = (source.metadata or {}).get("custom_data") or {}
+    return (str(custom["tdsg.env"]), "metadata.yaml custom_data") if custom.get("tdsg.env") else (None, "")
+
+
+def check_env(bag_name: str, source: Any, asked: tuple[str, str | None]) -> None:
+    """ConvertError if the env asked for (flag, name) is not the env the bag records.
+
+    An override used to win silently: a medium-maze bag became a pointmaze-large dataset and trained
+    as one. Map envs agree when body and layout agree (the map file may have moved since)."""
+    flag, name = asked
+    recorded, where = recorded_env(source)
+    if not name or not recorded:
+        return
+    from tdsg_learning.envs import maps, registry
+
+    try:
+        same = registry.same_env(registry.canonical(recorded), registry.canonical(name))
+    except ValueError:  # the recorded map file is gone: compare with the layout hash the bag keeps
+        layout = ((source.sidecar or {}).get("map") or {}).get("layout_sha256")
+        try:
+            same = bool(layout) and registry.is_map_env(name) and (
+                registry.parse_name(name)[0] == registry.parse_name(recorded)[0]
+                and maps.load(registry.parse_name(name)[1]).sha256 == layout
+            )
+        except ValueError as exc:
+            raise ConvertError(f"{flag} {name}: {exc}") from None
+    if not same:
+        raise ConvertError(
+            f"{bag_name}: {flag} {name} contradicts the env the bag records ({recorded}, in {where}); "
+            "the dataset would train as the wrong maze. Pass --force-env to override"
+        )
+
+
 def convert(
     bag: str | Path,
     out: str | Path,
@@ -109,11 +147,14 @@ def convert(
     strict: bool = False,
     progress: bool = False,
     namespace: str | None = None,
+    force_env: bool = False,
 ) -> Report:
     """Convert `bag` (directory or .mcap) into the dataset `out` (.npz); see the module docstring.
 
     Without a topic map the default one is used, under `namespace` (None: the bag's own, found from
-    metadata.yaml, so a bag recorded under `-r __ns:=/robot1` converts like one from the root)."""
+    metadata.yaml, so a bag recorded under `-r __ns:=/robot1` converts like one from the root).
+    An `env` (or the topic map's) that contradicts the env the bag records is refused unless
+    `force_env`."""
     t_start = time.perf_counter()
     out = Path(out)
     check_out(out)  # before reading the bag: a bad --out fails at once, with nothing written
@@ -131,6 +172,8 @@ def convert(
         topic_map = default_map(namespace)
     tm = topic_map if isinstance(topic_map, TopicMap) else parse_map(topic_map)
     bag_name = str(source.path)
+    if not force_env:
+        check_env(bag_name, source, ("--env", env) if env else ("the topic map's env", tm.env))
     scanner = McapScanner(source.files, strict=strict)
     report = Report(out=str(out), bag=bag_name)
 

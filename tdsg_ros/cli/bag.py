@@ -40,7 +40,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     pc.add_argument("bag", help="bag directory or .mcap file")
     pc.add_argument("--out", required=True, help="output .npz (written atomically)")
     pc.add_argument("--map", default=None, help="topic map YAML (default: our own bags' topics)")
-    pc.add_argument("--env", default=None, help="environment name to record in the metadata")
+    pc.add_argument("--env", default=None, help="environment name to record in the metadata (a bag that "
+                    "records another env is refused unless --force-env)")
+    pc.add_argument("--force-env", action="store_true",
+                    help="record --env even where it contradicts the env the bag records")
     pc.add_argument("--staleness", type=float, default=None, help="override the map's staleness (s)")
     pc.add_argument("--gap", type=float, default=None, help="override the map's trajectory gap (s)")
     pc.add_argument(
@@ -87,7 +90,8 @@ def run_convert(args: argparse.Namespace) -> int:
                 raise ConvertError(f"--gap {args.gap}: must be a finite number > 0 (seconds)")
             tm = replace(tm, gap=args.gap)
         report = convert(
-            args.bag, args.out, tm, env=args.env, strict=args.strict, progress=not args.no_progress
+            args.bag, args.out, tm, env=args.env, strict=args.strict, progress=not args.no_progress,
+            force_env=args.force_env,
         )
     except (ConvertError, OSError) as exc:  # OSError: an --out that cannot be written
         return errors.fail("tdsg bag convert", exc)

@@ -26,15 +26,19 @@ ENV = "pointmaze-umaze"
 class World:
     root: Path
     data: Path  # a small umaze dataset
+    bag: Path  # a small `tdsg collect` bag of pointmaze-medium
 
 
 @pytest.fixture(scope="module")
 def world(tmp_path_factory) -> World:
     from tdsg_fixtures import saved_maze_dataset
 
+    from tdsg_ros.bag.collect import CollectConfig, collect
+
     root = tmp_path_factory.mktemp("reliability2")
     data = saved_maze_dataset(root / "data.npz", ENV, trajectories=4, steps=100)
-    return World(root, data)
+    collect(CollectConfig(env="pointmaze-medium", steps=200, episode_steps=100, seed=1), root / "bag")
+    return World(root, data, root / "bag")
 
 
 def _train(data: Path, out: Path, *extra: str, env: str = ENV) -> list[str]:
@@ -157,12 +161,29 @@ def case_map_old_copy_refused(w: World, tmp: Path) -> None:
         map_runs.env_for_run(tmp / "run", env)
 
 
+def case_convert_env(w: World, tmp: Path) -> None:
+    """Item 4: `bag convert --env X` on a bag that records another env is refused (nothing written);
+    --force-env overrides; the bag's own env is accepted."""
+    from tdsg_learning.data import dataset
+
+    out = tmp / "d.npz"
+    argv = ["bag", "convert", str(w.bag), "--out", str(out), "--no-progress", "--env", "pointmaze-large"]
+    line = error_line(run_cli(*argv), 2, r"--env pointmaze-large contradicts the env the bag records "
+                      r"\(pointmaze-medium, in tdsg.json\).*--force-env")  # fmt: skip
+    assert str(w.bag) in line and not out.exists()
+    assert run_cli(*argv, "--force-env").returncode == 0
+    assert dataset.load(out).metadata["env"] == "pointmaze-large"
+    argv[-1] = "pointmaze-medium"
+    assert run_cli(*argv).returncode == 0
+
+
 CASES: dict[str, Callable[[World, Path], None]] = {
     "run-lock": case_run_lock,
     "map-image-absolute": _map_copy_case("absolute"),
     "map-image-subdir": _map_copy_case("subdir"),
     "map-image-parent": _map_copy_case("parent"),
     "map-old-copy-refused": case_map_old_copy_refused,
+    "convert-env-contradicts-bag": case_convert_env,
 }
 
 
