@@ -7,6 +7,7 @@ one from `--env` + `--map`).
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 ENV_NAMES: tuple[str, ...] = (
@@ -63,6 +64,21 @@ def canonical(name: str) -> str:
         return name
     family, _, path = name.partition("@")
     return f"{family}@{Path(path).expanduser().resolve()}"
+
+
+def label(name: str) -> str:
+    """A short name for file names and titles: a named maze as it is, a map env as its family and the
+    map file's stem (`pointmaze@/abs/maps/office.yaml` -> `pointmaze@office`).
+
+    The full name is a path: joined into a file name it made nested directories and titles that
+    were mostly path. Characters other than letters, digits, `.`, `_` and `-` in the stem become
+    `_`, so the label is one safe path component on any file system. Records (JSON, config) keep
+    the full name; the label only names things."""
+    if not is_map_env(name):
+        return name
+    family, _, path = name.partition("@")
+    stem = re.sub(r"[^A-Za-z0-9._-]", "_", Path(path).stem) or "map"
+    return f"{family}@{stem}"
 
 
 def hparams_name(name: str) -> str:

@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from tdsg_learning.envs import tasks
+from tdsg_learning.envs.registry import label
 from tdsg_learning.evaluation.rollouts import (
     DEFAULT_BATCH,
     PolicyFactory,
@@ -88,6 +89,7 @@ def evaluate(
     if render or figure:
         pol = factory()
         tag = "" if task_set == "suite" else f"-{task_set}"
+        name = label(env_name)  # a map env's full name is a path: not a file name
         first = {}
         for s in specs:
             first.setdefault(s.task_id, s)
@@ -98,7 +100,7 @@ def evaluate(
             chosen, record_rollouts(pol, env_name, chosen, render=render, max_steps=max_steps), strict=True
         ):
             if render:
-                vpath = run_dir / "videos" / f"{env_name}{tag}-task{s.task_id}.gif"
+                vpath = run_dir / "videos" / f"{name}{tag}-task{s.task_id}.gif"
                 write_gif(ro.frames, vpath)
                 videos[str(s.task_id)] = str(vpath)
             if fig_rollout is None:
@@ -106,7 +108,7 @@ def evaluate(
         report["videos"] = videos
         if figure and fig_rollout is not None:
             s, ro = fig_rollout
-            fpath = run_dir / "figures" / f"{env_name}{tag}-figure4.png"
+            fpath = run_dir / "figures" / f"{name}{tag}-figure4.png"
             anchors = getattr(pol, "anchor_observations", None)
             figure4(
                 fpath,
@@ -114,7 +116,7 @@ def evaluate(
                 ro,
                 dataset_xy_from_config(run_dir),
                 None if anchors is None else np.asarray(anchors)[:, :2],
-                title=f"{getattr(pol, 'method', '')} {env_name} task {s.task_id}: "
+                title=f"{getattr(pol, 'method', '')} {name} task {s.task_id}: "
                 f"{'success' if ro.success else 'failure'}",
             )
             report["figure"] = str(fpath)

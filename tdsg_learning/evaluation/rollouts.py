@@ -183,8 +183,10 @@ def run_parallel(
     """Run `specs` on `workers` processes (spawned: MuJoCo/EGL and torch do not survive fork well)."""
     from tqdm import tqdm
 
+    from tdsg_learning.envs.registry import label
+
     workers = max(1, min(int(workers), len(specs)))
-    bar = tqdm(total=len(specs), desc=f"eval {env_name}", unit="ep", disable=not show_progress)
+    bar = tqdm(total=len(specs), desc=f"eval {label(env_name)}", unit="ep", disable=not show_progress)
     results: list[EpisodeResult] = []
     if workers == 1:
         results = run_episodes(

@@ -48,6 +48,7 @@ def figure4(
     import matplotlib.pyplot as plt
 
     from tdsg_learning import envs
+    from tdsg_learning.envs.registry import label
 
     maze = envs.make(env_name).maze
     fig, ax = plt.subplots(figsize=(7, 7))
@@ -70,7 +71,7 @@ def figure4(
         ax.scatter(*sg.T, marker="x", s=22, c="tab:purple", lw=1.0, label="subgoals")
     ax.scatter(*rollout.xy[0], marker="o", s=60, c="lime", edgecolors="k", zorder=5, label="start")
     ax.scatter(*rollout.goal_xy, marker="*", s=160, c="gold", edgecolors="k", zorder=5, label="goal")
-    ax.set_title(title or f"{env_name}: {'success' if rollout.success else 'failure'}")
+    ax.set_title(title or f"{label(env_name)}: {'success' if rollout.success else 'failure'}")
     leg = ax.legend(loc="upper right", fontsize=7, framealpha=0.8)
     for h in leg.legend_handles:
         # Dataset dots are tiny and faint on purpose; their legend entry should not be.

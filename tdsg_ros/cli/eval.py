@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from tdsg_learning.envs.registry import MAP_HELP
+from tdsg_learning.envs.registry import MAP_HELP, label
 from tdsg_ros.cli import errors
 from tdsg_ros.cli.train import add_set_argument
 
@@ -126,7 +126,7 @@ def _main(args: argparse.Namespace) -> int:
                 f"{100 * t['success']:.0f}% ({t['successes']}/{t['episodes']})"
             )
     print(
-        f"{env_name} {args.tasks}: success {100 * report['success']:.1f}% "
+        f"{label(env_name)} {args.tasks}: success {100 * report['success']:.1f}% "
         f"[95% CI {100 * lo:.1f}-{100 * hi:.1f}] over {report['episodes']} episodes "
         f"in {report['wall_s']:.0f} s"
     )

@@ -62,7 +62,7 @@ def evaluate(cfg: RosEvalConfig) -> dict[str, Any]:
     from std_msgs.msg import UInt32, UInt32MultiArray
     from tqdm import tqdm
 
-    from tdsg_learning.envs import tasks
+    from tdsg_learning.envs import registry, tasks
     from tdsg_learning.evaluation import rollouts, stats
     from tdsg_ros import topics as T
     from tdsg_ros.nodes import qos
@@ -139,7 +139,7 @@ def evaluate(cfg: RosEvalConfig) -> dict[str, Any]:
         graph.wait_ready(driver, executor, bool(record), nodes, command=bringup.command_topic(bcfg))
         if not params.wait_for_services(timeout_sec=30):
             raise TimeoutError("the sim bridge's parameter services are not available")
-        bar = tqdm(specs, desc=f"ros eval {env_name}", unit="ep", disable=not cfg.progress)
+        bar = tqdm(specs, desc=f"ros eval {registry.label(env_name)}", unit="ep", disable=not cfg.progress)
         for spec in bar:
             future = params.set_parameters(
                 [Parameter("task_id", value=spec.task_id), Parameter("seed", value=spec.seed)]

@@ -120,3 +120,39 @@ def test_bad_map_is_one_line_and_exit_2(tmp_path, capsys, change, field):
         assert rc == 2, err
         (line,) = err.strip().splitlines()
         assert str(path) in line and f"field '{field}'" in line
+
+
+def test_map_env_names_its_figures_videos_and_titles_by_a_short_label(map_run, capsys, monkeypatch, tmp_path):
+    """Issue 33: a map env's outputs go straight into RUN/figures and RUN/videos as `pointmaze@gen...`,
+    not into directories made from the map's path, and titles carry the label, not the path."""
+    from tdsg_learning.envs import registry
+    from tdsg_learning.evaluation import evaluate as evaluate_mod
+
+    _, _, _, run = map_run
+    titles: list[str] = []
+    real = evaluate_mod.figure4
+
+    def spy(*args, **kwargs):
+        titles.append(kwargs["title"])
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(evaluate_mod, "figure4", spy)
+    rc, out, err = _tdsg(capsys, "eval", str(run), "--episodes", "1", "--workers", "1", "--max-steps", "15",
+                         "--out", str(tmp_path / "eval.json"))  # fmt: skip
+    assert rc == 0, err
+    report = json.loads((tmp_path / "eval.json").read_text())
+    assert Path(report["figure"]) == run / "figures" / "pointmaze@gen-figure4.png"
+    assert Path(report["figure"]).is_file()
+    assert sorted(Path(v).relative_to(run).as_posix() for v in report["videos"].values()) == [
+        f"videos/pointmaze@gen-task{k}.gif" for k in range(1, 6)
+    ]
+    assert all(Path(v).is_file() for v in report["videos"].values())
+    assert sorted(p.name for p in (run / "figures").iterdir()) == ["pointmaze@gen-figure4.png"]
+    (title,) = titles
+    assert "pointmaze@gen task 1" in title and "/" not in title
+    assert out.splitlines()[-2].startswith("pointmaze@gen suite: success")
+    assert report["env"] == f"pointmaze@{run / 'map' / 'gen.yaml'}"  # the record keeps the full name
+    # The label is a safe file name for any map path; named mazes keep their names.
+    assert registry.label("pointmaze@/a b/my map (2).yaml") == "pointmaze@my_map__2_"
+    assert registry.label("antmaze@maps/office.pgm.yaml") == "antmaze@office.pgm"
+    assert registry.label("pointmaze-medium") == "pointmaze-medium"
