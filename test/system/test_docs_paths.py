@@ -1,4 +1,4 @@
-"""docs/INTERFACES.md names only paths, modules and functions that exist (issue 26 item 5).
+"""docs/INTERFACES.md (and the README, docs/*.md) name only paths, modules and functions that exist.
 
 The contracts document drifts when code moves (it once placed bringup and ros_eval under
 `tdsg_ros.nodes`). Every backticked reference is checked against the tree without importing it:
@@ -23,7 +23,8 @@ REPO = Path(__file__).resolve().parents[2]
 PACKAGES = ("tdsg_ros", "tdsg_learning")
 ROOTS = ("tdsg_ros", "tdsg_learning", "test", "benchmarks", "config", "configs", "tools", "launch", "docs",
          "experts", "resource", ".ci")  # fmt: skip
-DOCS = [REPO / "docs" / "INTERFACES.md"]
+DOCS = [REPO / p for p in ("docs/INTERFACES.md", "README.md", "docs/performance.md", "docs/scaling.md",
+                           "docs/antmaze.md", "docs/results/README.md")]  # fmt: skip
 TICKED = re.compile(r"`([^`\n]+)`")
 FILE_SUFFIXES = tuple(f".{x}" for x in "py json npz log yaml csv md pt png gif txt mcap html".split())
 
@@ -148,7 +149,7 @@ def problems(text: str) -> list[str]:
     return found
 
 
-def test_interfaces_names_only_what_exists() -> None:
+def test_docs_name_only_what_exists() -> None:
     for doc in DOCS:
         bad = problems(doc.read_text())
         assert not bad, f"{doc.relative_to(REPO)} names what the tree lacks:\n" + "\n".join(bad)
