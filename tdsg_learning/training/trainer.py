@@ -58,6 +58,7 @@ from tdsg_learning.training.updates import (  # noqa: F401 - Batch ... make_upda
     make_update,
     set_gradient_sync,
 )
+from tdsg_learning.util import hardware
 
 
 @dataclass
@@ -381,6 +382,7 @@ def train(
         if main:
             if budget:
                 summary["budget"] = {**dataclasses.asdict(budget), "used_s": round(spend(), 3)}
+            summary["numerics"] = hardware.numerics(config, device)  # results vary with CPU and path
             rundir.write_json(summary_path, summary)
             rundir.save_weights(run_dir / rundir.WEIGHTS, nets)
     finally:

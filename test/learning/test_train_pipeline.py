@@ -19,6 +19,7 @@ from tdsg_fixtures import maze_dataset
 from tdsg_learning.agents import tdsg
 from tdsg_learning.data import dataset as dataset_lib
 from tdsg_learning.training import trainer
+from tdsg_learning.util import hardware
 from tdsg_ros.cli import main as cli_main
 
 torch.set_num_threads(1)
@@ -86,6 +87,12 @@ def test_cli_train_writes_a_complete_run_directory(data_file, tmp_path):
         "high_value",
     }
     summary = json.loads((run / "stages.json").read_text())
+    # Issue 33: the machine and the numeric path the run took (tiny: the eager reference update).
+    numerics = summary.pop("numerics")
+    assert numerics["cpu"] == hardware.hardware()["cpu"] and numerics["torch"] == torch.__version__
+    assert numerics["path"] == ("compiled" if record["config"]["fast"] else "eager") == "eager"
+    assert numerics["bf16_matmul_requested"] == record["config"]["bf16_matmul"]
+    assert numerics["bf16_matmul"] is False and "only the compiled path" in numerics["bf16_matmul_why"]
     assert list(summary) == sorted(STAGES) or set(summary) == set(STAGES)
     assert summary["psi"]["steps"] == 200 and summary["psi"]["steps_per_s"] > 0
     assert 0 < summary["anchors"]["count"] < 1200 and summary["anchors"]["max_member_distance"] > 0
