@@ -223,6 +223,9 @@ def load_text(path: Path) -> GridMap:
         raise _fail(path, sorted(unknown)[0], "unknown header key (allowed: cell_size, origin)")
     if not rows:
         raise MapError(f"{path}: no grid rows")
+    if max(len(rows), len(rows[0])) > MAX_CELLS:  # the cap YAML maps have: beyond it, not a maze of cells
+        raise MapError(f"{path}: the grid is {len(rows[0])}x{len(rows)} cells, at most {MAX_CELLS} per side "
+                       "(a maze of cells, not a pixel map)")  # fmt: skip
     cell_size = origin = None
     if "cell_size" in header:
         try:

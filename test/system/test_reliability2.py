@@ -177,6 +177,67 @@ def case_convert_env(w: World, tmp: Path) -> None:
     assert run_cli(*argv).returncode == 0
 
 
+SMALL = ["#######", "#.....#", "#.###.#", "#.....#", "#######"]  # longest shortest path: 6 cells
+CORRIDOR = ["#" * 22, "#" + "." * 20 + "#", "#" * 22]  # one corridor: pairs up to 19 cells apart
+
+
+def _grid(tmp: Path, name: str, layout: list[str]) -> Path:
+    path = tmp / name
+    path.write_text("\n".join(layout) + "\n")
+    return path
+
+
+def case_map_far_refused(w: World, tmp: Path) -> None:
+    """Item 5: on a map no pair of which is 15 (or N) cells apart, `--tasks far` / `--min-bfs N` are
+    refused with one line (they used to be lowered to the half-diameter while the JSON said 15)."""
+    small = _grid(tmp, "small.txt", SMALL)
+    base = ["eval", str(tmp / "o"), "--oracle", "--env", "pointmaze", "--map", str(small), "--episodes", "2",
+            "--no-render", "--no-figure", "--out", str(tmp / "e.json")]  # fmt: skip
+    for extra, n in ((["--tasks", "far"], 15), (["--tasks", "random", "--min-bfs", "7"], 7)):
+        error_line(run_cli(*base, *extra), 2, rf"small.txt: no free-cell pair is {n} or more cell steps "
+                   r"apart \(its longest shortest path is 6 cells\)")  # fmt: skip
+        assert not (tmp / "e.json").exists()
+
+
+def case_map_far_kept(w: World, tmp: Path) -> None:
+    """Item 5: where the map has such pairs, far pairs are 15+ cells apart (not 10 = diameter // 2);
+    the default random set still adapts to a small map."""
+    from tdsg_learning.envs import registry, tasks
+    from tdsg_learning.evaluation.rollouts import episode_specs
+
+    env = f"pointmaze@{_grid(tmp, 'corridor.txt', CORRIDOR)}"
+    maze = registry.maze_geometry(env)
+    far = episode_specs(env, "far", 30, seed=1)
+    assert min(int(maze.bfs_distances(s.goal_cell)[s.start_cell]) for s in far) >= 15
+    assert tasks.task_sets_of(env) == ["suite", "random", "far"]
+    small = f"pointmaze@{_grid(tmp, 'small.txt', SMALL)}"
+    assert tasks.task_sets_of(small) == ["suite", "random"]
+    pairs = episode_specs(small, "random", 20)  # default 6 -> min(6, 6 // 2) = 3 on this map
+    small_maze = registry.maze_geometry(small)
+    assert min(int(small_maze.bfs_distances(p.goal_cell)[p.start_cell]) for p in pairs) >= 3
+
+
+def case_large_map_suite(w: World, tmp: Path) -> None:
+    """Item 6: a 64x64 map's suite derives in well under a second (it took minutes), and a text grid
+    beyond 64 cells per side is refused at load like an image one (a 300x300 grid hung tdsg eval)."""
+    import time
+
+    sys.path.insert(0, str(REPO / "benchmarks"))
+    from map_suite import hall
+
+    from tdsg_learning.envs import tasks
+
+    env = f"pointmaze@{_grid(tmp, 'hall.txt', hall(64))}"
+    t0 = time.perf_counter()
+    suite = tasks.suite(env)
+    took = time.perf_counter() - t0
+    assert len(suite) == 5 and took < 5.0, took  # 0.3 s measured; slack for a loaded 2-core box
+    big = _grid(tmp, "big.txt", hall(65))
+    argv = ["eval", str(tmp / "o"), "--oracle", "--env", "pointmaze", "--map", str(big), "--episodes", "1",
+            "--no-render", "--no-figure", "--out", str(tmp / "e.json")]  # fmt: skip
+    error_line(run_cli(*argv), 2, r"big.txt: the grid is 65x65 cells, at most 64 per side")
+
+
 CASES: dict[str, Callable[[World, Path], None]] = {
     "run-lock": case_run_lock,
     "map-image-absolute": _map_copy_case("absolute"),
@@ -184,6 +245,9 @@ CASES: dict[str, Callable[[World, Path], None]] = {
     "map-image-parent": _map_copy_case("parent"),
     "map-old-copy-refused": case_map_old_copy_refused,
     "convert-env-contradicts-bag": case_convert_env,
+    "map-far-refused": case_map_far_refused,
+    "map-far-kept": case_map_far_kept,
+    "large-map-suite": case_large_map_suite,
 }
 
 
