@@ -23,21 +23,19 @@ for the fast path too, and `test/system/test_pinned_surfaces.py` fails, naming t
 from __future__ import annotations
 
 import functools
-import hashlib
-import importlib.metadata
-import inspect
 import types
-import warnings
 import zlib
 from collections import defaultdict
 from io import BytesIO
 from typing import Any
 
+from tdsg_ros import pinned
+
 _REQUIRED = ("chunk", "bio", "chunks", "compression", "compressor", "close_chunk")
 _CHUNK_FIELDS = ("bio", "msgs", "message_start_time", "message_end_time")
 
 TESTED_ROSBAGS = "0.11.9"  # the version requirements.txt pins
-# `module:qualname` -> SHA-256 of `inspect.getsource` of that method in TESTED_ROSBAGS.
+# `module:qualname` -> SHA-256 of its source in TESTED_ROSBAGS (`tdsg_ros.pinned`).
 UPSTREAM_SHA256 = {
     "rosbags.rosbag2.storage_mcap:McapWriter.close_chunk": (
         "faf624d27f70a5e8fcc45f5a8581692b83f346e2d59a47bf816c60b2d0ef6f5a"
@@ -49,22 +47,9 @@ UPSTREAM_SHA256 = {
 }
 
 
-def upstream_sha256(name: str) -> str | None:
-    """SHA-256 of the installed source of `module:qualname`; None when it cannot be found or read."""
-    module_name, qualname = name.split(":")
-    try:
-        obj: Any = importlib.import_module(module_name)
-        for part in qualname.split("."):
-            obj = getattr(obj, part)
-        source = inspect.getsource(obj)
-    except (ImportError, AttributeError, OSError, TypeError):
-        return None
-    return hashlib.sha256(source.encode()).hexdigest()
-
-
 def changed_upstream() -> list[str]:
     """The mirrored rosbags methods whose installed source differs from the tested one."""
-    return [name for name, digest in UPSTREAM_SHA256.items() if upstream_sha256(name) != digest]
+    return pinned.changed(UPSTREAM_SHA256)
 
 
 @functools.cache
@@ -72,17 +57,8 @@ def upstream_unchanged() -> bool:
     """Is the installed rosbags' code the code the copies here were checked against? (once per process)"""
     changed = changed_upstream()
     if changed:
-        try:
-            version = importlib.metadata.version("rosbags")
-        except importlib.metadata.PackageNotFoundError:
-            version = "unknown"
-        warnings.warn(
-            f"rosbags {version} differs from the tested {TESTED_ROSBAGS} in {', '.join(changed)}: "
-            "bags are written with rosbags' own code (chunk CRC 0, the slower write path); "
-            "see tdsg_ros/bag/mcap_crc.py",
-            RuntimeWarning,
-            stacklevel=2,
-        )
+        fallback = "bags are written with rosbags' own code (chunk CRC 0, the slower write path)"
+        pinned.warn_changed("rosbags", TESTED_ROSBAGS, changed, fallback, "tdsg_ros/bag/mcap_crc.py")
     return not changed
 
 

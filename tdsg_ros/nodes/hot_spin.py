@@ -34,17 +34,16 @@ message), and `test/system/test_pinned_surfaces.py` fails, naming what changed.
 from __future__ import annotations
 
 import functools
-import hashlib
-import importlib.metadata
 import inspect
 import time
-import warnings
 from collections.abc import Callable, Sequence
 
 from rclpy.executors import ExternalShutdownException
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.subscription import Subscription
+
+from tdsg_ros import pinned
 
 FULL_EVERY_S = 0.02  # the longest a parameter call or an event waits behind a stream of messages
 ENTITY_KINDS = ("subscriptions", "services", "timers")  # a change in one means a new snapshot
@@ -67,9 +66,11 @@ PYBIND_SIGNATURES = {  # "rclpy._rclpy_pybind11." written "_rclpy."
         "take_message(self: _rclpy.Subscription, arg0: object, arg1: bool) -> object"
     ),
 }
-# SHA-256 of `inspect.getsource` of the executor method whose take-and-call `spin_once` repeats.
+# `module:qualname` -> SHA-256 of its source (`tdsg_ros.pinned`): the take-and-call `spin_once` repeats.
 MIRRORED_SHA256 = {
-    "Executor._take_subscription": "d9315567752f4df7ff3a0b0d73df60fd6816e2503257d52120f234d15dbcbc68",
+    "rclpy.executors:Executor._take_subscription": (
+        "d9315567752f4df7ff3a0b0d73df60fd6816e2503257d52120f234d15dbcbc68"
+    ),
 }
 
 
@@ -84,24 +85,10 @@ def pybind_signature(name: str) -> str | None:
     return doc.strip().splitlines()[0].replace("rclpy._rclpy_pybind11.", "_rclpy.")
 
 
-def mirrored_sha256(name: str) -> str | None:
-    """SHA-256 of the installed source of `rclpy.executors.<name>`; None when it cannot be read."""
-    import rclpy.executors
-
-    obj = rclpy.executors
-    try:
-        for part in name.split("."):
-            obj = getattr(obj, part)
-        source = inspect.getsource(obj)
-    except (AttributeError, OSError, TypeError):
-        return None
-    return hashlib.sha256(source.encode()).hexdigest()
-
-
 def changed_surfaces() -> list[str]:
     """The private rclpy surfaces the lean path uses that differ from TESTED_RCLPY's."""
     changed = [f"_rclpy.{n}" for n, sig in PYBIND_SIGNATURES.items() if pybind_signature(n) != sig]
-    changed += [f"rclpy.executors.{n}" for n, h in MIRRORED_SHA256.items() if mirrored_sha256(n) != h]
+    changed += pinned.changed(MIRRORED_SHA256)
     if getattr(getattr(Subscription, "CallbackType", None), "MessageOnly", None) is None:
         changed.append("rclpy.subscription.Subscription.CallbackType.MessageOnly")
     return changed
@@ -112,16 +99,8 @@ def lean_path_ok() -> bool:
     """May the lean path run on the installed rclpy? Checked once per process; warns when not."""
     changed = changed_surfaces()
     if changed:
-        try:
-            version = importlib.metadata.version("ros-jazzy-rclpy")
-        except importlib.metadata.PackageNotFoundError:
-            version = "unknown (not the PyPI wheel)"
-        warnings.warn(
-            f"rclpy {version} differs from the tested {TESTED_RCLPY} in {', '.join(changed)}: "
-            "HotSpinner falls back to the executor (correct, slower); see tdsg_ros/nodes/hot_spin.py",
-            RuntimeWarning,
-            stacklevel=2,
-        )
+        fallback = "HotSpinner falls back to the executor (correct, slower)"
+        pinned.warn_changed("ros-jazzy-rclpy", TESTED_RCLPY, changed, fallback, "tdsg_ros/nodes/hot_spin.py")
     return not changed
 
 

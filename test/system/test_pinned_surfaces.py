@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tdsg_ros import pinned
 from tdsg_ros.bag import mcap_crc
 from tdsg_ros.nodes import hot_spin
 
@@ -49,7 +50,7 @@ def test_requirements_pin_the_checked_version_and_it_is_installed(dist: str, tes
 
 def test_rosbags_methods_match_the_copied_source() -> None:
     for name, digest in mcap_crc.UPSTREAM_SHA256.items():
-        assert mcap_crc.upstream_sha256(name) == digest, f"{name}: " + RECHECK.format(
+        assert pinned.source_sha256(name) == digest, f"{name}: " + RECHECK.format(
             where="tdsg_ros/bag/mcap_crc.py"
         )
     assert mcap_crc.changed_upstream() == []
@@ -61,7 +62,7 @@ def test_rclpy_private_surfaces_match_the_tested_shape() -> None:
             where="tdsg_ros/nodes/hot_spin.py"
         )
     for name, digest in hot_spin.MIRRORED_SHA256.items():
-        assert hot_spin.mirrored_sha256(name) == digest, f"rclpy.executors.{name}: " + RECHECK.format(
+        assert pinned.source_sha256(name) == digest, f"{name}: " + RECHECK.format(
             where="tdsg_ros/nodes/hot_spin.py"
         )
     assert hot_spin.changed_surfaces() == []
@@ -78,7 +79,7 @@ def test_the_checks_notice_a_changed_method(monkeypatch) -> None:
     monkeypatch.setattr(McapWriter, "close_chunk", close_chunk)
     assert mcap_crc.changed_upstream() == ["rosbags.rosbag2.storage_mcap:McapWriter.close_chunk"]
     monkeypatch.setattr(Executor, "_take_subscription", lambda self, sub: None)
-    assert hot_spin.changed_surfaces() == ["rclpy.executors.Executor._take_subscription"]
+    assert hot_spin.changed_surfaces() == ["rclpy.executors:Executor._take_subscription"]
     monkeypatch.setitem(hot_spin.PYBIND_SIGNATURES, "WaitSet.wait", "wait(self, timeout: float) -> None")
     assert "_rclpy.WaitSet.wait" in hot_spin.changed_surfaces()
 
