@@ -17,7 +17,7 @@ from tdsg_learning.evaluation.stats import wilson_interval
 from tdsg_learning.experiments.config import BenchConfig, DatasetSpec, Job, jobs_of
 from tdsg_learning.experiments.state import Paths
 from tdsg_learning.util import atomic
-from tdsg_learning.util.hardware import hardware
+from tdsg_learning.util.hardware import describe, hardware, run_numerics
 
 
 def _mean_std(xs: list[float]) -> tuple[float, float]:
@@ -128,6 +128,19 @@ def _hardware_lines(cpus: dict[str, str]) -> list[str]:
     for cpu in kinds:
         jobs = sorted(j for j, c in cpus.items() if c == cpu)
         lines.append(f"  - {cpu}: {len(jobs)} job(s): " + ", ".join(f"`{j}`" for j in jobs))
+    return lines
+
+
+def _numerics_lines(numerics: dict[str, str]) -> list[str]:
+    """The numeric path of the jobs (each run's stages.json record, `hardware.describe`): one line when
+    all agree, else which jobs took which (bf16 matmuls and compiled or eager steps move results)."""
+    kinds = sorted(set(numerics.values()))
+    if len(kinds) == 1:
+        return [f"- numerics: {kinds[0]} ({len(numerics)} job(s))"]
+    lines = ["- numerics differ between jobs (compare methods whose jobs share them):"] if kinds else []
+    for kind in kinds:
+        jobs = sorted(j for j, k in numerics.items() if k == kind)
+        lines.append(f"  - {kind}: {len(jobs)} job(s): " + ", ".join(f"`{j}`" for j in jobs))
     return lines
 
 
@@ -262,10 +275,13 @@ def write_tables(cfg: BenchConfig, paths: Paths, command: str) -> dict[str, Path
     ]
     sessions = state.get("sessions", [])
     cpus = {r["job"]: job_cpu(sessions, r) for r in results}
-    w = csv.DictWriter(buf, fieldnames=[*rfields, "cpu"], extrasaction="ignore")
+    job_of = {j.job_id: j for j in jobs_of(cfg)}
+    # From the run directories: gone in a checkout of committed results, then "not recorded".
+    numerics = {r["job"]: describe(run_numerics(paths.run_dir(job_of[r["job"]]))) for r in results}
+    w = csv.DictWriter(buf, fieldnames=[*rfields, "cpu", "numerics"], extrasaction="ignore")
     w.writeheader()
     for r in sorted(results, key=lambda r: r["job"]):
-        w.writerow({**r, "cpu": cpus[r["job"]]})
+        w.writerow({**r, "cpu": cpus[r["job"]], "numerics": numerics[r["job"]]})
     out["runs"] = paths.root / "runs.csv"
     atomic.atomic_write_text(out["runs"], buf.getvalue())
 
@@ -291,11 +307,14 @@ def write_tables(cfg: BenchConfig, paths: Paths, command: str) -> dict[str, Path
         + "table = mean ± std over seeds (%) [Wilson 95% interval of the episodes pooled over seeds "
         "and those evaluations]; suite swing = the largest, over seeds, of max − min of a run's "
         "suite success over those evaluations",
-        f"- hardware: {hw.get('cpu', '?')}, {hw.get('cores', '?')} cores, torch {hw.get('torch', '?')}, "
+        f"- hardware: {hw.get('cpu', '?')}, {hw.get('cores', '?')} cores, "
+        f"bf16 units: {(', '.join(hw['cpu_bf16']) or 'none') if 'cpu_bf16' in hw else '?'}, "
+        f"torch {hw.get('torch', '?')}, "
         f"cuda {hw.get('cuda', '?')}; {cfg.threads} thread(s) per job, "
         f"up to {side_by_side} jobs side by side; "
         f"load average at the last session start {hw.get('load_avg', '?')}",
         *_hardware_lines(cpus),
+        *_numerics_lines(numerics),
         f"- wall clock: {elapsed / 3600:.2f} h from the first session's start to the last finish, over "
         f"{len(sessions)} session(s); {job_s / 3600:.2f} h of job time (train + eval, summed over jobs)",
         "",

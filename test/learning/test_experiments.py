@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -398,3 +399,43 @@ def test_far_set_only_where_the_maze_has_far_pairs(tmp_path):
     assert runner.task_sets_of(cfg, "pointmaze-medium") == ["suite", "random"]  # its longest BFS path is 11
     no_far = config.load_config(_write(tmp_path, one))
     assert runner.task_sets_of(no_far, "pointmaze-giant") == ["suite", "random"]
+
+
+def test_tables_name_the_cpu_and_numeric_path_of_every_job(tmp_path):
+    """Issue 33: table.md names the CPU's bf16 units and each job's numeric path (from its run's
+    stages.json), runs.csv carries it per job; jobs whose run kept no record say so."""
+    from types import SimpleNamespace
+
+    from tdsg_learning.util import hardware
+
+    cfg = config.load_config(
+        _write(
+            tmp_path,
+            f"name: t\nresults_root: {tmp_path}\n"
+            "methods: [{label: a, method: gcbc, seeds: [0, 1]}, {label: b, method: hiql, seeds: [0]}]\n"
+            "datasets: [{name: d1, env: pointmaze-umaze, path: x.npz}]\n",
+        )
+    )
+    paths = state.paths_of(cfg)
+    jobs = {j.job_id: j for j in config.jobs_of(cfg)}
+    results = {jid: {"job": jid, "dataset": "d1", "label": j.method.label, "method": j.method.method,
+                     "seed": j.seed, "suite": 0.5, "random": 0.5} for jid, j in jobs.items()}  # fmt: skip
+    compiled = hardware.numerics(SimpleNamespace(fast=True, bf16_matmul=True))
+    for jid in ("d1/a/seed0", "d1/a/seed1"):  # the third job's run directory is gone (committed results)
+        run = paths.run_dir(jobs[jid])
+        run.mkdir(parents=True)
+        (run / "stages.json").write_text(json.dumps({"psi": {"kind": "gradient"}, "numerics": compiled}))
+    paths.root.mkdir(parents=True, exist_ok=True)
+    session = {"start": "2026-01-01T00:00:00Z", "hardware": hardware.hardware()}
+    (paths.root / "state.json").write_text(json.dumps({"sessions": [session], "jobs": results}))
+    out = tables.write_tables(cfg, paths, "tdsg bench t.yaml")
+    md = out["md"].read_text()
+    units = ", ".join(hardware.cpu_bf16_units()) or "none"
+    cpu = hardware.hardware()["cpu"]
+    assert f"{cpu}, {os.cpu_count()} cores, bf16 units: {units}, torch {torch.__version__}" in md
+    assert "- numerics differ between jobs" in md
+    assert f"  - {hardware.describe(compiled)}: 2 job(s): `d1/a/seed0`, `d1/a/seed1`" in md
+    assert f"  - {hardware.describe(None)}: 1 job(s): `d1/b/seed0`" in md
+    runs = {(r["label"], r["seed"]): r for r in csv.DictReader(open(out["runs"]))}
+    assert runs["a", "0"]["numerics"] == runs["a", "1"]["numerics"] == hardware.describe(compiled)
+    assert runs["b", "0"]["numerics"] == hardware.describe(None)
