@@ -8,6 +8,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from tdsg_learning.experiments import config_schema as schema
+
 
 @dataclass(frozen=True)
 class DatasetSpec:
@@ -105,16 +107,23 @@ def load_config(path: str | Path) -> BenchConfig:
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"bench config {path} does not exist")
-    raw = yaml.safe_load(path.read_text())
+    try:
+        raw = yaml.safe_load(path.read_text())
+    except (OSError, UnicodeDecodeError, yaml.YAMLError) as exc:
+        raise ValueError(f"{path}: not a readable YAML file ({str(exc).splitlines()[0]})") from None
     if not isinstance(raw, dict):
         raise ValueError(f"{path}: expected a mapping at the top level")
     where = str(path)
-    seeds_default = tuple(int(s) for s in raw.get("seeds", [0]))
+    # Every field of BenchConfig (whatever it has now) is a key, and `seeds`, the rows' default.
+    schema.check_keys(raw, (set(BenchConfig.__dataclass_fields__) - {"source"}) | {"seeds"}, where)
+    seeds_default = tuple(int(s) for s in schema.items(raw.get("seeds", [0]), f"{where}: seeds"))
+    schema.check_unique(seeds_default, "seeds", f"{where}: seeds")
     methods: list[MethodSpec] = []
-    for i, m in enumerate(_require(raw, "methods", where)):
+    for i, m in enumerate(schema.items(_require(raw, "methods", where), f"{where}: methods")):
         if isinstance(m, str):
             m = {"method": m}
         mw = f"{where}: methods[{i}]"
+        schema.check_keys(schema.mapping(m, mw), MethodSpec.__dataclass_fields__, mw)
         method = str(_require(m, "method", mw))
         overrides = m.get("overrides") or {}
         if not isinstance(overrides, dict):
@@ -132,9 +141,13 @@ def load_config(path: str | Path) -> BenchConfig:
     dup = {x for x in labels if labels.count(x) > 1}
     if dup:
         raise ValueError(f"{where}: methods: duplicate labels {sorted(dup)} (give each row a 'label')")
+    for i, m in enumerate(methods):
+        schema.check_component(m.label, "label", f"{where}: methods[{i}]")  # runs/<dataset>/<label>/
+        schema.check_unique(m.seeds, "seeds", f"{where}: methods[{i}].seeds")
     datasets: list[DatasetSpec] = []
-    for i, d in enumerate(_require(raw, "datasets", where)):
+    for i, d in enumerate(schema.items(_require(raw, "datasets", where), f"{where}: datasets")):
         dw = f"{where}: datasets[{i}]"
+        schema.check_keys(schema.mapping(d, dw), DatasetSpec.__dataclass_fields__, dw)
         only = tuple(str(x) for x in d.get("methods", []))
         unknown = set(only) - set(labels)
         if unknown:
@@ -156,6 +169,10 @@ def load_config(path: str | Path) -> BenchConfig:
                 seeds=tuple(int(x) for x in d.get("seeds", [])),
             )
         )
+    for i, ds in enumerate(datasets):
+        schema.check_component(ds.name, "name", f"{where}: datasets[{i}]")  # runs/<dataset>/
+        schema.check_unique(ds.seeds, "seeds", f"{where}: datasets[{i}].seeds")
+    schema.check_unique([ds.name for ds in datasets], "dataset names", f"{where}: datasets")
     ev = raw.get("eval", {}) or {}
     known = set(EvalSpec.__dataclass_fields__)
     bad = set(ev) - known
@@ -171,7 +188,7 @@ def load_config(path: str | Path) -> BenchConfig:
     if clock not in ("cpu", "wall"):
         raise ValueError(f"{where}: clock must be 'cpu' or 'wall', got {clock!r}")
     return BenchConfig(
-        name=str(raw.get("name", path.stem)),
+        name=schema.check_component(str(raw.get("name", path.stem)), "name", where),  # results/<name>/
         preset=str(raw.get("preset", "cpu")),
         datasets=datasets,
         methods=methods,
@@ -199,8 +216,8 @@ def _non_negative(value: Any, name: str, where: str) -> float:
 def _minutes(value: Any, where: str) -> float | None:
     if value is None:
         return None
-    if isinstance(value, bool) or not isinstance(value, int | float) or not value > 0:
-        raise ValueError(f"{where}: minutes must be a number > 0, got {value!r}")
+    if isinstance(value, bool) or not isinstance(value, int | float) or not 0 < value < float("inf"):
+        raise ValueError(f"{where}: minutes must be a finite number > 0, got {value!r}")
     return float(value)
 
 

@@ -113,8 +113,8 @@ class TimeBudget:
     clock: str = "cpu"  # "cpu": this process's CPU time (all threads); "wall": elapsed time
 
     def __post_init__(self) -> None:
-        if not (self.minutes > 0):
-            raise ValueError(f"time budget: minutes must be > 0, got {self.minutes!r}")
+        if not (0 < self.minutes < float("inf")):  # inf: the first stage would never end
+            raise ValueError(f"time budget: minutes must be a finite number > 0, got {self.minutes!r}")
         if self.clock not in CLOCKS:
             raise ValueError(f"time budget: clock must be one of {CLOCKS}, got {self.clock!r}")
 

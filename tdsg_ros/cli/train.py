@@ -138,6 +138,8 @@ def _train(args: argparse.Namespace, ctx: Any) -> int:
     def prepare() -> tuple[str, Any, Any]:
         """Everything checked before the run directory is touched: env, config values, dataset."""
         errors.check_min(("--threads", args.threads, 1), ("--seed", args.seed, 0))
+        if args.minutes is not None and not 0 < args.minutes < float("inf"):  # before the run dir exists
+            raise ValueError(f"--minutes {args.minutes}: must be a finite number > 0")
         if args.threads:
             torch.set_num_threads(args.threads)
         if ctx is None and args.device.startswith("cuda") and not torch.cuda.is_available():

@@ -238,6 +238,69 @@ def case_large_map_suite(w: World, tmp: Path) -> None:
     error_line(run_cli(*argv), 2, r"big.txt: the grid is 65x65 cells, at most 64 per side")
 
 
+BENCH = {
+    "name": "strict", "preset": "tiny",
+    "datasets": [{"name": "d1", "env": ENV, "path": "d1.npz"}],
+    "methods": [{"method": "gcbc", "seeds": [0, 1]}],
+}  # fmt: skip
+# Each: (edit of BENCH, pattern of the one line). Every line names the YAML file too.
+BENCH_EDITS: dict[str, tuple[Callable[[dict], None], str]] = {
+    "top-level-typo": (lambda c: c.update(seed=3), r"unknown field \['seed'\]"),
+    "dataset-typo": (lambda c: c["datasets"][0].update(colect="--steps 10"),
+                     r"datasets\[0\]: unknown field \['colect'\]"),
+    "method-typo": (lambda c: c["methods"][0].update(overides={"lr": 0.1}),
+                    r"methods\[0\]: unknown field \['overides'\]"),
+    "duplicate-dataset": (lambda c: c["datasets"].append(dict(c["datasets"][0])),
+                          r"datasets: duplicate dataset names \['d1'\]"),
+    "duplicate-seeds": (lambda c: c["methods"][0].update(seeds=[0, 0]),
+                        r"methods\[0\].seeds: duplicate seeds \[0\]"),
+    "name-escapes": (lambda c: c.update(name="../../x"), r"name '../../x' must be one plain name"),
+    "dataset-name-escapes": (lambda c: c["datasets"][0].update(name="../d"), r"datasets\[0\]: name '../d'"),
+}  # fmt: skip
+
+
+def case_bench_strict(w: World, tmp: Path) -> None:
+    """Item 7: typos, duplicate dataset names / seeds and names leaving the results root are refused
+    by `tdsg bench --dry-run` with one line naming the file and field; nothing is written. The
+    config's `compute:` key stays a known one."""
+    import copy
+
+    import yaml
+
+    results = tmp / "results"
+    for case, (edit, pattern) in BENCH_EDITS.items():
+        raw = copy.deepcopy(BENCH)
+        edit(raw)
+        cfg = tmp / f"{case}.yaml"
+        cfg.write_text(yaml.safe_dump(raw))
+        line = error_line(run_cli("bench", str(cfg), "--dry-run", "--results", str(results)), 2, pattern)
+        assert f"{case}.yaml" in line, line
+    broken = tmp / "broken.yaml"
+    broken.write_text("name: x\ndatasets: [\n")
+    error_line(run_cli("bench", str(broken), "--dry-run"), 2, r"broken.yaml: not a readable YAML file")
+    assert not results.exists() and not (tmp.parent / "x").exists()
+    from tdsg_learning.experiments.config import load_config
+
+    ok = tmp / "ok.yaml"
+    ok.write_text(yaml.safe_dump({**BENCH, "compute": {"minutes": 1, "rates": "r.json"}}))
+    assert load_config(ok).compute is not None
+
+
+def case_minutes_finite(w: World, tmp: Path) -> None:
+    """Smaller item: `--minutes inf` (the first stage never ended) and `nan` are refused before the
+    run directory exists; a bench `minutes: .inf` likewise."""
+    import yaml
+
+    for value in ("inf", "nan"):
+        argv = ["train", "--dataset", str(w.data), "--env", ENV, "--preset", "tiny", "--method", "gcbc",
+                "--minutes", value, "--out", str(tmp / "run"), "--no-progress"]  # fmt: skip
+        error_line(run_cli(*argv), 2, rf"--minutes {value}: must be a finite number > 0")
+        assert not (tmp / "run").exists()
+    cfg = tmp / "inf.yaml"
+    cfg.write_text(yaml.safe_dump({**BENCH, "minutes": float("inf")}))
+    error_line(run_cli("bench", str(cfg), "--dry-run"), 2, r"inf.yaml: minutes must be a finite number > 0")
+
+
 CASES: dict[str, Callable[[World, Path], None]] = {
     "run-lock": case_run_lock,
     "map-image-absolute": _map_copy_case("absolute"),
@@ -248,6 +311,8 @@ CASES: dict[str, Callable[[World, Path], None]] = {
     "map-far-refused": case_map_far_refused,
     "map-far-kept": case_map_far_kept,
     "large-map-suite": case_large_map_suite,
+    "bench-config-strict": case_bench_strict,
+    "minutes-finite": case_minutes_finite,
 }
 
 
