@@ -15,6 +15,15 @@ old steps/s, new steps/s and their ratio (wall clock and per CPU-second of this 
 Networks are not trained to convergence: speed only. Then trains a run directory with the
 preset's sizes but a handful of steps and times `policy(obs, goal)` on one observation.
 Figures depend on the machine load: the script prints `uptime`'s load average next to them.
+
+    .venv/bin/python benchmarks/train.py --profile --methods all --presets cpu --out docs/performance/profile
+    .venv/bin/python benchmarks/train.py --compare /tmp/base --methods all --presets cpu --rounds 6
+
+`--profile`: CPU milliseconds per step of every phase (sampling, forward, backward, optimizer,
+target updates, the logged values' readback), steps per CPU-second and fp32 GFLOP/s, per method,
+stage and path; `--out PREFIX` writes PREFIX.json and PREFIX.md. `--compare TREE`: this tree
+against another checkout (e.g. `git worktree add /tmp/base a46f55f`), one worker process per tree
+run alternately in `--rounds` paired trials, steps per CPU-second of each (benchmarks/train_profile.py).
 """
 
 from __future__ import annotations
@@ -32,6 +41,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "test"))
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # train_profile
 
 
 def load_average() -> str:
@@ -197,6 +207,9 @@ def main() -> int:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--threads", type=int, default=1, help="torch CPU threads (1: best on a shared machine)")
     ap.add_argument("--latency-repeats", type=int, default=2000)
+    ap.add_argument("--profile", action="store_true", help="per-step phase profile of every stage and path")
+    ap.add_argument("--compare", metavar="TREE", help="this tree against the checkout TREE, per CPU-second")
+    ap.add_argument("--out", help="--profile/--compare: write OUT.json (and OUT.md for --profile)")
     args = ap.parse_args()
     methods = list(METHODS) if args.methods == ["all"] else args.methods
     torch.set_num_threads(args.threads)
@@ -217,6 +230,8 @@ def main() -> int:
         f"dataset: {source} ({data_obj.observations.shape[0]} states); device {args.device}; "
         f"threads {args.threads}; torch {torch.__version__}"
     )
+    if args.profile or args.compare:
+        return profile_or_compare(args, methods, data_obj, source)
     results: dict = {}
     for preset in args.presets:
         for method in methods:
@@ -269,6 +284,42 @@ def main() -> int:
                     f"  policy latency: single step median {lat['single_step_ms_median']} ms "
                     f"(p90 {lat['single_step_ms_p90']} ms), batch of 64 {lat['batch64_ms_median']} ms"
                 )
+    print("\n" + json.dumps(results))
+    return 0
+
+
+def profile_or_compare(args: argparse.Namespace, methods: list[str], data_obj, source: str) -> int:
+    import platform
+
+    import train_profile as tp
+
+    arrays = {k: getattr(data_obj, k) for k in ("observations", "actions", "terminals")}
+    results: dict = {"dataset": source, "torch": torch.__version__, "cpu": platform.processor() or "n/a"}
+    for preset in args.presets:
+        load0 = tp.load_average()
+        print(f"\n== preset {preset} (load average {load0})", flush=True)
+        if args.compare:
+            with tempfile.TemporaryDirectory() as tmp:
+                data_file = Path(tmp) / "data.npz"
+                np.savez(data_file, **arrays)
+                res = tp.compare(
+                    Path(args.compare).resolve(), methods, preset, args.env, data_file,
+                    max(1, args.steps // args.rounds), args.warmup, args.rounds, args.device,
+                )  # fmt: skip
+        else:
+            res = tp.profile(methods, preset, args.env, arrays, args.steps, args.warmup, args.device)
+        results[preset] = {"load_before": load0, "load_after": tp.load_average(), "stages": res}
+        if args.out and args.profile:
+            head = (
+                f"# Per-step profile, preset {preset}\n\nDataset: {source}; torch {torch.__version__}; "
+                f"threads {args.threads}; {args.steps} timed steps per stage and path; load average "
+                f"{load0} before, {tp.load_average()} after (2 cores shared with other jobs)."
+            )
+            suffix = "" if len(args.presets) == 1 else f"-{preset}"
+            Path(f"{args.out}{suffix}.md").write_text(tp.profile_markdown(res, head))
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(f"{args.out}.json").write_text(json.dumps(results, indent=1) + "\n")
     print("\n" + json.dumps(results))
     return 0
 

@@ -26,6 +26,13 @@ Info = dict[str, torch.Tensor | float]
 LossFn = Callable[[Batch], tuple[torch.Tensor, Info]]
 Grads = list[torch.Tensor | None]
 GradSync = Callable[[Grads], Grads]
+# Called with a phase name after each phase of an update ("forward", "backward", "sync",
+# "optimizer", "targets"): benchmarks/train.py --profile times the phases through it.
+Mark = Callable[[str], None]
+
+
+def _no_mark(_phase: str) -> None:
+    pass
 
 # The all-reduce of a data-parallel run, or None (one process: gradients are used as computed).
 _GRAD_SYNC: GradSync | None = None
@@ -139,7 +146,9 @@ class Update:
         _, info, grads = self.loss_and_grads(batch)
         return info, synced(grads)
 
-    def __call__(self, batch: Batch) -> Info:
+    def __call__(self, batch: Batch, mark: Mark = _no_mark) -> Info:
+        """One update; `mark(phase)` is called as each phase ends (a profiler's clock; the
+        default does nothing). The phases are the same code as without a clock."""
         raise NotImplementedError
 
 
@@ -149,16 +158,21 @@ class _ReferenceUpdate(Update):
             torch.compile(loss_fn, dynamic=False) if compile_loss else loss_fn, optimizer, targets, tau
         )
 
-    def __call__(self, batch: Batch) -> Info:
+    def __call__(self, batch: Batch, mark: Mark = _no_mark) -> Info:
         loss, info = self.loss_fn(batch)
+        mark("forward")
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
+        mark("backward")
         if _GRAD_SYNC is not None:
             for p, g in zip(self.params, _GRAD_SYNC([p.grad for p in self.params]), strict=True):
                 p.grad = g
+            mark("sync")
         self.optimizer.step()
+        mark("optimizer")
         for target, online in self.targets:
             soft_update(target, online, self.tau)
+        mark("targets")
         return info
 
 
@@ -175,22 +189,38 @@ class _FastUpdate(Update):
         self.online_params = [p for _, o in self.targets for p in o.parameters()]
         self.precision = "medium" if bf16_matmul else None
 
-    def loss_and_grads(self, batch: Batch) -> tuple[torch.Tensor, Info, tuple[torch.Tensor | None, ...]]:
+    def loss_and_grads(
+        self, batch: Batch, mark: Mark = _no_mark
+    ) -> tuple[torch.Tensor, Info, tuple[torch.Tensor | None, ...]]:
         if self.precision is None:
-            return super().loss_and_grads(batch)
+            return self._loss_and_grads(batch, mark)
         prev = torch.get_float32_matmul_precision()
         torch.set_float32_matmul_precision(self.precision)
         try:
-            return super().loss_and_grads(batch)
+            return self._loss_and_grads(batch, mark)
         finally:
             torch.set_float32_matmul_precision(prev)
 
-    def __call__(self, batch: Batch) -> Info:
-        info, grads = self.step_grads(batch)
+    def _loss_and_grads(
+        self, batch: Batch, mark: Mark
+    ) -> tuple[torch.Tensor, Info, tuple[torch.Tensor | None, ...]]:
+        loss, info = self.loss_fn(batch)
+        mark("forward")
+        grads = torch.autograd.grad(loss, self.params, allow_unused=True)
+        mark("backward")
+        return loss, info, grads
+
+    def __call__(self, batch: Batch, mark: Mark = _no_mark) -> Info:
+        _, info, grads = self.loss_and_grads(batch, mark)
+        if _GRAD_SYNC is not None:
+            grads = synced(grads)
+            mark("sync")
         fused_adam_step(self.optimizer, self.params, grads)
+        mark("optimizer")
         if self.target_params:
             with torch.no_grad():
                 torch._foreach_lerp_(self.target_params, self.online_params, self.tau)
+        mark("targets")
         return info
 
 
