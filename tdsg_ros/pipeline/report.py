@@ -89,6 +89,29 @@ def _success_rows(offline: dict | None, closed: dict | None) -> list[str]:
     return rows
 
 
+def header(size_name: str, env: str, config: dict, run_stages: dict) -> list[str]:
+    """The title (a map env by its label, the map's path below it) and the machine: this one's CPU,
+    and the CPU, torch and numeric path the run trained with (its stages.json record), since
+    success figures vary with them (issue 33: 44/50 on a CPU without bf16 units, 48/50 with)."""
+    from tdsg_learning.envs.registry import is_map_env, label, parse_name
+    from tdsg_learning.util.hardware import describe, hardware
+
+    lines = [f"# tdsg demo ({size_name}): {label(env)}", ""]
+    if is_map_env(env):
+        lines += [f"On the map `{parse_name(env)[1]}`.", ""]
+    return lines + [
+        f"Machine: {platform.node()} · CPU: {hardware()['cpu'] or '?'} · {os.cpu_count()} CPU cores"
+        f" · {platform.machine()} · training preset `{config.get('preset')}`,"
+        f" method `{config.get('method')}`.",
+        "",
+        f"Numerics (`run/stages.json`): {describe(run_stages.get('numerics'))}.",
+        "",
+        "Success figures vary with the CPU, the numeric path and the torch version (bf16 matmuls round "
+        "every product's inputs to 8 significant bits), so compare reports made with the same ones.",
+        "",
+    ]
+
+
 def build(out: Path, stages: dict, size_name: str, env: str) -> Path:
     """Write `out/report.md` and `out/report.html`; returns the markdown path."""
     from tdsg_learning.viz import plots
@@ -105,11 +128,7 @@ def build(out: Path, stages: dict, size_name: str, env: str) -> Path:
 
     anchors = run_stages.get("anchors", {})  # the trainer's one-shot record: count, fraction, delta, ...
     lines = [
-        f"# tdsg demo ({size_name}): {env}",
-        "",
-        f"Machine: {platform.node()} · {os.cpu_count()} CPU cores · {platform.machine()}"
-        f" · training preset `{config.get('preset')}`, method `{config.get('method')}`.",
-        "",
+        *header(size_name, env, config, run_stages),
         "## Dataset",
         "",
         f"Collected as a rosbag2/MCAP bag (`{out / 'bag'}`), converted to `{out / 'dataset.npz'}`:"
@@ -189,7 +208,9 @@ def build(out: Path, stages: dict, size_name: str, env: str) -> Path:
             "|---|---|---|",
         ]
         pipeline_order = ["psi", "precompute_h", "subgoals", "vae", "anchors", "policies"]
-        ordered = sorted(run_stages, key=lambda n: pipeline_order.index(n) if n in pipeline_order else 99)
+        # Stage records have a kind; "numerics" and "budget" describe the whole run (said above).
+        named = [n for n, rec in run_stages.items() if isinstance(rec, dict) and "kind" in rec]
+        ordered = sorted(named, key=lambda n: pipeline_order.index(n) if n in pipeline_order else 99)
         for name in ordered:
             rec = run_stages[name]
             sps = rec.get("steps_per_s")

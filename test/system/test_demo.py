@@ -63,6 +63,13 @@ def test_report_numbers_parse_and_match_the_stage_outputs(demo_out: Path):
     assert int(m.group(2)) == int(data.terminals.sum()) == size.trajectories
 
     run_stages = json.loads((demo_out / "run" / "stages.json").read_text())
+    # Issue 33: the CPU, the numeric path and torch, from the training run's own record.
+    import torch
+
+    from tdsg_learning.util import hardware
+
+    assert f"Numerics (`run/stages.json`): {hardware.describe(run_stages['numerics'])}" in text
+    assert f"CPU: {run_stages['numerics']['cpu']}" in text and f"torch {torch.__version__}" in text
     m = re.search(r"\*\*(\d+) anchors\*\* = ([\d.]+)% of the dataset", text)
     assert m and int(m.group(1)) == run_stages["anchors"]["count"] >= 1
     assert float(m.group(2)) == pytest.approx(100 * run_stages["anchors"]["fraction"], abs=1e-3)

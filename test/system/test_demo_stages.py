@@ -106,3 +106,26 @@ def test_ant_demo_collects_with_the_expert_and_keys_collect_on_its_weights(tmp_p
         demo.pipeline(tmp_path / "o", demo.SIZES["fast"], 0, "pointmaze-medium", expert)
     with pytest.raises(ValueError, match="not an expert directory"):
         demo.pipeline(tmp_path / "o", demo.SIZES["fast"], 0, "antmaze-medium", tmp_path / "none")
+
+
+def test_report_header_names_the_cpu_the_numeric_path_and_a_map_by_its_label():
+    """Issue 33: the report says which CPU, numeric path and torch its figures came from, and a map
+    env's title is its label, not its path."""
+    from types import SimpleNamespace
+
+    from tdsg_learning.util import hardware
+    from tdsg_ros.pipeline import report
+
+    numerics = hardware.numerics(SimpleNamespace(fast=True, bf16_matmul=True))
+    config = {"preset": "demo", "method": "tdsg"}
+    env = "pointmaze@/home/me/maps/office.yaml"
+    lines = report.header("fast", env, config, {"numerics": numerics})
+    assert lines[0] == "# tdsg demo (fast): pointmaze@office"
+    text = "\n".join(lines)
+    assert "map `/home/me/maps/office.yaml`" in text
+    assert f"CPU: {hardware.hardware()['cpu']}" in text
+    assert f"Numerics (`run/stages.json`): {hardware.describe(numerics)}" in text
+    assert "vary with the CPU, the numeric path and the torch version" in text
+    old = "\n".join(report.header("default", "pointmaze-medium", config, {}))
+    assert old.startswith("# tdsg demo (default): pointmaze-medium\n")
+    assert "Numerics (`run/stages.json`): not recorded" in old
