@@ -1,49 +1,54 @@
 """ROS 2 launch file for users with a full ROS install: `ros2 launch tdsg_ros tdsg.launch.py run:=RUN`.
 
-Starts the same four nodes as `tdsg ros up` (which needs no `launch`): sim_bridge,
-planner, controller, and a recorder when `record:=BAG` is given. The planner and the
-controller share one `agent` process (composed: the subgoal stays in the process) unless
-`compose:=false`. Parameters come from config/tdsg.yaml, overridden by the launch arguments.
+Starts the same graph as `tdsg ros up` (which needs no `launch`), with the same defaults and
+the same parameters (`tdsg_ros.system.launch_plan`): sim_bridge, the planner and controller
+composed in one `agent` process (`compose:=false`: a process each), and a recorder when
+`record:=BAG` is given. Every argument is checked before any node starts, the env and map are
+checked against the run (a run trained on another maze is refused), and under `namespace:=` the
+TF frames carry the namespace as prefix (`frame_prefix:=` overrides). Parameters come from
+config/tdsg.yaml, overridden by the launch arguments. A node that exits stops the whole launch;
+one that fails makes the launch exit non-zero. In lockstep mode (the default) the loop starts
+at `ros2 service call /sim_bridge/reset std_srvs/srv/Trigger`.
 """
 
-from launch.actions import DeclareLaunchArgument
-from launch.conditions import IfCondition, UnlessCondition
-from launch.substitutions import LaunchConfiguration, PythonExpression
+from launch.actions import DeclareLaunchArgument, OpaqueFunction, Shutdown
+from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 from launch_ros.substitutions import FindPackageShare
 
 from launch import LaunchDescription
 
 
+def _on_exit(event, context):
+    """Any node's exit ends the launch (a half-up graph helps no one); a failure before shutdown
+    is raised, so `ros2 launch` logs it and exits 1 instead of 0."""
+    if event.returncode != 0 and not context.is_shutdown:
+        raise RuntimeError(f"{event.process_name} exited with code {event.returncode}; launch stopped")
+    return [Shutdown(reason=f"{event.process_name} exited")]
+
+
+def _nodes(context, *args, **kwargs) -> list[Node]:
+    """Every argument checked first (`launch_plan.plan` raises naming the bad one), then the nodes."""
+    from tdsg_ros.system import launch_plan
+
+    values = {a.name: LaunchConfiguration(a.name).perform(context) for a in launch_plan.ARGUMENTS}
+    plan = launch_plan.plan(values)
+    params_file = [FindPackageShare("tdsg_ros"), "/config/tdsg.yaml"]
+    namespace = plan.namespace if plan.namespace != "/" else ""
+    return [
+        Node(package="tdsg_ros", executable=p.executable, name=p.name, namespace=namespace,
+             parameters=[params_file, p.parameters], on_exit=_on_exit)
+        for p in plan.processes()
+    ]  # fmt: skip
+
+
 def generate_launch_description() -> LaunchDescription:
-    params = [FindPackageShare("tdsg_ros"), "/config/tdsg.yaml"]
-    run, env, mode, record, ns, map_file, interface, compose = (
-        LaunchConfiguration(n)
-        for n in ("run", "env", "mode", "record", "namespace", "map", "command_interface", "compose")
-    )
-    lockstep = PythonExpression(["'", mode, "' == 'lockstep'"])
-    controller_params = {"run": run, "sync": lockstep, "command_interface": interface}
-    return LaunchDescription([
-        DeclareLaunchArgument("run", description="run directory from `tdsg train`"),
-        DeclareLaunchArgument("env", default_value="pointmaze-medium", description="maze env"),
-        DeclareLaunchArgument("map", default_value="", description="ROS map YAML / text grid (env: family)"),
-        DeclareLaunchArgument("command_interface", default_value="array", description="array or twist"),
-        DeclareLaunchArgument("mode", default_value="realtime", description="lockstep or realtime"),
-        DeclareLaunchArgument("record", default_value="", description="bag directory (empty: none)"),
-        DeclareLaunchArgument("namespace", default_value="", description="namespace of every node (robot1)"),
-        DeclareLaunchArgument("compose", default_value="true",
-                              description="planner and controller in one agent process (false: two)"),
-        Node(package="tdsg_ros", executable="sim_bridge", name="sim_bridge", namespace=ns,
-             parameters=[params, {"env": env, "mode": mode, "map": map_file}]),
-        # No `name=` for the agent: a node-name remap would rename both of its nodes. Its parameter
-        # dict reaches both nodes; each takes the keys it declares (only the controller has `sync`).
-        Node(package="tdsg_ros", executable="agent", namespace=ns, parameters=[params, controller_params],
-             condition=IfCondition(compose)),
-        Node(package="tdsg_ros", executable="planner", name="planner", namespace=ns,
-             parameters=[params, {"run": run}], condition=UnlessCondition(compose)),
-        Node(package="tdsg_ros", executable="controller", name="controller", namespace=ns,
-             parameters=[params, controller_params], condition=UnlessCondition(compose)),
-        Node(package="tdsg_ros", executable="recorder", name="recorder", namespace=ns,
-             parameters=[{"output": record}],
-             condition=IfCondition(PythonExpression(["'", record, "' != ''"]))),
-    ])
+    from tdsg_ros.system import launch_plan
+
+    declared = [
+        DeclareLaunchArgument(a.name, description=a.description)
+        if a.default is None
+        else DeclareLaunchArgument(a.name, default_value=a.default, description=a.description)
+        for a in launch_plan.ARGUMENTS
+    ]
+    return LaunchDescription([*declared, OpaqueFunction(function=_nodes)])

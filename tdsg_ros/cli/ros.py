@@ -68,26 +68,22 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def _env_of(run: str, env: str | None) -> str:
     """The env to run: --env, else the run's (its config.json checked); ValueError/OSError naming it."""
-    from pathlib import Path
+    from tdsg_ros.system import bringup
 
-    from tdsg_learning.envs import map_runs
-    from tdsg_learning.training import env_check
-    from tdsg_ros.cli.eval import run_record
-
-    try:
-        trained = run_record(Path(run))["env"]
-    except (ValueError, OSError) as exc:
-        raise ValueError(f"--run {run}: {exc}") from None
-    name = env or map_runs.env_for_run(run, trained)  # a map: the run's own copy
-    env_check.check_env(name)
-    return name
+    return bringup.resolve_env(run, env)
 
 
 def _up(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
     from tdsg_ros.system import bringup
 
     try:
         env = _env_of(args.run, args.env)
+        # Everything a node would refuse after the others started, refused before any starts.
+        bringup.check_weights(args.run)
+        if args.record and Path(args.record).exists():
+            raise FileExistsError(f"--record {args.record}: exists (a bag is never overwritten)")
         if not 0 <= args.task <= 5:
             raise ValueError(f"--task {args.task}: expected 0 (random start and goal) or a task 1..5")
         errors.check_min(("--seed", args.seed, 0))

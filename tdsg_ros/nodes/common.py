@@ -88,6 +88,33 @@ def declare(node: Node, name: str, default: Any, description: str, read_only: bo
     return node.get_parameter(name).value
 
 
+FRAME_PREFIX_HELP = (
+    "prefix of the TF frames map, odom, base_link ('': from the node's namespace, robot1/ under "
+    "/robot1, none in the root namespace; '/': no prefix under any namespace)"
+)
+
+
+def frame_prefix(value: str, namespace: str) -> str:
+    """The TF frame prefix a node uses: `value` when given, else its namespace's (`/fleet/robot1` ->
+    `fleet/robot1/`); `/` forces none.
+
+    Derived, so `-r __ns:=/robot1` and a launch `namespace:=` keep two robots' frames apart as
+    `tdsg ros up --namespace` does: with one shared /tf and the plain names, RViz saw one body
+    jumping between the robots and each robot's recorder stored the others' transforms as its own."""
+    if value == "/":
+        return ""
+    if value:
+        return value
+    ns = namespace.strip("/")
+    return f"{ns}/" if ns else ""
+
+
+def declare_frame_prefix(node: Node) -> str:
+    """Declare the read-only `frame_prefix` parameter and return the prefix in effect (`frame_prefix`)."""
+    value = declare(node, "frame_prefix", "", FRAME_PREFIX_HELP, read_only=True)
+    return frame_prefix(str(value), node.get_namespace())
+
+
 def require(node_name: str, name: str, value: Any, ok: bool, need: str) -> None:
     """A StartupError naming the parameter unless `ok` (its value must be `need`)."""
     if not ok:
@@ -279,6 +306,12 @@ def run_node(
         spin(executor, executor_kind, nodes, until=lambda: stop.signal is not None)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except RuntimeError as exc:
+        # SIGTERM (launch's escalation after a SIGINT it did not forward) shuts the context down
+        # under a running callback, whose next publish then fails (RCLError, "context is invalid"):
+        # a stop, not a crash. Any other error, or one while the context is fine, is a real one.
+        if rclpy.ok() or type(exc).__name__ != "RCLError":
+            raise
     finally:
         for node in nodes:
             finish = getattr(node, "on_shutdown", None)

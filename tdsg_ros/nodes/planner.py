@@ -35,6 +35,7 @@ from tdsg_ros.nodes.common import (
     StartupError,
     Timer,
     declare,
+    declare_frame_prefix,
     load_policy,
     publisher,
     require,
@@ -75,9 +76,7 @@ class Planner(Node):
             "maze env for /goal_pose conversion and checks (default: the env the run was trained on)",
             read_only=True,
         )
-        prefix = declare(
-            self, "frame_prefix", "", "prefix of the TF frames, as the sim bridge's (robot1/)", read_only=True
-        )
+        prefix = declare_frame_prefix(self)
         self.frames = messages.Frames(prefix)
         self.frame_id = declare(self, "frame_id", "", "frame of the markers (default: <frame_prefix>map)")
         self.frame_id = self.frame_id or self.frames.map

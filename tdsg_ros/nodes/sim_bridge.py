@@ -53,6 +53,7 @@ from tdsg_ros.nodes.common import (
     MATCH_HELP,
     StartupError,
     declare,
+    declare_frame_prefix,
     publisher,
     require,
     run_node,
@@ -113,9 +114,7 @@ class SimBridge(Node):
                 "realtime: seconds after which the last command is replaced by zero",
             )
         )
-        prefix = declare(
-            self, "frame_prefix", "", "prefix of the TF frames map, odom, base_link (robot1/)", read_only=True
-        )
+        prefix = declare_frame_prefix(self)
         self.wait_subscribers = int(
             declare(self, "wait_for_subscribers", 0, MATCH_HELP.format(what="observation of an episode"))
         )

@@ -53,6 +53,39 @@ class BringupConfig:
             self.command_interface = command_interface_of(self.run)
 
 
+def resolve_env(run: str, env: str | None = None, map_path: str | None = None) -> str:
+    """The env to run `run` on: `env` (+ `map_path`), else the run's own (a map: its copy in the run).
+
+    Checked before any node starts: the run's config.json, the env's name, and for a map that it
+    is the maze the run was trained on (the planner would refuse it later, the bridge already
+    running). ValueError/OSError naming the run or the env."""
+    from tdsg_learning.envs import map_runs, registry
+    from tdsg_learning.training import env_check
+    from tdsg_ros.cli.eval import run_record
+
+    try:
+        trained = run_record(Path(run))["env"]
+    except (ValueError, OSError) as exc:
+        raise ValueError(f"run {run}: {exc}") from None
+    if map_path:
+        env = registry.with_map(env or trained, map_path)
+    if env:
+        env_check.check_env(env)
+        map_runs.check_run_env(run, trained, env)
+        return registry.canonical(env)
+    return map_runs.env_for_run(run, trained)
+
+
+def check_weights(run: str) -> None:
+    """The run's weights file exists: without it the planner exits seconds after the bridge started
+    (FileNotFoundError, the message `tdsg eval` gives for the same run)."""
+    from tdsg_learning.training import rundir
+
+    weights = Path(run) / rundir.WEIGHTS
+    if not weights.is_file():
+        raise FileNotFoundError(f"{weights}: no weights (training did not finish?)")
+
+
 def command_topic(cfg: BringupConfig) -> str:
     """The topic the controller commands the sim bridge on (root-namespace name)."""
     return T.CMD_VEL.name if cfg.command_interface == "twist" else T.COMMAND.name
@@ -109,11 +142,8 @@ def node_params(cfg: BringupConfig) -> dict[str, dict[str, Any]]:
     if "@" in cfg.env:  # a map env: the sim bridge's `env` names the family, `map` the file
         family, _, path = cfg.env.partition("@")
         params["sim_bridge"].update(env=family, map=str(Path(path).resolve()))
-    if cfg.namespace != "/":
-        # Two robots share /tf: their frames are told apart by the namespace (robot1/odom, ...).
-        prefix = cfg.namespace.strip("/") + "/"
-        params["sim_bridge"]["frame_prefix"] = prefix
-        params["planner"]["frame_prefix"] = prefix
+    # No frame_prefix: under a namespace the nodes derive it from their own (robot1/odom, ...), as
+    # they do under `ros2 run ... -r __ns:=` and the launch file's `namespace:=`.
     if cfg.record:
         # Source-time stamps (the recorder's default, system time): on one host that is causal
         # order (observation k, its command k, observation k+1), which the converter pairs on.
