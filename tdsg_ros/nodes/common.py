@@ -265,6 +265,9 @@ def run_node(
     TDSG_EXECUTOR=single to rule the lean dispatch loop out."""
     import os
 
+    from tdsg_learning.util.process import exit_with_parent
+
+    exit_with_parent()  # started by `tdsg ros up` (child_env): SIGTERM when it dies, even by SIGKILL
     executor_kind = os.environ.get("TDSG_EXECUTOR", executor)
     if executor_kind not in EXECUTORS:
         print(f"{name}: TDSG_EXECUTOR={executor_kind!r}: expected one of {EXECUTORS}", file=sys.stderr)

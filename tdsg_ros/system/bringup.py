@@ -160,7 +160,8 @@ def node_params(cfg: BringupConfig) -> dict[str, dict[str, Any]]:
 def command_line(
     node: str, params: dict[str, Any], params_files: Sequence[str] = (), namespace: str = "/"
 ) -> list[str]:
-    args = [sys.executable, "-m", f"tdsg_ros.nodes.{node}", "--ros-args"]
+    # -P: the caller's working directory is not put on sys.path (a `yaml.py` there would be imported).
+    args = [sys.executable, "-P", "-m", f"tdsg_ros.nodes.{node}", "--ros-args"]
     if namespace != "/":
         args += ["-r", f"__ns:={namespace}"]
     for path in params_files:  # a later file overrides an earlier one
@@ -199,7 +200,12 @@ def start(cfg: BringupConfig) -> list[NodeProcess]:
     params = with_wait_counts(node_params(cfg), cfg, recorder=True)
     names = (["recorder"] if "recorder" in params else []) + ["sim_bridge"]
     names += ["agent"] if cfg.compose else ["planner", "controller"]
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    from tdsg_learning.util.process import child_env
+
+    # child_env: each node dies with this process (run_node's exit_with_parent), so a SIGKILLed
+    # `tdsg ros up` leaves no node looping and a recorder finalises its bag. PYTHONSAFEPATH: as -P,
+    # for anything the nodes start in turn.
+    env = child_env(dict(os.environ, PYTHONUNBUFFERED="1", PYTHONSAFEPATH="1"))
     env.setdefault("MUJOCO_GL", "egl")
     user_files = [cfg.params_file] if cfg.params_file else []
     out: list[NodeProcess] = []
@@ -240,9 +246,15 @@ def stop(nodes: Sequence[NodeProcess], timeout: float = 15.0) -> dict[str, int]:
         codes[n.name] = n.proc.returncode
         if n.log:
             n.log.close()
+    remove_params_files(nodes)
+    return codes
+
+
+def remove_params_files(nodes: Sequence[NodeProcess]) -> None:
+    """Delete the temporary params files `start` wrote (rcl reads them once, at the node's init)."""
+    for n in nodes:
         if n.params_file:
             n.params_file.unlink(missing_ok=True)
-    return codes
 
 
 def up(cfg: BringupConfig, in_process: bool = False, until: Callable[[], bool] | None = None) -> int:
@@ -264,6 +276,7 @@ def up(cfg: BringupConfig, in_process: bool = False, until: Callable[[], bool] |
     interrupt = StopRequest((signal.SIGINT,), ignore_repeats=True)
     try:
         wait_ready(probe, executor, bool(cfg.record), nodes, command=command_topic(cfg))
+        remove_params_files(nodes)  # read at the nodes' start: gone even if this process is killed
         if cfg.mode == "lockstep":
             print(f"tdsg ros up: {call_reset(probe, executor)}", flush=True)
         print("tdsg ros up: running (Ctrl-C stops all nodes)", flush=True)
