@@ -136,7 +136,7 @@ def describe(record: dict[str, Any] | None) -> str:
     """One line for reports and tables from a `numerics` record (None: a run from before they were
     recorded)."""
     if not record:
-        return "not recorded (trained before stages.json recorded its numerics)"
+        return "not recorded (no run directory, or a run from before stages.json recorded them)"
     units = ", ".join(record.get("cpu_bf16") or []) or "none"
     bf16 = "on" if record.get("bf16_matmul") else "off"
     device = record.get("device", "cpu")

@@ -217,7 +217,10 @@ eval: {{evaluations: 2, table_last: 2, snapshot_every: 100, suite_episodes: 1, r
     assert (run / "videos" / f"{ENV}-task1.gif").exists() is False  # videos belong to the evaluated snapshot
     assert list((run / "snapshots" / "step_200" / "videos").glob("*.gif"))
     assert (root / "curves" / "umaze__gcbc__seed0.png").exists() and (root / "table.png").exists()
-    assert "| umaze | gcbc | 1/1 |" in (root / "table.md").read_text()
+    md = (root / "table.md").read_text()
+    assert "| umaze | gcbc | 1/1 |" in md
+    # Issue 33: the run's own numerics record (tiny preset: the eager update, so bf16 is off).
+    assert "- numerics: CPU " in md and "torch " in md and "eager update, bf16 matmuls off" in md
     # Second call: everything is done, so nothing trains or evaluates again.
     mtime = (evals / "step200-suite.json").stat().st_mtime_ns
     again = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
@@ -235,7 +238,8 @@ eval: {{evaluations: 2, table_last: 2, snapshot_every: 100, suite_episodes: 1, r
     assert "1 job(s) finished in an earlier session" in third.stderr
     assert not (root / "runs" / "umaze" / "gcbc" / "seed0").exists()
     assert (evals / "step200-suite.json").stat().st_mtime_ns == mtime
-    assert "| umaze | gcbc | 1/1 |" in (root / "table.md").read_text()
+    md = (root / "table.md").read_text()
+    assert "| umaze | gcbc | 1/1 |" in md and "- numerics: not recorded (no run directory" in md
 
 
 def test_state_updates_from_two_processes_are_not_lost(tmp_path):
