@@ -46,7 +46,7 @@ from typing import Any
 import numpy as np
 
 from tdsg_learning.data import dataset
-from tdsg_ros.bag.convert_out import Report, Rows, check_out, column_names
+from tdsg_ros.bag.convert_out import Report, Rows, check_out, column_names, lost_with_corrupt_chunks
 from tdsg_ros.bag.fields import (
     DEFAULT_MAP,
     F32_MAX,
@@ -60,45 +60,13 @@ from tdsg_ros.bag.fields import (
     parse_map,
     typestore_for,
 )
-from tdsg_ros.bag.read import BagError, Channel, McapScanner, ScanState, resolve
+from tdsg_ros.bag.read import BagError, Channel, McapScanner, resolve
 
 __all__ = ["DEFAULT_MAP", "ConvertError", "Report", "Source", "TopicMap", "convert", "load_map", "parse_map"]
 
 
 def _tstr(t_ns: int) -> str:
     return f"log time {t_ns} ns ({t_ns / 1e9:.6f} s)"
-
-
-def _lost_with_corrupt_chunks(bag_name: str, topic: str, state: ScanState, metadata: dict | None) -> str:
-    """Why a topic is missing from a bag with corrupt chunks: it is the damage, not the recording.
-
-    rosbag2 writes the schema and channel records into the first chunk, so damage there also makes
-    every later chunk unreadable (messages on channels nothing declares): saying "not in the bag"
-    would send the user looking for a recording mistake."""
-    undeclared = [c for c in state.corrupt if c.undeclared]
-    listed = {
-        t["topic_metadata"]["name"]: t.get("message_count")
-        for t in (metadata or {}).get("topics_with_message_count") or []
-    }
-    evidence = []
-    if topic in listed:
-        evidence.append(f"metadata.yaml lists {topic} with {listed[topic]} messages")
-    if undeclared:
-        evidence.append(
-            f"{len(undeclared)} intact chunk(s) hold messages on channels no readable record declares"
-        )
-    if evidence:
-        lost = (
-            "the channel definitions (schema and channel records) were lost with the corrupt chunk(s) "
-            f"that held them ({'; '.join(evidence)})"
-        )
-    else:
-        lost = "its channel definition may have been lost with them"
-    skipped = len(state.corrupt)
-    return (
-        f"{bag_name}: topic {topic} cannot be read: {skipped} corrupt chunk(s) skipped and {lost}. "
-        f"Corrupt chunks: {'; '.join(state.corrupt_lines())}. Nothing was written"
-    )
 
 
 def recorded_env(source: Any) -> tuple[str | None, str]:
@@ -392,7 +360,7 @@ def convert(
     present = {ch.topic: ch for ch in scanner.channels.values()}
     for topic in [*obs_topics, tm.action.topic]:
         if topic not in present and scanner.state.corrupt:
-            raise ConvertError(_lost_with_corrupt_chunks(bag_name, topic, scanner.state, source.metadata))
+            raise ConvertError(lost_with_corrupt_chunks(bag_name, topic, scanner.state, source.metadata))
         if topic not in present:
             raise ConvertError(
                 f"{bag_name}: topic {topic} is not in the bag "

@@ -1,4 +1,5 @@
-"""What `tdsg bag convert` writes: the row buffer, column names, the report, the --out check.
+"""What `tdsg bag convert` writes: the row buffer, column names, the report, the --out check, and
+the error for topics lost with corrupt chunks.
 
 Split from `tdsg_ros.bag.convert` (which re-exports `Report`), so that module holds the
 conversion itself.
@@ -9,12 +10,16 @@ from __future__ import annotations
 import array
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from tdsg_learning.util.atomic import tmp_beside
 from tdsg_ros import topics as T
 from tdsg_ros.bag.fields import ConvertError, Source, TopicMap
+
+if TYPE_CHECKING:
+    from tdsg_ros.bag.read import ScanState
 
 
 @dataclass
@@ -126,3 +131,35 @@ def check_out(out: Path) -> None:
         tmp_beside(where / out.name).unlink()
     except OSError as exc:
         raise ConvertError(f"--out {out}: cannot write in {where} ({exc.strerror})") from None
+
+
+def lost_with_corrupt_chunks(bag_name: str, topic: str, state: ScanState, metadata: dict | None) -> str:
+    """Why a topic is missing from a bag with corrupt chunks: it is the damage, not the recording.
+
+    rosbag2 writes the schema and channel records into the first chunk, so damage there also makes
+    every later chunk unreadable (messages on channels nothing declares): saying "not in the bag"
+    would send the user looking for a recording mistake."""
+    undeclared = [c for c in state.corrupt if c.undeclared]
+    listed = {
+        t["topic_metadata"]["name"]: t.get("message_count")
+        for t in (metadata or {}).get("topics_with_message_count") or []
+    }
+    evidence = []
+    if topic in listed:
+        evidence.append(f"metadata.yaml lists {topic} with {listed[topic]} messages")
+    if undeclared:
+        evidence.append(
+            f"{len(undeclared)} intact chunk(s) hold messages on channels no readable record declares"
+        )
+    if evidence:
+        lost = (
+            "the channel definitions (schema and channel records) were lost with the corrupt chunk(s) "
+            f"that held them ({'; '.join(evidence)})"
+        )
+    else:
+        lost = "its channel definition may have been lost with them"
+    skipped = len(state.corrupt)
+    return (
+        f"{bag_name}: topic {topic} cannot be read: {skipped} corrupt chunk(s) skipped and {lost}. "
+        f"Corrupt chunks: {'; '.join(state.corrupt_lines())}. Nothing was written"
+    )
