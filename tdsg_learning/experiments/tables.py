@@ -17,7 +17,7 @@ from tdsg_learning.evaluation.stats import wilson_interval
 from tdsg_learning.experiments.config import BenchConfig, DatasetSpec, Job, jobs_of
 from tdsg_learning.experiments.state import Paths
 from tdsg_learning.util import atomic
-from tdsg_learning.util.hardware import describe, hardware, run_numerics
+from tdsg_learning.util.hardware import describe, hardware, numerics_lines, run_numerics
 
 
 def _mean_std(xs: list[float]) -> tuple[float, float]:
@@ -128,19 +128,6 @@ def _hardware_lines(cpus: dict[str, str]) -> list[str]:
     for cpu in kinds:
         jobs = sorted(j for j, c in cpus.items() if c == cpu)
         lines.append(f"  - {cpu}: {len(jobs)} job(s): " + ", ".join(f"`{j}`" for j in jobs))
-    return lines
-
-
-def _numerics_lines(numerics: dict[str, str]) -> list[str]:
-    """The numeric path of the jobs (each run's stages.json record, `hardware.describe`): one line when
-    all agree, else which jobs took which (bf16 matmuls and compiled or eager steps move results)."""
-    kinds = sorted(set(numerics.values()))
-    if len(kinds) == 1:
-        return [f"- numerics: {kinds[0]} ({len(numerics)} job(s))"]
-    lines = ["- numerics differ between jobs (compare methods whose jobs share them):"] if kinds else []
-    for kind in kinds:
-        jobs = sorted(j for j, k in numerics.items() if k == kind)
-        lines.append(f"  - {kind}: {len(jobs)} job(s): " + ", ".join(f"`{j}`" for j in jobs))
     return lines
 
 
@@ -314,7 +301,7 @@ def write_tables(cfg: BenchConfig, paths: Paths, command: str) -> dict[str, Path
         f"up to {side_by_side} jobs side by side; "
         f"load average at the last session start {hw.get('load_avg', '?')}",
         *_hardware_lines(cpus),
-        *_numerics_lines(numerics),
+        *numerics_lines(numerics),
         f"- wall clock: {elapsed / 3600:.2f} h from the first session's start to the last finish, over "
         f"{len(sessions)} session(s); {job_s / 3600:.2f} h of job time (train + eval, summed over jobs)",
         "",

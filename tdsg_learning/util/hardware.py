@@ -155,3 +155,17 @@ def run_numerics(run_dir: str | Path) -> dict[str, Any] | None:
     except (OSError, ValueError, AttributeError):
         return None
     return record if isinstance(record, dict) else None
+
+
+def numerics_lines(numerics: dict[str, str]) -> list[str]:
+    """Bench-table lines for the jobs' numeric paths ({job id: `describe` of its run's record}): one
+    line when all agree, else which jobs took which (bf16 matmuls and compiled or eager updates
+    move results, so methods compare only within one)."""
+    kinds = sorted(set(numerics.values()))
+    if len(kinds) == 1:
+        return [f"- numerics: {kinds[0]} ({len(numerics)} job(s))"]
+    lines = ["- numerics differ between jobs (compare methods whose jobs share them):"] if kinds else []
+    for kind in kinds:
+        jobs = sorted(j for j, k in numerics.items() if k == kind)
+        lines.append(f"  - {kind}: {len(jobs)} job(s): " + ", ".join(f"`{j}`" for j in jobs))
+    return lines
