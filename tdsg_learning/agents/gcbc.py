@@ -29,6 +29,8 @@ from tdsg_learning.data.sampling import GCDataset
 from tdsg_learning.nn.nets import GaussianHead, gaussian_log_prob
 from tdsg_learning.training.trainer import Stage
 
+# The config field that holds each gradient stage's step count (calibrated budgets set it).
+STEP_FIELDS = {"actor": "steps"}
 
 @dataclass
 class Config:

@@ -37,6 +37,9 @@ from tdsg_learning.training.trainer import Stage
 ACTOR_LOSSES = ("ddpgbc", "awr")
 
 
+# The config field that holds each gradient stage's step count (calibrated budgets set it).
+STEP_FIELDS = {"gciql": "steps"}
+
 @dataclass
 class Config:
     hidden: tuple[int, ...] = (512, 512, 512)  # every MLP

@@ -34,6 +34,8 @@ from tdsg_learning.nn.nets import MLP, GaussianHead, gaussian_log_prob
 from tdsg_learning.nn.td_repr import ensemble_value_loss
 from tdsg_learning.training.trainer import Stage
 
+# The config field that holds each gradient stage's step count (calibrated budgets set it).
+STEP_FIELDS = {"gcivl": "steps"}
 
 @dataclass
 class Config:

@@ -35,6 +35,8 @@ from tdsg_learning.training.trainer import Stage
 PLANNING = "planning.npz"
 
 
+STEP_FIELDS = hilp.STEP_FIELDS  # the gradient stage is HILP's
+
 @dataclass
 class Config(hilp.Config):
     planning_num_recursions: int = 3  # midpoint refinements per step

@@ -46,6 +46,8 @@ from tdsg_learning.training import rundir
 from tdsg_learning.training.policy import BasePolicy
 from tdsg_learning.training.trainer import Stage
 
+# The config field that holds each gradient stage's step count (calibrated budgets set it).
+STEP_FIELDS = {"hiql": "steps"}
 
 @dataclass
 class Config:

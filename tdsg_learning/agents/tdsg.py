@@ -47,6 +47,8 @@ DIRECTIONS = ("policy", "dataset", "uniform")
 # measured stage times at HIQL's budget (table1-quick's tdsg-equal-time row, the best TDSG there):
 # ψ 60k steps ≈ 39%, VAE 10k ≈ 5%, policies 40k ≈ 56%; the VAE gets a little more room here.
 TIME_SHARES = {"psi": 0.35, "vae": 0.10, "policies": 0.55}
+# The config field that holds each gradient stage's step count (calibrated budgets set it).
+STEP_FIELDS = {"psi": "psi_steps", "vae": "vae_steps", "policies": "rl_steps"}
 # Config fields only the Policy reads: `tdsg eval --set` may change them on a trained run.
 DEPLOYMENT_FIELDS = ("direct_goal",)
 
@@ -181,6 +183,11 @@ def config_for(preset: str, env: str, **overrides: Any) -> Config:
     if bad:
         raise ValueError(f"unknown TDSG config field(s): {', '.join(sorted(bad))}")
     return dataclasses.replace(cfg, **overrides)
+
+
+def gradient_stage_names(cfg: Config) -> list[str]:
+    """The gradient stages `cfg` trains, in order (no VAE stage when the VAE is off)."""
+    return ["psi", *(["vae"] if cfg.use_subgoal_vae else []), "policies"]
 
 
 def _high_out_dim(cfg: Config) -> int:

@@ -59,6 +59,14 @@ class EvalSpec:
     render: bool = True  # GIFs + Figure-4 plot for the final checkpoint's suite evaluation
 
 
+@dataclass(frozen=True)
+class ComputeSpec:
+    """Equal work for every job: `minutes` of the calibration machine, as fixed step counts (rates.py)."""
+
+    minutes: float  # per job, every method alike (a row's `minutes` replaces it for that row)
+    rates: str  # rates file (tdsg bench --calibrate); relative paths are relative to the working directory
+
+
 @dataclass
 class BenchConfig:
     """A parsed bench YAML."""
@@ -79,6 +87,7 @@ class BenchConfig:
     source: str = ""  # path of the YAML file
     gpus_per_job: float = 0.0  # --backend ray: GPUs each job asks Ray for (train_args picks --device)
     retries: int = 3  # --backend ray: how often a job whose worker died is started again (resuming)
+    compute: ComputeSpec | None = None  # calibrated step budgets instead of a time budget (`minutes`)
 
 
 @dataclass(frozen=True)
@@ -187,7 +196,11 @@ def load_config(path: str | Path) -> BenchConfig:
     clock = raw.get("clock", "cpu")
     if clock not in ("cpu", "wall"):
         raise ValueError(f"{where}: clock must be 'cpu' or 'wall', got {clock!r}")
+    compute = _compute(raw.get("compute"), where)
+    if compute is not None and raw.get("minutes") is not None:
+        raise ValueError(f"{where}: give 'compute' (step budgets) or 'minutes' (a time budget), not both")
     return BenchConfig(
+        compute=compute,
         name=schema.check_component(str(raw.get("name", path.stem)), "name", where),  # results/<name>/
         preset=str(raw.get("preset", "cpu")),
         datasets=datasets,
@@ -211,6 +224,17 @@ def _non_negative(value: Any, name: str, where: str) -> float:
     if isinstance(value, bool) or not isinstance(value, int | float) or value < 0:
         raise ValueError(f"{where}: {name} must be a number >= 0, got {value!r}")
     return float(value)
+
+
+def _compute(value: Any, where: str) -> ComputeSpec | None:
+    if value is None:
+        return None
+    if not isinstance(value, dict) or set(value) != {"minutes", "rates"}:
+        raise ValueError(f"{where}: compute must be a mapping with exactly 'minutes' and 'rates'")
+    minutes = _minutes(value["minutes"], f"{where}: compute")
+    if not isinstance(value["rates"], str) or not value["rates"]:
+        raise ValueError(f"{where}: compute.rates must name a rates file (tdsg bench --calibrate)")
+    return ComputeSpec(float(minutes), value["rates"])  # type: ignore[arg-type]
 
 
 def _minutes(value: Any, where: str) -> float | None:

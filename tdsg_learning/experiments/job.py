@@ -43,12 +43,14 @@ def train_job(
     progress: bool = True,
     minutes: float | None = None,
     clock: str = "cpu",
+    time_budget: bool = True,
 ) -> list[tuple[int, Path]]:
     """Train with `trainer.train` (what `tdsg train` runs); the trainer saves a snapshot every
     `snapshot_every` steps of the last gradient stage, and the last `snapshots` of them are the job's.
 
-    `minutes`: a time budget (default: the preset's, None for step presets). Resumable at any
-    point: the trainer resumes from its checkpoint; a finished job is never redone.
+    `minutes`: a time budget (default: the preset's, None for step presets); `time_budget=False`
+    trains the config's step counts even where the preset has a time budget (calibrated budgets).
+    Resumable at any point: the trainer resumes from its checkpoint; a finished job is never redone.
     Returns [(global step, snapshot dir)], oldest first.
     """
 
@@ -63,7 +65,7 @@ def train_job(
     data = dataset_lib.load(dataset_path)
     sc = presets.scale(preset)
     minutes = sc.minutes if minutes is None else minutes
-    budget = trainer.TimeBudget(minutes, clock) if minutes else None
+    budget = trainer.TimeBudget(minutes, clock) if minutes and time_budget else None
     opts = trainer.TrainOptions(
         log_every=sc.log_every, checkpoint_every=sc.checkpoint_every, progress=progress,
         snapshot_every=snapshot_every or sc.checkpoint_every,
@@ -117,6 +119,8 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=JSON")
     t.add_argument("--minutes", type=float, default=None, help="time budget (default: the preset's)")
     t.add_argument("--clock", choices=("cpu", "wall"), default="cpu")
+    t.add_argument("--no-time-budget", action="store_true",
+                   help="train the config's step counts even if the preset has a time budget")  # fmt: skip
     t.add_argument("--no-progress", action="store_true")
     e = sub.add_parser("eval-job", help="evaluate snapshots of one bench job")
     e.add_argument("--spec", required=True, help="JSON: env, episodes per task set, workers, seed, items")
@@ -142,7 +146,7 @@ def main(argv: list[str] | None = None) -> int:
             overrides[k] = v
     done = train_job(args.method, args.dataset, args.env, args.preset, args.seed, args.out, overrides,
                      args.snapshots, args.snapshot_every, progress=not args.no_progress,
-                     minutes=args.minutes, clock=args.clock)  # fmt: skip
+                     minutes=args.minutes, clock=args.clock, time_budget=not args.no_time_budget)  # fmt: skip
     print(f"trained {args.out}: snapshots at steps {[s for s, _ in done]}")
     return 0
 

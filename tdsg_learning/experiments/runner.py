@@ -1,28 +1,24 @@
 """`tdsg bench CONFIG`: datasets × methods × seeds, trained and evaluated, summarised in a table.
 
-A bench config (YAML, see configs/bench/) names the datasets (collected with
-`tdsg collect` when the file is missing), the methods (each row a method plus
-config overrides and its seeds), the preset, and the evaluation protocol.
-Every step of every job leaves a file behind when it completes, so a
-stopped run resumes where it stopped: a collected dataset, a trained run
-(`tdsg train` resumes from its own checkpoints), one JSON per checkpoint
-evaluation. The runner itself only orchestrates subprocesses (the dataset
-commands its caller gives, then `python -m tdsg_learning.experiments.job` for
-training and evaluation): each job gets its own process and thread budget, and
-a crash in one job leaves the others running. Modules: `config` (the YAML
-schema), `state` (paths, state.json), `job` (one job's training/evaluation),
-`tables` (the summaries), this file (the orchestration).
+A bench config (YAML, see configs/bench/) names the datasets (collected with `tdsg collect` when
+the file is missing), the methods (each row a method plus config overrides and its seeds), the
+preset, the compute every job gets (a time budget, or calibrated step counts: `rates`) and the
+evaluation protocol. Every step of every job leaves a file behind when it completes, so a stopped
+run resumes where it stopped: a collected dataset, a trained run (`tdsg train` resumes from its own
+checkpoints), one JSON per checkpoint evaluation. The runner itself only orchestrates subprocesses
+(the dataset commands its caller gives, then `python -m tdsg_learning.experiments.job` for training
+and evaluation): each job gets its own process and thread budget, and a crash in one job leaves
+the others running. Modules: `config` (the YAML schema), `state` (paths, state.json), `job` (one
+job's training/evaluation), `rates` (step budgets), `tables` (the summaries), this file.
 
-Independent jobs run side by side: with `parallel: auto` the runner starts
-one single-threaded job per CPU core (on 2 cores, two 1-thread trainings
-finish sooner than two 2-thread trainings one after the other, because
-small-batch MLP updates do not scale to 2 threads).
+Independent jobs run side by side: with `parallel: auto` the runner starts one single-threaded job
+per CPU core (on 2 cores, two 1-thread trainings finish sooner than two 2-thread trainings one
+after the other, because small-batch MLP updates do not scale to 2 threads).
 
-Outputs under `results/<name>/`: `table.md`, `table.csv` (mean ± std over
-seeds of each run's mean over its last K evaluations, on the suite and on
-the random pairs), `runs.csv` (one row per seed), `table.png` (bar chart),
-`curves/*.png` (learning curves), `logs/` (one log per subprocess),
-`state.json` (sessions and wall-clock time used).
+Outputs under `results/<name>/`: `table.md`, `table.csv` (mean ± std over seeds of each run's mean
+over its last K evaluations, on the suite and on the random pairs), `runs.csv` (one row per seed),
+`table.png` (bar chart), `curves/*.png` (learning curves), `logs/` (one log per subprocess),
+`state.json` (sessions and wall-clock time used). Long module: one orchestration, top to bottom.
 """
 
 from __future__ import annotations
@@ -42,6 +38,7 @@ from typing import Any
 
 import numpy as np
 
+from tdsg_learning.experiments import rates
 from tdsg_learning.experiments.config import (
     BACKENDS,
     BenchConfig,
@@ -100,10 +97,13 @@ def train_cmd(cfg: BenchConfig, job: Job, run_dir: Path) -> list[str]:
         "--threads", str(cfg.threads),
         *cfg.train_args,
     ]  # fmt: skip
+    overrides = job_overrides(job)
     minutes = job.method.minutes if job.method.minutes is not None else cfg.minutes
-    if minutes is not None:
+    if cfg.compute is not None:  # fixed step counts from the rates: the same work on any machine
+        overrides, cmd = {**overrides, **rates.job_steps(cfg, job)["fields"]}, [*cmd, "--no-time-budget"]
+    elif minutes is not None:
         cmd += ["--minutes", str(minutes), "--clock", cfg.clock]
-    for k, v in sorted(job_overrides(job).items()):
+    for k, v in sorted(overrides.items()):
         cmd += ["--set", f"{k}={json.dumps(v)}"]
     return cmd
 
@@ -183,6 +183,8 @@ def run_job(cfg: BenchConfig, paths: Paths, job: Job) -> dict[str, Any]:
         # The table's numbers: the mean of the last `table_last` evaluations of each task set.
         **{ts: float(np.mean([e["success"] for e in evals[ts][-cfg.eval.table_last :]])) for ts in sets},
         "n_evaluations": len(snaps),
+        "stage_steps": rates.stage_steps_of(run_dir),  # the steps every gradient stage really got
+        **({"compute": rates.job_steps(cfg, job)} if cfg.compute is not None else {}),
         "curve": curve,
         "wall_s_this_session": round(time.monotonic() - t0, 1),
         # Epoch seconds: the table's wall clock and how many jobs really ran side by side.

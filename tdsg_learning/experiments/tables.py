@@ -226,6 +226,34 @@ def _pct(mean: float, std: float) -> str:
     return f"{100 * mean:.1f} ± {100 * std:.1f}"
 
 
+def _k(n: int) -> str:
+    return f"{n / 1000:.1f}k" if n >= 1000 else str(n)
+
+
+def work_lines(cfg: BenchConfig, results: list[dict[str, Any]]) -> list[str]:
+    """The work each row's runs did: steps of every gradient stage (per seed when they differ) and,
+    under calibrated budgets, the minutes of the calibration machine those steps stand for."""
+    rows = []
+    for d in cfg.datasets:
+        for m in cfg.methods:
+            rs = sorted((r for r in results if r["dataset"] == d.name and r["label"] == m.label),
+                        key=lambda r: r["seed"])  # fmt: skip
+            if not rs:
+                continue
+            per_seed = [" / ".join(f"{k} {_k(v)}" for k, v in (r.get("stage_steps") or {}).items()) or "?"
+                        for r in rs]  # fmt: skip
+            steps = per_seed[0] if len(set(per_seed)) == 1 else "; ".join(
+                f"seed {r['seed']}: {s}" for r, s in zip(rs, per_seed, strict=True))  # fmt: skip
+            work = rs[0].get("compute", {}).get("equivalent_minutes")
+            rows.append(f"| {d.name} | {m.label} | {steps} | {work if work is not None else '—'} |")
+    if not rows:
+        return []
+    unit = (f"calibrated budget: {cfg.compute.minutes:g} min of work at the rates in `{cfg.compute.rates}`"
+            if cfg.compute else "time budget: steps vary with the machine and its load")  # fmt: skip
+    return ["", f"Work per job ({unit}):", "", "| dataset | method | gradient steps per stage | "
+            "equivalent minutes |", "|---|---|---|---|", *rows]  # fmt: skip
+
+
 def write_tables(cfg: BenchConfig, paths: Paths, command: str) -> dict[str, Path]:
     """table.md, table.csv, runs.csv and table.png from the finished jobs in state.json."""
     state_p = paths.root / "state.json"
@@ -324,6 +352,7 @@ def write_tables(cfg: BenchConfig, paths: Paths, command: str) -> dict[str, Path
             + " | ".join(r[f"{ts}_per_seed"] or "—" for ts in sets)
             + f" | {_points(r['suite_swing'])} |"
         )
+    lines += work_lines(cfg, results)
     by_dist = success_by_distance(cfg, paths, results)
     if by_dist:
         lines += [

@@ -113,6 +113,16 @@ def read_json(path: Path) -> Any:
         raise ValueError(f"{path}: invalid JSON ({e})") from None
 
 
+def read_record(run_dir: str | Path) -> dict[str, Any]:
+    """The checked config.json of a run directory (ValueError/FileNotFoundError naming the file)."""
+    from tdsg_learning.training import config_check
+
+    path = Path(run_dir) / CONFIG
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} not found (not a run directory)")
+    return config_check.check_record(read_json(path), path)
+
+
 def save_npz(path: Path, **arrays: np.ndarray) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

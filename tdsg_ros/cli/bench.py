@@ -27,7 +27,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "the same command again resumes where it stopped. Configs: configs/bench/*.yaml."
         ),
     )
-    p.add_argument("config", help="bench YAML, e.g. configs/bench/table1-quick.yaml")
+    p.add_argument("config", nargs="?", help="bench YAML, e.g. configs/bench/table1-quick.yaml")
+    c = p.add_argument_group(
+        "calibration (tdsg bench --calibrate FILE ...): steps per CPU-second of each method and stage "
+        "on one idle core, for a config's `compute: {minutes: M, rates: FILE}`"
+    )
+    c.add_argument("--calibrate", metavar="FILE", default=None, help="measure and write this rates file")
+    c.add_argument("--methods", default="tdsg,hiql,gcbc", help="comma-separated methods to calibrate")
+    c.add_argument("--dataset", default=None, help="dataset to measure on (its first --max-transitions)")
+    c.add_argument("--env", default=None, help="the dataset's env (default: the dataset's metadata)")
+    c.add_argument("--trials", type=int, default=3, help="timed rounds per stage; the rate is their median")
+    c.add_argument("--steps", type=int, default=200, help="updates per timed round")
+    c.add_argument("--max-transitions", type=int, default=200_000, help="transitions of the dataset used")
     p.add_argument(
         "--only",
         default=None,
@@ -96,6 +107,10 @@ def _main(args: argparse.Namespace) -> int:
     from tdsg_learning.experiments import config as bench_config
     from tdsg_learning.experiments import runner, state, tables
 
+    if args.calibrate is not None:
+        return _calibrate(args)
+    if args.config is None:
+        return errors.fail("tdsg bench", ValueError("give a bench config (or --calibrate FILE)"))
     try:
         cfg = bench_config.load_config(args.config)
         check_overrides(cfg, args.config)
@@ -131,3 +146,30 @@ def _main(args: argparse.Namespace) -> int:
         print(f"FAILED {k}: {e.splitlines()[0]}", file=sys.stderr)
     print(f"results in {summary['root']}: {', '.join(summary['tables'].values())}")
     return 1 if summary["errors"] else 0
+
+
+def _calibrate(args: argparse.Namespace) -> int:
+    """`tdsg bench --calibrate FILE`: the rates file of this machine (experiments.rates)."""
+    from tdsg_learning.agents import METHODS
+    from tdsg_learning.data import dataset as dataset_lib
+    from tdsg_learning.experiments import rates
+
+    methods = [m for m in args.methods.split(",") if m]
+    bad = [m for m in methods if m not in METHODS]
+    if bad or not methods:
+        known = ", ".join(METHODS)
+        return errors.fail("tdsg bench", ValueError(f"--methods: unknown {bad} (known: {known})"))
+    if args.dataset is None:
+        return errors.fail("tdsg bench", ValueError("--calibrate needs --dataset FILE to measure on"))
+    try:
+        env = args.env or dataset_lib.load(args.dataset).metadata.get("env")
+        if not env:
+            raise ValueError(f"{args.dataset}: no env in its metadata; give --env")
+        out = rates.calibrate(
+            args.calibrate, methods, args.preset or "cpu", env, args.dataset,
+            steps=args.steps, trials=args.trials, max_transitions=args.max_transitions,
+        )  # fmt: skip
+    except (OSError, ValueError) as e:
+        return errors.fail("tdsg bench", e)
+    print(f"rates written to {out}")
+    return 0

@@ -53,12 +53,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run_record(run: Path) -> dict:
     """The checked config.json of a run directory (ValueError/FileNotFoundError naming the file)."""
-    from tdsg_learning.training import config_check, rundir
+    from tdsg_learning.training import rundir
 
-    path = run / rundir.CONFIG
-    if not path.is_file():
-        raise FileNotFoundError(f"{path} not found (not a run directory)")
-    return config_check.check_record(rundir.read_json(path), path)
+    return rundir.read_record(run)
 
 
 def _main(args: argparse.Namespace) -> int:

@@ -60,11 +60,10 @@ def resolve_env(run: str, env: str | None = None, map_path: str | None = None) -
     is the maze the run was trained on (the planner would refuse it later, the bridge already
     running). ValueError/OSError naming the run or the env."""
     from tdsg_learning.envs import map_runs, registry
-    from tdsg_learning.training import env_check
-    from tdsg_ros.cli.eval import run_record
+    from tdsg_learning.training import env_check, rundir
 
     try:
-        trained = run_record(Path(run))["env"]
+        trained = rundir.read_record(run)["env"]
     except (ValueError, OSError) as exc:
         raise ValueError(f"run {run}: {exc}") from None
     if map_path:

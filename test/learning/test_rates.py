@@ -1,0 +1,154 @@
+"""Calibrated step budgets: rates files, the steps a bench job gets, and work that is machine-independent."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from tdsg_fixtures import saved_maze_dataset
+
+from tdsg_learning.agents import tdsg
+from tdsg_learning.experiments import config, rates, runner
+from tdsg_learning.experiments.config import jobs_of
+
+ENV = "pointmaze-umaze"
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+
+def _rates_file(path: Path, methods: dict[str, dict[str, float]], preset: str = "tiny") -> Path:
+    body = {m: {s: {"steps_per_cpu_s": r, "trials": [r] * 3} for s, r in st.items()}
+            for m, st in methods.items()}  # fmt: skip
+    path.write_text(json.dumps({"format": rates.FORMAT, "preset": preset, "methods": body, "machine": {}}))
+    return path
+
+
+@pytest.mark.parametrize(
+    "body, msg",
+    [
+        ("[]", "not a rates file"),
+        ('{"format": "tdsg-rates-1", "preset": "cpu", "methods": {}}', "'methods'"),
+        ('{"format": "tdsg-rates-1", "preset": "cpu", "methods": {"gcbc": {"actor": {"steps_per_cpu_s": 0}}}}'
+         .replace(" ", ""), r"methods.gcbc.actor.steps_per_cpu_s must be a number > 0"),
+        ('{"format": "tdsg-rates-1", "methods": {"gcbc": {"actor": {"steps_per_cpu_s": 3}}}}', "'preset'"),
+        ("{", "not JSON"),
+    ],
+)
+def test_bad_rates_files_name_the_file_and_field(tmp_path, body, msg):
+    p = tmp_path / "rates.json"
+    p.write_text(body)
+    with pytest.raises(ValueError, match=msg) as e:
+        rates.load(p)
+    assert str(p) in str(e.value)
+
+
+def test_budget_steps_split_tdsg_by_its_shares(tmp_path):
+    r = rates.load(_rates_file(tmp_path / "r.json", {"tdsg": {"psi": 100.0, "vae": 400.0, "policies": 50.0}}))
+    cfg = tdsg.config_for("tiny", ENV)
+    steps = rates.budget_steps(r, "tdsg", 10.0, cfg)
+    share = tdsg.TIME_SHARES
+    measured = (("psi", 100.0), ("vae", 400.0), ("policies", 50.0))
+    want = {s: round(600 * share[s] * rate) for s, rate in measured}
+    assert steps == want
+    assert rates.equivalent_minutes(r, "tdsg", steps) == pytest.approx(10.0, rel=1e-3)
+    assert rates.step_overrides("tdsg", steps) == {
+        "psi_steps": want["psi"], "vae_steps": want["vae"], "rl_steps": want["policies"]}
+    # Without the VAE its share goes to the other stages: the same minutes of work in all.
+    no_vae = rates.budget_steps(r, "tdsg", 10.0, tdsg.config_for("tiny", ENV, use_subgoal_vae=False))
+    assert set(no_vae) == {"psi", "policies"}
+    assert rates.equivalent_minutes(r, "tdsg", no_vae) == pytest.approx(10.0, rel=1e-3)
+    with pytest.raises(ValueError, match="no rate for hiql/hiql"):
+        rates.budget_steps(r, "hiql", 1.0, None)
+
+
+def _bench(tmp_path: Path, data_path: Path, rates_path: Path, extra: str = "") -> Path:
+    p = tmp_path / "bench.yaml"
+    p.write_text(
+        f"name: t\npreset: tiny\ncompute: {{minutes: 0.01, rates: {rates_path}}}\n"
+        f"results_root: {tmp_path / 'res'}\n"
+        f"datasets: [{{name: u, env: {ENV}, path: {data_path}}}]\n"
+        f"methods: [{{method: gcbc, seeds: [0]}}]\n{extra}"
+        "eval: {evaluations: 1, snapshot_every: 5, suite_episodes: 1, random_pairs: 1, render: false}\n"
+    )
+    return p
+
+
+def test_compute_gives_each_job_fixed_steps_and_no_time_budget(tmp_path):
+    r = _rates_file(tmp_path / "r.json", {"gcbc": {"actor": 100.0}})
+    cfg = config.load_config(_bench(tmp_path, tmp_path / "d.npz", r))
+    job = jobs_of(cfg)[0]
+    cmd = runner.train_cmd(cfg, job, tmp_path / "run")
+    assert "--no-time-budget" in cmd and "--minutes" not in cmd
+    assert cmd[cmd.index("--set") + 1] == "steps=60"  # 0.01 min × 60 s × 100 steps/s
+    info = rates.job_steps(cfg, job)
+    assert info["steps"] == {"actor": 60} and info["equivalent_minutes"] == pytest.approx(0.01)
+    with pytest.raises(ValueError, match="not both"):
+        config.load_config(_bench(tmp_path, tmp_path / "d.npz", r, extra="minutes: 3\n"))
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("methods: [gcbc]\ndatasets: []\ncompute: {minutes: 3}\n")
+    with pytest.raises(ValueError, match="exactly 'minutes' and 'rates'"):
+        config.load_config(bad)
+    clash = _bench(tmp_path, tmp_path / "d.npz", r, extra="")
+    clash.write_text(clash.read_text().replace("seeds: [0]}", "seeds: [0], overrides: {steps: 7}}"))
+    ccfg = config.load_config(clash)
+    with pytest.raises(ValueError, match=r"\['steps'\] set by overrides and by compute"):
+        runner.train_cmd(ccfg, jobs_of(ccfg)[0], tmp_path / "run")
+
+
+def _calibrate(tmp_path: Path, methods: str) -> tuple[Path, list[str]]:
+    data = saved_maze_dataset(tmp_path / "u.npz", ENV, trajectories=4, steps=60)
+    out = tmp_path / "rates.json"
+    cmd = [sys.executable, "-m", "tdsg_ros.cli", "bench", "--calibrate", str(out), "--methods", methods,
+           "--preset", "tiny", "--dataset", str(data), "--steps", "5", "--trials", "3"]  # fmt: skip
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert f"rates written to {out}" in res.stdout
+    return out, cmd
+
+
+def test_calibrate_writes_a_rates_file_the_budget_reads(tmp_path):
+    out, cmd = _calibrate(tmp_path, "gcbc")
+    raw = json.loads(out.read_text())
+    assert raw["machine"]["cpu"] and raw["machine"]["threads"] == 1 and raw["protocol"]["trials"] == 3
+    m = raw["methods"]["gcbc"]["actor"]
+    assert len(m["trials"]) == 3 and rates.load(out).rate("gcbc", "actor") == sorted(m["trials"])[1]  # median
+    bad = subprocess.run([*cmd[:6], "--methods", "nope", "--dataset", cmd[-5]], capture_output=True,
+                         text=True)  # fmt: skip
+    assert bad.returncode == 2 and "--methods: unknown ['nope']" in bad.stderr
+
+
+@pytest.mark.slow
+def test_calibrate_measures_every_tdsg_stage(tmp_path):
+    out, _ = _calibrate(tmp_path, "tdsg")
+    raw = json.loads(out.read_text())
+    assert set(raw["methods"]["tdsg"]) == {"psi", "vae", "policies"}
+    assert "precompute_h" in raw["one_shot_cpu_s"]["tdsg"]
+    steps = rates.budget_steps(rates.load(out), "tdsg", 1.0, tdsg.config_for("tiny", ENV))
+    assert set(steps) == {"psi", "vae", "policies"} and min(steps.values()) >= 1
+
+
+def test_same_budget_same_weights_whatever_the_load(tmp_path):
+    """Two runs of one calibrated job, the second beside a CPU burner, do the same steps and end
+    with bit-identical weights: the work no longer depends on the machine's load."""
+    data = saved_maze_dataset(tmp_path / "u.npz", ENV, trajectories=4, steps=60)
+    r = _rates_file(tmp_path / "r.json", {"gcbc": {"actor": 100.0}})
+    cfg = config.load_config(_bench(tmp_path, data, r))
+    job = jobs_of(cfg)[0]
+    burn = [sys.executable, "-c", "while True: pass"]
+    weights = []
+    for i in range(2):
+        burner = subprocess.Popen(burn) if i else None
+        try:
+            run = tmp_path / f"run{i}"
+            res = subprocess.run(runner.train_cmd(cfg, job, run) + ["--no-progress"], capture_output=True,
+                                 text=True, timeout=300)  # fmt: skip
+            assert res.returncode == 0, res.stderr[-2000:]
+        finally:
+            if burner:
+                burner.kill()
+        stages = json.loads((run / "stages.json").read_text())
+        assert stages["actor"]["steps"] == 60
+        weights.append((run / "weights.safetensors").read_bytes())
+    assert weights[0] == weights[1]
