@@ -39,6 +39,7 @@ the file, topic, field and the first offending log time; nothing is written.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable, Iterable
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -46,10 +47,9 @@ from typing import Any
 import numpy as np
 
 from tdsg_learning.data import dataset
-from tdsg_ros.bag.convert_out import Report, Rows, check_out, column_names, lost_with_corrupt_chunks
+from tdsg_ros.bag.convert_out import Report, check_out, column_names, lost_with_corrupt_chunks
 from tdsg_ros.bag.fields import (
     DEFAULT_MAP,
-    F32_MAX,
     ConvertError,
     FieldDecoder,
     Source,
@@ -60,13 +60,10 @@ from tdsg_ros.bag.fields import (
     parse_map,
     typestore_for,
 )
+from tdsg_ros.bag.pairing import Pairer, tstr
 from tdsg_ros.bag.read import BagError, Channel, McapScanner, resolve
 
 __all__ = ["DEFAULT_MAP", "ConvertError", "Report", "Source", "TopicMap", "convert", "load_map", "parse_map"]
-
-
-def _tstr(t_ns: int) -> str:
-    return f"log time {t_ns} ns ({t_ns / 1e9:.6f} s)"
 
 
 def recorded_env(source: Any) -> tuple[str | None, str]:
@@ -126,42 +123,80 @@ def convert(
     t_start = time.perf_counter()
     out = Path(out)
     check_out(out)  # before reading the bag: a bad --out fails at once, with nothing written
+    source, tm = _resolve(bag, topic_map, namespace)
+    bag_name = str(source.path)
+    if not force_env:
+        check_env(bag_name, source, ("--env", env) if env else ("the topic map's env", tm.env))
+    scanner = McapScanner(source.files, strict=strict)
+    if source.metadata:  # fail fast when metadata.yaml already says a topic is absent
+        listed = _listed_counts(source.metadata)
+        for topic in _required(tm):
+            if topic not in listed:
+                raise _not_in_bag(bag_name, topic, listed)
+    pairer = Pairer(tm, bag_name)
+    used = _read(source, scanner, tm, pairer, progress)
+    _check_topics(bag_name, tm, scanner, source.metadata)
+    obs, act, ends = _trajectories(bag_name, tm, pairer)
+    report = _report(Report(out=str(out), bag=bag_name), scanner, obs, act, ends, pairer, used)
+    meta = _metadata(source, tm, env, [int(d or 0) for d in pairer.dims], int(act.shape[1]))
+    meta["report"] = {k: v for k, v in asdict(report).items() if k not in ("out", "seconds")}
+    dataset.save(dataset.Dataset(obs, act, ends.astype(np.float32), meta), out)
+    report.seconds = time.perf_counter() - t_start
+    return report
+
+
+def _listed_counts(metadata: dict | None) -> dict[str, int]:
+    """Topic -> message count as metadata.yaml lists them (empty without metadata)."""
+    return {
+        t["topic_metadata"]["name"]: int(t.get("message_count", 0))
+        for t in (metadata or {}).get("topics_with_message_count") or []
+    }
+
+
+def _required(tm: TopicMap) -> list[str]:
+    """The topics a conversion cannot do without: every observation source and the command."""
+    return [*(s.topic for s in tm.observation), tm.action.topic]
+
+
+def _not_in_bag(bag_name: str, topic: str, topics: Iterable[str]) -> ConvertError:
+    return ConvertError(
+        f"{bag_name}: topic {topic} is not in the bag (topics: {', '.join(sorted(topics)) or 'none'})"
+    )
+
+
+def _resolve(
+    bag: str | Path, topic_map: TopicMap | dict | None, namespace: str | None
+) -> tuple[Any, TopicMap]:
+    """The bag's files and metadata, and the topic map (the default one under the bag's namespace)."""
     try:
         source = resolve(bag)
     except BagError as exc:
         raise ConvertError(str(exc)) from None
     if topic_map is None:
         if namespace is None:
-            listed = [
-                t["topic_metadata"]["name"]
-                for t in (source.metadata or {}).get("topics_with_message_count") or []
-            ]
-            namespace = bag_namespace(listed)
+            namespace = bag_namespace(list(_listed_counts(source.metadata)))
         topic_map = default_map(namespace)
-    tm = topic_map if isinstance(topic_map, TopicMap) else parse_map(topic_map)
-    bag_name = str(source.path)
-    if not force_env:
-        check_env(bag_name, source, ("--env", env) if env else ("the topic map's env", tm.env))
-    scanner = McapScanner(source.files, strict=strict)
-    report = Report(out=str(out), bag=bag_name)
+    return source, topic_map if isinstance(topic_map, TopicMap) else parse_map(topic_map)
 
+
+Role = tuple[str, int, FieldDecoder | None]  # (role, observation source index, decoder)
+
+
+def _channel_filter(scanner: McapScanner, tm: TopicMap, bag_name: str, roles: dict[int, Role]) -> Callable:
+    """The scanner's channel filter: keeps mapped topics, recording each one's role in `roles`."""
     obs_topics = [s.topic for s in tm.observation]
     mapped = set(obs_topics) | {tm.action.topic} | ({tm.episode} if tm.episode else set())
-    store_holder: dict[str, Any] = {}
-    roles: dict[int, tuple[str, int, FieldDecoder | None]] = {}  # channel id -> (role, source index, decoder)
+    stores: list[Any] = []  # the typestore, rebuilt when a channel brings a type it lacks
 
-    def role_of(ch: Channel) -> tuple[str, int, FieldDecoder | None]:
-        if "store" not in store_holder:
-            store_holder["store"] = typestore_for(list(scanner.channels.values()))
-        store = store_holder["store"]
-        if ch.msgtype not in store.types:
-            store_holder["store"] = store = typestore_for(list(scanner.channels.values()))
+    def role_of(ch: Channel) -> Role:
+        if not stores or ch.msgtype not in stores[0].types:
+            stores[:] = [typestore_for(list(scanner.channels.values()))]
         if ch.topic == tm.action.topic:
-            return ("action", 0, FieldDecoder(store, ch, tm.action, bag_name))
+            return ("action", 0, FieldDecoder(stores[0], ch, tm.action, bag_name))
         if ch.topic == tm.episode:
             return ("episode", 0, None)
         k = obs_topics.index(ch.topic)
-        return ("obs", k, FieldDecoder(store, ch, tm.observation[k], bag_name))
+        return ("obs", k, FieldDecoder(stores[0], ch, tm.observation[k], bag_name))
 
     def wanted(ch: Channel) -> bool:
         if ch.topic not in mapped:
@@ -169,84 +204,34 @@ def convert(
         roles[ch.id] = role_of(ch)  # validates type and fields before any message is used
         return True
 
-    if source.metadata:  # fail fast when metadata.yaml already says a topic is absent or empty
-        listed = {
-            t["topic_metadata"]["name"]: int(t.get("message_count", 0))
-            for t in source.metadata.get("topics_with_message_count") or []
-        }
-        for topic in [*obs_topics, tm.action.topic]:
-            if topic not in listed:
-                raise ConvertError(
-                    f"{bag_name}: topic {topic} is not in the bag "
-                    f"(topics: {', '.join(sorted(listed)) or 'none'})"
-                )
+    return wanted
 
-    n_obs = len(tm.observation)
-    stale_ns = int(round(tm.staleness * 1e9))
-    gap_ns = int(round(tm.gap * 1e9))
-    held: list[tuple[int, tuple[float, ...]] | None] = [None] * n_obs
-    dims: list[int | None] = [None] * n_obs
-    act_dim: int | None = None
-    pending: list[tuple[int, tuple[float, ...]]] = []  # rows waiting for their command
-    rows = Rows()
-    traj = 0
-    new_traj = True  # the next accepted row starts a trajectory
-    cause = "start"
-    last_primary: int | None = None
-    dropped: dict[str, int] = {}
-    splits: dict[str, int] = {}
-    used = 0
 
-    def split(why: str) -> None:
-        nonlocal new_traj, cause
-        if not new_traj:  # the first cause of a trajectory break is the one reported
-            new_traj, cause = True, why
+def _decode(dec: FieldDecoder, buf: Any, bag_name: str, t_ns: int) -> tuple[float, ...]:
+    try:
+        return dec(buf)
+    except ConvertError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - a message that does not decode
+        raise ConvertError(
+            f"{bag_name}: topic {dec.topic}: undecodable message at {tstr(t_ns)} ({exc})"
+        ) from None
 
-    def drop(reason: str, k: int = 1) -> None:
-        dropped[reason] = dropped.get(reason, 0) + k
-        split("after dropped rows")
 
-    def check(vec: tuple[float, ...], k: int | None, topic: str, t_ns: int) -> tuple[float, ...]:
-        nonlocal act_dim
-        if k is None:
-            if act_dim is None:
-                act_dim = len(vec)
-            elif len(vec) != act_dim:
-                raise ConvertError(
-                    f"{bag_name}: topic {topic}: command size changed from {act_dim} to {len(vec)} "
-                    f"at {_tstr(t_ns)}"
-                )
-        else:
-            if dims[k] is None:
-                dims[k] = len(vec)
-            elif len(vec) != dims[k]:
-                raise ConvertError(
-                    f"{bag_name}: topic {topic}: observation size changed from {dims[k]} to {len(vec)} "
-                    f"at {_tstr(t_ns)}"
-                )
-        # Fast path: a finite sum means no NaN/Inf; min/max bound the float32 range.
-        if vec:
-            total = sum(vec)
-            if total - total == 0.0 and -F32_MAX <= min(vec) and max(vec) <= F32_MAX:
-                return vec
-            arr = np.asarray(vec, dtype=np.float64)
-            src = tm.action if k is None else tm.observation[k]
-            bad_nan = ~np.isfinite(arr)
-            if bad_nan.any():
-                bad = int(np.flatnonzero(bad_nan)[0])
-                raise ConvertError(
-                    f"{bag_name}: topic {topic}: NaN/Inf in {'/'.join(src.fields)} (element {bad}) "
-                    f"at {_tstr(t_ns)}"
-                )
-            over = np.abs(arr) > F32_MAX
-            if over.any():
-                bad = int(np.flatnonzero(over)[0])
-                raise ConvertError(
-                    f"{bag_name}: topic {topic}: {'/'.join(src.fields)} element {bad} = {arr[bad]:g} "
-                    f"overflows float32 at {_tstr(t_ns)}"
-                )
-        return vec
+def _unzipper(source: Any) -> Callable[[bytes], bytes] | None:
+    if not source.message_compression:
+        return None
+    import zstandard  # rosbag2 compression_mode: message (each payload is a zstd frame)
 
+    return zstandard.ZstdDecompressor().decompress
+
+
+def _read(source: Any, scanner: McapScanner, tm: TopicMap, pairer: Pairer, progress: bool) -> int:
+    """Stream the mapped messages of the bag into `pairer`; the number of messages used."""
+    bag_name = str(source.path)
+    roles: dict[int, Role] = {}
+    wanted = _channel_filter(scanner, tm, bag_name, roles)
+    unzip = _unzipper(source)
     bar = None
     if progress:
         from tqdm import tqdm
@@ -254,22 +239,12 @@ def convert(
         bar = tqdm(
             total=scanner.state.bytes_total, unit="B", unit_scale=True, desc=f"convert {Path(bag_name).name}"
         )
-    last_bytes = 0
-    unzip = None
-    if source.message_compression:  # rosbag2 compression_mode: message (each payload is a zstd frame)
-        import zstandard
-
-        unzip = zstandard.ZstdDecompressor().decompress
-    holes = 0  # corrupt chunks skipped so far: rows on either side of one are not consecutive
+    last_bytes = holes = used = 0  # holes: corrupt chunks skipped so far
     try:
         for batch in scanner.batches(wanted):
             if len(scanner.state.corrupt) != holes:
                 holes = len(scanner.state.corrupt)
-                split("corrupt chunk skipped")
-                if pending:
-                    drop("no command (corrupt chunk skipped)", len(pending))
-                    pending.clear()
-                last_primary = None
+                pairer.hole()
             for t_ns, cid, buf in batch:
                 role, k, dec = roles[cid]
                 used += 1
@@ -278,73 +253,16 @@ def convert(
                         buf = unzip(buf)
                     except Exception as exc:  # noqa: BLE001 - a damaged compressed message
                         raise ConvertError(
-                            f"{bag_name}: topic {scanner.channels[cid].topic}: message at {_tstr(t_ns)} "
+                            f"{bag_name}: topic {scanner.channels[cid].topic}: message at {tstr(t_ns)} "
                             f"does not decompress ({exc})"
                         ) from None
                 if role == "obs":
-                    try:
-                        vec = dec(buf)
-                    except ConvertError:
-                        raise
-                    except Exception as exc:  # noqa: BLE001 - a message that does not decode
-                        raise ConvertError(
-                            f"{bag_name}: topic {dec.topic}: undecodable message at {_tstr(t_ns)} ({exc})"
-                        ) from None
-                    vec = check(vec, k, dec.topic, t_ns)
-                    if k:
-                        held[k] = (t_ns, vec)
-                        continue
-                    # A primary observation: expire rows whose command can no longer come in time.
-                    if pending and t_ns - pending[0][0] > stale_ns:
-                        keep = [p for p in pending if t_ns - p[0] <= stale_ns]
-                        drop("no command within staleness", len(pending) - len(keep))
-                        pending[:] = keep
-                    if last_primary is not None:
-                        if t_ns < last_primary:
-                            split("time going backwards")
-                        elif t_ns - last_primary > gap_ns:
-                            split("time gap")
-                    last_primary = t_ns
-                    parts = [vec]
-                    ok = True
-                    for j in range(1, n_obs):
-                        h = held[j]
-                        if h is None:
-                            drop(f"missing {obs_topics[j]}")
-                            ok = False
-                            break
-                        if t_ns - h[0] > stale_ns:
-                            drop(f"stale {obs_topics[j]}")
-                            ok = False
-                            break
-                        parts.append(h[1])
-                    if ok:
-                        pending.append((t_ns, vec if n_obs == 1 else sum(parts, ())))
+                    pairer.observation(k, _decode(dec, buf, bag_name, t_ns), t_ns)
                 elif role == "action":
-                    if not pending:
-                        continue
-                    try:
-                        cmd = dec(buf)
-                    except Exception as exc:  # noqa: BLE001
-                        raise ConvertError(
-                            f"{bag_name}: topic {dec.topic}: undecodable message at {_tstr(t_ns)} ({exc})"
-                        ) from None
-                    cmd = check(cmd, None, dec.topic, t_ns)
-                    for t_obs, obs in pending:
-                        if t_ns - t_obs > stale_ns:
-                            drop("no command within staleness")
-                            continue
-                        if new_traj:
-                            traj += 1
-                            splits[cause] = splits.get(cause, 0) + 1
-                            new_traj = False
-                        rows.add(obs, cmd, traj, t_obs)
-                    pending.clear()
-                else:  # episode marker: the next row starts a new trajectory
-                    split("episode")
-                    if pending:
-                        drop("no command before episode end", len(pending))
-                        pending.clear()
+                    if pairer.pending:  # a command with no row waiting is not even decoded
+                        pairer.command(_decode(dec, buf, bag_name, t_ns), t_ns)
+                else:
+                    pairer.episode()
             if bar is not None:
                 bar.update(scanner.bytes_done - last_bytes)
                 last_bytes = scanner.bytes_done
@@ -353,68 +271,90 @@ def convert(
     finally:
         if bar is not None:
             bar.close()
-    if pending:
-        drop("no command before the end of the bag", len(pending))
+    pairer.finish()
+    return used
 
-    by_topic = {ch.topic: scanner.message_counts.get(ch.id, 0) for ch in scanner.channels.values()}
-    present = {ch.topic: ch for ch in scanner.channels.values()}
-    for topic in [*obs_topics, tm.action.topic]:
+
+def _check_topics(bag_name: str, tm: TopicMap, scanner: McapScanner, metadata: dict | None) -> None:
+    """After the read: every required topic was there with messages, and the episode topic named."""
+    present = {ch.topic for ch in scanner.channels.values()}
+    by_topic = _topic_counts(scanner)
+    for topic in _required(tm):
         if topic not in present and scanner.state.corrupt:
-            raise ConvertError(lost_with_corrupt_chunks(bag_name, topic, scanner.state, source.metadata))
+            raise ConvertError(lost_with_corrupt_chunks(bag_name, topic, scanner.state, metadata))
         if topic not in present:
-            raise ConvertError(
-                f"{bag_name}: topic {topic} is not in the bag "
-                f"(topics: {', '.join(sorted(present)) or 'none'})"
-            )
+            raise _not_in_bag(bag_name, topic, present)
         if by_topic.get(topic, 0) == 0:
             raise ConvertError(f"{bag_name}: topic {topic} has no messages")
     if tm.episode and tm.episode not in present and tm.episode != DEFAULT_MAP["episode"]:
         raise ConvertError(f"{bag_name}: episode topic {tm.episode} is not in the bag")
 
-    if rows.traj and (not all(dims) or not act_dim):
+
+def _topic_counts(scanner: McapScanner) -> dict[str, int]:
+    return {ch.topic: scanner.message_counts.get(ch.id, 0) for ch in scanner.channels.values()}
+
+
+def _trajectories(bag_name: str, tm: TopicMap, p: Pairer) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Observations, actions and trajectory ends, without trajectories shorter than min_length."""
+    if p.rows.traj and (not all(p.dims) or not p.act_dim):
         raise ConvertError(f"{bag_name}: an observation source or the command carries no values")
-    obs, act, traj_ids, _stamps = rows.arrays(sum(int(d or 0) for d in dims), int(act_dim or 0))
+    obs, act, traj_ids, _stamps = p.rows.arrays(sum(int(d or 0) for d in p.dims), int(p.act_dim or 0))
     if obs.shape[0] == 0:
-        raise ConvertError(f"{bag_name}: no observation could be paired with a command (dropped: {dropped})")
-    # Trajectory ends; then drop trajectories shorter than min_length.
+        raise ConvertError(
+            f"{bag_name}: no observation could be paired with a command (dropped: {p.dropped})"
+        )
     ends = np.ones(traj_ids.size, dtype=bool)
     ends[:-1] = traj_ids[1:] != traj_ids[:-1]
     if tm.min_length > 1:
         _, inverse, counts = np.unique(traj_ids, return_inverse=True, return_counts=True)
         keep = counts[inverse] >= tm.min_length
         if not keep.all():
-            dropped[f"in trajectories shorter than {tm.min_length}"] = int((~keep).sum())
-            obs, act, ends, traj_ids = obs[keep], act[keep], ends[keep], traj_ids[keep]
+            p.dropped[f"in trajectories shorter than {tm.min_length}"] = int((~keep).sum())
+            obs, act, ends = obs[keep], act[keep], ends[keep]
         if obs.shape[0] == 0:
             raise ConvertError(f"{bag_name}: every trajectory is shorter than min_length {tm.min_length}")
+    return obs, act, ends
 
-    obs_dims = [int(d or 0) for d in dims]
-    obs_names, act_names = column_names(tm, obs_dims, int(act_dim or 0), source.sidecar)
-    custom = (source.metadata or {}).get("custom_data") or {}
-    meta = {
-        "format": "tdsg",
-        "env": env or tm.env or (source.sidecar or {}).get("env") or custom.get("tdsg.env"),
-        "observation_fields": obs_names,
-        "action_fields": act_names,
-        "source": bag_name,
-        "source_files": [str(p) for p in source.files],
-        "topic_map": tm.as_dict(),
-        "collector": (source.sidecar or {}).get("collector") or {k: v for k, v in custom.items()},
-        "dt": (source.sidecar or {}).get("dt"),
-    }
+
+def _report(
+    report: Report,
+    scanner: McapScanner,
+    obs: np.ndarray,
+    act: np.ndarray,
+    ends: np.ndarray,
+    p: Pairer,
+    used: int,
+) -> Report:
     report.rows = int(obs.shape[0])
     report.trajectories = int(ends.sum())
     report.obs_dim, report.act_dim = int(obs.shape[1]), int(act.shape[1])
     report.messages_read = int(sum(scanner.message_counts.values()))
     report.messages_used = used
-    report.topic_counts = dict(sorted(by_topic.items()))
-    report.dropped = dropped
-    report.splits = splits
+    report.topic_counts = dict(sorted(_topic_counts(scanner).items()))
+    report.dropped = p.dropped
+    report.splits = p.splits
     report.truncated = scanner.state.truncated
     report.corrupt_chunks = scanner.state.corrupt_lines()
     if scanner.state.truncated:
         report.truncated_at = f"{scanner.state.truncated_file}:{scanner.state.truncated_at}"
-    meta["report"] = {k: v for k, v in asdict(report).items() if k not in ("out", "seconds")}
-    dataset.save(dataset.Dataset(obs, act, ends.astype(np.float32), meta), out)
-    report.seconds = time.perf_counter() - t_start
     return report
+
+
+def _metadata(
+    source: Any, tm: TopicMap, env: str | None, obs_dims: list[int], act_dim: int
+) -> dict[str, Any]:
+    """The dataset's metadata: env, column names, where it came from (the report is added after)."""
+    obs_names, act_names = column_names(tm, obs_dims, act_dim, source.sidecar)
+    side = source.sidecar or {}
+    custom = (source.metadata or {}).get("custom_data") or {}
+    return {
+        "format": "tdsg",
+        "env": env or tm.env or side.get("env") or custom.get("tdsg.env"),
+        "observation_fields": obs_names,
+        "action_fields": act_names,
+        "source": str(source.path),
+        "source_files": [str(p) for p in source.files],
+        "topic_map": tm.as_dict(),
+        "collector": side.get("collector") or {k: v for k, v in custom.items()},
+        "dt": side.get("dt"),
+    }
