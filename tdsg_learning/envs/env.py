@@ -113,6 +113,8 @@ class MazeEnv:
         self.action_low = np.asarray(self._env.action_space.low, dtype=np.float64)
         self.action_high = np.asarray(self._env.action_space.high, dtype=np.float64)
         self.dt = float(self._mj.dt)  # seconds of sim time per step: 0.01 point, 0.05 ant
+        # Torque (force) per unit of action of the strongest motor: 150 N·m on gymnasium's Ant.
+        self.actuator_gear = float(np.max(self._mj.model.actuator_gear[:, 0]))
         self.max_episode_steps = max_steps(name)
         self._pending_seed = seed  # applied on the first reset that is given no seed
         # The point's step is cheap enough that gymnasium's wrappers dominate it; see _point_step.

@@ -3,7 +3,8 @@
 The point mass's `envs.oracle.WaypointOracle` steers a PD law toward the next BFS cell; a legged
 body cannot be steered that way, so here the expert walks toward that cell's centre (the goal
 itself once in the goal cell, the same waypoint rule) and Gaussian noise is added to its torques,
-as OGBench made its AntMaze datasets (noisy expert actions, std 0.2). Same interface as
+as OGBench made its AntMaze datasets (noisy expert actions, std 0.2 on its gear-30 motors; the
+noise here is stated in those units, see REFERENCE_GEAR). Same interface as
 WaypointOracle (`action`, `clean_action`, `rng`, `noise`), so `tdsg collect` drives either.
 """
 
@@ -15,7 +16,29 @@ from tdsg_learning.expert.arena import ArenaConfig, is_healthy
 from tdsg_learning.expert.evaluate import bfs_waypoint
 from tdsg_learning.expert.model import Expert
 
-DEFAULT_NOISE = 0.2  # std of the torque noise (OGBench's AntMaze datasets)
+# Collection noise is stated relative to the actuators of OGBench's ant (ogbench/locomaze/assets/ant.xml,
+# motor gear 30, ctrl range ±1): `noise` = std of the torque noise as a fraction of that ant's torque
+# range, so noise 0.2 is OGBench's N(0, 0.2²) on its actions, i.e. σ = 6 N·m. Gymnasium's Ant has gear
+# 150: the same 6 N·m is σ = 0.04 on its actions. Taking OGBench's 0.2 literally on gear 150 (what
+# datasets before this change did, σ = 30 N·m) is 5× OGBench's torque noise: ~1.9 falls per 1000 steps.
+REFERENCE_GEAR = 30.0
+DEFAULT_NOISE = 0.2  # OGBench's AntMaze datasets
+NOISE_UNIT = "fraction of OGBench's ant torque range (gear 30)"  # recorded with every dataset
+
+
+def action_noise_std(noise: float, gear: float) -> float:
+    """The std in action units of torque noise `noise` (REFERENCE_GEAR units) on motors with `gear`.
+
+    ValueError unless 0 <= noise and the std stays within the action range (≤ 1)."""
+    if not (np.isfinite(noise) and noise >= 0):
+        raise ValueError(f"--noise must be a finite value >= 0, got {noise}")
+    std = noise * REFERENCE_GEAR / gear
+    if std > 1.0:
+        raise ValueError(
+            f"--noise {noise}: σ = {noise * REFERENCE_GEAR:g} N·m exceeds this body's whole torque range "
+            f"(gear {gear:g}); at most {gear / REFERENCE_GEAR:g}"
+        )
+    return std
 
 Cell = tuple[int, int]
 
@@ -26,11 +49,10 @@ class ExpertOracle:
     def __init__(self, env, expert: Expert, noise: float = DEFAULT_NOISE,
                  rng: np.random.Generator | None = None) -> None:  # fmt: skip
         expert.check_body(env.name)
-        if noise < 0 or not np.isfinite(noise):
-            raise ValueError(f"noise must be a finite value >= 0, got {noise}")
         self.env = env
         self.expert = expert
-        self.noise = float(noise)
+        self.noise = float(noise)  # in REFERENCE_GEAR units (module comment)
+        self.action_std = action_noise_std(self.noise, env.actuator_gear)
         self.rng = rng if rng is not None else np.random.default_rng()
         self._tables: dict[Cell, dict[Cell, np.ndarray]] = {}  # goal cell -> cell -> waypoint
         self._fall_rule = ArenaConfig()  # today's rule, whatever the expert was trained with
@@ -60,8 +82,8 @@ class ExpertOracle:
         return self.expert.act_toward(obs, self.waypoint(obs[:2]))
 
     def action(self, obs: np.ndarray) -> np.ndarray:
-        """Expert torques plus N(0, noise²) per joint, clipped to [-1, 1]."""
+        """Expert torques plus N(0, action_std²) per joint, clipped to [-1, 1]."""
         a = self.clean_action(obs)
-        if self.noise > 0:
-            a = a + self.rng.normal(0.0, self.noise, size=a.shape)
+        if self.action_std > 0:
+            a = a + self.rng.normal(0.0, self.action_std, size=a.shape)
         return np.clip(a, -1.0, 1.0)

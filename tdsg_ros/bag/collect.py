@@ -59,7 +59,8 @@ class CollectConfig:
     kind: str = "navigate"  # "navigate" or "stitch" (OGBench dataset types)
     steps: int | None = None  # total steps; default trajectories x episode_steps of the kind
     episode_steps: int | None = None  # steps per trajectory; default 1001 navigate, 201 stitch
-    noise: float | None = None  # std of the Gaussian action noise; default 0.5 point, 0.2 legged
+    noise: float | None = None  # point: std of the action noise (default 0.5); legged: std of the torque
+    # noise as a fraction of OGBench's ant torque range (default 0.2, OGBench's; expert.oracle.REFERENCE_GEAR)
     seed: int = 0  # seeds the env, the start/goal choice and the noise
     stitch_distance: int = 4  # BFS cell steps from a stitch goal's start to the goal
     command: str = "array"  # "array": /tdsg/command (force); "twist": /cmd_vel (desired velocity)
@@ -109,6 +110,10 @@ class CollectResult:
     seconds: float
     interrupted: bool  # stopped early by Ctrl-C / SIGTERM (the bag is finalized anyway)
     falls: int = 0  # legged bodies: trajectories ended early by a fall
+
+    @property
+    def falls_per_1000(self) -> float:
+        return 1000.0 * self.falls / max(self.steps, 1)
 
 
 def _goal_cell(
@@ -207,6 +212,11 @@ def collect(
     }
     if expert is not None:  # which expert walked: its directory and the hash of its weights
         sidecar["expert"] = {"path": str(expert.path), "weights_sha256": expert.weights_sha256()}
+        from tdsg_learning.expert.oracle import NOISE_UNIT
+
+        # The dataset's metadata carries the collector dict: the noise's unit and the expert with it.
+        sidecar["collector"].update(noise_unit=NOISE_UNIT, action_noise_std=oracle.action_std,
+                                    expert_weights_sha256=sidecar["expert"]["weights_sha256"])  # fmt: skip
     if registry.is_map_env(cfg.env):  # which map file (and layout) the bag was recorded in
         sidecar["map"] = map_runs.describe(cfg.env)
         custom["tdsg.map_layout_sha256"] = sidecar["map"]["layout_sha256"]
@@ -289,6 +299,11 @@ def collect(
         finally:
             if bar is not None:
                 bar.close()
+            if fallen is not None:  # the fall count goes into tdsg.json (and the dataset) once known
+                rate = round(1000 * falls / max(recorded, 1), 3)
+                sidecar["collector"].update(falls=falls, falls_per_1000_steps=rate)
+                tmp.write_text(json.dumps(sidecar, indent=1, sort_keys=True))
+                tmp.replace(out / "tdsg.json")
     env.close()
     seconds = time.perf_counter() - t0
     started = n_traj + (1 if recorded > done_steps else 0)

@@ -33,7 +33,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--steps", type=int, default=None, help="total steps (default: the recipe's full size)")
     p.add_argument("--episode-steps", type=int, default=None, help="steps per trajectory (1001 / 201)")
     p.add_argument("--noise", type=float, default=None,
-                   help="std of the Gaussian action noise (default 0.5 point, 0.2 ant torques)")  # fmt: skip
+                   help="point: std of the action noise (default 0.5); ant: std of the torque noise as a "
+                   "fraction of OGBench's ant torque range, gear 30 (default 0.2 = OGBench's datasets; "
+                   "σ = 0.04 on gymnasium's gear-150 actions)")  # fmt: skip
     p.add_argument("--expert", default=None,
                    help="antmaze: the locomotion expert's directory (tdsg expert train), which walks "
                    "the ant to BFS waypoints")  # fmt: skip
@@ -67,8 +69,8 @@ def run(args: argparse.Namespace) -> int:
     except (ValueError, OSError) as exc:  # bad settings, an --out that exists or cannot be created
         return errors.fail("tdsg collect", exc)
     note = " (interrupted; the bag is finalized and usable)" if res.interrupted else ""
-    if res.falls:
-        note = f", {res.falls} ended early by a fall{note}"
+    if cfg.expert:  # legged bodies: how often the expert fell under this noise (target ≤ 0.2 / 1000)
+        note = f", {res.falls} ended early by a fall ({res.falls_per_1000:.2f} per 1000 steps){note}"
     print(
         f"wrote {res.bag}: {res.steps} steps in {res.trajectories} trajectories, {res.messages} messages, "
         f"{res.seconds:.1f} s ({res.steps / max(res.seconds, 1e-9):,.0f} steps/s){note}"

@@ -46,7 +46,13 @@ def test_ant_bag_round_trips_into_a_dataset(expert_dir: Path, tmp_path: Path) ->
     assert obs.shape == (300, 29) and act.shape == (300, 8)
     assert np.all(np.abs(act) <= 1.0)
     sidecar = json.loads((tmp_path / "bag" / "tdsg.json").read_text())
-    assert sidecar["collector"]["noise"] == 0.2  # the ant's default torque noise
+    col = sidecar["collector"]
+    assert col["noise"] == 0.2  # the default: OGBench's 0.2 of its gear-30 torque range ...
+    assert col["action_noise_std"] == pytest.approx(0.2 * 30 / 150)  # ... = 0.04 on the gear-150 Ant
+    assert "OGBench" in col["noise_unit"]
+    assert col["expert_weights_sha256"] == Expert(expert_dir).weights_sha256()
+    assert col["falls"] == res.falls
+    assert col["falls_per_1000_steps"] == pytest.approx(1000 * res.falls / 300, abs=1e-3)
     assert sidecar["expert"]["weights_sha256"] == Expert(expert_dir).weights_sha256()
 
     report = convert(tmp_path / "bag", tmp_path / "ant.npz")
@@ -57,16 +63,18 @@ def test_ant_bag_round_trips_into_a_dataset(expert_dir: Path, tmp_path: Path) ->
     np.testing.assert_array_equal(d.observations, obs.astype(np.float32))
     np.testing.assert_array_equal(d.actions, act.astype(np.float32))
     assert d.metadata["env"] == registry.canonical(ENV)
+    assert d.metadata["collector"]["falls"] == res.falls  # the dataset records expert, noise, falls
+    assert d.metadata["collector"]["action_noise_std"] == col["action_noise_std"]
 
     # The same collection without noise starts in the same state with the expert's clean torques;
-    # the noisy one's first action differs from them by one N(0, 0.2²) draw per joint.
+    # the noisy one's first action differs from them by one N(0, 0.04²) draw per joint (before clipping).
     clean_rows: list[np.ndarray] = []
     quiet = CollectConfig(env=ENV, kind="navigate", steps=5, episode_steps=5, seed=2, noise=0.0,
                           expert=str(expert_dir))  # fmt: skip
     collect(quiet, tmp_path / "quiet", on_step=lambda e, o, a: clean_rows.append(np.r_[o, a]))
     np.testing.assert_array_equal(clean_rows[0][:29], obs[0])
     diff = act[0] - clean_rows[0][29:]
-    assert 0 < np.abs(diff).max() < 5 * 0.2
+    assert 0 < np.abs(diff).max() < 5 * 0.04
 
 
 def test_a_fall_ends_the_trajectory_and_its_steps_start_afresh(
@@ -117,4 +125,7 @@ def test_ant_collection_errors_are_one_line(expert_dir: Path, tmp_path: Path) ->
     p = run_cli("collect", "--env", "pointmaze-medium", "--steps", "10", "--expert", str(expert_dir),
                 "--out", str(tmp_path / "c"))  # fmt: skip
     error_line(p, 2, r"--expert drives legged bodies; pointmaze-medium")
-    assert not any((tmp_path / x).exists() for x in "abc")
+    p = run_cli("collect", "--env", ENV, "--steps", "10", "--expert", str(expert_dir), "--noise", "6",
+                "--out", str(tmp_path / "d"))  # fmt: skip
+    error_line(p, 2, r"--noise 6.*180 N·m exceeds this body's whole torque range \(gear 150\); at most 5")
+    assert not any((tmp_path / x).exists() for x in "abcd")
