@@ -321,6 +321,7 @@ def diagnose(
             "ci95": summary["ci95"],
             "successes": summary["successes"],
             "mean_final_distance": float(np.mean([r.final_distance for r in results])),
+            "falls": summary["falls"],
             "wall_s": round(time.monotonic() - t0, 1),
         }
     report["distance"] = distance_quality(probe, env_name, pairs=pairs, seed=seed)
@@ -342,7 +343,8 @@ def summary_lines(report: dict[str, Any]) -> list[str]:
         lo, hi = r["ci95"]
         lines.append(
             f"  {mode:<10} success {100 * r['success']:5.1f}%  [{100 * lo:.0f}, {100 * hi:.0f}]  "
-            f"mean final distance {r['mean_final_distance']:.2f} m  ({r['wall_s']:.0f} s)"
+            f"mean final distance {r['mean_final_distance']:.2f} m  falls {r.get('falls', 0)}  "
+            f"({r['wall_s']:.0f} s)"
         )
     d = report.get("distance")
     if d:
@@ -379,7 +381,10 @@ def table_markdown(reports: list[dict[str, Any]], command: str) -> str:
 
     def pct(r: dict[str, Any], mode: str) -> str:
         m = r["modes"].get(mode)
-        return "—" if m is None else f"{100 * m['success']:.0f}"
+        if m is None:
+            return "—"
+        fell = f" ({m['falls']} fell)" if m.get("falls") else ""  # legged bodies
+        return f"{100 * m['success']:.0f}{fell}"
 
     for r in reports:
         d = r.get("distance") or {}

@@ -64,6 +64,7 @@ class EpisodeResult:
     success: bool  # the env's own success signal fired before the step limit
     steps: int  # steps taken (first success step, or the limit)
     final_distance: float  # body xy to goal xy at the end, metres
+    fell: bool = False  # legged bodies: the body was fallen (rolled over or too low) at some step
 
 
 def episode_specs(
@@ -104,6 +105,21 @@ def episode_specs(
     return specs
 
 
+def fall_rule(env_name: str) -> Callable[[np.ndarray], bool] | None:
+    """fallen(obs) for a legged body (the collector's rule without its upper height bound, which a
+    hop crosses for a moment), or None for the point mass."""
+    from tdsg_learning.envs.registry import parse_name
+
+    if parse_name(env_name)[0] == "point":
+        return None
+    import dataclasses
+
+    from tdsg_learning.expert.arena import ArenaConfig, is_healthy
+
+    rule = dataclasses.replace(ArenaConfig(), healthy_z_max=float("inf"))
+    return lambda obs: not is_healthy(np.asarray(obs[:15], dtype=np.float64), rule)
+
+
 def body_xy(env: Any) -> np.ndarray:
     return np.asarray(env.body_pose()[0][:2], dtype=np.float64)
 
@@ -123,6 +139,7 @@ def run_episodes(
     limit = int(max_steps if max_steps is not None else tasks.max_steps(env_name))
     results: list[EpisodeResult] = []
     pool = [envs.make(env_name) for _ in range(min(batch, len(specs)))]
+    fallen = fall_rule(env_name)
     for lo in range(0, len(specs), len(pool)):
         chunk = list(specs[lo : lo + len(pool)])
         live = pool[: len(chunk)]
@@ -136,6 +153,7 @@ def run_episodes(
         done = np.zeros(len(chunk), dtype=bool)
         success = np.zeros(len(chunk), dtype=bool)
         steps = np.full(len(chunk), limit, dtype=np.int64)
+        fell = np.zeros(len(chunk), dtype=bool)
         for t in range(limit):
             idx = np.flatnonzero(~done)
             if idx.size == 0:
@@ -146,11 +164,14 @@ def run_episodes(
                 obs[j] = res.obs
                 if res.success:
                     done[j], success[j], steps[j] = True, True, t + 1
+                elif fallen is not None and not fell[j]:
+                    fell[j] = fallen(res.obs)
         for j, s in enumerate(chunk):
             dist = float(np.linalg.norm(body_xy(live[j]) - np.asarray(live[j].goal_xy, dtype=np.float64)[:2]))
             results.append(
                 EpisodeResult(
-                    s.index, s.task_id, s.start_cell, s.goal_cell, bool(success[j]), int(steps[j]), dist
+                    s.index, s.task_id, s.start_cell, s.goal_cell, bool(success[j]), int(steps[j]), dist,
+                    bool(fell[j]),
                 )
             )
         if progress is not None:

@@ -50,5 +50,6 @@ def summarize(results: Sequence[EpisodeResult]) -> dict[str, Any]:
         "ci95": [lo, hi],
         # Mean over tasks (OGBench's headline number); equals `success` when tasks have equal episodes.
         "task_mean_success": float(np.mean([t["success"] for t in per_task.values()])) if per_task else 0.0,
+        "falls": int(sum(r.fell for r in results)),  # legged bodies: episodes in which the body fell
         "per_task": per_task,
     }

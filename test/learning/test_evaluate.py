@@ -240,3 +240,24 @@ def test_ant_frames_show_the_whole_maze_from_above_with_the_ant_where_it_is():
     # Only the ant moved between the two frames: walls and floor are the same picture.
     assert changed.mean() < 0.02
     env.close()
+
+
+def test_falls_are_counted_for_legged_bodies_only():
+    from tdsg_learning import envs
+    from tdsg_learning.evaluation import rollouts, stats
+
+    assert rollouts.fall_rule("pointmaze-medium") is None
+    fallen = rollouts.fall_rule("antmaze-medium")
+    env = envs.make("antmaze-medium")
+    obs = env.reset(seed=0)
+    env.close()
+    assert not fallen(obs)
+    on_back = obs.copy()
+    on_back[3:7] = [0.0, 1.0, 0.0, 0.0]  # rolled 180° about x
+    low = obs.copy()
+    low[2] = 0.05  # torso on the floor
+    high = obs.copy()
+    high[2] = 1.5  # a hop: not a fall (the collector's upper bound is dropped here)
+    assert fallen(on_back) and fallen(low) and not fallen(high)
+    res = [rollouts.EpisodeResult(i, 1, (1, 1), (2, 2), False, 10, 1.0, fell=i < 2) for i in range(5)]
+    assert stats.summarize(res)["falls"] == 2
