@@ -123,6 +123,18 @@ def read_record(run_dir: str | Path) -> dict[str, Any]:
     return config_check.check_record(read_json(path), path)
 
 
+def dataset_metadata(run_dir: str | Path) -> dict[str, Any] | None:
+    """The metadata embedded in the `.npz` dataset the run's record names (None: no such file).
+
+    The record keeps the dataset's path as it was at training time: a dataset moved since has no
+    metadata to give. ValueError/OSError for a record or a file that does not read."""
+    path = (read_record(run_dir).get("dataset") or {}).get("path")
+    if not path or not Path(path).is_file():
+        return None
+    with np.load(path, allow_pickle=False) as z:
+        return json.loads(str(z["metadata_json"])) if "metadata_json" in z.files else {}
+
+
 def save_npz(path: Path, **arrays: np.ndarray) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -91,7 +91,7 @@ def _up(args: argparse.Namespace) -> int:
             raise ValueError("--in-process and --separate exclude each other")
     except (ValueError, OSError) as exc:
         return errors.fail("tdsg ros up", exc)
-    cfg = bringup.BringupConfig(
+    cfg = bringup.BringupConfig.for_run(
         run=args.run,
         env=env,
         mode=args.mode,

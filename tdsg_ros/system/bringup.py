@@ -18,7 +18,7 @@ import subprocess
 import sys
 import tempfile
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
@@ -27,11 +27,31 @@ from tdsg_ros import topics as T
 from tdsg_ros.system.graph import NodeProcess, call_reset, check_alive, subscriber_counts, wait_ready
 
 
-@dataclass
-class BringupConfig:
-    """What `tdsg ros up` / `tdsg ros eval` start."""
+@dataclass(kw_only=True)
+class GraphOptions:
+    """What `tdsg ros up` and `tdsg ros eval` share: the run and how its graph is laid out.
+
+    `RosEvalConfig` extends this with the evaluation's own fields; the ones both have but read
+    differently (env, max_steps, record, log_dir: the evaluation defaults them from the run)
+    are declared by each."""
 
     run: str  # run directory (planner and controller load its policy)
+    report_latency: bool = False  # planner/controller print latency percentiles on exit
+    node_params: dict[str, dict[str, Any]] | None = None  # more -p params per node
+    namespace: str = "/"  # every node's namespace (`-r __ns:=`); /clock stays global
+    command_interface: str = "auto"  # array | twist (cmd_vel) | auto: twist if the run learned /cmd_vel
+    compose: bool = True  # planner + controller in one `agent` process (False: a process each)
+
+
+def graph_options(opts: GraphOptions) -> dict[str, Any]:
+    """The shared fields of `opts` as keyword arguments (for a `BringupConfig` built from them)."""
+    return {f.name: getattr(opts, f.name) for f in fields(GraphOptions)}
+
+
+@dataclass(kw_only=True)
+class BringupConfig(GraphOptions):
+    """What `tdsg ros up` / `tdsg ros eval` start. Build it with `for_run` to settle `auto`."""
+
     env: str  # maze env of the sim bridge, e.g. pointmaze-medium or pointmaze@maps/office.yaml
     mode: str = "lockstep"  # sim bridge mode: lockstep or realtime
     seed: int = 0  # reset seed of the first episode (advanced by one per reset)
@@ -40,17 +60,24 @@ class BringupConfig:
     record: str | None = None  # bag directory to record into (None: no recorder)
     record_topics: list[str] | None = None  # topics to record (None: the recorder's default list)
     params_file: str | None = None  # a ROS params YAML (config/tdsg.yaml) passed to every node
-    report_latency: bool = False  # planner/controller print latency percentiles on exit
     log_dir: str | None = None  # where each node's stdout/stderr goes (None: inherit the terminal)
-    extra: dict[str, dict[str, Any]] = field(default_factory=dict)  # more -p params per node
-    namespace: str = "/"  # every node's namespace (`-r __ns:=`); /clock stays global
-    command_interface: str = "auto"  # array | twist (cmd_vel) | auto: twist if the run learned /cmd_vel
-    compose: bool = True  # planner + controller in one `agent` process (False: a process each)
 
     def __post_init__(self) -> None:
         self.namespace = T.normalize_namespace(self.namespace)
-        if self.command_interface == "auto":
-            self.command_interface = command_interface_of(self.run)
+
+    @classmethod
+    def for_run(cls, **kw: Any) -> BringupConfig:
+        """The config, its command_interface `auto` settled by `command_interface_of` (the run's dataset)."""
+        cfg = cls(**kw)
+        if cfg.command_interface == "auto":
+            cfg.command_interface = command_interface_of(cfg.run)
+        return cfg
+
+
+def _interface(cfg: BringupConfig) -> str:
+    if cfg.command_interface == "auto":  # a programming error: the nodes take array or twist only
+        raise ValueError("BringupConfig.command_interface 'auto' is not settled: build it with for_run")
+    return cfg.command_interface
 
 
 def resolve_env(run: str, env: str | None = None, map_path: str | None = None) -> str:
@@ -87,24 +114,17 @@ def check_weights(run: str) -> None:
 
 def command_topic(cfg: BringupConfig) -> str:
     """The topic the controller commands the sim bridge on (root-namespace name)."""
-    return T.CMD_VEL.name if cfg.command_interface == "twist" else T.COMMAND.name
+    return T.CMD_VEL.name if _interface(cfg) == "twist" else T.COMMAND.name
 
 
 def command_interface_of(run: str | Path) -> str:
     """`twist` if the run's dataset was converted with /cmd_vel as its action topic, else `array`.
 
-    Read from the dataset's embedded metadata (its topic map), as config.json names the dataset."""
-    import json
+    Read from the dataset's embedded metadata (its topic map), the dataset the run's record names."""
+    from tdsg_learning.training import rundir
 
     try:
-        record = json.loads((Path(run) / "config.json").read_text())
-        path = (record.get("dataset") or {}).get("path")
-        if not path or not Path(path).is_file():
-            return "array"
-        import numpy as np
-
-        with np.load(path, allow_pickle=False) as z:
-            meta = json.loads(str(z["metadata_json"])) if "metadata_json" in z.files else {}
+        meta = rundir.dataset_metadata(run) or {}
     except (OSError, ValueError, KeyError):
         return "array"
     action = ((meta.get("topic_map") or {}).get("action") or {}).get("topic", "")
@@ -135,7 +155,7 @@ def node_params(cfg: BringupConfig) -> dict[str, dict[str, Any]]:
             "run": cfg.run,
             "sync": cfg.mode == "lockstep",
             "report_latency": cfg.report_latency,
-            "command_interface": cfg.command_interface,
+            "command_interface": _interface(cfg),
         },
     }
     if "@" in cfg.env:  # a map env: the sim bridge's `env` names the family, `map` the file
@@ -151,7 +171,7 @@ def node_params(cfg: BringupConfig) -> dict[str, dict[str, Any]]:
         params["recorder"] = {"output": cfg.record, "use_sim_time": False}
         if cfg.record_topics:
             params["recorder"]["topics"] = list(cfg.record_topics)
-    for node, extra in cfg.extra.items():
+    for node, extra in (cfg.node_params or {}).items():
         params.setdefault(node, {}).update(extra)
     return params
 
@@ -186,7 +206,7 @@ def with_wait_counts(params: dict[str, dict[str, Any]], cfg: BringupConfig, reco
     """`params` plus each lockstep publisher's `wait_for_subscribers` (the recorder's reader counted
     only if `recorder`: in one executor it cannot be waited for)."""
     record = cfg.record if recorder else None
-    counts = subscriber_counts(cfg.mode, record, cfg.record_topics, cfg.command_interface == "twist")
+    counts = subscriber_counts(cfg.mode, record, cfg.record_topics, _interface(cfg) == "twist")
     for name, count in counts.items():
         params[name].setdefault("wait_for_subscribers", count)
     return params

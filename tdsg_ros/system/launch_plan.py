@@ -140,7 +140,7 @@ def plan(values: Mapping[str, str]) -> LaunchPlan:
     record = v["record"]
     if record and Path(record).exists():
         raise LaunchArgumentError(f"launch argument 'record' = {record!r}: exists (bags are not overwritten)")
-    cfg = bringup.BringupConfig(
+    cfg = bringup.BringupConfig.for_run(
         run=v["run"], env=env, mode=mode, seed=seed, task_id=task, max_steps=max_steps,
         record=record or None, namespace=namespace, command_interface=interface, compose=compose,
     )  # fmt: skip

@@ -19,20 +19,21 @@ with 95% Wilson intervals, loop rate) unless told otherwise, written atomically.
 
 from __future__ import annotations
 
-import json
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 from tdsg_learning.util.atomic import write_json
+from tdsg_ros.system.bringup import BringupConfig, GraphOptions, graph_options
 
 
-@dataclass
-class RosEvalConfig:
-    """One `tdsg ros eval` invocation."""
+@dataclass(kw_only=True)
+class RosEvalConfig(GraphOptions):
+    """One `tdsg ros eval` invocation: `tdsg ros up`'s graph options (run, report_latency,
+    node_params, namespace, command_interface, compose) and the evaluation's own fields."""
 
-    run: str  # run directory
     env: str | None = None  # env name (default: the run's env)
     episodes: int = 10  # episodes per task of the suite
     seed: int = 0  # seed of the reset noise (same meaning as `tdsg eval --seed`)
@@ -42,41 +43,37 @@ class RosEvalConfig:
     log_dir: str | None = None  # node logs (default: RUN/ros-eval-logs)
     stall_timeout: float = 20.0  # seconds beyond limit / MIN_STEPS_PER_S before an episode is stalled
     progress: bool = True  # tqdm bar over episodes
-    report_latency: bool = False  # planner/controller write latency percentiles into their logs
-    node_params: dict[str, dict[str, Any]] | None = None  # extra -p parameters per node (bench options)
-    namespace: str = "/"  # namespace of the evaluated graph (`-r __ns:=`), e.g. /robot1
-    command_interface: str = "auto"  # array | twist | auto (twist if the run learned /cmd_vel)
-    compose: bool = True  # planner + controller in one `agent` process (False: a process each)
 
 
 # The slowest loop an episode is waited for (steps/s), 1/20 of the 400 the deployed loop targets.
 MIN_STEPS_PER_S = 20.0
 
 
-def evaluate(cfg: RosEvalConfig) -> dict[str, Any]:
-    """Run the evaluation; returns the summary that is also written to `out`."""
-    import rclpy
-    from rclpy.executors import SingleThreadedExecutor
-    from rclpy.parameter import Parameter
-    from rclpy.parameter_client import AsyncParameterClient
-    from std_msgs.msg import UInt32, UInt32MultiArray
-    from tqdm import tqdm
+@dataclass
+class _Plan:
+    """What an evaluation runs, settled before any node starts."""
 
-    from tdsg_learning.envs import registry, tasks
-    from tdsg_learning.evaluation import rollouts, stats
-    from tdsg_ros import topics as T
-    from tdsg_ros.nodes import qos
-    from tdsg_ros.nodes.hot_spin import HotSpinner
-    from tdsg_ros.system import bringup, graph
+    run: Path
+    method: str | None  # the run's method, as its record names it
+    env: str
+    limit: int  # steps per episode
+    specs: list[Any]  # rollouts.EpisodeSpec of every episode, in order
+    record: str | None  # bag directory, None: no recording
+    out: Path
+    graph: BringupConfig
+
+
+def _plan(cfg: RosEvalConfig) -> _Plan:
+    from tdsg_learning.envs import map_runs, tasks
+    from tdsg_learning.evaluation import rollouts
+    from tdsg_learning.training import rundir
 
     run = Path(cfg.run)
-    config = json.loads((run / "config.json").read_text()) if (run / "config.json").is_file() else {}
-    from tdsg_learning.envs import map_runs
-
+    config = rundir.read_record(run) if (run / rundir.CONFIG).is_file() else {}
     trained = config.get("env")
     env_name = cfg.env or trained
     if not env_name:
-        raise ValueError(f"--env is required: {run}/config.json names no env")
+        raise ValueError(f"--env is required: {run}/{rundir.CONFIG} names no env")
     if trained:  # the run's own copy of its map; another maze is refused, naming both
         map_runs.check_run_env(run, trained, env_name)
         env_name = map_runs.env_for_run(run, env_name) if env_name == trained else env_name
@@ -86,147 +83,219 @@ def evaluate(cfg: RosEvalConfig) -> dict[str, Any]:
     if record and Path(record).exists():
         raise FileExistsError(f"bag {record} already exists (pass --record NEW_DIR)")
     out = Path(cfg.out) if cfg.out else run / "eval-ros.json"
-    bcfg = bringup.BringupConfig(
-        run=str(run),
+    graph = BringupConfig.for_run(
+        **{
+            **graph_options(cfg),
+            # No RViz in an evaluation: the per-step subgoal marker would cost ~1 ms of planner time.
+            "node_params": {"planner": {"markers": False}, **(cfg.node_params or {})},
+        },
         env=env_name,
         mode="lockstep",
         max_steps=limit,
         record=record,
         log_dir=cfg.log_dir or str(run / "ros-eval-logs"),
-        report_latency=cfg.report_latency,
-        # No RViz in an evaluation: the per-step subgoal marker would cost ~1 ms of planner time.
-        extra={"planner": {"markers": False}, **(cfg.node_params or {})},
-        namespace=cfg.namespace,
-        command_interface=cfg.command_interface,
-        compose=cfg.compose,
     )
-    nodes = bringup.start(bcfg)
-    rclpy.init()
-    driver = rclpy.create_node("tdsg_ros_eval", namespace=bcfg.namespace)
-    executor = SingleThreadedExecutor()
-    executor.add_node(driver)
-    spinner = HotSpinner(executor, driver)
-    episode = [-1]  # the bridge's index of the current episode (latched /tdsg/episode)
-    ends: dict[int, tuple[int, bool]] = {}  # episode index -> (steps, success)
+    return _Plan(run, config.get("method"), env_name, limit, specs, record, out, graph)
 
-    def on_end(msg: Any) -> None:
+
+class _Driver:
+    """The evaluator's node: sets each episode's task and seed on the bridge, resets it, and waits
+    for the episode's end (and, recording, for its final command)."""
+
+    def __init__(self, graph: BringupConfig, nodes: list[Any], stall_timeout: float) -> None:
+        import rclpy
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.parameter_client import AsyncParameterClient
+        from std_msgs.msg import UInt32, UInt32MultiArray
+
+        from tdsg_ros import topics as T
+        from tdsg_ros.nodes import qos
+        from tdsg_ros.nodes.hot_spin import HotSpinner
+
+        self.graph, self.nodes, self.stall_timeout = graph, nodes, stall_timeout
+        self.record = bool(graph.record)
+        self.node = rclpy.create_node("tdsg_ros_eval", namespace=graph.namespace)
+        self.executor = SingleThreadedExecutor()
+        self.executor.add_node(self.node)
+        self.spinner = HotSpinner(self.executor, self.node)
+        self.episode = -1  # the bridge's index of the current episode (latched /tdsg/episode)
+        self.ends: dict[int, tuple[int, bool]] = {}  # episode index -> (steps, success)
+        self.commands = 0  # commands seen this episode (counted only while recording)
+        self.node.create_subscription(UInt32, T.EPISODE.node_name, self._on_episode, qos.EPISODE)
+        self.node.create_subscription(
+            UInt32MultiArray, T.EPISODE_END.node_name, self._on_end, qos.EPISODE_END
+        )
+        if self.record:
+            self._count_commands()
+        self.params = AsyncParameterClient(self.node, T.resolve(T.SIM_BRIDGE, graph.namespace))
+
+    def _on_end(self, msg: Any) -> None:
         if len(msg.data) == 3:
-            ends[int(msg.data[0])] = (int(msg.data[1]), bool(msg.data[2]))
+            self.ends[int(msg.data[0])] = (int(msg.data[1]), bool(msg.data[2]))
 
-    def on_episode(msg: Any) -> None:
-        episode[0] = int(msg.data)
+    def _on_episode(self, msg: Any) -> None:
+        self.episode = int(msg.data)
 
-    driver.create_subscription(UInt32, T.EPISODE.node_name, on_episode, qos.EPISODE)
-    driver.create_subscription(UInt32MultiArray, T.EPISODE_END.node_name, on_end, qos.EPISODE_END)
-    commands = [0]  # commands seen this episode (counted only while recording)
-    if record:
+    def _on_command(self, msg: Any) -> None:
+        self.commands += 1
 
-        def on_command(msg: Any) -> None:
-            commands[0] += 1
+    def _count_commands(self) -> None:
+        from tdsg_ros import topics as T
+        from tdsg_ros.nodes import qos
 
-        if bcfg.command_interface == "twist":
+        if self.graph.command_interface == "twist":
             from geometry_msgs.msg import Twist
 
-            driver.create_subscription(Twist, T.CMD_VEL.node_name, on_command, qos.CMD_VEL)
+            self.node.create_subscription(Twist, T.CMD_VEL.node_name, self._on_command, qos.CMD_VEL)
         else:
             from std_msgs.msg import Float64MultiArray
 
-            driver.create_subscription(Float64MultiArray, T.COMMAND.node_name, on_command, qos.COMMAND)
-    params = AsyncParameterClient(driver, T.resolve(T.SIM_BRIDGE, bcfg.namespace))
-    results = []
-    t_loop, steps_total = 0.0, 0
-    try:
-        graph.wait_ready(driver, executor, bool(record), nodes, command=bringup.command_topic(bcfg))
-        if not params.wait_for_services(timeout_sec=30):
+            self.node.create_subscription(
+                Float64MultiArray, T.COMMAND.node_name, self._on_command, qos.COMMAND
+            )
+
+    def wait_ready(self) -> None:
+        from tdsg_ros.system import bringup, graph
+
+        graph.wait_ready(
+            self.node, self.executor, self.record, self.nodes, command=bringup.command_topic(self.graph)
+        )
+        if not self.params.wait_for_services(timeout_sec=30):
             raise TimeoutError("the sim bridge's parameter services are not available")
-        bar = tqdm(specs, desc=f"ros eval {registry.label(env_name)}", unit="ep", disable=not cfg.progress)
+
+    def _spin_while(self, busy: Callable[[], bool], seconds: float, step: float, alive: bool = False) -> None:
+        """Spin while `busy()` and for at most `seconds` (checking the node processes if `alive`)."""
+        from tdsg_ros.system import graph
+
+        end = time.monotonic() + seconds
+        while busy() and time.monotonic() < end:
+            self.spinner.spin_once(step)
+            if alive:
+                graph.check_alive(self.nodes)
+
+    def _set_task(self, spec: Any) -> None:
+        from rclpy.parameter import Parameter
+
+        future = self.params.set_parameters(
+            [Parameter("task_id", value=spec.task_id), Parameter("seed", value=spec.seed)]
+        )
+        self.executor.spin_until_future_complete(future, timeout_sec=30)
+        if not future.done() or not all(r.successful for r in future.result().results):
+            raise RuntimeError(f"setting task_id={spec.task_id}, seed={spec.seed} on sim_bridge failed")
+
+    def run_episode(self, spec: Any, limit: int) -> tuple[int, bool, float]:
+        """One episode: (steps, success, seconds from the reset to its final command)."""
+        from tdsg_ros.system import graph
+
+        self._set_task(spec)
+        before = self.episode
+        self.commands = 0
+        t0 = time.perf_counter()
+        graph.call_reset(self.node, self.executor)
+        # The bridge publishes the new index before it answers the reset; it may land a spin later.
+        self._spin_while(lambda: self.episode == before, self.stall_timeout, 0.05)
+        if self.episode == before:
+            raise TimeoutError(f"episode {spec.index}: no /tdsg/episode after the reset")
+        current = self.episode
+        wait = self.stall_timeout + limit / MIN_STEPS_PER_S
+        self._spin_while(lambda: current not in self.ends, wait, 0.1, alive=True)
+        if current not in self.ends:
+            raise TimeoutError(
+                f"episode {spec.index}: no /tdsg/episode_end within {wait:.0f}s of the reset "
+                f"(limit {limit} steps; the controller must also answer the final observation; "
+                f"node logs in {self.graph.log_dir})"
+            )
+        steps, ok = self.ends.pop(current)
+        self._spin_while(lambda: self.record and self.commands < steps + 1, self.stall_timeout, 0.05)
+        if self.record and self.commands < steps + 1:
+            raise TimeoutError(
+                f"episode {spec.index}: the final command did not reach the evaluator within "
+                f"{self.stall_timeout}s ({self.commands} of {steps + 1}; logs in {self.graph.log_dir})"
+            )
+        return steps, ok, time.perf_counter() - t0
+
+    def close(self) -> None:
+        self.node.destroy_node()
+
+
+def evaluate(cfg: RosEvalConfig) -> dict[str, Any]:
+    """Run the evaluation; returns the summary that is also written to `out`."""
+    import rclpy
+    from tqdm import tqdm
+
+    from tdsg_learning.envs import registry
+    from tdsg_ros.system import bringup
+
+    plan = _plan(cfg)
+    nodes = bringup.start(plan.graph)
+    rclpy.init()
+    driver = _Driver(plan.graph, nodes, cfg.stall_timeout)
+    results: list[dict[str, Any]] = []
+    t_loop = 0.0
+    try:
+        driver.wait_ready()
+        bar = tqdm(
+            plan.specs, desc=f"ros eval {registry.label(plan.env)}", unit="ep", disable=not cfg.progress
+        )
         for spec in bar:
-            future = params.set_parameters(
-                [Parameter("task_id", value=spec.task_id), Parameter("seed", value=spec.seed)]
-            )
-            executor.spin_until_future_complete(future, timeout_sec=30)
-            if not future.done() or not all(r.successful for r in future.result().results):
-                raise RuntimeError(f"setting task_id={spec.task_id}, seed={spec.seed} on sim_bridge failed")
-            before = episode[0]
-            commands[0] = 0
-            t0 = time.perf_counter()
-            graph.call_reset(driver, executor)
-            # The bridge publishes the new index before it answers the reset; it may land a spin later.
-            end = time.monotonic() + cfg.stall_timeout
-            while episode[0] == before and time.monotonic() < end:
-                spinner.spin_once(0.05)
-            if episode[0] == before:
-                raise TimeoutError(f"episode {spec.index}: no /tdsg/episode after the reset")
-            current = episode[0]
-            wait = cfg.stall_timeout + limit / MIN_STEPS_PER_S
-            end = time.monotonic() + wait
-            while current not in ends and time.monotonic() < end:
-                spinner.spin_once(0.1)
-                graph.check_alive(nodes)
-            if current not in ends:
-                raise TimeoutError(
-                    f"episode {spec.index}: no /tdsg/episode_end within {wait:.0f}s of the reset "
-                    f"(limit {limit} steps; the controller must also answer the final observation; "
-                    f"node logs in {bcfg.log_dir})"
-                )
-            steps, ok = ends.pop(current)
-            end = time.monotonic() + cfg.stall_timeout
-            while record and commands[0] < steps + 1 and time.monotonic() < end:
-                spinner.spin_once(0.05)
-            if record and commands[0] < steps + 1:
-                raise TimeoutError(
-                    f"episode {spec.index}: the final command did not reach the evaluator within "
-                    f"{cfg.stall_timeout}s ({commands[0]} of {steps + 1}; logs in {bcfg.log_dir})"
-                )
-            t_loop += time.perf_counter() - t0
-            steps_total += steps
-            results.append(
-                {
-                    "index": spec.index,
-                    "task_id": spec.task_id,
-                    "start_cell": list(spec.start_cell),
-                    "goal_cell": list(spec.goal_cell),
-                    "seed": spec.seed,
-                    "success": ok,
-                    "steps": steps,
-                }
-            )
+            steps, ok, seconds = driver.run_episode(spec, plan.limit)
+            t_loop += seconds
+            results.append(_episode_row(spec, ok, steps))
             bar.set_postfix(success=f"{sum(r['success'] for r in results)}/{len(results)}")
         bar.close()
     finally:
-        driver.destroy_node()
+        driver.close()
         rclpy.try_shutdown()
         codes = bringup.stop(nodes)
     bad = {k: v for k, v in codes.items() if v != 0}
     if bad:
-        raise RuntimeError(f"nodes exited with non-zero codes {bad} (logs in {bcfg.log_dir})")
+        raise RuntimeError(f"nodes exited with non-zero codes {bad} (logs in {plan.graph.log_dir})")
+    summary = _summary(cfg, plan, results, t_loop)
+    write_json(plan.out, summary, sort_keys=False)
+    summary["out"] = str(plan.out)
+    return summary
 
-    def rate(rows: list[dict[str, Any]]) -> dict[str, Any]:
-        k = sum(r["success"] for r in rows)
-        lo, hi = stats.wilson_interval(k, len(rows))
-        return {"success_rate": k / max(len(rows), 1), "ci95": [lo, hi], "episodes": len(rows)}
 
+def _episode_row(spec: Any, ok: bool, steps: int) -> dict[str, Any]:
+    return {
+        "index": spec.index,
+        "task_id": spec.task_id,
+        "start_cell": list(spec.start_cell),
+        "goal_cell": list(spec.goal_cell),
+        "seed": spec.seed,
+        "success": ok,
+        "steps": steps,
+    }
+
+
+def _rate(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    from tdsg_learning.evaluation import stats
+
+    k = sum(r["success"] for r in rows)
+    lo, hi = stats.wilson_interval(k, len(rows))
+    return {"success_rate": k / max(len(rows), 1), "ci95": [lo, hi], "episodes": len(rows)}
+
+
+def _summary(cfg: RosEvalConfig, plan: _Plan, results: list[dict[str, Any]], t_loop: float) -> dict[str, Any]:
+    steps_total = sum(r["steps"] for r in results)
     per_task = {
-        str(t): rate([r for r in results if r["task_id"] == t])
+        str(t): _rate([r for r in results if r["task_id"] == t])
         for t in sorted({r["task_id"] for r in results})
     }
-    summary = {
-        "run": str(run),
-        "env": env_name,
-        "method": config.get("method"),
+    return {
+        "run": str(plan.run),
+        "env": plan.env,
+        "method": plan.method,
         "seed": cfg.seed,
         "episodes_per_task": cfg.episodes,
-        "max_steps": limit,
+        "max_steps": plan.limit,
         "transport": "ros2-dds-lockstep",
-        "command_interface": bcfg.command_interface,
-        "overall": rate(results),
+        "command_interface": plan.graph.command_interface,
+        "overall": _rate(results),
         "per_task": per_task,
         "episodes": results,
         "steps": steps_total,
         "steps_per_s": steps_total / t_loop if t_loop > 0 else 0.0,
-        "bag": record,
+        "bag": plan.record,
         "config": asdict(cfg),
     }
-    write_json(out, summary, sort_keys=False)
-    summary["out"] = str(out)
-    return summary

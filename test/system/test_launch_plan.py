@@ -57,7 +57,7 @@ def test_defaults_are_tdsg_ros_ups(tiny_run):
     from tdsg_ros.cli import build_parser
 
     up = build_parser().parse_args(["ros", "up", "--run", str(tiny_run)])
-    cfg = bringup.BringupConfig(run=up.run, env=bringup.resolve_env(up.run, up.env), mode=up.mode,
+    cfg = bringup.BringupConfig.for_run(run=up.run, env=bringup.resolve_env(up.run, up.env), mode=up.mode,
                                 seed=up.seed, task_id=up.task, compose=not up.separate)  # fmt: skip
     p = plan({"run": str(tiny_run)})
     assert p.params == bringup.node_params(cfg)
