@@ -22,6 +22,7 @@ import numpy as np
 
 from tdsg_learning.envs import tasks
 from tdsg_learning.envs.registry import label
+from tdsg_learning.evaluation.recording import record_rollouts
 from tdsg_learning.evaluation.rollouts import (
     DEFAULT_BATCH,
     PolicyFactory,
@@ -31,13 +32,27 @@ from tdsg_learning.evaluation.rollouts import (
 )
 from tdsg_learning.evaluation.stats import summarize
 from tdsg_learning.util import atomic
-from tdsg_learning.viz.figure4 import dataset_xy_from_config, figure4
-from tdsg_learning.viz.media import record_rollouts, write_gif
+from tdsg_learning.viz.figure4 import figure4
+from tdsg_learning.viz.media import write_gif
 
 
 def eval_filename(task_set: str) -> str:
     """`eval.json` for the suite (the run directory contract), `eval-<set>.json` for the others."""
     return "eval.json" if task_set == "suite" else f"eval-{task_set}.json"
+
+
+def dataset_xy(run_dir: Path) -> np.ndarray | None:
+    """Body xy of the run's training dataset (the record's "dataset" path), or None when unavailable."""
+    from tdsg_learning.training import rundir
+
+    if not (run_dir / rundir.CONFIG).is_file():  # e.g. an --oracle evaluation: no run behind it
+        return None
+    path = rundir.dataset_path(run_dir)
+    if path is None:
+        return None
+    from tdsg_learning.data import dataset
+
+    return np.asarray(dataset.load(path).observations[:, :2], dtype=np.float64)
 
 
 def evaluate(
@@ -114,7 +129,7 @@ def evaluate(
                 fpath,
                 env_name,
                 ro,
-                dataset_xy_from_config(run_dir),
+                dataset_xy(run_dir),
                 None if anchors is None else np.asarray(anchors)[:, :2],
                 title=f"{getattr(pol, 'method', '')} {name} task {s.task_id}: "
                 f"{'success' if ro.success else 'failure'}",

@@ -123,13 +123,20 @@ def read_record(run_dir: str | Path) -> dict[str, Any]:
     return config_check.check_record(read_json(path), path)
 
 
+def dataset_path(run_dir: str | Path) -> Path | None:
+    """The dataset file the run's record names, if it is still there (None: moved since, or none).
+
+    The record keeps the path as it was at training time. ValueError/OSError for a bad record."""
+    path = (read_record(run_dir).get("dataset") or {}).get("path")
+    return Path(path) if path and Path(path).is_file() else None
+
+
 def dataset_metadata(run_dir: str | Path) -> dict[str, Any] | None:
     """The metadata embedded in the `.npz` dataset the run's record names (None: no such file).
 
-    The record keeps the dataset's path as it was at training time: a dataset moved since has no
-    metadata to give. ValueError/OSError for a record or a file that does not read."""
-    path = (read_record(run_dir).get("dataset") or {}).get("path")
-    if not path or not Path(path).is_file():
+    ValueError/OSError for a record or a file that does not read."""
+    path = dataset_path(run_dir)
+    if path is None:
         return None
     with np.load(path, allow_pickle=False) as z:
         return json.loads(str(z["metadata_json"])) if "metadata_json" in z.files else {}

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 from typing import Any
@@ -83,20 +82,3 @@ def figure4(
     fig.savefig(tmp, dpi=120, bbox_inches="tight", format=path.suffix.lstrip("."))
     plt.close(fig)
     os.replace(tmp, path)
-
-
-def dataset_xy_from_config(run_dir: Path) -> np.ndarray | None:
-    """Body xy of the run's training dataset (config.json "dataset" path), or None when unavailable."""
-    cfg_path = run_dir / "config.json"
-    if not cfg_path.exists():
-        return None
-    cfg = json.loads(cfg_path.read_text())
-    path = cfg.get("dataset") or cfg.get("dataset_path")
-    if isinstance(path, dict):
-        path = path.get("path")
-    if not path or not Path(path).exists():
-        return None
-    from tdsg_learning.data import dataset
-
-    data = dataset.load(path)
-    return np.asarray(data.observations[:, :2], dtype=np.float64)

@@ -1,4 +1,7 @@
-"""Recorded rollouts for videos and figures: body path, subgoals, frames; GIF writing."""
+"""Recorded rollouts as media: the `Rollout` record figures draw, frame sizes, GIF writing.
+
+Recording them (running a policy in the env) is `tdsg_learning.evaluation.recording`'s: viz draws
+and writes, and imports nothing of evaluation (test_layout: no loop between sub-packages)."""
 
 from __future__ import annotations
 
@@ -7,11 +10,8 @@ import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
-
-from tdsg_learning.evaluation.rollouts import EpisodeSpec, Policy, body_xy
 
 
 @dataclass
@@ -32,104 +32,9 @@ FRAME_SIZE = 240
 MAX_FRAMES = 100
 
 
-# The ant's frames look straight down on the whole maze: gymnasium's Ant camera sits 4 m from the
-# maze centre at a low angle and, in a 32-48 m maze, sees only floor or the inside of a wall. The
-# ant is a few pixels across at this distance, so its frames are larger than the point's.
+# The ant's frames show the whole maze from above (evaluation.recording's overview camera); the
+# ant is a few pixels across at that distance, so its frames are larger than the point's.
 ANT_FRAME_SIZE = 360
-# Camera distance per metre of the maze's longer side: MuJoCo's 45° field of view shows 0.83 m of
-# floor per metre of distance, so 1.25 fits the maze with a margin.
-OVERVIEW_DISTANCE = 1.25
-
-
-def _set_up_renderer(env: Any, size: int) -> None:
-    """Render at size × size (and the ant from above), set before the first frame (no viewer yet).
-
-    The settings go into gymnasium's MujocoRenderer, which applies them when it builds its viewer."""
-    inner = getattr(env, "_mj", None)
-    renderer = getattr(inner, "mujoco_renderer", None)
-    if renderer is None or getattr(renderer, "_viewers", {}):
-        return
-    renderer.width, renderer.height = size, size
-    if getattr(env, "body", "point") == "ant":
-        maze = env.maze
-        rows, cols = np.asarray(maze.maze_map).shape
-        centre = (np.asarray(maze.cell_to_xy(0, 0)) + np.asarray(maze.cell_to_xy(rows - 1, cols - 1))) / 2
-        renderer.default_cam_config = {
-            "distance": OVERVIEW_DISTANCE * max(rows, cols) * float(maze.scale),
-            "elevation": -90.0,
-            "azimuth": 90.0,
-            "lookat": np.array([centre[0], centre[1], 0.0]),
-        }
-
-
-def record_rollouts(
-    policy: Policy,
-    env_name: str,
-    specs: Sequence[EpisodeSpec],
-    render: bool = False,
-    max_steps: int | None = None,
-) -> list[Rollout]:
-    """Run episodes in lockstep (batched policy calls), recording positions, subgoals and frames."""
-    from tdsg_learning import envs
-    from tdsg_learning.envs import tasks
-
-    limit = int(max_steps if max_steps is not None else tasks.max_steps(env_name))
-    every = max(1, math.ceil(limit / MAX_FRAMES))
-    pool = [envs.make(env_name, render_mode="rgb_array" if render else None) for _ in specs]
-    if render:
-        for e in pool:
-            _set_up_renderer(e, ANT_FRAME_SIZE if e.body == "ant" else FRAME_SIZE)
-    obs = np.stack(
-        [
-            e.reset(start_cell=s.start_cell, goal_cell=s.goal_cell, seed=s.seed)
-            for e, s in zip(pool, specs, strict=True)
-        ]
-    )
-    goals = np.stack([e.goal_observation() for e in pool])
-    xy = [[body_xy(e)] for e in pool]
-    sub: list[list[np.ndarray]] = [[] for _ in pool]
-    frames: list[list[np.ndarray]] = [[] for _ in pool]
-    done = np.zeros(len(pool), dtype=bool)
-    success = np.zeros(len(pool), dtype=bool)
-    for t in range(limit):
-        idx = np.flatnonzero(~done)
-        if idx.size == 0:
-            break
-        cond = policy.subgoal(obs[idx], goals[idx])
-        actions = np.asarray(policy.act(obs[idx], cond), dtype=np.float64).reshape(idx.size, -1)
-        s_obs = policy.subgoal_observation(obs[idx], goals[idx])
-        for n, j in enumerate(idx):
-            if render and t % every == 0:
-                frames[j].append(np.asarray(pool[j].render()))
-            sub[j].append(
-                np.asarray(s_obs[n], dtype=np.float64)[:2] if s_obs is not None else np.full(2, np.nan)
-            )
-            res = pool[j].step(actions[n])
-            obs[j] = res.obs
-            xy[j].append(body_xy(pool[j]))
-            if res.success:
-                done[j], success[j] = True, True
-    out = []
-    for j, e in enumerate(pool):
-        if render:
-            frames[j].append(np.asarray(e.render()))
-        goal_xy = np.asarray(e.goal_xy, dtype=np.float64)[:2]
-        out.append(
-            Rollout(
-                np.asarray(xy[j]), np.asarray(sub[j]).reshape(-1, 2), goal_xy, bool(success[j]), frames[j]
-            )
-        )
-        close = getattr(e, "close", None)
-        if close is not None:
-            close()
-    return out
-
-
-def record_rollout(
-    policy: Policy, env_name: str, spec: EpisodeSpec, render: bool = False, max_steps: int | None = None
-) -> Rollout:
-    """One recorded episode (see `record_rollouts`)."""
-    return record_rollouts(policy, env_name, [spec], render=render, max_steps=max_steps)[0]
 
 
 def write_gif(

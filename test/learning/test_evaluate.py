@@ -12,7 +12,7 @@ import pytest
 
 from tdsg_learning import envs
 from tdsg_learning.envs import tasks
-from tdsg_learning.evaluation import evaluate, oracle_policy, rollouts, stats
+from tdsg_learning.evaluation import evaluate, oracle_policy, recording, rollouts, stats
 from tdsg_learning.viz import figure4, media
 
 ENV = "pointmaze-medium"
@@ -186,7 +186,7 @@ def test_evaluate_writes_json_videos_and_figure_independent_of_workers(tmp_path)
 def test_figure4_rollout_draws_dataset_anchors_and_subgoals(tmp_path):
     policy = oracle_policy.OraclePolicy(ENV)
     spec = rollouts.episode_specs(ENV, "suite", 1)[0]
-    ro = media.record_rollout(policy, ENV, spec)
+    ro = recording.record_rollout(policy, ENV, spec)
     assert ro.success and len(ro.subgoal_xy) == len(ro.xy) - 1
     # Subgoals of the oracle are the cell centres along the BFS path.
     maze = envs.make(ENV).maze
@@ -218,10 +218,10 @@ def test_ant_frames_show_the_whole_maze_from_above_with_the_ant_where_it_is():
     # gymnasium's own Ant camera sees only floor in a maze; the overview camera must put the ant
     # on screen at its world position (north up), for any start cell.
     env = envs.make("antmaze-medium", render_mode="rgb_array")
-    media._set_up_renderer(env, media.ANT_FRAME_SIZE)
+    recording._set_up_renderer(env, media.ANT_FRAME_SIZE)
     maze = env.maze
     rows, cols = np.asarray(maze.maze_map).shape
-    distance = media.OVERVIEW_DISTANCE * max(rows, cols) * maze.scale
+    distance = recording.OVERVIEW_DISTANCE * max(rows, cols) * maze.scale
     fovy = float(env._mj.model.vis.global_.fovy)
     px_per_m = media.ANT_FRAME_SIZE / (2 * distance * math.tan(math.radians(fovy) / 2))
     frames, where = [], []

@@ -123,3 +123,103 @@ def test_long_modules_say_why():
         if n > MAX_LINES and "Long module:" not in doc:
             long.append(f"{name} ({n} lines)")
     assert not long, "modules over 400 lines without a 'Long module:' reason: " + ", ".join(long)
+
+
+# Sub-packages (tdsg_learning.agents, tdsg_ros.bag, ...; a top-level module is its own) must not
+# import each other in a loop either: the module-level cycle test cannot see a loop that goes
+# through different modules of the same two packages (a -> b.x, b.y -> a).
+def _package_of(module: str) -> str:
+    return ".".join(module.split(".")[:2])
+
+
+def _package_edges() -> dict[tuple[str, str], list[str]]:
+    """(importer package, imported package) -> the module imports that make that edge."""
+    edges: dict[tuple[str, str], list[str]] = {}
+    for n, deps in _graph().items():
+        for m in sorted(deps):
+            a, b = _package_of(n), _package_of(m)
+            if a != b:
+                edges.setdefault((a, b), []).append(f"{n} imports {m}")
+    return edges
+
+
+def _package_loops(edges: dict[tuple[str, str], list[str]]) -> list[set[str]]:
+    """The sets of packages that import each other in a loop (strongly connected, > 1 package)."""
+    graph: dict[str, set[str]] = {}
+    for a, b in edges:
+        graph.setdefault(a, set()).add(b)
+        graph.setdefault(b, set())
+
+    def reach(start: str) -> set[str]:
+        seen, todo = {start}, [start]
+        while todo:
+            for m in graph[todo.pop()] - seen:
+                seen.add(m)
+                todo.append(m)
+        return seen
+
+    reached = {p: reach(p) for p in graph}
+    loops: list[set[str]] = []
+    for p in sorted(graph):
+        loop = {q for q in reached[p] if p in reached[q]}
+        if len(loop) > 1 and loop not in loops:
+            loops.append(loop)
+    return loops
+
+
+def _describe(loop: set[str], edges: dict[tuple[str, str], list[str]]) -> str:
+    lines = [f"loop between {', '.join(sorted(loop))}:"]
+    for (a, b), why in sorted(edges.items()):
+        if a in loop and b in loop:
+            lines += [f"  {a} -> {b}: " + "; ".join(why)]
+    return "\n".join(lines)
+
+
+def test_package_loop_finder_finds_a_loop():
+    edges = {("p.a", "p.b"): ["p.a.x imports p.b.y"], ("p.b", "p.a"): ["p.b.z imports p.a"]}
+    edges[("p.c", "p.a")] = ["p.c imports p.a"]  # into the loop, not part of it
+    assert _package_loops(edges) == [{"p.a", "p.b"}]
+    assert _package_loops({("p.a", "p.b"): [], ("p.c", "p.a"): []}) == []
+
+
+# Loops whose fix needs files owned elsewhere (the agents, the trainer, the expert): each is an
+# expected failure, strict, so its xfail fails the suite the day the loop is gone.
+KNOWN_LOOPS: dict[str, tuple[set[str], str]] = {
+    "agents-training": (
+        {"tdsg_learning.agents", "tdsg_learning.training"},
+        "agents <-> training: every agent imports training.trainer (Stage, Batch, Info) and most import "
+        "training.policy (BasePolicy), training.rundir, training.presets, while training.trainer:46 "
+        "(agent_module) and training.config_check:248,265 (METHODS, agent_module) import the agents "
+        "package. Needs Stage/Batch/Info/BasePolicy in tdsg_learning.agents (e.g. agents/base.py), the "
+        "trainer handed an agent, and config_check's per-method lookup moved to the agents registry "
+        "(issue 26 item 1)",
+    ),
+    "evaluation-expert": (
+        {"tdsg_learning.evaluation", "tdsg_learning.expert"},
+        "evaluation <-> expert: evaluation.rollouts.fall_rule imports expert.arena (ArenaConfig, "
+        "is_healthy) while expert.evaluate imports evaluation.stats (wilson_interval). Needs one of "
+        "them moved below both (e.g. the ant's health rule into tdsg_learning.envs, or wilson_interval "
+        "into tdsg_learning.util) and expert/ importing it from there",
+    ),
+}
+
+
+def test_no_loops_between_sub_packages():
+    edges = _package_edges()
+    known = [packages for packages, _ in KNOWN_LOOPS.values()]
+    loops = [loop for loop in _package_loops(edges) if loop not in known]
+    assert not loops, "\n".join(_describe(loop, edges) for loop in loops)
+
+
+_XFAIL_LOOPS = [
+    pytest.param(name, marks=pytest.mark.xfail(strict=True, reason=why))
+    for name, (_, why) in KNOWN_LOOPS.items()
+]
+
+
+@pytest.mark.parametrize("name", _XFAIL_LOOPS)
+def test_known_loop_is_gone(name: str):
+    packages = KNOWN_LOOPS[name][0]
+    edges = _package_edges()
+    loops = [loop for loop in _package_loops(edges) if packages <= loop]
+    assert not loops, "\n".join(_describe(loop, edges) for loop in loops)
