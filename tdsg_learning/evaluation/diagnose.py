@@ -287,7 +287,7 @@ def diagnose(
 ) -> dict[str, Any]:
     """Success under each mode on the same episodes, plus the distance quality; writes diagnose.json."""
     from tdsg_learning.evaluation import rollouts, stats
-    from tdsg_learning.training import policy
+    from tdsg_learning.training import policy, rundir
 
     run_dir = Path(run_dir)
     unknown = [m for m in modes if m not in MODES]
@@ -297,7 +297,7 @@ def diagnose(
     if "low_level" in modes and subgoal_conditioner(probe) is None:
         modes = tuple(m for m in modes if m != "low_level")  # flat methods: `waypoint` is the same thing
     specs = rollouts.episode_specs(env_name, task_set, episodes, seed)
-    trained = json.loads((run_dir / "config.json").read_text()).get("config", {})
+    trained = rundir.read_record(run_dir).get("config", {})
     report: dict[str, Any] = {
         "run": str(run_dir),
         "method": probe.method,

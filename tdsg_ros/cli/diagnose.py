@@ -55,9 +55,8 @@ def _main(args: argparse.Namespace) -> int:
     import torch
 
     from tdsg_learning.evaluation import diagnose
-    from tdsg_learning.training import env_check
+    from tdsg_learning.training import env_check, rundir
     from tdsg_learning.util import atomic
-    from tdsg_ros.cli.eval import run_record
 
     torch.set_num_threads(int(os.environ.get("TDSG_NUM_THREADS", "1")))
     reports = []
@@ -66,7 +65,7 @@ def _main(args: argparse.Namespace) -> int:
         from tdsg_learning.envs import map_runs, registry
 
         try:
-            trained = run_record(run)["env"]
+            trained = rundir.read_record(run)["env"]
             given = args.env or args.map
             env_name = registry.with_map(args.env or trained, args.map) if given else trained
             env_name = map_runs.env_for_run(run, env_name) if env_name == trained else env_name

@@ -51,18 +51,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_main)
 
 
-def run_record(run: Path) -> dict:
-    """The checked config.json of a run directory (ValueError/FileNotFoundError naming the file)."""
-    from tdsg_learning.training import rundir
-
-    return rundir.read_record(run)
-
-
 def _main(args: argparse.Namespace) -> int:
     import functools
     import os
 
-    from tdsg_learning.training import env_check
+    from tdsg_learning.training import env_check, rundir
 
     os.environ.setdefault("MUJOCO_GL", "egl")
     from tdsg_learning.evaluation import evaluate, oracle_policy, rollouts
@@ -86,7 +79,7 @@ def _main(args: argparse.Namespace) -> int:
             env_name = registry.with_map(args.env or "pointmaze", args.map)
             factory = functools.partial(oracle_policy.OraclePolicy, env_name)
         else:
-            trained = run_record(run)["env"]
+            trained = rundir.read_record(run)["env"]
             factory = functools.partial(rollouts.load_policy, str(run), args.device, deploy)
             given = args.env or args.map
             env_name = registry.with_map(args.env or trained, args.map) if given else trained

@@ -167,10 +167,10 @@ def _record_and_train(args: argparse.Namespace, ctx: Any, env: str, config: Any,
     from pathlib import Path
 
     from tdsg_learning.envs import map_runs
-    from tdsg_learning.training import presets, trainer
+    from tdsg_learning.training import presets, rundir, trainer
 
     def record_map() -> None:
-        if not args.resume and not (Path(args.out) / "config.json").exists():
+        if not args.resume and not (Path(args.out) / rundir.CONFIG).exists():
             map_runs.record_in_run(args.out, env)  # RUN/map/: the planner and evaluation use this copy
 
     if ctx:

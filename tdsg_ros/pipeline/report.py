@@ -114,12 +114,13 @@ def header(size_name: str, env: str, config: dict, run_stages: dict) -> list[str
 
 def build(out: Path, stages: dict, size_name: str, env: str) -> Path:
     """Write `out/report.md` and `out/report.html`; returns the markdown path."""
+    from tdsg_learning.training import rundir
     from tdsg_learning.viz import plots
 
     run = out / "run"
     data = dataset_summary(out / "dataset.npz")
     run_stages = json.loads((run / "stages.json").read_text()) if (run / "stages.json").exists() else {}
-    config = json.loads((run / "config.json").read_text())
+    config = rundir.read_record(run)
     offline = json.loads((run / "eval.json").read_text())
     closed_path = out / "closed_loop.json"
     closed = closed_loop_summary(json.loads(closed_path.read_text())) if closed_path.exists() else None
