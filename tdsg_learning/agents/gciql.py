@@ -39,6 +39,7 @@ ACTOR_LOSSES = ("ddpgbc", "awr")
 
 # The config field that holds each gradient stage's step count (calibrated budgets set it).
 STEP_FIELDS = {"gciql": "steps"}
+VALUE_METRIC = "v_mean"  # the logged value estimate whose end-of-run trend bench tables check
 
 @dataclass
 class Config:

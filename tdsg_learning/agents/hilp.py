@@ -40,6 +40,7 @@ from tdsg_learning.training.trainer import Stage
 
 # The config field that holds each gradient stage's step count (calibrated budgets set it).
 STEP_FIELDS = {"hilp": "steps"}
+VALUE_METRIC = "v_mean"  # the logged value estimate whose end-of-run trend bench tables check
 
 @dataclass
 class Config:

@@ -49,6 +49,7 @@ DIRECTIONS = ("policy", "dataset", "uniform")
 TIME_SHARES = {"psi": 0.35, "vae": 0.10, "policies": 0.55}
 # The config field that holds each gradient stage's step count (calibrated budgets set it).
 STEP_FIELDS = {"psi": "psi_steps", "vae": "vae_steps", "policies": "rl_steps"}
+VALUE_METRIC = "high_v"  # the logged value estimate whose end-of-run trend bench tables check
 # Config fields only the Policy reads: `tdsg eval --set` may change them on a trained run.
 DEPLOYMENT_FIELDS = ("direct_goal",)
 

@@ -51,6 +51,8 @@ class EvalSpec:
     )
     table_last: int = 3  # the table averages the last this-many evaluations of each run
     snapshot_every: int = 0  # training steps between snapshots (0: the preset's checkpoint_every)
+    snapshot_span: float = 0.0  # > 0 (needs compute): the evaluations spread over this last fraction of
+    # the last gradient stage, e.g. 0.2 with 5 evaluations: at 80, 85, 90, 95, 100% (experiments.protocol)
     suite_episodes: int = 10  # episodes per suite task
     random_pairs: int = 50  # held-out random (start, goal) pairs ≥ 6 BFS cells apart, one episode each
     far_pairs: int = 0  # far random pairs (≥ 15 BFS cells apart), one episode each; 0: no far set

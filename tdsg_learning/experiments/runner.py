@@ -38,7 +38,8 @@ from typing import Any
 
 import numpy as np
 
-from tdsg_learning.experiments import rates
+from tdsg_learning.agents import agent_module
+from tdsg_learning.experiments import protocol, rates
 from tdsg_learning.experiments.config import (
     BACKENDS,
     BenchConfig,
@@ -93,7 +94,7 @@ def train_cmd(cfg: BenchConfig, job: Job, run_dir: Path) -> list[str]:
         "--seed", str(job.seed),
         "--out", str(run_dir),
         "--snapshots", str(cfg.eval.evaluations),
-        "--snapshot-every", str(cfg.eval.snapshot_every),
+        "--snapshot-every", str(snapshot_every(cfg, job)),
         "--threads", str(cfg.threads),
         *cfg.train_args,
     ]  # fmt: skip
@@ -106,6 +107,17 @@ def train_cmd(cfg: BenchConfig, job: Job, run_dir: Path) -> list[str]:
     for k, v in sorted(overrides.items()):
         cmd += ["--set", f"{k}={json.dumps(v)}"]
     return cmd
+
+
+def snapshot_every(cfg: BenchConfig, job: Job) -> int:
+    """eval.snapshot_every, or under eval.snapshot_span the spacing that spreads the evaluations over
+    that last fraction of the job's last gradient stage (calibrated budgets fix its length)."""
+    if not cfg.eval.snapshot_span:
+        return cfg.eval.snapshot_every
+    if cfg.compute is None:
+        raise ValueError(f"{cfg.source}: eval.snapshot_span needs compute: (fixed step counts per stage)")
+    last = list(rates.job_steps(cfg, job)["steps"].values())[-1]
+    return protocol.snapshot_every(cfg.eval.snapshot_span, cfg.eval.evaluations, last)
 
 
 def eval_job_cmd(cfg: BenchConfig, job: Job, todo: list[dict[str, Any]]) -> list[str]:
@@ -171,6 +183,7 @@ def run_job(cfg: BenchConfig, paths: Paths, job: Job) -> dict[str, Any]:
         )
     except (FileNotFoundError, ValueError) as e:
         curve = f"not drawn: {e}"
+    value_metric = getattr(agent_module(job.method.method), "VALUE_METRIC", "")
     result = {
         "job": job.job_id,
         "dataset": job.dataset.name,
@@ -184,6 +197,7 @@ def run_job(cfg: BenchConfig, paths: Paths, job: Job) -> dict[str, Any]:
         **{ts: float(np.mean([e["success"] for e in evals[ts][-cfg.eval.table_last :]])) for ts in sets},
         "n_evaluations": len(snaps),
         "stage_steps": rates.stage_steps_of(run_dir),  # the steps every gradient stage really got
+        "value_trend": protocol.value_trend(run_dir, value_metric),
         **({"compute": rates.job_steps(cfg, job)} if cfg.compute is not None else {}),
         "curve": curve,
         "wall_s_this_session": round(time.monotonic() - t0, 1),

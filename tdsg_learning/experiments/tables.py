@@ -14,6 +14,7 @@ import numpy as np
 
 from tdsg_learning.envs.tasks import TASK_SETS
 from tdsg_learning.evaluation.stats import wilson_interval
+from tdsg_learning.experiments import protocol
 from tdsg_learning.experiments.config import BenchConfig, DatasetSpec, Job, jobs_of
 from tdsg_learning.experiments.state import Paths
 from tdsg_learning.util import atomic
@@ -352,6 +353,8 @@ def write_tables(cfg: BenchConfig, paths: Paths, command: str) -> dict[str, Path
             + " | ".join(r[f"{ts}_per_seed"] or "—" for ts in sets)
             + f" | {_points(r['suite_swing'])} |"
         )
+    lines += protocol.paired_lines(rows, results, sets)
+    lines += protocol.trend_lines(results)
     lines += work_lines(cfg, results)
     by_dist = success_by_distance(cfg, paths, results)
     if by_dist:

@@ -24,10 +24,10 @@ from typing import Any
 
 import numpy as np
 
-from tdsg_learning.evaluation.stats import wilson_interval
 from tdsg_learning.expert.arena import AntArena, ArenaConfig
 from tdsg_learning.expert.model import Expert
 from tdsg_learning.util.atomic import write_json
+from tdsg_learning.util.intervals import wilson_interval
 
 EVAL = "eval.json"
 

@@ -194,13 +194,6 @@ KNOWN_LOOPS: dict[str, tuple[set[str], str]] = {
         "trainer handed an agent, and config_check's per-method lookup moved to the agents registry "
         "(issue 26 item 1)",
     ),
-    "evaluation-expert": (
-        {"tdsg_learning.evaluation", "tdsg_learning.expert"},
-        "evaluation <-> expert: evaluation.rollouts.fall_rule imports expert.arena (ArenaConfig, "
-        "is_healthy) while expert.evaluate imports evaluation.stats (wilson_interval). Needs one of "
-        "them moved below both (e.g. the ant's health rule into tdsg_learning.envs, or wilson_interval "
-        "into tdsg_learning.util) and expert/ importing it from there",
-    ),
 }
 
 
