@@ -1,0 +1,40 @@
+# Issue 28's AntMaze comparison at equal WORK: TDSG, HIQL and GCBC on the ant, each job the steps
+# that 240 minutes buy at the calibrated rates (configs/rates/cpu-amd-epyc.json), 2 seeds. The
+# datasets are collected with the collector's torque noise in OGBench's units (--noise 0.2 = OGBench's
+# 6 N·m = 0.04 on gymnasium's gear-150 actions; ~0.8 falls per 1000 steps with experts/ant).
+#   tdsg bench configs/bench/antmaze-equal-compute.yaml [--only antmaze-medium-navigate/tdsg/seed0]
+# antmaze.yaml (30 CPU-minutes per job, the older noise) stays as the record it is.
+name: antmaze-equal-compute
+description: >
+  TDSG (observation normalisation, targets capped at the goal), HIQL and GCBC (seeds 0, 1) on
+  antmaze medium-navigate and large-navigate, datasets collected with BFS waypoints driving
+  experts/ant with OGBench's torque noise, each job the steps 240 minutes buy at the calibrated
+  rates (TDSG split psi 35% / VAE 10% / policies 55%); 5 snapshot evaluations over the last 20%,
+  the table on the last 3; suite 5 x 20 and 200 random pairs.
+preset: cpu             # 2x256 MLPs, batch 256
+compute: {minutes: 240, rates: configs/rates/cpu-amd-epyc.json}
+parallel: auto
+threads: 1
+results_root: docs/results
+runs_root: runs/bench
+datasets:
+  - name: antmaze-medium-navigate
+    env: antmaze-medium
+    path: data/antmaze-medium-navigate-ogbench-noise.npz
+    collect: --env antmaze-medium --kind navigate --expert experts/ant --seed 0     # 1000 x 1001 steps
+  - name: antmaze-large-navigate
+    env: antmaze-large
+    path: data/antmaze-large-navigate-ogbench-noise.npz
+    collect: --env antmaze-large --kind navigate --expert experts/ant --seed 0      # 1000 x 1001 steps
+methods:
+  - {method: tdsg, seeds: [0, 1], overrides: {obs_norm: true, high_cap_at_goal: true}}
+  - {method: hiql, seeds: [0, 1], overrides: {obs_norm: true}}
+  - {method: gcbc, seeds: [0, 1], overrides: {obs_norm: true}}
+eval:
+  evaluations: 5
+  snapshot_span: 0.2
+  table_last: 3
+  suite_episodes: 20
+  random_pairs: 200
+  workers: 1
+  seed: 0
