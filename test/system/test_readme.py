@@ -46,6 +46,7 @@ EXERCISED: dict[str, tuple[str, str]] = {
     "tdsg eval": ("test/system/test_maps_cli.py", '"eval"'),
     "tdsg diagnose": ("test/learning/test_diagnose.py", '"diagnose"'),
     "tdsg bench": ("test/learning/test_experiments.py", "def test_bench_end_to_end_and_resume"),
+    "tdsg bench --calibrate": ("test/learning/test_rates.py", '"bench", "--calibrate"'),
     "tdsg demo": ("test/system/test_demo_stages.py", '"antmaze-medium", expert'),
     "tdsg ros": ("test/system/test_ros_eval.py", '"ros", "up"'),
     "tdsg ros up": ("test/system/test_ros_eval.py", '"ros", "up"'),
@@ -209,6 +210,8 @@ def check(cmd: str, inline: bool = False) -> tuple[str, str | None]:
     if head in ("tdsg", ".venv/bin/tdsg"):
         argv = words[1:]
         kind = _kind_of_tdsg(argv)
+        if kind == "tdsg bench" and "--calibrate" in argv:  # a mode of its own, with its own test
+            kind = "tdsg bench --calibrate"
         if inline:  # a fragment in prose: its subcommand and flags, not a full command line
             parser, rest = _subparser(_tdsg_parser(), argv)
             known = set(parser._option_string_actions)
