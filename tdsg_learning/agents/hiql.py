@@ -241,3 +241,20 @@ class Policy(BasePolicy):
     @torch.inference_mode()
     def _act(self, obs: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         return self.low.trunk(torch.cat([obs, cond], -1)).clamp(-1.0, 1.0)
+
+    def _value(self) -> Any:
+        """The goal-conditioned value network (loaded on first use: deployment never needs it)."""
+        if getattr(self, "_value_net", None) is None:
+            value = build_networks(self.config, self.obs_dim, self.act_dim)["value"]
+            rundir.load_weights(self.run_dir / rundir.WEIGHTS, {"value": value})
+            self._value_net = value.to(self.device).eval()
+        return self._value_net
+
+    def subgoal_conditioner(self) -> Any:
+        """φ(s, w): the low level's conditioning for an explicit waypoint state w (OGBench's HIQL)."""
+        value, n = self._value(), self.normalize_tensor
+        return lambda s, w: value.rep(n(s), n(w))
+
+    def learned_distance(self) -> Any:
+        value, n = self._value(), self.normalize_tensor
+        return lambda s, g: -value(n(s), n(g)).mean(0)

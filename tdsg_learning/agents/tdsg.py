@@ -736,6 +736,15 @@ class Policy(BasePolicy):
     def _act(self, obs: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         return self.low_actor.trunk(torch.cat([obs, cond], -1)).clamp(-1.0, 1.0)
 
+    def subgoal_conditioner(self) -> Any:
+        """unit(ψ(w) − ψ(s)): the direction Eq. 12/17 builds for an explicit subgoal state w."""
+        n = self.normalize_tensor
+        return lambda s, w: unit(self.psi(n(w)) - self.psi(n(s)))
+
+    def learned_distance(self) -> Any:
+        n = self.normalize_tensor
+        return lambda s, g: (self.psi(n(s)) - self.psi(n(g))).norm(dim=-1)
+
     @torch.inference_mode()
     def _subgoal_observation(self, obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor | None:
         if self._anchor_h is None or self.anchor_observations is None:

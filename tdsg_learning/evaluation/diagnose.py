@@ -97,37 +97,16 @@ def _torch_fn(fn: Callable[..., Any]) -> Callable[..., np.ndarray]:
     return wrapped
 
 
-def _hiql_value(policy: Any) -> Any:
-    from tdsg_learning.agents import hiql
-    from tdsg_learning.training import rundir
-
-    value = hiql.build_networks(policy.config, policy.obs_dim, policy.act_dim)["value"]
-    rundir.load_weights(policy.run_dir / rundir.WEIGHTS, {"value": value})
-    return value.eval()
-
-
 def subgoal_conditioner(policy: Any) -> Conditioner | None:
     """cond(obs, subgoal_obs): the low level's conditioning for an explicit subgoal state, or None."""
-    from tdsg_learning.nn.losses import unit
-
-    n = policy.normalize_tensor  # the networks read normalised observations under obs_norm
-    if policy.method == "tdsg":
-        return _torch_fn(lambda s, w: unit(policy.psi(n(w)) - policy.psi(n(s))))
-    if policy.method == "hiql":
-        value = _hiql_value(policy)
-        return _torch_fn(lambda s, w: value.rep(n(s), n(w)))
-    return None
+    fn = policy.subgoal_conditioner()
+    return None if fn is None else _torch_fn(fn)
 
 
 def learned_distance(policy: Any) -> Callable[[np.ndarray, np.ndarray], np.ndarray] | None:
     """d(obs, goal) >= 0 that should grow with the steps between them, or None for this method."""
-    n = policy.normalize_tensor
-    if policy.method == "tdsg":
-        return _torch_fn(lambda s, g: (policy.psi(n(s)) - policy.psi(n(g))).norm(dim=-1))
-    if policy.method == "hiql":
-        value = _hiql_value(policy)
-        return _torch_fn(lambda s, g: -value(n(s), n(g)).mean(0))
-    return None
+    fn = policy.learned_distance()
+    return None if fn is None else _torch_fn(fn)
 
 
 # --------------------------------------------------------------------------- policies for the runner

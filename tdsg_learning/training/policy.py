@@ -13,6 +13,7 @@ the per-step path of the deployed nodes.
 from __future__ import annotations
 
 import importlib
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +26,7 @@ from tdsg_learning.training import rundir
 # `what` names of the numpy boundary that are observations (normalised under obs_norm); "cond" is the
 # low level's conditioning vector, already in network space (a flat method's cond is subgoal()'s goal).
 OBSERVATION_INPUTS = ("obs", "goal")
+TensorFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
 
 class BasePolicy:
@@ -124,6 +126,16 @@ class BasePolicy:
             g = g.expand(o.shape[0], -1)
         out = self._subgoal_observation(o, g)
         return None if out is None else self._numpy(out, single)
+
+    # -- what diagnosis asks (tdsg_learning.evaluation.diagnose); None: the method has no such part ---------
+    def subgoal_conditioner(self) -> TensorFn | None:
+        """cond(obs, subgoal_obs) on raw [B, obs_dim] tensors: the low level's conditioning vector for an
+        explicit subgoal state, as its training built it (None: no separate low level)."""
+        return None
+
+    def learned_distance(self) -> TensorFn | None:
+        """d(obs, goal) on raw [B, obs_dim] tensors, ≥ 0 and growing with the steps between them."""
+        return None
 
     # -- per method ---------------------------------------------------------------------------------------
     def _subgoal(self, obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
