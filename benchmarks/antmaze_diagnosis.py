@@ -10,6 +10,8 @@ this nearby state". It is trained on
     on gymnasium's gear-150 actions, 1.9 falls per 1000 steps), raw observations;
   - the quiet data (OGBench's torque noise: σ = 0.04, 0.8 falls per 1000 steps), raw observations;
   - the quiet data with observation normalisation (obs_norm);
+  - the quiet data with torso-frame inputs (ego_inputs: the expert's view of the body, the goal's
+    direction and distance in the torso frame);
 and each run's snapshots (100k, 200k, 300k steps at batch 256) drive the ant through the medium
 suite with the BFS waypoint one cell ahead as the goal (`tdsg diagnose --modes waypoint --k 1`,
 8 episodes per task = 40), falls counted. Which of samples, data noise or input scaling moves the
@@ -27,21 +29,23 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 ENV = "antmaze-medium"
 STEPS, EVERY = 300_000, 100_000
-RUNS = [  # (name, dataset flag, obs_norm)
-    ("noisy-raw", "noisy", False),
-    ("quiet-raw", "quiet", False),
-    ("quiet-norm", "quiet", True),
+RUNS = [  # (name, dataset, input option: raw observations, obs_norm or ego_inputs)
+    ("noisy-raw", "noisy", "raw"),
+    ("quiet-raw", "quiet", "raw"),
+    ("quiet-norm", "quiet", "obs_norm"),
+    ("quiet-ego", "quiet", "ego_inputs"),
 ]
 
 
-def train(name: str, data: str, norm: bool, runs: Path) -> Path:
+def train(name: str, data: str, inputs: str, runs: Path) -> Path:
     out = runs / f"gcbc-short-{name}"
     cmd = [
         sys.executable, "-m", "tdsg_learning.experiments.job", "train-job", "--method", "gcbc",
         "--dataset", data, "--env", ENV, "--preset", "cpu", "--seed", "0", "--out", str(out),
         "--snapshots", str(STEPS // EVERY), "--snapshot-every", str(EVERY), "--threads", "1",
         "--no-time-budget", "--no-progress", "--set", f"steps={STEPS}", "--set", "actor_geom_sample=true",
-        "--set", "discount=0.97", "--set", f"obs_norm={'true' if norm else 'false'}",
+        "--set", "discount=0.97", "--set", f"obs_norm={str(inputs == 'obs_norm').lower()}",
+        *(["--set", "ego_inputs=true"] if inputs == "ego_inputs" else []),
     ]  # fmt: skip
     subprocess.run(cmd, check=True, cwd=ROOT)
     return out
@@ -68,20 +72,20 @@ def main() -> int:
     runs, out = Path(args.runs).resolve(), Path(args.out).resolve()
     out.mkdir(parents=True, exist_ok=True)
     rows = []
-    for name, which, norm in RUNS:
+    for name, which, inputs in RUNS:
         if args.only and name not in args.only.split(","):
             continue
-        run = train(name, str(Path(data[which]).resolve()), norm, runs)
+        run = train(name, str(Path(data[which]).resolve()), inputs, runs)
         done = json.loads((run / "bench_done.json").read_text())
         for step, snap in done["snapshots"]:
             rep = diagnose(run / "snapshots" / Path(snap).name, out / f"{name}-step{step}.json")
             m = rep["modes"]["waypoint"]
-            rows.append((name, which, norm, step, m["successes"], rep["episodes"], m["falls"],
+            rows.append((name, which, inputs, step, m["successes"], rep["episodes"], m["falls"],
                          m["mean_final_distance"]))  # fmt: skip
-    table = ["| run | data | obs_norm | steps | one-cell waypoints: success | falls "
+    table = ["| run | data | inputs | steps | one-cell waypoints: success | falls "
              "| mean final distance (m) |", "|---|---|---|---|---|---|---|"]  # fmt: skip
-    for name, which, norm, step, k, n, falls, dist in rows:
-        table.append(f"| {name} | {which} | {norm} | {step // 1000}k | {k}/{n} ({100 * k / n:.0f}%) | "
+    for name, which, inputs, step, k, n, falls, dist in rows:
+        table.append(f"| {name} | {which} | {inputs} | {step // 1000}k | {k}/{n} ({100 * k / n:.0f}%) | "
                      f"{falls}/{n} | {dist:.2f} |")  # fmt: skip
     (out / "table.md").write_text("\n".join(table) + "\n")
     print("\n".join(table))

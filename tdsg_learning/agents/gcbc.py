@@ -26,6 +26,7 @@ from torch import nn
 
 from tdsg_learning.agents import _baseline as bl
 from tdsg_learning.data.sampling import GCDataset
+from tdsg_learning.nn import body_frame
 from tdsg_learning.nn.nets import GaussianHead, gaussian_log_prob
 from tdsg_learning.training.trainer import Stage
 
@@ -47,27 +48,40 @@ class Config:
     fast: bool = True  # compiled fused update (trainer.make_update); False: the eager reference path
     bf16_matmul: bool = True  # fast path: float32 matmuls on bf16 units, float32 accumulation
     obs_norm: bool = False  # networks read (s − mean) / std from dataset statistics (data.normalization)
+    ego_inputs: bool = False  # legged bodies: the actor reads torso-frame state and goal features
+    # (nn.body_frame) instead of [s, g]; exclusive with obs_norm (the features need raw quaternions)
 
     def __post_init__(self) -> None:
         self.hidden = tuple(self.hidden)
+        if self.ego_inputs and self.obs_norm:
+            raise ValueError("ego_inputs and obs_norm exclude each other (the features are already scaled)")
 
 
 def config_for(preset: str, env: str, **overrides: Any) -> Config:
     return bl.resolve(Config, "gcbc", preset, env, overrides)
 
 
+def actor_input(cfg: Config, s: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+    """What the actor reads for state s and goal g: [s, g], or the torso-frame features."""
+    return body_frame.actor_input(s, g) if cfg.ego_inputs else torch.cat([s, g], -1)
+
+
 def build_networks(cfg: Config, obs_dim: int, act_dim: int) -> dict[str, nn.Module]:
-    actor = GaussianHead(2 * obs_dim, cfg.hidden, act_dim, state_dependent_std=False)
+    in_dim = 2 * obs_dim
+    if cfg.ego_inputs:
+        body_frame.check_body(obs_dim, "gcbc ego_inputs")
+        in_dim = body_frame.STATE_DIM + body_frame.GOAL_DIM
+    actor = GaussianHead(in_dim, cfg.hidden, act_dim, state_dependent_std=False)
     if cfg.const_std:
         actor.log_std.requires_grad_(False)
     return {"actor": actor}
 
 
 def actor_loss(
-    actor: GaussianHead, s: torch.Tensor, a: torch.Tensor, g: torch.Tensor
+    actor: GaussianHead, s: torch.Tensor, a: torch.Tensor, g: torch.Tensor, cfg: Config
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """−log π(a | s, g) averaged over the batch."""
-    mean, log_std = actor(torch.cat([s, g], -1))
+    mean, log_std = actor(actor_input(cfg, s, g))
     log_prob = gaussian_log_prob(a, mean, log_std)
     loss = -log_prob.mean()
     return loss, {"actor_loss": loss.detach(), "mse": (mean.detach() - a).square().mean()}
@@ -84,7 +98,7 @@ def stages(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) -> list[Sta
         return {"s": obs[idx], "a": act[idx], "g": obs[goal]}
 
     def loss(b: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        return actor_loss(actor, b["s"], b["a"], b["g"])  # type: ignore[arg-type]
+        return actor_loss(actor, b["s"], b["a"], b["g"], cfg)  # type: ignore[arg-type]
 
     update, opt = bl.updater(cfg, loss, [actor])
     return [Stage("actor", cfg.steps, sample, update, optimizers={"adam": opt})]
@@ -97,3 +111,8 @@ class Policy(bl.FlatPolicy):
 
     def __init__(self, run_dir: str | Path, record: dict[str, Any], device: str = "cpu") -> None:
         super().__init__(run_dir, record, device, Config, build_networks)
+        self.config = Config(**record["config"])
+
+    @torch.inference_mode()
+    def _act(self, obs: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        return self.actor.trunk(actor_input(self.config, obs, cond)).clamp(-1.0, 1.0)

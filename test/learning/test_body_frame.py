@@ -1,0 +1,86 @@
+"""Torso-frame actor inputs: the expert's features, blind to where the ant is and which way it faces."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from tdsg_learning.expert import features as expert_features
+from tdsg_learning.nn import body_frame
+
+
+def _random_ant(rng: np.random.Generator, n: int) -> np.ndarray:
+    obs = rng.normal(size=(n, 29))
+    obs[:, 3:7] /= np.linalg.norm(obs[:, 3:7], axis=1, keepdims=True)
+    return obs
+
+
+def _yaw(obs: np.ndarray, angle: float, shift: np.ndarray) -> np.ndarray:
+    """The same ant turned by `angle` about the world z axis through the origin, then moved by shift."""
+    c, s = math.cos(angle), math.sin(angle)
+    out = obs.copy()
+    out[:, :2] = obs[:, :2] @ np.array([[c, s], [-s, c]]) + shift
+    qz = np.array([math.cos(angle / 2), 0.0, 0.0, math.sin(angle / 2)])
+    w, x, y, z = obs[:, 3], obs[:, 4], obs[:, 5], obs[:, 6]
+    a, _, _, d = qz
+    out[:, 3:7] = np.stack([a * w - d * z, a * x - d * y, a * y + d * x, a * z + d * w], axis=1)
+    out[:, 15:17] = obs[:, 15:17] @ np.array([[c, s], [-s, c]])
+    return out
+
+
+def test_state_features_equal_the_experts():
+    obs = _random_ant(np.random.default_rng(0), 64)
+    want = expert_features.features(obs, np.ones((64, 2)))[:, :26]
+    got = body_frame.state_features(torch.as_tensor(obs, dtype=torch.float64)).numpy()
+    np.testing.assert_allclose(got, want, atol=1e-5)
+
+
+def test_inputs_do_not_change_when_the_scene_turns_and_moves():
+    rng = np.random.default_rng(1)
+    obs, goal = _random_ant(rng, 32), _random_ant(rng, 32)
+    goal[:, :2] = obs[:, :2] + rng.uniform(-12, 12, size=(32, 2))
+    f = body_frame.actor_input(torch.as_tensor(obs), torch.as_tensor(goal)).numpy()
+    shift = np.array([3.0, -7.0])
+    turned = [torch.as_tensor(_yaw(x, 1.1, shift)) for x in (obs, goal)]
+    g = body_frame.actor_input(*turned)
+    np.testing.assert_allclose(g.numpy(), f, atol=1e-6)
+    np.testing.assert_allclose(np.linalg.norm(f[:, -3:-1], axis=1), 1.0, atol=1e-6)
+    assert (f[:, -1] <= body_frame.GOAL_RANGE).all()
+
+
+def test_upright_ant_facing_x_sees_a_goal_ahead_as_ahead():
+    obs = np.zeros((1, 29))
+    obs[0, 3] = 1.0  # identity orientation: facing +x
+    goal = obs.copy()
+    goal[0, :2] = [2.0, 0.0]
+    f = body_frame.goal_features(torch.as_tensor(obs), torch.as_tensor(goal)).numpy()[0]
+    np.testing.assert_allclose(f, [1.0, 0.0, 2.0], atol=1e-9)
+
+
+def test_gcbc_with_ego_inputs_trains_and_refuses_other_bodies(tmp_path):
+    from tdsg_fixtures import maze_dataset
+
+    from tdsg_learning.agents import gcbc
+
+    with pytest.raises(ValueError, match="exclude each other"):
+        gcbc.config_for("tiny", "antmaze-medium", ego_inputs=True, obs_norm=True)
+    cfg = gcbc.config_for("tiny", "pointmaze-umaze", ego_inputs=True)
+    with pytest.raises(ValueError, match="ant's 29-dim observation, got 4"):
+        gcbc.build_networks(cfg, 4, 2)
+    data = maze_dataset("pointmaze-umaze", trajectories=2, steps=20)
+    obs = np.concatenate([data.observations, np.zeros((40, 25), np.float32)], 1)
+    obs[:, 3] = 1.0  # a fake 29-dim "ant" layout: enough to train and load the actor
+    from tdsg_learning.data.dataset import Dataset
+    from tdsg_learning.training import policy, trainer
+
+    ds = Dataset(obs, np.zeros((40, 8), np.float32), data.terminals, {"env": "antmaze-medium"})
+    cfg = gcbc.config_for("tiny", "antmaze-medium", ego_inputs=True, steps=5)
+    opts = trainer.TrainOptions(progress=False, tensorboard=False)
+    run = trainer.train(tmp_path / "r", "gcbc", cfg, ds, "antmaze-medium", "tiny", options=opts)
+    pol = policy.load(run)
+    x = body_frame.actor_input(torch.as_tensor(obs[:3]), torch.as_tensor(obs[5:8]))
+    want = pol.actor.trunk(x).clamp(-1, 1)
+    np.testing.assert_allclose(pol(obs[:3], obs[5:8]), want.detach().numpy(), atol=1e-5)
