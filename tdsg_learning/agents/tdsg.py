@@ -33,6 +33,7 @@ import torch
 from torch import nn
 
 from tdsg_learning.data.sampling import GCDataset, GoalMix, TDSubgoalSampler
+from tdsg_learning.nn import body_frame
 from tdsg_learning.nn.inference import NumpyMLP
 from tdsg_learning.nn.losses import UNIT_EPS, awr_weights, expectile_loss, intrinsic_reward, unit
 from tdsg_learning.nn.nets import MLP, GaussianHead, gaussian_log_prob, soft_update
@@ -43,6 +44,7 @@ from tdsg_learning.training.policy import BasePolicy
 from tdsg_learning.training.trainer import Batch, Info, Stage
 
 DIRECTIONS = ("policy", "dataset", "uniform")
+LOW_INPUTS = ("direction", "ego_subgoal")
 # Shares of a time budget (`tdsg train --minutes`) per gradient stage. From the cpu-steps preset's
 # measured stage times at HIQL's budget (table1-quick's tdsg-equal-time row, the best TDSG there):
 # ψ 60k steps ≈ 39%, VAE 10k ≈ 5%, policies 40k ≈ 56%; the VAE gets a little more room here.
@@ -114,6 +116,10 @@ class Config:
     low_q_ensemble: int = 2  # Q members; V regresses on their min (IQL)
     direction: str = "policy"  # actor's direction vector: "policy" | "dataset" | "uniform" (Table 4)
     direction_sample: bool = True  # "policy": z ~ π^h (Eq. 12); False: π^h's mean (authors' code)
+    low_inputs: str = "direction"  # the low actor's conditioning: "direction" (Eq. 12-14: [s, unit TD
+    # direction]) | "ego_subgoal" (legged bodies: torso-frame features of s and of a subgoal *state*,
+    # nn.body_frame; trained on the TD-aware subgoal's observation with the advantage along its
+    # direction, deployed on the nearest anchor's observation to π^h's subgoal). Critics unchanged.
     # -- low-level learning speed (issue 12; each off by default = the paper's recipe) -----------------
     low_hindsight: float = 0.0  # share of the actor's batch conditioned on unit(h_sub − h_t), its own
     # TD-aware subgoal sample (a state the data action leads toward: hindsight), instead of π^h's
@@ -140,6 +146,15 @@ class Config:
             raise ValueError(f"actor_ema must be in [0, 1), got {self.actor_ema!r}")
         if self.subgoal_window <= 0 or self.subgoal_distance - self.subgoal_window < 0:
             raise ValueError("need subgoal_window > 0 and subgoal_distance ≥ subgoal_window")
+        if self.low_inputs not in LOW_INPUTS:
+            raise ValueError(f"low_inputs must be one of {LOW_INPUTS}, got {self.low_inputs!r}")
+        if self.low_inputs == "ego_subgoal" and (self.obs_norm or not self.use_anchors):
+            raise ValueError("low_inputs='ego_subgoal' needs raw observations (no obs_norm) and anchors "
+                             "(its deployed subgoal is an anchor's observation)")  # fmt: skip
+
+    @property
+    def ego(self) -> bool:
+        return self.low_inputs == "ego_subgoal"
 
     @property
     def psi_goals(self) -> GoalMix:
@@ -191,6 +206,13 @@ def gradient_stage_names(cfg: Config) -> list[str]:
     return ["psi", *(["vae"] if cfg.use_subgoal_vae else []), "policies"]
 
 
+def _low_in_dim(cfg: Config, obs_dim: int) -> int:
+    if cfg.ego:
+        body_frame.check_body(obs_dim, "tdsg low_inputs='ego_subgoal'")
+        return body_frame.STATE_DIM + body_frame.GOAL_DIM
+    return obs_dim + cfg.psi_dim
+
+
 def _high_out_dim(cfg: Config) -> int:
     return cfg.z_dim if cfg.use_subgoal_vae else cfg.psi_dim
 
@@ -210,7 +232,7 @@ def build_networks(cfg: Config, obs_dim: int, act_dim: int) -> dict[str, nn.Modu
         "low_q": low_q,
         "low_q_target": copy.deepcopy(low_q),
         "low_v": MLP(obs_dim + d, cfg.hidden, 1),
-        "low_actor": GaussianHead(obs_dim + d, cfg.hidden, act_dim, state_dependent_std=False),
+        "low_actor": GaussianHead(_low_in_dim(cfg, obs_dim), cfg.hidden, act_dim, state_dependent_std=False),
     }
     if cfg.use_subgoal_vae:
         nets["vae"] = SubgoalVAE(d, cfg.z_dim, cfg.hidden)
@@ -377,6 +399,8 @@ def low_directions(
         dir_actor = unit(b["h_sub"] - h_t)
     else:
         dir_actor = b["dir_uniform"]
+    if cfg.ego:  # the actor is conditioned on the subgoal state itself: its advantage is along it
+        dir_actor = unit(b["h_sub"] - h_t)
     if cfg.low_hindsight > 0:  # toward the state the data action leads to (its own subgoal)
         dir_actor = torch.where(b["hindsight"], unit(b["h_sub"] - h_t), dir_actor)
     return dir_actor, unit(b["h_rand"] - h_t)
@@ -431,7 +455,8 @@ def low_actor_loss(
     if cfg.low_adv_norm:
         adv = adv / (adv.std() + 1e-6)
     w = awr_weights(adv, cfg.low_beta, cfg.awr_max_weight)
-    mean, log_std = la(torch.cat([b["s"], dir_actor], -1))
+    x = body_frame.actor_input(b["s"], b["w"]) if cfg.ego else torch.cat([b["s"], dir_actor], -1)
+    mean, log_std = la(x)
     loss = -(w * gaussian_log_prob(a, mean, log_std)).mean()
     return loss, {
         "low_actor_loss": loss.detach(),
@@ -601,6 +626,8 @@ def stages(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) -> list[Sta
             "success": (idx == goal).float(),
             "inside": inside,
         }
+        if cfg.ego:
+            b["w"] = obs[sub]  # the subgoal's observation, for the torso-frame actor input
         if cfg.direction == "uniform":
             b["dir_uniform"] = data.uniform_directions(B, cfg.psi_dim)
         if cfg.direction == "policy" and cfg.direction_sample:
@@ -649,7 +676,7 @@ class Policy(BasePolicy):
         self.high_actor = nets[actors[0]].to(self.device).eval()
         self.low_actor = nets[actors[1]].to(self.device).eval()
         self.vae = nets["vae"].to(self.device).eval() if cfg.use_subgoal_vae else None
-        self.cond_dim = cfg.psi_dim
+        self.cond_dim = self.obs_dim if cfg.ego else cfg.psi_dim  # ego: the subgoal observation
         path = self.run_dir / rundir.ANCHORS
         if path.exists():
             z = rundir.read_npz(path, ("observations", "h"))  # errors name the file
@@ -661,7 +688,7 @@ class Policy(BasePolicy):
         # (obs, goal, h_t, h_hat) of the last call: the planner asks for the direction and then for
         # the subgoal's observation on the same input, which would otherwise run every net twice.
         self._last: tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor] | None = None
-        if self.device.type == "cpu":
+        if self.device.type == "cpu" and not cfg.ego:
             self._init_single_numpy()
 
     def _init_single_numpy(self) -> None:
@@ -730,11 +757,27 @@ class Policy(BasePolicy):
     @torch.inference_mode()
     def _subgoal(self, obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
         h_t, h_hat = self._subgoal_h(obs, goal)
+        if self.config.ego:
+            return self._ego_subgoal(obs, goal, h_t, h_hat)
         return unit(h_hat - h_t)
+
+    def _ego_subgoal(self, obs: torch.Tensor, goal: torch.Tensor, h_t: torch.Tensor,
+                     h_hat: torch.Tensor) -> torch.Tensor:  # fmt: skip
+        """The subgoal state for the torso-frame low level: the anchor nearest π^h's subgoal, or the
+        goal itself within d of it (direct_goal)."""
+        if self._anchor_h is None or self.anchor_observations is None:
+            path = self.run_dir / rundir.ANCHORS
+            raise FileNotFoundError(f"{path}: low_inputs='ego_subgoal' needs the anchors")
+        w = torch.as_tensor(self.anchor_observations, device=self.device)[nearest_rows(h_hat, self._anchor_h)]
+        if self.config.direct_goal:
+            near = (self.psi(goal) - h_t).norm(dim=-1, keepdim=True) <= self.config.subgoal_distance
+            w = torch.where(near, goal, w)
+        return w
 
     @torch.inference_mode()
     def _act(self, obs: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
-        return self.low_actor.trunk(torch.cat([obs, cond], -1)).clamp(-1.0, 1.0)
+        x = body_frame.actor_input(obs, cond) if self.config.ego else torch.cat([obs, cond], -1)
+        return self.low_actor.trunk(x).clamp(-1.0, 1.0)
 
     def subgoal_conditioner(self) -> Any:
         """unit(ψ(w) − ψ(s)): the direction Eq. 12/17 builds for an explicit subgoal state w."""

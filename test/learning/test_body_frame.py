@@ -84,3 +84,37 @@ def test_gcbc_with_ego_inputs_trains_and_refuses_other_bodies(tmp_path):
     x = body_frame.actor_input(torch.as_tensor(obs[:3]), torch.as_tensor(obs[5:8]))
     want = pol.actor.trunk(x).clamp(-1, 1)
     np.testing.assert_allclose(pol(obs[:3], obs[5:8]), want.detach().numpy(), atol=1e-5)
+
+
+def test_tdsg_ego_subgoal_low_level_trains_and_deploys_on_anchor_states(tmp_path):
+    from tdsg_fixtures import maze_dataset
+
+    from tdsg_learning.agents import tdsg
+    from tdsg_learning.data.dataset import Dataset
+    from tdsg_learning.training import policy, trainer
+
+    with pytest.raises(ValueError, match="needs raw observations"):
+        tdsg.config_for("tiny", "antmaze-medium", low_inputs="ego_subgoal", obs_norm=True)
+    data = maze_dataset("pointmaze-umaze", trajectories=3, steps=60)
+    n = len(data.observations)
+    obs = np.concatenate([data.observations, np.zeros((n, 25), np.float32)], 1)
+    obs[:, 3] = 1.0  # the 29-dim ant layout, upright, with the point's xy and velocity
+    ds = Dataset(obs, np.zeros((n, 8), np.float32), data.terminals, {"env": "antmaze-medium"})
+    cfg = tdsg.config_for("tiny", "antmaze-medium", low_inputs="ego_subgoal", subgoal_distance=4.0,
+                          subgoal_window=2.0, anchor_delta=2.0, psi_steps=5, vae_steps=5,
+                          rl_steps=5)  # fmt: skip
+    opts = trainer.TrainOptions(progress=False, tensorboard=False)
+    run = trainer.train(tmp_path / "r", "tdsg", cfg, ds, "antmaze-medium", "tiny", options=opts)
+    pol = policy.load(run)
+    assert pol.cond_dim == 29 and not pol.single_numpy
+    w = pol.subgoal(obs[:4], obs[40:44])
+    with torch.inference_mode():
+        h_s, h_g = (pol.psi(torch.as_tensor(x)).numpy() for x in (obs[:4], obs[40:44]))
+        x = body_frame.actor_input(torch.as_tensor(obs[:4]), torch.as_tensor(w))
+        want = pol.low_actor.trunk(x).clamp(-1, 1).numpy()
+    near = np.linalg.norm(h_g - h_s, axis=1) <= cfg.subgoal_distance
+    anchors = pol.anchor_observations
+    for i in range(4):  # each subgoal is the goal itself (within d) or one of the run's anchor states
+        assert np.array_equal(w[i], obs[40 + i]) if near[i] else (anchors == w[i]).all(1).any()
+    np.testing.assert_allclose(pol.act(obs[:4], w), want, atol=1e-5)
+    assert pol(obs[0], obs[40]).shape == (8,)
