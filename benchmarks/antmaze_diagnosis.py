@@ -67,6 +67,8 @@ def main() -> int:
     p.add_argument("--runs", default="runs/diag", help="run directories (kept out of git)")
     p.add_argument("--out", default="docs/results/antmaze-diagnosis", help="where the JSON and table go")
     p.add_argument("--only", default=None, help="comma-separated run names to do now")
+    p.add_argument("--table-only", action="store_true",
+                   help="train and diagnose nothing: tabulate the diagnoses already written")  # fmt: skip
     args = p.parse_args()
     data = {"noisy": args.data_noisy, "quiet": args.data_quiet}
     runs, out = Path(args.runs).resolve(), Path(args.out).resolve()
@@ -75,10 +77,17 @@ def main() -> int:
     for name, which, inputs in RUNS:
         if args.only and name not in args.only.split(","):
             continue
-        run = train(name, str(Path(data[which]).resolve()), inputs, runs)
-        done = json.loads((run / "bench_done.json").read_text())
-        for step, snap in done["snapshots"]:
-            rep = diagnose(run / "snapshots" / Path(snap).name, out / f"{name}-step{step}.json")
+        if args.table_only:
+            found = sorted(out.glob(f"{name}-step*.json"), key=lambda f: int(f.stem.rsplit("step", 1)[1]))
+            snaps = [(int(f.stem.rsplit("step", 1)[1]), f) for f in found]
+        else:
+            run = train(name, str(Path(data[which]).resolve()), inputs, runs)
+            done = json.loads((run / "bench_done.json").read_text())
+            snaps = [(step, out / f"{name}-step{step}.json") for step, _ in done["snapshots"]]
+            for (_, path), (_, snap) in zip(snaps, done["snapshots"], strict=True):
+                diagnose(run / "snapshots" / Path(snap).name, path)
+        for step, path in snaps:
+            rep = json.loads(path.read_text())
             m = rep["modes"]["waypoint"]
             rows.append((name, which, inputs, step, m["successes"], rep["episodes"], m["falls"],
                          m["mean_final_distance"]))  # fmt: skip
