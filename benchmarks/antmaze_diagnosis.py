@@ -34,6 +34,7 @@ RUNS = [  # (name, dataset, input option: raw observations, obs_norm or ego_inpu
     ("quiet-raw", "quiet", "raw"),
     ("quiet-norm", "quiet", "obs_norm"),
     ("quiet-ego", "quiet", "ego_inputs"),
+    ("noisy-ego", "noisy", "ego_inputs"),
 ]
 
 
