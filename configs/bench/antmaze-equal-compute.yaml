@@ -1,14 +1,15 @@
 # Issue 28's AntMaze comparison at equal WORK: TDSG, HIQL and GCBC on the ant, each job the steps
 # that 240 minutes buy at the calibrated rates (configs/rates/cpu-amd-epyc.json), 2 seeds. The
-# datasets are collected with the collector's torque noise in OGBench's units (--noise 0.2 = OGBench's
-# 6 N·m = 0.04 on gymnasium's gear-150 actions; ~0.8 falls per 1000 steps with experts/ant).
+# datasets are collected with --noise 1.0 in OGBench's torque units (σ = 0.2 on gymnasium's gear-150
+# actions, 5x OGBench's 6 N·m; ~1.9 falls per 1000 steps with experts/ant): the diagnosis measured
+# better low levels on it than on OGBench's own noise (the default, 0.2).
 #   tdsg bench configs/bench/antmaze-equal-compute.yaml [--only antmaze-medium-navigate/tdsg/seed0]
 # antmaze.yaml (30 CPU-minutes per job, the older noise) stays as the record it is.
 name: antmaze-equal-compute
 description: >
   TDSG (torso-frame low level, targets capped at the goal), HIQL and GCBC (torso-frame inputs), seeds 0, 1, on
   antmaze medium-navigate and large-navigate, datasets collected with BFS waypoints driving
-  experts/ant with OGBench's torque noise, each job the steps 240 minutes buy at the calibrated
+  experts/ant with torque noise --noise 1.0, each job the steps 240 minutes buy at the calibrated
   rates (TDSG split psi 35% / VAE 10% / policies 55%); 5 snapshot evaluations over the last 20%,
   the table on the last 3; suite 5 x 20 and 200 random pairs.
 preset: cpu             # 2x256 MLPs, batch 256
@@ -20,12 +21,14 @@ runs_root: runs/bench
 datasets:
   - name: antmaze-medium-navigate
     env: antmaze-medium
-    path: data/antmaze-medium-navigate-ogbench-noise.npz
-    collect: --env antmaze-medium --kind navigate --expert experts/ant --seed 0     # 1000 x 1001 steps
+    path: data/antmaze-medium-navigate-noise1.npz
+    # --noise 1.0 (5x OGBench's torque noise): torso-frame GCBC reached 90% of one-cell waypoints at
+    # 100k steps on such data against 68% on OGBench's noise (docs/results/antmaze-diagnosis).
+    collect: --env antmaze-medium --kind navigate --expert experts/ant --noise 1.0 --seed 0     # 1000 x 1001 steps
   - name: antmaze-large-navigate
     env: antmaze-large
-    path: data/antmaze-large-navigate-ogbench-noise.npz
-    collect: --env antmaze-large --kind navigate --expert experts/ant --seed 0      # 1000 x 1001 steps
+    path: data/antmaze-large-navigate-noise1.npz
+    collect: --env antmaze-large --kind navigate --expert experts/ant --noise 1.0 --seed 0      # 1000 x 1001 steps
 # Inputs from docs/results/antmaze-diagnosis: torso-frame (egocentric) inputs took a short-horizon
 # GCBC from 0-2% to 68% of one-cell waypoints at 100k steps; obs_norm did worse than raw (0%).
 # HIQL has no egocentric option yet: it runs on raw observations.
