@@ -687,7 +687,7 @@ class Policy(BasePolicy):
             self._anchor_h = None
         # (obs, goal, h_t, h_hat) of the last call: the planner asks for the direction and then for
         # the subgoal's observation on the same input, which would otherwise run every net twice.
-        self._last: tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor] | None = None
+        self._last: tuple[torch.Tensor, ...] | None = None
         if self.device.type == "cpu" and not cfg.ego:
             self._init_single_numpy()
 
@@ -733,7 +733,10 @@ class Policy(BasePolicy):
     def _act_one(self, obs: np.ndarray, cond: np.ndarray) -> np.ndarray:
         return np.clip(self._np_low(np.concatenate([obs, cond], -1)), -1.0, 1.0)
 
-    def _subgoal_h(self, obs: torch.Tensor, goal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def _subgoal_h(
+        self, obs: torch.Tensor, goal: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(h_t, h_hat, near): near marks rows whose goal is within d (direct_goal: h_hat = h_g there)."""
         last = self._last
         if (
             last is not None
@@ -742,35 +745,33 @@ class Policy(BasePolicy):
             and torch.equal(last[0], obs)
             and torch.equal(last[1], goal)
         ):
-            return last[2], last[3]
+            return last[2], last[3], last[4]
         n = obs.shape[0]
         hh = self.psi(torch.cat([obs, goal], 0))
         h_t, h_g = hh[:n], hh[n:]
         out = self.high_actor.trunk(torch.cat([h_t, h_g], -1))  # the deterministic mean
         h_hat = self.vae.decode(out, h_t, h_g) if self.vae is not None else out
+        near = (h_g - h_t).norm(dim=-1, keepdim=True) <= self.config.subgoal_distance
         if self.config.direct_goal:
-            near = (h_g - h_t).norm(dim=-1, keepdim=True) <= self.config.subgoal_distance
             h_hat = torch.where(near, h_g, h_hat)
-        self._last = (obs.clone(), goal.clone(), h_t, h_hat)
-        return h_t, h_hat
+        self._last = (obs.clone(), goal.clone(), h_t, h_hat, near)
+        return h_t, h_hat, near
 
     @torch.inference_mode()
     def _subgoal(self, obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
-        h_t, h_hat = self._subgoal_h(obs, goal)
+        h_t, h_hat, near = self._subgoal_h(obs, goal)
         if self.config.ego:
-            return self._ego_subgoal(obs, goal, h_t, h_hat)
+            return self._ego_subgoal(goal, h_hat, near)
         return unit(h_hat - h_t)
 
-    def _ego_subgoal(self, obs: torch.Tensor, goal: torch.Tensor, h_t: torch.Tensor,
-                     h_hat: torch.Tensor) -> torch.Tensor:  # fmt: skip
+    def _ego_subgoal(self, goal: torch.Tensor, h_hat: torch.Tensor, near: torch.Tensor) -> torch.Tensor:
         """The subgoal state for the torso-frame low level: the anchor nearest π^h's subgoal, or the
         goal itself within d of it (direct_goal)."""
         if self._anchor_h is None or self.anchor_observations is None:
             path = self.run_dir / rundir.ANCHORS
             raise FileNotFoundError(f"{path}: low_inputs='ego_subgoal' needs the anchors")
         w = torch.as_tensor(self.anchor_observations, device=self.device)[nearest_rows(h_hat, self._anchor_h)]
-        if self.config.direct_goal:
-            near = (self.psi(goal) - h_t).norm(dim=-1, keepdim=True) <= self.config.subgoal_distance
+        if self.config.direct_goal:  # ψ(goal) is the one _subgoal_h computed: no second forward
             w = torch.where(near, goal, w)
         return w
 
@@ -792,6 +793,6 @@ class Policy(BasePolicy):
     def _subgoal_observation(self, obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor | None:
         if self._anchor_h is None or self.anchor_observations is None:
             return None
-        _, h_hat = self._subgoal_h(obs, goal)
+        _, h_hat, _ = self._subgoal_h(obs, goal)
         k = nearest_rows(h_hat, self._anchor_h)
         return torch.as_tensor(self.anchor_observations, device=self.device)[k]
