@@ -781,7 +781,10 @@ class Policy(BasePolicy):
         return self.low_actor.trunk(x).clamp(-1.0, 1.0)
 
     def subgoal_conditioner(self) -> Any:
-        """unit(ψ(w) − ψ(s)): the direction Eq. 12/17 builds for an explicit subgoal state w."""
+        """unit(ψ(w) − ψ(s)): the direction Eq. 12/17 builds for an explicit subgoal state w; with
+        low_inputs='ego_subgoal' the low level is conditioned on the subgoal state w itself."""
+        if self.config.ego:
+            return lambda s, w: w
         n = self.normalize_tensor
         return lambda s, w: unit(self.psi(n(w)) - self.psi(n(s)))
 

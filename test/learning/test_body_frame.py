@@ -118,3 +118,7 @@ def test_tdsg_ego_subgoal_low_level_trains_and_deploys_on_anchor_states(tmp_path
         assert np.array_equal(w[i], obs[40 + i]) if near[i] else (anchors == w[i]).all(1).any()
     np.testing.assert_allclose(pol.act(obs[:4], w), want, atol=1e-5)
     assert pol(obs[0], obs[40]).shape == (8,)
+    # diagnosis's low_level mode hands the low level a waypoint *state*, as the planner hands it an anchor
+    from tdsg_learning.evaluation import diagnose
+
+    np.testing.assert_array_equal(diagnose.subgoal_conditioner(pol)(obs[:4], obs[40:44]), obs[40:44])
