@@ -7,7 +7,7 @@
 # antmaze.yaml (30 CPU-minutes per job, the older noise) stays as the record it is.
 name: antmaze-equal-compute
 description: >
-  TDSG (torso-frame low level, targets capped at the goal), HIQL and GCBC (torso-frame inputs), seeds 0, 1, on
+  TDSG (torso-frame low level, targets capped at the goal), HIQL (torso-frame low level) and GCBC (torso-frame inputs), seeds 0, 1, on
   antmaze medium-navigate and large-navigate, datasets collected with BFS waypoints driving
   experts/ant with torque noise --noise 1.0, each job the steps 240 minutes buy at the calibrated
   rates (TDSG split psi 35% / VAE 10% / policies 55%); 5 snapshot evaluations over the last 20%,
@@ -31,10 +31,11 @@ datasets:
     collect: --env antmaze-large --kind navigate --expert experts/ant --noise 1.0 --seed 0      # 1000 x 1001 steps
 # Inputs from docs/results/antmaze-diagnosis: torso-frame (egocentric) inputs took a short-horizon
 # GCBC from 0-2% to 68% of one-cell waypoints at 100k steps; obs_norm did worse than raw (0%).
-# HIQL has no egocentric option yet: it runs on raw observations.
+# Every method gets the torso-frame low level: HIQL's ego_low_level (subgoal = xy offset, not in
+# OGBench) keeps the comparison about the hierarchy, not about the inputs.
 methods:
   - {method: tdsg, seeds: [0, 1], overrides: {low_inputs: ego_subgoal, high_cap_at_goal: true}}
-  - {method: hiql, seeds: [0, 1]}
+  - {method: hiql, seeds: [0, 1], overrides: {ego_low_level: true}}
   - {method: gcbc, seeds: [0, 1], overrides: {ego_inputs: true}}
 eval:
   evaluations: 5

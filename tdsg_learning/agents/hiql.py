@@ -21,6 +21,11 @@ rep_dim 10, α_h = α_ℓ = 3, expectile 0.7, γ = 0.99 (0.995 on giant mazes),
 goals uniform future; stitch datasets: actor_p_trajectory = actor_p_random = 0.5
 (passed by the bench configs, since a dataset file does not say it is "stitch").
 
+Option `ego_low_level` (legged bodies, not in OGBench): the subgoal is the world xy offset of
+s_{t+k} from s (metres) instead of φ(s, s_{t+k}), and the low actor reads the torso-frame features
+of s and of that point (`nn.body_frame`), the view the ant's low levels need
+(docs/results/antmaze-diagnosis). The value and φ are unchanged.
+
 Deviations: LayerNorm in the actor MLPs too (TDSG paper §7.2: the same layers
 for every baseline); preset sizes and step counts. `subgoal_observation` is
 None: HIQL's subgoal is a point of φ-space, not an observation.
@@ -39,6 +44,7 @@ from torch import nn
 
 from tdsg_learning.agents import _baseline as bl
 from tdsg_learning.data.sampling import GCDataset
+from tdsg_learning.nn import body_frame
 from tdsg_learning.nn.losses import awr_weights
 from tdsg_learning.nn.nets import MLP, GaussianHead, gaussian_log_prob
 from tdsg_learning.nn.td_repr import ensemble_value_loss
@@ -75,9 +81,13 @@ class Config:
     fast: bool = True  # compiled fused update (trainer.make_update); False: the eager reference path
     bf16_matmul: bool = True  # fast path: float32 matmuls on bf16 units, float32 accumulation
     obs_norm: bool = False  # networks read (s − mean) / std from dataset statistics (data.normalization)
+    ego_low_level: bool = False  # legged bodies: subgoal = world xy offset, torso-frame low actor (docstring)
 
     def __post_init__(self) -> None:
         self.hidden = tuple(self.hidden)
+        if self.ego_low_level and self.obs_norm:
+            raise ValueError("ego_low_level and obs_norm exclude each other (the torso-frame features read "
+                             "raw observations)")  # fmt: skip
         if abs(self.actor_p_trajectory + self.actor_p_random - 1.0) > 1e-6:
             raise ValueError(
                 "actor_p_trajectory + actor_p_random must be 1 (HIQL has no current-state actor goals)"
@@ -116,10 +126,27 @@ class Value(nn.Module):
         return self.v(torch.cat([s, self.rep(s, g)], -1)).squeeze(-1)
 
 
+XY = 2  # the ego subgoal: a world-frame xy offset
+
+
+def subgoal_dim(cfg: Config) -> int:
+    return XY if cfg.ego_low_level else cfg.rep_dim
+
+
+def low_input(s: torch.Tensor, cond: torch.Tensor, cfg: Config) -> torch.Tensor:
+    """The low actor's input: [s, φ(s, w)], or (ego) torso-frame features of s and of s's xy + offset."""
+    if not cfg.ego_low_level:
+        return torch.cat([s, cond], -1)
+    return body_frame.actor_input(s, torch.cat([s[:, :XY] + cond, s[:, XY:]], -1))
+
+
 def build_networks(cfg: Config, obs_dim: int, act_dim: int) -> dict[str, nn.Module]:
+    if cfg.ego_low_level:
+        body_frame.check_body(obs_dim, "hiql ego_low_level")
     value = Value(obs_dim, cfg.hidden, cfg.rep_dim)
-    high = GaussianHead(2 * obs_dim, cfg.hidden, cfg.rep_dim, state_dependent_std=False)
-    low = GaussianHead(obs_dim + cfg.rep_dim, cfg.hidden, act_dim, state_dependent_std=False)
+    high = GaussianHead(2 * obs_dim, cfg.hidden, subgoal_dim(cfg), state_dependent_std=False)
+    low_in = obs_dim if cfg.ego_low_level else obs_dim + cfg.rep_dim  # body_frame: 26 + 3 = 29
+    low = GaussianHead(low_in, cfg.hidden, act_dim, state_dependent_std=False)
     if cfg.const_std:
         high.log_std.requires_grad_(False)
         low.log_std.requires_grad_(False)
@@ -147,10 +174,13 @@ def low_actor_loss(value: Value, low: GaussianHead, b: dict[str, torch.Tensor], 
     with torch.no_grad():
         adv = value(b["s_next"], w).mean(0) - value(s, w).mean(0)
         weight = awr_weights(adv, cfg.low_alpha, cfg.awr_max_weight)
-    rep = value.rep(s, w)
-    if not cfg.low_actor_rep_grad:
-        rep = rep.detach()
-    mean, log_std = low(torch.cat([s, rep], -1))
+    if cfg.ego_low_level:
+        cond = w[:, :XY] - s[:, :XY]
+    else:
+        cond = value.rep(s, w)
+        if not cfg.low_actor_rep_grad:
+            cond = cond.detach()
+    mean, log_std = low(low_input(s, cond, cfg))
     loss = -(weight * gaussian_log_prob(b["a"], mean, log_std)).mean()
     return loss, {
         "low_actor_loss": loss.detach(),
@@ -164,7 +194,7 @@ def high_actor_loss(value: Value, high: GaussianHead, b: dict[str, torch.Tensor]
     with torch.no_grad():
         adv = value(t, g).mean(0) - value(s, g).mean(0)
         weight = awr_weights(adv, cfg.high_alpha, cfg.awr_max_weight)
-        target = value.rep(s, t)
+        target = t[:, :XY] - s[:, :XY] if cfg.ego_low_level else value.rep(s, t)
     mean, log_std = high(torch.cat([s, g], -1))
     loss = -(weight * gaussian_log_prob(target, mean, log_std)).mean()
     return loss, {
@@ -218,7 +248,8 @@ def stages(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) -> list[Sta
 
 
 class Policy(BasePolicy):
-    """subgoal(obs, goal) → z = π^h mean rescaled to length √rep_dim; act(obs, z) → π^ℓ mean."""
+    """subgoal(obs, goal) → z = π^h mean rescaled to length √rep_dim (ego: the xy offset as it is);
+    act(obs, z) → π^ℓ mean."""
 
     method = "hiql"
 
@@ -231,16 +262,17 @@ class Policy(BasePolicy):
         rundir.load_weights(self.run_dir / rundir.WEIGHTS, nets)
         self.high = nets["high_actor"].to(self.device).eval()
         self.low = nets["low_actor"].to(self.device).eval()
-        self.cond_dim = cfg.rep_dim
+        self.cond_dim = subgoal_dim(cfg)
         self._scale = math.sqrt(cfg.rep_dim)
 
     @torch.inference_mode()
     def _subgoal(self, obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
-        return length_normalize(self.high.trunk(torch.cat([obs, goal], -1)), self._scale)
+        z = self.high.trunk(torch.cat([obs, goal], -1))
+        return z if self.config.ego_low_level else length_normalize(z, self._scale)
 
     @torch.inference_mode()
     def _act(self, obs: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
-        return self.low.trunk(torch.cat([obs, cond], -1)).clamp(-1.0, 1.0)
+        return self.low.trunk(low_input(obs, cond, self.config)).clamp(-1.0, 1.0)
 
     def _value(self) -> Any:
         """The goal-conditioned value network (loaded on first use: deployment never needs it)."""
@@ -251,7 +283,10 @@ class Policy(BasePolicy):
         return self._value_net
 
     def subgoal_conditioner(self) -> Any:
-        """φ(s, w): the low level's conditioning for an explicit waypoint state w (OGBench's HIQL)."""
+        """φ(s, w): the low level's conditioning for an explicit waypoint state w (OGBench's HIQL);
+        ego_low_level: w's xy offset from s."""
+        if self.config.ego_low_level:
+            return lambda s, w: w[:, :XY] - s[:, :XY]
         value, n = self._value(), self.normalize_tensor
         return lambda s, w: value.rep(n(s), n(w))
 

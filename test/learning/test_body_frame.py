@@ -122,3 +122,50 @@ def test_tdsg_ego_subgoal_low_level_trains_and_deploys_on_anchor_states(tmp_path
     from tdsg_learning.evaluation import diagnose
 
     np.testing.assert_array_equal(diagnose.subgoal_conditioner(pol)(obs[:4], obs[40:44]), obs[40:44])
+
+
+def test_hiql_ego_low_level_targets_xy_offsets_and_acts_blind_to_heading(tmp_path):
+    from tdsg_fixtures import maze_dataset
+
+    from tdsg_learning.agents import hiql
+    from tdsg_learning.data.dataset import Dataset
+    from tdsg_learning.evaluation import diagnose
+    from tdsg_learning.training import policy, trainer
+
+    with pytest.raises(ValueError, match="exclude each other"):
+        hiql.config_for("tiny", "antmaze-medium", ego_low_level=True, obs_norm=True)
+    with pytest.raises(ValueError, match="ant's 29-dim observation, got 4"):
+        hiql.build_networks(hiql.config_for("tiny", "pointmaze-umaze", ego_low_level=True), 4, 2)
+    data = maze_dataset("pointmaze-umaze", trajectories=3, steps=40)
+    n = len(data.observations)
+    obs = np.concatenate([data.observations, np.zeros((n, 25), np.float32)], 1)
+    obs[:, 3] = 1.0
+    ds = Dataset(obs, np.zeros((n, 8), np.float32), data.terminals, {"env": "antmaze-medium"})
+    cfg = hiql.config_for("tiny", "antmaze-medium", ego_low_level=True, steps=5)
+    # The high level's regression target is the subgoal's world xy offset, not φ.
+    nets = hiql.build_networks(cfg, 29, 8)
+    s, t = torch.as_tensor(obs[:6]), torch.as_tensor(obs[10:16])
+    b = {"s": s, "hg": t, "ht": t}
+    _, info = hiql.high_actor_loss(nets["value"], nets["high_actor"], b, cfg)
+    with torch.no_grad():
+        mean = nets["high_actor"].trunk(torch.cat([s, t], -1))
+    want = (mean - (t[:, :2] - s[:, :2])).square().mean()
+    np.testing.assert_allclose(float(info["high_mse"]), float(want), rtol=1e-5)
+
+    opts = trainer.TrainOptions(progress=False, tensorboard=False)
+    run = trainer.train(tmp_path / "r", "hiql", cfg, ds, "antmaze-medium", "tiny", options=opts)
+    pol = policy.load(run)
+    assert pol.cond_dim == 2
+    rng = np.random.default_rng(3)
+    ant = _random_ant(rng, 5).astype(np.float32)
+    offset = rng.uniform(-3, 3, size=(5, 2)).astype(np.float32)
+    a = pol.act(ant, offset)
+    c, sn = math.cos(0.7), math.sin(0.7)
+    turned = _yaw(ant.astype(np.float64), 0.7, np.array([2.0, 1.0])).astype(np.float32)
+    # the same body and the same subgoal, turned about z with the scene: the same torques
+    turned_offset = offset @ np.array([[c, sn], [-sn, c]], np.float32)
+    np.testing.assert_allclose(pol.act(turned, turned_offset), a, atol=1e-4)
+    w = ant.copy()
+    w[:, :2] += offset
+    np.testing.assert_allclose(diagnose.subgoal_conditioner(pol)(ant, w), offset, atol=1e-6)
+    assert pol.subgoal(ant, w).shape == (5, 2)
