@@ -54,16 +54,20 @@ from tdsg_ros.bag.fields import (
     FieldDecoder,
     Source,
     TopicMap,
-    bag_namespace,
     default_map,
     load_map,
     parse_map,
     typestore_for,
 )
+from tdsg_ros.bag.namespace import detect as detect_namespace
 from tdsg_ros.bag.pairing import Pairer, tstr
 from tdsg_ros.bag.read import BagError, Channel, McapScanner, resolve
+from tdsg_ros.topics import normalize_namespace
 
-__all__ = ["DEFAULT_MAP", "ConvertError", "Report", "Source", "TopicMap", "convert", "load_map", "parse_map"]
+__all__ = [
+    "DEFAULT_MAP", "ConvertError", "Report", "Source", "TopicMap", "convert", "load_map", "parse_map",
+    "product_map",
+]  # fmt: skip
 
 
 def recorded_env(source: Any) -> tuple[str | None, str]:
@@ -117,7 +121,8 @@ def convert(
     """Convert `bag` (directory or .mcap) into the dataset `out` (.npz); see the module docstring.
 
     Without a topic map the default one is used, under `namespace` (None: the bag's own, found from
-    metadata.yaml, so a bag recorded under `-r __ns:=/robot1` converts like one from the root).
+    its topics by `namespace.detect`, so a bag recorded under `-r __ns:=/robot1` converts like one
+    from the root).
     An `env` (or the topic map's) that contradicts the env the bag records is refused unless
     `force_env`."""
     t_start = time.perf_counter()
@@ -173,10 +178,20 @@ def _resolve(
     except BagError as exc:
         raise ConvertError(str(exc)) from None
     if topic_map is None:
-        if namespace is None:
-            namespace = bag_namespace(list(_listed_counts(source.metadata)))
-        topic_map = default_map(namespace)
+        topic_map = default_map(namespace if namespace is not None else detect_namespace(source))
     return source, topic_map if isinstance(topic_map, TopicMap) else parse_map(topic_map)
+
+
+def product_map(bag: str | Path, namespace: str | None = None) -> TopicMap:
+    """The default topic map (our own bags') under `namespace`, or under the bag's own (None).
+
+    ConvertError for a bad namespace, or a bag holding several loops and no namespace given."""
+    if namespace is not None:
+        try:
+            return parse_map(default_map(normalize_namespace(namespace)))
+        except ValueError as exc:
+            raise ConvertError(f"--namespace: {exc}") from None
+    return _resolve(bag, None, None)[1]
 
 
 Role = tuple[str, int, FieldDecoder | None]  # (role, observation source index, decoder)

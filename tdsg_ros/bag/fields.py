@@ -36,16 +36,6 @@ def default_map(namespace: str = "/") -> dict[str, Any]:
     }
 
 
-def bag_namespace(topics: list[str]) -> str:
-    """The namespace of our loop in a bag's topic list: '/' when /tdsg/observation is there, else the one
-    prefix `NS` with an `NS/tdsg/observation` topic ('/' when there is none or several: ambiguous)."""
-    suffix = "/" + T.OBSERVATION.node_name
-    if T.OBSERVATION.name in topics:
-        return "/"
-    found = [t[: -len(suffix)] for t in topics if t.endswith(suffix) and len(t) > len(suffix)]
-    return found[0] if len(found) == 1 else "/"
-
-
 DEFAULT_MAP: dict[str, Any] = default_map()
 _MAP_KEYS = {"observation", "action", "episode", "gap", "staleness", "min_length", "env"}
 _SOURCE_KEYS = {"topic", "type", "fields", "field", "names"}

@@ -40,6 +40,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     pc.add_argument("bag", help="bag directory or .mcap file")
     pc.add_argument("--out", required=True, help="output .npz (written atomically)")
     pc.add_argument("--map", default=None, help="topic map YAML (default: our own bags' topics)")
+    pc.add_argument(
+        "--namespace", default=None,
+        help="without --map: the namespace the loop was recorded under, e.g. /robot1 (default: the "
+        "bag's own, found from its topics; needed when the bag holds several robots' loops)",
+    )  # fmt: skip
     pc.add_argument("--env", default=None, help="environment name to record in the metadata (a bag that "
                     "records another env is refused unless --force-env)")
     pc.add_argument("--force-env", action="store_true",
@@ -70,7 +75,7 @@ def run_info(args: argparse.Namespace) -> int:
 def run_convert(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
-    from tdsg_ros.bag.convert import ConvertError, convert, load_map, parse_map
+    from tdsg_ros.bag.convert import ConvertError, convert, load_map, product_map
 
     try:
         if args.env is not None:
@@ -80,7 +85,11 @@ def run_convert(args: argparse.Namespace) -> int:
                 parse_name(args.env)
             except ValueError as exc:
                 raise ConvertError(f"--env: {exc}") from None
-        tm = load_map(args.map) if args.map else parse_map(None)
+        if args.map and args.namespace is not None:
+            raise ConvertError("--namespace applies to the default topic map; a --map names its own topics")
+        # The default map under the bag's own namespace: a product bag recorded under /robot1 holds
+        # /robot1/tdsg/observation, which the root map would report as missing.
+        tm = load_map(args.map) if args.map else product_map(args.bag, args.namespace)
         if args.staleness is not None:
             if not 0 <= args.staleness < float("inf"):
                 raise ConvertError(f"--staleness {args.staleness}: must be a finite number >= 0 (seconds)")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+import struct
 import subprocess
 import sys
 from pathlib import Path
@@ -364,3 +365,37 @@ def test_corrupt_first_chunk_is_reported_as_corruption_not_as_a_missing_topic(tm
         # The later chunks are named as unreadable for that reason, not as damaged themselves.
         assert len(re.findall(r"message on undeclared channel \d+ \(declared in a corrupt chunk", line)) == 2
         assert not out.exists()
+
+
+def test_namespace_found_in_every_kind_of_mcap(tmp_path: Path) -> None:
+    """`namespace.bag_topics` reads the summary of a finished file, the channel records of a file cut
+    before its summary, and (channels inside chunks, as rosbags writes them) every chunk."""
+    from mcap.writer import CompressionType, Writer
+
+    from tdsg_ros.bag.namespace import bag_topics, loop_namespaces
+
+    topics = ["/robot3/tdsg/observation", "/robot3/tdsg/command", "/clock"]
+
+    def write(path: Path, chunked: bool) -> Path:
+        with path.open("wb") as f:
+            w = Writer(f, use_chunking=chunked, compression=CompressionType.ZSTD)
+            w.start("ros2", "test")
+            sid = w.register_schema("std_msgs/msg/Float64MultiArray", "ros2msg", b"float64[] data")
+            for k, topic in enumerate(topics):
+                cid = w.register_channel(topic, "cdr", sid)
+                w.add_message(cid, log_time=k, data=b"\x00\x01\x00\x00" + bytes(8), publish_time=k)
+            w.finish()
+        return path
+
+    def cut(path: Path) -> Path:  # no summary, no footer, no data-end record: a killed writer's file
+        raw = path.read_bytes()
+        (summary_start,) = struct.unpack_from("<Q", raw, len(raw) - 8 - 29 + 9)
+        path.write_bytes(raw[: summary_start - 13])
+        return path
+
+    for chunked in (False, True):
+        whole = write(tmp_path / f"{chunked}.mcap", chunked)
+        for f in (whole, cut(write(tmp_path / f"{chunked}-killed.mcap", chunked))):
+            assert sorted(bag_topics([f])) == sorted(topics), f
+            assert loop_namespaces(bag_topics([f])) == ["/robot3"]
+    assert loop_namespaces(["/tdsg/observation", "/a/b/tdsg/observation", "/tdsg/command"]) == ["/", "/a/b"]
