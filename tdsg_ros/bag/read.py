@@ -6,9 +6,10 @@ missing when the recorder was killed) or a bare `.mcap` file.
 The reader walks the MCAP records in file order, one chunk in memory at a
 time, and needs neither the summary section nor the footer: a file cut off
 mid-write (a killed collector or recorder) is read up to its last complete
-chunk and reported as truncated. A corrupt chunk (its data does not
-decompress, decompresses to the wrong size, fails its CRC-32, or holds records
-that do not parse) is skipped and listed in `ScanState.corrupt` with its file,
+chunk and reported as truncated. A corrupt chunk (its header declares more than
+`codec.MAX_CHUNK_BYTES` uncompressed, its data does not decompress,
+decompresses to the wrong size, fails its CRC-32, or holds records that do not
+parse) is skipped and listed in `ScanState.corrupt` with its file,
 byte offset and log-time range, like truncation; with `strict=True` it raises
 `BagError` instead. Chunks with CRC 0 (bags written before the writer computed
 CRCs) are read unchecked. Anything else that does not parse (bad magic, no
@@ -16,7 +17,8 @@ header record after it, unknown compression) raises `BagError` naming the
 file and byte offset.
 
 Within a chunk, messages are yielded sorted by log time (stable, so ties keep
-recording order); chunks are yielded in file order.
+recording order). Chunks in log-time order are yielded in file order; chunks whose time ranges
+overlap or go backwards are merged into one log-time order (`tdsg_ros.bag.order`).
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, BinaryIO
 
+from tdsg_ros.bag import codec, order
 from tdsg_ros.bag.source import BagError, BagSource, resolve  # noqa: F401 - read.resolve/BagError: the API
 
 MAGIC = b"\x89MCAP0\r\n"
@@ -69,6 +72,7 @@ class ScanState:
     truncated_at: int | None = None  # byte offset of the incomplete record
     complete: bool = True  # every file ended with footer + magic
     corrupt: list[CorruptChunk] = field(default_factory=list)  # chunks skipped as corrupt
+    merged: bool = False  # chunks were out of log-time order and were merged (order.py)
 
     def corrupt_lines(self) -> list[str]:
         """One line per skipped chunk, for reports."""
@@ -132,29 +136,7 @@ class UndeclaredChannel(BagError):
     """A message on a channel id that no record read so far declared."""
 
 
-class _Corrupt(Exception):
-    """A chunk whose content is damaged (skippable), as opposed to a file that is not MCAP."""
-
-    def __init__(self, reason: str, undeclared: bool = False) -> None:
-        super().__init__(reason)
-        self.undeclared = undeclared
-
-
-def _decompress(kind: str, data: bytes, size: int, where: str) -> bytes:
-    if kind not in ("", "zstd", "lz4"):
-        raise BagError(f"{where}: unknown chunk compression {kind!r}")
-    try:
-        if kind == "zstd":
-            import zstandard
-
-            return zstandard.ZstdDecompressor().decompress(data, max_output_size=size)
-        if kind == "lz4":
-            import lz4.frame
-
-            return lz4.frame.decompress(data)
-    except Exception as exc:  # noqa: BLE001 - every codec failure means the same thing here
-        raise _Corrupt(f"chunk does not decompress ({kind}: {exc})") from None
-    return data
+_Corrupt = codec.Corrupt  # a damaged chunk (skipped unless strict), as opposed to a non-MCAP file
 
 
 class McapScanner:
@@ -271,21 +253,34 @@ class McapScanner:
     def batches(
         self, wanted: Callable[[Channel], bool] | None = None
     ) -> Iterator[list[tuple[int, int, Any]]]:
-        """Yield lists of (log_time ns, channel id, CDR bytes) chunk by chunk, in file order.
+        """Yield lists of (log_time ns, channel id, CDR bytes) chunk by chunk, in log-time order.
+
+        Chunks whose time ranges overlap or go backwards are merged (`order`): a batch then holds
+        the messages that no later chunk can precede, and `state.merged` is True.
 
         `wanted(channel)` filters messages (all when None); it is called once per channel,
         when the channel is declared, so it may validate and raise.
         """
         self._wanted_fn = wanted
+        plan = order.release_plan(self.files)  # None: file order is log-time order (the usual case)
+        merger = order.Merger(plan) if plan is not None else None
+        self.state.merged = merger is not None
         files_done = 0
-        for path in self.files:
+        for fi, path in enumerate(self.files):
             size = path.stat().st_size
             with path.open("rb") as f:
                 for offset, batch in self._scan_file(f, path, size):
                     self.bytes_done = files_done + offset
+                    if merger is not None:
+                        try:
+                            batch = merger.add((fi, offset), batch)
+                        except order.LateMessage as exc:
+                            raise BagError(f"{path} (record ending at byte {offset}): {exc}") from None
                     yield batch
             files_done += size
             self.bytes_done = files_done
+        if merger is not None:
+            yield merger.rest()
 
     def _scan_file(
         self, f: BinaryIO, path: Path, size: int
@@ -364,7 +359,7 @@ class McapScanner:
             data = body[pos + 8 : pos + 8 + n]
             if len(data) != n:
                 raise _Corrupt("chunk data shorter than declared")
-            raw = _decompress(kind, data, usize, where)
+            raw = codec.decompress(kind, data, usize, where)
             if len(raw) != usize:
                 raise _Corrupt(f"chunk decompressed to {len(raw)} bytes, header says {usize}")
             if crc and zlib.crc32(raw) != crc:
