@@ -202,12 +202,11 @@ def run_parallel(
     show_progress: bool = True,
 ) -> list[EpisodeResult]:
     """Run `specs` on `workers` processes (spawned: MuJoCo/EGL and torch do not survive fork well)."""
-    from tqdm import tqdm
-
     from tdsg_learning.envs.registry import label
+    from tdsg_learning.util import progress
 
     workers = max(1, min(int(workers), len(specs)))
-    bar = tqdm(total=len(specs), desc=f"eval {label(env_name)}", unit="ep", disable=not show_progress)
+    bar = progress.bar(total=len(specs), desc=f"eval {label(env_name)}", unit="ep", enabled=show_progress)
     results: list[EpisodeResult] = []
     if workers == 1:
         results = run_episodes(

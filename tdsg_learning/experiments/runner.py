@@ -326,7 +326,7 @@ def run(
         from tdsg_learning.experiments import ray_backend
 
         ray_backend.require_ray()  # before any session is recorded
-    from tqdm import tqdm
+    from tdsg_learning.util import progress
 
     paths = paths_of(cfg)
     paths.root.mkdir(parents=True, exist_ok=True)
@@ -369,7 +369,7 @@ def run(
                 except Exception as e:  # noqa: BLE001 - reported per dataset, the others go on
                     errors[f"collect {futs[f]}"] = str(e)
         jobs = [j for j in jobs if f"collect {j.dataset.name}" not in errors]
-        bar = tqdm(total=len(jobs), desc=f"bench {cfg.name}", unit="job", disable=not show_progress)
+        bar = progress.bar(total=len(jobs), desc=f"bench {cfg.name}", unit="job", enabled=show_progress)
 
         def on_done(j: Job, r: dict[str, Any] | None, error: str | None) -> None:
             if r is not None:

@@ -365,11 +365,11 @@ def train(
     clock0, wall0, step0 = (budget.now() if budget else 0.0), time.perf_counter(), run.step
     info: dict[str, torch.Tensor] | None = None
     stopped = "steps"
-    from tqdm import tqdm
+    from tdsg_learning.util import progress as progress_lib
 
     stop = StopRequest()
-    bar = tqdm(total=tc.steps, initial=run.step, desc="expert sac", unit="step", disable=not progress,
-               dynamic_ncols=True, mininterval=1.0)  # fmt: skip
+    bar = progress_lib.bar(total=tc.steps, initial=run.step, desc="expert sac", unit="step", enabled=progress,
+                           dynamic_ncols=True, mininterval=1.0)  # fmt: skip
     try:
         stop.install()
         while run.step < tc.steps:

@@ -58,7 +58,7 @@ from tdsg_learning.training.updates import (  # noqa: F401 - Batch ... make_upda
     make_update,
     set_gradient_sync,
 )
-from tdsg_learning.util import hardware
+from tdsg_learning.util import hardware, progress
 
 
 @dataclass
@@ -92,7 +92,7 @@ class TrainOptions:
 
     log_every: int = 1000  # steps between metric rows (a device sync each time)
     checkpoint_every: int = 10000  # steps between checkpoints (also at every stage end)
-    progress: bool = True  # tqdm bars on stderr
+    progress: bool = True  # progress on stderr (util.progress: bars on a TTY, lines in a log)
     tensorboard: bool = True  # also write tb/ event files
     stop_after: int | None = (
         None  # stop (as if killed) after this many gradient steps in this call; for tests
@@ -322,10 +322,9 @@ def train(
                 continue
             if remaining_calls is not None and remaining_calls <= 0:
                 return run_dir
-            from tqdm import tqdm
-
-            bar = tqdm(total=caps[i] if not budget else None, initial=step, desc=stage.name, unit="step",
-                       disable=not (opts.progress and main), dynamic_ncols=True, mininterval=1.0)  # fmt: skip
+            bar = progress.bar(total=caps[i] if not budget else None, initial=step, desc=stage.name,
+                               unit="step", enabled=opts.progress and main, dynamic_ncols=True,
+                               mininterval=1.0)  # fmt: skip
             t0, s0 = time.perf_counter(), step
             while True:
                 info = stage.update(stage.sample())

@@ -239,9 +239,11 @@ def collect(
         tmp.replace(out / "tdsg.json")
         write = bag.write
         if progress:
-            from tqdm import tqdm
+            from tdsg_learning.util import progress as progress_lib
 
-            bar = tqdm(total=cfg.steps, unit="step", desc=f"collect {cfg.env} {cfg.kind}", smoothing=0.05)
+            bar = progress_lib.bar(
+                total=cfg.steps, unit="step", desc=f"collect {cfg.env} {cfg.kind}", smoothing=0.05
+            )
         try:
             e = 0
             while e < len(lengths):

@@ -249,9 +249,9 @@ def _read(source: Any, scanner: McapScanner, tm: TopicMap, pairer: Pairer, progr
     unzip = _unzipper(source)
     bar = None
     if progress:
-        from tqdm import tqdm
+        from tdsg_learning.util import progress as progress_lib
 
-        bar = tqdm(
+        bar = progress_lib.bar(
             total=scanner.state.bytes_total, unit="B", unit_scale=True, desc=f"convert {Path(bag_name).name}"
         )
     last_bytes = holes = used = 0  # holes: corrupt chunks skipped so far

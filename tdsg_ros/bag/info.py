@@ -95,9 +95,9 @@ def info(bag: str | Path, progress: bool = False, strict: bool = False) -> BagIn
     scanner = McapScanner(source.files, strict=strict, track_times=True)
     bar = None
     if progress:
-        from tqdm import tqdm
+        from tdsg_learning.util import progress as progress_lib
 
-        bar = tqdm(total=scanner.state.bytes_total, unit="B", unit_scale=True, desc="scan")
+        bar = progress_lib.bar(total=scanner.state.bytes_total, unit="B", unit_scale=True, desc="scan")
     last = 0
     for _ in scanner.batches(lambda ch: False):
         if bar is not None:

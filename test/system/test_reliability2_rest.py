@@ -189,9 +189,47 @@ def case_chunk_size_capped(w: World, tmp: Path) -> None:
         codec.decompress("zstd", b"not zstd", 1 << 40, "x.mcap")
 
 
+def case_progress_lines(w: World, tmp: Path) -> None:
+    """Item j: on a pipe, progress is whole lines, one per 5% (or 10 s), never carriage-return
+    frames (a 1M-step collection wrote thousands of bar frames into its log); on a TTY it stays a
+    tqdm bar."""
+    import io
+
+    from tdsg_learning.util import progress
+
+    proc = run_cli("collect", "--env", "pointmaze-medium", "--steps", "2000", "--episode-steps", "100",
+                   "--out", str(tmp / "bag"))  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    assert "\r" not in proc.stderr
+    lines = [ln for ln in proc.stderr.splitlines() if ln.startswith("collect pointmaze-medium")]
+    assert 15 <= len(lines) <= 22, proc.stderr  # 20 steps of 5% (+ time-based ones, + the close)
+    assert re.match(r"collect pointmaze-medium navigate: 2000/2000 step \(100%\), \d+ s, ", lines[-1])
+    # Time-based lines while a job advances slowly: a fake clock, 3 s per update, no total.
+    now = [0.0]
+    out = io.StringIO()
+    bar = progress.LineProgress(desc="scan", unit="B", stream=out, clock=lambda: now[0])
+    for _ in range(10):
+        now[0] += 3.0
+        bar.update(100)
+    bar.close()
+    # A line once 10 s have passed since the last (at 12 s and 24 s), and the final one on close.
+    assert out.getvalue().splitlines() == ["scan: 400 B, 12 s, 33.3 B/s", "scan: 800 B, 24 s, 33.3 B/s",
+                                           "scan: 1000 B, 30 s, 33.3 B/s"]  # fmt: skip
+
+    class Tty(io.StringIO):
+        def isatty(self) -> bool:
+            return True
+
+    from tqdm import tqdm
+
+    assert isinstance(progress.bar(total=3, stream=Tty()), tqdm)
+    assert isinstance(progress.bar(total=3, stream=io.StringIO()), progress.LineProgress)
+
+
 CASES: dict[str, Callable[[World, Path], None]] = {
     "a-shuffled-chunks-merged": case_shuffled_chunks,
     "f-chunk-size-capped": case_chunk_size_capped,
+    "j-progress-lines-in-logs": case_progress_lines,
 }
 
 
