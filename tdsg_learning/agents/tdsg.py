@@ -53,7 +53,9 @@ TIME_SHARES = {"psi": 0.35, "vae": 0.10, "policies": 0.55}
 STEP_FIELDS = {"psi": "psi_steps", "vae": "vae_steps", "policies": "rl_steps"}
 VALUE_METRIC = "high_v"  # the logged value estimate whose end-of-run trend bench tables check
 # Config fields only the Policy reads: `tdsg eval --set` may change them on a trained run.
-DEPLOYMENT_FIELDS = ("direct_goal",)
+DEPLOYMENT_FIELDS = ("direct_goal", "ego_pool")
+EGO_POOLS = ("anchors", "window")
+SUBGOAL_BANK = "subgoal_bank.npz"  # ego_subgoal runs: dataset states and their ψ (ego_pool="window")
 
 
 @dataclass
@@ -131,6 +133,11 @@ class Config:
     # ψ(g)) instead of π^h's subgoal, which is trained to lie ~d away and misleads on goals nearer
     # than that. False: always the high level (the paper). Only the Policy reads it (DEPLOYMENT_FIELDS),
     # so `tdsg eval --set direct_goal=false` changes it on a trained run (docs/results/direct-goal)
+    ego_pool: str = "anchors"  # ego_subgoal: where the deployed subgoal state comes from. "anchors": the
+    # anchor nearest π^h's subgoal. "window": of the run's subgoal bank, the state nearest π^h's subgoal
+    # among those whose TD distance from s lies in the window (d − w, d + w) the low level was trained
+    # on; anchors lie δ apart, so the nearest one is often the anchor the body is already at
+    subgoal_bank: int = 16384  # ego_subgoal: random dataset states saved with the run for ego_pool="window"
 
     def __post_init__(self) -> None:
         self.hidden = tuple(self.hidden)
@@ -148,6 +155,8 @@ class Config:
             raise ValueError("need subgoal_window > 0 and subgoal_distance ≥ subgoal_window")
         if self.low_inputs not in LOW_INPUTS:
             raise ValueError(f"low_inputs must be one of {LOW_INPUTS}, got {self.low_inputs!r}")
+        if self.ego_pool not in EGO_POOLS:
+            raise ValueError(f"ego_pool must be one of {EGO_POOLS}, got {self.ego_pool!r}")
         if self.low_inputs == "ego_subgoal" and (self.obs_norm or not self.use_anchors):
             raise ValueError("low_inputs='ego_subgoal' needs raw observations (no obs_norm) and anchors "
                              "(its deployed subgoal is an anchor's observation)")  # fmt: skip
@@ -592,6 +601,8 @@ def stages(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) -> list[Sta
         assert data.h is not None
         from tdsg_learning import anchors
 
+        if cfg.ego:
+            write_subgoal_bank(run_dir, data, cfg.subgoal_bank)
         i = st.anchor_idx
         anchors.save(
             run_dir / rundir.ANCHORS,
@@ -657,6 +668,16 @@ def stages(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) -> list[Sta
     return out
 
 
+def write_subgoal_bank(run_dir: Path, data: GCDataset, size: int) -> None:
+    """run_dir/subgoal_bank.npz: `size` dataset states drawn without replacement (seed 0, so a resumed
+    run writes the same file) with their ψ, the pool ego_pool="window" picks subgoal states from."""
+    assert data.h is not None
+    rng = np.random.default_rng(0)
+    pick = np.sort(rng.choice(data.size, min(size, data.size), replace=False))
+    i = torch.as_tensor(pick, device=data.device)
+    rundir.save_npz(run_dir / SUBGOAL_BANK, observations=data.raw_observations(i), h=data.h[i].cpu().numpy())
+
+
 class Policy(BasePolicy):
     """A trained TDSG run: subgoal(obs, goal) → unit TD direction (Eq. 12/18, decoder mean), act → action."""
 
@@ -685,6 +706,7 @@ class Policy(BasePolicy):
         else:
             self.anchor_observations = None
             self._anchor_h = None
+        self._bank: tuple[torch.Tensor, torch.Tensor] | None = None  # (observations, h), loaded on first use
         # (obs, goal, h_t, h_hat) of the last call: the planner asks for the direction and then for
         # the subgoal's observation on the same input, which would otherwise run every net twice.
         self._last: tuple[torch.Tensor, ...] | None = None
@@ -761,19 +783,46 @@ class Policy(BasePolicy):
     def _subgoal(self, obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
         h_t, h_hat, near = self._subgoal_h(obs, goal)
         if self.config.ego:
-            return self._ego_subgoal(goal, h_hat, near)
+            return self._ego_subgoal(goal, h_t, h_hat, near)
         return unit(h_hat - h_t)
 
-    def _ego_subgoal(self, goal: torch.Tensor, h_hat: torch.Tensor, near: torch.Tensor) -> torch.Tensor:
-        """The subgoal state for the torso-frame low level: the anchor nearest π^h's subgoal, or the
-        goal itself within d of it (direct_goal)."""
-        if self._anchor_h is None or self.anchor_observations is None:
-            path = self.run_dir / rundir.ANCHORS
-            raise FileNotFoundError(f"{path}: low_inputs='ego_subgoal' needs the anchors")
-        w = torch.as_tensor(self.anchor_observations, device=self.device)[nearest_rows(h_hat, self._anchor_h)]
+    def _ego_subgoal(
+        self, goal: torch.Tensor, h_t: torch.Tensor, h_hat: torch.Tensor, near: torch.Tensor
+    ) -> torch.Tensor:
+        """The subgoal state for the torso-frame low level (ego_pool), or the goal itself within d of
+        it (direct_goal)."""
+        if self.config.ego_pool == "window":
+            w = self._window_subgoal(h_t, h_hat)
+        else:
+            if self._anchor_h is None or self.anchor_observations is None:
+                path = self.run_dir / rundir.ANCHORS
+                raise FileNotFoundError(f"{path}: low_inputs='ego_subgoal' needs the anchors")
+            anchor_obs = torch.as_tensor(self.anchor_observations, device=self.device)
+            w = anchor_obs[nearest_rows(h_hat, self._anchor_h)]
         if self.config.direct_goal:  # ψ(goal) is the one _subgoal_h computed: no second forward
             w = torch.where(near, goal, w)
         return w
+
+    def _window_subgoal(self, h_t: torch.Tensor, h_hat: torch.Tensor) -> torch.Tensor:
+        """Of the bank's states at TD distance (d − w, d + w) from h_t, the one nearest h_hat; rows
+        with none in that window take the bank state nearest h_hat."""
+        if self._bank is None:
+            path = self.run_dir / SUBGOAL_BANK
+            if not path.exists():
+                raise FileNotFoundError(f"{path}: ego_pool='window' needs the run's subgoal bank "
+                                        "(ego_subgoal runs write it with their anchors)")  # fmt: skip
+            z = rundir.read_npz(path, ("observations", "h"))
+            self._bank = (torch.as_tensor(z["observations"], device=self.device),
+                          torch.as_tensor(z["h"], device=self.device))  # fmt: skip
+        bank_obs, bank_h = self._bank
+        cfg = self.config
+        d_t = torch.cdist(h_t, bank_h)
+        lo, hi = cfg.subgoal_distance - cfg.subgoal_window, cfg.subgoal_distance + cfg.subgoal_window
+        inside = (d_t > lo) & (d_t < hi)
+        d_hat = torch.cdist(h_hat, bank_h)
+        k = torch.where(inside, d_hat, torch.inf).argmin(1)
+        k = torch.where(inside.any(1), k, d_hat.argmin(1))
+        return bank_obs[k]
 
     @torch.inference_mode()
     def _act(self, obs: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:

@@ -21,6 +21,7 @@ import os
 import shutil
 import sys
 import zipfile
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -113,14 +114,17 @@ def read_json(path: Path) -> Any:
         raise ValueError(f"{path}: invalid JSON ({e})") from None
 
 
-def read_record(run_dir: str | Path) -> dict[str, Any]:
-    """The checked config.json of a run directory (ValueError/FileNotFoundError naming the file)."""
+def read_record(run_dir: str | Path, config_of: Callable[[str], type] | None = None) -> dict[str, Any]:
+    """The checked config.json of a run directory (ValueError/FileNotFoundError naming the file).
+
+    The run's own fields (method name, env, dims, observation fields); with `config_of` (the agents
+    registry's lookup, as `tdsg_learning.agents.read_record` passes it) also the method and its config."""
     from tdsg_learning.training import config_check
 
     path = Path(run_dir) / CONFIG
     if not path.is_file():
         raise FileNotFoundError(f"{path} not found (not a run directory)")
-    return config_check.check_record(read_json(path), path)
+    return config_check.check_record(read_json(path), path, config_of)
 
 
 def dataset_path(run_dir: str | Path) -> Path | None:

@@ -42,7 +42,7 @@ def add_set_argument(p: argparse.ArgumentParser, help: str) -> None:
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     # The registries, not hand-typed lists: both modules are torch-free, so --help stays fast.
-    from tdsg_learning.agents import METHODS
+    from tdsg_learning.agents import methods
     from tdsg_learning.training.presets import PRESET_HELP, PRESETS
 
     p = subparsers.add_parser(
@@ -67,7 +67,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="compute budget: " + "; ".join(f"{k}: {v}" for k, v in PRESET_HELP.items()),
     )
     p.add_argument("--out", required=True, help="run directory to create (e.g. runs/NAME)")
-    p.add_argument("--method", default="tdsg", choices=METHODS, help="TDSG (default) or a baseline")
+    p.add_argument("--method", default="tdsg", choices=methods(), help="TDSG (default) or a baseline")
     p.add_argument("--device", default="cpu", help="cpu or cuda (the dataset is moved onto it)")
     p.add_argument("--seed", type=int, default=0, help="seed for initialisation and batch sampling")
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoints/latest.pt")
@@ -131,9 +131,10 @@ def _run(args: argparse.Namespace) -> int:
 def _train(args: argparse.Namespace, ctx: Any) -> int:
     import torch
 
+    from tdsg_learning import agents
     from tdsg_learning.data import dataset as dataset_lib
     from tdsg_learning.envs import registry
-    from tdsg_learning.training import config_check, env_check, runlock
+    from tdsg_learning.training import env_check, runlock
 
     def prepare() -> tuple[str, Any, Any]:
         """Everything checked before the run directory is touched: env, config values, dataset."""
@@ -150,7 +151,7 @@ def _train(args: argparse.Namespace, ctx: Any) -> int:
         except ValueError as exc:
             raise ValueError(f"--env: {exc}") from None
         overrides = dict(args.overrides)
-        config = config_check.resolve(args.method, args.preset, registry.hparams_name(env), overrides)
+        config = agents.resolve_config(args.method, args.preset, registry.hparams_name(env), overrides)
         data = dataset_lib.load(args.dataset)
         env_check.check_dataset(data, env, args.dataset)
         return env, config, data
@@ -166,6 +167,7 @@ def _train(args: argparse.Namespace, ctx: Any) -> int:
 def _record_and_train(args: argparse.Namespace, ctx: Any, env: str, config: Any, data: Any) -> int:
     from pathlib import Path
 
+    from tdsg_learning import agents
     from tdsg_learning.envs import map_runs
     from tdsg_learning.training import presets, rundir, trainer
 
@@ -185,7 +187,7 @@ def _record_and_train(args: argparse.Namespace, ctx: Any, env: str, config: Any,
     budget = trainer.TimeBudget(minutes, args.clock) if minutes is not None else None
     out = trainer.train(
         args.out,
-        args.method,
+        agents.agent_module(args.method),
         config,
         data,
         env,

@@ -169,3 +169,45 @@ def test_hiql_ego_low_level_targets_xy_offsets_and_acts_blind_to_heading(tmp_pat
     w[:, :2] += offset
     np.testing.assert_allclose(diagnose.subgoal_conditioner(pol)(ant, w), offset, atol=1e-6)
     assert pol.subgoal(ant, w).shape == (5, 2)
+
+
+def test_tdsg_ego_pool_window_picks_bank_states_at_the_trained_distance(tmp_path):
+    from tdsg_fixtures import maze_dataset
+
+    from tdsg_learning.agents import tdsg
+    from tdsg_learning.data.dataset import Dataset
+    from tdsg_learning.training import policy, rundir, trainer
+
+    with pytest.raises(ValueError, match="ego_pool must be one of"):
+        tdsg.config_for("tiny", "antmaze-medium", low_inputs="ego_subgoal", ego_pool="near")
+    data = maze_dataset("pointmaze-umaze", trajectories=4, steps=80)
+    n = len(data.observations)
+    obs = np.concatenate([data.observations, np.zeros((n, 25), np.float32)], 1)
+    obs[:, 3] = 1.0
+    ds = Dataset(obs, np.zeros((n, 8), np.float32), data.terminals, {"env": "antmaze-medium"})
+    cfg = tdsg.config_for("tiny", "antmaze-medium", low_inputs="ego_subgoal", subgoal_distance=3.0,
+                          subgoal_window=1.0, anchor_delta=2.0, subgoal_bank=100, psi_steps=20,
+                          vae_steps=5, rl_steps=5)  # fmt: skip
+    opts = trainer.TrainOptions(progress=False, tensorboard=False)
+    run = trainer.train(tmp_path / "r", "tdsg", cfg, ds, "antmaze-medium", "tiny", options=opts)
+    bank = rundir.read_npz(run / tdsg.SUBGOAL_BANK, ("observations", "h"))
+    assert bank["observations"].shape == (100, 29)
+    anchors_pol = policy.load(run)
+    pol = policy.load(run, deploy={"ego_pool": "window", "direct_goal": False})
+    s, g = obs[::7][:24].copy(), obs[::-5][:24].copy()
+    w = pol.subgoal(s, g)
+    with torch.inference_mode():
+        h_s = pol.psi(torch.as_tensor(s)).numpy()
+        _, h_hat, _ = pol._subgoal_h(torch.as_tensor(s), torch.as_tensor(g))
+    h_hat = h_hat.numpy()
+    d_t = np.linalg.norm(h_s[:, None] - bank["h"][None], axis=-1)
+    d_hat = np.linalg.norm(h_hat[:, None] - bank["h"][None], axis=-1)
+    inside = (d_t > 2.0) & (d_t < 4.0)
+    assert inside.any(1).sum() >= 4  # the check below is about picks inside the window, mostly
+    for i in range(len(s)):  # the bank state nearest π^h's subgoal, among those 2 < d < 4 from s
+        k = np.where(inside[i], d_hat[i], np.inf).argmin() if inside[i].any() else d_hat[i].argmin()
+        np.testing.assert_array_equal(w[i], bank["observations"][k])
+    assert not np.array_equal(w, anchors_pol.subgoal(s, g))  # not the anchor pool's answer
+    (run / tdsg.SUBGOAL_BANK).unlink()
+    with pytest.raises(FileNotFoundError, match="subgoal_bank.npz: ego_pool='window' needs"):
+        policy.load(run, deploy={"ego_pool": "window"}).subgoal(s, g)
