@@ -68,20 +68,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def _env_of(run: str, env: str | None) -> str:
     """The env to run: --env, else the run's (its config.json checked); ValueError/OSError naming it."""
-    from tdsg_ros.system import bringup
+    from tdsg_ros.system import preflight
 
-    return bringup.resolve_env(run, env)
+    return preflight.resolve_env(run, env)
 
 
 def _up(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from tdsg_ros.system import bringup
+    from tdsg_ros.system import bringup, preflight
 
     try:
         env = _env_of(args.run, args.env)
         # Everything a node would refuse after the others started, refused before any starts.
-        bringup.check_weights(args.run)
+        preflight.check_weights(args.run)
         if args.record and Path(args.record).exists():
             raise FileExistsError(f"--record {args.record}: exists (a bag is never overwritten)")
         if not 0 <= args.task <= 5:

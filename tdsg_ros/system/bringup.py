@@ -24,6 +24,7 @@ from typing import Any
 
 from tdsg_learning.util.stop import StopRequest
 from tdsg_ros import topics as T
+from tdsg_ros.system import preflight
 from tdsg_ros.system.graph import NodeProcess, call_reset, check_alive, subscriber_counts, wait_ready
 
 
@@ -78,38 +79,6 @@ def _interface(cfg: BringupConfig) -> str:
     if cfg.command_interface == "auto":  # a programming error: the nodes take array or twist only
         raise ValueError("BringupConfig.command_interface 'auto' is not settled: build it with for_run")
     return cfg.command_interface
-
-
-def resolve_env(run: str, env: str | None = None, map_path: str | None = None) -> str:
-    """The env to run `run` on: `env` (+ `map_path`), else the run's own (a map: its copy in the run).
-
-    Checked before any node starts: the run's config.json, the env's name, and for a map that it
-    is the maze the run was trained on (the planner would refuse it later, the bridge already
-    running). ValueError/OSError naming the run or the env."""
-    from tdsg_learning.envs import map_runs, registry
-    from tdsg_learning.training import env_check, rundir
-
-    try:
-        trained = rundir.read_record(run)["env"]
-    except (ValueError, OSError) as exc:
-        raise ValueError(f"run {run}: {exc}") from None
-    if map_path:
-        env = registry.with_map(env or trained, map_path)
-    if env:
-        env_check.check_env(env)
-        map_runs.check_run_env(run, trained, env)
-        return registry.canonical(env)
-    return map_runs.env_for_run(run, trained)
-
-
-def check_weights(run: str) -> None:
-    """The run's weights file exists: without it the planner exits seconds after the bridge started
-    (FileNotFoundError, the message `tdsg eval` gives for the same run)."""
-    from tdsg_learning.training import rundir
-
-    weights = Path(run) / rundir.WEIGHTS
-    if not weights.is_file():
-        raise FileNotFoundError(f"{weights}: no weights (training did not finish?)")
 
 
 def command_topic(cfg: BringupConfig) -> str:
@@ -284,11 +253,18 @@ def up(cfg: BringupConfig, in_process: bool = False, until: Callable[[], bool] |
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
     from rclpy.signals import SignalHandlerOptions
 
-    nodes = start(cfg)
     rclpy.init(signal_handler_options=SignalHandlerOptions.SIGTERM)  # SIGINT: Python's (see below)
     probe = rclpy.create_node("tdsg_bringup", namespace=cfg.namespace)
     executor = SingleThreadedExecutor()
     executor.add_node(probe)
+    try:  # before the recorder starts: a second loop in this namespace would share its bag
+        preflight.check_graph_free(probe, executor)
+    except preflight.GraphBusy as exc:
+        print(f"tdsg ros up: error: {exc}", file=sys.stderr, flush=True)
+        probe.destroy_node()
+        rclpy.try_shutdown()
+        return 2
+    nodes = start(cfg)
     rc = 0
     # Running, Ctrl-C is a flag the loop checks (a KeyboardInterrupt inside an rclpy call once left
     # this process spinning in FastDDS's participant teardown); later ones are ignored.
@@ -300,8 +276,10 @@ def up(cfg: BringupConfig, in_process: bool = False, until: Callable[[], bool] |
             print(f"tdsg ros up: {call_reset(probe, executor)}", flush=True)
         print("tdsg ros up: running (Ctrl-C stops all nodes)", flush=True)
         interrupt.install()
+        watch = preflight.Watch(probe)
         while interrupt.signal is None and (until is None or not until()):
             check_alive(nodes)
+            watch.check()
             executor.spin_once(timeout_sec=0.2)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
@@ -338,9 +316,12 @@ def up_in_process(cfg: BringupConfig, until: Callable[[], bool] | None = None) -
     params = with_wait_counts(node_params(cfg), cfg, recorder=False)  # see subscriber_counts
     rclpy.init()
     executor = SingleThreadedExecutor()
+    probe = rclpy.create_node("tdsg_bringup", namespace=cfg.namespace)
+    executor.add_node(probe)
     built = []
     rc = 0
     try:
+        preflight.check_graph_free(probe, executor)
 
         def overrides(name: str) -> list[Parameter]:
             return [Parameter(k, value=v) for k, v in params[name].items() if name != "recorder"]
@@ -363,9 +344,6 @@ def up_in_process(cfg: BringupConfig, until: Callable[[], bool] | None = None) -
             )
         for n in built:
             executor.add_node(n)
-        probe = rclpy.create_node("tdsg_bringup", namespace=ns)
-        executor.add_node(probe)
-        built.append(probe)
         from tdsg_ros.nodes.common import freeze_startup_objects
 
         freeze_startup_objects()
@@ -377,18 +355,23 @@ def up_in_process(cfg: BringupConfig, until: Callable[[], bool] | None = None) -
         # inside an rclpy call, it made a clean stop exit 1 (see util.stop).
         stop = StopRequest((signal.SIGINT,))
         stop.install()
+        watch = preflight.Watch(probe)
         try:
             while stop.signal is None and (until is None or not until()):
+                watch.check()
                 executor.spin_once(timeout_sec=0.2)
         finally:
             stop.restore()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except preflight.GraphBusy as exc:
+        print(f"tdsg ros up: error: {exc}", file=sys.stderr, flush=True)
+        rc = 2
     except Exception as exc:
         print(f"tdsg ros up: {exc}", file=sys.stderr, flush=True)
         rc = 1
     finally:
-        for n in reversed(built):
+        for n in [*reversed(built), probe]:
             finish = getattr(n, "close", None) or getattr(n, "on_shutdown", None)
             if finish is not None:
                 finish()

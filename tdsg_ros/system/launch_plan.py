@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from tdsg_ros import topics as T
-from tdsg_ros.system import bringup
+from tdsg_ros.system import bringup, preflight
 
 
 class LaunchArgumentError(ValueError):
@@ -133,8 +133,8 @@ def plan(values: Mapping[str, str]) -> LaunchPlan:
     except ValueError as exc:
         raise LaunchArgumentError(f"launch argument 'namespace': {exc}") from None
     try:
-        env = bringup.resolve_env(v["run"], v["env"] or None, v["map"] or None)
-        bringup.check_weights(v["run"])
+        env = preflight.resolve_env(v["run"], v["env"] or None, v["map"] or None)
+        preflight.check_weights(v["run"])
     except (ValueError, OSError) as exc:
         raise LaunchArgumentError(f"launch arguments run/env/map: {exc}") from None
     record = v["record"]

@@ -42,7 +42,7 @@ class RosEvalConfig(GraphOptions):
     out: str | None = None  # JSON path (default: RUN/eval-ros.json)
     log_dir: str | None = None  # node logs (default: RUN/ros-eval-logs)
     stall_timeout: float = 20.0  # seconds beyond limit / MIN_STEPS_PER_S before an episode is stalled
-    progress: bool = True  # progress over episodes (util.progress)
+    progress: bool = True  # tqdm bar over episodes
 
 
 # The slowest loop an episode is waited for (steps/s), 1/20 of the 400 the deployed loop targets.
@@ -185,8 +185,11 @@ class _Driver:
 
     def run_episode(self, spec: Any, limit: int) -> tuple[int, bool, float]:
         """One episode: (steps, success, seconds from the reset to its final command)."""
-        from tdsg_ros.system import graph
+        from tdsg_ros.system import graph, preflight
 
+        other = preflight.second_writer(self.node)  # a loop started with ours, unseen before it
+        if other:
+            raise RuntimeError(f"episode {spec.index}: another loop appeared in this namespace: {other}")
         self._set_task(spec)
         before = self.episode
         self.commands = 0
@@ -221,21 +224,27 @@ class _Driver:
 def evaluate(cfg: RosEvalConfig) -> dict[str, Any]:
     """Run the evaluation; returns the summary that is also written to `out`."""
     import rclpy
+    from tqdm import tqdm
 
     from tdsg_learning.envs import registry
-    from tdsg_learning.util import progress
-    from tdsg_ros.system import bringup
+    from tdsg_ros.system import bringup, preflight
 
     plan = _plan(cfg)
-    nodes = bringup.start(plan.graph)
     rclpy.init()
-    driver = _Driver(plan.graph, nodes, cfg.stall_timeout)
+    driver = _Driver(plan.graph, [], cfg.stall_timeout)
+    try:  # before the recorder starts: a second loop in this namespace would share its bag
+        preflight.check_graph_free(driver.node, driver.executor)
+    except preflight.GraphBusy:
+        driver.close()
+        rclpy.try_shutdown()
+        raise
+    nodes = driver.nodes = bringup.start(plan.graph)
     results: list[dict[str, Any]] = []
     t_loop = 0.0
     try:
         driver.wait_ready()
-        bar = progress.bar(
-            plan.specs, desc=f"ros eval {registry.label(plan.env)}", unit="ep", enabled=cfg.progress
+        bar = tqdm(
+            plan.specs, desc=f"ros eval {registry.label(plan.env)}", unit="ep", disable=not cfg.progress
         )
         for spec in bar:
             steps, ok, seconds = driver.run_episode(spec, plan.limit)

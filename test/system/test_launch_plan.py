@@ -6,12 +6,13 @@ launch file hands to launch_ros's `Node`: the processes and their parameter dict
 from __future__ import annotations
 
 import ast
+import time
 from pathlib import Path
 
 import pytest
 from ros_harness import REPO, Graph, train_tiny_run
 
-from tdsg_ros.system import bringup, launch_plan
+from tdsg_ros.system import bringup, launch_plan, preflight
 from tdsg_ros.system.launch_plan import LaunchArgumentError, plan
 
 OFFICE = REPO / "config" / "maps" / "office.yaml"
@@ -57,7 +58,7 @@ def test_defaults_are_tdsg_ros_ups(tiny_run):
     from tdsg_ros.cli import build_parser
 
     up = build_parser().parse_args(["ros", "up", "--run", str(tiny_run)])
-    cfg = bringup.BringupConfig.for_run(run=up.run, env=bringup.resolve_env(up.run, up.env), mode=up.mode,
+    cfg = bringup.BringupConfig.for_run(run=up.run, env=preflight.resolve_env(up.run, up.env), mode=up.mode,
                                 seed=up.seed, task_id=up.task, compose=not up.separate)  # fmt: skip
     p = plan({"run": str(tiny_run)})
     assert p.params == bringup.node_params(cfg)
@@ -120,15 +121,18 @@ def test_the_launch_file_declares_every_argument_and_starts_nodes_only_from_the_
     assert [a.name for a in launch_plan.ARGUMENTS][0] == "run"
 
 
-@pytest.mark.parametrize("case", ["no-weights", "record-exists"])
+@pytest.mark.parametrize("case", ["no-weights", "record-exists", "other-body"])
 def test_launch_and_ros_up_refuse_before_any_node_starts(tiny_run, tmp_path, case):
     """What a node would refuse seconds after the others started is refused up front, by both."""
     import shutil
 
     from cli_harness import error_line, run_cli
 
-    run, record = tiny_run, ""
-    if case == "no-weights":
+    run, record, env = tiny_run, "", ""
+    if case == "other-body":  # a point-mass run on the ant's maze: the planner's field check, up front
+        env = "antmaze-medium"
+        pattern = r"trained on observation fields \['x', 'y', 'vx', 'vy'\], but env 'antmaze-medium' observes"
+    elif case == "no-weights":
         run = shutil.copytree(tiny_run, tmp_path / "run")
         (run / "weights.safetensors").unlink()
         pattern = r"run/weights.safetensors: no weights"
@@ -136,6 +140,9 @@ def test_launch_and_ros_up_refuse_before_any_node_starts(tiny_run, tmp_path, cas
         record = str(tiny_run)  # any existing path
         pattern = r"record.*exists"
     with pytest.raises(LaunchArgumentError, match=pattern):
-        plan({"run": str(run), "record": record})
+        plan({"run": str(run), "record": record, "env": env})
     argv = ["ros", "up", "--run", str(run)] + (["--record", record] if record else [])
+    argv += ["--env", env] if env else []
+    t0 = time.monotonic()
     error_line(run_cli(*argv, timeout=120), 2, r"^tdsg ros up: error: .*" + pattern)
+    assert time.monotonic() - t0 < 60  # no node started: the CLI's own start-up only

@@ -92,3 +92,54 @@ def test_sigkilled_ros_up_leaves_no_node_and_a_readable_bag(tiny_run, tmp_path):
     assert T.OBSERVATION.name in {t["topic_metadata"]["name"] for t in
                                   resolve(bag).metadata["topics_with_message_count"]}  # fmt: skip
     assert convert(bag, tmp_path / "up.npz").rows >= 20
+
+
+def test_a_second_loop_on_the_domain_is_refused_before_recording(tiny_run, tmp_path):
+    """Two `tdsg ros up` on one domain and namespace recorded each other's robot (1,491
+    observations against 769 commands in one bag). The second one, and a `tdsg ros eval`, now
+    refuse at once with exit 2 and no bag; a publisher that appears on the observation topic of a
+    running graph stops it (exit 1), its bag finalised."""
+    from cli_harness import error_line, run_cli
+    from std_msgs.msg import Bool, Float64MultiArray
+
+    from tdsg_ros import topics as T
+    from tdsg_ros.bag.convert import convert
+
+    bag, second = tmp_path / "bag", tmp_path / "second"
+    tdsg = Path(sys.executable).parent / "tdsg"
+    proc = subprocess.Popen(
+        [str(tdsg), "ros", "up", "--run", str(tiny_run), "--record", str(bag)],
+        env=dict(os.environ, PYTHONUNBUFFERED="1"),
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True,
+    )  # fmt: skip
+    graph = Graph()
+    try:
+        probe = graph.add(Probe())
+        success = probe.listen(T.SUCCESS.name, Bool, qos.SUCCESS)
+        wait_for(lambda: len(success) >= 20 or proc.poll() is not None, 90, "20 lockstep steps")
+        assert proc.poll() is None, proc.communicate()[0]
+        # What it names first depends on how far discovery got; some of the running graph it names.
+        busy = (
+            r"namespace / on ROS_DOMAIN_ID \d+ already has tdsg topics or nodes: "
+            r"/\S+ .*/(sim_bridge|planner)\b"
+        )
+        t0 = time.monotonic()
+        res = run_cli("ros", "up", "--run", str(tiny_run), "--record", str(second), timeout=120)
+        error_line(res, 2, r"^tdsg ros up: error: " + busy)
+        assert not second.exists()
+        res = run_cli("ros", "eval", "--run", str(tiny_run), "--episodes", "1", "--record", str(second))
+        error_line(res, 2, r"^tdsg ros eval: error: " + busy)
+        assert not second.exists()
+        assert time.monotonic() - t0 < 120
+        assert proc.poll() is None, "the first graph must not be disturbed by a refused second one"
+        # A writer that appears mid-run (one the check before the start could not see yet).
+        probe.create_publisher(Float64MultiArray, T.OBSERVATION.name, qos.OBSERVATION)
+        out, _ = proc.communicate(timeout=60)
+    finally:
+        graph.close()
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert proc.returncode == 1, out
+    assert "another loop appeared in this namespace: /tdsg/observation (published by " in out, out
+    assert (bag / "metadata.yaml").is_file(), out
+    assert convert(bag, tmp_path / "up.npz").rows >= 20
