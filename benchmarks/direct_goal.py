@@ -90,13 +90,15 @@ TASK_ORDER = ("suite", "random", "far")
 
 def evaluate_runs(runs: list[Path], out: Path, last: int) -> None:
     """Evaluate each run's last `last` snapshots both ways (existing evaluations are kept)."""
+    from tdsg_learning import agents
     from tdsg_learning.envs import tasks
     from tdsg_learning.training import rundir
 
     for run in runs:
-        record = json.loads((run / rundir.CONFIG).read_text())
-        if record.get("method") != "tdsg":
-            raise SystemExit(f"{run / rundir.CONFIG}: method {record.get('method')!r}, not tdsg")
+        record = agents.read_record(run)  # checked: errors name the file
+        # Asked of the method, not matched on its name: only a method that deploys direct_goal applies.
+        if "direct_goal" not in getattr(agents.agent_module(record["method"]), "DEPLOYMENT_FIELDS", ()):
+            raise SystemExit(f"{run / rundir.CONFIG}: method {record.get('method')!r} has no direct_goal")
         env = record["env"]
         for task_set in tasks.task_sets_of(env):
             for direct in SETTINGS:

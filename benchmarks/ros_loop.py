@@ -66,7 +66,7 @@ def tiny_run(out: Path, env_name: str, preset: str = "tiny") -> Path:
     cfg = tdsg.config_for(preset, env_name, anchor_delta=3.0, **steps)
     trainer.train(
         out,
-        "tdsg",
+        tdsg,
         cfg,
         data,
         env_name,

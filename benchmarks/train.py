@@ -7,7 +7,7 @@
 For each preset and method: builds the agent twice on the same dataset and seed, once with the
 reference update (`fast=False`: eager zero_grad/backward/Adam.step, the path every agent used
 before the fast one) and once with the preset's default (`fast=True` except for `tiny`: the
-compiled update of trainer.make_update), runs the one-shot stages (timed) and then, per gradient
+compiled update of updates.make_update), runs the one-shot stages (timed) and then, per gradient
 stage, times the first update of each path (the fast path compiles there: reported as compile
 time), `--warmup` untimed updates, and `--steps` timed updates of each path in `--rounds`
 alternating rounds, so that changes in the machine's load hit both paths alike. It prints
@@ -78,10 +78,10 @@ def bench_stages(
     also_fp32: bool = False,
 ) -> dict:
     """Per stage: one-shot seconds, or old/new steps per second of the gradient stage (see module doc)."""
+    from tdsg_learning.agents import agent_module
     from tdsg_learning.data.sampling import GCDataset
-    from tdsg_learning.training import trainer
 
-    agent = trainer.agent_module(method)
+    agent = agent_module(method)
     new_cfg = agent.config_for(preset, env)
     cfgs = {"new": new_cfg}
     if compare:
@@ -151,9 +151,10 @@ def bench_stages(
 
 
 def bench_latency(method: str, preset: str, env: str, data_obj, repeats: int) -> dict:
-    from tdsg_learning.training import policy, trainer
+    from tdsg_learning import agents
+    from tdsg_learning.training import trainer
 
-    agent = trainer.agent_module(method)
+    agent = agents.agent_module(method)
     cfg = agent.config_for(preset, env)
     short = {f: 5 for f in ("psi_steps", "vae_steps", "rl_steps", "steps") if hasattr(cfg, f)}
     # The update path does not matter for the policy's latency: no compiling for 5 steps.
@@ -161,8 +162,8 @@ def bench_latency(method: str, preset: str, env: str, data_obj, repeats: int) ->
     with tempfile.TemporaryDirectory() as tmp:
         run = Path(tmp) / "run"
         opts = trainer.TrainOptions(log_every=5, checkpoint_every=1000, progress=False, tensorboard=False)
-        trainer.train(run, method, cfg, data_obj, env, preset, options=opts)
-        pol = policy.load(run)
+        trainer.train(run, agent, cfg, data_obj, env, preset, options=opts)
+        pol = agents.load_policy(run)
         obs = data_obj.observations[0]
         goal = data_obj.observations[-1]
         for _ in range(20):

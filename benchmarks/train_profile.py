@@ -63,9 +63,9 @@ class StageRunner:
         fast: bool | None,
         device: str,
     ) -> None:
-        from tdsg_learning.training import trainer
+        from tdsg_learning.agents import agent_module
 
-        agent = trainer.agent_module(method)
+        agent = agent_module(method)
         cfg = agent.config_for(preset, env)
         if fast is not None:
             cfg = dataclasses.replace(cfg, fast=fast)

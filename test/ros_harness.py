@@ -170,7 +170,7 @@ def train_tiny_run(out: Path, env_name: str = "pointmaze-medium") -> Path:
     data = maze_dataset(env_name, trajectories=10, steps=200, seed=2)
     cfg = tdsg.config_for("tiny", env_name, anchor_delta=3.0)
     options = trainer.TrainOptions(progress=False, tensorboard=False, log_every=50)
-    trainer.train(out, "tdsg", cfg, data, env_name, "tiny", options=options)
+    trainer.train(out, tdsg, cfg, data, env_name, "tiny", options=options)
     return out
 
 

@@ -15,9 +15,9 @@ from typing import Any
 import torch
 from torch import nn
 
+from tdsg_learning.agents.base import BasePolicy, Info, LossFn
 from tdsg_learning.data.sampling import GCDataset, GoalMix
-from tdsg_learning.training import presets, rundir, trainer
-from tdsg_learning.training.policy import BasePolicy
+from tdsg_learning.training import presets, rundir, updates
 
 
 def resolve(
@@ -52,15 +52,15 @@ def resolve(
 
 def updater(
     cfg: Any,
-    loss_fn: trainer.LossFn,
+    loss_fn: LossFn,
     modules: Sequence[nn.Module],
     targets: Sequence[tuple[nn.Module, nn.Module]] = (),
-) -> tuple[Callable[[dict[str, torch.Tensor]], trainer.Info], torch.optim.Adam]:
+) -> tuple[Callable[[dict[str, torch.Tensor]], Info], torch.optim.Adam]:
     """A baseline stage's update and its optimizer (Adam over `modules`), fast or reference per
     `cfg.fast` / `cfg.bf16_matmul`; targets are soft-updated with `cfg.target_tau`."""
-    opt = trainer.adam(cfg.lr, *modules, fast=cfg.fast)
+    opt = updates.adam(cfg.lr, *modules, fast=cfg.fast)
     tau = getattr(cfg, "target_tau", 0.0)
-    update = trainer.make_update(loss_fn, opt, targets, tau, fast=cfg.fast, bf16_matmul=cfg.bf16_matmul)
+    update = updates.make_update(loss_fn, opt, targets, tau, fast=cfg.fast, bf16_matmul=cfg.bf16_matmul)
     return update, opt
 
 

@@ -1,32 +1,71 @@
-"""The policy API (docs/INTERFACES.md): load a run directory, answer subgoal(obs, goal) and act(obs, cond).
+"""The contract between the agents and everything that runs them (docs/INTERFACES.md, "Agents and trainer").
 
-`load(run_dir)` reads config.json, imports `tdsg_learning.agents.<method>` and
-builds its `Policy` from the safetensors weights (no pickle anywhere).
-Every Policy takes one observation [obs_dim] or a batch [B, obs_dim] of
-numpy arrays and returns numpy float32 arrays of the matching shape.
-Agents subclass `BasePolicy` and implement the torch-level `_subgoal` and
-`_act` on [B, ·] float32 tensors (and optionally `_subgoal_observation`); an agent
-may also answer single observations in numpy (`single_numpy`, `_subgoal_one`/`_act_one`),
-the per-step path of the deployed nodes.
+- `Stage`: one step of an agent's training recipe, run in order by `tdsg_learning.training.trainer`.
+- `Batch`, `Info`, `LossFn`: what a stage's `sample()` returns, what its `update(batch)` returns and
+  the loss an update minimises (defined with the gradient step in `training.updates`, which the
+  training package may use without importing this package: see below).
+- `BasePolicy`: the policy API, load a run directory and answer subgoal(obs, goal) and act(obs, cond).
+  Every Policy takes one observation [obs_dim] or a batch [B, obs_dim] of numpy arrays and returns
+  numpy float32 arrays of the matching shape. Agents subclass `BasePolicy` and implement the
+  torch-level `_subgoal` and `_act` on [B, ·] float32 tensors (and optionally `_subgoal_observation`);
+  an agent may also answer single observations in numpy (`single_numpy`, `_subgoal_one`/`_act_one`),
+  the per-step path of the deployed nodes. What diagnosis asks (`subgoal_conditioner`,
+  `learned_distance`) is answered here too, so no caller branches on a method's name.
+- `Agent`: what a method module provides; `tdsg_learning.agents` (the registry) finds a module by
+  its name, and the trainer is handed the module itself.
+
+Dependencies point one way: this package imports `tdsg_learning.training` (presets, rundir, the
+gradient step); the training package never imports this one (test/system/test_layout.py), so the
+trainer reads a Stage and an Agent by their attributes, as described here.
 """
 
 from __future__ import annotations
 
-import importlib
 from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import torch
+from torch import nn
 
 from tdsg_learning.data import normalization
+from tdsg_learning.data.sampling import GCDataset
 from tdsg_learning.training import rundir
+from tdsg_learning.training.updates import Batch, Info, LossFn
+
+__all__ = ["Agent", "BasePolicy", "Batch", "Info", "LossFn", "Stage", "TensorFn"]
 
 # `what` names of the numpy boundary that are observations (normalised under obs_norm); "cond" is the
 # low level's conditioning vector, already in network space (a flat method's cond is subgoal()'s goal).
 OBSERVATION_INPUTS = ("obs", "goal")
 TensorFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+
+
+@dataclass
+class Stage:
+    """One step of an agent's training recipe."""
+
+    name: str  # metrics prefix and progress-bar label, unique within the agent
+    steps: int = 0  # gradient steps; 0 means a one-shot stage (`run`)
+    sample: Callable[[], Batch] | None = None  # draws one batch on the training device
+    update: Callable[[Batch], Info] | None = (
+        None  # one gradient step; returns 0-d tensors (synced only when logged)
+    )
+    run: Callable[[], dict[str, Any]] | None = (
+        None  # one-shot body; returns JSON-able results for stages.json
+    )
+    optimizers: dict[str, torch.optim.Optimizer] = field(default_factory=dict)  # checkpointed with the stage
+    artifacts: Callable[[Path], None] | None = (
+        None  # writes extra run-directory files when the stage completes
+    )
+
+    def __post_init__(self) -> None:
+        if self.steps > 0 and (self.sample is None or self.update is None):
+            raise ValueError(f"stage {self.name}: a gradient stage needs sample and update")
+        if self.steps == 0 and self.run is None:
+            raise ValueError(f"stage {self.name}: a one-shot stage needs run")
 
 
 class BasePolicy:
@@ -154,25 +193,23 @@ class BasePolicy:
         raise NotImplementedError
 
 
-def load(run_dir: str | Path, device: str = "cpu", deploy: dict[str, Any] | None = None) -> BasePolicy:
-    """Load the trained policy of a run directory (dispatches on config.json["method"]).
+class Agent(Protocol):
+    """A method module (`tdsg_learning/agents/<name>.py`): a module satisfies this by its top-level names.
 
-    `deploy` overrides config fields that only the policy reads (the method's DEPLOYMENT_FIELDS,
-    e.g. TDSG's direct_goal); anything else is a ValueError naming the field."""
-    from tdsg_learning.training import config_check
+    Optional module constants, read with their defaults where they are used: `TIME_SHARES`
+    ({gradient stage: share of a time budget}; the trainer), `STEP_FIELDS` ({gradient stage: config
+    field of its steps}; calibrated budgets), `VALUE_METRIC` (bench tables), `DEPLOYMENT_FIELDS`
+    (config fields `tdsg eval --set` may change; the loader).
+    """
 
-    run_dir = Path(run_dir)
-    # Method, dims, fields and every config value checked first, so a bad file is one clear error.
-    record = config_check.check_record(rundir.read_json(run_dir / rundir.CONFIG), run_dir / rundir.CONFIG)
-    module = importlib.import_module(f"tdsg_learning.agents.{record['method']}")
-    if deploy:
-        allowed = getattr(module, "DEPLOYMENT_FIELDS", ())
-        for key in deploy:
-            if key not in allowed:
-                can = ", ".join(allowed) if allowed else "none"
-                raise ValueError(
-                    f"--set {key}: not a deployment setting of {record['method']} (those: {can})"
-                )
-        values = config_check.check_overrides(module.Config, deploy, "--set")
-        record = {**record, "config": {**record["config"], **values}}
-    return module.Policy(run_dir, record, device=device)
+    # A dataclass; every field typed (checked by training.config_check) and checked further by
+    # its own __post_init__ (choices, cross-field rules).
+    Config: type
+    # `Policy.method` is the method's registered name, the one config.json records.
+    Policy: type[BasePolicy]
+
+    def config_for(self, preset: str, env: str, **overrides: Any) -> Any: ...
+
+    def build_networks(self, config: Any, obs_dim: int, act_dim: int) -> dict[str, nn.Module]: ...
+
+    def stages(self, config: Any, data: GCDataset, nets: dict[str, nn.Module]) -> list[Stage]: ...

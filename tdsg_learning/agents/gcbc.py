@@ -25,10 +25,10 @@ import torch
 from torch import nn
 
 from tdsg_learning.agents import _baseline as bl
+from tdsg_learning.agents.base import Stage
 from tdsg_learning.data.sampling import GCDataset
 from tdsg_learning.nn import body_frame
 from tdsg_learning.nn.nets import GaussianHead, gaussian_log_prob
-from tdsg_learning.training.trainer import Stage
 
 # The config field that holds each gradient stage's step count (calibrated budgets set it).
 STEP_FIELDS = {"actor": "steps"}
@@ -45,7 +45,7 @@ class Config:
     actor_p_trajectory: float = 1.0  # goal = a later state of the same trajectory
     actor_p_random: float = 0.0  # goal = a random dataset state
     actor_geom_sample: bool = False  # False: uniform over the rest of the trajectory; True: Geom(1 − γ)
-    fast: bool = True  # compiled fused update (trainer.make_update); False: the eager reference path
+    fast: bool = True  # compiled fused update (updates.make_update); False: the eager reference path
     bf16_matmul: bool = True  # fast path: float32 matmuls on bf16 units, float32 accumulation
     obs_norm: bool = False  # networks read (s − mean) / std from dataset statistics (data.normalization)
     ego_inputs: bool = False  # legged bodies: the actor reads torso-frame state and goal features

@@ -29,10 +29,10 @@ import torch
 from torch import nn
 
 from tdsg_learning.agents import _baseline as bl
+from tdsg_learning.agents.base import Stage
 from tdsg_learning.data.sampling import GCDataset
 from tdsg_learning.nn.losses import awr_weights, expectile_loss
 from tdsg_learning.nn.nets import MLP, GaussianHead, gaussian_log_prob
-from tdsg_learning.training.trainer import Stage
 
 ACTOR_LOSSES = ("ddpgbc", "awr")
 
@@ -61,7 +61,7 @@ class Config:
     actor_p_trajectory: float = 1.0  # actor goals: later state of the trajectory (stitch: 0.5)
     actor_p_random: float = 0.0  # actor goals: random state (stitch: 0.5)
     actor_geom_sample: bool = False  # actor goals uniform over the rest of the trajectory
-    fast: bool = True  # compiled fused update (trainer.make_update); False: the eager reference path
+    fast: bool = True  # compiled fused update (updates.make_update); False: the eager reference path
     bf16_matmul: bool = True  # fast path: float32 matmuls on bf16 units, float32 accumulation
     obs_norm: bool = False  # networks read (s − mean) / std from dataset statistics (data.normalization)
 

@@ -30,13 +30,12 @@ import torch
 from torch import nn
 
 from tdsg_learning.agents import _baseline as bl
+from tdsg_learning.agents.base import BasePolicy, Stage
 from tdsg_learning.data.sampling import GCDataset
 from tdsg_learning.nn.losses import awr_weights, expectile_loss, intrinsic_reward, td_value, unit
 from tdsg_learning.nn.nets import MLP, GaussianHead, gaussian_log_prob
 from tdsg_learning.nn.td_repr import ensemble_value_loss
 from tdsg_learning.training import rundir
-from tdsg_learning.training.policy import BasePolicy
-from tdsg_learning.training.trainer import Stage
 
 # The config field that holds each gradient stage's step count (calibrated budgets set it).
 STEP_FIELDS = {"hilp": "steps"}
@@ -58,7 +57,7 @@ class Config:
     skill_temperature: float = 10.0  # skill actor AWR inverse temperature
     skill_discount: float = 0.99  # γ of the skill critics
     awr_max_weight: float = 100.0  # clip of exp(β·A)
-    fast: bool = True  # compiled fused update (trainer.make_update); False: the eager reference path
+    fast: bool = True  # compiled fused update (updates.make_update); False: the eager reference path
     bf16_matmul: bool = True  # fast path: float32 matmuls on bf16 units, float32 accumulation
     obs_norm: bool = False  # networks read (s − mean) / std from dataset statistics (data.normalization)
 

@@ -27,10 +27,10 @@ from torch import nn
 
 from tdsg_learning.agents import _baseline as bl
 from tdsg_learning.agents import hilp
+from tdsg_learning.agents.base import Stage
 from tdsg_learning.data.sampling import GCDataset
 from tdsg_learning.nn.losses import unit
 from tdsg_learning.training import rundir
-from tdsg_learning.training.trainer import Stage
 
 PLANNING = "planning.npz"
 

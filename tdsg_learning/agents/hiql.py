@@ -43,14 +43,13 @@ import torch
 from torch import nn
 
 from tdsg_learning.agents import _baseline as bl
+from tdsg_learning.agents.base import BasePolicy, Stage
 from tdsg_learning.data.sampling import GCDataset
 from tdsg_learning.nn import body_frame
 from tdsg_learning.nn.losses import awr_weights
 from tdsg_learning.nn.nets import MLP, GaussianHead, gaussian_log_prob
 from tdsg_learning.nn.td_repr import ensemble_value_loss
 from tdsg_learning.training import rundir
-from tdsg_learning.training.policy import BasePolicy
-from tdsg_learning.training.trainer import Stage
 
 # The config field that holds each gradient stage's step count (calibrated budgets set it).
 STEP_FIELDS = {"hiql": "steps"}

@@ -32,16 +32,15 @@ import numpy as np
 import torch
 from torch import nn
 
+from tdsg_learning.agents.base import BasePolicy, Batch, Info, LossFn, Stage
 from tdsg_learning.data.sampling import GCDataset, GoalMix, TDSubgoalSampler
 from tdsg_learning.nn import body_frame
 from tdsg_learning.nn.inference import NumpyMLP
 from tdsg_learning.nn.losses import UNIT_EPS, awr_weights, expectile_loss, intrinsic_reward, unit
 from tdsg_learning.nn.nets import MLP, GaussianHead, gaussian_log_prob, soft_update
-from tdsg_learning.nn.td_repr import build_psi, ensemble_value_loss, precompute, psi_loss
+from tdsg_learning.nn.td_repr import EXPECTILE_SIGNS, build_psi, ensemble_value_loss, precompute, psi_loss
 from tdsg_learning.nn.vae import SubgoalVAE
-from tdsg_learning.training import presets, rundir, trainer
-from tdsg_learning.training.policy import BasePolicy
-from tdsg_learning.training.trainer import Batch, Info, Stage
+from tdsg_learning.training import presets, rundir, updates
 
 DIRECTIONS = ("policy", "dataset", "uniform")
 LOW_INPUTS = ("direction", "ego_subgoal")
@@ -67,7 +66,7 @@ class Config:
     discount: float = 0.99  # γ for ψ, the high-level value and the low-level critics
     target_tau: float = 0.005  # soft target update coefficient (Table 5)
     compile: bool = False  # reference path only: wrap the losses (not the step) in torch.compile
-    fast: bool = True  # compiled fused update (trainer.make_update); False: the eager reference path
+    fast: bool = True  # compiled fused update (updates.make_update); False: the eager reference path
     bf16_matmul: bool = True  # fast path: float32 matmuls on bf16 units, float32 accumulation
     obs_norm: bool = False  # networks read (s − mean) / std from dataset statistics (data.normalization)
     # -- ψ: temporal distance representation (Eq. 3-4, §7.1) ----------------------------------------
@@ -147,6 +146,9 @@ class Config:
             raise ValueError(f"direction must be one of {DIRECTIONS}, got {self.direction!r}")
         if self.anchor_method not in ("tdsg", "kmeans1x", "kmeans2x"):
             raise ValueError(f"anchor_method must be tdsg|kmeans1x|kmeans2x, got {self.anchor_method!r}")
+        for name in ("psi_expectile_sign", "high_expectile_sign"):
+            if getattr(self, name) not in EXPECTILE_SIGNS:
+                raise ValueError(f"{name} must be one of {EXPECTILE_SIGNS}, got {getattr(self, name)!r}")
         if not 0.0 <= self.low_hindsight <= 1.0:
             raise ValueError(f"low_hindsight must be in [0, 1], got {self.low_hindsight!r}")
         if not 0.0 <= self.actor_ema < 1.0:
@@ -256,15 +258,15 @@ def build_networks(cfg: Config, obs_dim: int, act_dim: int) -> dict[str, nn.Modu
 
 def _update(
     cfg: Config,
-    loss_fn: trainer.LossFn,
+    loss_fn: LossFn,
     modules: list[nn.Module],
     targets: list[tuple[nn.Module, nn.Module]] | None = None,
     target_tau: float | None = None,
 ) -> tuple[Any, torch.optim.Adam]:
-    """A stage's update (trainer.make_update: fast or reference per cfg) and its Adam optimizer;
+    """A stage's update (updates.make_update: fast or reference per cfg) and its Adam optimizer;
     `target_tau` replaces cfg.target_tau for this stage's targets."""
-    opt = trainer.adam(cfg.lr, *modules, fast=cfg.fast)
-    update = trainer.make_update(
+    opt = updates.adam(cfg.lr, *modules, fast=cfg.fast)
+    update = updates.make_update(
         loss_fn,
         opt,
         targets or [],

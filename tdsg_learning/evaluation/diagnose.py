@@ -147,9 +147,9 @@ class GuidedPolicy:
 
 
 def _load(run_dir: str, env_name: str, k: int, mode: str) -> Any:
-    from tdsg_learning.training import policy
+    from tdsg_learning import agents
 
-    inner = policy.load(run_dir)
+    inner = agents.load_policy(run_dir)
     return inner if mode == "own" else GuidedPolicy(inner, env_name, k, mode)
 
 
@@ -265,14 +265,15 @@ def diagnose(
     show_progress: bool = True,
 ) -> dict[str, Any]:
     """Success under each mode on the same episodes, plus the distance quality; writes diagnose.json."""
+    from tdsg_learning import agents
     from tdsg_learning.evaluation import rollouts, stats
-    from tdsg_learning.training import policy, rundir
+    from tdsg_learning.training import rundir
 
     run_dir = Path(run_dir)
     unknown = [m for m in modes if m not in MODES]
     if unknown:
         raise ValueError(f"unknown mode(s) {unknown}; expected some of {list(MODES)}")
-    probe = policy.load(run_dir)
+    probe = agents.load_policy(run_dir)
     if "low_level" in modes and subgoal_conditioner(probe) is None:
         modes = tuple(m for m in modes if m != "low_level")  # flat methods: `waypoint` is the same thing
     specs = rollouts.episode_specs(env_name, task_set, episodes, seed)

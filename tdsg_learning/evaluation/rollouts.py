@@ -27,7 +27,7 @@ DEFAULT_BATCH = 16
 
 
 class Policy(Protocol):
-    """The part of `tdsg_learning.training.policy.Policy` the evaluator uses (docs/INTERFACES.md)."""
+    """The part of `tdsg_learning.agents.base.BasePolicy` the evaluator uses (docs/INTERFACES.md)."""
 
     method: str
     anchor_observations: np.ndarray | None
@@ -228,6 +228,6 @@ def run_parallel(
 
 
 def load_policy(run_dir: str, device: str = "cpu", deploy: dict[str, Any] | None = None) -> Policy:
-    from tdsg_learning.training import policy
+    from tdsg_learning import agents
 
-    return policy.load(run_dir, device=device, deploy=deploy)
+    return agents.load_policy(run_dir, device=device, deploy=deploy)

@@ -54,13 +54,14 @@ def train_job(
     Returns [(global step, snapshot dir)], oldest first.
     """
 
+    from tdsg_learning.agents import agent_module
     from tdsg_learning.data import dataset as dataset_lib
     from tdsg_learning.training import presets, rundir, trainer
 
     run_dir = Path(out)
     if train_done(run_dir):
         return finished_snapshots(run_dir)
-    agent = trainer.agent_module(method)
+    agent = agent_module(method)
     config = agent.config_for(preset, env, **overrides)
     data = dataset_lib.load(dataset_path)
     sc = presets.scale(preset)
@@ -72,7 +73,7 @@ def train_job(
     )  # fmt: skip
     # A start killed before its first checkpoint is started over by the trainer (rundir.check_run_dir).
     resume = (run_dir / rundir.CONFIG).exists()
-    trainer.train(run_dir, method, config, data, env, preset, seed=seed, resume=resume, options=opts,
+    trainer.train(run_dir, agent, config, data, env, preset, seed=seed, resume=resume, options=opts,
                   dataset_path=str(dataset_path), budget=budget)  # fmt: skip
     found = sorted(
         (int(d.name.removeprefix("step_")), d)

@@ -7,8 +7,9 @@ settled, and whether TDSG's lead over the best baseline holds seed by seed.
 - `value_trend`: the run's value estimate (the agent's VALUE_METRIC, e.g. TDSG's high_v) over the
   last 10% of its logged steps against the 10% before; a relative change above TREND_FLAG says the
   value was still moving when training stopped, and the table flags the run.
-- `paired_lines`: per dataset, TDSG − the best baseline (the other row with the highest mean on the
-  primary task set), per seed they share, with a 95% t interval over those seeds.
+- `paired_lines`: per dataset, the compared method (`subject`, TDSG by default: the bench's question)
+  − the best baseline (the other row with the highest mean on the primary task set), per seed they
+  share, with a 95% t interval over those seeds.
 """
 
 from __future__ import annotations
@@ -67,13 +68,14 @@ def paired(tdsg: dict[int, float], base: dict[int, float]) -> tuple[float, float
 
 
 def paired_lines(rows: list[dict[str, Any]], results: list[dict[str, Any]], sets: list[str],
-                 primary: str = "random") -> list[str]:  # fmt: skip
-    """Markdown lines: for each dataset with a TDSG row and another row, the paired differences."""
+                 primary: str = "random", subject: str = "tdsg") -> list[str]:  # fmt: skip
+    """Markdown lines: for each dataset with a `subject` row (the method as configured, not one of its
+    ablation rows) and another method's row, the paired differences subject − best other."""
     out = []
     for ds in dict.fromkeys(r["dataset"] for r in rows):
         mine = [r for r in rows if r["dataset"] == ds and r["seeds_done"]]
-        ours = [r for r in mine if r["base_method"] == "tdsg" and r["method"] == "tdsg"]
-        others = [r for r in mine if r["base_method"] != "tdsg"]
+        ours = [r for r in mine if r["base_method"] == subject and r["method"] == subject]
+        others = [r for r in mine if r["base_method"] != subject]
         key = primary if primary in sets else sets[0]
         if not ours or not others:
             continue
@@ -85,7 +87,7 @@ def paired_lines(rows: list[dict[str, Any]], results: list[dict[str, Any]], sets
 
         cells = []
         for ts in sets:
-            p = paired(per_seed("tdsg", ts), per_seed(best["method"], ts))
+            p = paired(per_seed(subject, ts), per_seed(best["method"], ts))
             if p is None:
                 cells.append("—")
             else:

@@ -127,8 +127,8 @@ def job_steps(cfg: Any, job: Any) -> dict[str, Any]:
 
     A row's `minutes` replaces compute.minutes for that row. A step field the row or dataset also
     overrides is an error: the budget, not a hand-set count, decides the work of a compared job."""
+    from tdsg_learning.agents import agent_module
     from tdsg_learning.experiments.config import job_overrides
-    from tdsg_learning.training import trainer
 
     assert cfg.compute is not None
     rates = load(cfg.compute.rates)
@@ -139,7 +139,7 @@ def job_steps(cfg: Any, job: Any) -> dict[str, Any]:
     minutes = job.method.minutes if job.method.minutes is not None else cfg.compute.minutes
     method = job.method.method
     overrides = job_overrides(job)
-    config = trainer.agent_module(method).config_for(cfg.preset, job.dataset.env, **overrides)
+    config = agent_module(method).config_for(cfg.preset, job.dataset.env, **overrides)
     steps = budget_steps(rates, method, minutes, config)
     fields = step_overrides(method, steps)
     clash = sorted(set(fields) & set(overrides))

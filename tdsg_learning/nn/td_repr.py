@@ -13,6 +13,10 @@ import torch
 from tdsg_learning.nn.losses import expectile_loss, td_value
 from tdsg_learning.nn.nets import MLP
 
+# The sides of the expectile asymmetry `ensemble_value_loss` knows (agents check their config fields
+# against these before training).
+EXPECTILE_SIGNS = ("td_error", "target_advantage")
+
 
 def build_psi(obs_dim: int, hidden: tuple[int, ...], dim: int, ensemble: int) -> MLP:
     return MLP(obs_dim, hidden, dim, ensemble=ensemble)
@@ -44,7 +48,7 @@ def ensemble_value_loss(
         adv = reward + discount * mask * next_v_target.min(0).values - v_target.mean(0)
         s = adv.expand_as(diff)
     else:
-        raise ValueError(f"expectile sign must be 'td_error' or 'target_advantage', got {sign!r}")
+        raise ValueError(f"expectile sign must be one of {EXPECTILE_SIGNS}, got {sign!r}")
     return expectile_loss(diff, expectile, s).mean(-1).sum()
 
 

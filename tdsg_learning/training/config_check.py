@@ -13,11 +13,16 @@ crashing mid-run (`batch_size=0`).
   must be finite; `tuple[int, ...]` takes a list. Returns the values converted (list → tuple,
   int → float for float fields).
 - `check_config(config, where)`: every field of a resolved config, by type and range.
-- `resolve(method, preset, env, overrides)`: both around `agent.config_for`.
-- `check_record(record, path)`: a run directory's config.json (method, env, dims, fields, config).
+- `resolve(agent, preset, env, overrides)`: both around `agent.config_for`.
+- `check_record(record, path, config_of)`: a run directory's config.json (method, env, dims, fields,
+  and with `config_of` its config against the method's Config).
 
 The rules are keyed by field name (exact names first, then name patterns), so they cover every
 agent without the agent modules knowing about them; a field with no rule is checked by type only.
+Rules that only one agent's fields need (a string's choices, cross-field rules) are that agent's
+own: its Config's `__post_init__` raises ValueError, which `resolve` and `check_stored` report
+naming the method or the file. This module is handed the agent (or a lookup of its Config) and
+never imports the agents package, which imports training (test/system/test_layout.py).
 """
 
 from __future__ import annotations
@@ -68,13 +73,7 @@ def _offsets(v: tuple[int, ...]) -> str | None:
     )
 
 
-def _one_of(*choices: str) -> Check:
-    return lambda v: None if v in choices else f"must be one of {', '.join(repr(c) for c in choices)}"
-
-
-_SIGNS = ("td_error", "target_advantage")
-# Exact field names. The string choices mirror the agents' own checks (tdsg.DIRECTIONS,
-# gciql.ACTOR_LOSSES, nn.td_repr's expectile signs), repeated so that they fail before training.
+# Exact field names (string choices are each agent's own: its Config.__post_init__).
 _EXACT: dict[str, Check] = {
     "hidden": _widths,
     "batch_size": _at_least(1),
@@ -89,11 +88,6 @@ _EXACT: dict[str, Check] = {
     "subgoal_max_offset": _at_least(1),
     "subgoal_offsets": _offsets,
     "planning_num_recursions": _at_least(0),
-    "direction": _one_of("policy", "dataset", "uniform"),
-    "anchor_method": _one_of("tdsg", "kmeans1x", "kmeans2x"),
-    "psi_expectile_sign": _one_of(*_SIGNS),
-    "high_expectile_sign": _one_of(*_SIGNS),
-    "actor_loss": _one_of("ddpgbc", "awr"),
 }
 # Name patterns, tried in order when no exact rule exists.
 _PATTERNS: list[tuple[re.Pattern[str], Check]] = [
@@ -243,33 +237,38 @@ def check_stored(config_cls: type, stored: Any, where: str) -> dict[str, Any]:
     return out
 
 
-def resolve(method: str, preset: str, env: str, overrides: dict[str, Any], where: str = "--set") -> Any:
-    """`agent.config_for(preset, env, **overrides)` with every value checked by type and range."""
-    from tdsg_learning.agents import agent_module
+def resolve(agent: Any, preset: str, env: str, overrides: dict[str, Any], where: str = "--set") -> Any:
+    """`agent.config_for(preset, env, **overrides)` with every value checked by type and range.
 
-    agent = agent_module(method)
+    `agent` is a method module (tdsg_learning.agents.base.Agent: its `Config`, `config_for` and
+    `Policy.method`, the name errors carry)."""
     values = check_overrides(agent.Config, overrides, where)
     try:
         config = agent.config_for(preset, env, **values)
-    except (TypeError, ValueError) as exc:  # the agent's own cross-field checks (__post_init__)
-        raise ConfigError(f"{method} config: {exc}") from None
+    except (TypeError, ValueError) as exc:  # the agent's own checks (__post_init__, unknown fields)
+        raise ConfigError(f"{agent.Policy.method} config: {exc}") from None
     check_config(config, where)
     return config
 
 
-def check_record(record: Any, path: Any) -> dict[str, Any]:
-    """A run's config.json, parsed: the fields `policy.load` and the CLI rely on, by type.
+def check_record(record: Any, path: Any, config_of: Callable[[str], type] | None = None) -> dict[str, Any]:
+    """A run's config.json, parsed: the fields `agents.load_policy` and the CLI rely on, by type.
 
-    Returns the record with its `config` converted (lists → tuples stay lists: JSON form).
+    `config_of(method)` (the registry's lookup; ValueError for an unknown method) adds the method's
+    name and its `config` checked against that Config; without it `method` must be a name.
+    Returns the record (its `config` in JSON form).
     """
-    from tdsg_learning.agents import METHODS, agent_module
-
     where = str(path)
     if not isinstance(record, dict):
         raise ConfigError(f"{where}: expected a JSON object, got {type(record).__name__}")
     method = record.get("method")
-    if method not in METHODS:
-        raise ConfigError(f"{where}: field 'method': unknown method {method!r} (known: {', '.join(METHODS)})")
+    if not (isinstance(method, str) and method):
+        raise ConfigError(f"{where}: field 'method': {method!r}: expected a method name")
+    if config_of is not None:
+        try:
+            config_cls = config_of(method)
+        except ValueError as exc:
+            raise ConfigError(f"{where}: field 'method': {exc}") from None
     for key in ("env", "preset"):
         if key in record and not (isinstance(record[key], str) and record[key]):
             raise ConfigError(f"{where}: '{key}' = {record[key]!r}: expected a non-empty string")
@@ -286,5 +285,6 @@ def check_record(record: Any, path: Any) -> dict[str, Any]:
         raise ConfigError(
             f"{where}: 'observation_fields' has {len(fields)} names for obs_dim {record['obs_dim']}"
         )
-    check_stored(agent_module(method).Config, record.get("config"), where)
+    if config_of is not None:
+        check_stored(config_cls, record.get("config"), where)
     return record

@@ -62,7 +62,7 @@ class Scale:
     log_every: int  # steps between metric rows
     checkpoint_every: int  # steps between checkpoints
     minutes: float | None = None  # a time budget for the whole run (CPU-minutes); None: the step counts
-    fast: bool = True  # compiled fast update (trainer.make_update); tiny: off (compiling outlasts its steps)
+    fast: bool = True  # compiled fast update (updates.make_update); tiny: off (compiling outlasts its steps)
 
 
 SCALES: dict[str, Scale] = {

@@ -1,11 +1,13 @@
 """Stage runner shared by every agent: progress bars, metrics, atomic checkpoints, exact resume.
 
 An agent module (tdsg_learning/agents/<method>.py) describes its training as
-a list of `Stage`s (see docs/INTERFACES.md, "Agents and trainer"). The runner
-executes them in order. Gradient stages call `sample()` then `update(batch)`
-`steps` times; one-shot stages call `run()` once. A checkpoint holds every
-network, every optimizer, the data generator and the global torch RNG, so a
-resumed run replays exactly the batches and updates of a straight run.
+a list of `Stage`s (`tdsg_learning.agents.base`; docs/INTERFACES.md, "Agents and trainer"). The
+caller hands `train` the module itself (`tdsg_learning.agents.agent_module(name)`): this package
+never imports the agents package, which imports it (test/system/test_layout.py), so the runner reads
+the agent and its stages by their attributes (`Trainable`). The runner executes the stages in
+order. Gradient stages call `sample()` then `update(batch)` `steps` times; one-shot stages call
+`run()` once. A checkpoint holds every network, every optimizer, the data generator and the
+global torch RNG, so a resumed run replays exactly the batches and updates of a straight run.
 One-shot stages are re-run on resume (they must be deterministic and must not
 draw from the data generator); their inputs (trained networks) are restored
 first.
@@ -35,55 +37,36 @@ import dataclasses
 import json
 import sys
 import time
-from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import torch
+from torch import nn
 
-from tdsg_learning.agents import agent_module  # noqa: F401 - trainer.agent_module is the API
 from tdsg_learning.data.normalization import ObsStats
 from tdsg_learning.data.sampling import GCDataset
 from tdsg_learning.training import checkpoint, config_check, distributed, rundir, runlock
 from tdsg_learning.training.distributed import DistContext
 from tdsg_learning.training.metrics import Metrics, NullMetrics, to_floats
 from tdsg_learning.training.rundir import export_snapshot
-from tdsg_learning.training.updates import (  # noqa: F401 - Batch ... make_update: the agents' API
-    Batch,
-    Info,
-    LossFn,
-    adam,
-    make_update,
-    set_gradient_sync,
-)
+from tdsg_learning.training.updates import set_gradient_sync
 from tdsg_learning.util import hardware, progress
 
 
-@dataclass
-class Stage:
-    """One step of an agent's training recipe."""
+class Trainable(Protocol):
+    """What the runner reads of an agent module (the whole contract: `tdsg_learning.agents.base.Agent`).
 
-    name: str  # metrics prefix and progress-bar label, unique within the agent
-    steps: int = 0  # gradient steps; 0 means a one-shot stage (`run`)
-    sample: Callable[[], Batch] | None = None  # draws one batch on the training device
-    update: Callable[[Batch], Info] | None = (
-        None  # one gradient step; returns 0-d tensors (synced only when logged)
-    )
-    run: Callable[[], dict[str, Any]] | None = (
-        None  # one-shot body; returns JSON-able results for stages.json
-    )
-    optimizers: dict[str, torch.optim.Optimizer] = field(default_factory=dict)  # checkpointed with the stage
-    artifacts: Callable[[Path], None] | None = (
-        None  # writes extra run-directory files when the stage completes
-    )
+    Its stages are `agents.base.Stage`s, read by attribute: name, steps, sample, update, run,
+    optimizers, artifacts. An optional `TIME_SHARES` splits a time budget (`time_shares`)."""
 
-    def __post_init__(self) -> None:
-        if self.steps > 0 and (self.sample is None or self.update is None):
-            raise ValueError(f"stage {self.name}: a gradient stage needs sample and update")
-        if self.steps == 0 and self.run is None:
-            raise ValueError(f"stage {self.name}: a one-shot stage needs run")
+    Config: type
+    Policy: Any  # `Policy.method`: the name config.json records
+
+    def build_networks(self, config: Any, obs_dim: int, act_dim: int) -> dict[str, nn.Module]: ...
+
+    def stages(self, config: Any, data: GCDataset, nets: dict[str, nn.Module]) -> list[Any]: ...
 
 
 @dataclass
@@ -122,7 +105,7 @@ class TimeBudget:
         return time.process_time() if self.clock == "cpu" else time.perf_counter()
 
 
-def time_shares(agent: Any, stages: list[Stage]) -> dict[str, float]:
+def time_shares(agent: Any, stages: list[Any]) -> dict[str, float]:
     """Each gradient stage's share of a time budget, normalised to sum 1 (the agent's TIME_SHARES)."""
     names = [s.name for s in stages if s.steps > 0]
     shares = dict(getattr(agent, "TIME_SHARES", {}))
@@ -146,7 +129,7 @@ def config_to_json(config: Any) -> dict[str, Any]:
 @runlock.one_writer  # RUN/.lock for the whole call: a second writer is refused (runlock)
 def train(
     run_dir: str | Path,
-    method: str,
+    agent: Trainable,
     config: Any,
     dataset: Any,
     env_name: str,
@@ -159,7 +142,8 @@ def train(
     budget: TimeBudget | None = None,
     dist: DistContext | None = None,
 ) -> Path:
-    """Train `method` with `config` on `dataset` (observations/actions/terminals/metadata) into run_dir.
+    """Train `agent` (a method module) with `config` on `dataset` (observations/actions/terminals/
+    metadata) into run_dir.
 
     Returns the run directory. With `resume`, continues from
     run_dir/checkpoints/latest.pt; the stored config, seed, time budget and
@@ -169,7 +153,9 @@ def train(
     """
     opts = options or TrainOptions()
     run_dir = Path(run_dir)
-    agent = agent_module(method)
+    method: str = agent.Policy.method
+    if not isinstance(config, agent.Config):
+        raise ValueError(f"{method}: config is a {type(config).__name__}, not {method}'s Config")
     config_check.check_config(config, f"{method} config")  # type and range of every field, before any write
     obs = np.asarray(dataset.observations, dtype=np.float32)
     act = np.asarray(dataset.actions, dtype=np.float32)

@@ -130,7 +130,7 @@ class Update:
         tau: float,
     ) -> None:
         if len(optimizer.param_groups) != 1:
-            raise ValueError("an update takes an optimizer with one parameter group (trainer.adam)")
+            raise ValueError("an update takes an optimizer with one parameter group (updates.adam)")
         self.loss_fn = loss_fn
         self.optimizer = optimizer
         self.params: list[torch.Tensor] = list(optimizer.param_groups[0]["params"])
@@ -180,7 +180,7 @@ class _FastUpdate(Update):
     def __init__(self, loss_fn, optimizer, targets, tau, bf16_matmul: bool) -> None:
         group = optimizer.param_groups[0]
         if not group.get("fused") or group["amsgrad"] or group["maximize"] or group["decoupled_weight_decay"]:
-            raise ValueError("the fast update needs trainer.adam(..., fast=True): plain fused Adam")
+            raise ValueError("the fast update needs updates.adam(..., fast=True): plain fused Adam")
         _inductor_setup()
         # Dynamo's guards stay on (skipping those on the modules saved ~6% on GC-IQL, but would let
         # another agent built in the same process reuse a graph traced for different networks).

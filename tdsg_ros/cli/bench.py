@@ -87,11 +87,12 @@ def dataset_commands(d: DatasetSpec) -> list[list[str]]:
 
 def check_overrides(cfg: BenchConfig, where: str) -> None:
     """Every method's overrides (with each dataset's) pass `--set`'s checks before any job starts."""
-    from tdsg_learning.training import config_check, trainer
+    from tdsg_learning.agents import agent_module
+    from tdsg_learning.training import config_check
 
     for m in cfg.methods:
         try:
-            agent = trainer.agent_module(m.method)
+            agent = agent_module(m.method)
         except ValueError as exc:
             raise ValueError(f"{where}: method {m.label}: {exc}") from None
         for d in cfg.datasets:
@@ -150,14 +151,14 @@ def _main(args: argparse.Namespace) -> int:
 
 def _calibrate(args: argparse.Namespace) -> int:
     """`tdsg bench --calibrate FILE`: the rates file of this machine (experiments.rates)."""
-    from tdsg_learning.agents import METHODS
+    from tdsg_learning.agents import methods as known_methods
     from tdsg_learning.data import dataset as dataset_lib
     from tdsg_learning.experiments import rates
 
     methods = [m for m in args.methods.split(",") if m]
-    bad = [m for m in methods if m not in METHODS]
+    bad = [m for m in methods if m not in known_methods()]
     if bad or not methods:
-        known = ", ".join(METHODS)
+        known = ", ".join(known_methods())
         return errors.fail("tdsg bench", ValueError(f"--methods: unknown {bad} (known: {known})"))
     if args.dataset is None:
         return errors.fail("tdsg bench", ValueError("--calibrate needs --dataset FILE to measure on"))

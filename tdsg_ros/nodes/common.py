@@ -122,7 +122,7 @@ def require(node_name: str, name: str, value: Any, ok: bool, need: str) -> None:
 
 
 def load_policy(run: str, node_name: str):
-    """`tdsg_learning.training.policy.load(run)` with errors that name the `run` parameter."""
+    """`tdsg_learning.agents.load_policy(run)` with errors that name the `run` parameter."""
     from pathlib import Path
 
     if not run:
@@ -135,10 +135,10 @@ def load_policy(run: str, node_name: str):
     # One observation per call: intra-op threads only add wake-up latency (and on a busy
     # machine their spin-waits slow the whole loop down ~10x).
     torch.set_num_threads(1)
-    from tdsg_learning.training import policy as policy_api
+    from tdsg_learning import agents
 
     try:
-        return policy_api.load(path)
+        return agents.load_policy(path)
     except Exception as exc:  # corrupt config, missing weights, unknown method
         raise StartupError(f"{node_name}: parameter 'run' = {run!r}: cannot load the run: {exc}") from exc
 

@@ -1,4 +1,4 @@
-"""Baselines: each trains on a tiny real maze dataset with the shared trainer, loads through policy.load."""
+"""Baselines: each trains on a tiny real maze dataset with the shared trainer; loads by agents.load_policy."""
 
 from __future__ import annotations
 
@@ -10,8 +10,9 @@ import pytest
 import torch
 from tdsg_fixtures import maze_dataset
 
+from tdsg_learning import agents
 from tdsg_learning.data.sampling import GCDataset
-from tdsg_learning.training import policy, rundir, trainer
+from tdsg_learning.training import rundir, trainer
 
 ENV = "pointmaze-umaze"
 BASELINES = ("gcbc", "gcivl", "gciql", "hiql", "hilp", "hilp_plan")
@@ -42,7 +43,7 @@ def trained(data, tmp_path_factory):
     for m in BASELINES:
         agent = importlib.import_module(f"tdsg_learning.agents.{m}")
         cfg = agent.config_for("tiny", ENV)
-        runs[m] = trainer.train(root / m, m, cfg, data, ENV, "tiny", options=trainer.TrainOptions(**OPTS))
+        runs[m] = trainer.train(root / m, agent, cfg, data, ENV, "tiny", options=trainer.TrainOptions(**OPTS))
     return runs
 
 
@@ -54,7 +55,7 @@ def _metric(run_dir, name):
 @pytest.mark.parametrize("method", BASELINES)
 def test_baseline_trains_and_loads_through_policy_api(method, trained, data):
     run = trained[method]
-    pol = policy.load(run)
+    pol = agents.load_policy(run)
     assert pol.method == method and pol.env_name == ENV and (pol.obs_dim, pol.act_dim) == (4, 2)
     obs, goal = data.observations[:7], data.observations[100:107]
     cond = pol.subgoal(obs, goal)
@@ -146,7 +147,7 @@ def test_flat_actor_goals_follow_the_goal_mix():
 
 
 def test_hilp_plan_waypoint_is_the_recursive_midpoint(trained):
-    pol = policy.load(trained["hilp_plan"])
+    pol = agents.load_policy(trained["hilp_plan"])
     # Identity φ over candidates on a line: each recursion averages the 50 candidates nearest the midpoint.
     pol.phi = torch.nn.Identity()
     xs = torch.linspace(0.0, 100.0, 1001)
@@ -169,11 +170,11 @@ def test_resumed_training_equals_a_straight_run(method, data, tmp_path):
     agent = importlib.import_module(f"tdsg_learning.agents.{method}")
     cfg = agent.config_for("tiny", ENV, steps=120)
     straight = trainer.train(
-        tmp_path / "a", method, cfg, data, ENV, "tiny", options=trainer.TrainOptions(**OPTS)
+        tmp_path / "a", agent, cfg, data, ENV, "tiny", options=trainer.TrainOptions(**OPTS)
     )
     part = trainer.TrainOptions(**{**OPTS, "stop_after": 70})
-    trainer.train(tmp_path / "b", method, cfg, data, ENV, "tiny", options=part)
-    resumed = trainer.train(tmp_path / "b", method, cfg, data, ENV, "tiny", resume=True,
+    trainer.train(tmp_path / "b", agent, cfg, data, ENV, "tiny", options=part)
+    resumed = trainer.train(tmp_path / "b", agent, cfg, data, ENV, "tiny", resume=True,
                             options=trainer.TrainOptions(**OPTS))  # fmt: skip
     from safetensors.torch import load_file
 
@@ -195,8 +196,8 @@ def test_baseline_learns_to_solve_umaze(method, tmp_path):
     rates = {}
     for steps in (1, 3000):
         cfg = agent.config_for("tiny", ENV, hidden=(128, 128), batch_size=256, steps=steps)
-        run = trainer.train(tmp_path / f"s{steps}", method, cfg, ds, ENV, "tiny",
+        run = trainer.train(tmp_path / f"s{steps}", agent, cfg, ds, ENV, "tiny",
                             options=trainer.TrainOptions(**{**OPTS, "log_every": 500}))  # fmt: skip
-        res = rollouts.run_episodes(policy.load(run), ENV, specs)
+        res = rollouts.run_episodes(agents.load_policy(run), ENV, specs)
         rates[steps] = np.mean([r.success for r in res])
     assert rates[3000] >= 0.85 and rates[3000] - rates[1] >= 0.4, rates

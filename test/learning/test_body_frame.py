@@ -73,14 +73,15 @@ def test_gcbc_with_ego_inputs_trains_and_refuses_other_bodies(tmp_path):
     data = maze_dataset("pointmaze-umaze", trajectories=2, steps=20)
     obs = np.concatenate([data.observations, np.zeros((40, 25), np.float32)], 1)
     obs[:, 3] = 1.0  # a fake 29-dim "ant" layout: enough to train and load the actor
+    from tdsg_learning import agents
     from tdsg_learning.data.dataset import Dataset
-    from tdsg_learning.training import policy, trainer
+    from tdsg_learning.training import trainer
 
     ds = Dataset(obs, np.zeros((40, 8), np.float32), data.terminals, {"env": "antmaze-medium"})
     cfg = gcbc.config_for("tiny", "antmaze-medium", ego_inputs=True, steps=5)
     opts = trainer.TrainOptions(progress=False, tensorboard=False)
-    run = trainer.train(tmp_path / "r", "gcbc", cfg, ds, "antmaze-medium", "tiny", options=opts)
-    pol = policy.load(run)
+    run = trainer.train(tmp_path / "r", gcbc, cfg, ds, "antmaze-medium", "tiny", options=opts)
+    pol = agents.load_policy(run)
     x = body_frame.actor_input(torch.as_tensor(obs[:3]), torch.as_tensor(obs[5:8]))
     want = pol.actor.trunk(x).clamp(-1, 1)
     np.testing.assert_allclose(pol(obs[:3], obs[5:8]), want.detach().numpy(), atol=1e-5)
@@ -89,9 +90,10 @@ def test_gcbc_with_ego_inputs_trains_and_refuses_other_bodies(tmp_path):
 def test_tdsg_ego_subgoal_low_level_trains_and_deploys_on_anchor_states(tmp_path):
     from tdsg_fixtures import maze_dataset
 
+    from tdsg_learning import agents
     from tdsg_learning.agents import tdsg
     from tdsg_learning.data.dataset import Dataset
-    from tdsg_learning.training import policy, trainer
+    from tdsg_learning.training import trainer
 
     with pytest.raises(ValueError, match="needs raw observations"):
         tdsg.config_for("tiny", "antmaze-medium", low_inputs="ego_subgoal", obs_norm=True)
@@ -104,8 +106,8 @@ def test_tdsg_ego_subgoal_low_level_trains_and_deploys_on_anchor_states(tmp_path
                           subgoal_window=2.0, anchor_delta=2.0, psi_steps=5, vae_steps=5,
                           rl_steps=5)  # fmt: skip
     opts = trainer.TrainOptions(progress=False, tensorboard=False)
-    run = trainer.train(tmp_path / "r", "tdsg", cfg, ds, "antmaze-medium", "tiny", options=opts)
-    pol = policy.load(run)
+    run = trainer.train(tmp_path / "r", tdsg, cfg, ds, "antmaze-medium", "tiny", options=opts)
+    pol = agents.load_policy(run)
     assert pol.cond_dim == 29 and not pol.single_numpy
     w = pol.subgoal(obs[:4], obs[40:44])
     with torch.inference_mode():
@@ -127,10 +129,11 @@ def test_tdsg_ego_subgoal_low_level_trains_and_deploys_on_anchor_states(tmp_path
 def test_hiql_ego_low_level_targets_xy_offsets_and_acts_blind_to_heading(tmp_path):
     from tdsg_fixtures import maze_dataset
 
+    from tdsg_learning import agents
     from tdsg_learning.agents import hiql
     from tdsg_learning.data.dataset import Dataset
     from tdsg_learning.evaluation import diagnose
-    from tdsg_learning.training import policy, trainer
+    from tdsg_learning.training import trainer
 
     with pytest.raises(ValueError, match="exclude each other"):
         hiql.config_for("tiny", "antmaze-medium", ego_low_level=True, obs_norm=True)
@@ -153,8 +156,8 @@ def test_hiql_ego_low_level_targets_xy_offsets_and_acts_blind_to_heading(tmp_pat
     np.testing.assert_allclose(float(info["high_mse"]), float(want), rtol=1e-5)
 
     opts = trainer.TrainOptions(progress=False, tensorboard=False)
-    run = trainer.train(tmp_path / "r", "hiql", cfg, ds, "antmaze-medium", "tiny", options=opts)
-    pol = policy.load(run)
+    run = trainer.train(tmp_path / "r", hiql, cfg, ds, "antmaze-medium", "tiny", options=opts)
+    pol = agents.load_policy(run)
     assert pol.cond_dim == 2
     rng = np.random.default_rng(3)
     ant = _random_ant(rng, 5).astype(np.float32)

@@ -193,7 +193,7 @@ def _train_worker(rank: int, world: int, port: int, out: Path, data_file: Path) 
     ctx = _join(rank, world, port)
     data = dataset_lib.load(data_file)
     for name, resume, stop, budget in PLAN:
-        trainer.train(out / name, "tdsg", _tdsg_config(), data, ENV, "tiny", resume=resume,
+        trainer.train(out / name, tdsg, _tdsg_config(), data, ENV, "tiny", resume=resume,
                       options=trainer.TrainOptions(**OPTS, stop_after=stop), dist=ctx,
                       budget=trainer.TimeBudget(*budget) if budget else None)  # fmt: skip
     distributed.close(ctx)
@@ -236,7 +236,7 @@ def test_ddp_resume_equals_straight_run_and_checks_world_size(data_file, tmp_pat
     o = trainer.TrainOptions(**OPTS)
     data = dataset_lib.load(data_file)
     with pytest.raises(ValueError, match=r"trained by 2 process\(es\), this run has 1"):
-        trainer.train(stopped, "tdsg", _tdsg_config(), data, ENV, "tiny", resume=True, options=o)
+        trainer.train(stopped, tdsg, _tdsg_config(), data, ENV, "tiny", resume=True, options=o)
     capsys.readouterr()
     args = ["train", "--dataset", str(data_file), "--env", ENV, "--preset", "tiny", "--out", str(stopped),
             "--set", "anchor_delta=3", "--no-progress", "--resume"]  # fmt: skip
@@ -262,13 +262,13 @@ def test_one_rank_is_the_single_process_run(data_file, tmp_path, one_torch_threa
     cfg = tdsg.config_for("tiny", ENV, anchor_delta=3.0, psi_steps=80, vae_steps=40, rl_steps=60)
     one = distributed.DistContext(rank=0, world_size=1, local_rank=0, backend="gloo", device="cpu")
     plain = trainer.train(
-        tmp_path / "plain", "tdsg", cfg, data, ENV, "tiny", options=trainer.TrainOptions(**OPTS)
+        tmp_path / "plain", tdsg, cfg, data, ENV, "tiny", options=trainer.TrainOptions(**OPTS)
     )
     b = tmp_path / "one"
     trainer.train(
-        b, "tdsg", cfg, data, ENV, "tiny", dist=one, options=trainer.TrainOptions(**OPTS, stop_after=70)
+        b, tdsg, cfg, data, ENV, "tiny", dist=one, options=trainer.TrainOptions(**OPTS, stop_after=70)
     )
-    trainer.train(b, "tdsg", cfg, data, ENV, "tiny", resume=True, options=trainer.TrainOptions(**OPTS))
+    trainer.train(b, tdsg, cfg, data, ENV, "tiny", resume=True, options=trainer.TrainOptions(**OPTS))
     _same_weights(plain, b)
     assert _metric_rows(plain) == _metric_rows(b)
     assert "distributed" not in json.loads((b / "config.json").read_text())

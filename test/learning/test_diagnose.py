@@ -11,10 +11,10 @@ import pytest
 import torch
 from tdsg_fixtures import maze_dataset
 
-from tdsg_learning import envs
+from tdsg_learning import agents, envs
 from tdsg_learning.agents import hiql, tdsg
 from tdsg_learning.evaluation import diagnose, rollouts
-from tdsg_learning.training import policy, trainer
+from tdsg_learning.training import trainer
 
 ENV = "pointmaze-medium"
 OPTS = dict(log_every=50, checkpoint_every=100, progress=False, tensorboard=False)
@@ -31,7 +31,7 @@ def runs(tmp_path_factory):
     for method, agent in (("tdsg", tdsg), ("hiql", hiql)):
         cfg = agent.config_for("tiny", ENV, **({"anchor_delta": 3.0} if method == "tdsg" else {}))
         out[method] = trainer.train(
-            root / method, method, cfg, data, ENV, "tiny", options=trainer.TrainOptions(**OPTS)
+            root / method, agent, cfg, data, ENV, "tiny", options=trainer.TrainOptions(**OPTS)
         )
     return out
 
@@ -102,7 +102,7 @@ def test_low_level_conditioning_is_what_each_method_trained_on(runs):
     s = rng.normal(size=(5, 4)).astype(np.float32)
     w = rng.normal(size=(5, 4)).astype(np.float32)
 
-    p = policy.load(runs["tdsg"])
+    p = agents.load_policy(runs["tdsg"])
     cond = diagnose.subgoal_conditioner(p)(s, w)
     with torch.no_grad():
         d = p.psi(torch.from_numpy(w)) - p.psi(torch.from_numpy(s))
@@ -110,7 +110,7 @@ def test_low_level_conditioning_is_what_each_method_trained_on(runs):
     np.testing.assert_allclose(cond, ref, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(np.linalg.norm(cond, axis=1), 1.0, rtol=1e-5)
 
-    p = policy.load(runs["hiql"])
+    p = agents.load_policy(runs["hiql"])
     cond = diagnose.subgoal_conditioner(p)(s, w)
     value = hiql.build_networks(p.config, 4, 2)["value"]
     from tdsg_learning.training import rundir

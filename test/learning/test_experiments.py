@@ -15,10 +15,11 @@ import pytest
 import torch
 from tdsg_fixtures import saved_maze_dataset
 
+from tdsg_learning import agents
 from tdsg_learning.agents import gcbc
 from tdsg_learning.data import dataset
 from tdsg_learning.experiments import config, job, state, tables
-from tdsg_learning.training import policy, rundir, trainer
+from tdsg_learning.training import rundir, trainer
 
 ENV = "pointmaze-umaze"
 
@@ -128,7 +129,7 @@ def test_snapshotted_training_equals_a_straight_run_and_snapshots_load(data_path
     snaps = job.train_job("gcbc", str(data_path), ENV, "tiny", 0, tmp_path / "seg", {}, 3, 60, progress=False)
     assert [s for s, _ in snaps] == [120, 180, 200]  # every 60 steps of the stage, and its end
     cfg = gcbc.config_for("tiny", ENV)
-    straight = trainer.train(tmp_path / "straight", "gcbc", cfg, dataset.load(data_path), ENV, "tiny",
+    straight = trainer.train(tmp_path / "straight", gcbc, cfg, dataset.load(data_path), ENV, "tiny",
                              options=trainer.TrainOptions(progress=False, tensorboard=False))  # fmt: skip
     from safetensors.torch import load_file
 
@@ -141,7 +142,7 @@ def test_snapshotted_training_equals_a_straight_run_and_snapshots_load(data_path
     assert all(torch.equal(last[k], ref[k]) for k in ref)
     assert not all(torch.equal(first[k], ref[k]) for k in ref)
     obs = np.zeros((3, 4), np.float32)
-    assert policy.load(snaps[0][1]).act(obs, obs).shape == (3, 2)
+    assert agents.load_policy(snaps[0][1]).act(obs, obs).shape == (3, 2)
     # Called again, nothing is retrained (the snapshots are reused as they are).
     mtime = (tmp_path / "seg" / rundir.WEIGHTS).stat().st_mtime_ns
     again = job.train_job("gcbc", str(data_path), ENV, "tiny", 0, tmp_path / "seg", {}, 3, 60, progress=False)

@@ -1,4 +1,4 @@
-"""The fast update path (trainer.make_update(fast=True)) against the reference path.
+"""The fast update path (updates.make_update(fast=True)) against the reference path.
 
 On fixed batches (at initialisation and after reference updates) the fast path's losses, logged
 values and gradients equal the reference path's, for every gradient stage: TDSG's ψ, VAE and
@@ -72,7 +72,7 @@ def test_fused_adam_step_is_torch_fused_adam_bit_for_bit():
     shapes = [(3, 5), (7,), (2, 1, 4)]
     a = torch.nn.ParameterList([torch.randn(s) for s in shapes])
     b = torch.nn.ParameterList([p.detach().clone() for p in a])
-    opt_a, opt_b = trainer.adam(1e-2, a, fast=True), trainer.adam(1e-2, b, fast=True)
+    opt_a, opt_b = updates.adam(1e-2, a, fast=True), updates.adam(1e-2, b, fast=True)
     for _ in range(3):
         grads = [torch.randn(s) for s in shapes]
         for p, g in zip(a, grads, strict=True):
@@ -86,7 +86,7 @@ def test_fused_adam_step_is_torch_fused_adam_bit_for_bit():
         for name in ("step", "exp_avg", "exp_avg_sq"):
             assert torch.equal(sa["state"][k][name], sb["state"][k][name]), name
     # Checkpoints load into either: the reference optimizer takes the fast one's state.
-    ref = trainer.adam(1e-2, b)
+    ref = updates.adam(1e-2, b)
     ref.load_state_dict(opt_b.state_dict())
 
 
@@ -155,16 +155,16 @@ def test_fast_run_resumes_bit_identically(method, data, tmp_path):
         cfg = agent.config_for("tiny", ENV, steps=100, fast=True)
         stops = (70,)
     straight = trainer.train(
-        tmp_path / "a", method, cfg, data, ENV, "tiny", options=trainer.TrainOptions(**OPTS)
+        tmp_path / "a", agent, cfg, data, ENV, "tiny", options=trainer.TrainOptions(**OPTS)
     )
     b = tmp_path / "b"
     trainer.train(
-        b, method, cfg, data, ENV, "tiny", options=trainer.TrainOptions(**OPTS, stop_after=stops[0])
+        b, agent, cfg, data, ENV, "tiny", options=trainer.TrainOptions(**OPTS, stop_after=stops[0])
     )
     for stop in stops[1:]:
         opts = trainer.TrainOptions(**OPTS, stop_after=stop)
-        trainer.train(b, method, cfg, data, ENV, "tiny", resume=True, options=opts)
-    trainer.train(b, method, cfg, data, ENV, "tiny", resume=True, options=trainer.TrainOptions(**OPTS))
+        trainer.train(b, agent, cfg, data, ENV, "tiny", resume=True, options=opts)
+    trainer.train(b, agent, cfg, data, ENV, "tiny", resume=True, options=trainer.TrainOptions(**OPTS))
     wa, wb = _weights(straight), _weights(b)
     assert wa.keys() == wb.keys()
     for k in wa:

@@ -9,8 +9,8 @@ import pytest
 import torch
 from tdsg_fixtures import maze_dataset
 
+from tdsg_learning import agents
 from tdsg_learning.data.normalization import STD_FLOOR, ObsStats
-from tdsg_learning.training import policy as policy_mod
 from tdsg_learning.training import trainer
 
 
@@ -51,12 +51,12 @@ def test_gcbc_run_with_obs_norm_feeds_normalised_inputs(tmp_path, data):
 
     cfg = gcbc.config_for("tiny", "pointmaze-umaze", obs_norm=True, steps=30)
     opts = trainer.TrainOptions(progress=False, tensorboard=False, log_every=10)
-    run = trainer.train(tmp_path / "run", "gcbc", cfg, data, "pointmaze-umaze", "tiny", options=opts)
+    run = trainer.train(tmp_path / "run", gcbc, cfg, data, "pointmaze-umaze", "tiny", options=opts)
     record = json.loads((run / "config.json").read_text())
     st = ObsStats.from_json(record["obs_stats"], record["obs_dim"], "config.json")
     np.testing.assert_allclose(st.mean, np.asarray(data.observations).mean(0), rtol=1e-5, atol=1e-5)
 
-    pol = policy_mod.load(run)
+    pol = agents.load_policy(run)
     obs = np.asarray(data.observations[:7], dtype=np.float32)
     goal = np.asarray(data.observations[50:57], dtype=np.float32)
     # The reference: the actor's network on inputs normalised by hand.
@@ -65,7 +65,7 @@ def test_gcbc_run_with_obs_norm_feeds_normalised_inputs(tmp_path, data):
         want = pol.actor.trunk(x).clamp(-1, 1).numpy()
     np.testing.assert_allclose(pol(obs, goal), want, atol=1e-5)
     np.testing.assert_allclose(pol(obs[0], goal[0]), want[0], atol=1e-5)  # the single-observation path
-    raw = policy_mod.load(run)
+    raw = agents.load_policy(run)
     raw.obs_stats = None  # the same weights fed raw observations answer differently
     assert not np.allclose(raw(obs, goal), want, atol=1e-3)
 
@@ -75,10 +75,10 @@ def test_obs_norm_without_stats_is_refused(tmp_path, data):
 
     cfg = gcbc.config_for("tiny", "pointmaze-umaze", obs_norm=True, steps=5)
     opts = trainer.TrainOptions(progress=False, tensorboard=False)
-    run = trainer.train(tmp_path / "run", "gcbc", cfg, data, "pointmaze-umaze", "tiny", options=opts)
+    run = trainer.train(tmp_path / "run", gcbc, cfg, data, "pointmaze-umaze", "tiny", options=opts)
     path = run / "config.json"
     record = json.loads(path.read_text())
     del record["obs_stats"]
     path.write_text(json.dumps(record))
     with pytest.raises(ValueError, match="config.json.*no 'obs_stats'"):
-        policy_mod.load(run)
+        agents.load_policy(run)

@@ -10,9 +10,9 @@ import pytest
 import torch
 from tdsg_fixtures import maze_dataset
 
-from tdsg_learning import envs
+from tdsg_learning import agents, envs
 from tdsg_learning.agents import tdsg
-from tdsg_learning.training import policy, trainer
+from tdsg_learning.training import trainer
 
 torch.set_num_threads(1)
 ENV = "pointmaze-umaze"
@@ -25,7 +25,7 @@ def run(tmp_path_factory):
     out = tmp_path_factory.mktemp("runs") / "tiny"
     trainer.train(
         out,
-        "tdsg",
+        tdsg,
         cfg,
         data,
         ENV,
@@ -44,7 +44,7 @@ def test_load_without_pickle(run, monkeypatch):
     monkeypatch.setattr(pickle, "load", refuse)
     monkeypatch.setattr(pickle, "loads", refuse)
     monkeypatch.setattr(torch, "load", refuse)
-    p = policy.load(out)
+    p = agents.load_policy(out)
     assert p.method == "tdsg" and p.env_name == ENV
     assert (p.obs_dim, p.act_dim, p.cond_dim) == (4, 2, 32)
     assert p.observation_fields == ["x", "y", "vx", "vy"]
@@ -53,7 +53,7 @@ def test_load_without_pickle(run, monkeypatch):
 
 def test_single_and_batch_agree(run):
     out, data = run
-    p = policy.load(out)
+    p = agents.load_policy(out)
     obs, goal = data.observations[:16], data.observations[-16:]
     cond = p.subgoal(obs, goal)
     assert cond.shape == (16, 32) and cond.dtype == np.float32
@@ -73,7 +73,7 @@ def test_single_and_batch_agree(run):
 
 def test_subgoal_observation_is_an_anchor(run):
     out, data = run
-    p = policy.load(out)
+    p = agents.load_policy(out)
     s = p.subgoal_observation(data.observations[:5], data.observations[-5:])
     assert s.shape == (5, 4)
     for row in s:
@@ -83,7 +83,7 @@ def test_subgoal_observation_is_an_anchor(run):
 
 def test_shape_and_run_errors(run, tmp_path):
     out, data = run
-    p = policy.load(out)
+    p = agents.load_policy(out)
     with pytest.raises(ValueError, match=r"obs: expected shape \[4\]"):
         p.subgoal(np.zeros(3), np.zeros(4))
     with pytest.raises(ValueError, match=r"cond: expected shape \[32\]"):
@@ -91,15 +91,15 @@ def test_shape_and_run_errors(run, tmp_path):
     with pytest.raises(ValueError, match="does not match"):
         p.subgoal(np.zeros((3, 4)), np.zeros((2, 4)))
     with pytest.raises(FileNotFoundError, match="config.json"):
-        policy.load(tmp_path)
+        agents.load_policy(tmp_path)
     (tmp_path / "config.json").write_text('{"method": "nope"}')
     with pytest.raises(ValueError, match="unknown method 'nope'"):
-        policy.load(tmp_path)
+        agents.load_policy(tmp_path)
 
 
 def test_drives_the_real_env_in_a_batch(run):
     out, _ = run
-    p = policy.load(out)
+    p = agents.load_policy(out)
     pool = [envs.make(ENV) for _ in range(3)]
     obs = np.stack([e.reset(start_cell=(1, 1), goal_cell=(3, 1), seed=k) for k, e in enumerate(pool)])
     goals = np.stack([e.goal_observation() for e in pool])
@@ -116,7 +116,7 @@ def test_drives_the_real_env_in_a_batch(run):
 def test_repeated_input_reuses_the_forward_pass_and_new_input_does_not(run):
     """The planner's marker asks for subgoal_observation() twice on one input: one forward pass."""
     out, data = run
-    p, fresh = policy.load(out), policy.load(out)
+    p, fresh = agents.load_policy(out), agents.load_policy(out)
     calls = []
     original = p.psi.forward
     p.psi.forward = lambda x: calls.append(1) or original(x)
@@ -135,7 +135,7 @@ def test_repeated_input_reuses_the_forward_pass_and_new_input_does_not(run):
 def test_single_observations_take_the_numpy_path_and_match_torch(run):
     """One observation per call (the nodes) runs in numpy, not torch; it equals the batched torch answer."""
     out, data = run
-    p = policy.load(out)
+    p = agents.load_policy(out)
     assert p.single_numpy
     calls = []
     for net in (p.psi, p.high_actor.trunk, p.low_actor.trunk):
@@ -149,7 +149,7 @@ def test_single_observations_take_the_numpy_path_and_match_torch(run):
     np.testing.assert_allclose(np.stack(singles), batch, atol=1e-5)
     np.testing.assert_allclose(np.stack(acts), p.act(obs, batch), atol=1e-5)
     # The goal cache follows the goal: alternating goals give each goal's own answer.
-    fresh = policy.load(out)
+    fresh = agents.load_policy(out)
     for k in (0, 2, 4):
         np.testing.assert_array_equal(singles[k], fresh.subgoal(obs[k], goals[k]))
     assert singles[0].dtype == np.float32 and acts[0].dtype == np.float32
@@ -162,7 +162,7 @@ def test_direct_goal_heads_for_goals_within_d_and_keeps_far_ones(run):
     out, data = run
     obs, goals = data.observations[:40], data.observations[::-1][:40].copy()
     goals[:10] = obs[:10] + 0.2  # some goals next to their start
-    plain = policy.load(out, deploy={"direct_goal": False})
+    plain = agents.load_policy(out, deploy={"direct_goal": False})
     assert not plain.config.direct_goal
     with torch.no_grad():
         h_t = plain.psi(torch.as_tensor(obs)).numpy()
@@ -175,7 +175,7 @@ def test_direct_goal_heads_for_goals_within_d_and_keeps_far_ones(run):
     high_level = plain.subgoal(obs, goals)
     assert not np.allclose(high_level[near], toward_goal[near], atol=1e-2)  # the rule changes something
     for batched in (True, False):
-        p = policy.load(out)
+        p = agents.load_policy(out)
         assert p.config.direct_goal  # the default
         p.config.subgoal_distance = d
         if batched:
@@ -191,9 +191,9 @@ def test_deploy_overrides_only_deployment_fields(run):
     with pytest.raises(
         ValueError, match=r"--set lr: not a deployment setting of tdsg \(those: direct_goal\)"
     ):
-        policy.load(out, deploy={"lr": 1e-3})
+        agents.load_policy(out, deploy={"lr": 1e-3})
     with pytest.raises(ValueError, match="direct_goal"):
-        policy.load(out, deploy={"direct_goal": "often"})
+        agents.load_policy(out, deploy={"direct_goal": "often"})
 
 
 def test_evaluate_records_and_applies_deploy(run, tmp_path):

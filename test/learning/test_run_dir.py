@@ -47,7 +47,7 @@ def _train(out: Path, data: Path, *extra: str):
 def _crashed_start(out: Path, data: Path) -> None:
     cfg = tdsg.config_for("tiny", ENV, psi_steps=20, vae_steps=10, rl_steps=20, anchor_delta=3.0)
     opts = trainer.TrainOptions(progress=False, tensorboard=True, stop_after=0)
-    trainer.train(out, "tdsg", cfg, ds.load(data), ENV, "tiny", options=opts, dataset_path=str(data))
+    trainer.train(out, tdsg, cfg, ds.load(data), ENV, "tiny", options=opts, dataset_path=str(data))
     assert (out / rundir.CONFIG).exists() and (out / rundir.METRICS).exists()
     assert not rundir.run_started(out)
 

@@ -162,23 +162,24 @@ def test_low_level_options_train_resume_exactly_and_deploy_the_averaged_actors(s
     what the Policy runs, and a run with every option on still resumes bit for bit."""
     from safetensors.torch import load_file
 
-    from tdsg_learning.training import policy, rundir, trainer
+    from tdsg_learning import agents
+    from tdsg_learning.training import rundir, trainer
 
     opts = {"low_hindsight": 0.5, "low_adv_norm": True, "actor_ema": 0.9, "direction_sample": False}
     cfg = tdsg.config_for("tiny", ENV, **opts)
     o = {"progress": False, "tensorboard": False, "log_every": 50, "checkpoint_every": 40}
     full = trainer.TrainOptions(**o)
-    straight = trainer.train(tmp_path / "a", "tdsg", cfg, small, ENV, "tiny", options=full)
+    straight = trainer.train(tmp_path / "a", tdsg, cfg, small, ENV, "tiny", options=full)
     part = trainer.TrainOptions(**{**o, "stop_after": 350})  # inside the policies stage
-    trainer.train(tmp_path / "b", "tdsg", cfg, small, ENV, "tiny", options=part)
-    resumed = trainer.train(tmp_path / "b", "tdsg", cfg, small, ENV, "tiny", resume=True,
+    trainer.train(tmp_path / "b", tdsg, cfg, small, ENV, "tiny", options=part)
+    resumed = trainer.train(tmp_path / "b", tdsg, cfg, small, ENV, "tiny", resume=True,
                             options=trainer.TrainOptions(**o))  # fmt: skip
     wa, wb = load_file(str(straight / rundir.WEIGHTS)), load_file(str(resumed / rundir.WEIGHTS))
     assert wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wa)
     ema = {k.removeprefix("low_actor_ema."): v for k, v in wa.items() if k.startswith("low_actor_ema.")}
     raw = {k.removeprefix("low_actor."): v for k, v in wa.items() if k.startswith("low_actor.")}
     assert ema.keys() == raw.keys() and any(not torch.equal(ema[k], raw[k]) for k in raw)
-    pol = policy.load(straight)
+    pol = agents.load_policy(straight)
     for k, v in pol.low_actor.state_dict().items():  # the deployed low level is the average
         assert torch.equal(v, ema[k])
     obs = small.observations[:4]

@@ -12,10 +12,10 @@ import pytest
 import torch
 from tdsg_fixtures import maze_dataset
 
-from tdsg_learning import envs
+from tdsg_learning import agents, envs
 from tdsg_learning.agents import tdsg
 from tdsg_learning.data.sampling import GCDataset
-from tdsg_learning.training import policy, trainer
+from tdsg_learning.training import trainer
 
 torch.set_num_threads(1)
 
@@ -140,14 +140,14 @@ def test_pipeline_policy_reaches_a_nearby_goal(tmp_path):
     )
     run = trainer.train(
         tmp_path / "run",
-        "tdsg",
+        tdsg,
         cfg,
         data,
         env_name,
         "tiny",
         options=trainer.TrainOptions(progress=False, tensorboard=False, log_every=500),
     )
-    pol = policy.load(run)
+    pol = agents.load_policy(run)
     env = envs.make(env_name)
     tasks = [((1, 1), (1, 2)), ((1, 3), (2, 3)), ((3, 2), (3, 1)), ((1, 2), (1, 3))]
     ok = sum(_rollout(pol, env, s, g, 150, seed=k) for k, (s, g) in enumerate(tasks * 2))

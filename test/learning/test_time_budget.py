@@ -9,6 +9,7 @@ import pytest
 from tdsg_fixtures import maze_dataset
 
 from tdsg_learning.agents import gcbc, tdsg
+from tdsg_learning.agents.base import Stage
 from tdsg_learning.data import dataset as dataset_lib
 from tdsg_learning.training import presets, rundir, trainer
 from tdsg_ros.cli import main as cli_main
@@ -30,7 +31,7 @@ def _stages(run: Path) -> dict:
 def test_shares_split_the_budget_and_the_run_ends_on_time(data, tmp_path):
     budget = trainer.TimeBudget(minutes=0.1, clock="cpu")  # 6 CPU-seconds in all
     cfg = tdsg.config_for("tiny", ENV)
-    run = trainer.train(tmp_path / "r", "tdsg", cfg, data, ENV, "tiny", options=trainer.TrainOptions(**OPTS),
+    run = trainer.train(tmp_path / "r", tdsg, cfg, data, ENV, "tiny", options=trainer.TrainOptions(**OPTS),
                         budget=budget)  # fmt: skip
     st = _stages(run)
     total = budget.minutes * 60
@@ -56,22 +57,22 @@ def test_a_killed_budget_run_resumes_with_the_time_left(data, tmp_path):
     budget = trainer.TimeBudget(minutes=0.05, clock="cpu")
     cfg = gcbc.config_for("tiny", ENV)
     part = trainer.TrainOptions(**{**OPTS, "stop_after": 120})
-    run = trainer.train(tmp_path / "r", "gcbc", cfg, data, ENV, "tiny", options=part, budget=budget)
+    run = trainer.train(tmp_path / "r", gcbc, cfg, data, ENV, "tiny", options=part, budget=budget)
     assert not (run / rundir.WEIGHTS).exists()
-    trainer.train(run, "gcbc", cfg, data, ENV, "tiny", resume=True, options=trainer.TrainOptions(**OPTS),
+    trainer.train(run, gcbc, cfg, data, ENV, "tiny", resume=True, options=trainer.TrainOptions(**OPTS),
                   budget=budget)  # fmt: skip
     st = _stages(run)
     # The checkpoint carried the time used: the two calls together spend the budget once.
     assert 3.0 <= st["budget"]["used_s"] < 3.5
     assert st["actor"]["steps"] > 120
     with pytest.raises(ValueError, match="budget"):
-        trainer.train(run, "gcbc", cfg, data, ENV, "tiny", resume=True, options=trainer.TrainOptions(**OPTS),
+        trainer.train(run, gcbc, cfg, data, ENV, "tiny", resume=True, options=trainer.TrainOptions(**OPTS),
                       budget=trainer.TimeBudget(minutes=0.2))  # fmt: skip
 
 
 def test_step_budget_runs_are_unchanged_by_the_budget_machinery(data, tmp_path):
     cfg = gcbc.config_for("tiny", ENV)
-    run = trainer.train(tmp_path / "r", "gcbc", cfg, data, ENV, "tiny", options=trainer.TrainOptions(**OPTS))
+    run = trainer.train(tmp_path / "r", gcbc, cfg, data, ENV, "tiny", options=trainer.TrainOptions(**OPTS))
     st = _stages(run)
     assert st["actor"]["steps"] == cfg.steps and "budget" not in st
     assert json.loads((run / rundir.CONFIG).read_text())["budget"] is None
@@ -87,7 +88,7 @@ def test_bad_budgets_and_shares_are_refused():
         __name__ = "two_stage"
         TIME_SHARES = {"a": 1.0}
 
-    stages = [trainer.Stage(n, 5, lambda: {}, lambda b: {}) for n in ("a", "b")]
+    stages = [Stage(n, 5, lambda: {}, lambda b: {}) for n in ("a", "b")]
     with pytest.raises(ValueError, match="TIME_SHARES"):
         trainer.time_shares(Agent, stages)
 

@@ -16,6 +16,7 @@ import torch
 from safetensors.torch import load_file
 from tdsg_fixtures import maze_dataset
 
+from tdsg_learning import agents
 from tdsg_learning.agents import tdsg
 from tdsg_learning.data import dataset as dataset_lib
 from tdsg_learning.training import trainer
@@ -114,15 +115,15 @@ def test_resume_equals_straight_run(data_file, tmp_path):
             log_every=25, checkpoint_every=40, progress=False, tensorboard=False, stop_after=stop
         )
 
-    straight = trainer.train(tmp_path / "a", "tdsg", cfg, data, ENV, "tiny", options=opts())
+    straight = trainer.train(tmp_path / "a", tdsg, cfg, data, ENV, "tiny", options=opts())
     # Stops inside psi (between checkpoints: steps after the last checkpoint are redone), at a stage
     # boundary (psi 200 + vae 100), then inside policies.
     b = tmp_path / "b"
-    trainer.train(b, "tdsg", cfg, data, ENV, "tiny", options=opts(stop=130))
+    trainer.train(b, tdsg, cfg, data, ENV, "tiny", options=opts(stop=130))
     assert not (b / "weights.safetensors").exists()
-    trainer.train(b, "tdsg", cfg, data, ENV, "tiny", resume=True, options=opts(stop=170))
-    trainer.train(b, "tdsg", cfg, data, ENV, "tiny", resume=True, options=opts(stop=77))
-    trainer.train(b, "tdsg", cfg, data, ENV, "tiny", resume=True, options=opts())
+    trainer.train(b, tdsg, cfg, data, ENV, "tiny", resume=True, options=opts(stop=170))
+    trainer.train(b, tdsg, cfg, data, ENV, "tiny", resume=True, options=opts(stop=77))
+    trainer.train(b, tdsg, cfg, data, ENV, "tiny", resume=True, options=opts())
     _same_weights(straight, b)
     assert _metric_rows(straight) == _metric_rows(b)
 
@@ -180,14 +181,14 @@ def test_clear_errors(data_file, tmp_path, capsys):
     cfg = tdsg.config_for("tiny", ENV, psi_steps=20, vae_steps=10, rl_steps=10)
     o = trainer.TrainOptions(progress=False, tensorboard=False, log_every=5, checkpoint_every=5)
     # (--resume without a checkpoint starts from scratch: test/learning/test_run_dir.py)
-    run = trainer.train(tmp_path / "r", "tdsg", cfg, data, ENV, "tiny", options=o)
+    run = trainer.train(tmp_path / "r", tdsg, cfg, data, ENV, "tiny", options=o)
     with pytest.raises(FileExistsError, match="already holds a run"):
-        trainer.train(run, "tdsg", cfg, data, ENV, "tiny", options=o)
+        trainer.train(run, tdsg, cfg, data, ENV, "tiny", options=o)
     other = tdsg.config_for("tiny", ENV, psi_steps=20, vae_steps=10, rl_steps=11)
     with pytest.raises(ValueError, match="different 'config'"):
-        trainer.train(run, "tdsg", other, data, ENV, "tiny", resume=True, options=o)
+        trainer.train(run, tdsg, other, data, ENV, "tiny", resume=True, options=o)
     with pytest.raises(ValueError, match="unknown method"):
-        trainer.agent_module("nope")
+        agents.agent_module("nope")
     with pytest.raises(SystemExit):
         cli_main(
             [

@@ -368,9 +368,9 @@ def test_agent_composes_both_nodes_with_their_own_parameters_under_a_namespace(t
         time.sleep(0.3)
         obs_pub.publish(to_float64_array(obs, "observation"))
         wait_for(lambda: len(commands) >= 1, 20, "a command")
-        from tdsg_learning.training import policy as policy_api
+        from tdsg_learning import agents
 
-        policy = policy_api.load(tiny_run)
+        policy = agents.load_policy(tiny_run)
         expected = policy.act(obs, policy.subgoal(obs, goal))
         np.testing.assert_allclose(from_array(commands[0], len(expected), "cmd").value, expected, atol=1e-5)
     finally:

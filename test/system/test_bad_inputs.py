@@ -77,7 +77,7 @@ def world(tmp_path_factory, one_torch_thread) -> World:
     convert(bag, data)
     cfg = tdsg.config_for("tiny", ENV, psi_steps=20, vae_steps=10, rl_steps=20, anchor_delta=3.0)
     opts = trainer.TrainOptions(progress=False, tensorboard=False, log_every=10, checkpoint_every=10)
-    trainer.train(run, "tdsg", cfg, ds.load(data), ENV, "tiny", options=opts, dataset_path=str(data))
+    trainer.train(run, tdsg, cfg, ds.load(data), ENV, "tiny", options=opts, dataset_path=str(data))
     return World(root, bag, data, run)
 
 

@@ -94,7 +94,9 @@ def test_no_import_cycles():
 # (importer prefix, forbidden prefixes): the layers of INTERFACES.md, dependencies pointing down only.
 _ROS_LAYERS = ["tdsg_ros.topics", "tdsg_ros.bag", "tdsg_ros.nodes", "tdsg_ros.system", "tdsg_ros.pipeline",
                "tdsg_ros.cli"]  # fmt: skip
-LAYER_RULES = [("tdsg_learning", ("tdsg_ros",))] + [
+# The trainer is handed an agent module; the agents import training (presets, rundir, updates), so
+# the training package must not import them back (tdsg_learning.agents is the registry).
+LAYER_RULES = [("tdsg_learning", ("tdsg_ros",)), ("tdsg_learning.training", ("tdsg_learning.agents",))] + [
     (layer, tuple(_ROS_LAYERS[i + 1 :])) for i, layer in enumerate(_ROS_LAYERS[:-1])
 ]
 
@@ -182,37 +184,7 @@ def test_package_loop_finder_finds_a_loop():
     assert _package_loops({("p.a", "p.b"): [], ("p.c", "p.a"): []}) == []
 
 
-# Loops whose fix needs files owned elsewhere (the agents, the trainer, the expert): each is an
-# expected failure, strict, so its xfail fails the suite the day the loop is gone.
-KNOWN_LOOPS: dict[str, tuple[set[str], str]] = {
-    "agents-training": (
-        {"tdsg_learning.agents", "tdsg_learning.training"},
-        "agents <-> training: every agent imports training.trainer (Stage, Batch, Info) and most import "
-        "training.policy (BasePolicy), training.rundir, training.presets, while training.trainer:46 "
-        "(agent_module) and training.config_check:248,265 (METHODS, agent_module) import the agents "
-        "package. Needs Stage/Batch/Info/BasePolicy in tdsg_learning.agents (e.g. agents/base.py), the "
-        "trainer handed an agent, and config_check's per-method lookup moved to the agents registry "
-        "(issue 26 item 1)",
-    ),
-}
-
-
 def test_no_loops_between_sub_packages():
     edges = _package_edges()
-    known = [packages for packages, _ in KNOWN_LOOPS.values()]
-    loops = [loop for loop in _package_loops(edges) if loop not in known]
-    assert not loops, "\n".join(_describe(loop, edges) for loop in loops)
-
-
-_XFAIL_LOOPS = [
-    pytest.param(name, marks=pytest.mark.xfail(strict=True, reason=why))
-    for name, (_, why) in KNOWN_LOOPS.items()
-]
-
-
-@pytest.mark.parametrize("name", _XFAIL_LOOPS)
-def test_known_loop_is_gone(name: str):
-    packages = KNOWN_LOOPS[name][0]
-    edges = _package_edges()
-    loops = [loop for loop in _package_loops(edges) if packages <= loop]
+    loops = _package_loops(edges)
     assert not loops, "\n".join(_describe(loop, edges) for loop in loops)

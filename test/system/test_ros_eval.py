@@ -47,9 +47,9 @@ def _reference_episode(policy, spec, limit: int) -> tuple[np.ndarray, np.ndarray
 
 
 def test_ros_eval_matches_in_process_and_offline_eval_and_bag_round_trips(tiny_run, tmp_path):
+    from tdsg_learning import agents
     from tdsg_learning.data.dataset import load, trajectory_bounds
     from tdsg_learning.evaluation import rollouts, stats
-    from tdsg_learning.training import policy as policy_api
     from tdsg_ros.bag.convert import convert
     from tdsg_ros.system import ros_eval
 
@@ -70,7 +70,7 @@ def test_ros_eval_matches_in_process_and_offline_eval_and_bag_round_trips(tiny_r
     assert [(e["task_id"], e["seed"]) for e in summary["episodes"]] == [(s.task_id, s.seed) for s in specs]
 
     # Each DDS episode is the in-process rollout, step for step.
-    policy = policy_api.load(tiny_run)
+    policy = agents.load_policy(tiny_run)
     refs = [_reference_episode(policy, s, MAX_STEPS) for s in specs]
     for e, (obs, _, ok) in zip(summary["episodes"], refs, strict=True):
         assert e["success"] == ok and e["steps"] == len(obs) - 1, (e, len(obs), ok)

@@ -46,11 +46,11 @@ def _reference_with_actions(policy, spec, limit: int) -> tuple[np.ndarray, np.nd
 def test_twist_collect_convert_train_and_close_the_loop(tmp_path):
     import torch
 
+    from tdsg_learning import agents
     from tdsg_learning.agents import tdsg
     from tdsg_learning.data.dataset import load, trajectory_bounds
     from tdsg_learning.envs.velocity import VelocityLoop
     from tdsg_learning.evaluation import evaluate as offline
-    from tdsg_learning.training import policy as policy_api
     from tdsg_learning.training import trainer
     from tdsg_ros.bag.collect import CollectConfig, collect
     from tdsg_ros.bag.convert import convert
@@ -82,7 +82,7 @@ def test_twist_collect_convert_train_and_close_the_loop(tmp_path):
     run = tmp_path / "run"
     cfg = tdsg.config_for("tiny", ENV, anchor_delta=3.0)
     options = trainer.TrainOptions(progress=False, tensorboard=False, log_every=50)
-    trainer.train(run, "tdsg", cfg, data, ENV, "tiny", options=options, dataset_path=str(data_path))
+    trainer.train(run, tdsg, cfg, data, ENV, "tiny", options=options, dataset_path=str(data_path))
     assert bringup.command_interface_of(run) == "twist"
     # 4. Close the loop over DDS: the controller publishes Twist on cmd_vel, the bridge tracks it.
     out_bag = tmp_path / "loop-bag"
@@ -94,7 +94,7 @@ def test_twist_collect_convert_train_and_close_the_loop(tmp_path):
                 for t in resolve(out_bag).metadata["topics_with_message_count"]}  # fmt: skip
     assert recorded["/cmd_vel"] == summary["steps"] + len(summary["episodes"])  # + each final answer
     assert "/tdsg/command" not in recorded
-    policy = policy_api.load(run)
+    policy = agents.load_policy(run)
     specs = offline.episode_specs(ENV, "suite", 1, 2)
     refs = [_reference_with_actions(policy, s, MAX_STEPS) for s in specs]
     for e, (obs, _, ok) in zip(summary["episodes"], refs, strict=True):
