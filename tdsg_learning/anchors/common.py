@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from tdsg_learning.util import atomic
 from tdsg_learning.util.atomic import tmp_beside
 
 if TYPE_CHECKING:
@@ -171,7 +172,7 @@ def save(path: str | os.PathLike, anchors: AnchorSet, **arrays: np.ndarray) -> N
         with open(tmp, "wb") as f:  # a file object: np.savez would append ".npz" to a name
             np.savez(f, **payload)
         os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
+        atomic.replace(tmp, path)  # fsynced before the rename
     finally:
         tmp.unlink(missing_ok=True)
 

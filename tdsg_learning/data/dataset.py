@@ -20,12 +20,15 @@ from __future__ import annotations
 import json
 import os
 import re
+import zipfile
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from tdsg_learning.util import atomic
 from tdsg_learning.util.atomic import tmp_beside
 
 
@@ -109,7 +112,7 @@ def save(ds: Dataset, path: str | Path) -> Path:
                 metadata_json=np.array(json.dumps(ds.metadata, sort_keys=True, default=str)),
             )
         os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
+        atomic.replace(tmp, path)  # fsynced before the rename
     finally:
         tmp.unlink(missing_ok=True)
     return path
@@ -136,8 +139,11 @@ def _load_npz(path: Path) -> Dataset:
             else:
                 meta = {"format": "ogbench", "env": _guess_env(path.name), "source": str(path)}
             return _check(Dataset(z["observations"], z["actions"], z["terminals"], meta), str(path))
-    except (OSError, EOFError) as exc:
-        raise ValueError(f"{path}: cannot read .npz ({exc})") from None
+    except (OSError, EOFError, zipfile.BadZipFile, zlib.error) as exc:
+        # A truncated or damaged archive (a copy cut short, a full disk): BadZipFile / zlib.error
+        # used to escape as a traceback, exit 1, without the file's name.
+        why = f"{type(exc).__name__}: {exc}"
+        raise ValueError(f"{path}: cannot read .npz, truncated or damaged ({why})") from None
     except ValueError as exc:
         if str(path) in str(exc):
             raise

@@ -8,7 +8,9 @@ one from `--env` + `--map`).
 from __future__ import annotations
 
 import re
+import sys
 from pathlib import Path
+from typing import Any
 
 ENV_NAMES: tuple[str, ...] = (
     "pointmaze-umaze",
@@ -115,3 +117,23 @@ def same_maze(a: str, b: str) -> bool:
         return parse_name(a)[1] == parse_name(b)[1]
     ga, gb = maze_geometry(a), maze_geometry(b)
     return ga.maze_map == gb.maze_map
+
+
+def map_notes(name: str) -> list[str]:
+    """What loading a map env's file changed, one line each (`map FILE: NOTE`); [] for named mazes.
+
+    Loading walls off free cells the robot cannot reach from the largest free region and adds a
+    wall ring around free border cells; train, eval and collect print these lines, so a maze that
+    differs from the drawing says so where it is used."""
+    if not is_map_env(name):
+        return []
+    from tdsg_learning.envs import maps
+
+    grid = maps.load(parse_name(name)[1])
+    return [f"map {grid.path}: {note}" for note in grid.notes]
+
+
+def print_map_notes(name: str, stream: Any = None) -> None:
+    """`map_notes(name)` on stderr (or `stream`)."""
+    for line in map_notes(name):
+        print(line, file=stream if stream is not None else sys.stderr)

@@ -36,9 +36,33 @@ from tdsg_learning.viz.figure4 import figure4
 from tdsg_learning.viz.media import write_gif
 
 
-def eval_filename(task_set: str) -> str:
-    """`eval.json` for the suite (the run directory contract), `eval-<set>.json` for the others."""
-    return "eval.json" if task_set == "suite" else f"eval-{task_set}.json"
+def eval_filename(task_set: str, env_name: str | None = None) -> str:
+    """`eval.json` for the suite (the run directory contract), `eval-<set>.json` for the others.
+
+    With `env_name` (an env other than the run's own): `eval-<env label>[-<set>].json`, so an
+    evaluation on another maze no longer overwrites the run's own eval.json."""
+    stem = "eval" if env_name is None else f"eval-{label(env_name)}"
+    return f"{stem}.json" if task_set == "suite" else f"{stem}-{task_set}.json"
+
+
+def foreign_env(run_dir: Path, env_name: str) -> str | None:
+    """`env_name` when it is not the env the run in `run_dir` was trained on, else None.
+
+    None too for a directory without config.json (an oracle's output directory). The run's own
+    map env counts as its own under either name (the original map file or the run's copy)."""
+    from tdsg_learning.envs import map_runs
+    from tdsg_learning.training import rundir
+
+    record_path = Path(run_dir) / rundir.CONFIG
+    if not record_path.is_file():
+        return None
+    trained = str(rundir.read_json(record_path).get("env"))
+    if env_name == trained:
+        return None
+    try:
+        return None if env_name == map_runs.env_for_run(run_dir, trained) else env_name
+    except ValueError:  # the run's map copy does not load: the env evaluated is not its own
+        return env_name
 
 
 def dataset_xy(run_dir: Path) -> np.ndarray | None:
@@ -135,7 +159,8 @@ def evaluate(
                 f"{'success' if ro.success else 'failure'}",
             )
             report["figure"] = str(fpath)
-    out_path = Path(out) if out is not None else run_dir / eval_filename(task_set)
+    default = eval_filename(task_set, foreign_env(run_dir, env_name))  # per env for another maze
+    out_path = Path(out) if out is not None else run_dir / default
     atomic.atomic_write_text(out_path, json.dumps(report, indent=1))
     report["path"] = str(out_path)
     return report

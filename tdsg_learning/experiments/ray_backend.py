@@ -15,6 +15,8 @@ On a multi-machine cluster every node needs tdsg_ros installed and the config's 
 `results_root`, `runs_root`, relative to the directory `tdsg bench` runs in) on a filesystem every
 node mounts at the same place: tasks change into the driver's working directory first, and
 state.json updates take a file lock there. Ray is optional: `pip install '.[cluster]'`.
+
+Without `--address` the private Ray instance listens on 127.0.0.1 only (`init_settings`).
 """
 
 from __future__ import annotations
@@ -27,6 +29,11 @@ from tdsg_learning.experiments.config import BenchConfig, Job
 from tdsg_learning.experiments.state import Paths
 
 WORKER_NICENESS = "RAY_worker_niceness"  # read by the raylet at ray.init (ray_constants)
+# Ray's switch for clusters on macOS/Windows: off, a node takes the loopback address as its own, and
+# the GCS, raylet, object manager and workers then listen on 127.0.0.1 only. On Linux it is on by
+# default, and a private instance listened on all interfaces (five ports, measured with Ray 2.60).
+SINGLE_HOST = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
+LOOPBACK = "127.0.0.1"
 
 # What the driver does when a job ends: (job, its result or None, the error text or None).
 OnDone = Callable[[Job, dict[str, Any] | None, str | None], None]
@@ -42,6 +49,46 @@ def require_ray() -> Any:
             "(or pip install -r requirements-cluster.txt)"
         ) from e
     return ray
+
+
+def init_settings(address: str | None, num_cpus: int) -> tuple[dict[str, Any], dict[str, str]]:
+    """(ray.init keyword arguments, environment variables to set first) for `run_jobs`.
+
+    `address` None: a private instance of `num_cpus` CPUs bound to the loopback interface (nothing
+    on this machine's network may reach it: token auth alone guarded it). Otherwise join that
+    cluster, whose nodes must reach each other: its own settings decide what it listens on."""
+    # Ray runs its workers at nice 15 unless told otherwise; a bench job is the work itself, and on
+    # a machine with other load a niced job starves (the local backend's jobs run at nice 0).
+    env = {WORKER_NICENESS: os.environ.get(WORKER_NICENESS, "0")}
+    init: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False}
+    if address is None:
+        init["num_cpus"] = num_cpus
+        env[SINGLE_HOST] = "0"
+    else:
+        init["address"] = address
+    return init, env
+
+
+def start(ray: Any, address: str | None, num_cpus: int) -> None:
+    """`ray.init` with `init_settings`; a private instance that did not bind to loopback is stopped.
+
+    Ray reads SINGLE_HOST when `ray._private.ray_constants` is imported, so when ray was imported
+    before the variable was set the module's constant is set too."""
+    init, env = init_settings(address, num_cpus)
+    os.environ.update(env)
+    if address is None:
+        consts = getattr(getattr(ray, "_private", None), "ray_constants", None)
+        if consts is not None and hasattr(consts, "ENABLE_RAY_CLUSTER"):
+            consts.ENABLE_RAY_CLUSTER = False
+    ray.init(**init)
+    if address is None:
+        node_ip = ray.util.get_node_ip_address()
+        if node_ip != LOOPBACK:
+            ray.shutdown()
+            raise RuntimeError(
+                f"--backend ray: the private Ray instance took address {node_ip}, not {LOOPBACK} "
+                f"({SINGLE_HOST}=0 had no effect in this Ray version); pass --address to use a cluster"
+            )
 
 
 # One job, as `runner.run_job` does it (passed in: this module is the runner's, not the reverse).
@@ -71,15 +118,7 @@ def run_jobs(
     ray = require_ray()
     started_here = not ray.is_initialized()
     if started_here:
-        # Ray runs its workers at nice 15 unless told otherwise; a bench job is the work itself, and on
-        # a machine with other load a niced job starves (the local backend's jobs run at nice 0).
-        os.environ.setdefault(WORKER_NICENESS, "0")
-        init: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False}
-        if address is None:
-            init["num_cpus"] = max(1, n_par * cfg.threads)
-        else:
-            init["address"] = address
-        ray.init(**init)
+        start(ray, address, max(1, n_par * cfg.threads))
     try:
         task = ray.remote(_run_job_in).options(
             num_cpus=cfg.threads,

@@ -26,10 +26,31 @@ def world_size_of(record: dict[str, Any]) -> int:
     return int((record.get("distributed") or {}).get("world_size", 1))
 
 
+def _check_env(run_dir: Path, trained: str, asked: str) -> None:
+    """ValueError unless `asked` (this call's --env/--map) is the env the run was trained on.
+
+    A resume used to continue on whatever env it was given (another maze, another map). A map env
+    is the same when its layout is the run's (its copy in RUN/map/ answers if the original moved)."""
+    from tdsg_learning.envs import map_runs, registry
+
+    if trained == asked:
+        return
+    try:
+        same = registry.same_env(map_runs.env_for_run(run_dir, trained), asked)
+    except ValueError:  # a map that does not load: not the trained one
+        same = False
+    if not same:
+        raise ValueError(
+            f"--resume: {run_dir} was trained on {trained}, this call names {asked}; "
+            "resume with the run's own --env/--map"
+        )
+
+
 def check_resume(run_dir: Path, record: dict[str, Any]) -> None:
     """ValueError unless run_dir's config.json matches this call's `record` (and its process count)."""
     path = Path(run_dir) / rundir.CONFIG
     stored = rundir.read_json(path)
+    _check_env(Path(run_dir), str(stored.get("env")), record["env"])
     for key in RESUME_KEYS:
         if stored.get(key) != record[key]:
             raise ValueError(f"--resume: {path} has a different '{key}' than this call")

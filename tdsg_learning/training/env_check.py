@@ -1,4 +1,4 @@
-"""Does a dataset fit the environment a run is trained for? Checked before training (issue 13).
+"""Does a dataset fit the environment a run is trained for? Checked before training (issues 13, 31).
 
 `tdsg train --env E` used to accept a 6- or 3-column dataset for pointmaze-medium, or an unknown
 `--env pointmaze-foo`, train to the end and fail only at evaluation. `check_env` and
@@ -51,3 +51,38 @@ def check_dataset(data: Any, env_name: str, path: Any) -> None:
     got_act = int(np.shape(data.actions)[1])
     if got_act != act_dim:
         raise ValueError(f"{path}: actions have {got_act} columns, but {env_name} takes {act_dim}")
+
+
+# Every body's actuators take [-1, 1] (gymnasium-robotics' PointMaze force, the ant's torques); the
+# collector clips its noisy PD/expert actions to it, as OGBench's data does.
+ACT_BOUND = 1.0
+# How far past the bound a value may be before it is an error: float noise of a converter or a
+# D4RL file's 1.0000001, not the ±50 of a dataset in other units.
+ACT_SLACK = 0.05
+
+
+def check_actions(data: Any, env_name: str, path: Any, clip: bool = False) -> tuple[Any, int]:
+    """The dataset with actions inside the env's bounds, and how many values were clipped.
+
+    Values beyond the bound by more than `ACT_SLACK` are refused naming the file and field (the
+    simulator clips them, so the policy would learn commands the robot never executes), unless
+    `clip`: then every value outside [-1, 1] is clipped and counted."""
+    import dataclasses
+
+    act = np.asarray(data.actions)
+    outside = np.abs(act) > ACT_BOUND
+    n = int(outside.sum())
+    if n == 0:
+        return data, 0
+    worst = float(np.abs(act).max())
+    if not clip:
+        if worst <= ACT_BOUND + ACT_SLACK:
+            return data, 0
+        rows = int(outside.any(axis=1).sum())
+        raise ValueError(
+            f"{path}: field 'actions' has {n} values in {rows} of {act.shape[0]} rows outside {env_name}'s "
+            f"action bounds [-{ACT_BOUND:g}, {ACT_BOUND:g}] (largest |a| {worst:.3g}); "
+            "pass --clip-actions to clip them"
+        )
+    clipped = np.clip(act, -ACT_BOUND, ACT_BOUND).astype(act.dtype, copy=False)
+    return dataclasses.replace(data, actions=clipped), n

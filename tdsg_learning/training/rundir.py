@@ -18,6 +18,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 import shutil
 import sys
 import zipfile
@@ -29,6 +30,7 @@ import numpy as np
 import torch
 
 from tdsg_learning.util.atomic import atomic_write_bytes, atomic_write_text, write_json
+from tdsg_learning.util.atomic import replace as _replace
 from tdsg_learning.util.atomic import tmp_beside as _tmp_beside
 
 __all__ = ["atomic_write_bytes", "atomic_write_text", "write_json"]  # re-exported for the trainer
@@ -52,16 +54,52 @@ def run_started(run_dir: Path) -> bool:
     return (run_dir / CHECKPOINTS / LATEST).is_file() or (run_dir / WEIGHTS).is_file()
 
 
+# Temp files of atomic writes (`util.atomic.tmp_beside`: .NAME.XXXXXXXX.tmp) and snapshot
+# directories being built (.step_N.tmpPID), as a writer killed before its rename leaves them.
+_TEMP_FILE = re.compile(r"^\..+\.[A-Za-z0-9_]{8}\.tmp$")
+_TEMP_SNAPSHOT = re.compile(r"^\.step_\d+\.tmp\d+$")
+
+
+def sweep_temps(run_dir: Path) -> list[str]:
+    """Remove what writes killed mid-way left in a run directory; the paths removed, relative to it.
+
+    Call it holding the run's lock (`runlock`): training's own writes cannot be in flight then.
+    An evaluation may write RUN/eval*.json at the same time, so its temp files are left alone."""
+    run_dir = Path(run_dir)
+    gone: list[Path] = []
+    for d in (run_dir, run_dir / CHECKPOINTS, run_dir / "map"):
+        if d.is_dir():
+            gone += [f for f in d.iterdir() if f.is_file() and _TEMP_FILE.match(f.name)
+                     and not f.name.startswith(".eval")]  # fmt: skip
+    if (run_dir / SNAPSHOTS).is_dir():
+        for s in (run_dir / SNAPSHOTS).iterdir():
+            if s.is_dir() and _TEMP_SNAPSHOT.match(s.name):
+                shutil.rmtree(s, ignore_errors=True)
+                gone.append(s)
+    for f in gone:
+        if f.is_file():
+            f.unlink(missing_ok=True)
+    names = [str(f.relative_to(run_dir)) for f in gone]
+    if names:
+        print(f"{run_dir}: removed {len(names)} temp file(s) an interrupted write left: {', '.join(names)}",
+              file=sys.stderr)  # fmt: skip
+    return names
+
+
 def check_run_dir(run_dir: Path, resume: bool) -> bool:
     """Can training go into `run_dir`? True: resume from its checkpoint; False: start from scratch.
 
     A directory with config.json but no checkpoint is a start that ended before its first
     checkpoint (a crash, Ctrl-C): a plain run starts over in it, and --resume starts from scratch
-    (there is nothing to resume), each with a line on stderr saying so.
+    (there is nothing to resume), each with a line on stderr saying so. Temp files of writes
+    killed mid-way (a SIGKILL during a checkpoint) are swept first (`sweep_temps`; the caller
+    holds the run lock).
     """
     run_dir = Path(run_dir)
     if run_dir.exists() and not run_dir.is_dir():
         raise FileExistsError(f"{run_dir}: exists and is not a directory; choose another --out")
+    if run_dir.is_dir():
+        sweep_temps(run_dir)
     if (run_dir / CHECKPOINTS / LATEST).is_file():
         if not resume:
             raise FileExistsError(f"{run_dir} already holds a run (use --resume, or another --out)")
@@ -153,7 +191,7 @@ def save_npz(path: Path, **arrays: np.ndarray) -> None:
     try:
         with open(tmp, "wb") as f:
             np.savez(f, **arrays)
-        os.replace(tmp, path)
+        _replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
 
@@ -179,7 +217,7 @@ def torch_save(path: Path, obj: Any) -> None:
     tmp = _tmp_beside(path)
     try:
         torch.save(obj, tmp)
-        os.replace(tmp, path)
+        _replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
 
@@ -198,7 +236,7 @@ def save_weights(path: Path, nets: dict[str, torch.nn.Module]) -> None:
     try:
         save_file(tensors, str(tmp))
         os.chmod(tmp, 0o644)  # safetensors creates its file 0600 (also over an existing 0644 one)
-        os.replace(tmp, path)
+        _replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
 
@@ -251,4 +289,4 @@ def export_snapshot(run_dir: Path, snap: Path, nets: dict[str, torch.nn.Module])
             shutil.copy2(f, tmp / f.name)
     save_weights(tmp / WEIGHTS, nets)
     shutil.rmtree(snap, ignore_errors=True)
-    os.replace(tmp, snap)
+    _replace(tmp, snap)

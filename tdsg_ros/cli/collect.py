@@ -51,6 +51,7 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         env = registry.with_map(args.env, args.map)
+        registry.print_map_notes(env)  # what loading the map changed (walled-off cells, ...)
     except ValueError as exc:
         return errors.fail("tdsg collect", exc)
     cfg = CollectConfig(

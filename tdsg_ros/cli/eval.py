@@ -18,7 +18,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "Roll out the run's deterministic policy on a maze. --tasks suite: the env's 5 tasks "
             "(OGBench's), --episodes episodes each; --tasks random / far: --episodes held-out "
             "(start, goal) cell pairs at least 6 / 15 BFS cells apart (--min-bfs), one episode each. "
-            "Writes eval.json (suite) or eval-random.json / eval-far.json into the run directory, one "
+            "Writes eval.json (suite) or eval-random.json / eval-far.json into the run directory "
+            "(eval-ENV.json / eval-ENV-random.json for an env other than the run's own), one "
             "GIF per task under videos/ and a Figure-4-style plot under figures/."
         ),
     )
@@ -87,6 +88,7 @@ def _main(args: argparse.Namespace) -> int:
             env_name = map_runs.env_for_run(run, env_name) if env_name == trained else env_name
             map_runs.check_run_env(run, trained, env_name)
         env_check.check_env(env_name)
+        registry.print_map_notes(env_name)  # what loading the map changed (walled-off cells, ...)
         import torch
 
         torch.set_num_threads(int(os.environ.get("TDSG_NUM_THREADS", "1")))

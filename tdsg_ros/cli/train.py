@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 from typing import Any
 
 from tdsg_learning.envs.registry import MAP_HELP
@@ -96,6 +97,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument(
+        "--clip-actions",
+        action="store_true",
+        help="clip dataset actions to the env's bounds [-1, 1] (default: refuse values far outside them)",
+    )
+    p.add_argument(
         "--ddp",
         action="store_true",
         help="data-parallel: this process is one rank of `torchrun --nproc-per-node N -m tdsg_ros.cli "
@@ -154,6 +160,13 @@ def _train(args: argparse.Namespace, ctx: Any) -> int:
         config = agents.resolve_config(args.method, args.preset, registry.hparams_name(env), overrides)
         data = dataset_lib.load(args.dataset)
         env_check.check_dataset(data, env, args.dataset)
+        data, clipped = env_check.check_actions(data, env, args.dataset, clip=args.clip_actions)
+        if ctx is None or ctx.is_main:
+            registry.print_map_notes(env)  # cells walled off, a wall ring added: the maze trained on
+        if clipped and (ctx is None or ctx.is_main):
+            b = env_check.ACT_BOUND
+            print(f"--clip-actions: clipped {clipped} action values of {args.dataset} to [-{b:g}, {b:g}]",
+                  file=sys.stderr)  # fmt: skip
         return env, config, data
 
     # Data-parallel: every rank checks; a failure on any rank stops all of them (one line printed).

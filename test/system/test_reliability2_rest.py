@@ -10,6 +10,7 @@ printed, Ray's private instance on loopback, progress as lines in a log.
 
 from __future__ import annotations
 
+import json
 import random
 import re
 import shutil
@@ -33,6 +34,8 @@ class World:
     chunked: Path  # the same messages in file order, in many small chunks
     shuffled: Path  # ... with the chunks' blocks written in a shuffled order
     reference: Path  # `bag convert` of `bag`: what every rewrite must convert to
+    plain: Path  # `data` without metadata (as OGBench files come): no env recorded
+    run: Path  # a GCBC run trained on `plain` for pointmaze-umaze (tiny, 20 steps)
 
 
 def _messages(bag: Path) -> tuple[list[tuple[int, str, bytes]], dict]:
@@ -90,7 +93,20 @@ def world(tmp_path_factory) -> World:
     _rewrite(root / "bag", root / "shuffled", shuffled, custom)
     ref = root / "ref.npz"
     assert run_cli("bag", "convert", str(root / "bag"), "--out", str(ref), "--no-progress").returncode == 0
-    return World(root, data, root / "bag", root / "chunked", root / "shuffled", ref)
+    plain = root / "plain.npz"
+    with np.load(data) as z:
+        np.savez(plain, **{k: z[k] for k in ("observations", "actions", "terminals")})
+    run = root / "run"
+    proc = run_cli(*_train(plain, run))
+    assert proc.returncode == 0, proc.stderr
+    return World(root, data, root / "bag", root / "chunked", root / "shuffled", ref, plain, run)
+
+
+def _train(data: Path, out: Path, *extra: str, env: str = ENV) -> list[str]:
+    """A `tdsg train` of GCBC for a few steps (seconds): the plumbing, not the policy."""
+    return ["train", "--dataset", str(data), "--env", env, "--preset", "tiny", "--method", "gcbc",
+            "--set", "steps=20", "--steps-budget", "--out", str(out), "--no-progress", "--threads", "1",
+            *extra]  # fmt: skip
 
 
 def _same_rows(a: Path, b: Path) -> None:
@@ -226,9 +242,297 @@ def case_progress_lines(w: World, tmp: Path) -> None:
     assert isinstance(progress.bar(total=3, stream=io.StringIO()), progress.LineProgress)
 
 
+def case_file_errors_name_the_file(w: World, tmp: Path) -> None:
+    """Item b: a truncated dataset .npz (cut in half, or with damaged bytes inside) and malformed
+    bench YAMLs give one line naming the file and exit 2 (the .npz gave a BadZipFile traceback,
+    exit 1); no run directory is created."""
+    raw = w.data.read_bytes()
+    damaged = bytearray(raw)
+    damaged[len(raw) // 3 : len(raw) // 3 + 64] = bytes(64)
+    for name, content in (("half.npz", raw[: len(raw) // 2]), ("tail.npz", raw[:-30]),
+                          ("crc.npz", bytes(damaged))):  # fmt: skip
+        (tmp / name).write_bytes(content)
+        error_line(run_cli(*_train(tmp / name, tmp / "run")), 2,
+                   rf"{re.escape(str(tmp / name))}: cannot read .npz, truncated or damaged")  # fmt: skip
+        assert not (tmp / "run").exists()
+    for name, text in (("tab.yaml", "name: x\n\tdatasets: []\n"), ("list.yaml", "- a\n- b\n")):
+        (tmp / name).write_text(text)
+        error_line(run_cli("bench", str(tmp / name), "--dry-run", "--results", str(tmp / "res")), 2,
+                   rf"{re.escape(str(tmp / name))}: (not a readable YAML|expected a mapping)")  # fmt: skip
+    assert not (tmp / "res").exists()
+
+
+KILL_AT_CHECKPOINT = """
+import os, signal, sys
+real = os.replace
+def replace(src, dst, *a, **k):
+    if str(dst).endswith("latest.pt"):  # the checkpoint is written, its rename not done
+        os.kill(os.getpid(), signal.SIGKILL)
+    return real(src, dst, *a, **k)
+os.replace = replace
+from tdsg_ros.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+def case_temps_swept(w: World, tmp: Path) -> None:
+    """Item c: a SIGKILL between a checkpoint's write and its rename leaves checkpoints/
+    .latest.pt.*.tmp (it stayed for ever); the next start in the run removes it, and a snapshot
+    being built, naming them in one line, and keeps an evaluation's temp file (one may be running)."""
+    import subprocess
+    import sys
+
+    run = tmp / "run"
+    argv = _train(w.data, run)
+    proc = subprocess.run([sys.executable, "-c", KILL_AT_CHECKPOINT, *argv], cwd=REPO, capture_output=True,
+                          text=True, timeout=300)  # fmt: skip
+    assert proc.returncode == -9, proc.stderr
+    left = list((run / "checkpoints").glob(".latest.pt.*.tmp"))
+    assert len(left) == 1 and left[0].stat().st_size > 0
+    (run / "snapshots" / ".step_10.tmp4242").mkdir(parents=True)
+    (run / "snapshots" / ".step_10.tmp4242" / "weights.safetensors").write_bytes(b"half")
+    evaluating = run / ".eval.json.abcd1234.tmp"
+    evaluating.write_text("{")
+    proc = run_cli(*_train(w.data, run))
+    assert proc.returncode == 0, proc.stderr
+    assert not left[0].exists() and not (run / "snapshots" / ".step_10.tmp4242").exists()
+    assert evaluating.exists() and (run / "checkpoints" / "latest.pt").is_file()
+    line = next(ln for ln in proc.stderr.splitlines() if "temp file" in ln)
+    assert f"{run}: removed 2 temp file(s)" in line and left[0].name in line, line
+
+
+def case_fsync_before_replace(w: World, tmp: Path) -> None:
+    """Item c: every atomic write (JSON, torch checkpoint, safetensors weights, .npz artifacts and
+    datasets) flushes its temp file to disk before the rename and the directory after it."""
+    import os
+
+    import torch
+    from tdsg_fixtures import maze_dataset
+
+    from tdsg_learning.data import dataset
+    from tdsg_learning.training import rundir
+    from tdsg_learning.util import atomic
+
+    events: list[tuple[str, str]] = []
+    real_fsync, real_replace = os.fsync, os.replace
+
+    def fsync(fd: int) -> None:
+        events.append(("fsync", os.readlink(f"/proc/self/fd/{fd}")))
+        real_fsync(fd)
+
+    def replace(src, dst) -> None:  # noqa: ANN001 - os.replace's own signature
+        events.append(("replace", str(src)))
+        real_replace(src, dst)
+
+    ds = maze_dataset(ENV, trajectories=2, steps=20)
+    writes = {
+        "a.json": lambda p: atomic.write_json(p, {"a": 1}),
+        "latest.pt": lambda p: rundir.torch_save(p, {"x": torch.zeros(3)}),
+        "weights.safetensors": lambda p: rundir.save_weights(p, {"net": torch.nn.Linear(2, 2)}),
+        "anchors.npz": lambda p: rundir.save_npz(p, x=np.zeros(3)),
+        "data.npz": lambda p: dataset.save(ds, p),
+    }
+    os.fsync, os.replace = fsync, replace
+    try:
+        for name, write in writes.items():
+            events.clear()
+            write(tmp / name)
+            (_, src), = [e for e in events if e[0] == "replace"]
+            assert events.index(("fsync", src)) < events.index(("replace", src)), (name, events)
+            assert events[-1] == ("fsync", str(tmp)), (name, events)
+    finally:
+        os.fsync, os.replace = real_fsync, real_replace
+
+
+def case_resume_checks_env(w: World, tmp: Path) -> None:
+    """Item d: `--resume` with another --env, or a --map of another layout, is refused in one line
+    naming the run and both envs; nothing in the run changes. The same map from another path (the
+    same layout) resumes."""
+    run = tmp / "run"
+    shutil.copytree(w.run, run)
+    before = {p.name: p.read_bytes() for p in run.iterdir() if p.is_file() and p.name != ".lock"}
+    line = error_line(run_cli(*_train(w.plain, run, "--resume", env="pointmaze-medium")), 2,
+                      rf"--resume: {re.escape(str(run))} was trained on pointmaze-umaze, this call names "
+                      r"pointmaze-medium")  # fmt: skip
+    assert "--env/--map" in line
+    assert {p.name: p.read_bytes() for p in run.iterdir() if p.is_file() and p.name != ".lock"} == before
+    a, b = _grid(tmp, "a.txt", GRID_A), _grid(tmp, "b.txt", GRID_B)
+    (tmp / "elsewhere").mkdir()
+    a2 = Path(shutil.copy(a, tmp / "elsewhere" / "a.txt"))
+    map_run = tmp / "map_run"
+    assert run_cli(*_train(w.plain, map_run, "--map", str(a), env="pointmaze")).returncode == 0
+    error_line(run_cli(*_train(w.plain, map_run, "--resume", "--map", str(b), env="pointmaze")), 2,
+               rf"was trained on pointmaze@{re.escape(str(a))}, this call names "
+               rf"pointmaze@{re.escape(str(b))}")  # fmt: skip
+    proc = run_cli(*_train(w.plain, map_run, "--resume", "--map", str(a2), env="pointmaze"))
+    assert proc.returncode == 0, proc.stderr
+
+
+GRID_A = ["#######", "#.....#", "#.###.#", "#.....#", "#######"]
+GRID_B = ["#######", "#.....#", "#.....#", "#.....#", "#######"]
+# Left region 7 cells touching the left border, right region 4 cells walled off from it.
+NOTED = ["#########", "....#..##", "#...#..##", "#########"]
+
+
+def _grid(tmp: Path, name: str, layout: list[str]) -> Path:
+    path = tmp / name
+    path.write_text("\n".join(layout) + "\n")
+    return path
+
+
+def case_actions_bounds(w: World, tmp: Path) -> None:
+    """Item e: a dataset whose actions are ±50 for a ±1 point is refused at train time, one line
+    naming the file and field; --clip-actions clips (the count reported matches the data) and the
+    run is trained on the clipped actions. 2% over the bound (float noise) passes as it is."""
+    from tdsg_learning.data import dataset
+    from tdsg_learning.training import rundir
+
+    ds = dataset.load(w.data)
+    wide = tmp / "wide.npz"
+    dataset.save(dataset.Dataset(ds.observations, ds.actions * 50, ds.terminals, ds.metadata), wide)
+    n_out = int((np.abs(ds.actions * 50) > 1).sum())
+    error_line(run_cli(*_train(wide, tmp / "run")), 2,
+               rf"wide.npz: field 'actions' has {n_out} values in \d+ of {len(ds)} rows outside "
+               r"pointmaze-umaze's action bounds \[-1, 1\] \(largest \|a\| 50\).*--clip-actions")  # fmt: skip
+    assert not (tmp / "run").exists()
+    proc = run_cli(*_train(wide, tmp / "run", "--clip-actions"))
+    assert proc.returncode == 0, proc.stderr
+    assert f"--clip-actions: clipped {n_out} action values of {wide} to [-1, 1]" in proc.stderr
+    clipped = np.clip(ds.actions * 50, -1, 1).astype(np.float32)
+    record = rundir.read_json(tmp / "run" / "config.json")
+    assert record["dataset"]["fingerprint"] == rundir.dataset_fingerprint(ds.observations, clipped,
+                                                                          ds.terminals)  # fmt: skip
+    near = tmp / "near.npz"
+    dataset.save(dataset.Dataset(ds.observations, np.clip(ds.actions, -1, 1) * 1.02, ds.terminals,
+                                 ds.metadata), near)  # fmt: skip
+    assert run_cli(*_train(near, tmp / "run2")).returncode == 0
+
+
+def _eval(run: Path, *extra: str) -> list[str]:
+    return ["eval", str(run), "--episodes", "1", "--max-steps", "5", "--workers", "1", "--no-render",
+            "--no-figure", *extra]  # fmt: skip
+
+
+def case_eval_per_env_file(w: World, tmp: Path) -> None:
+    """Item g: `tdsg eval RUN --env OTHER` writes RUN/eval-OTHER.json (and -random for that set)
+    instead of overwriting RUN/eval.json; the run's own env still writes eval.json."""
+    run = tmp / "run"
+    shutil.copytree(w.run, run)
+    assert run_cli(*_eval(run)).returncode == 0
+    own = (run / "eval.json").read_bytes()
+    other = ["--env", "pointmaze-medium"]
+    for extra, name in ((other, "eval-pointmaze-medium.json"),
+                        ([*other, "--tasks", "random"], "eval-pointmaze-medium-random.json")):  # fmt: skip
+        proc = run_cli(*_eval(run, *extra))
+        assert proc.returncode == 0, proc.stderr
+        assert f"wrote {run / name}" in proc.stdout
+        assert json.loads((run / name).read_text())["env"] == "pointmaze-medium"
+        assert (run / "eval.json").read_bytes() == own
+    proc = run_cli(*_eval(run, "--env", ENV))
+    assert proc.returncode == 0 and f"wrote {run / 'eval.json'}" in proc.stdout, proc.stdout
+
+
+def case_map_notes_printed(w: World, tmp: Path) -> None:
+    """Item h: what loading a map changed (4 free cells walled off, a wall ring added) is printed
+    when train, eval and collect load it (it was only in the run's map.json)."""
+    grid = _grid(tmp, "noted.txt", NOTED)
+    notes = [f"map {grid}: 4 free cells out of reach of the largest free region: walls",
+             f"map {grid}: free cells on the border: a wall ring was added around the map"]  # fmt: skip
+    runs = {
+        "collect": ["collect", "--env", "pointmaze", "--map", str(grid), "--steps", "100", "--episode-steps",
+                    "50", "--out", str(tmp / "bag"), "--no-progress"],
+        "eval": ["eval", str(tmp / "o"), "--oracle", "--env", "pointmaze", "--map", str(grid), "--episodes",
+                 "1", "--max-steps", "5", "--workers", "1", "--no-render", "--no-figure"],
+        "train": _train(w.plain, tmp / "run", "--map", str(grid), env="pointmaze"),
+    }  # fmt: skip
+    for verb, argv in runs.items():
+        proc = run_cli(*argv)
+        assert proc.returncode == 0, (verb, proc.stderr)
+        lines = proc.stderr.splitlines()
+        assert all(lines.count(n) == 1 for n in notes), (verb, proc.stderr)
+
+
+RAY_SOCKETS = """
+import json, os, re, sys
+from tdsg_learning.experiments import ray_backend
+
+def descendants(root):
+    kids = {}
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                ppid = int(open(f"/proc/{d}/stat").read().rsplit(")", 1)[1].split()[1])
+            except OSError:
+                continue
+            kids.setdefault(ppid, []).append(int(d))
+    out, todo = set(), [root]
+    while todo:
+        p = todo.pop()
+        out.add(p)
+        todo += kids.get(p, [])
+    return out
+
+def inodes(pids):
+    found = set()
+    for p in pids:
+        try:
+            for fd in os.listdir(f"/proc/{p}/fd"):
+                m = re.match(r"socket:\\[(\\d+)\\]", os.readlink(f"/proc/{p}/fd/{fd}"))
+                if m:
+                    found.add(m.group(1))
+        except OSError:
+            pass
+    return found
+
+ray = ray_backend.require_ray()
+ray_backend.start(ray, None, 1)
+mine = inodes(descendants(os.getpid()))
+listening = []
+for f in ("/proc/net/tcp", "/proc/net/tcp6"):
+    for line in open(f).read().splitlines()[1:]:
+        cols = line.split()
+        if cols[3] == "0A" and cols[9] in mine:
+            listening.append(cols[1].split(":")[0])
+print(json.dumps({"node_ip": ray.util.get_node_ip_address(), "listening": listening}))
+ray.shutdown()
+"""
+
+
+def case_ray_loopback(w: World, tmp: Path) -> None:
+    """Item i: the private Ray instance of `tdsg bench --backend ray` listens on loopback only (it
+    listened on all interfaces); with --address the cluster's own settings are left alone."""
+    import subprocess
+    import sys
+
+    pytest.importorskip("ray", reason="Ray is an optional dependency (make setup-cluster)")
+    from tdsg_learning.experiments import ray_backend
+
+    init, env = ray_backend.init_settings(None, 3)
+    assert init == {"include_dashboard": False, "log_to_driver": False, "num_cpus": 3}
+    assert env[ray_backend.SINGLE_HOST] == "0"
+    init, env = ray_backend.init_settings("10.0.0.5:6379", 3)
+    assert init["address"] == "10.0.0.5:6379" and "num_cpus" not in init
+    assert ray_backend.SINGLE_HOST not in env
+    proc = subprocess.run([sys.executable, "-c", RAY_SOCKETS], cwd=REPO, capture_output=True, text=True,
+                          timeout=240)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    seen = json.loads(proc.stdout.strip().splitlines()[-1])
+    loopback = {"0100007F", "0000000000000000FFFF00000100007F", "00000000000000000000000001000000"}
+    assert seen["node_ip"] == "127.0.0.1"
+    assert len(seen["listening"]) >= 3 and set(seen["listening"]) <= loopback, seen
+
+
 CASES: dict[str, Callable[[World, Path], None]] = {
     "a-shuffled-chunks-merged": case_shuffled_chunks,
+    "b-file-errors-name-the-file": case_file_errors_name_the_file,
+    "c-temp-files-swept": case_temps_swept,
+    "c-fsync-before-replace": case_fsync_before_replace,
+    "d-resume-checks-env-and-map": case_resume_checks_env,
+    "e-actions-outside-bounds": case_actions_bounds,
     "f-chunk-size-capped": case_chunk_size_capped,
+    "g-eval-per-env-file": case_eval_per_env_file,
+    "h-map-notes-printed": case_map_notes_printed,
+    "i-ray-private-on-loopback": case_ray_loopback,
     "j-progress-lines-in-logs": case_progress_lines,
 }
 
