@@ -42,7 +42,7 @@ class RosEvalConfig(GraphOptions):
     out: str | None = None  # JSON path (default: RUN/eval-ros.json)
     log_dir: str | None = None  # node logs (default: RUN/ros-eval-logs)
     stall_timeout: float = 20.0  # seconds beyond limit / MIN_STEPS_PER_S before an episode is stalled
-    progress: bool = True  # tqdm bar over episodes
+    progress: bool = True  # progress over episodes (util.progress)
 
 
 # The slowest loop an episode is waited for (steps/s), 1/20 of the 400 the deployed loop targets.
@@ -224,9 +224,9 @@ class _Driver:
 def evaluate(cfg: RosEvalConfig) -> dict[str, Any]:
     """Run the evaluation; returns the summary that is also written to `out`."""
     import rclpy
-    from tqdm import tqdm
 
     from tdsg_learning.envs import registry
+    from tdsg_learning.util import progress
     from tdsg_ros.system import bringup, preflight
 
     plan = _plan(cfg)
@@ -243,8 +243,8 @@ def evaluate(cfg: RosEvalConfig) -> dict[str, Any]:
     t_loop = 0.0
     try:
         driver.wait_ready()
-        bar = tqdm(
-            plan.specs, desc=f"ros eval {registry.label(plan.env)}", unit="ep", disable=not cfg.progress
+        bar = progress.bar(
+            plan.specs, desc=f"ros eval {registry.label(plan.env)}", unit="ep", enabled=cfg.progress
         )
         for spec in bar:
             steps, ok, seconds = driver.run_episode(spec, plan.limit)
