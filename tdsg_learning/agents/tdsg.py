@@ -670,14 +670,34 @@ def stages(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) -> list[Sta
     return out
 
 
+def _bank_rows(n: int, size: int) -> np.ndarray:
+    """The bank's dataset rows: `size` of n drawn without replacement, seed 0 (a resumed run, or a bank
+    added to an older run, draws the same rows)."""
+    return np.sort(np.random.default_rng(0).choice(n, min(size, n), replace=False))
+
+
 def write_subgoal_bank(run_dir: Path, data: GCDataset, size: int) -> None:
-    """run_dir/subgoal_bank.npz: `size` dataset states drawn without replacement (seed 0, so a resumed
-    run writes the same file) with their ψ, the pool ego_pool="window" picks subgoal states from."""
+    """run_dir/subgoal_bank.npz: `size` dataset states with their ψ, the pool ego_pool="window" picks
+    subgoal states from."""
     assert data.h is not None
-    rng = np.random.default_rng(0)
-    pick = np.sort(rng.choice(data.size, min(size, data.size), replace=False))
-    i = torch.as_tensor(pick, device=data.device)
+    i = torch.as_tensor(_bank_rows(data.size, size), device=data.device)
     rundir.save_npz(run_dir / SUBGOAL_BANK, observations=data.raw_observations(i), h=data.h[i].cpu().numpy())
+
+
+def add_subgoal_bank(run_dir: str | Path, observations: np.ndarray) -> Path:
+    """Write the subgoal bank of an ego_subgoal run trained before runs wrote one, from the dataset's
+    observations (the run's own dataset: the rows are the ones its training would have drawn)."""
+    from tdsg_learning.training import policy as policy_io
+
+    pol = policy_io.load(run_dir)
+    if not isinstance(pol, Policy) or not pol.config.ego:
+        raise ValueError(f"{run_dir}: a subgoal bank is for TDSG runs with low_inputs='ego_subgoal'")
+    obs = np.asarray(observations, dtype=np.float32)[_bank_rows(len(observations), pol.config.subgoal_bank)]
+    with torch.inference_mode():
+        h = pol.psi(torch.as_tensor(obs, device=pol.device)).cpu().numpy()
+    path = Path(run_dir) / SUBGOAL_BANK
+    rundir.save_npz(path, observations=obs, h=h)
+    return path
 
 
 class Policy(BasePolicy):

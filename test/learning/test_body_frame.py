@@ -211,6 +211,11 @@ def test_tdsg_ego_pool_window_picks_bank_states_at_the_trained_distance(tmp_path
         k = np.where(inside[i], d_hat[i], np.inf).argmin() if inside[i].any() else d_hat[i].argmin()
         np.testing.assert_array_equal(w[i], bank["observations"][k])
     assert not np.array_equal(w, anchors_pol.subgoal(s, g))  # not the anchor pool's answer
+    (run / tdsg.SUBGOAL_BANK).unlink()  # a run from before banks: added afterwards, the same rows
+    tdsg.add_subgoal_bank(run, obs)
+    again = rundir.read_npz(run / tdsg.SUBGOAL_BANK, ("observations", "h"))
+    np.testing.assert_array_equal(again["observations"], bank["observations"])
+    np.testing.assert_allclose(again["h"], bank["h"], atol=1e-4)
     (run / tdsg.SUBGOAL_BANK).unlink()
     with pytest.raises(FileNotFoundError, match="subgoal_bank.npz: ego_pool='window' needs"):
         policy.load(run, deploy={"ego_pool": "window"}).subgoal(s, g)
