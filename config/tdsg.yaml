@@ -26,12 +26,15 @@
     markers: true             # publish /tdsg/markers
     marker_rate_hz: 10.0      # subgoal marker rate (wall time, off the per-step callback)
     marker_every: 1           # with marker_rate_hz 0: subgoal marker every N steps
+    # deploy:                 # deployment settings (unset: the run's), as `tdsg eval --set`, e.g.
+    #   direct_goal: false    #   TDSG; give the controller the same (tdsg ros up --set sets both)
 /**/controller:
   ros__parameters:
     # run:                    # run directory from `tdsg train` (required: -p run:=RUN)
     sync: true                # lockstep pairing (k-th subgoal with k-th observation); false for realtime
     subgoal_timeout: 0.5      # seconds before a subgoal is stale (zero command)
     command_interface: array  # array: tdsg/command; twist: cmd_vel (runs trained on /cmd_vel logs)
+    # deploy:                 # as the planner's
 /**/recorder:
   ros__parameters:
     # output:                 # new bag directory (required: -p output:=BAG)

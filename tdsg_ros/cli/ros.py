@@ -6,8 +6,13 @@ import argparse
 import sys
 
 from tdsg_ros.cli import errors
+from tdsg_ros.cli.train import add_set_argument
 
 SEPARATE_HELP = "planner and controller as two processes (default: composed in one agent process)"
+SET_HELP = (
+    "change a deployment setting of the run (JSON value), as `tdsg eval --set`, e.g. --set "
+    "direct_goal=false (TDSG): the planner's and controller's deploy.KEY parameter{}"
+)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -44,6 +49,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     up.add_argument(
         "--namespace", default="/", help="namespace of every node, e.g. /robot1 (/clock stays global)"
     )
+    add_set_argument(up, SET_HELP.format(""))
     up.set_defaults(func=_up)
 
     ev = sub.add_parser(
@@ -62,6 +68,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     ev.add_argument("--out", default=None, help="JSON path (default: RUN/eval-ros.json)")
     ev.add_argument("--namespace", default="/", help="namespace of the evaluated nodes, e.g. /robot1")
     ev.add_argument("--separate", action="store_true", help=SEPARATE_HELP)
+    add_set_argument(ev, SET_HELP.format("; written into the JSON's 'deploy'"))
     ev.set_defaults(func=_eval)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
 
@@ -89,6 +96,7 @@ def _up(args: argparse.Namespace) -> int:
         errors.check_min(("--seed", args.seed, 0))
         if args.in_process and args.separate:
             raise ValueError("--in-process and --separate exclude each other")
+        preflight.check_deploy(args.run, dict(args.overrides))
     except (ValueError, OSError) as exc:
         return errors.fail("tdsg ros up", exc)
     cfg = bringup.BringupConfig.for_run(
@@ -101,18 +109,20 @@ def _up(args: argparse.Namespace) -> int:
         params_file=args.params_file,
         namespace=args.namespace,
         compose=not args.separate,
+        deploy=dict(args.overrides),
     )
     return bringup.up(cfg, in_process=args.in_process)
 
 
 def _eval(args: argparse.Namespace) -> int:
-    from tdsg_ros.system import ros_eval
+    from tdsg_ros.system import preflight, ros_eval
 
     try:
         env = _env_of(args.run, args.env)
         errors.check_min(
             ("--episodes", args.episodes, 1), ("--max-steps", args.max_steps, 1), ("--seed", args.seed, 0)
         )
+        preflight.check_deploy(args.run, dict(args.overrides))
     except (ValueError, OSError) as exc:
         return errors.fail("tdsg ros eval", exc)
     cfg = ros_eval.RosEvalConfig(
@@ -125,6 +135,7 @@ def _eval(args: argparse.Namespace) -> int:
         out=args.out,
         namespace=args.namespace,
         compose=not args.separate,
+        deploy=dict(args.overrides),
     )
     try:
         s = ros_eval.evaluate(cfg)

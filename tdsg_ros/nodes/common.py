@@ -121,8 +121,9 @@ def require(node_name: str, name: str, value: Any, ok: bool, need: str) -> None:
         raise StartupError(f"{node_name}: parameter '{name}' = {value!r}: must be {need}")
 
 
-def load_policy(run: str, node_name: str):
-    """`tdsg_learning.agents.load_policy(run)` with errors that name the `run` parameter."""
+def load_policy(run: str, node_name: str, deploy: dict[str, Any] | None = None):
+    """`tdsg_learning.agents.load_policy(run, deploy=deploy)` with errors that name the `run` parameter
+    (and the `deploy.*` ones)."""
     from pathlib import Path
 
     if not run:
@@ -138,9 +139,54 @@ def load_policy(run: str, node_name: str):
     from tdsg_learning import agents
 
     try:
-        return agents.load_policy(path)
-    except Exception as exc:  # corrupt config, missing weights, unknown method
-        raise StartupError(f"{node_name}: parameter 'run' = {run!r}: cannot load the run: {exc}") from exc
+        return agents.load_policy(path, deploy=deploy)
+    except Exception as exc:  # corrupt config, missing weights, unknown method, a bad deploy value
+        given = ", ".join(f"{DEPLOY}{k}={v!r}" for k, v in (deploy or {}).items())
+        what = f"parameter 'run' = {run!r}" + (f" with {given}" if given else "")
+        raise StartupError(f"{node_name}: {what}: cannot load the run: {exc}") from exc
+
+
+DEPLOY = "deploy."  # prefix of the deployment-setting parameters (deploy.direct_goal, ...)
+
+
+def declare_deploy(node: Node, policy: Any, shared: bool = False) -> dict[str, Any]:
+    """Declare the run's deployment settings (its method's DEPLOYMENT_FIELDS, what `tdsg eval --set`
+    changes) as read-only parameters `deploy.<field>`, defaulting to the run's values; return those
+    given a different value (the policy is then loaded with them).
+
+    A `deploy.*` parameter the method has not is a StartupError naming it (rcl would otherwise keep it
+    unused, and the loop would run the defaults unnoticed). `shared`: `policy` was loaded by another
+    node of this process (the composed agent: the planner's), so a different value is refused, as for
+    `run`."""
+    record = getattr(policy, "record", None)  # test doubles carry none: no settings
+    allowed: tuple[str, ...] = ()
+    if record is not None:
+        from tdsg_learning import agents
+
+        allowed = tuple(getattr(agents.agent_module(record["method"]), "DEPLOYMENT_FIELDS", ()))
+    # rclpy keeps -p / params-file values of undeclared names here (no public accessor).
+    given = [n for n in getattr(node, "_parameter_overrides", {}) if n.startswith(DEPLOY)]
+    for name in given:
+        if name.removeprefix(DEPLOY) not in allowed:
+            method = getattr(policy, "method", "this run")
+            raise StartupError(
+                f"{node.get_name()}: parameter '{name}': not a deployment setting of {method} "
+                f"(those: {', '.join(DEPLOY + a for a in allowed) or 'none'})"
+            )
+    changed: dict[str, Any] = {}
+    for key in allowed:
+        stored = record["config"][key]
+        help_text = f"deployment setting of the run, as `tdsg eval --set {key}=...` (the run's: {stored!r})"
+        value = declare(node, DEPLOY + key, stored, help_text, read_only=True)
+        if value != stored:
+            changed[key] = value
+    if changed and shared:
+        cfg = record["config"]
+        diff = ", ".join(
+            f"'{DEPLOY}{k}' = {v!r} (the shared policy's: {cfg[k]!r})" for k, v in changed.items()
+        )
+        raise StartupError(f"{node.get_name()}: parameter {diff}; the nodes of one process run one policy")
+    return changed
 
 
 class LatencyStats:

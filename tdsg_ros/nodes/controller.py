@@ -40,6 +40,7 @@ from tdsg_ros.nodes.common import (
     StartupError,
     Timer,
     declare,
+    declare_deploy,
     load_policy,
     publisher,
     require,
@@ -97,6 +98,9 @@ class Controller(Node):
                 f"expected one of {INTERFACES}"
             )
         self.policy = policy if policy is not None else load_policy(run, "controller")
+        self.deploy = declare_deploy(self, self.policy, shared=policy is not None)
+        if self.deploy:  # the run's policy with these settings (agents.load_policy checks the values)
+            self.policy = load_policy(run, "controller", self.deploy)
         self.obs_dim = int(self.policy.obs_dim)
         self.cond_dim = int(self.policy.cond_dim)
         self.zero = np.zeros(int(self.policy.act_dim))

@@ -35,6 +35,7 @@ from tdsg_ros.nodes.common import (
     StartupError,
     Timer,
     declare,
+    declare_deploy,
     declare_frame_prefix,
     load_policy,
     publisher,
@@ -95,6 +96,9 @@ class Planner(Node):
             declare(self, "wait_for_subscribers", 0, MATCH_HELP.format(what="subgoal"))
         )
         self.policy = policy if policy is not None else load_policy(run, "planner")
+        self.deploy = declare_deploy(self, self.policy, shared=policy is not None)
+        if self.deploy:  # the run's policy with these settings (agents.load_policy checks the values)
+            self.policy = load_policy(run, "planner", self.deploy)
         self.env = self._make_env(env_name, run)
         # Markers are in `map`; observations (anchors, subgoals) in the sim's `odom`: map -> odom shift.
         self._offset = self.env.maze.odom_in_map
@@ -130,6 +134,7 @@ class Planner(Node):
         self.get_logger().info(
             f"planner: {self.policy.method} run for {self.policy.env_name}, cond_dim {self.cond_dim}, "
             f"{0 if anchors is None else len(anchors)} anchors"
+            + "".join(f", {k}={v!r}" for k, v in self.deploy.items())
         )
 
     def _make_env(self, name: str, run: str):

@@ -42,6 +42,7 @@ class GraphOptions:
     namespace: str = "/"  # every node's namespace (`-r __ns:=`); /clock stays global
     command_interface: str = "auto"  # array | twist (cmd_vel) | auto: twist if the run learned /cmd_vel
     compose: bool = True  # planner + controller in one `agent` process (False: a process each)
+    deploy: dict[str, Any] | None = None  # deployment settings (`tdsg eval --set`): deploy.<key> params
 
 
 def graph_options(opts: GraphOptions) -> dict[str, Any]:
@@ -140,6 +141,9 @@ def node_params(cfg: BringupConfig) -> dict[str, dict[str, Any]]:
         params["recorder"] = {"output": cfg.record, "use_sim_time": False}
         if cfg.record_topics:
             params["recorder"]["topics"] = list(cfg.record_topics)
+    for key, value in (cfg.deploy or {}).items():  # both levels load the policy with them
+        for node in ("planner", "controller"):
+            params[node][f"deploy.{key}"] = value
     for node, extra in (cfg.node_params or {}).items():
         params.setdefault(node, {}).update(extra)
     return params
@@ -330,7 +334,7 @@ def up_in_process(cfg: BringupConfig, until: Callable[[], bool] | None = None) -
         built.append(SimBridge(parameter_overrides=overrides("sim_bridge"), namespace=ns))
         from tdsg_ros.nodes.common import load_policy
 
-        policy = load_policy(cfg.run, "planner")  # one policy object serves both levels
+        policy = load_policy(cfg.run, "planner", cfg.deploy)  # one policy object serves both levels
         built.append(Planner(policy=policy, parameter_overrides=overrides("planner"), namespace=ns))
         built.append(Controller(policy=policy, parameter_overrides=overrides("controller"), namespace=ns))
         if cfg.record:

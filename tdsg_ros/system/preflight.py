@@ -80,6 +80,28 @@ def check_weights(run: str) -> None:
         raise FileNotFoundError(f"{weights}: no weights (training did not finish?)")
 
 
+def check_deploy(run: str, deploy: dict[str, Any]) -> None:
+    """ValueError unless every `--set` key is a deployment setting of the run's method with a valid
+    value (`agents.load_policy`'s check, without loading the weights)."""
+    if not deploy:
+        return
+    from tdsg_learning import agents
+    from tdsg_learning.training import config_check
+
+    record = agents.read_record(run)
+    agent = agents.agent_module(record["method"])
+    allowed = tuple(getattr(agent, "DEPLOYMENT_FIELDS", ()))
+    for key in deploy:
+        if key not in allowed:
+            can = ", ".join(allowed) or "none"
+            raise ValueError(f"--set {key}: not a deployment setting of {record['method']} (those: {can})")
+    values = config_check.check_overrides(agent.Config, deploy, "--set")
+    try:  # a field's choices are its Config's own __post_init__ checks
+        agent.Config(**{**record["config"], **values})
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"--set {', '.join(f'{k}={v!r}' for k, v in deploy.items())}: {exc}") from None
+
+
 def foreign(node: Any, topics: tuple[T.Topic, ...] = OWN_TOPICS, limit: int = 0) -> list[str]:
     """'topic (by /ns/node)' for each of `topics` in `node`'s namespace with more than `limit`
     publishers, and '/ns/name (node)' for each tdsg node name already there when `limit` is 0."""

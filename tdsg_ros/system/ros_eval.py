@@ -32,7 +32,7 @@ from tdsg_ros.system.bringup import BringupConfig, GraphOptions, graph_options
 @dataclass(kw_only=True)
 class RosEvalConfig(GraphOptions):
     """One `tdsg ros eval` invocation: `tdsg ros up`'s graph options (run, report_latency,
-    node_params, namespace, command_interface, compose) and the evaluation's own fields."""
+    node_params, namespace, command_interface, compose, deploy) and the evaluation's own fields."""
 
     env: str | None = None  # env name (default: the run's env)
     episodes: int = 10  # episodes per task of the suite
@@ -300,6 +300,7 @@ def _summary(cfg: RosEvalConfig, plan: _Plan, results: list[dict[str, Any]], t_l
         "max_steps": plan.limit,
         "transport": "ros2-dds-lockstep",
         "command_interface": plan.graph.command_interface,
+        "deploy": dict(cfg.deploy or {}),  # the deployment settings changed, as in `tdsg eval`'s JSON
         "overall": _rate(results),
         "per_task": per_task,
         "episodes": results,
