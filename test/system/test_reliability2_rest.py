@@ -120,6 +120,11 @@ def _same_rows(a: Path, b: Path) -> None:
 def case_shuffled_chunks(w: World, tmp: Path) -> None:
     """Item a: a valid bag whose chunks are out of log-time order converts to all of its rows, in
     log-time order: the same dataset as the bag written in order (it used to keep 13 of 2,000)."""
+    for bag in (w.chunked, w.shuffled):
+        out = tmp / f"{bag.name}.npz"
+        proc = run_cli("bag", "convert", str(bag), "--out", str(out), "--no-progress")
+        assert proc.returncode == 0, proc.stderr
+        _same_rows(out, w.reference)
     from tdsg_ros.bag import order
     from tdsg_ros.bag.read import McapScanner, resolve
 
@@ -130,11 +135,6 @@ def case_shuffled_chunks(w: World, tmp: Path) -> None:
     stamps = [t for batch in scanner.batches() for t, _, _ in batch]
     assert scanner.state.chunks >= 10 and scanner.state.merged
     assert stamps == sorted(stamps) and len(stamps) == len(_messages(w.bag)[0])
-    for bag in (w.chunked, w.shuffled):
-        out = tmp / f"{bag.name}.npz"
-        proc = run_cli("bag", "convert", str(bag), "--out", str(out), "--no-progress")
-        assert proc.returncode == 0, proc.stderr
-        _same_rows(out, w.reference)
 
 
 def _chunk_records(data: bytes) -> list[tuple[int, int]]:
@@ -181,8 +181,6 @@ def case_chunk_size_capped(w: World, tmp: Path) -> None:
     """Item f: a chunk header declaring 3 GiB is refused before decompression (the reason names the
     cap), an lz4 chunk that inflates past its declared size stops at it; in a plain convert each is
     skipped and listed naming the file, with --strict each is one line naming the file, exit 2."""
-    from tdsg_ros.bag import codec
-
     mcap = next(w.chunked.glob("*.mcap"))
     cases = {
         "huge": (dict(usize=3 << 30), r"declares 3221225472 bytes uncompressed, more than the 1024 MiB"),
@@ -201,6 +199,8 @@ def case_chunk_size_capped(w: World, tmp: Path) -> None:
                            "--no-progress", "--env", "pointmaze-medium"), 2,
                    rf"{re.escape(str(bag))}.*{reason}")  # fmt: skip
     # The cap is checked before the codec sees the data: garbage declared 2^40 bytes is not decoded.
+    from tdsg_ros.bag import codec
+
     with pytest.raises(codec.Corrupt, match=r"declares 1099511627776 bytes uncompressed"):
         codec.decompress("zstd", b"not zstd", 1 << 40, "x.mcap")
 
@@ -210,17 +210,22 @@ def case_progress_lines(w: World, tmp: Path) -> None:
     frames (a 1M-step collection wrote thousands of bar frames into its log); on a TTY it stays a
     tqdm bar."""
     import io
+    import subprocess
+    import sys
 
-    from tdsg_learning.util import progress
-
-    proc = run_cli("collect", "--env", "pointmaze-medium", "--steps", "2000", "--episode-steps", "100",
-                   "--out", str(tmp / "bag"))  # fmt: skip
+    # Bytes, not text: text mode would turn every carriage return into a newline.
+    proc = subprocess.run([sys.executable, "-m", "tdsg_ros.cli", "collect", "--env", "pointmaze-medium",
+                           "--steps", "2000", "--episode-steps", "100", "--out", str(tmp / "bag")],
+                          cwd=REPO, capture_output=True, timeout=300)  # fmt: skip
     assert proc.returncode == 0, proc.stderr
-    assert "\r" not in proc.stderr
-    lines = [ln for ln in proc.stderr.splitlines() if ln.startswith("collect pointmaze-medium")]
-    assert 15 <= len(lines) <= 22, proc.stderr  # 20 steps of 5% (+ time-based ones, + the close)
+    assert b"\r" not in proc.stderr, proc.stderr[-500:]
+    stderr = proc.stderr.decode()
+    lines = [ln for ln in stderr.splitlines() if ln.startswith("collect pointmaze-medium")]
+    assert 15 <= len(lines) <= 22, stderr  # 20 steps of 5% (+ time-based ones, + the close)
     assert re.match(r"collect pointmaze-medium navigate: 2000/2000 step \(100%\), \d+ s, ", lines[-1])
     # Time-based lines while a job advances slowly: a fake clock, 3 s per update, no total.
+    from tdsg_learning.util import progress
+
     now = [0.0]
     out = io.StringIO()
     bar = progress.LineProgress(desc="scan", unit="B", stream=out, clock=lambda: now[0])
@@ -453,7 +458,7 @@ def case_map_notes_printed(w: World, tmp: Path) -> None:
 
 
 RAY_SOCKETS = """
-import json, os, re, sys
+import json, os, re, sys, types
 from tdsg_learning.experiments import ray_backend
 
 def descendants(root):
@@ -472,39 +477,49 @@ def descendants(root):
         todo += kids.get(p, [])
     return out
 
-def inodes(pids):
-    found = set()
-    for p in pids:
+def listening(cfg, paths, driver):
+    # A bench job's body, run as a Ray task: the listening TCP sockets of the driver's process tree.
+    import ray
+    mine = set()
+    for p in descendants(driver):
         try:
             for fd in os.listdir(f"/proc/{p}/fd"):
                 m = re.match(r"socket:\\[(\\d+)\\]", os.readlink(f"/proc/{p}/fd/{fd}"))
                 if m:
-                    found.add(m.group(1))
+                    mine.add(m.group(1))
         except OSError:
             pass
-    return found
+    addrs = []
+    for f in ("/proc/net/tcp", "/proc/net/tcp6"):
+        for line in open(f).read().splitlines()[1:]:
+            cols = line.split()
+            if cols[3] == "0A" and cols[9] in mine:
+                addrs.append(cols[1].split(":")[0])
+    return {"node_ip": ray.util.get_node_ip_address(), "listening": addrs}
 
-ray = ray_backend.require_ray()
-ray_backend.start(ray, None, 1)
-mine = inodes(descendants(os.getpid()))
-listening = []
-for f in ("/proc/net/tcp", "/proc/net/tcp6"):
-    for line in open(f).read().splitlines()[1:]:
-        cols = line.split()
-        if cols[3] == "0A" and cols[9] in mine:
-            listening.append(cols[1].split(":")[0])
-print(json.dumps({"node_ip": ray.util.get_node_ip_address(), "listening": listening}))
-ray.shutdown()
+got = []
+cfg = types.SimpleNamespace(threads=1, gpus_per_job=0, retries=0)
+ray_backend.run_jobs(listening, cfg, None, [os.getpid()], lambda j, r, e: got.append(r or e), None, 1)
+print(json.dumps(got[0]))
 """
 
 
 def case_ray_loopback(w: World, tmp: Path) -> None:
-    """Item i: the private Ray instance of `tdsg bench --backend ray` listens on loopback only (it
-    listened on all interfaces); with --address the cluster's own settings are left alone."""
+    """Item i: the private Ray instance of `tdsg bench --backend ray` (`run_jobs` without an
+    address) listens on loopback only: a job run on it sees every listening socket of the bench's
+    process tree on 127.0.0.1 (five listened on all interfaces); with --address the cluster's own
+    settings are left alone."""
     import subprocess
     import sys
 
     pytest.importorskip("ray", reason="Ray is an optional dependency (make setup-cluster)")
+    proc = subprocess.run([sys.executable, "-c", RAY_SOCKETS], cwd=REPO, capture_output=True, text=True,
+                          timeout=240)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    seen = json.loads(proc.stdout.strip().splitlines()[-1])
+    loopback = {"0100007F", "0000000000000000FFFF00000100007F", "00000000000000000000000001000000"}
+    assert seen["node_ip"] == "127.0.0.1", seen
+    assert len(seen["listening"]) >= 3 and set(seen["listening"]) <= loopback, seen
     from tdsg_learning.experiments import ray_backend
 
     init, env = ray_backend.init_settings(None, 3)
@@ -513,13 +528,6 @@ def case_ray_loopback(w: World, tmp: Path) -> None:
     init, env = ray_backend.init_settings("10.0.0.5:6379", 3)
     assert init["address"] == "10.0.0.5:6379" and "num_cpus" not in init
     assert ray_backend.SINGLE_HOST not in env
-    proc = subprocess.run([sys.executable, "-c", RAY_SOCKETS], cwd=REPO, capture_output=True, text=True,
-                          timeout=240)  # fmt: skip
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    seen = json.loads(proc.stdout.strip().splitlines()[-1])
-    loopback = {"0100007F", "0000000000000000FFFF00000100007F", "00000000000000000000000001000000"}
-    assert seen["node_ip"] == "127.0.0.1"
-    assert len(seen["listening"]) >= 3 and set(seen["listening"]) <= loopback, seen
 
 
 CASES: dict[str, Callable[[World, Path], None]] = {
