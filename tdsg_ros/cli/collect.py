@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 
 from tdsg_learning.envs.registry import MAP_HELP
 from tdsg_ros.cli import errors
@@ -51,7 +52,6 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         env = registry.with_map(args.env, args.map)
-        registry.print_map_notes(env)  # what loading the map changed (walled-off cells, ...)
     except ValueError as exc:
         return errors.fail("tdsg collect", exc)
     cfg = CollectConfig(
@@ -76,4 +76,5 @@ def run(args: argparse.Namespace) -> int:
         f"wrote {res.bag}: {res.steps} steps in {res.trajectories} trajectories, {res.messages} messages, "
         f"{res.seconds:.1f} s ({res.steps / max(res.seconds, 1e-9):,.0f} steps/s){note}"
     )
+    registry.print_map_notes(env, sys.stdout)  # what loading the map changed (walled-off cells, ...)
     return 130 if res.interrupted else 0

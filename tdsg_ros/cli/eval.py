@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from tdsg_learning.envs.registry import MAP_HELP, label
@@ -88,7 +89,6 @@ def _main(args: argparse.Namespace) -> int:
             env_name = map_runs.env_for_run(run, env_name) if env_name == trained else env_name
             map_runs.check_run_env(run, trained, env_name)
         env_check.check_env(env_name)
-        registry.print_map_notes(env_name)  # what loading the map changed (walled-off cells, ...)
         import torch
 
         torch.set_num_threads(int(os.environ.get("TDSG_NUM_THREADS", "1")))
@@ -123,4 +123,5 @@ def _main(args: argparse.Namespace) -> int:
         f"in {report['wall_s']:.0f} s"
     )
     print(f"wrote {report['path']}" + (f", figure {report['figure']}" if report.get("figure") else ""))
+    registry.print_map_notes(env_name, sys.stdout)  # what loading the map changed (walled-off cells)
     return 0

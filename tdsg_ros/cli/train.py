@@ -142,7 +142,7 @@ def _train(args: argparse.Namespace, ctx: Any) -> int:
     from tdsg_learning.envs import registry
     from tdsg_learning.training import env_check, runlock
 
-    def prepare() -> tuple[str, Any, Any]:
+    def prepare() -> tuple[str, Any, Any, int]:
         """Everything checked before the run directory is touched: env, config values, dataset."""
         errors.check_min(("--threads", args.threads, 1), ("--seed", args.seed, 0))
         if args.minutes is not None and not 0 < args.minutes < float("inf"):  # before the run dir exists
@@ -161,19 +161,19 @@ def _train(args: argparse.Namespace, ctx: Any) -> int:
         data = dataset_lib.load(args.dataset)
         env_check.check_dataset(data, env, args.dataset)
         data, clipped = env_check.check_actions(data, env, args.dataset, clip=args.clip_actions)
-        if ctx is None or ctx.is_main:
-            registry.print_map_notes(env)  # cells walled off, a wall ring added: the maze trained on
-        if clipped and (ctx is None or ctx.is_main):
-            b = env_check.ACT_BOUND
-            print(f"--clip-actions: clipped {clipped} action values of {args.dataset} to [-{b:g}, {b:g}]",
-                  file=sys.stderr)  # fmt: skip
-        return env, config, data
+        return env, config, data, clipped
 
     # Data-parallel: every rank checks; a failure on any rank stops all of them (one line printed).
-    env, config, data = ctx.agree(prepare) if ctx else prepare()
+    env, config, data, clipped = ctx.agree(prepare) if ctx else prepare()
 
     # One writer per run directory from the map copy on (the trainer re-enters this lock).
     with runlock.hold(args.out, ctx):
+        if ctx is None or ctx.is_main:  # notes once the start is sure: a refusal stays one line
+            registry.print_map_notes(env)  # cells walled off, a wall ring added: the maze trained on
+            if clipped:
+                b = env_check.ACT_BOUND
+                print(f"--clip-actions: clipped {clipped} action values of {args.dataset} to [-{b:g}, {b:g}]",
+                      file=sys.stderr)  # fmt: skip
         return _record_and_train(args, ctx, env, config, data)
 
 

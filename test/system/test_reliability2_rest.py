@@ -439,7 +439,8 @@ def case_eval_per_env_file(w: World, tmp: Path) -> None:
 
 def case_map_notes_printed(w: World, tmp: Path) -> None:
     """Item h: what loading a map changed (4 free cells walled off, a wall ring added) is printed
-    when train, eval and collect load it (it was only in the run's map.json)."""
+    when train (stderr, at the start), eval and collect (stdout, with the result) load it; it was
+    only in the run's map.json. A refusal on such a map stays one line."""
     grid = _grid(tmp, "noted.txt", NOTED)
     notes = [f"map {grid}: 4 free cells out of reach of the largest free region: walls",
              f"map {grid}: free cells on the border: a wall ring was added around the map"]  # fmt: skip
@@ -453,8 +454,9 @@ def case_map_notes_printed(w: World, tmp: Path) -> None:
     for verb, argv in runs.items():
         proc = run_cli(*argv)
         assert proc.returncode == 0, (verb, proc.stderr)
-        lines = proc.stderr.splitlines()
-        assert all(lines.count(n) == 1 for n in notes), (verb, proc.stderr)
+        lines = (proc.stderr if verb == "train" else proc.stdout).splitlines()
+        assert all(lines.count(n) == 1 for n in notes), (verb, proc.stdout, proc.stderr)
+    error_line(run_cli(*runs["eval"], "--tasks", "far"), 2, r"noted.txt: no free-cell pair is 15")
 
 
 RAY_SOCKETS = """
