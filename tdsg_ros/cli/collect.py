@@ -69,6 +69,7 @@ def run(args: argparse.Namespace) -> int:
         res = collect(cfg, args.out, progress=not args.no_progress)
     except (ValueError, OSError) as exc:  # bad settings, an --out that exists or cannot be created
         return errors.fail("tdsg collect", exc)
+    registry.print_map_notes(env, sys.stdout)  # what loading the map changed (walled-off cells, ...)
     note = " (interrupted; the bag is finalized and usable)" if res.interrupted else ""
     if cfg.expert:  # legged bodies: how often the expert fell under this noise (target ≤ 0.2 / 1000)
         note = f", {res.falls} ended early by a fall ({res.falls_per_1000:.2f} per 1000 steps){note}"
@@ -76,5 +77,4 @@ def run(args: argparse.Namespace) -> int:
         f"wrote {res.bag}: {res.steps} steps in {res.trajectories} trajectories, {res.messages} messages, "
         f"{res.seconds:.1f} s ({res.steps / max(res.seconds, 1e-9):,.0f} steps/s){note}"
     )
-    registry.print_map_notes(env, sys.stdout)  # what loading the map changed (walled-off cells, ...)
     return 130 if res.interrupted else 0

@@ -110,6 +110,7 @@ def _main(args: argparse.Namespace) -> int:
         )
     except (ValueError, KeyError, OSError) as e:
         return errors.fail("tdsg eval", e)
+    registry.print_map_notes(env_name, sys.stdout)  # what loading the map changed (walled-off cells)
     lo, hi = report["ci95"]
     for tid, t in report["per_task"].items():
         if args.tasks == "suite":
@@ -123,5 +124,4 @@ def _main(args: argparse.Namespace) -> int:
         f"in {report['wall_s']:.0f} s"
     )
     print(f"wrote {report['path']}" + (f", figure {report['figure']}" if report.get("figure") else ""))
-    registry.print_map_notes(env_name, sys.stdout)  # what loading the map changed (walled-off cells)
     return 0
