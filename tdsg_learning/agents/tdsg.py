@@ -132,10 +132,11 @@ class Config:
     # ψ(g)) instead of π^h's subgoal, which is trained to lie ~d away and misleads on goals nearer
     # than that. False: always the high level (the paper). Only the Policy reads it (DEPLOYMENT_FIELDS),
     # so `tdsg eval --set direct_goal=false` changes it on a trained run (docs/results/direct-goal)
-    ego_pool: str = "anchors"  # ego_subgoal: where the deployed subgoal state comes from. "anchors": the
-    # anchor nearest π^h's subgoal. "window": of the run's subgoal bank, the state nearest π^h's subgoal
-    # among those whose TD distance from s lies in the window (d − w, d + w) the low level was trained
-    # on; anchors lie δ apart, so the nearest one is often the anchor the body is already at
+    ego_pool: str = "window"  # ego_subgoal: where the deployed subgoal state comes from. "window": of the
+    # run's subgoal bank, the state nearest π^h's subgoal among those whose TD distance from s lies in the
+    # window (d − w, d + w) the low level was trained on. "anchors": the anchor nearest π^h's subgoal;
+    # anchors lie δ apart, so it is often the one the body stands at (docs/results/antmaze-subgoal-pool).
+    # Runs recorded before this field deploy "anchors", as they were evaluated.
     subgoal_bank: int = 16384  # ego_subgoal: random dataset states saved with the run for ego_pool="window"
 
     def __post_init__(self) -> None:
@@ -687,9 +688,9 @@ def write_subgoal_bank(run_dir: Path, data: GCDataset, size: int) -> None:
 def add_subgoal_bank(run_dir: str | Path, observations: np.ndarray) -> Path:
     """Write the subgoal bank of an ego_subgoal run trained before runs wrote one, from the dataset's
     observations (the run's own dataset: the rows are the ones its training would have drawn)."""
-    from tdsg_learning.training import policy as policy_io
+    from tdsg_learning import agents
 
-    pol = policy_io.load(run_dir)
+    pol = agents.load_policy(run_dir)
     if not isinstance(pol, Policy) or not pol.config.ego:
         raise ValueError(f"{run_dir}: a subgoal bank is for TDSG runs with low_inputs='ego_subgoal'")
     obs = np.asarray(observations, dtype=np.float32)[_bank_rows(len(observations), pol.config.subgoal_bank)]
@@ -707,7 +708,7 @@ class Policy(BasePolicy):
 
     def __init__(self, run_dir: str | Path, record: dict[str, Any], device: str = "cpu") -> None:
         super().__init__(run_dir, record, device)
-        cfg = Config(**record["config"])
+        cfg = Config(**{"ego_pool": "anchors", **record["config"]})  # older runs: the pool they had
         self.config = cfg
         nets = build_networks(cfg, self.obs_dim, self.act_dim)
         # With actor_ema the averaged actors are the deployed ones.

@@ -107,7 +107,7 @@ def test_tdsg_ego_subgoal_low_level_trains_and_deploys_on_anchor_states(tmp_path
                           rl_steps=5)  # fmt: skip
     opts = trainer.TrainOptions(progress=False, tensorboard=False)
     run = trainer.train(tmp_path / "r", tdsg, cfg, ds, "antmaze-medium", "tiny", options=opts)
-    pol = agents.load_policy(run)
+    pol = agents.load_policy(run, deploy={"ego_pool": "anchors"})
     assert pol.cond_dim == 29 and not pol.single_numpy
     w = pol.subgoal(obs[:4], obs[40:44])
     with torch.inference_mode():
@@ -177,9 +177,10 @@ def test_hiql_ego_low_level_targets_xy_offsets_and_acts_blind_to_heading(tmp_pat
 def test_tdsg_ego_pool_window_picks_bank_states_at_the_trained_distance(tmp_path):
     from tdsg_fixtures import maze_dataset
 
+    from tdsg_learning import agents
     from tdsg_learning.agents import tdsg
     from tdsg_learning.data.dataset import Dataset
-    from tdsg_learning.training import policy, rundir, trainer
+    from tdsg_learning.training import rundir, trainer
 
     with pytest.raises(ValueError, match="ego_pool must be one of"):
         tdsg.config_for("tiny", "antmaze-medium", low_inputs="ego_subgoal", ego_pool="near")
@@ -192,11 +193,12 @@ def test_tdsg_ego_pool_window_picks_bank_states_at_the_trained_distance(tmp_path
                           subgoal_window=1.0, anchor_delta=2.0, subgoal_bank=100, psi_steps=20,
                           vae_steps=5, rl_steps=5)  # fmt: skip
     opts = trainer.TrainOptions(progress=False, tensorboard=False)
-    run = trainer.train(tmp_path / "r", "tdsg", cfg, ds, "antmaze-medium", "tiny", options=opts)
+    run = trainer.train(tmp_path / "r", tdsg, cfg, ds, "antmaze-medium", "tiny", options=opts)
     bank = rundir.read_npz(run / tdsg.SUBGOAL_BANK, ("observations", "h"))
     assert bank["observations"].shape == (100, 29)
-    anchors_pol = policy.load(run)
-    pol = policy.load(run, deploy={"ego_pool": "window", "direct_goal": False})
+    assert agents.load_policy(run).config.ego_pool == "window"  # the default for new runs
+    anchors_pol = agents.load_policy(run, deploy={"ego_pool": "anchors"})
+    pol = agents.load_policy(run, deploy={"ego_pool": "window", "direct_goal": False})
     s, g = obs[::7][:24].copy(), obs[::-5][:24].copy()
     w = pol.subgoal(s, g)
     with torch.inference_mode():
@@ -218,4 +220,8 @@ def test_tdsg_ego_pool_window_picks_bank_states_at_the_trained_distance(tmp_path
     np.testing.assert_allclose(again["h"], bank["h"], atol=1e-4)
     (run / tdsg.SUBGOAL_BANK).unlink()
     with pytest.raises(FileNotFoundError, match="subgoal_bank.npz: ego_pool='window' needs"):
-        policy.load(run, deploy={"ego_pool": "window"}).subgoal(s, g)
+        agents.load_policy(run, deploy={"ego_pool": "window"}).subgoal(s, g)
+    record = rundir.read_json(run / rundir.CONFIG)  # a run recorded before ego_pool: the anchors
+    del record["config"]["ego_pool"]
+    rundir.write_json(run / rundir.CONFIG, record)
+    np.testing.assert_array_equal(agents.load_policy(run).subgoal(s, g), anchors_pol.subgoal(s, g))
