@@ -53,6 +53,9 @@ def main() -> int:
     p.add_argument("--run", action="append", required=True, metavar="NAME=RUN_DIR:DATASET",
                    help="a TDSG ego_subgoal run and the dataset it trained on (repeatable)")  # fmt: skip
     p.add_argument("--seed", type=int, default=0, help="evaluation seed: reset noise and random pairs")
+    p.add_argument("--pools", default=",".join(POOLS), help="comma-separated subset of anchors,window")
+    p.add_argument("--tasks", default="suite,random", help="comma-separated subset of suite,random")
+    p.add_argument("--table", default=None, help="table file name (default: table-seed<SEED>.md)")
     p.add_argument("--out", default="docs/results/antmaze-subgoal-pool", help="where the JSON and table go")
     args = p.parse_args()
     out = Path(args.out).resolve()
@@ -68,9 +71,12 @@ def main() -> int:
             p.error(f"--run {spec!r}: expected NAME=RUN_DIR:DATASET")
         run, dataset = Path(run_s).resolve(), Path(data_s).resolve()
         ensure_bank(run, dataset)
-        for pool in POOLS:
+        for pool in [x for x in POOLS if x in args.pools.split(",")]:
             cells, env = [], ""
             for tasks, n in TASKS:
+                if tasks not in args.tasks.split(","):
+                    cells += ["", ""]
+                    continue
                 r = evaluate(
                     run, pool, tasks, n, args.seed, out / f"{name}-{pool}-{tasks}-seed{args.seed}.json"
                 )
@@ -78,7 +84,7 @@ def main() -> int:
                 env = r["env"]
                 cells += [f"{100 * r['success']:.1f}% [{100 * lo:.0f}-{100 * hi:.0f}]", f"{r['falls']}"]
             rows.append(f"| {name} | {env} | {pool} | " + " | ".join(cells) + " |")
-    table = out / f"table-seed{args.seed}.md"
+    table = out / (args.table or f"table-seed{args.seed}.md")
     table.write_text("\n".join(rows) + "\n")
     print("\n".join(rows))
     print(f"wrote {table}")
