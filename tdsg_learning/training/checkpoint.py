@@ -16,6 +16,7 @@ from torch import nn
 
 from tdsg_learning.data.sampling import GCDataset
 from tdsg_learning.training import rundir
+from tdsg_learning.training.time_budget import BudgetClock
 
 # config.json fields that must be equal for a resume (the dataset fingerprint is checked too).
 RESUME_KEYS = ("method", "seed", "obs_dim", "act_dim", "config", "budget")
@@ -72,7 +73,7 @@ def save(
     nets: dict[str, nn.Module],
     optimizers: dict[str, torch.optim.Optimizer],
     data: GCDataset,
-    clock: dict[str, Any],
+    clock: BudgetClock,
     rank_rngs: list[torch.Tensor] | None = None,
 ) -> None:
     """Write latest.pt atomically. `optimizers` by "<stage>/<name>"; `rank_rngs`: every rank's
@@ -84,10 +85,10 @@ def save(
             "stage": stage_idx,
             "step": step,
             # Time budgets: seconds used so far, the current stage's allotment, steps each stage got.
-            "clock_used": torch.tensor(float(clock["used"]), dtype=torch.float64),
-            "clock_allot": torch.tensor(float(clock["allot"]), dtype=torch.float64),
-            "clock_stage0": torch.tensor(float(clock["stage0"]), dtype=torch.float64),
-            "stage_steps": torch.tensor(clock["stage_steps"], dtype=torch.int64),
+            "clock_used": torch.tensor(float(clock.used), dtype=torch.float64),
+            "clock_allot": torch.tensor(float(clock.allot), dtype=torch.float64),
+            "clock_stage0": torch.tensor(float(clock.stage0), dtype=torch.float64),
+            "stage_steps": torch.tensor(clock.stage_steps, dtype=torch.int64),
             "nets": {k: v.state_dict() for k, v in nets.items()},
             "optimizers": {k: o.state_dict() for k, o in optimizers.items()},
             "data_rng": data.rng_state(),
@@ -104,7 +105,7 @@ def restore(
     nets: dict[str, nn.Module],
     optimizers: dict[str, torch.optim.Optimizer],
     data: GCDataset,
-    clock: dict[str, Any] | None,
+    clock: BudgetClock | None,
     world: int = 1,
     rank: int = 0,
 ) -> tuple[int, int]:
@@ -125,8 +126,8 @@ def restore(
     if torch.cuda.is_available() and ckpt["cuda_rng"]:
         torch.cuda.set_rng_state_all([t.cpu() for t in ckpt["cuda_rng"]])
     if clock is not None and "clock_used" in ckpt:
-        clock["used"] = float(ckpt["clock_used"])
-        clock["allot"] = float(ckpt["clock_allot"])
-        clock["stage0"] = float(ckpt["clock_stage0"])
-        clock["stage_steps"] = [int(x) for x in ckpt["stage_steps"].tolist()]
+        clock.used = float(ckpt["clock_used"])
+        clock.allot = float(ckpt["clock_allot"])
+        clock.stage0 = float(ckpt["clock_stage0"])
+        clock.stage_steps = [int(x) for x in ckpt["stage_steps"].tolist()]
     return int(ckpt["stage"]), int(ckpt["step"])

@@ -118,7 +118,7 @@ SCALES: dict[str, Scale] = {
 }
 # CPU, equal compute: every method gets the same 30 CPU-minutes (TDSG split over its stages by
 # agents/tdsg.py's TIME_SHARES). 30 ≥ the 28 core-minutes HIQL's 60k steps took in table1-quick,
-# so no method gets less than it had there. The step counts become caps (trainer.TIME_STEP_CAP).
+# so no method gets less than it had there. The step counts become caps (time_budget.TIME_STEP_CAP).
 SCALES["cpu"] = dataclasses.replace(SCALES["cpu-steps"], minutes=30.0)
 
 

@@ -12,13 +12,12 @@ One-shot stages are re-run on resume (they must be deterministic and must not
 draw from the data generator); their inputs (trained networks) are restored
 first.
 
-Time budgets (`TimeBudget`, `tdsg train --minutes M`): instead of the stages'
-step counts, the run spends M minutes of process CPU time (or wall time) in
-all. Each gradient stage gets a fixed share (`TIME_SHARES` of the agent
-module; a single gradient stage gets all of it) of the budget that remains
-when it starts, so one-shot stages and overruns are absorbed by the later
-stages and the run ends within one step of M. A stage's steps are then its
-config's steps at most (a cap, normally never reached; see `TIME_STEP_CAP`).
+Time budgets (`TimeBudget`, `tdsg train --minutes M`; `tdsg_learning.training.time_budget`): instead of
+the stages' step counts, the run spends M minutes of process CPU time (or wall time) in all. Each
+gradient stage gets a fixed share (`TIME_SHARES` of the agent module; a single gradient stage gets
+all of it) of the budget that remains when it starts, so one-shot stages and overruns are absorbed
+by the later stages and the run ends within one step of M. A stage's steps are then its config's
+steps at most (a cap, normally never reached; see `TIME_STEP_CAP`).
 The checkpoint keeps the time used, so a resumed run spends only the rest; it
 is a valid run but not bit-identical to a straight one (how many steps fit in
 a minute depends on the machine's speed at the time).
@@ -37,7 +36,7 @@ import dataclasses
 import json
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -51,6 +50,7 @@ from tdsg_learning.training import checkpoint, config_check, distributed, rundir
 from tdsg_learning.training.distributed import DistContext
 from tdsg_learning.training.metrics import Metrics, NullMetrics, to_floats
 from tdsg_learning.training.rundir import export_snapshot
+from tdsg_learning.training.time_budget import BudgetClock, TimeBudget
 from tdsg_learning.training.updates import set_gradient_sync
 from tdsg_learning.util import hardware, progress
 
@@ -81,41 +81,6 @@ class TrainOptions:
         None  # stop (as if killed) after this many gradient steps in this call; for tests
     )
     snapshot_every: int = 0  # >0: a loadable copy of the weights every N steps of the last gradient stage
-
-
-CLOCKS = ("cpu", "wall")
-# Under a time budget a stage's step count becomes a cap of this many times its configured steps.
-TIME_STEP_CAP = 1000
-
-
-@dataclass(frozen=True)
-class TimeBudget:
-    """Train for a fixed amount of compute instead of fixed step counts (equal-compute comparisons)."""
-
-    minutes: float  # the whole run: every stage, one-shot stages included
-    clock: str = "cpu"  # "cpu": this process's CPU time (all threads); "wall": elapsed time
-
-    def __post_init__(self) -> None:
-        if not (0 < self.minutes < float("inf")):  # inf: the first stage would never end
-            raise ValueError(f"time budget: minutes must be a finite number > 0, got {self.minutes!r}")
-        if self.clock not in CLOCKS:
-            raise ValueError(f"time budget: clock must be one of {CLOCKS}, got {self.clock!r}")
-
-    def now(self) -> float:
-        return time.process_time() if self.clock == "cpu" else time.perf_counter()
-
-
-def time_shares(agent: Any, stages: list[Any]) -> dict[str, float]:
-    """Each gradient stage's share of a time budget, normalised to sum 1 (the agent's TIME_SHARES)."""
-    names = [s.name for s in stages if s.steps > 0]
-    shares = dict(getattr(agent, "TIME_SHARES", {}))
-    if len(names) == 1 and not shares:
-        return {names[0]: 1.0}
-    missing = [n for n in names if n not in shares]
-    if missing or any(shares[n] <= 0 for n in names):
-        raise ValueError(f"{agent.__name__}.TIME_SHARES must give every gradient stage {names} a share > 0")
-    total = sum(shares[n] for n in names)
-    return {n: shares[n] / total for n in names}
 
 
 def snapshot_dir(run_dir: Path, global_step: int) -> Path:
@@ -151,18 +116,75 @@ def train(
     for their step counts (module docstring). With `dist` (one rank of a data-parallel run,
     `distributed.init_from_env`), every rank calls this with the same arguments.
     """
-    opts = options or TrainOptions()
     run_dir = Path(run_dir)
     method: str = agent.Policy.method
     if not isinstance(config, agent.Config):
         raise ValueError(f"{method}: config is a {type(config).__name__}, not {method}'s Config")
     config_check.check_config(config, f"{method} config")  # type and range of every field, before any write
+    if dist and torch.device(device) != torch.device(dist.device):
+        raise ValueError(f"device {device!r}: this rank trains on {dist.device!r} (DistContext.device)")
+    obs = np.asarray(dataset.observations, dtype=np.float32)
+    # An agent config with `obs_norm` on trains on (s − mean) / std (data.normalization); the
+    # statistics travel in config.json, and the Policy applies them at its numpy boundary.
+    stats = ObsStats.fit(obs) if getattr(config, "obs_norm", False) else None
+    record = run_record(method, config, dataset, env_name, preset, seed, dataset_path, budget, stats, dist)
+    ckpt = dist.on_main(lambda: _open_run(run_dir, record, resume, dist, device)) if dist else (
+        _open_run(run_dir, record, resume, dist, device))  # fmt: skip
+
+    torch.manual_seed(seed)
+    np.random.seed(seed)
+    rank = dist.rank if dist else 0
+    net_obs = stats.normalize(obs) if stats is not None else obs
+    act, term = np.asarray(dataset.actions, dtype=np.float32), np.asarray(dataset.terminals)
+    data = GCDataset(net_obs, act, term, device=device, seed=distributed.sampler_seed(seed, rank))
+    data.obs_stats = stats
+    nets = {k: v.to(device) for k, v in agent.build_networks(config, data.obs_dim, data.act_dim).items()}
+    stages = agent.stages(config, data, nets)
+    names = [s.name for s in stages]
+    if len(set(names)) != len(names):
+        raise ValueError(f"{method}: stage names must be unique, got {names}")
+    run = _Run(run_dir, options or TrainOptions(), stages, nets, data,
+               BudgetClock.for_stages(budget, agent, stages), dist)  # fmt: skip
+    run.restore(ckpt, resume)
+    # Data-parallel: every update averages its gradients over the ranks (updates.gradient_sync).
+    sync_before = set_gradient_sync(dist.allreduce_mean if dist and dist.parallel else None)
+    run.clock.start()
+    try:
+        if not run.run_stages():
+            return run_dir  # stopped as if killed (TrainOptions.stop_after)
+        if run.main:
+            run.finish(config, device)
+    finally:
+        set_gradient_sync(sync_before)
+        run.metrics.close()
+    if dist:
+        dist.barrier()  # every rank returns once the run directory is complete
+    if run.main:
+        print(f"trained {method} ({preset}) → {run_dir} (weights: {run_dir / rundir.WEIGHTS})",
+              file=sys.stderr)  # fmt: skip
+    return run_dir
+
+
+def run_record(
+    method: str,
+    config: Any,
+    dataset: Any,
+    env_name: str,
+    preset: str,
+    seed: int,
+    dataset_path: str | None,
+    budget: TimeBudget | None,
+    stats: ObsStats | None,
+    dist: DistContext | None,
+) -> dict[str, Any]:
+    """The run's config.json: what was trained on what, with which config (and, on resume, what
+    must match: checkpoint.RESUME_KEYS and the dataset fingerprint)."""
     obs = np.asarray(dataset.observations, dtype=np.float32)
     act = np.asarray(dataset.actions, dtype=np.float32)
     term = np.asarray(dataset.terminals)
     metadata = dict(getattr(dataset, "metadata", {}) or {})
     fields = list(metadata.get("observation_fields") or [f"obs{i}" for i in range(obs.shape[1])])
-    record = {
+    record: dict[str, Any] = {
         "format_version": rundir.FORMAT_VERSION,
         "method": method,
         "env": env_name,
@@ -180,202 +202,187 @@ def train(
         "config": config_to_json(config),
         "budget": dataclasses.asdict(budget) if budget else None,
     }
-    # An agent config with `obs_norm` on trains on (s − mean) / std (data.normalization); the
-    # statistics travel in config.json, and the Policy applies them at its numpy boundary.
-    stats = ObsStats.fit(obs) if getattr(config, "obs_norm", False) else None
     if stats is not None:
         record["obs_stats"] = stats.to_json()
-    world = dist.world_size if dist else 1
-    rank = dist.rank if dist else 0
-    main = rank == 0  # the one process that writes the run directory, metrics and progress
-    if dist and torch.device(device) != torch.device(dist.device):
-        raise ValueError(f"device {device!r}: this rank trains on {dist.device!r} (DistContext.device)")
-    if world > 1:
-        record["distributed"] = {"world_size": world, "backend": dist.backend}  # type: ignore[union-attr]
-    ckpt_path = run_dir / rundir.CHECKPOINTS / rundir.LATEST
+    if dist and dist.world_size > 1:
+        record["distributed"] = {"world_size": dist.world_size, "backend": dist.backend}
+    return record
 
-    def open_run() -> Any:
-        """Check or create the run directory; the checkpoint to resume from, or None."""
-        # A directory becomes a run with its first checkpoint: a start that crashed before it is redone.
-        started = rundir.check_run_dir(run_dir, resume)
-        if resume and started:
-            checkpoint.check_resume(run_dir, record)
-            # Data-parallel: rank 0 loads to the CPU and sends it; each rank moves it to its device.
-            return rundir.load_checkpoint(ckpt_path, "cpu" if dist else device)
-        rundir.clear_unstarted(run_dir)
-        run_dir.mkdir(parents=True, exist_ok=True)
-        rundir.write_json(run_dir / rundir.CONFIG, record)
-        return None
 
-    ckpt = dist.on_main(open_run) if dist else open_run()
+def _open_run(run_dir: Path, record: dict[str, Any], resume: bool, dist: DistContext | None,
+              device: str) -> Any:  # fmt: skip
+    """Check or create the run directory; the checkpoint to resume from, or None (rank 0's work)."""
+    # A directory becomes a run with its first checkpoint: a start that crashed before it is redone.
+    started = rundir.check_run_dir(run_dir, resume)
+    if resume and started:
+        checkpoint.check_resume(run_dir, record)
+        # Data-parallel: rank 0 loads to the CPU and sends it; each rank moves it to its device.
+        return rundir.load_checkpoint(run_dir / rundir.CHECKPOINTS / rundir.LATEST, "cpu" if dist else device)
+    rundir.clear_unstarted(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    rundir.write_json(run_dir / rundir.CONFIG, record)
+    return None
 
-    torch.manual_seed(seed)
-    np.random.seed(seed)
-    net_obs = stats.normalize(obs) if stats is not None else obs
-    data = GCDataset(net_obs, act, term, device=device, seed=distributed.sampler_seed(seed, rank))
-    data.obs_stats = stats
-    nets = {k: v.to(device) for k, v in agent.build_networks(config, data.obs_dim, data.act_dim).items()}
-    stages = agent.stages(config, data, nets)
-    names = [s.name for s in stages]
-    if len(set(names)) != len(names):
-        raise ValueError(f"{method}: stage names must be unique, got {names}")
 
-    start_stage, start_step = 0, 0
-    shares = time_shares(agent, stages) if budget else {}
-    # Under a time budget step counts are caps, and the steps a stage really got are recorded.
-    caps = [s.steps * (TIME_STEP_CAP if budget else 1) for s in stages]
-    # used: budget seconds spent so far; stage0: `used` when the current stage began; allot: its share.
-    clock: dict[str, Any] = {"used": 0.0, "stage0": 0.0, "allot": 0.0,
-                             "stage_steps": [0] * len(stages) if budget else list(caps)}  # fmt: skip
-    optimizers = {f"{s.name}/{k}": o for s in stages for k, o in s.optimizers.items()}
-    if ckpt is not None:
-        start_stage, start_step = checkpoint.restore(
-            ckpt, ckpt_path, nets, optimizers, data, clock if budget else None, world, rank
-        )
-    if dist:  # same seed or same checkpoint: the same weights on every rank, verified
-        dist.check_same("initial weights", distributed.nets_fingerprint(nets))
+@dataclass
+class _Run:
+    """One call of `train` from its first stage on: the stages, their state and where they write."""
 
-    def offset(i: int) -> int:
-        """Global step at the start of stage i (steps the earlier stages got)."""
-        return int(sum(clock["stage_steps"][:i]))
+    run_dir: Path
+    opts: TrainOptions
+    stages: list[Any]  # agents.base.Stage
+    nets: dict[str, nn.Module]
+    data: GCDataset
+    clock: BudgetClock
+    dist: DistContext | None
+    start_stage: int = 0  # where this call begins (a checkpoint's stage and step, or 0, 0)
+    start_step: int = 0
+    summary: dict[str, Any] = field(default_factory=dict)  # stages.json
+    metrics: Metrics | NullMetrics = field(default_factory=NullMetrics)
+    remaining_calls: int | None = None  # gradient steps left before stopping as if killed
 
-    summary_path = run_dir / rundir.STAGES
-    summary: dict[str, Any] = {}
-    if main and resume and summary_path.exists():
-        summary = rundir.read_json(summary_path)
-    last_gradient = max((i for i, s in enumerate(stages) if s.steps > 0), default=-1)
+    def __post_init__(self) -> None:
+        self.main = self.dist is None or self.dist.rank == 0  # writes the run dir, metrics, progress
+        self.world = self.dist.world_size if self.dist else 1
+        self.ckpt_path = self.run_dir / rundir.CHECKPOINTS / rundir.LATEST
+        self.optimizers = {f"{s.name}/{k}": o for s in self.stages for k, o in s.optimizers.items()}
+        self.names = [s.name for s in self.stages]
+        self.last_gradient = max((i for i, s in enumerate(self.stages) if s.steps > 0), default=-1)
+        self.remaining_calls = self.opts.stop_after
 
-    def keep_row(row: dict) -> bool:
-        i = names.index(row["stage"]) if row["stage"] in names else len(names)
+    def restore(self, ckpt: Any, resume: bool) -> None:
+        """Load the checkpoint (if any) and open stages.json and the metrics where it left off."""
+        if ckpt is not None:
+            rank = self.dist.rank if self.dist else 0
+            budget_clock = self.clock if self.clock.budget else None
+            self.start_stage, self.start_step = checkpoint.restore(
+                ckpt, self.ckpt_path, self.nets, self.optimizers, self.data, budget_clock, self.world, rank
+            )
+        if self.dist:  # same seed or same checkpoint: the same weights on every rank, verified
+            self.dist.check_same("initial weights", distributed.nets_fingerprint(self.nets))
+        if self.main and resume and (self.run_dir / rundir.STAGES).exists():
+            self.summary = rundir.read_json(self.run_dir / rundir.STAGES)
+        keep = self._keep_row if ckpt is not None else None
+        first = self.clock.offset(self.start_stage) + self.start_step
+        if self.main:
+            self.metrics = Metrics(self.run_dir, first, keep, self.opts.tensorboard)
+
+    def _keep_row(self, row: dict) -> bool:
+        """A metrics row of the interrupted run that stays (one before the resume point)."""
+        i = self.names.index(row["stage"]) if row["stage"] in self.names else len(self.names)
         # One-shot stages at or after the resume point run (and log) again.
-        gradient = i < len(stages) and stages[i].steps > 0
-        return i < start_stage or (i == start_stage and gradient and int(row["step"]) <= start_step)
+        gradient = i < len(self.stages) and self.stages[i].steps > 0
+        return i < self.start_stage or (
+            i == self.start_stage and gradient and int(row["step"]) <= self.start_step
+        )
 
-    keep = keep_row if ckpt else None
-    first = offset(start_stage) + start_step
-    metrics = Metrics(run_dir, first, keep, opts.tensorboard) if main else NullMetrics()
-    remaining_calls = opts.stop_after
-    tick = budget.now() if budget else 0.0
-
-    def spend() -> float:
-        """Add the clock time since the last call to the budget used; returns the total used."""
-        nonlocal tick
-        if budget:
-            now = budget.now()
-            clock["used"] += now - tick
-            tick = now
-        return clock["used"]
-
-    def save_checkpoint(stage_idx: int, step: int) -> None:
-        rngs = None
-        if dist and dist.parallel:  # every rank's sampler state, and a check that no weights drifted
-            rngs = dist.gather_states(data.rng_state())
-            dist.check_same(f"weights at stage {stage_idx} step {step}", distributed.nets_fingerprint(nets))
-        if main:
-            checkpoint.save(ckpt_path, stage_idx, step, nets, optimizers, data, clock, rngs)
-
-    # Data-parallel: every update averages its gradients over the ranks (updates.gradient_sync).
-    sync_before = set_gradient_sync(dist.allreduce_mean if dist and dist.parallel else None)
-    try:
-        for i, stage in enumerate(stages):
+    def run_stages(self) -> bool:
+        """Every stage from the resume point on; False when stopped early (`stop_after`)."""
+        for i, stage in enumerate(self.stages):
             if stage.steps == 0:
-                # One-shot: always (re-)run, so resumed runs rebuild derived data (h, anchors).
-                t0 = time.perf_counter()
-                result = stage.run() or {}
-                if dist:  # deterministic by contract: every rank must have derived the same
-                    derived = [data.h] if data.h is not None else []
-                    dist.check_same(f"stage {stage.name}", distributed.result_fingerprint(result, derived))
-                entry = {"kind": "one-shot", "wall_s": round(time.perf_counter() - t0, 3), **result}
-                if i >= start_stage:
-                    spend()  # a re-run one-shot stage after a resume is paid for again: it did run
-                if i >= start_stage and main:
-                    summary[stage.name] = entry
-                    scalars = {k: float(v) for k, v in result.items() if isinstance(v, int | float)}
-                    metrics.log(stage.name, 0, offset(i), scalars)
-                    print(f"[{stage.name}] {json.dumps(entry)}", file=sys.stderr)
-                    if stage.artifacts is not None:
-                        stage.artifacts(run_dir)
-                continue
-            if i < start_stage:
-                continue
-            step = start_step if i == start_stage else 0
-            if budget and not (i == start_stage and start_step > 0):
-                # The stage's allotment: its share of what is left for it and the stages after it.
-                later = sum(shares.get(s.name, 0.0) for s in stages[i:])
-                clock["stage0"] = spend()
-                clock["allot"] = (budget.minutes * 60 - clock["stage0"]) * shares[stage.name] / later
-            if step >= caps[i]:
-                continue
-            if remaining_calls is not None and remaining_calls <= 0:
-                return run_dir
-            bar = progress.bar(total=caps[i] if not budget else None, initial=step, desc=stage.name,
-                               unit="step", enabled=opts.progress and main, dynamic_ncols=True,
-                               mininterval=1.0)  # fmt: skip
-            t0, s0 = time.perf_counter(), step
-            while True:
-                info = stage.update(stage.sample())
-                step += 1
-                bar.update(1)
-                done = step >= caps[i]
-                if budget and not done:
-                    done = spend() - clock["stage0"] >= clock["allot"]
-                    if dist:  # rank 0's clock decides, so every rank leaves the loop at the same step
-                        done = dist.decide(done)
-                if step % opts.log_every == 0 or done:
-                    vals = to_floats(info)
-                    if dist:
-                        vals = dist.mean_values(vals)  # the combined batch's means
-                    metrics.log(stage.name, step, offset(i) + step, vals)
-                    bar.set_postfix({k: f"{v:.3g}" for k, v in list(vals.items())[:4]}, refresh=False)
-                if remaining_calls is not None:
-                    remaining_calls -= 1
-                if budget:
-                    clock["stage_steps"][i] = step
-                snapshot = opts.snapshot_every and (step % opts.snapshot_every == 0 or done)
-                if main and snapshot and i == last_gradient:
-                    export_snapshot(run_dir, snapshot_dir(run_dir, offset(i) + step), nets)
-                if done or step % opts.checkpoint_every == 0 or remaining_calls == 0:
-                    nxt = (i + 1, 0) if done else (i, step)
-                    save_checkpoint(*nxt)
-                if done:
-                    break
-                if remaining_calls == 0:
-                    bar.close()
-                    return run_dir
-            bar.close()
-            if not main:
-                continue
-            wall = time.perf_counter() - t0
-            summary[stage.name] = {
-                "kind": "gradient",
-                "steps": step,
-                "wall_s": round(wall, 3),
-                "steps_per_s": round((step - s0) / max(wall, 1e-9), 2),
-                **(
-                    {
-                        "clock": budget.clock,
-                        "clock_s": round(spend() - clock["stage0"], 3),
-                        "allot_s": round(clock["allot"], 3),
-                    }
-                    if budget
-                    else {}
-                ),  # fmt: skip
-            }
-            rundir.write_json(summary_path, summary)
+                self.one_shot(i, stage)  # always (re-)run: resumed runs rebuild derived data (h, anchors)
+            elif i >= self.start_stage and not self.gradient(i, stage):
+                return False
+        return True
+
+    def one_shot(self, i: int, stage: Any) -> None:
+        t0 = time.perf_counter()
+        result = stage.run() or {}
+        if self.dist:  # deterministic by contract: every rank must have derived the same
+            derived = [self.data.h] if self.data.h is not None else []
+            self.dist.check_same(f"stage {stage.name}", distributed.result_fingerprint(result, derived))
+        entry = {"kind": "one-shot", "wall_s": round(time.perf_counter() - t0, 3), **result}
+        if i < self.start_stage:
+            return
+        self.clock.spend()  # a re-run one-shot stage after a resume is paid for again: it did run
+        if self.main:
+            self.summary[stage.name] = entry
+            scalars = {k: float(v) for k, v in result.items() if isinstance(v, int | float)}
+            self.metrics.log(stage.name, 0, self.clock.offset(i), scalars)
+            print(f"[{stage.name}] {json.dumps(entry)}", file=sys.stderr)
             if stage.artifacts is not None:
-                stage.artifacts(run_dir)
-        if main:
-            if budget:
-                summary["budget"] = {**dataclasses.asdict(budget), "used_s": round(spend(), 3)}
-            summary["numerics"] = hardware.numerics(config, device)  # results vary with CPU and path
-            rundir.write_json(summary_path, summary)
-            rundir.save_weights(run_dir / rundir.WEIGHTS, nets)
-    finally:
-        set_gradient_sync(sync_before)
-        metrics.close()
-    if dist:
-        dist.barrier()  # every rank returns once the run directory is complete
-    if main:
-        print(f"trained {method} ({preset}) → {run_dir} (weights: {run_dir / rundir.WEIGHTS})",
-              file=sys.stderr)  # fmt: skip
-    return run_dir
+                stage.artifacts(self.run_dir)
+
+    def gradient(self, i: int, stage: Any) -> bool:
+        """Stage i's gradient steps from where it stands; False when stopped early (`stop_after`)."""
+        clock, opts = self.clock, self.opts
+        step = self.start_step if i == self.start_stage else 0
+        if clock.budget and not (i == self.start_stage and self.start_step > 0):
+            clock.begin_stage(stage.name, [s.name for s in self.stages[i:]])
+        cap = clock.cap(stage.steps)
+        if step >= cap:
+            return True
+        if self.remaining_calls is not None and self.remaining_calls <= 0:
+            return False
+        bar = progress.bar(total=cap if not clock.budget else None, initial=step, desc=stage.name,
+                           unit="step", enabled=opts.progress and self.main, dynamic_ncols=True,
+                           mininterval=1.0)  # fmt: skip
+        t0, s0 = time.perf_counter(), step
+        while True:
+            info = stage.update(stage.sample())
+            step += 1
+            bar.update(1)
+            done = self._stage_done(step, cap)
+            if step % opts.log_every == 0 or done:
+                vals = to_floats(info)
+                if self.dist:
+                    vals = self.dist.mean_values(vals)  # the combined batch's means
+                self.metrics.log(stage.name, step, clock.offset(i) + step, vals)
+                bar.set_postfix({k: f"{v:.3g}" for k, v in list(vals.items())[:4]}, refresh=False)
+            if self.remaining_calls is not None:
+                self.remaining_calls -= 1
+            if clock.budget:
+                clock.stage_steps[i] = step
+            snapshot = opts.snapshot_every and (step % opts.snapshot_every == 0 or done)
+            if self.main and snapshot and i == self.last_gradient:
+                export_snapshot(self.run_dir, snapshot_dir(self.run_dir, clock.offset(i) + step), self.nets)
+            if done or step % opts.checkpoint_every == 0 or self.remaining_calls == 0:
+                self.save_checkpoint(*((i + 1, 0) if done else (i, step)))
+            if done:
+                break
+            if self.remaining_calls == 0:
+                bar.close()
+                return False
+        bar.close()
+        if self.main:
+            self._stage_ended(stage, step, s0, time.perf_counter() - t0)
+        return True
+
+    def _stage_done(self, step: int, cap: int) -> bool:
+        done = step >= cap
+        if self.clock.budget and not done:
+            done = self.clock.stage_over()
+            if self.dist:  # rank 0's clock decides, so every rank leaves the loop at the same step
+                done = self.dist.decide(done)
+        return done
+
+    def _stage_ended(self, stage: Any, step: int, s0: int, wall: float) -> None:
+        self.summary[stage.name] = {
+            "kind": "gradient",
+            "steps": step,
+            "wall_s": round(wall, 3),
+            "steps_per_s": round((step - s0) / max(wall, 1e-9), 2),
+            **self.clock.stage_summary(),
+        }
+        rundir.write_json(self.run_dir / rundir.STAGES, self.summary)
+        if stage.artifacts is not None:
+            stage.artifacts(self.run_dir)
+
+    def save_checkpoint(self, stage_idx: int, step: int) -> None:
+        rngs = None
+        if self.dist and self.dist.parallel:  # every rank's sampler state; a check no weights drifted
+            rngs = self.dist.gather_states(self.data.rng_state())
+            fingerprint = distributed.nets_fingerprint(self.nets)
+            self.dist.check_same(f"weights at stage {stage_idx} step {step}", fingerprint)
+        if self.main:
+            checkpoint.save(self.ckpt_path, stage_idx, step, self.nets, self.optimizers, self.data,
+                            self.clock, rngs)  # fmt: skip
+
+    def finish(self, config: Any, device: str) -> None:
+        """stages.json's run summary and the weights file: the run is complete."""
+        if self.clock.budget:
+            self.summary["budget"] = {**dataclasses.asdict(self.clock.budget),
+                                      "used_s": round(self.clock.spend(), 3)}  # fmt: skip
+        self.summary["numerics"] = hardware.numerics(config, device)  # results vary with CPU and path
+        rundir.write_json(self.run_dir / rundir.STAGES, self.summary)
+        rundir.save_weights(self.run_dir / rundir.WEIGHTS, self.nets)

@@ -11,7 +11,7 @@ from tdsg_fixtures import maze_dataset
 from tdsg_learning.agents import gcbc, tdsg
 from tdsg_learning.agents.base import Stage
 from tdsg_learning.data import dataset as dataset_lib
-from tdsg_learning.training import presets, rundir, trainer
+from tdsg_learning.training import presets, rundir, time_budget, trainer
 from tdsg_ros.cli import main as cli_main
 
 ENV = "pointmaze-umaze"
@@ -90,7 +90,7 @@ def test_bad_budgets_and_shares_are_refused():
 
     stages = [Stage(n, 5, lambda: {}, lambda b: {}) for n in ("a", "b")]
     with pytest.raises(ValueError, match="TIME_SHARES"):
-        trainer.time_shares(Agent, stages)
+        time_budget.time_shares(Agent, stages)
 
 
 def test_cpu_preset_is_one_budget_for_every_method():

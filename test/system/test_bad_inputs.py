@@ -173,7 +173,8 @@ CASES: dict[str, Case] = {
     "train-set-goal-mix": lambda w, t: (
         _train(w, t / "o", "--set", "psi_p_random=0.5"), r"psi_p_\*.*must sum to 1", [t / "o"]),
     "train-set-direction": lambda w, t: (
-        _train(w, t / "o", "--set", "direction=sideways"), r"direction.*'sideways'.*one of", [t / "o"]),
+        _train(w, t / "o", "--set", "direction=sideways"), r"tdsg config: direction .*one of.*'sideways'",
+        [t / "o"]),
     "train-set-unknown": lambda w, t: (
         _train(w, t / "o", "--set", "no_such_field=1"), r"no_such_field.*unknown field", [t / "o"]),
     "train-baseline-steps": lambda w, t: (
@@ -293,7 +294,7 @@ CASES: dict[str, Case] = {
         r"--episodes 0: must be >= 1", [t / "e.json"]),
     "eval-set-not-deployment": lambda w, t: (
         _eval(w.run, "--set", "lr=0.1", "--out", str(t / "e.json")),
-        r"--set lr: not a deployment setting of tdsg \(those: direct_goal\)", [t / "e.json"]),
+        r"--set lr: not a deployment setting of tdsg \(those: direct_goal\b.*\)", [t / "e.json"]),
     "eval-set-bad-value": lambda w, t: (
         _eval(w.run, "--set", "direct_goal=often", "--out", str(t / "e.json")),
         r"direct_goal.*'often'.*true or false", [t / "e.json"]),
