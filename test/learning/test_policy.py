@@ -189,7 +189,7 @@ def test_direct_goal_heads_for_goals_within_d_and_keeps_far_ones(run):
 def test_deploy_overrides_only_deployment_fields(run):
     out, _ = run
     with pytest.raises(
-        ValueError, match=r"--set lr: not a deployment setting of tdsg \(those: direct_goal\)"
+        ValueError, match=r"--set lr: not a deployment setting of tdsg \(those: direct_goal\b.*\)"
     ):
         agents.load_policy(out, deploy={"lr": 1e-3})
     with pytest.raises(ValueError, match="direct_goal"):
