@@ -137,6 +137,26 @@ def case_shuffled_chunks(w: World, tmp: Path) -> None:
     assert stamps == sorted(stamps) and len(stamps) == len(_messages(w.bag)[0])
 
 
+def case_lying_chunk_header(w: World, tmp: Path) -> None:
+    """Item a, the merge's one assumption: a chunk whose header starts later than its first message
+    (not valid MCAP) cannot be placed in log-time order; convert refuses it in one line naming the
+    file, instead of yielding a message out of order."""
+    mcap = next(w.shuffled.glob("*.mcap"))
+    data = bytearray(mcap.read_bytes())
+    pos = _chunk_records(bytes(data))[-1][0]  # the file's last chunk ...
+    ends = [struct.unpack_from("<Q", data, p + 17)[0] for p, _ in _chunk_records(bytes(data))]
+    assert ends[-1] < max(ends)  # ... is not the last in time (the blocks were shuffled)
+    struct.pack_into("<Q", data, pos + 9, 1 << 62)  # ... and claims to start after everything
+    bad = tmp / "lying"
+    bad.mkdir()
+    (bad / mcap.name).write_bytes(bytes(data))
+    error_line(run_cli("bag", "convert", str(bad), "--out", str(tmp / "d.npz"), "--no-progress", "--env",
+                       "pointmaze-medium"), 2,
+               rf"{re.escape(str(bad / mcap.name))} \(record ending at byte \d+\): a message at log time "
+               r"\d+ ns comes after .*start time is later than its first message")  # fmt: skip
+    assert not (tmp / "d.npz").exists()
+
+
 def _chunk_records(data: bytes) -> list[tuple[int, int]]:
     """(offset, record length) of every Chunk record of an MCAP file, walking its records."""
     out, pos = [], 8
@@ -534,6 +554,7 @@ def case_ray_loopback(w: World, tmp: Path) -> None:
 
 CASES: dict[str, Callable[[World, Path], None]] = {
     "a-shuffled-chunks-merged": case_shuffled_chunks,
+    "a-lying-chunk-header-refused": case_lying_chunk_header,
     "b-file-errors-name-the-file": case_file_errors_name_the_file,
     "c-temp-files-swept": case_temps_swept,
     "c-fsync-before-replace": case_fsync_before_replace,
