@@ -30,7 +30,7 @@ def _is_tty(stream: IO[str]) -> bool:
 
 def _fmt(value: float, unit_scale: bool) -> str:
     if not unit_scale:
-        return f"{value:.0f}" if float(value).is_integer() else f"{value:.3g}"
+        return f"{value:.0f}" if float(value).is_integer() or abs(value) >= 100 else f"{value:.3g}"
     for prefix in ("", "k", "M", "G", "T"):
         if abs(value) < 1000:
             return f"{value:.3g}{prefix}"
@@ -67,6 +67,7 @@ class LineProgress:
         self._n0 = initial
         self._last_frac = self._frac()
         self._closed = False
+        self._last_said: tuple[float, str] | None = None  # (count, postfix) of the last line
 
     def _frac(self) -> float:
         return self.n / self.total if self.total else 0.0
@@ -86,6 +87,7 @@ class LineProgress:
         print(self._line(), file=self.stream, flush=True)
         self.lines += 1
         self._last_t, self._last_frac = self.clock(), self._frac()
+        self._last_said = (self.n, self.postfix)
 
     def update(self, n: float = 1) -> None:
         self.n += n
@@ -109,7 +111,8 @@ class LineProgress:
     def close(self) -> None:
         if not self._closed:
             self._closed = True
-            self._emit()  # the final count and rate, once
+            if self._last_said != (self.n, self.postfix):  # the final count, unless just said
+                self._emit()
 
     def __iter__(self) -> Iterator[Any]:
         if self.iterable is None:
