@@ -33,6 +33,7 @@ setup(
             "planner = tdsg_ros.nodes.planner:main",
             "controller = tdsg_ros.nodes.controller:main",
             "agent = tdsg_ros.nodes.agent:main",
+            "managed_agent = tdsg_ros.nodes.managed_agent:main",
             "recorder = tdsg_ros.nodes.recorder:main",
             "tdsg = tdsg_ros.cli:main",
         ],

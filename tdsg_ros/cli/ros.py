@@ -9,6 +9,10 @@ from tdsg_ros.cli import errors
 from tdsg_ros.cli.train import add_set_argument
 
 SEPARATE_HELP = "planner and controller as two processes (default: composed in one agent process)"
+MANAGED_HELP = (
+    "planner and controller as lifecycle nodes (the managed_agent process), configured and activated "
+    "through their change_state services as a lifecycle manager does"
+)
 SET_HELP = (
     "change a deployment setting of the run (JSON value), as `tdsg eval --set`, e.g. --set "
     "direct_goal=false (TDSG): the planner's and controller's deploy.KEY parameter{}"
@@ -49,6 +53,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     up.add_argument(
         "--namespace", default="/", help="namespace of every node, e.g. /robot1 (/clock stays global)"
     )
+    up.add_argument("--managed", action="store_true", help=MANAGED_HELP)
     add_set_argument(up, SET_HELP.format(""))
     up.set_defaults(func=_up)
 
@@ -68,6 +73,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     ev.add_argument("--out", default=None, help="JSON path (default: RUN/eval-ros.json)")
     ev.add_argument("--namespace", default="/", help="namespace of the evaluated nodes, e.g. /robot1")
     ev.add_argument("--separate", action="store_true", help=SEPARATE_HELP)
+    ev.add_argument("--managed", action="store_true", help=MANAGED_HELP)
     add_set_argument(ev, SET_HELP.format("; written into the JSON's 'deploy'"))
     ev.set_defaults(func=_eval)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
@@ -94,8 +100,8 @@ def _up(args: argparse.Namespace) -> int:
         if not 0 <= args.task <= 5:
             raise ValueError(f"--task {args.task}: expected 0 (random start and goal) or a task 1..5")
         errors.check_min(("--seed", args.seed, 0))
-        if args.in_process and args.separate:
-            raise ValueError("--in-process and --separate exclude each other")
+        if sum((args.in_process, args.separate, args.managed)) > 1:
+            raise ValueError("--in-process, --separate and --managed exclude each other")
         preflight.check_deploy(args.run, dict(args.overrides))
     except (ValueError, OSError) as exc:
         return errors.fail("tdsg ros up", exc)
@@ -110,6 +116,7 @@ def _up(args: argparse.Namespace) -> int:
         namespace=args.namespace,
         compose=not args.separate,
         deploy=dict(args.overrides),
+        managed=args.managed,
     )
     return bringup.up(cfg, in_process=args.in_process)
 
@@ -123,6 +130,8 @@ def _eval(args: argparse.Namespace) -> int:
             ("--episodes", args.episodes, 1), ("--max-steps", args.max_steps, 1), ("--seed", args.seed, 0)
         )
         preflight.check_deploy(args.run, dict(args.overrides))
+        if args.managed and args.separate:
+            raise ValueError("--separate and --managed exclude each other")
     except (ValueError, OSError) as exc:
         return errors.fail("tdsg ros eval", exc)
     cfg = ros_eval.RosEvalConfig(
@@ -136,6 +145,7 @@ def _eval(args: argparse.Namespace) -> int:
         namespace=args.namespace,
         compose=not args.separate,
         deploy=dict(args.overrides),
+        managed=args.managed,
     )
     try:
         s = ros_eval.evaluate(cfg)

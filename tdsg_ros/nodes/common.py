@@ -177,7 +177,10 @@ def declare_deploy(node: Node, policy: Any, shared: bool = False) -> dict[str, A
     for key in allowed:
         stored = record["config"][key]
         help_text = f"deployment setting of the run, as `tdsg eval --set {key}=...` (the run's: {stored!r})"
-        value = declare(node, DEPLOY + key, stored, help_text, read_only=True)
+        if node.has_parameter(DEPLOY + key):  # configured again after a lifecycle cleanup
+            value = node.get_parameter(DEPLOY + key).value
+        else:
+            value = declare(node, DEPLOY + key, stored, help_text, read_only=True)
         if value != stored:
             changed[key] = value
     if changed and shared:
@@ -187,6 +190,14 @@ def declare_deploy(node: Node, policy: Any, shared: bool = False) -> dict[str, A
         )
         raise StartupError(f"{node.get_name()}: parameter {diff}; the nodes of one process run one policy")
     return changed
+
+
+def destroy_inputs(node: Node, entities: Sequence[Any]) -> None:
+    """Destroy a node's subscriptions and timers (what a managed node drops on deactivation)."""
+    from rclpy.timer import Timer
+
+    for entity in entities:
+        (node.destroy_timer if isinstance(entity, Timer) else node.destroy_subscription)(entity)
 
 
 class LatencyStats:

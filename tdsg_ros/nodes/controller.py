@@ -41,6 +41,7 @@ from tdsg_ros.nodes.common import (
     Timer,
     declare,
     declare_deploy,
+    destroy_inputs,
     load_policy,
     publisher,
     require,
@@ -58,7 +59,14 @@ class Controller(Node):
 
     def __init__(self, policy=None, **kwargs) -> None:
         super().__init__("controller", **kwargs)
-        run = declare(
+        self._declare_parameters()
+        self._configure(policy)
+        self._activate()
+
+    # -- the stages a managed node (tdsg_ros.nodes.managed_agent) runs as lifecycle transitions ----------
+    def _declare_parameters(self) -> None:
+        """Every parameter but the deployment settings (those depend on the run's method)."""
+        self._run = declare(
             self, "run", "", "run directory (from `tdsg train`) whose low-level policy acts", read_only=True
         )
         self.sync = bool(
@@ -97,6 +105,12 @@ class Controller(Node):
                 f"controller: parameter 'command_interface' = {self.interface!r}: "
                 f"expected one of {INTERFACES}"
             )
+        self.latency = LatencyStats()
+        self._inputs: list = []  # subscriptions and the watchdog: created on activation
+
+    def _configure(self, policy=None) -> None:
+        """Load the run (and its deployment settings); create the command publisher."""
+        run = self._run
         self.policy = policy if policy is not None else load_policy(run, "controller")
         self.deploy = declare_deploy(self, self.policy, shared=policy is not None)
         if self.deploy:  # the run's policy with these settings (agents.load_policy checks the values)
@@ -104,7 +118,6 @@ class Controller(Node):
         self.obs_dim = int(self.policy.obs_dim)
         self.cond_dim = int(self.policy.cond_dim)
         self.zero = np.zeros(int(self.policy.act_dim))
-        self.latency = LatencyStats()
         self.commands_sent = 0
         self.zero_commands = 0
 
@@ -126,16 +139,35 @@ class Controller(Node):
             self.pub = publisher(self, Twist, T.CMD_VEL)
         else:
             self.pub = publisher(self, Float64MultiArray, T.COMMAND)
-        self.create_subscription(
-            Float64MultiArray, T.OBSERVATION.node_name, self._on_observation, qos.OBSERVATION
-        )
-        self.create_subscription(Float32MultiArray, T.SUBGOAL.node_name, self._on_subgoal, qos.SUBGOAL)
-        if self.sync:
-            self.create_timer(max(self.subgoal_timeout / 4, 0.005), self._watchdog)
         self.get_logger().info(
             f"controller: {self.policy.method} run, obs_dim {self.obs_dim}, cond_dim {self.cond_dim}, "
             f"{'sync' if self.sync else 'latest-subgoal'} pairing"
         )
+
+    def _activate(self) -> None:
+        """Subscribe: from here on every observation gets a command. The pairing starts afresh."""
+        self._obs_seen = self._sub_seen = 0
+        self._pending.clear()
+        self._early.clear()
+        self._latest, self._latest_t = None, -np.inf
+        self._inputs = [
+            self.create_subscription(
+                Float64MultiArray, T.OBSERVATION.node_name, self._on_observation, qos.OBSERVATION
+            ),
+            self.create_subscription(Float32MultiArray, T.SUBGOAL.node_name, self._on_subgoal, qos.SUBGOAL),
+        ]
+        if self.sync:
+            self._inputs.append(self.create_timer(max(self.subgoal_timeout / 4, 0.005), self._watchdog))
+
+    def _deactivate(self) -> None:
+        """Stop commanding: the subscriptions and the watchdog go (the publisher stays)."""
+        destroy_inputs(self, self._inputs)
+        self._inputs = []
+
+    def _cleanup(self) -> None:
+        """Drop the publisher and the policy (the state after `_declare_parameters`)."""
+        self.destroy_publisher(self.pub)
+        self.policy = None
 
     # -- helpers ---------------------------------------------------------------------------------
     def _decode_subgoal(self, msg: Float32MultiArray) -> np.ndarray | None:

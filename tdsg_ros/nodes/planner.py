@@ -37,6 +37,7 @@ from tdsg_ros.nodes.common import (
     declare,
     declare_deploy,
     declare_frame_prefix,
+    destroy_inputs,
     load_policy,
     publisher,
     require,
@@ -67,10 +68,17 @@ class Planner(Node):
 
     def __init__(self, policy=None, **kwargs) -> None:
         super().__init__("planner", **kwargs)
-        run = declare(
+        self._declare_parameters()
+        self._configure(policy)
+        self._activate()
+
+    # -- the stages a managed node (tdsg_ros.nodes.managed_agent) runs as lifecycle transitions ----------
+    def _declare_parameters(self) -> None:
+        """Every parameter but the deployment settings (those depend on the run's method)."""
+        self._run = declare(
             self, "run", "", "run directory (from `tdsg train`) whose high-level policy plans", read_only=True
         )
-        env_name = declare(
+        self._env_name = declare(
             self,
             "env",
             "",
@@ -95,17 +103,22 @@ class Planner(Node):
         self.wait_subscribers = int(
             declare(self, "wait_for_subscribers", 0, MATCH_HELP.format(what="subgoal"))
         )
+        self.latency = LatencyStats()
+        self._inputs: list = []  # subscriptions and the marker timer: created on activation
+
+    def _configure(self, policy=None) -> None:
+        """Load the run (and its deployment settings) and the map; create the publishers."""
+        run = self._run
         self.policy = policy if policy is not None else load_policy(run, "planner")
         self.deploy = declare_deploy(self, self.policy, shared=policy is not None)
         if self.deploy:  # the run's policy with these settings (agents.load_policy checks the values)
             self.policy = load_policy(run, "planner", self.deploy)
-        self.env = self._make_env(env_name, run)
+        self.env = self._make_env(self._env_name, run)
         # Markers are in `map`; observations (anchors, subgoals) in the sim's `odom`: map -> odom shift.
         self._offset = self.env.maze.odom_in_map
         self.obs_dim = int(self.policy.obs_dim)
         self.cond_dim = int(self.policy.cond_dim)
         self.goal: np.ndarray | None = None
-        self.latency = LatencyStats()
         self.steps = 0
         self.empty_answers = 0
 
@@ -114,28 +127,49 @@ class Planner(Node):
         # late RViz gets both and the per-step message stays small.
         self.anchor_pub = publisher(self, MarkerArray, T.MARKERS)
         self.subgoal_marker_pub = publisher(self, MarkerArray, T.MARKERS)
-        self.create_subscription(PoseStamped, T.GOAL_POSE.node_name, self._on_goal_pose, qos.GOAL_POSE)
-        self.create_subscription(Float64MultiArray, T.GOAL.node_name, self._on_goal, qos.GOAL)
-        # Created after the goal subscriptions on purpose: when a reset's goal and first observation
-        # are both waiting, the executor takes ready subscriptions in creation order, so the new
-        # goal is in place before the observation it belongs to is planned for.
-        self.create_subscription(
-            Float64MultiArray, T.OBSERVATION.node_name, self._on_observation, qos.OBSERVATION
-        )
         self._subgoal_marker = _marker("subgoal", Marker.SPHERE, self.frame_id, 0.3, (1.0, 0.3, 0.1, 1.0))
-        if self.markers:
-            self._publish_anchors()
-            if self.marker_rate_hz > 0:
-                from rclpy.clock import Clock, ClockType
-
-                steady = Clock(clock_type=ClockType.STEADY_TIME)  # runs with sim time paused, too
-                self.create_timer(1.0 / self.marker_rate_hz, self._on_marker_timer, clock=steady)
         anchors = self.policy.anchor_observations
         self.get_logger().info(
             f"planner: {self.policy.method} run for {self.policy.env_name}, cond_dim {self.cond_dim}, "
             f"{0 if anchors is None else len(anchors)} anchors"
             + "".join(f", {k}={v!r}" for k, v in self.deploy.items())
         )
+
+    def _activate(self) -> None:
+        """Subscribe (from here on every observation is answered) and publish the markers."""
+        self._inputs = [
+            self.create_subscription(PoseStamped, T.GOAL_POSE.node_name, self._on_goal_pose, qos.GOAL_POSE),
+            self.create_subscription(Float64MultiArray, T.GOAL.node_name, self._on_goal, qos.GOAL),
+            # Created after the goal subscriptions on purpose: when a reset's goal and first
+            # observation are both waiting, the executor takes ready subscriptions in creation order,
+            # so the new goal is in place before the observation it belongs to is planned for.
+            self.create_subscription(
+                Float64MultiArray, T.OBSERVATION.node_name, self._on_observation, qos.OBSERVATION
+            ),
+        ]
+        if self.markers:
+            self._publish_anchors()
+            if self.marker_rate_hz > 0:
+                from rclpy.clock import Clock, ClockType
+
+                steady = Clock(clock_type=ClockType.STEADY_TIME)  # runs with sim time paused, too
+                self._inputs.append(
+                    self.create_timer(1.0 / self.marker_rate_hz, self._on_marker_timer, clock=steady)
+                )
+
+    def _deactivate(self) -> None:
+        """Stop answering: the subscriptions and the marker timer go (the publishers stay)."""
+        destroy_inputs(self, self._inputs)
+        self._inputs = []
+
+    def _cleanup(self) -> None:
+        """Drop the publishers, the policy and the env (the state after `_declare_parameters`)."""
+        for pub in (self.pub, self.anchor_pub, self.subgoal_marker_pub):
+            self.destroy_publisher(pub)
+        close = getattr(self.env, "close", None)
+        if close is not None:
+            close()
+        self.policy = self.env = None
 
     def _make_env(self, name: str, run: str):
         """The env for /goal_pose checks: `env`, else the run's (a map: the run's own copy of it).

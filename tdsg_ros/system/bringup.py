@@ -13,6 +13,7 @@ SIGTERM, then SIGKILL for a process that hangs).
 from __future__ import annotations
 
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -25,7 +26,15 @@ from typing import Any
 from tdsg_learning.util.stop import StopRequest
 from tdsg_ros import topics as T
 from tdsg_ros.system import preflight
-from tdsg_ros.system.graph import NodeProcess, call_reset, check_alive, subscriber_counts, wait_ready
+from tdsg_ros.system.graph import (
+    NodeProcess,
+    activate_managed,
+    call_reset,
+    check_alive,
+    remove_params_files,
+    subscriber_counts,
+    wait_ready,
+)
 
 
 @dataclass(kw_only=True)
@@ -43,6 +52,7 @@ class GraphOptions:
     command_interface: str = "auto"  # array | twist (cmd_vel) | auto: twist if the run learned /cmd_vel
     compose: bool = True  # planner + controller in one `agent` process (False: a process each)
     deploy: dict[str, Any] | None = None  # deployment settings (`tdsg eval --set`): deploy.<key> params
+    managed: bool = False  # planner + controller as lifecycle nodes (`managed_agent`), activated here
 
 
 def graph_options(opts: GraphOptions) -> dict[str, Any]:
@@ -191,7 +201,7 @@ def start(cfg: BringupConfig) -> list[NodeProcess]:
     parameters go in a params file (`agent_params_file`), after the user's `params_file`."""
     params = with_wait_counts(node_params(cfg), cfg, recorder=True)
     names = (["recorder"] if "recorder" in params else []) + ["sim_bridge"]
-    names += ["agent"] if cfg.compose else ["planner", "controller"]
+    names += ["managed_agent"] if cfg.managed else ["agent"] if cfg.compose else ["planner", "controller"]
     from tdsg_learning.util.process import child_env
 
     # child_env: each node dies with this process (run_node's exit_with_parent), so a SIGKILLed
@@ -207,7 +217,7 @@ def start(cfg: BringupConfig) -> list[NodeProcess]:
             Path(cfg.log_dir).mkdir(parents=True, exist_ok=True)
             path = Path(cfg.log_dir) / f"{name}.log"
             log = open(path, "w")  # noqa: SIM115 - closed in stop()
-        if name == "agent":
+        if name in ("agent", "managed_agent"):
             fd, tmp = tempfile.mkstemp(prefix="tdsg-agent-", suffix=".yaml")
             os.close(fd)
             own_file = agent_params_file(params, Path(tmp))
@@ -242,13 +252,6 @@ def stop(nodes: Sequence[NodeProcess], timeout: float = 15.0) -> dict[str, int]:
     return codes
 
 
-def remove_params_files(nodes: Sequence[NodeProcess]) -> None:
-    """Delete the temporary params files `start` wrote (rcl reads them once, at the node's init)."""
-    for n in nodes:
-        if n.params_file:
-            n.params_file.unlink(missing_ok=True)
-
-
 def up(cfg: BringupConfig, in_process: bool = False, until: Callable[[], bool] | None = None) -> int:
     """`tdsg ros up`: start the nodes, kick the first episode (lockstep), run until Ctrl-C or `until()`."""
     if in_process:
@@ -274,8 +277,11 @@ def up(cfg: BringupConfig, in_process: bool = False, until: Callable[[], bool] |
     # this process spinning in FastDDS's participant teardown); later ones are ignored.
     interrupt = StopRequest((signal.SIGINT,), ignore_repeats=True)
     try:
+        if cfg.managed:  # the lifecycle manager's part: configure and activate both nodes
+            activate_managed(probe, executor, nodes)
         wait_ready(probe, executor, bool(cfg.record), nodes, command=command_topic(cfg))
         remove_params_files(nodes)  # read at the nodes' start: gone even if this process is killed
+        preflight.check_wired(probe)
         if cfg.mode == "lockstep":
             print(f"tdsg ros up: {call_reset(probe, executor)}", flush=True)
         print("tdsg ros up: running (Ctrl-C stops all nodes)", flush=True)
@@ -290,6 +296,9 @@ def up(cfg: BringupConfig, in_process: bool = False, until: Callable[[], bool] |
     except (RuntimeError, TimeoutError) as exc:
         print(f"tdsg ros up: {exc}", file=sys.stderr, flush=True)
         rc = 1
+    except preflight.GraphBusy as exc:  # found late: no episode ran, the new bag holds only theirs
+        print(f"tdsg ros up: error: {exc}", file=sys.stderr, flush=True)
+        rc = 2
     finally:
         codes = stop(nodes)  # first: the nodes stop even if this process's own teardown hangs
         probe.destroy_node()
@@ -300,7 +309,9 @@ def up(cfg: BringupConfig, in_process: bool = False, until: Callable[[], bool] |
             f"tdsg ros up: stopped {', '.join(codes)}" + (f" (non-zero exits: {bad})" if bad else ""),
             flush=True,
         )
-        if cfg.record:
+        if cfg.record and rc == 2:
+            shutil.rmtree(cfg.record, ignore_errors=True)  # made by this run's recorder, moments ago
+        elif cfg.record:
             print(f"bag written to {cfg.record}", flush=True)
         if bad and rc == 0:
             rc = 1

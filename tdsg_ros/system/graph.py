@@ -24,6 +24,13 @@ class NodeProcess:
     params_file: Path | None = None  # a params file made for this process (removed on stop)
 
 
+def remove_params_files(nodes: Sequence[NodeProcess]) -> None:
+    """Delete the temporary params files `bringup.start` wrote (rcl reads them once, at the node's init)."""
+    for n in nodes:
+        if n.params_file:
+            n.params_file.unlink(missing_ok=True)
+
+
 def subscriber_counts(
     mode: str, record: str | None, record_topics: Sequence[str] | None, twist: bool
 ) -> dict[str, int]:
@@ -136,3 +143,30 @@ def check_alive(nodes: Sequence[NodeProcess]) -> None:
                     n.log.flush()
                 tail = "\n" + "\n".join(n.log_path.read_text().splitlines()[-10:])
             raise RuntimeError(f"node {n.name} exited with code {rc}{tail}")
+
+
+def activate_managed(node, executor, nodes: Sequence[NodeProcess], timeout: float = 120.0) -> None:
+    """Configure, then activate the managed planner and controller (`managed_agent`), as a lifecycle
+    manager does (nav2's): through each node's `change_state` service, what `ros2 lifecycle set`
+    calls. Raises naming the node and transition that failed (its log says why)."""
+    from lifecycle_msgs.msg import Transition
+    from lifecycle_msgs.srv import ChangeState
+
+    for name in ("planner", "controller"):
+        service = T.resolve(f"{name}/change_state", node.get_namespace())
+        client = node.create_client(ChangeState, service)
+        try:
+            deadline = time.monotonic() + timeout
+            while not client.service_is_ready():
+                check_alive(nodes)
+                if time.monotonic() > deadline:
+                    raise TimeoutError(f"{service} is not available after {timeout}s")
+                executor.spin_once(timeout_sec=0.1)
+            for transition, label in ((Transition.TRANSITION_CONFIGURE, "configure"),
+                                      (Transition.TRANSITION_ACTIVATE, "activate")):  # fmt: skip
+                future = client.call_async(ChangeState.Request(transition=Transition(id=transition)))
+                executor.spin_until_future_complete(future, timeout_sec=timeout)
+                if not future.done() or not future.result().success:
+                    raise RuntimeError(f"{service}: {label} failed (the node's log says why)")
+        finally:
+            node.destroy_client(client)

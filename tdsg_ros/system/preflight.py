@@ -26,7 +26,9 @@ OWN_TOPICS: tuple[T.Topic, ...] = (
 NODE_NAMES = ("sim_bridge", "planner", "controller", "recorder")
 # One publisher each in our own running graph: more is a foreign loop appearing mid-run.
 SINGLE_WRITER: tuple[T.Topic, ...] = (T.OBSERVATION, T.COMMAND, T.CMD_VEL)
-DISCOVERY_S = 2.0  # how long a fresh participant listens for the graph before it is judged free
+# How long a fresh participant listens for the graph before it is judged free: a busy lockstep loop on
+# the loaded 2-core VM answered a newcomer's discovery only after 2 s in 1 of 4 trials.
+DISCOVERY_S = 3.0
 
 
 class GraphBusy(ValueError):
@@ -124,7 +126,13 @@ def foreign(node: Any, topics: tuple[T.Topic, ...] = OWN_TOPICS, limit: int = 0)
 
 def check_graph_free(node: Any, executor: Any, window_s: float = DISCOVERY_S) -> None:
     """GraphBusy naming what is there if another tdsg graph or a publisher on our topics is found in
-    `node`'s namespace within `window_s` of listening (discovery on one host takes well under 1 s)."""
+    `node`'s namespace within `window_s` of listening (discovery on one host takes well under 1 s
+    when idle). TDSG_DISCOVERY_S overrides the window (0: skip, leaving it to `check_wired`)."""
+    import os
+
+    window_s = float(os.environ.get("TDSG_DISCOVERY_S", window_s))
+    if window_s <= 0:
+        return
     end = time.monotonic() + window_s
     while True:
         executor.spin_once(timeout_sec=0.1)
@@ -155,21 +163,46 @@ def second_writer(node: Any) -> str:
 
 
 class Watch:
-    """Mid-run: a second writer on the observation or command topic (a loop started at the same
-    moment, which the pre-start check could not see yet) stops the graph before the bag mixes them."""
+    """Mid-run: a second writer on the observation or command topic. A graph started beside ours
+    that missed us in its first window sees us once its own nodes are up and withdraws (`check_wired`),
+    so one is only reported at first; one that stays PERSIST_S (a loop that started at the same
+    moment, a bag played into ours) stops the graph before the bag mixes two robots."""
 
     PERIOD_S = 1.0
+    PERSIST_S = 15.0
 
     def __init__(self, probe: Any) -> None:
         self.probe, self.next = probe, time.monotonic() + self.PERIOD_S
+        self.since: float | None = None  # when the second writer was first seen
 
     def check(self) -> None:
-        if time.monotonic() < self.next:
+        now = time.monotonic()
+        if now < self.next:
             return
-        self.next = time.monotonic() + self.PERIOD_S
+        self.next = now + self.PERIOD_S
         found = second_writer(self.probe)
-        if found:
-            raise RuntimeError(f"another loop appeared in this namespace: {found}; stopping")
+        if not found:
+            self.since = None
+            return
+        if self.since is None:
+            self.since = now
+            print(f"tdsg ros up: warning: another loop appeared in this namespace: {found}", flush=True)
+        elif now - self.since >= self.PERSIST_S:
+            raise RuntimeError(
+                f"another loop stayed in this namespace for {self.PERSIST_S:.0f} s: {found}; stopping"
+            )
+
+
+def check_wired(node: Any) -> None:
+    """After our nodes are wired and before any episode: GraphBusy if another loop writes our
+    observation or command topic (one that `check_graph_free` missed: discovery on a loaded host
+    can take longer than its window; by now our nodes' start-up gave it seconds more)."""
+    found = second_writer(node)
+    if found:
+        raise GraphBusy(
+            f"namespace {node.get_namespace()} on ROS_DOMAIN_ID {_domain()}: another loop writes our "
+            f"topics: {found}; stop that graph, or use another --namespace or ROS_DOMAIN_ID"
+        )
 
 
 def _domain() -> str:

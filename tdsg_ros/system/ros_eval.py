@@ -32,7 +32,8 @@ from tdsg_ros.system.bringup import BringupConfig, GraphOptions, graph_options
 @dataclass(kw_only=True)
 class RosEvalConfig(GraphOptions):
     """One `tdsg ros eval` invocation: `tdsg ros up`'s graph options (run, report_latency,
-    node_params, namespace, command_interface, compose, deploy) and the evaluation's own fields."""
+    node_params, namespace, command_interface, compose, deploy, managed) and the evaluation's own
+    fields."""
 
     env: str | None = None  # env name (default: the run's env)
     episodes: int = 10  # episodes per task of the suite
@@ -157,6 +158,8 @@ class _Driver:
     def wait_ready(self) -> None:
         from tdsg_ros.system import bringup, graph
 
+        if self.graph.managed:  # the lifecycle manager's part: configure and activate both nodes
+            graph.activate_managed(self.node, self.executor, self.nodes)
         graph.wait_ready(
             self.node, self.executor, self.record, self.nodes, command=bringup.command_topic(self.graph)
         )
@@ -241,8 +244,10 @@ def evaluate(cfg: RosEvalConfig) -> dict[str, Any]:
     nodes = driver.nodes = bringup.start(plan.graph)
     results: list[dict[str, Any]] = []
     t_loop = 0.0
+    busy = False
     try:
         driver.wait_ready()
+        preflight.check_wired(driver.node)
         bar = progress.bar(
             plan.specs, desc=f"ros eval {registry.label(plan.env)}", unit="ep", enabled=cfg.progress
         )
@@ -252,10 +257,17 @@ def evaluate(cfg: RosEvalConfig) -> dict[str, Any]:
             results.append(_episode_row(spec, ok, steps))
             bar.set_postfix(success=f"{sum(r['success'] for r in results)}/{len(results)}")
         bar.close()
+    except preflight.GraphBusy:
+        busy = True
+        raise
     finally:
         driver.close()
         rclpy.try_shutdown()
         codes = bringup.stop(nodes)
+        if busy and plan.record:  # found late: no episode ran, the new bag holds only the other loop's
+            import shutil
+
+            shutil.rmtree(plan.record, ignore_errors=True)
     bad = {k: v for k, v in codes.items() if v != 0}
     if bad:
         raise RuntimeError(f"nodes exited with non-zero codes {bad} (logs in {plan.graph.log_dir})")

@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[2]
-EXECUTABLES = ["sim_bridge", "planner", "controller", "agent", "recorder", "tdsg"]
+EXECUTABLES = ["sim_bridge", "planner", "controller", "agent", "managed_agent", "recorder", "tdsg"]
 
 
 @pytest.fixture(scope="module")

@@ -97,8 +97,8 @@ def test_sigkilled_ros_up_leaves_no_node_and_a_readable_bag(tiny_run, tmp_path):
 def test_a_second_loop_on_the_domain_is_refused_before_recording(tiny_run, tmp_path):
     """Two `tdsg ros up` on one domain and namespace recorded each other's robot (1,491
     observations against 769 commands in one bag). The second one, and a `tdsg ros eval`, now
-    refuse at once with exit 2 and no bag; a publisher that appears on the observation topic of a
-    running graph stops it (exit 1), its bag finalised."""
+    refuse at once with exit 2 and no bag, and the running one goes on; a publisher that stays on
+    the observation topic of a running graph stops it (exit 1), its bag finalised."""
     from cli_harness import error_line, run_cli
     from std_msgs.msg import Bool, Float64MultiArray
 
@@ -140,6 +140,35 @@ def test_a_second_loop_on_the_domain_is_refused_before_recording(tiny_run, tmp_p
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
     assert proc.returncode == 1, out
-    assert "another loop appeared in this namespace: /tdsg/observation (published by " in out, out
+    assert "warning: another loop appeared in this namespace: /tdsg/observation (published by " in out, out
+    assert "another loop stayed in this namespace for 15 s: /tdsg/observation (published by " in out, out
     assert (bag / "metadata.yaml").is_file(), out
     assert convert(bag, tmp_path / "up.npz").rows >= 20
+
+
+def test_second_writers_are_named_by_the_checks_after_wiring():
+    """`preflight.check_wired` / `second_writer` (the checks a graph that missed another loop in its
+    first window runs once its nodes are up, and `Watch` mid-run): one writer per loop topic is ours,
+    two are another loop."""
+    from std_msgs.msg import Float64MultiArray
+
+    from tdsg_ros import topics as T
+    from tdsg_ros.system import preflight
+
+    graph = Graph()
+    try:
+        probe = graph.add(Probe("tdsg_bringup"))
+        ours = graph.add(Probe("sim_bridge"))
+        ours.create_publisher(Float64MultiArray, T.OBSERVATION.name, qos.OBSERVATION)
+        wait_for(lambda: probe.count_publishers(T.OBSERVATION.name) == 1, 20, "our writer")
+        preflight.check_wired(probe)
+        assert preflight.second_writer(probe) == ""
+        theirs = graph.add(Probe("other_bridge"))
+        theirs.create_publisher(Float64MultiArray, T.OBSERVATION.name, qos.OBSERVATION)
+        wait_for(lambda: probe.count_publishers(T.OBSERVATION.name) == 2, 20, "their writer")
+        wait_for(lambda: "/other_bridge" in preflight.second_writer(probe), 20, "its node name")
+        with pytest.raises(preflight.GraphBusy, match=r"another loop writes our topics: /tdsg/observation "
+                           r"\(published by /other_bridge, /sim_bridge\)"):  # fmt: skip
+            preflight.check_wired(probe)
+    finally:
+        graph.close()
