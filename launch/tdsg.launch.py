@@ -8,7 +8,10 @@ checked against the run (a run trained on another maze is refused), and under `n
 TF frames carry the namespace as prefix (`frame_prefix:=` overrides). Parameters come from
 config/tdsg.yaml, overridden by the launch arguments. A node that exits stops the whole launch;
 one that fails makes the launch exit non-zero. In lockstep mode (the default) the loop starts
-at `ros2 service call /sim_bridge/reset std_srvs/srv/Trigger`.
+at `ros2 service call /sim_bridge/reset std_srvs/srv/Trigger`. `deploy:=direct_goal=false` sets
+deployment settings (as `tdsg eval --set`); `managed:=true` starts the planner and controller as
+lifecycle nodes (`managed_agent`), unconfigured until `ros2 lifecycle set /planner configure`
+and `activate` (and the same for /controller).
 """
 
 from launch.actions import DeclareLaunchArgument, OpaqueFunction, Shutdown

@@ -47,6 +47,10 @@ ARGUMENTS: tuple[Argument, ...] = (
     Argument("frame_prefix", "", "TF frame prefix (empty: from the namespace, robot1/; '/': none)"),
     Argument("command_interface", "auto", "array, twist (cmd_vel) or auto: twist if the run learned cmd_vel"),
     Argument("compose", "true", "planner and controller in one agent process (false: a process each)"),
+    Argument("managed", "false", "planner and controller as lifecycle nodes (managed_agent): they start "
+             "unconfigured; ros2 lifecycle set /planner configure, then activate (each node)"),
+    Argument("deploy", "", "deployment settings KEY=VALUE[,KEY=VALUE] (JSON values), as tdsg eval "
+             "--set, e.g. direct_goal=false: the nodes' deploy.KEY parameters"),
 )
 _TRUE, _FALSE = ("true", "1"), ("false", "0")  # what launch's IfCondition accepts, any case
 
@@ -63,13 +67,15 @@ class LaunchPlan:
     namespace: str  # normalized, "/" for the root
     compose: bool
     params: dict[str, dict[str, Any]]  # node -> parameters (bringup.node_params)
+    managed: bool = False  # the lifecycle pair (managed_agent) in place of the agent
 
     def processes(self) -> list[Process]:
         """The processes in start order: the recorder first (it misses nothing), then the bridge."""
         out = [Process("recorder", "recorder", self.params["recorder"])] if "recorder" in self.params else []
         out.append(Process("sim_bridge", "sim_bridge", self.params["sim_bridge"]))
-        if self.compose:
-            out.append(Process("agent", None, _merged(self.params["planner"], self.params["controller"])))
+        if self.compose or self.managed:
+            exe = "managed_agent" if self.managed else "agent"
+            out.append(Process(exe, None, _merged(self.params["planner"], self.params["controller"])))
         else:
             out += [Process(n, n, self.params[n]) for n in ("planner", "controller")]
         return out
@@ -110,6 +116,23 @@ def _choice(name: str, value: str, choices: tuple[str, ...]) -> str:
     return value
 
 
+def _deploy(value: str) -> dict[str, Any]:
+    """`direct_goal=false,ego_pool=window` -> {'direct_goal': False, 'ego_pool': 'window'} (JSON values,
+    bare strings as they are, as `tdsg eval --set` reads them)."""
+    import json
+
+    out: dict[str, Any] = {}
+    for item in filter(None, (i.strip() for i in value.split(","))):
+        key, eq, raw = item.partition("=")
+        if not eq or not key.strip():
+            raise LaunchArgumentError(f"launch argument 'deploy' = {value!r}: expected KEY=VALUE[,KEY=VALUE]")
+        try:
+            out[key.strip()] = json.loads(raw)
+        except json.JSONDecodeError:
+            out[key.strip()] = raw
+    return out
+
+
 def plan(values: Mapping[str, str]) -> LaunchPlan:
     """Check every launch argument and return what to start; LaunchArgumentError on the first bad one.
 
@@ -123,7 +146,10 @@ def plan(values: Mapping[str, str]) -> LaunchPlan:
         raise LaunchArgumentError(f"unknown launch argument(s) {unknown}")
     if not v["run"]:
         raise LaunchArgumentError("launch argument 'run' is required (a run directory from `tdsg train`)")
-    compose = _bool("compose", v["compose"])
+    compose, managed = _bool("compose", v["compose"]), _bool("managed", v["managed"])
+    if managed and not compose:
+        raise LaunchArgumentError("launch arguments managed:=true and compose:=false exclude each other")
+    deploy = _deploy(v["deploy"])
     mode = _choice("mode", v["mode"], MODES)
     interface = _choice("command_interface", v["command_interface"], ("auto", *INTERFACES))
     task, seed = _int("task", v["task"], 0, 5), _int("seed", v["seed"], 0)
@@ -137,15 +163,20 @@ def plan(values: Mapping[str, str]) -> LaunchPlan:
         preflight.check_weights(v["run"])
     except (ValueError, OSError) as exc:
         raise LaunchArgumentError(f"launch arguments run/env/map: {exc}") from None
+    try:
+        preflight.check_deploy(v["run"], deploy)
+    except ValueError as exc:
+        raise LaunchArgumentError(f"launch argument 'deploy': {exc}") from None
     record = v["record"]
     if record and Path(record).exists():
         raise LaunchArgumentError(f"launch argument 'record' = {record!r}: exists (bags are not overwritten)")
     cfg = bringup.BringupConfig.for_run(
         run=v["run"], env=env, mode=mode, seed=seed, task_id=task, max_steps=max_steps,
         record=record or None, namespace=namespace, command_interface=interface, compose=compose,
+        deploy=deploy,
     )  # fmt: skip
     params = bringup.node_params(cfg)
     if v["frame_prefix"]:  # else each node derives it from its namespace
         for node in ("sim_bridge", "planner"):
             params[node]["frame_prefix"] = v["frame_prefix"]
-    return LaunchPlan(namespace=namespace, compose=compose, params=params)
+    return LaunchPlan(namespace=namespace, compose=compose, params=params, managed=managed)

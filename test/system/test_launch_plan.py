@@ -35,6 +35,10 @@ def tiny_run(tmp_path_factory) -> Path:
         ("namespace", "9robot", r"'namespace'.*must start with a letter"),
         ("env", "pointmaze-foo", r"unknown environment 'pointmaze-foo'"),
         ("map", str(OFFICE), r"trained on.*not the maze of pointmaze@.*office.yaml"),
+        ("managed", "maybe", r"'managed' = 'maybe': expected true or false"),
+        ("deploy", "direct_goal", r"'deploy' = 'direct_goal': expected KEY=VALUE"),
+        ("deploy", "nope=1", r"'deploy': --set nope: not a deployment setting of tdsg"),
+        ("deploy", "direct_goal=3", r"'deploy': --set: config field 'direct_goal' = 3"),
     ],
 )
 def test_a_bad_argument_is_refused_naming_it(tiny_run, argument, value, message):
@@ -106,6 +110,33 @@ def test_real_nodes_accept_the_parameters_and_take_the_namespace_frames(tiny_run
         assert bridge.frames.odom == "robot1/odom" and planner.frame_id == "robot1/map"
         assert bridge.mode == "lockstep" and controller.get_parameter("sync").value is True
         assert planner.get_parameter("env").value == "pointmaze-medium"
+    finally:
+        graph.close()
+
+
+def test_managed_and_deploy_reach_the_lifecycle_nodes(tiny_run):
+    """`managed:=true deploy:=direct_goal=false`: the managed_agent process, whose lifecycle planner,
+    given the dict launch_ros would pass, configures with the run's policy under that setting."""
+    from rclpy.parameter import Parameter
+
+    from tdsg_ros.nodes.managed_agent import ManagedController, ManagedPlanner
+
+    with pytest.raises(LaunchArgumentError, match=r"managed:=true and compose:=false exclude"):
+        plan({"run": str(tiny_run), "managed": "true", "compose": "false"})
+    p = plan({"run": str(tiny_run), "managed": "true", "deploy": "direct_goal=false"})
+    started = [(q.executable, q.name) for q in p.processes()]
+    assert started == [("sim_bridge", "sim_bridge"), ("managed_agent", None)]
+    params = p.processes()[-1].parameters
+    assert params["deploy.direct_goal"] is False
+    over = [Parameter(k, value=v) for k, v in params.items()]
+    graph = Graph()
+    try:
+        nodes = [graph.add(ManagedPlanner(parameter_overrides=over)),
+                 graph.add(ManagedController(parameter_overrides=over))]  # fmt: skip
+        assert all(getattr(n, "policy", None) is None for n in nodes)  # unconfigured: nothing loaded
+        for n in nodes:
+            n.trigger_configure()
+            assert n.policy.config.direct_goal is False
     finally:
         graph.close()
 
