@@ -17,6 +17,7 @@
   <exec_depend>std_srvs</exec_depend>
   <exec_depend>tf2_msgs</exec_depend>
   <exec_depend>rcl_interfaces</exec_depend>
+  <exec_depend>lifecycle_msgs</exec_depend>
   <!-- launch/tdsg.launch.py; `tdsg ros up` starts the same graph without them -->
   <exec_depend>launch</exec_depend>
   <exec_depend>launch_ros</exec_depend>
