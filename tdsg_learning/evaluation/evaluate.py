@@ -49,8 +49,9 @@ def foreign_env(run_dir: Path, env_name: str) -> str | None:
     """`env_name` when it is not the env the run in `run_dir` was trained on, else None.
 
     None too for a directory without config.json (an oracle's output directory). The run's own
-    map env counts as its own under either name (the original map file or the run's copy)."""
-    from tdsg_learning.envs import map_runs
+    map env counts as its own under any name (the original map file, the run's copy, another file
+    of the same layout)."""
+    from tdsg_learning.envs import map_runs, registry
     from tdsg_learning.training import rundir
 
     record_path = Path(run_dir) / rundir.CONFIG
@@ -60,7 +61,7 @@ def foreign_env(run_dir: Path, env_name: str) -> str | None:
     if env_name == trained:
         return None
     try:
-        return None if env_name == map_runs.env_for_run(run_dir, trained) else env_name
+        return None if registry.same_env(map_runs.env_for_run(run_dir, trained), env_name) else env_name
     except ValueError:  # the run's map copy does not load: the env evaluated is not its own
         return env_name
 

@@ -455,6 +455,15 @@ def case_eval_per_env_file(w: World, tmp: Path) -> None:
         assert (run / "eval.json").read_bytes() == own
     proc = run_cli(*_eval(run, "--env", ENV))
     assert proc.returncode == 0 and f"wrote {run / 'eval.json'}" in proc.stdout, proc.stdout
+    # Which env is the run's own: its name, or a map file of the same layout (the same maze).
+    from tdsg_learning.envs import registry
+    from tdsg_learning.evaluation.evaluate import eval_filename, foreign_env
+
+    layout = registry.maze_geometry(ENV).maze_map
+    same = _grid(tmp, "umaze.txt", ["".join("#" if v else "." for v in row) for row in layout])
+    assert foreign_env(run, ENV) is None and foreign_env(run, f"pointmaze@{same}") is None
+    assert foreign_env(run, "pointmaze-large") == "pointmaze-large"
+    assert eval_filename("far", "pointmaze-large") == "eval-pointmaze-large-far.json"
 
 
 def case_map_notes_printed(w: World, tmp: Path) -> None:
