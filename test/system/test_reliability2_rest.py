@@ -6,6 +6,10 @@ Items: out-of-order MCAP chunks merged, file errors naming the file (truncated .
 bench YAML), temp files swept and fsynced, --resume checking env and map, dataset actions outside
 the env's bounds, chunk sizes capped before decompression, per-env eval file names, map notes
 printed, Ray's private instance on loopback, progress as lines in a log.
+
+Long module: twelve cases, each with the reproduction it needs (crafted MCAP chunks, a SIGKILLed
+checkpoint write, a Ray socket probe), sharing one module-scoped world (bags written in and out of
+order, a trained run) that is too slow to build once per file.
 """
 
 from __future__ import annotations
