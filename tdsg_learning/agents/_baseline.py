@@ -125,9 +125,5 @@ class FlatPolicy(BasePolicy):
         self.actor = nets["actor"].to(self.device).eval()
 
     @torch.inference_mode()
-    def _subgoal(self, obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
-        return goal
-
-    @torch.inference_mode()
     def _act(self, obs: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         return self.actor.trunk(torch.cat([obs, cond], -1)).clamp(-1.0, 1.0)

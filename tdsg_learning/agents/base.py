@@ -178,7 +178,8 @@ class BasePolicy:
 
     # -- per method ---------------------------------------------------------------------------------------
     def _subgoal(self, obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
-        raise NotImplementedError
+        """The conditioning vector; by default a flat method's: the goal itself (cond_dim = obs_dim)."""
+        return goal
 
     def _act(self, obs: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         raise NotImplementedError

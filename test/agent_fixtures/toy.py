@@ -69,7 +69,7 @@ def stages(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) -> list[Sta
 
 
 class Policy(BasePolicy):
-    """The flat policy: the conditioning vector is the goal itself."""
+    """The flat policy: the conditioning vector is the goal itself (BasePolicy's default `_subgoal`)."""
 
     method = "toy"
 
@@ -78,10 +78,6 @@ class Policy(BasePolicy):
         nets = build_networks(Config(**record["config"]), self.obs_dim, self.act_dim)
         rundir.load_weights(self.run_dir / rundir.WEIGHTS, nets)
         self.actor = nets["actor"].to(self.device).eval()
-
-    @torch.inference_mode()
-    def _subgoal(self, obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
-        return goal
 
     @torch.inference_mode()
     def _act(self, obs: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
