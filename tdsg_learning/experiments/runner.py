@@ -86,7 +86,7 @@ DatasetCommands = Callable[[DatasetSpec], list[list[str]]]
 def train_cmd(cfg: BenchConfig, job: Job, run_dir: Path) -> list[str]:
     """The training subprocess: `job.train_job`, i.e. the trainer `tdsg train` runs, with snapshots."""
     cmd = [
-        sys.executable, "-m", "tdsg_learning.experiments.job", "train-job",
+        *process.python_module("tdsg_learning.experiments.job"), "train-job",
         "--method", job.method.method,
         "--dataset", job.dataset.path,
         "--env", job.dataset.env,
@@ -131,7 +131,7 @@ def eval_job_cmd(cfg: BenchConfig, job: Job, todo: list[dict[str, Any]]) -> list
         "seed": cfg.eval.seed,
         "items": todo,
     }
-    return [sys.executable, "-m", "tdsg_learning.experiments.job", "eval-job", "--spec", json.dumps(spec)]
+    return [*process.python_module("tdsg_learning.experiments.job"), "eval-job", "--spec", json.dumps(spec)]
 
 
 def run_job(cfg: BenchConfig, paths: Paths, job: Job) -> dict[str, Any]:

@@ -1,4 +1,4 @@
-"""Child processes that do not outlive their parent."""
+"""Child processes that do not outlive their parent, and import nothing from the caller's directory."""
 
 from __future__ import annotations
 
@@ -29,3 +29,9 @@ def exit_with_parent(sig: int = signal.SIGTERM) -> None:
     ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, int(sig), 0, 0, 0)
     if os.getppid() != int(parent):  # the parent died before the request was in place
         os.kill(os.getpid(), sig)
+
+
+def python_module(module: str) -> list[str]:
+    """`python -P -m MODULE` with this interpreter: `-m` alone puts the caller's working directory first
+    on sys.path, so a `yaml.py` (or `numpy.py`) there would be imported by the child and run."""
+    return [sys.executable, "-P", "-m", module]

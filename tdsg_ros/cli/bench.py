@@ -76,7 +76,9 @@ def dataset_commands(d: DatasetSpec) -> list[list[str]]:
         raise FileNotFoundError(
             f"dataset {d.name}: {d.path} does not exist and the config gives no 'collect' args"
         )
-    tdsg = [sys.executable, "-m", "tdsg_ros.cli"]  # this interpreter's CLI, console script or not
+    from tdsg_learning.util.process import python_module
+
+    tdsg = python_module("tdsg_ros.cli")  # this interpreter's CLI, console script or not
     bag = bag_path(d)
     cmds = []
     if not (bag / "metadata.yaml").exists():

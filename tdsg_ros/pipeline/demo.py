@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from tdsg_learning.util.atomic import atomic_write_text, write_json
+from tdsg_learning.util.process import python_module
 
 ENV = "pointmaze-medium"
 
@@ -118,7 +119,7 @@ def run_stages(stages: Iterable[Stage], out: Path, log: Callable[[str], None] = 
                 shutil.rmtree(path)
             elif path.exists():
                 path.unlink()
-        command = [sys.executable, "-m", "tdsg_ros.cli", *stage.argv]
+        command = [*python_module("tdsg_ros.cli"), *stage.argv]
         log(f"[demo] {stage.name}: tdsg {shlex.join(stage.argv)}")
         start = time.monotonic()
         if stage.stdout_to is not None:

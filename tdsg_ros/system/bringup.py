@@ -162,8 +162,9 @@ def node_params(cfg: BringupConfig) -> dict[str, dict[str, Any]]:
 def command_line(
     node: str, params: dict[str, Any], params_files: Sequence[str] = (), namespace: str = "/"
 ) -> list[str]:
-    # -P: the caller's working directory is not put on sys.path (a `yaml.py` there would be imported).
-    args = [sys.executable, "-P", "-m", f"tdsg_ros.nodes.{node}", "--ros-args"]
+    from tdsg_learning.util.process import python_module  # -P: nothing from the caller's directory
+
+    args = [*python_module(f"tdsg_ros.nodes.{node}"), "--ros-args"]
     if namespace != "/":
         args += ["-r", f"__ns:={namespace}"]
     for path in params_files:  # a later file overrides an earlier one
