@@ -29,9 +29,11 @@ from tdsg_learning.agents.base import Stage
 from tdsg_learning.data.sampling import GCDataset
 from tdsg_learning.nn import body_frame
 from tdsg_learning.nn.nets import GaussianHead, gaussian_log_prob
+from tdsg_learning.training import presets
 
 # The config field that holds each gradient stage's step count (calibrated budgets set it).
 STEP_FIELDS = {"actor": "steps"}
+
 
 @dataclass
 class Config:
@@ -58,7 +60,10 @@ class Config:
 
 
 def config_for(preset: str, env: str, **overrides: Any) -> Config:
-    return bl.resolve(Config, "gcbc", preset, env, overrides)
+    # The ant: torso-frame inputs (the diagnosis' short-horizon GCBC: 0-7 of 40 one-cell waypoints
+    # on raw inputs, 27-37 of 40 on these; docs/results/antmaze-diagnosis).
+    legged = presets.legged_defaults(preset, env) and not overrides.get("obs_norm")
+    return bl.resolve(Config, "gcbc", preset, env, overrides, **({"ego_inputs": True} if legged else {}))
 
 
 def actor_input(cfg: Config, s: torch.Tensor, g: torch.Tensor) -> torch.Tensor:

@@ -177,6 +177,11 @@ def config_for(preset: str, env: str, **overrides: Any) -> Config:
         # suite / random 84 / 83% against the paper recipe's (sampled directions, β_low 10) 67 / 70%.
         # cpu-steps and demo keep the paper's recipe (the table1-quick and demo results used it).
         cfg = dataclasses.replace(cfg, direction_sample=False, low_beta=3.0)
+    raw_inputs = not overrides.get("obs_norm") and overrides.get("use_anchors", True)
+    if presets.legged_defaults(preset, env) and raw_inputs:
+        # The ant: a torso-frame low level on subgoal states and goal-capped high-level targets took
+        # the antmaze-medium suite from 31% to 95% at the same steps (docs/results/antmaze-subgoal-pool).
+        cfg = dataclasses.replace(cfg, low_inputs="ego_subgoal", high_cap_at_goal=True)
     bad = set(overrides) - {f.name for f in dataclasses.fields(Config)}
     if bad:
         raise ValueError(f"unknown TDSG config field(s): {', '.join(sorted(bad))}")

@@ -154,6 +154,13 @@ def env_hparams(env: str) -> EnvHParams:
     )
 
 
+def legged_defaults(preset: str, env: str) -> bool:
+    """True where the agents default to torso-frame (nn.body_frame) inputs: the ant, on every preset
+    but "paper", which stays the paper's recipe. On world-frame inputs the ant's low levels did not
+    learn to walk (docs/results/antmaze-diagnosis)."""
+    return env.split("-", 1)[0] == "antmaze" and preset != "paper"
+
+
 def scale(preset: str) -> Scale:
     if preset not in SCALES:
         raise ValueError(f"unknown preset '{preset}' (expected one of {', '.join(PRESETS)})")

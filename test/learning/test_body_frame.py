@@ -225,3 +225,21 @@ def test_tdsg_ego_pool_window_picks_bank_states_at_the_trained_distance(tmp_path
     del record["config"]["ego_pool"]
     rundir.write_json(run / rundir.CONFIG, record)
     np.testing.assert_array_equal(agents.load_policy(run).subgoal(s, g), anchors_pol.subgoal(s, g))
+
+
+def test_the_ant_defaults_to_torso_frame_inputs_except_on_the_paper_preset():
+    from tdsg_learning.agents import gcbc, hiql, tdsg
+
+    for preset in ("cpu", "cpu-steps", "demo", "tiny"):
+        t = tdsg.config_for(preset, "antmaze-large")
+        assert (t.low_inputs, t.high_cap_at_goal, t.ego_pool) == ("ego_subgoal", True, "window")
+        assert gcbc.config_for(preset, "antmaze-medium").ego_inputs
+        assert tdsg.config_for(preset, "pointmaze-medium").low_inputs == "direction"
+        assert not gcbc.config_for(preset, "pointmaze-medium").ego_inputs
+    paper = tdsg.config_for("paper", "antmaze-large")
+    assert (paper.low_inputs, paper.high_cap_at_goal) == ("direction", False)
+    assert not gcbc.config_for("paper", "antmaze-large").ego_inputs
+    # asking for normalised observations gives up the torso-frame default instead of failing
+    assert tdsg.config_for("cpu", "antmaze-medium", obs_norm=True).low_inputs == "direction"
+    assert not gcbc.config_for("cpu", "antmaze-medium", obs_norm=True).ego_inputs
+    assert not hiql.config_for("cpu", "antmaze-medium").ego_low_level  # HIQL's is not measured yet
