@@ -175,7 +175,10 @@ def declare_deploy(node: Node, policy: Any, shared: bool = False) -> dict[str, A
             )
     changed: dict[str, Any] = {}
     for key in allowed:
-        stored = record["config"][key]
+        # The loaded config, not the file: a run recorded before a setting existed has the value its
+        # Policy gives it (TDSG's ego_pool: "anchors"), which config.json does not name.
+        config = getattr(policy, "config", None)
+        stored = getattr(config, key) if config is not None else record["config"][key]
         help_text = f"deployment setting of the run, as `tdsg eval --set {key}=...` (the run's: {stored!r})"
         if node.has_parameter(DEPLOY + key):  # configured again after a lifecycle cleanup
             value = node.get_parameter(DEPLOY + key).value

@@ -139,3 +139,36 @@ def test_ros_eval_set_reaches_the_nodes_and_its_json(tiny_run, tmp_path):
         t0 = time.monotonic()
         error_line(run_cli("ros", *argv, "--run", str(tiny_run), timeout=120), 2, pattern)
         assert time.monotonic() - t0 < 60  # refused before any node started
+
+
+def test_a_run_recorded_before_a_setting_existed_starts_with_its_policys_value(tiny_run, tmp_path):
+    """config.json of an older run does not name ego_pool; the node shows what the Policy deploys."""
+    import shutil
+
+    from rclpy.parameter_client import AsyncParameterClient
+
+    from tdsg_learning import agents
+    from tdsg_learning.training import rundir
+
+    old = tmp_path / "old"
+    shutil.copytree(tiny_run, old, ignore=shutil.ignore_patterns("checkpoints", "snapshots", "tb", "*.lock"))
+    record = rundir.read_json(old / rundir.CONFIG)
+    del record["config"]["ego_pool"]
+    rundir.write_json(old / rundir.CONFIG, record)
+    assert agents.load_policy(old).config.ego_pool == "anchors"
+    proc = start_node("planner", {"run": str(old)})
+    graph = Graph()
+    try:
+        probe = graph.add(Probe())
+        wait_for(lambda: "/planner" in set(probe.get_fully_qualified_node_names()) or proc.poll() is not None,
+                 60, "the planner")  # fmt: skip
+        assert proc.poll() is None, proc.communicate()[0]
+        client = AsyncParameterClient(probe, "/planner")
+        assert client.wait_for_services(timeout_sec=20)
+        got = client.get_parameters(["deploy.ego_pool"])
+        wait_for(got.done, 20, "deploy.ego_pool")
+        assert got.result().values[0].string_value == "anchors"
+    finally:
+        graph.close()
+        rc, out = stop_node(proc)
+    assert rc == 0, out
