@@ -174,11 +174,12 @@ def declare_deploy(node: Node, policy: Any, shared: bool = False) -> dict[str, A
                 f"(those: {', '.join(DEPLOY + a for a in allowed) or 'none'})"
             )
     changed: dict[str, Any] = {}
+    stored_values: dict[str, Any] = {}
     for key in allowed:
         # The loaded config, not the file: a run recorded before a setting existed has the value its
         # Policy gives it (TDSG's ego_pool: "anchors"), which config.json does not name.
         config = getattr(policy, "config", None)
-        stored = getattr(config, key) if config is not None else record["config"][key]
+        stored = stored_values[key] = getattr(config, key) if config is not None else record["config"][key]
         help_text = f"deployment setting of the run, as `tdsg eval --set {key}=...` (the run's: {stored!r})"
         if node.has_parameter(DEPLOY + key):  # configured again after a lifecycle cleanup
             value = node.get_parameter(DEPLOY + key).value
@@ -187,9 +188,8 @@ def declare_deploy(node: Node, policy: Any, shared: bool = False) -> dict[str, A
         if value != stored:
             changed[key] = value
     if changed and shared:
-        cfg = record["config"]
         diff = ", ".join(
-            f"'{DEPLOY}{k}' = {v!r} (the shared policy's: {cfg[k]!r})" for k, v in changed.items()
+            f"'{DEPLOY}{k}' = {v!r} (the shared policy's: {stored_values[k]!r})" for k, v in changed.items()
         )
         raise StartupError(f"{node.get_name()}: parameter {diff}; the nodes of one process run one policy")
     return changed
