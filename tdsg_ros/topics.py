@@ -166,9 +166,17 @@ TF = Topic("/tf", "tf2_msgs/msg/TFMessage", "odom -> base_link, every step (sim_
 TF_STATIC = Topic("/tf_static", "tf2_msgs/msg/TFMessage", "map -> odom, once (sim_bridge)",
                   durability=LATCHED, depth=1, record=True, global_name=True)
 
+# The sim bridge's camera (parameter camera:=true; off by default): one frame per state, before
+# the observation. Reliable so a lockstep loop that reads images never misses one; not recorded by
+# default (a 64x64 frame is 12 KiB a step); `tdsg collect --camera` writes both.
+CAMERA_IMAGE = Topic("/camera/image_raw", "sensor_msgs/msg/Image",
+                     "rgb8 frame of the sim camera, once per state when camera:=true (sim_bridge)")
+CAMERA_INFO = Topic("/camera/camera_info", "sensor_msgs/msg/CameraInfo",
+                    "pinhole intrinsics of camera/image_raw, one per frame (sim_bridge)")
+
 TABLE: tuple[Topic, ...] = (
     CLOCK, OBSERVATION, ODOM, JOINT_STATES, GOAL_POSE, GOAL, SUBGOAL, COMMAND, CMD_VEL, MARKERS, EPISODE,
-    SUCCESS, EPISODE_END, MAP, TF, TF_STATIC,
+    SUCCESS, EPISODE_END, MAP, TF, TF_STATIC, CAMERA_IMAGE, CAMERA_INFO,
 )  # fmt: skip
 BY_NAME: dict[str, Topic] = {t.name: t for t in TABLE}
 
@@ -183,11 +191,12 @@ def reset_service(namespace: str = "/") -> str:
     return resolve(f"{SIM_BRIDGE}/reset", namespace)
 
 
-def collected(legged: bool, twist: bool = False) -> list[Topic]:
+def collected(legged: bool, twist: bool = False, camera: bool = False) -> list[Topic]:
     """The topics `tdsg collect` writes for a body (with /joint_states only for legged ones);
-    `twist`: the command as /cmd_vel instead of /tdsg/command."""
+    `twist`: the command as /cmd_vel instead of /tdsg/command; `camera`: the camera's two topics."""
     out = [t for t in TABLE if t.collect and (legged or not t.legged_only)]
-    return [CMD_VEL if (twist and t is COMMAND) else t for t in out]
+    out = [CMD_VEL if (twist and t is COMMAND) else t for t in out]
+    return out + ([CAMERA_IMAGE, CAMERA_INFO] if camera else [])
 
 
 def recorded_by_default() -> list[Topic]:
@@ -204,7 +213,8 @@ def label_of(name: str) -> str:
 
 
 __all__ = [
-    "BY_NAME", "CLOCK", "CMD_VEL", "COMMAND", "EPISODE", "GOAL", "GOAL_POSE", "JOINT_STATES", "MAP",
+    "BY_NAME", "CAMERA_IMAGE", "CAMERA_INFO", "CLOCK", "CMD_VEL", "COMMAND", "EPISODE", "GOAL", "GOAL_POSE",
+    "JOINT_STATES", "MAP",
     "MARKERS", "OBSERVATION", "ODOM", "RESET_SERVICE", "SUBGOAL", "SUCCESS", "TABLE", "TF", "TF_STATIC",
     "Topic", "TopicSpec", "collected", "label_of", "normalize_namespace", "recorded_by_default",
     "reset_service", "resolve",

@@ -76,6 +76,17 @@ def simulator_class(body: str) -> type:
     return cls
 
 
+def _read_text(path: str | None) -> str | None:
+    """The text of the file at `path`, or None when there is none to read."""
+    if not path:
+        return None
+    try:
+        with open(path, encoding="utf-8") as f:
+            return f.read()
+    except OSError:
+        return None
+
+
 def _remove_model_file(path: str | None) -> None:
     """Delete the maze model gymnasium-robotics wrote for this env, once MuJoCo has parsed it.
 
@@ -106,7 +117,11 @@ class MazeEnv:
             reset_target=False,
         )
         self._mj = self._env.point_env if body == "point" else self._env.ant_env
-        _remove_model_file(getattr(self._env, "tmp_xml_file_path", None))
+        xml_path = getattr(self._env, "tmp_xml_file_path", None)
+        # Kept for the camera (envs.camera), which renders this model plus floor tiles; the
+        # file itself goes at once (see _remove_model_file).
+        self.model_xml: str | None = _read_text(xml_path)
+        _remove_model_file(xml_path)
         self.observation_fields: list[str] = list(POINT_FIELDS if body == "point" else ANT_FIELDS)
         self.obs_dim = len(self.observation_fields)
         self.act_dim = int(self._env.action_space.shape[0])
@@ -241,6 +256,16 @@ class MazeEnv:
         if self.body == "point":
             return [], np.zeros(0), np.zeros(0)
         return list(_ANT_JOINTS), np.array(self._mj.data.qpos[7:15]), np.array(self._mj.data.qvel[6:14])
+
+    def qpos(self) -> np.ndarray:
+        """The simulator's generalized positions now (a copy): what a camera needs to draw the body."""
+        return np.array(self._mj.data.qpos, dtype=np.float64)
+
+    def goal_qpos(self) -> np.ndarray:
+        """Generalized positions of the body standing at the goal (the goal observation's pose)."""
+        q = np.array(self._mj.init_qpos, dtype=np.float64)
+        q[:2] = self.goal_xy
+        return q
 
     @property
     def sim_time(self) -> float:

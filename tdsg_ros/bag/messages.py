@@ -205,6 +205,28 @@ def success(flag: bool) -> Content:
     return {"data": bool(flag)}
 
 
+def image(t_ns: int, frame: str, rgb: np.ndarray) -> Content:
+    """sensor_msgs/Image, rgb8, of a uint8 [height, width, 3] frame (rows top to bottom)."""
+    rgb = np.ascontiguousarray(rgb, dtype=np.uint8)
+    h, w = int(rgb.shape[0]), int(rgb.shape[1])
+    return {"header": header(t_ns, frame), "height": h, "width": w, "encoding": "rgb8",
+            "is_bigendian": 0, "step": 3 * w, "data": rgb.reshape(-1)}  # fmt: skip
+
+
+def camera_info(t_ns: int, frame: str, width: int, height: int, intrinsics: tuple) -> Content:
+    """sensor_msgs/CameraInfo of an ideal pinhole (no distortion) with `intrinsics` (fx, fy, cx, cy)."""
+    fx, fy, cx, cy = (float(v) for v in intrinsics)
+    return {
+        "header": header(t_ns, frame), "height": int(height), "width": int(width),
+        "distortion_model": "plumb_bob", "d": np.zeros(5),
+        "k": np.array([fx, 0, cx, 0, fy, cy, 0, 0, 1], dtype=np.float64),
+        "r": np.eye(3).ravel(),
+        "p": np.array([fx, 0, cx, 0, 0, fy, cy, 0, 0, 0, 1, 0], dtype=np.float64),
+        "binning_x": 0, "binning_y": 0,
+        "roi": {"x_offset": 0, "y_offset": 0, "height": 0, "width": 0, "do_rectify": False},
+    }  # fmt: skip
+
+
 def state_messages(env: Any, t_ns: int, frames: Frames | None = None) -> list[tuple[str, Content]]:
     """Everything the sim bridge publishes about the body after each step, in publishing order.
 
@@ -306,8 +328,8 @@ def to_rclpy(msgtype: str, content: Content) -> Any:
 
 
 __all__ = [
-    "TOPICS", "Content", "Frames", "TopicSpec", "clock", "command", "encode_cdr", "encode_cdr_generic",
-    "episode", "goal_pose", "has_fast_encoder", "joint_states", "multi_array", "observation",
-    "occupancy_grid", "odometry", "rclpy_class", "state_messages", "success", "tf_message", "to_rclpy",
-    "to_rosbags", "transform", "twist",
+    "TOPICS", "Content", "Frames", "TopicSpec", "camera_info", "clock", "command", "encode_cdr",
+    "encode_cdr_generic", "episode", "goal_pose", "has_fast_encoder", "image", "joint_states", "multi_array",
+    "observation", "occupancy_grid", "odometry", "rclpy_class", "state_messages", "success", "tf_message",
+    "to_rclpy", "to_rosbags", "transform", "twist",
 ]  # fmt: skip

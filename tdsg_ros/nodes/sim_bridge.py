@@ -7,7 +7,8 @@ step), /tdsg/episode_end (latched; lockstep: once per episode, when the command
 answering its final observation has arrived), and for RViz /map (latched
 occupancy grid of the maze), /tf_static (map -> odom) and /tf (odom -> base_link
 after every step); consumes /tdsg/command and /goal_pose (in `map` or `odom`);
-serves ~/reset. Names are relative (`__ns:=` moves them) except /clock, /tf,
+serves ~/reset. With `camera:=true` also camera/image_raw and camera/camera_info
+(`camera_out`). Names are relative (`__ns:=` moves them) except /clock, /tf,
 /tf_static; `frame_prefix` prefixes the frames for several robots on one /tf.
 The per-step topics (/clock, /odom, /joint_states, /tf, /tdsg/success) go out
 only while a subscription listens (`body_out`: rclpy serialises a message even
@@ -49,6 +50,7 @@ from tdsg_ros import topics as T
 from tdsg_ros.bag import messages
 from tdsg_ros.nodes import qos
 from tdsg_ros.nodes.body_out import BodyPublisher, listened
+from tdsg_ros.nodes.camera_out import maybe_camera
 from tdsg_ros.nodes.common import (
     MATCH_HELP,
     StartupError,
@@ -169,6 +171,7 @@ class SimBridge(Node):
         self.pub_success = publisher(self, Bool, T.SUCCESS)
         self.pub_episode_end = publisher(self, UInt32MultiArray, T.EPISODE_END)
         self.world = WorldPublisher(self, self.frames)  # /map, /tf_static, /tf for RViz
+        self.camera = maybe_camera(self, self.env, self.frames, self.mode == "realtime")  # None: off
         self.create_subscription(Float64MultiArray, T.COMMAND.node_name, self._on_command, qos.COMMAND)
         if self.env.body == "point":  # a velocity interface needs a base that tracks velocity
             from geometry_msgs.msg import Twist
@@ -358,6 +361,8 @@ class SimBridge(Node):
             self.body.publish_clock(t_ns)
         self.body.publish_body(env, t_ns)
         self.world.publish_tf(t_ns, env)
+        if self.camera is not None:  # before the observation, like every other message of the state
+            self.camera.publish(t_ns)
         self.pub_obs.publish(to_float64_array(env.observation, OBSERVATION_LABEL))
 
 
