@@ -17,7 +17,7 @@ from torch import nn
 
 from tdsg_learning.agents.base import BasePolicy, Info, LossFn
 from tdsg_learning.data.sampling import GCDataset, GoalMix
-from tdsg_learning.training import presets, rundir, updates
+from tdsg_learning.training import presets, rundir, schedules, updates
 
 
 def resolve(
@@ -120,9 +120,10 @@ class FlatPolicy(BasePolicy):
     ) -> None:
         super().__init__(run_dir, record, device)
         cfg = config_cls(**record["config"])
-        nets = {"actor": build_networks(cfg, self.obs_dim, self.act_dim)["actor"]}
+        name = schedules.deployed_actor("actor", cfg)  # its average, for a run trained with actor_ema
+        nets = {name: build_networks(cfg, self.obs_dim, self.act_dim)[name]}
         rundir.load_weights(self.run_dir / rundir.WEIGHTS, nets)
-        self.actor = nets["actor"].to(self.device).eval()
+        self.actor = nets[name].to(self.device).eval()
 
     @torch.inference_mode()
     def _act(self, obs: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:

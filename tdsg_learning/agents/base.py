@@ -33,6 +33,7 @@ from torch import nn
 from tdsg_learning.data import normalization
 from tdsg_learning.data.sampling import GCDataset
 from tdsg_learning.training import rundir
+from tdsg_learning.training.schedules import StageSchedule
 from tdsg_learning.training.updates import Batch, Info, LossFn
 
 __all__ = ["Agent", "BasePolicy", "Batch", "Info", "LossFn", "Stage", "TensorFn"]
@@ -60,6 +61,9 @@ class Stage:
     artifacts: Callable[[Path], None] | None = (
         None  # writes extra run-directory files when the stage completes
     )
+    # A gradient stage's step-indexed learning-rate decay and actor averages
+    # (training.schedules.StageSchedule, built by `schedules.for_stage`); None: constant lr, no averages.
+    schedule: StageSchedule | None = None
 
     def __post_init__(self) -> None:
         if self.steps > 0 and (self.sample is None or self.update is None):

@@ -29,7 +29,7 @@ from tdsg_learning.agents.base import Stage
 from tdsg_learning.data.sampling import GCDataset
 from tdsg_learning.nn import body_frame
 from tdsg_learning.nn.nets import GaussianHead, gaussian_log_prob
-from tdsg_learning.training import presets
+from tdsg_learning.training import presets, schedules
 
 # The config field that holds each gradient stage's step count (calibrated budgets set it).
 STEP_FIELDS = {"actor": "steps"}
@@ -52,6 +52,11 @@ class Config:
     obs_norm: bool = False  # networks read (s − mean) / std from dataset statistics (data.normalization)
     ego_inputs: bool = False  # legged bodies: the actor reads torso-frame state and goal features
     # (nn.body_frame) instead of [s, g]; exclusive with obs_norm (the features need raw quaternions)
+    # -- learner schedules (training.schedules, issue 27; each off by default) ---------------------------
+    actor_ema: float = 0.0  # > 0: a Polyak average of the actor (rate 1 − actor_ema per step), deployed
+    actor_ema_start: float = 0.0  # the average begins this fraction of the way through training (0: step 0)
+    lr_decay_last: float = 0.0  # > 0: the lr follows a cosine to lr_min over this last fraction of steps
+    lr_min: float = 0.0  # where the cosine ends
 
     def __post_init__(self) -> None:
         self.hidden = tuple(self.hidden)
@@ -79,7 +84,9 @@ def build_networks(cfg: Config, obs_dim: int, act_dim: int) -> dict[str, nn.Modu
     actor = GaussianHead(in_dim, cfg.hidden, act_dim, state_dependent_std=False)
     if cfg.const_std:
         actor.log_std.requires_grad_(False)
-    return {"actor": actor}
+    nets: dict[str, nn.Module] = {"actor": actor}
+    schedules.add_averages(nets, ("actor",), cfg)  # "actor_ema" under actor_ema
+    return nets
 
 
 def actor_loss(
@@ -106,7 +113,8 @@ def stages(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) -> list[Sta
         return actor_loss(actor, b["s"], b["a"], b["g"], cfg)  # type: ignore[arg-type]
 
     update, opt = bl.updater(cfg, loss, [actor])
-    return [Stage("actor", cfg.steps, sample, update, optimizers={"adam": opt})]
+    schedule = schedules.for_stage(cfg, cfg.steps, [opt], nets, ("actor",))
+    return [Stage("actor", cfg.steps, sample, update, optimizers={"adam": opt}, schedule=schedule)]
 
 
 class Policy(bl.FlatPolicy):

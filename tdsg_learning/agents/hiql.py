@@ -49,11 +49,12 @@ from tdsg_learning.nn import body_frame
 from tdsg_learning.nn.losses import awr_weights
 from tdsg_learning.nn.nets import MLP, GaussianHead, gaussian_log_prob
 from tdsg_learning.nn.td_repr import ensemble_value_loss
-from tdsg_learning.training import rundir
+from tdsg_learning.training import rundir, schedules
 
 # The config field that holds each gradient stage's step count (calibrated budgets set it).
 STEP_FIELDS = {"hiql": "steps"}
 VALUE_METRIC = "v_mean"  # the logged value estimate whose end-of-run trend bench tables check
+ACTORS = ("high_actor", "low_actor")  # the networks actor_ema averages
 
 @dataclass
 class Config:
@@ -81,6 +82,11 @@ class Config:
     bf16_matmul: bool = True  # fast path: float32 matmuls on bf16 units, float32 accumulation
     obs_norm: bool = False  # networks read (s − mean) / std from dataset statistics (data.normalization)
     ego_low_level: bool = False  # legged bodies: subgoal = world xy offset, torso-frame low actor (docstring)
+    # -- learner schedules (training.schedules, issue 27; each off by default) ---------------------------
+    actor_ema: float = 0.0  # > 0: Polyak averages of both actors (rate 1 − actor_ema per step), deployed
+    actor_ema_start: float = 0.0  # the averages begin this fraction of the way through training (0: step 0)
+    lr_decay_last: float = 0.0  # > 0: the lr follows a cosine to lr_min over this last fraction of steps
+    lr_min: float = 0.0  # where the cosine ends
 
     def __post_init__(self) -> None:
         self.hidden = tuple(self.hidden)
@@ -149,12 +155,14 @@ def build_networks(cfg: Config, obs_dim: int, act_dim: int) -> dict[str, nn.Modu
     if cfg.const_std:
         high.log_std.requires_grad_(False)
         low.log_std.requires_grad_(False)
-    return {
+    nets: dict[str, nn.Module] = {
         "value": value,
         "value_target": bl.frozen(copy.deepcopy(value)),
         "high_actor": high,
         "low_actor": low,
     }
+    schedules.add_averages(nets, ACTORS, cfg)  # "<actor>_ema" under actor_ema
+    return nets
 
 
 def value_loss(value: Value, value_t: Value, b: dict[str, torch.Tensor], cfg: Config):
@@ -243,7 +251,8 @@ def stages(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) -> list[Sta
         return lv + ll + lh, {**iv, **il, **ih}
 
     update, opt = bl.updater(cfg, loss, [value, high, low], targets=[(value_t, value)])
-    return [Stage("hiql", cfg.steps, sample, update, optimizers={"adam": opt})]
+    schedule = schedules.for_stage(cfg, cfg.steps, [opt], nets, ACTORS)
+    return [Stage("hiql", cfg.steps, sample, update, optimizers={"adam": opt}, schedule=schedule)]
 
 
 class Policy(BasePolicy):
@@ -257,10 +266,11 @@ class Policy(BasePolicy):
         cfg = Config(**record["config"])
         self.config = cfg
         nets = build_networks(cfg, self.obs_dim, self.act_dim)
-        nets = {k: nets[k] for k in ("high_actor", "low_actor")}
+        high, low = (schedules.deployed_actor(a, cfg) for a in ACTORS)  # the averages under actor_ema
+        nets = {k: nets[k] for k in (high, low)}
         rundir.load_weights(self.run_dir / rundir.WEIGHTS, nets)
-        self.high = nets["high_actor"].to(self.device).eval()
-        self.low = nets["low_actor"].to(self.device).eval()
+        self.high = nets[high].to(self.device).eval()
+        self.low = nets[low].to(self.device).eval()
         self.cond_dim = subgoal_dim(cfg)
         self._scale = math.sqrt(cfg.rep_dim)
 

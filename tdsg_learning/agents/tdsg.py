@@ -29,7 +29,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from tdsg_learning.agents.base import Batch, Info, LossFn, Stage
+from tdsg_learning.agents.base import Batch, LossFn, Stage
 from tdsg_learning.agents.tdsg_config import (
     DIRECTIONS,
     EGO_POOLS,
@@ -50,10 +50,9 @@ from tdsg_learning.agents.tdsg_losses import (
 )
 from tdsg_learning.agents.tdsg_policy import Policy, add_subgoal_bank, write_subgoal_bank
 from tdsg_learning.data.sampling import GCDataset, TDSubgoalSampler
-from tdsg_learning.nn.nets import soft_update
 from tdsg_learning.nn.td_repr import precompute
 from tdsg_learning.nn.vae import SubgoalVAE
-from tdsg_learning.training import rundir, updates
+from tdsg_learning.training import rundir, schedules, updates
 
 # The agent contract (agents.base.Agent) and what callers name, defined in the other tdsg_* files.
 __all__ = [
@@ -168,7 +167,8 @@ def stages(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) -> list[Sta
         }
 
     out: list[Stage] = [
-        Stage("psi", cfg.psi_steps, psi_sample, psi_update, optimizers={"adam": psi_opt}),
+        Stage("psi", cfg.psi_steps, psi_sample, psi_update, optimizers={"adam": psi_opt},
+              schedule=schedules.for_stage(cfg, cfg.psi_steps, [psi_opt])),  # fmt: skip
         Stage("precompute_h", run=run_precompute),
         Stage("subgoals", run=run_subgoals),
     ]
@@ -187,7 +187,8 @@ def stages(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) -> list[Sta
             return {"h_t": h[idx], "h_sub": h[sub], "h_g": h[goal], "inside": inside, "eps": eps}
 
         vae_update, vae_opt = _update(cfg, lambda b: vae_batch_loss(vae, b, cfg), [vae])
-        out.append(Stage("vae", cfg.vae_steps, vae_sample, vae_update, optimizers={"adam": vae_opt}))
+        out.append(Stage("vae", cfg.vae_steps, vae_sample, vae_update, optimizers={"adam": vae_opt},
+                         schedule=schedules.for_stage(cfg, cfg.vae_steps, [vae_opt])))  # fmt: skip
 
     # -- anchors ------------------------------------------------------------------------------------------
     def run_anchors() -> dict[str, Any]:
@@ -275,14 +276,8 @@ def stages(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) -> list[Sta
         [hv, nets["high_actor"], lq, nets["low_v"], nets["low_actor"]],
         [(nets["high_value_target"], hv), (nets["low_q_target"], lq)],
     )
-    if cfg.actor_ema > 0:
-        step_fn = rl_update
-
-        def rl_update(b: Batch) -> Info:  # the step, then the actors' Polyak averages
-            info = step_fn(b)
-            soft_update(nets["high_actor_ema"], nets["high_actor"], 1.0 - cfg.actor_ema)
-            soft_update(nets["low_actor_ema"], nets["low_actor"], 1.0 - cfg.actor_ema)
-            return info
-
-    out.append(Stage("policies", cfg.rl_steps, rl_sample, rl_update, optimizers={"adam": rl_opt}))
+    # The actors' Polyak averages (actor_ema, from actor_ema_start on) follow each step; the Policy runs them.
+    rl_schedule = schedules.for_stage(cfg, cfg.rl_steps, [rl_opt], nets, ("high_actor", "low_actor"))
+    out.append(Stage("policies", cfg.rl_steps, rl_sample, rl_update, optimizers={"adam": rl_opt},
+                     schedule=rl_schedule))  # fmt: skip
     return out

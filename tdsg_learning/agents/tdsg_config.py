@@ -97,6 +97,12 @@ class Config:
     low_adv_norm: bool = False  # divide the low-level advantage by its batch std before exp(β·A)
     actor_ema: float = 0.0  # > 0: Polyak averages of both actors (rate 1 − actor_ema per step), used
     # by the Policy (evaluation and deployment) instead of the last weights
+    actor_ema_start: float = 0.0  # the averages begin this fraction of the way through the policies
+    # stage, at the actors' weights then (0: from its first step); needs actor_ema > 0 and fixed steps
+    # -- learning-rate schedule (training.schedules, issue 27; off by default) --------------------------
+    lr_decay_last: float = 0.0  # > 0: over this last fraction of each gradient stage (ψ, VAE, policies)
+    # the learning rate follows a cosine from lr to lr_min; needs fixed step counts (no --minutes)
+    lr_min: float = 0.0  # where the cosine ends
     # -- deployment -----------------------------------------------------------------------------------------
     direct_goal: bool = True  # ‖ψ(g) − ψ(s)‖ ≤ d: the low level heads for the goal itself (h_sub =
     # ψ(g)) instead of π^h's subgoal, which is trained to lie ~d away and misleads on goals nearer

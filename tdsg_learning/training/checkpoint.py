@@ -8,6 +8,8 @@ data generator state (`data_rng_ranks`, `world_size`): each rank resumes its own
 
 from __future__ import annotations
 
+import dataclasses
+import json
 from pathlib import Path
 from typing import Any
 
@@ -47,13 +49,40 @@ def _check_env(run_dir: Path, trained: str, asked: str) -> None:
         )
 
 
-def check_resume(run_dir: Path, record: dict[str, Any]) -> None:
-    """ValueError unless run_dir's config.json matches this call's `record` (and its process count)."""
+def field_defaults(config: Any) -> dict[str, Any]:
+    """Each field's dataclass default as config.json stores it (lists for tuples); fields without
+    a default are left out."""
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(config):
+        if f.default is not dataclasses.MISSING:
+            out[f.name] = f.default
+        elif f.default_factory is not dataclasses.MISSING:
+            out[f.name] = f.default_factory()
+    return json.loads(json.dumps(out))
+
+
+def _same_config(stored: Any, current: dict[str, Any], defaults: dict[str, Any]) -> bool:
+    """`stored` (a config.json's config) equals this call's, a field it lacks counting as equal when
+    this call leaves it at its default: a run recorded before the field existed trained with the
+    default, which is the behaviour the field's off value keeps (a Policy loads it the same way)."""
+    if not isinstance(stored, dict) or set(stored) - set(current):
+        return False
+    missing = set(current) - set(stored)
+    return all(stored[k] == current[k] for k in stored) and all(
+        k in defaults and current[k] == defaults[k] for k in missing
+    )
+
+
+def check_resume(run_dir: Path, record: dict[str, Any], defaults: dict[str, Any] | None = None) -> None:
+    """ValueError unless run_dir's config.json matches this call's `record` (and its process count);
+    `defaults` (`field_defaults` of the config) lets a run recorded before a new field resume."""
     path = Path(run_dir) / rundir.CONFIG
     stored = rundir.read_json(path)
     _check_env(Path(run_dir), str(stored.get("env")), record["env"])
     for key in RESUME_KEYS:
-        if stored.get(key) != record[key]:
+        same = (_same_config(stored.get(key), record[key], defaults or {}) if key == "config"
+                else stored.get(key) == record[key])  # fmt: skip
+        if not same:
             raise ValueError(f"--resume: {path} has a different '{key}' than this call")
     if stored["dataset"]["fingerprint"] != record["dataset"]["fingerprint"]:
         raise ValueError(f"--resume: dataset differs from the one in {path}")

@@ -63,6 +63,10 @@ def _half_open_unit(v: float) -> str | None:
     return None if 0.0 < v <= 1.0 else "must be in (0, 1]"
 
 
+def _below_one(v: float) -> str | None:
+    return None if 0.0 <= v < 1.0 else "must be in [0, 1)"
+
+
 def _widths(v: tuple[int, ...]) -> str | None:
     return None if len(v) >= 1 and all(w >= 1 for w in v) else "must be a non-empty list of widths >= 1"
 
@@ -88,6 +92,11 @@ _EXACT: dict[str, Check] = {
     "subgoal_max_offset": _at_least(1),
     "subgoal_offsets": _offsets,
     "planning_num_recursions": _at_least(0),
+    # Learner schedules (training.schedules): fractions of a stage, a Polyak rate, a final lr.
+    "lr_min": _at_least(0.0),
+    "lr_decay_last": _closed_unit,
+    "actor_ema": _below_one,
+    "actor_ema_start": _below_one,
 }
 # Name patterns, tried in order when no exact rule exists.
 _PATTERNS: list[tuple[re.Pattern[str], Check]] = [

@@ -46,7 +46,7 @@ from torch import nn
 
 from tdsg_learning.data.normalization import ObsStats
 from tdsg_learning.data.sampling import GCDataset
-from tdsg_learning.training import checkpoint, config_check, distributed, rundir, runlock
+from tdsg_learning.training import checkpoint, config_check, distributed, rundir, runlock, schedules
 from tdsg_learning.training.distributed import DistContext
 from tdsg_learning.training.metrics import Metrics, NullMetrics, to_floats
 from tdsg_learning.training.rundir import export_snapshot
@@ -121,6 +121,7 @@ def train(
     if not isinstance(config, agent.Config):
         raise ValueError(f"{method}: config is a {type(config).__name__}, not {method}'s Config")
     config_check.check_config(config, f"{method} config")  # type and range of every field, before any write
+    schedules.check(config, budget is not None)  # lr decay / late averages need fixed step counts
     if dist and torch.device(device) != torch.device(dist.device):
         raise ValueError(f"device {device!r}: this rank trains on {dist.device!r} (DistContext.device)")
     obs = np.asarray(dataset.observations, dtype=np.float32)
@@ -128,8 +129,9 @@ def train(
     # statistics travel in config.json, and the Policy applies them at its numpy boundary.
     stats = ObsStats.fit(obs) if getattr(config, "obs_norm", False) else None
     record = run_record(method, config, dataset, env_name, preset, seed, dataset_path, budget, stats, dist)
-    ckpt = dist.on_main(lambda: _open_run(run_dir, record, resume, dist, device)) if dist else (
-        _open_run(run_dir, record, resume, dist, device))  # fmt: skip
+    defaults = checkpoint.field_defaults(config)  # what a config.json recorded before a field existed
+    ckpt = dist.on_main(lambda: _open_run(run_dir, record, resume, dist, device, defaults)) if dist else (
+        _open_run(run_dir, record, resume, dist, device, defaults))  # fmt: skip
 
     torch.manual_seed(seed)
     np.random.seed(seed)
@@ -210,12 +212,12 @@ def run_record(
 
 
 def _open_run(run_dir: Path, record: dict[str, Any], resume: bool, dist: DistContext | None,
-              device: str) -> Any:  # fmt: skip
+              device: str, defaults: dict[str, Any]) -> Any:  # fmt: skip
     """Check or create the run directory; the checkpoint to resume from, or None (rank 0's work)."""
     # A directory becomes a run with its first checkpoint: a start that crashed before it is redone.
     started = rundir.check_run_dir(run_dir, resume)
     if resume and started:
-        checkpoint.check_resume(run_dir, record)
+        checkpoint.check_resume(run_dir, record, defaults)
         # Data-parallel: rank 0 loads to the CPU and sends it; each rank moves it to its device.
         return rundir.load_checkpoint(run_dir / rundir.CHECKPOINTS / rundir.LATEST, "cpu" if dist else device)
     rundir.clear_unstarted(run_dir)
@@ -318,9 +320,14 @@ class _Run:
                            unit="step", enabled=opts.progress and self.main, dynamic_ncols=True,
                            mininterval=1.0)  # fmt: skip
         t0, s0 = time.perf_counter(), step
+        sched = stage.schedule  # step-indexed lr and averages: a resumed run replays them exactly
         while True:
+            if sched is not None:
+                sched.before(step)
             info = stage.update(stage.sample())
             step += 1
+            if sched is not None:
+                sched.after(step)
             bar.update(1)
             done = self._stage_done(step, cap)
             if step % opts.log_every == 0 or done:

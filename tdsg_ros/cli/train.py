@@ -140,7 +140,7 @@ def _train(args: argparse.Namespace, ctx: Any) -> int:
     from tdsg_learning import agents
     from tdsg_learning.data import dataset as dataset_lib
     from tdsg_learning.envs import registry
-    from tdsg_learning.training import env_check, runlock
+    from tdsg_learning.training import env_check, runlock, schedules
 
     def prepare() -> tuple[str, Any, Any, int]:
         """Everything checked before the run directory is touched: env, config values, dataset."""
@@ -158,6 +158,7 @@ def _train(args: argparse.Namespace, ctx: Any) -> int:
             raise ValueError(f"--env: {exc}") from None
         overrides = dict(args.overrides)
         config = agents.resolve_config(args.method, args.preset, registry.hparams_name(env), overrides)
+        schedules.check(config, _minutes(args) is not None)  # lr decay / late averages: fixed steps only
         data = dataset_lib.load(args.dataset)
         env_check.check_dataset(data, env, args.dataset)
         data, clipped = env_check.check_actions(data, env, args.dataset, clip=args.clip_actions)
@@ -175,6 +176,15 @@ def _train(args: argparse.Namespace, ctx: Any) -> int:
                 print(f"--clip-actions: clipped {clipped} action values of {args.dataset} to [-{b:g}, {b:g}]",
                       file=sys.stderr)  # fmt: skip
         return _record_and_train(args, ctx, env, config, data)
+
+
+def _minutes(args: argparse.Namespace) -> float | None:
+    """The run's time budget in minutes (--minutes, else the preset's), or None: fixed step counts."""
+    from tdsg_learning.training import presets
+
+    if args.steps_budget:
+        return None
+    return args.minutes if args.minutes is not None else presets.scale(args.preset).minutes
 
 
 def _record_and_train(args: argparse.Namespace, ctx: Any, env: str, config: Any, data: Any) -> int:
@@ -196,7 +206,7 @@ def _record_and_train(args: argparse.Namespace, ctx: Any, env: str, config: Any,
     opts = trainer.TrainOptions(
         log_every=sc.log_every, checkpoint_every=sc.checkpoint_every, progress=not args.no_progress
     )
-    minutes = None if args.steps_budget else (args.minutes if args.minutes is not None else sc.minutes)
+    minutes = _minutes(args)
     budget = trainer.TimeBudget(minutes, args.clock) if minutes is not None else None
     out = trainer.train(
         args.out,

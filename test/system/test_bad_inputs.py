@@ -175,6 +175,12 @@ CASES: dict[str, Case] = {
     "train-set-direction": lambda w, t: (
         _train(w, t / "o", "--set", "direction=sideways"), r"tdsg config: direction .*one of.*'sideways'",
         [t / "o"]),
+    "train-set-lr-decay-under-minutes": lambda w, t: (
+        _train(w, t / "o", "--set", "lr_decay_last=0.2", "--minutes", "1"),
+        r"lr_decay_last 0.2: needs fixed step counts.*--steps-budget", [t / "o"]),
+    "train-set-ema-start-alone": lambda w, t: (
+        _train(w, t / "o", "--set", "actor_ema_start=0.5"), r"actor_ema_start 0.5: needs actor_ema > 0",
+        [t / "o"]),
     "train-set-unknown": lambda w, t: (
         _train(w, t / "o", "--set", "no_such_field=1"), r"no_such_field.*unknown field", [t / "o"]),
     "train-baseline-steps": lambda w, t: (
