@@ -6,8 +6,9 @@
 name: table1-equal-compute
 description: >
   TDSG, HIQL and GCBC on pointmaze medium-navigate (2 seeds), large-stitch and giant-navigate
-  (3 seeds), plus TDSG ablation rows (targets capped at the goal, Polyak-averaged actors, anchor
-  spacing delta = d), each job the steps 30 minutes buy at the calibrated rates (TDSG split psi 35% /
+  (3 seeds), plus TDSG ablation rows (targets capped at the goal, Polyak-averaged actors from half-way
+  through the policies stage, a cosine lr decay over each stage's last 20%, anchor spacing delta = d;
+  delta 10 and 7.5: anchor-spacing.yaml), each job the steps 30 minutes buy at the calibrated rates (TDSG split psi 35% /
   VAE 10% / policies 55%); 5 snapshot evaluations over the last 20% of the last stage, the table on
   the last 3; 200 random pairs (primary), 100 far pairs and the suite 5 x 20 beside them.
 preset: cpu             # 2x256 MLPs, batch 256
@@ -38,7 +39,8 @@ methods:
   - {method: gcbc, seeds: [0, 1, 2]}
   # Learner options of issue 27 item 3, one row each, same work, seed 0 first:
   - {label: tdsg-cap, method: tdsg, seeds: [0, 1], overrides: {high_cap_at_goal: true}}
-  - {label: tdsg-ema, method: tdsg, seeds: [0, 1], overrides: {actor_ema: 0.999}}
+  - {label: tdsg-ema, method: tdsg, seeds: [0, 1], overrides: {actor_ema: 0.999, actor_ema_start: 0.5}}
+  - {label: tdsg-lrdecay, method: tdsg, seeds: [0, 1], overrides: {lr_decay_last: 0.2}}   # cosine to 0
   - {label: tdsg-delta15, method: tdsg, seeds: [0, 1], overrides: {anchor_delta: 15.0}}
 eval:
   evaluations: 5        # 5 snapshots ...

@@ -303,7 +303,12 @@ def plan(cfg: BenchConfig, dataset_cmds: DatasetCommands, only: str | None = Non
     for j in jobs:
         rd = paths.run_dir(j)
         status = "trained" if train_done(rd) else "train"
-        lines.append(f"{j.job_id}: {status} -> {rd}")
+        line = f"{j.job_id}: {status} -> {rd}"
+        if cfg.compute is not None:  # the work each job gets: fixed steps, whatever the machine
+            info = rates.job_steps(cfg, j)
+            steps = ", ".join(f"{s} {n}" for s, n in info["steps"].items())
+            line += f" (steps: {steps}; = {info['equivalent_minutes']:g} min at {cfg.compute.rates})"
+        lines.append(line)
     return lines
 
 

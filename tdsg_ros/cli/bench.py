@@ -90,17 +90,25 @@ def dataset_commands(d: DatasetSpec) -> list[list[str]]:
 def check_overrides(cfg: BenchConfig, where: str) -> None:
     """Every method's overrides (with each dataset's) pass `--set`'s checks before any job starts."""
     from tdsg_learning.agents import agent_module
-    from tdsg_learning.training import config_check
+    from tdsg_learning.training import config_check, presets, schedules
 
     for m in cfg.methods:
         try:
             agent = agent_module(m.method)
         except ValueError as exc:
             raise ValueError(f"{where}: method {m.label}: {exc}") from None
+        # Time-budgeted jobs (bench minutes, or the preset's) cannot take the options that need a
+        # stage's length (schedules.check): refused here rather than when the job starts, hours later.
+        minutes = m.minutes if m.minutes is not None else (cfg.minutes or presets.scale(cfg.preset).minutes)
+        timed = cfg.compute is None and minutes is not None and "--no-time-budget" not in cfg.train_args
         for d in cfg.datasets:
             overrides = {**dict(m.overrides), **d.overrides_for(m.method)}
             at = f"{where}: method {m.label}, dataset {d.name}"
-            config_check.check_overrides(agent.Config, overrides, at)
+            values = config_check.check_overrides(agent.Config, overrides, at)
+            try:
+                schedules.check(agent.config_for(cfg.preset, d.env, **values), timed)
+            except ValueError as exc:
+                raise ValueError(f"{at}: {exc}") from None
 
 
 def _main(args: argparse.Namespace) -> int:

@@ -84,6 +84,8 @@ def test_compute_gives_each_job_fixed_steps_and_no_time_budget(tmp_path):
     assert cmd[cmd.index("--set") + 1] == "steps=60"  # 0.01 min × 60 s × 100 steps/s
     info = rates.job_steps(cfg, job)
     assert info["steps"] == {"actor": 60} and info["equivalent_minutes"] == pytest.approx(0.01)
+    (line,) = [x for x in runner.plan(cfg, lambda d: []) if x.startswith(job.job_id)]  # the --dry-run
+    assert line.endswith(f"(steps: actor 60; = 0.01 min at {r})")
     with pytest.raises(ValueError, match="not both"):
         config.load_config(_bench(tmp_path, tmp_path / "d.npz", r, extra="minutes: 3\n"))
     bad = tmp_path / "bad.yaml"

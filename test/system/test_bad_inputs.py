@@ -386,3 +386,9 @@ def test_bench_config_with_a_bad_override_is_one_line(tmp_path: Path) -> None:
     cfg.write_text(cfg.read_text().replace("method: tdsg", "method: _baseline"))
     pattern = r"bench.yaml: method _baseline: unknown method '_baseline'"
     error_line(run_cli("bench", str(cfg), "--dry-run"), 2, pattern)
+    # A time-budgeted job cannot take an option that needs the stage's length: refused at load.
+    row = "method: gcbc, overrides: {lr_decay_last: 0.2}"
+    cfg.write_text(cfg.read_text().replace("preset: tiny", "preset: tiny\nminutes: 5").replace(
+        "method: _baseline, overrides: {use_anchors: 'False'}", row))
+    pattern = r"bench.yaml: method gcbc, dataset d: lr_decay_last 0.2: needs fixed step counts"
+    error_line(run_cli("bench", str(cfg), "--dry-run"), 2, pattern)
