@@ -40,6 +40,9 @@ class Dataset:
     actions: np.ndarray  # [N, act_dim] float32
     terminals: np.ndarray  # [N] float32, 1 on the last step of each trajectory
     metadata: dict[str, Any] = field(default_factory=dict)  # env, observation_fields, source, ...
+    # Camera frames beside the state columns, uint8 [N, H, W, 3] (never a float copy: 1M 64x64
+    # frames are 12 GB as uint8, 49 GB as float32); None for state-only datasets.
+    images: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.observations.shape[0])
@@ -90,7 +93,13 @@ def _check(ds: Dataset, source: str) -> Dataset:
     term[-1] = 1.0  # a file cut mid-trajectory: its last rows still form a trajectory
     meta = dict(ds.metadata)
     meta.setdefault("observation_fields", [f"obs[{i}]" for i in range(obs.shape[1])])
-    return Dataset(obs.astype(np.float32, copy=False), act.astype(np.float32, copy=False), term, meta)
+    images = ds.images
+    n = obs.shape[0]
+    if images is not None and not (images.dtype == np.uint8 and images.ndim == 4 and images.shape[0] == n):
+        raise ValueError(f"{source}: images must be uint8 [N={n}, H, W, 3]: {images.dtype} {images.shape}")
+    if images is not None and images.shape[3] != 3:
+        raise ValueError(f"{source}: images must have 3 channels (rgb), got {images.shape}")
+    return Dataset(obs.astype(np.float32, copy=False), act.astype(np.float32, copy=False), term, meta, images)
 
 
 def save(ds: Dataset, path: str | Path) -> Path:
@@ -110,6 +119,7 @@ def save(ds: Dataset, path: str | Path) -> Path:
                 actions=ds.actions,
                 terminals=ds.terminals,
                 metadata_json=np.array(json.dumps(ds.metadata, sort_keys=True, default=str)),
+                **({} if ds.images is None else {"images": ds.images}),
             )
         os.chmod(tmp, 0o644)
         atomic.replace(tmp, path)  # fsynced before the rename
@@ -138,7 +148,8 @@ def _load_npz(path: Path) -> Dataset:
                 meta.setdefault("format", "tdsg")
             else:
                 meta = {"format": "ogbench", "env": _guess_env(path.name), "source": str(path)}
-            return _check(Dataset(z["observations"], z["actions"], z["terminals"], meta), str(path))
+            images = z["images"] if "images" in keys else None
+            return _check(Dataset(z["observations"], z["actions"], z["terminals"], meta, images), str(path))
     except (OSError, EOFError, zipfile.BadZipFile, zlib.error) as exc:
         # A truncated or damaged archive (a copy cut short, a full disk): BadZipFile / zlib.error
         # used to escape as a traceback, exit 1, without the file's name.

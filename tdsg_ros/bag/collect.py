@@ -5,8 +5,9 @@ the same `tdsg_ros.bag.messages` builders, stamped in sim time (log time = heade
 stamp = step index × dt):
 
   at each reset:  /tdsg/episode (index), /goal_pose
-  at each step:   /clock, /tdsg/observation, /odom (+ /joint_states for legged
-                  bodies), then /tdsg/command (the action applied next)
+  at each step:   (/camera/camera_info, /camera/image_raw with `camera`), /clock,
+                  /tdsg/observation, /odom (+ /joint_states for legged bodies), then
+                  /tdsg/command (the action applied next)
 
 The point mass is driven by the noisy BFS + PD oracle (`envs.oracle`); a legged body (the
 AntMaze ant) by BFS waypoints and the trained locomotion expert with torque noise
@@ -37,7 +38,7 @@ import json
 import signal
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -65,6 +66,9 @@ class CollectConfig:
     stitch_distance: int = 4  # BFS cell steps from a stitch goal's start to the goal
     command: str = "array"  # "array": /tdsg/command (force); "twist": /cmd_vel (desired velocity)
     expert: str | None = None  # legged bodies: the locomotion expert's directory (tdsg expert train)
+    camera: bool = False  # also record /camera/image_raw (rgb8 Image) and /camera/camera_info per step
+    camera_view: str = "follow"  # envs.camera.VIEWS
+    camera_size: int = 64  # square frames, pixels
 
     def resolved(self) -> CollectConfig:
         from tdsg_learning.envs.registry import parse_name
@@ -94,9 +98,11 @@ class CollectConfig:
             raise ValueError(f"stitch_distance must be >= 1, got {self.stitch_distance}")
         if self.command not in COMMANDS:
             raise ValueError(f"--command must be one of {COMMANDS}, got {self.command!r}")
-        return CollectConfig(
-            self.env, self.kind, steps, ep, noise, self.seed, self.stitch_distance, self.command, self.expert
-        )
+        if self.camera:
+            from tdsg_learning.envs.camera import CameraConfig
+
+            CameraConfig(self.camera_size, self.camera_size, self.camera_view).check()
+        return replace(self, steps=steps, episode_steps=ep, noise=noise)
 
 
 @dataclass
@@ -114,6 +120,22 @@ class CollectResult:
     @property
     def falls_per_1000(self) -> float:
         return 1000.0 * self.falls / max(self.steps, 1)
+
+
+def _camera(env, cfg: CollectConfig) -> Callable[[int], list[tuple[str, dict]]]:
+    """The camera's messages of the env's state at `t_ns`, as the sim bridge publishes them
+    (raw rgb8 Image: zstd chunks make it 4x smaller than PNG and 9x faster to write, docs/cameras.md)."""
+    from tdsg_learning.envs.camera import Camera, CameraConfig
+
+    cam = Camera(env, CameraConfig(cfg.camera_size, cfg.camera_size, cfg.camera_view))
+    frame = M.BASE_FRAME if cfg.camera_view == "follow" else M.ODOM_FRAME
+    size = cfg.camera_size
+
+    def messages(t_ns: int) -> list[tuple[str, dict]]:
+        info = M.camera_info(t_ns, frame, size, size, cam.intrinsics())
+        return [(T.CAMERA_INFO.name, info), (T.CAMERA_IMAGE.name, M.image(t_ns, frame, cam.render()))]
+
+    return messages
 
 
 def _goal_cell(
@@ -197,7 +219,8 @@ def collect(
     maze = env.maze
     loop = VelocityLoop()  # the sim bridge's /cmd_vel law (defaults of its max_speed, velocity_gain)
     noise_rng = oracle.rng
-    topics = [t.spec for t in T.collected(legged=env.body != "point", twist=twist)]
+    topics = [t.spec for t in T.collected(legged=env.body != "point", twist=twist, camera=cfg.camera)]
+    camera = _camera(env, cfg) if cfg.camera else None
     custom = {
         "tdsg.env": cfg.env,
         "tdsg.collector": json.dumps(asdict(cfg), sort_keys=True),
@@ -257,6 +280,9 @@ def collect(
                 write(T.GOAL_POSE.name, M.goal_pose(t_ns, env.goal_xy), t_ns)
                 for k in range(length):
                     t_ns = env.sim_time_ns
+                    if camera is not None:  # before the observation: a converted row holds this frame
+                        for topic, content in camera(t_ns):
+                            write(topic, content, t_ns)
                     for topic, content in M.state_messages(env, t_ns):
                         write(topic, content, t_ns)
                     if twist:  # the oracle's desired velocity on /cmd_vel; the base loop makes the force

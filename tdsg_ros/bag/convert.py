@@ -59,6 +59,7 @@ from tdsg_ros.bag.fields import (
     parse_map,
     typestore_for,
 )
+from tdsg_ros.bag.images import IMAGE_TYPES, FrameStore, ImageDecoder, image_source, take_images
 from tdsg_ros.bag.namespace import detect as detect_namespace
 from tdsg_ros.bag.pairing import Pairer, tstr
 from tdsg_ros.bag.read import BagError, Channel, McapScanner, resolve
@@ -139,13 +140,19 @@ def convert(
             if topic not in listed:
                 raise _not_in_bag(bag_name, topic, listed)
     pairer = Pairer(tm, bag_name)
-    used = _read(source, scanner, tm, pairer, progress)
+    frames = FrameStore()
+    roles: dict[int, Role] = {}
+    used = _read(source, scanner, tm, pairer, progress, roles, frames)
     _check_topics(bag_name, tm, scanner, source.metadata)
     obs, act, ends = _trajectories(bag_name, tm, pairer)
+    dims = [int(d or 0) for d in pairer.dims]
+    obs, images, k_img, image_meta = take_images(obs, dims, roles, frames, tm)  # frame index -> frames
     report = _report(Report(out=str(out), bag=bag_name), scanner, obs, act, ends, pairer, used)
-    meta = _metadata(source, tm, env, [int(d or 0) for d in pairer.dims], int(act.shape[1]))
+    meta = _metadata(source, tm, env, dims, int(act.shape[1]), k_img)
+    if image_meta:
+        meta["image"] = image_meta
     meta["report"] = {k: v for k, v in asdict(report).items() if k not in ("out", "seconds")}
-    dataset.save(dataset.Dataset(obs, act, ends.astype(np.float32), meta), out)
+    dataset.save(dataset.Dataset(obs, act, ends.astype(np.float32), meta, images), out)
     report.seconds = time.perf_counter() - t_start
     return report
 
@@ -194,14 +201,17 @@ def product_map(bag: str | Path, namespace: str | None = None) -> TopicMap:
     return _resolve(bag, None, None)[1]
 
 
-Role = tuple[str, int, FieldDecoder | None]  # (role, observation source index, decoder)
+Role = tuple[str, int, FieldDecoder | ImageDecoder | None]  # (role, observation source index, decoder)
 
 
-def _channel_filter(scanner: McapScanner, tm: TopicMap, bag_name: str, roles: dict[int, Role]) -> Callable:
+def _channel_filter(
+    scanner: McapScanner, tm: TopicMap, bag_name: str, roles: dict[int, Role], frames: FrameStore
+) -> Callable:
     """The scanner's channel filter: keeps mapped topics, recording each one's role in `roles`."""
     obs_topics = [s.topic for s in tm.observation]
     mapped = set(obs_topics) | {tm.action.topic} | ({tm.episode} if tm.episode else set())
     stores: list[Any] = []  # the typestore, rebuilt when a channel brings a type it lacks
+    image_topics: dict[str, str] = {}  # image sources seen so far
 
     def role_of(ch: Channel) -> Role:
         if not stores or ch.msgtype not in stores[0].types:
@@ -211,6 +221,10 @@ def _channel_filter(scanner: McapScanner, tm: TopicMap, bag_name: str, roles: di
         if ch.topic == tm.episode:
             return ("episode", 0, None)
         k = obs_topics.index(ch.topic)
+        if ch.msgtype in IMAGE_TYPES:  # refuses an image as the primary source or a second one
+            image_source(tm, {ch.topic: ch.msgtype, **image_topics}, bag_name)
+            image_topics[ch.topic] = ch.msgtype
+            return ("obs", k, ImageDecoder(stores[0], ch, tm.observation[k].resize, frames, bag_name))
         return ("obs", k, FieldDecoder(stores[0], ch, tm.observation[k], bag_name))
 
     def wanted(ch: Channel) -> bool:
@@ -222,7 +236,7 @@ def _channel_filter(scanner: McapScanner, tm: TopicMap, bag_name: str, roles: di
     return wanted
 
 
-def _decode(dec: FieldDecoder, buf: Any, bag_name: str, t_ns: int) -> tuple[float, ...]:
+def _decode(dec: FieldDecoder | ImageDecoder, buf: Any, bag_name: str, t_ns: int) -> tuple[float, ...]:
     try:
         return dec(buf)
     except ConvertError:
@@ -241,11 +255,19 @@ def _unzipper(source: Any) -> Callable[[bytes], bytes] | None:
     return zstandard.ZstdDecompressor().decompress
 
 
-def _read(source: Any, scanner: McapScanner, tm: TopicMap, pairer: Pairer, progress: bool) -> int:
-    """Stream the mapped messages of the bag into `pairer`; the number of messages used."""
+def _read(
+    source: Any,
+    scanner: McapScanner,
+    tm: TopicMap,
+    pairer: Pairer,
+    progress: bool,
+    roles: dict[int, Role],
+    frames: FrameStore,
+) -> int:
+    """Stream the mapped messages of the bag into `pairer` (decoders by channel into `roles`, image
+    frames into `frames`); the number of messages used."""
     bag_name = str(source.path)
-    roles: dict[int, Role] = {}
-    wanted = _channel_filter(scanner, tm, bag_name, roles)
+    wanted = _channel_filter(scanner, tm, bag_name, roles, frames)
     unzip = _unzipper(source)
     bar = None
     if progress:
@@ -356,10 +378,13 @@ def _report(
 
 
 def _metadata(
-    source: Any, tm: TopicMap, env: str | None, obs_dims: list[int], act_dim: int
+    source: Any, tm: TopicMap, env: str | None, obs_dims: list[int], act_dim: int, k_img: int | None = None
 ) -> dict[str, Any]:
-    """The dataset's metadata: env, column names, where it came from (the report is added after)."""
+    """The dataset's metadata: env, column names, where it came from (the report is added after).
+    `k_img`: the image source, whose frame-index column is no state column."""
     obs_names, act_names = column_names(tm, obs_dims, act_dim, source.sidecar)
+    if k_img is not None:
+        del obs_names[sum(obs_dims[:k_img])]
     side = source.sidecar or {}
     custom = (source.metadata or {}).get("custom_data") or {}
     return {

@@ -5,7 +5,8 @@ first), the single action source, the episode topic and the timing limits (see
 `tdsg_ros.bag.convert` for the format). Field paths are checked against the
 message definitions before any message is read; `FieldDecoder` turns one
 message's CDR bytes into a tuple of floats (a struct-only fast path for
-Float64/Float32MultiArray `data`, rosbags' deserializer otherwise).
+Float64/Float32MultiArray `data`, rosbags' deserializer otherwise). A source of type
+sensor_msgs/Image or CompressedImage is an image source, decoded by `tdsg_ros.bag.images`.
 """
 
 from __future__ import annotations
@@ -38,7 +39,7 @@ def default_map(namespace: str = "/") -> dict[str, Any]:
 
 DEFAULT_MAP: dict[str, Any] = default_map()
 _MAP_KEYS = {"observation", "action", "episode", "gap", "staleness", "min_length", "env"}
-_SOURCE_KEYS = {"topic", "type", "fields", "field", "names"}
+_SOURCE_KEYS = {"topic", "type", "fields", "field", "names", "resize"}
 _NUMERIC = {
     "bool", "byte", "char", "int8", "uint8", "int16", "uint16", "int32", "uint32", "int64", "uint64",
     "float32", "float64",
@@ -57,6 +58,7 @@ class Source:
     fields: list[str]  # dotted field paths inside the message
     msgtype: str | None = None  # expected type (checked against the bag) or None
     names: list[str] | None = None  # column names, defaults to "topic:field[i]"
+    resize: list[int] | None = None  # image sources (bag.images): frames resized to [H, W]
 
 
 @dataclass
@@ -94,7 +96,13 @@ def _source(raw: Any, where: str) -> Source:
         raise ConvertError(f"{where}: 'type' must be a message type like std_msgs/msg/Float64MultiArray")
     if names is not None and not (isinstance(names, list) and all(isinstance(n, str) and n for n in names)):
         raise ConvertError(f"{where}: 'names' must be a list of column names, got {names!r}")
-    return Source(topic, list(fields), msgtype, list(names) if names else None)
+    resize = raw.get("resize")
+    if resize is not None and not (
+        isinstance(resize, list) and len(resize) == 2
+        and all(isinstance(v, int) and not isinstance(v, bool) and 1 <= v <= 4096 for v in resize)
+    ):  # fmt: skip
+        raise ConvertError(f"{where}: 'resize' must be [height, width] in pixels, got {resize!r}")
+    return Source(topic, list(fields), msgtype, list(names) if names else None, resize)
 
 
 def _number(raw: dict[str, Any], key: str, default: float, where: str, integer: bool = False) -> float:

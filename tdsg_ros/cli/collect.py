@@ -40,6 +40,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--expert", default=None,
                    help="antmaze: the locomotion expert's directory (tdsg expert train), which walks "
                    "the ant to BFS waypoints")  # fmt: skip
+    p.add_argument("--camera", action="store_true",
+                   help="also record the sim camera: /camera/image_raw (rgb8) and /camera/camera_info")
+    p.add_argument("--camera-view", choices=["follow", "overview"], default="follow",
+                   help="follow: top-down on the body; overview: the whole maze (with --camera)")
+    p.add_argument("--camera-size", type=int, default=64, help="square frame size in pixels (with --camera)")
     p.add_argument("--seed", type=int, default=0, help="seed of the env, start/goal cells and noise")
     p.add_argument("--out", required=True, help="bag directory to create (must not exist)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -63,6 +68,9 @@ def run(args: argparse.Namespace) -> int:
         seed=args.seed,
         command=args.command,
         expert=args.expert,
+        camera=args.camera,
+        camera_view=args.camera_view,
+        camera_size=args.camera_size,
     )
     try:
         errors.check_min(("--seed", args.seed, 0))
