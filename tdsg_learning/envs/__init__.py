@@ -4,8 +4,16 @@
 caller wants exactly those: `from tdsg_learning import envs; envs.make("pointmaze-medium")`.
 """
 
-from tdsg_learning.envs.env import ANT_FIELDS, POINT_FIELDS, MazeEnv, StepResult, make, simulator_class
-from tdsg_learning.envs.registry import ENV_NAMES, parse_name
+from tdsg_learning.envs.env import (
+    ANT_FIELDS,
+    POINT_FIELDS,
+    MazeEnv,
+    StepResult,
+    VisualMazeEnv,
+    make,
+    simulator_class,
+)
+from tdsg_learning.envs.registry import ENV_NAMES, VISUAL_ENV_NAMES, parse_name
 
 __all__ = [
     "ANT_FIELDS",
@@ -13,6 +21,8 @@ __all__ = [
     "POINT_FIELDS",
     "MazeEnv",
     "StepResult",
+    "VISUAL_ENV_NAMES",
+    "VisualMazeEnv",
     "make",
     "parse_name",
     "simulator_class",

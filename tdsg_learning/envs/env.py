@@ -2,6 +2,8 @@
 
 `make("pointmaze-medium")` returns a `MazeEnv`: a thin, fast adapter that owns
 one gymnasium-robotics env (no wrapper stack: collection needs > 4,000 steps/s).
+`make("visual-pointmaze-medium")` returns a `VisualMazeEnv`: the same maze with a camera
+(`envs.camera`), giving images, goal images and (ant) proprioception.
 
 Observations (float64):
 - PointMaze: `[x, y, vx, vy]` (gymnasium-robotics' own `observation`).
@@ -31,8 +33,9 @@ from typing import Any
 
 import numpy as np
 
+from tdsg_learning.envs.camera import Camera, CameraConfig
 from tdsg_learning.envs.maze import Cell, MazeGeometry
-from tdsg_learning.envs.registry import maze_geometry, parse_name
+from tdsg_learning.envs.registry import is_visual, maze_geometry, parse_name
 from tdsg_learning.envs.tasks import max_steps
 
 _ANT_JOINTS = ("hip_1", "ankle_1", "hip_2", "ankle_2", "hip_3", "ankle_3", "hip_4", "ankle_4")
@@ -285,6 +288,63 @@ class MazeEnv:
         self._env.close()
 
 
+ANT_PROPRIO = slice(2, None)  # the ant's observation without x, y
+
+
+class VisualMazeEnv(MazeEnv):
+    """A camera env (`visual-pointmaze-medium`, ...; `registry.VISUAL_ENV_NAMES`).
+
+    A `VisualMazeEnv` is the state env of the same maze (same dynamics, suites, random pairs, success
+    rule and step limit: everything keyed on the name sees the maze after `visual-`) plus a
+    `Camera` (64x64 follow view by default, as OGBench's visual mazes). What a policy gets:
+
+    - `image()`: uint8 [64, 64, 3] frame of the current state;
+    - `proprio()`: the state features an image does not show. None for the point (its image is
+      its whole observation); for the ant the 27 numbers after x, y (height, orientation, joint angles,
+      velocities), as the paper's visual-antmaze keeps them;
+    - `goal_image()` / `goal_proprio()`: the same at the goal state (`goal_qpos`: the body standing at
+      the goal), rendered, not taken from a dataset.
+
+    `observation` (the float state) stays available for success checks, BFS oracles and diagnosis.
+    """
+
+    def __init__(
+        self,
+        name: str,
+        seed: int | None = None,
+        render_mode: str | None = None,
+        camera: CameraConfig | None = None,
+    ) -> None:
+        if not is_visual(name):
+            raise ValueError(f"{name!r} is not a visual env (expected one of the visual-* names)")
+        super().__init__(name, seed=seed, render_mode=render_mode)
+        self.camera = Camera(self, camera or CameraConfig())
+        self.image_shape: tuple[int, int, int] = self.camera.shape
+        self.proprio_fields: list[str] = [] if self.body == "point" else self.observation_fields[ANT_PROPRIO]
+
+    def image(self) -> np.ndarray:
+        """The camera frame of the current state."""
+        return self.camera.render()
+
+    def goal_image(self) -> np.ndarray:
+        """The camera frame of the body standing at the goal."""
+        return self.camera.render_goal()
+
+    def proprio(self) -> np.ndarray | None:
+        """The features beside the image (None for the point)."""
+        return None if self.body == "point" else self.observation[ANT_PROPRIO]
+
+    def goal_proprio(self) -> np.ndarray | None:
+        """The goal observation's features beside the goal image (None for the point)."""
+        return None if self.body == "point" else self.goal_observation()[ANT_PROPRIO]
+
+    def close(self) -> None:
+        self.camera.close()
+        super().close()
+
+
 def make(name: str, seed: int | None = None, render_mode: str | None = None) -> MazeEnv:
-    """Build one of `ENV_NAMES`; `seed` seeds the first reset."""
+    """Build one of `ENV_NAMES` (a `visual-*` name: a `VisualMazeEnv`); `seed` seeds the first reset."""
+    if is_visual(name):
+        return VisualMazeEnv(name, seed=seed, render_mode=render_mode)
     return MazeEnv(name, seed=seed, render_mode=render_mode)

@@ -20,6 +20,13 @@ ENV_NAMES: tuple[str, ...] = (
     "antmaze-medium",
     "antmaze-large",
 )
+# Camera versions of four mazes (OGBench's visual-* names): the same maze, suites and random pairs,
+# observed through `envs.camera` (`envs.visual.VisualMazeEnv`); everything else treats them as
+# the maze after the prefix.
+VISUAL_PREFIX = "visual-"
+VISUAL_ENV_NAMES: tuple[str, ...] = tuple(
+    VISUAL_PREFIX + n for n in ("pointmaze-medium", "pointmaze-large", "antmaze-medium", "antmaze-large")
+)
 FAMILIES = ("pointmaze", "antmaze")
 SCALES = {"point": 1.0, "ant": 4.0}  # metres per maze cell in the simulator
 MAP_HELP = "a ROS map (map_server .yaml + PGM/PNG, or a text grid) as the maze; --env then names the family"
@@ -30,8 +37,20 @@ def is_map_env(name: str) -> bool:
     return "@" in name
 
 
+def is_visual(name: str) -> bool:
+    """Is `name` one of the camera envs (`visual-pointmaze-medium`, ...)?"""
+    return name in VISUAL_ENV_NAMES
+
+
+def state_name(name: str) -> str:
+    """The state env a name simulates: 'visual-antmaze-large' -> 'antmaze-large'; others unchanged."""
+    return name.removeprefix(VISUAL_PREFIX) if is_visual(name) else name
+
+
 def parse_name(name: str) -> tuple[str, str]:
-    """'pointmaze-medium' -> ('point', 'medium'); 'pointmaze@maps/a.yaml' -> ('point', 'maps/a.yaml')."""
+    """'pointmaze-medium' -> ('point', 'medium'); 'pointmaze@maps/a.yaml' -> ('point', 'maps/a.yaml');
+    'visual-pointmaze-medium' -> ('point', 'medium')."""
+    name = state_name(name)
     if is_map_env(name):
         family, _, path = name.partition("@")
         if family not in FAMILIES or not path:
@@ -41,7 +60,8 @@ def parse_name(name: str) -> tuple[str, str]:
         return family.removesuffix("maze"), path
     if name not in ENV_NAMES:
         raise ValueError(
-            f"unknown environment {name!r}; expected one of {', '.join(ENV_NAMES)} or pointmaze@MAP.yaml"
+            f"unknown environment {name!r}; expected one of {', '.join(ENV_NAMES + VISUAL_ENV_NAMES)} "
+            "or pointmaze@MAP.yaml"
         )
     body, maze = name.split("-", 1)
     return body.removesuffix("maze"), maze
@@ -84,7 +104,9 @@ def label(name: str) -> str:
 
 
 def hparams_name(name: str) -> str:
-    """The name the per-env hyperparameter tables know (`pointmaze-map` for a map env's family)."""
+    """The name the per-env hyperparameter tables know (`pointmaze-map` for a map env's family; a
+    visual env's maze for it)."""
+    name = state_name(name)
     if not is_map_env(name):
         return name
     return name.split("@", 1)[0] + "-map"
