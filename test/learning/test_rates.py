@@ -154,3 +154,70 @@ def test_same_budget_same_weights_whatever_the_load(tmp_path):
         assert stages["actor"]["steps"] == 60
         weights.append((run / "weights.safetensors").read_bytes())
     assert weights[0] == weights[1]
+
+
+def test_step_counts_read_no_clock_and_no_machine(tmp_path, monkeypatch):
+    """A compute job's steps and training command come from the config and the rates file alone:
+    computed once here, then again with every clock raising and the machine described as another
+    one (other CPU model, core count, load), they are the same; so a second machine runs the same work."""
+    import os
+    import time
+
+    from tdsg_learning.util import hardware
+
+    r = _rates_file(tmp_path / "r.json", {"tdsg": {"psi": 90.0, "vae": 120.0, "policies": 40.0},
+                                          "gcbc": {"actor": 100.0}})  # fmt: skip
+    p = _bench(tmp_path, tmp_path / "d.npz", r)
+    p.write_text(p.read_text().replace("methods: [{method: gcbc, seeds: [0]}]",
+                                       "methods: [{method: gcbc, seeds: [0]}, {method: tdsg, seeds: [0]}]"))
+    cfg = config.load_config(p)
+
+    def work() -> list[tuple[dict, list[str]]]:
+        return [(rates.job_steps(cfg, j), runner.train_cmd(cfg, j, tmp_path / "run")) for j in jobs_of(cfg)]
+
+    here = work()
+    want = {"psi": round(0.6 * 0.35 * 90), "vae": round(0.6 * 0.10 * 120), "policies": round(0.6 * 0.55 * 40)}
+    assert [s["steps"] for s, _ in here] == [{"actor": 60}, want]
+
+    def no_clock(*_a: object) -> float:
+        raise AssertionError("a step budget read a clock")
+
+    for name in ("time", "monotonic", "perf_counter", "process_time"):
+        monkeypatch.setattr(time, name, no_clock)
+    monkeypatch.setattr(os, "cpu_count", lambda: 192)
+    monkeypatch.setattr(os, "getloadavg", lambda: (50.0, 50.0, 50.0))
+    monkeypatch.setattr(hardware, "_cpuinfo", lambda: ("Other CPU 9000", {"amx_bf16"}))
+    assert work() == here
+
+
+def test_tdsg_job_with_learner_schedules_is_bit_identical_under_load(tmp_path):
+    """One calibrated TDSG job (every stage, the one-shot stages, the lr decay and the late-started
+    actor averages on) trained twice, the second time beside a CPU burner: the same steps per stage
+    as the budget says, and weights.safetensors byte for byte the same."""
+    data = saved_maze_dataset(tmp_path / "u.npz", ENV, trajectories=4, steps=60)
+    r = _rates_file(tmp_path / "r.json", {"tdsg": {"psi": 100.0, "vae": 200.0, "policies": 50.0}})
+    p = _bench(tmp_path, data, r)
+    row = ("{method: tdsg, seeds: [0], overrides: {anchor_delta: 3.0, lr_decay_last: 0.2, actor_ema: 0.9, "
+           "actor_ema_start: 0.5}}")  # fmt: skip
+    p.write_text(p.read_text().replace("{method: gcbc, seeds: [0]}", row))
+    cfg = config.load_config(p)
+    job = jobs_of(cfg)[0]
+    want = rates.job_steps(cfg, job)["steps"]
+    assert want == {"psi": round(0.6 * 0.35 * 100), "vae": round(0.6 * 0.10 * 200),
+                    "policies": round(0.6 * 0.55 * 50)}  # fmt: skip
+    weights = []
+    for i in range(2):
+        burner = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if i else None
+        try:
+            run = tmp_path / f"run{i}"
+            res = subprocess.run(runner.train_cmd(cfg, job, run) + ["--no-progress"], capture_output=True,
+                                 text=True, timeout=600)  # fmt: skip
+            assert res.returncode == 0, res.stderr[-2000:]
+        finally:
+            if burner:
+                burner.kill()
+                burner.wait()
+        stages = json.loads((run / "stages.json").read_text())
+        assert {s: stages[s]["steps"] for s in want} == want
+        weights.append((run / "weights.safetensors").read_bytes())
+    assert weights[0] == weights[1]
