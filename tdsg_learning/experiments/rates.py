@@ -24,6 +24,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from tdsg_learning.training import time_budget
+
 FORMAT = "tdsg-rates-1"
 MIN_TRIALS = 3
 
@@ -83,17 +85,6 @@ def gradient_stages(agent: Any, config: Any) -> list[str]:
     return list(names(config)) if names else list(agent.STEP_FIELDS)
 
 
-def stage_shares(agent: Any, stages: list[str]) -> dict[str, float]:
-    """Each stage's share of the work: the agent's TIME_SHARES over the stages it trains, summing to 1."""
-    if len(stages) == 1:
-        return {stages[0]: 1.0}
-    shares = dict(getattr(agent, "TIME_SHARES", {}))
-    if any(shares.get(s, 0) <= 0 for s in stages):
-        raise ValueError(f"{agent.__name__}.TIME_SHARES must give every gradient stage {stages} a share > 0")
-    total = sum(shares[s] for s in stages)
-    return {s: shares[s] / total for s in stages}
-
-
 def budget_steps(rates: Rates, method: str, minutes: float, config: Any) -> dict[str, int]:
     """{stage: steps} that `minutes` of work buy for `method` trained with `config` at `rates`."""
     from tdsg_learning.agents import agent_module
@@ -102,7 +93,7 @@ def budget_steps(rates: Rates, method: str, minutes: float, config: Any) -> dict
         raise ValueError(f"compute.minutes must be > 0, got {minutes!r}")
     agent = agent_module(method)
     stages = gradient_stages(agent, config)
-    shares = stage_shares(agent, stages)
+    shares = time_budget.stage_shares(agent, stages)  # the split a time budget makes too
     return {s: max(1, round(minutes * 60.0 * shares[s] * rates.rate(method, s))) for s in stages}
 
 

@@ -36,17 +36,23 @@ class TimeBudget:
         return time.process_time() if self.clock == "cpu" else time.perf_counter()
 
 
-def time_shares(agent: Any, stages: list[Any]) -> dict[str, float]:
-    """Each gradient stage's share of a time budget, normalised to sum 1 (the agent's TIME_SHARES)."""
-    names = [s.name for s in stages if s.steps > 0]
-    shares = dict(getattr(agent, "TIME_SHARES", {}))
-    if len(names) == 1 and not shares:
+def stage_shares(agent: Any, names: list[str]) -> dict[str, float]:
+    """Each named gradient stage's share of a run's compute, normalised to sum 1: the agent's
+    TIME_SHARES over the stages it trains (a single stage gets all of it). One split for both
+    budgets: a time budget's seconds (`time_shares`) and a calibrated budget's work
+    (experiments.rates.budget_steps), so the two give each stage the same part of the run."""
+    if len(names) == 1:
         return {names[0]: 1.0}
-    missing = [n for n in names if n not in shares]
-    if missing or any(shares[n] <= 0 for n in names):
+    shares = dict(getattr(agent, "TIME_SHARES", {}))
+    if any(shares.get(n, 0) <= 0 for n in names):
         raise ValueError(f"{agent.__name__}.TIME_SHARES must give every gradient stage {names} a share > 0")
     total = sum(shares[n] for n in names)
     return {n: shares[n] / total for n in names}
+
+
+def time_shares(agent: Any, stages: list[Any]) -> dict[str, float]:
+    """Each gradient stage's share of a time budget (`stage_shares` over the stages with steps)."""
+    return stage_shares(agent, [s.name for s in stages if s.steps > 0])
 
 
 @dataclass

@@ -109,3 +109,14 @@ def test_cli_minutes_flag(data, tmp_path):
     assert rc == 0
     st = _stages(out)
     assert 1.8 <= st["budget"]["used_s"] < 2.3 and st["actor"]["steps"] > 0
+
+
+def test_time_budget_splits_tdsg_as_its_shares_say():
+    """The split both budgets use (time_budget.stage_shares; experiments.rates.budget_steps too):
+    TDSG without its VAE stage shares ψ 0.35 : policies 0.55, one-shot stages get none; a single
+    gradient stage gets everything."""
+    stages = [Stage("psi", 5, lambda: {}, lambda b: {}), Stage("anchors", run=lambda: {}),
+              Stage("policies", 5, lambda: {}, lambda b: {})]  # fmt: skip
+    got = time_budget.time_shares(tdsg, stages)
+    assert got == pytest.approx({"psi": 0.35 / 0.90, "policies": 0.55 / 0.90}, abs=1e-12)
+    assert time_budget.stage_shares(gcbc, ["actor"]) == {"actor": 1.0}
