@@ -25,7 +25,7 @@ ROOTS = ("tdsg_ros", "tdsg_learning", "test", "benchmarks", "config", "configs",
          "experts", "resource", ".ci")  # fmt: skip
 DOCS = [REPO / p for p in ("docs/INTERFACES.md", "README.md", "docs/performance.md", "docs/scaling.md",
                            "docs/antmaze.md", "docs/reference.md", "docs/results/README.md",
-                           "docs/reliability.md", "docs/cameras.md")]  # fmt: skip
+                           "docs/reliability.md", "docs/cameras.md", "docs/learner-options.md")]  # fmt: skip
 TICKED = re.compile(r"`([^`\n]+)`")
 FILE_SUFFIXES = tuple(f".{x}" for x in "py json npz log yaml csv md pt png gif txt mcap html".split())
 
