@@ -45,18 +45,20 @@ def test_cosine_window_by_hand():
     assert schedules.ema_start_step(200, 0.5) == 100 and schedules.ema_start_step(200, 0.0) == 0
 
 
-def test_gcbc_run_matches_a_hand_driven_loop(data, tmp_path):
+@pytest.mark.parametrize("fast", [False, True])
+def test_gcbc_run_matches_a_hand_driven_loop(data, tmp_path, fast):
     """The trainer's run with both options equals a loop written here: the agent's plain update with
-    the lr set from the closed-form cosine, and the average begun at step 30 and lerped after."""
+    the lr set from the closed-form cosine, and the average begun at step 20 and lerped after; on the
+    eager and on the compiled fused-Adam path (which reads the group's lr at every step)."""
     steps, ema = 40, ON["actor_ema"]
-    cfg = gcbc.config_for("tiny", ENV, steps=steps, **ON)
+    cfg = gcbc.config_for("tiny", ENV, steps=steps, fast=fast, **ON)
     run = trainer.train(tmp_path / "a", gcbc, cfg, data, ENV, "tiny", options=trainer.TrainOptions(**OPTS))
     w = _weights(run)
 
     # The reference: the same seeds as the trainer, a config without the options, lr and average by hand.
     torch.manual_seed(0)
     gd = GCDataset(data.observations, data.actions, data.terminals, seed=0)
-    plain = gcbc.config_for("tiny", ENV, steps=steps)
+    plain = gcbc.config_for("tiny", ENV, steps=steps, fast=fast)
     nets = gcbc.build_networks(plain, gd.obs_dim, gd.act_dim)
     (stage,) = gcbc.stages(plain, gd, nets)
     assert stage.schedule is None
@@ -77,7 +79,7 @@ def test_gcbc_run_matches_a_hand_driven_loop(data, tmp_path):
         torch.testing.assert_close(w[f"actor_ema.{n}"].double(), avg[n], rtol=0, atol=1e-6)
     assert any(not torch.equal(w[f"actor_ema.{n}"], p.detach()) for n, p in actor.named_parameters())
     # The decay mattered: the same run at a constant lr ends elsewhere.
-    const = trainer.train(tmp_path / "c", gcbc, gcbc.config_for("tiny", ENV, steps=steps),
+    const = trainer.train(tmp_path / "c", gcbc, gcbc.config_for("tiny", ENV, steps=steps, fast=fast),
                           data, ENV, "tiny", options=trainer.TrainOptions(**OPTS))  # fmt: skip
     wc = _weights(const)
     assert not all(torch.equal(v, wc[f"actor.{k}"]) for k, v in _net(w, "actor").items())
