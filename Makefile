@@ -59,7 +59,7 @@ demo-fast: setup
 
 # Every benchmark that runs on its own; benchmarks/direct_goal.py evaluates trained runs given to it
 # (see its docstring), and benchmarks/ros_loop_all.sh takes a run and an older tree.
-BENCHES = anchors bag_order data expert psi_quality ros_loop subgoals train
+BENCHES = anchors bag_order data expert psi_quality ros_loop subgoals train visual_gcbc
 bench: setup
 	for b in $(BENCHES); do echo "== benchmarks/$$b.py"; $(PY) benchmarks/$$b.py || exit 1; done
 
