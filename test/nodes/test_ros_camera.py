@@ -92,6 +92,29 @@ def test_lockstep_frames_equal_the_in_process_camera(graph):
     assert rc == 0, out
 
 
+def test_realtime_frames_at_camera_rate_hz(graph):
+    """Realtime at 100 Hz (dt 10 ms) with camera_rate_hz 20: a frame every fifth state, 50 ms of sim
+    time apart, while the observation goes out every step."""
+    from sensor_msgs.msg import Image
+    from std_msgs.msg import Float64MultiArray
+
+    params = {"env": ENV, "mode": "realtime", "rate_hz": 100.0, "camera": True, "camera_rate_hz": 20.0,
+              "camera_width": 16, "camera_height": 16}  # fmt: skip
+    proc = start_node("sim_bridge", params)
+    try:
+        probe = graph.add(Probe())
+        obs = probe.listen("/tdsg/observation", Float64MultiArray, qos.OBSERVATION)
+        images = probe.listen("/camera/image_raw", Image, qos.profile(T.CAMERA_IMAGE))
+        wait_for(lambda: len(images) >= 12, 60, "a dozen realtime frames")
+        n_obs, frames = len(obs), list(images)
+        stamps = np.array([m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for m in frames])
+        np.testing.assert_array_equal(np.diff(stamps), 50_000_000)
+        assert 3.5 * len(frames) < n_obs + 10  # observations every step, frames every fifth
+    finally:
+        rc, out = stop_node(proc)
+    assert rc == 0, out
+
+
 def test_camera_is_off_by_default(graph):
     proc = start_node("sim_bridge", {"env": ENV})
     try:
