@@ -115,13 +115,23 @@ def _subgoals(
 
 
 def stages(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) -> list[Stage]:
+    """The stages in the module docstring's order, each built by its own function below; the one-shot
+    stages leave what later stages read in one shared `_State`."""
     st = _State()
-    obs, act = data.observations, data.actions
-    B = cfg.batch_size
-    psi, psi_t = nets["psi"], nets["psi_target"]
+    out = [_psi_stage(cfg, data, nets), _precompute_stage(cfg, data, nets), _subgoal_stage(cfg, data, st)]
     vae: SubgoalVAE | None = nets.get("vae")  # type: ignore[assignment]
+    if vae is not None:
+        out.append(_vae_stage(cfg, data, vae, st))
+    out.append(_anchor_stage(cfg, data, st))
+    out.append(_policies_stage(cfg, data, nets, st))
+    return out
 
-    # -- ψ ---------------------------------------------------------------------------------------------
+
+def _psi_stage(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) -> Stage:
+    """ψ by Eq. 4 with its target network."""
+    obs, B = data.observations, cfg.batch_size
+    psi, psi_t = nets["psi"], nets["psi_target"]
+
     def psi_sample() -> Batch:
         idx = data.sample_indices(B)
         goal = data.sample_goals(idx, cfg.psi_goals, cfg.discount)
@@ -134,8 +144,14 @@ def stages(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) -> list[Sta
         [(psi_t, psi)],
         cfg.psi_target_tau,
     )
+    return Stage("psi", cfg.psi_steps, psi_sample, psi_update, optimizers={"adam": psi_opt},
+                 schedule=schedules.for_stage(cfg, cfg.psi_steps, [psi_opt]))  # fmt: skip
 
-    # -- precompute h and the subgoal table -------------------------------------------------------
+
+def _precompute_stage(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) -> Stage:
+    """h = ψ_0(s) for the whole dataset, kept on data.h for every later stage."""
+    obs, psi = data.observations, nets["psi"]
+
     def run_precompute() -> dict[str, Any]:
         data.h = precompute(psi, obs, member=0)
         step = (data.h[data.valid + 1] - data.h[data.valid]).norm(dim=-1)
@@ -145,6 +161,12 @@ def stages(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) -> list[Sta
             "mean_step_distance": float(step.mean()),
             "max_step_distance": float(step.max()),
         }
+
+    return Stage("precompute_h", run=run_precompute)
+
+
+def _subgoal_stage(cfg: Config, data: GCDataset, st: _State) -> Stage:
+    """The TD-aware candidate table of Alg. 1 (st.sampler), or nothing for fixed-step subgoals."""
 
     def run_subgoals() -> dict[str, Any]:
         if not cfg.td_aware_sampling:
@@ -166,31 +188,31 @@ def stages(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) -> list[Sta
             "pairs": s.pairs,
         }
 
-    out: list[Stage] = [
-        Stage("psi", cfg.psi_steps, psi_sample, psi_update, optimizers={"adam": psi_opt},
-              schedule=schedules.for_stage(cfg, cfg.psi_steps, [psi_opt])),  # fmt: skip
-        Stage("precompute_h", run=run_precompute),
-        Stage("subgoals", run=run_subgoals),
-    ]
+    return Stage("subgoals", run=run_subgoals)
 
-    # -- VAE ----------------------------------------------------------------------------------------------
-    if vae is not None:
 
-        def vae_sample() -> Batch:
-            assert data.h is not None
-            idx = data.sample_indices(B)
-            sub, inside = _subgoals(cfg, data, st, idx)
-            goal = data.sample_goals(idx, cfg.high_goals, cfg.discount)
-            # The reparameterisation noise is drawn here, after the indices (the order it always had).
-            eps = torch.randn(B, cfg.z_dim, generator=data.generator, device=data.device)
-            h = data.h
-            return {"h_t": h[idx], "h_sub": h[sub], "h_g": h[goal], "inside": inside, "eps": eps}
+def _vae_stage(cfg: Config, data: GCDataset, vae: SubgoalVAE, st: _State) -> Stage:
+    """The subgoal encoder/decoder, Eq. 6-7."""
+    B = cfg.batch_size
 
-        vae_update, vae_opt = _update(cfg, lambda b: vae_batch_loss(vae, b, cfg), [vae])
-        out.append(Stage("vae", cfg.vae_steps, vae_sample, vae_update, optimizers={"adam": vae_opt},
-                         schedule=schedules.for_stage(cfg, cfg.vae_steps, [vae_opt])))  # fmt: skip
+    def vae_sample() -> Batch:
+        assert data.h is not None
+        idx = data.sample_indices(B)
+        sub, inside = _subgoals(cfg, data, st, idx)
+        goal = data.sample_goals(idx, cfg.high_goals, cfg.discount)
+        # The reparameterisation noise is drawn here, after the indices (the order it always had).
+        eps = torch.randn(B, cfg.z_dim, generator=data.generator, device=data.device)
+        h = data.h
+        return {"h_t": h[idx], "h_sub": h[sub], "h_g": h[goal], "inside": inside, "eps": eps}
 
-    # -- anchors ------------------------------------------------------------------------------------------
+    vae_update, vae_opt = _update(cfg, lambda b: vae_batch_loss(vae, b, cfg), [vae])
+    return Stage("vae", cfg.vae_steps, vae_sample, vae_update, optimizers={"adam": vae_opt},
+                 schedule=schedules.for_stage(cfg, cfg.vae_steps, [vae_opt]))  # fmt: skip
+
+
+def _anchor_stage(cfg: Config, data: GCDataset, st: _State) -> Stage:
+    """Alg. 2 on h and each state's nearest anchor (st.nearest_anchor); the anchors file as artifact."""
+
     def run_anchors() -> dict[str, Any]:
         assert data.h is not None
         if not cfg.use_anchors:
@@ -232,9 +254,13 @@ def stages(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) -> list[Sta
             h=data.h[i].cpu().numpy(),
         )
 
-    out.append(Stage("anchors", run=run_anchors, artifacts=anchor_artifacts))
+    return Stage("anchors", run=run_anchors, artifacts=anchor_artifacts)
 
-    # -- high + low level -----------------------------------------------------------------------------------
+
+def _policies_stage(cfg: Config, data: GCDataset, nets: dict[str, nn.Module], st: _State) -> Stage:
+    """The high level (Eq. 8-10) and the low level (Eq. 11, 13-16), one optimizer for both."""
+    obs, act, B = data.observations, data.actions, cfg.batch_size
+
     def rl_sample() -> Batch:
         assert data.h is not None and st.nearest_anchor is not None
         h = data.h
@@ -278,6 +304,5 @@ def stages(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) -> list[Sta
     )
     # The actors' Polyak averages (actor_ema, from actor_ema_start on) follow each step; the Policy runs them.
     rl_schedule = schedules.for_stage(cfg, cfg.rl_steps, [rl_opt], nets, ("high_actor", "low_actor"))
-    out.append(Stage("policies", cfg.rl_steps, rl_sample, rl_update, optimizers={"adam": rl_opt},
-                     schedule=rl_schedule))  # fmt: skip
-    return out
+    return Stage("policies", cfg.rl_steps, rl_sample, rl_update, optimizers={"adam": rl_opt},
+                 schedule=rl_schedule)  # fmt: skip
