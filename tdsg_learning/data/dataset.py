@@ -128,6 +128,33 @@ def save(ds: Dataset, path: str | Path) -> Path:
     return path
 
 
+def _mapped_member(path: Path, name: str) -> np.ndarray:
+    """The array `name` of an uncompressed `.npz`, memory-mapped read-only (`save` stores uncompressed):
+    1M 64x64 camera frames are 12 GB, which a dataset must not need in memory. A compressed member
+    (someone else's writer) is read into memory instead."""
+    with zipfile.ZipFile(path) as zf:
+        info = zf.getinfo(f"{name}.npy")
+        if info.compress_type != zipfile.ZIP_STORED:
+            with zf.open(info) as f:
+                return np.lib.format.read_array(f, allow_pickle=False)
+    with open(path, "rb") as f:
+        f.seek(info.header_offset)
+        local = f.read(30)  # the local file header: its name and extra lengths say where data starts
+        name_len, extra_len = int.from_bytes(local[26:28], "little"), int.from_bytes(local[28:30], "little")
+        f.seek(info.header_offset + 30 + name_len + extra_len)
+        version = np.lib.format.read_magic(f)
+        fmt = np.lib.format
+        read_header = {(1, 0): fmt.read_array_header_1_0, (2, 0): fmt.read_array_header_2_0}
+        if version not in read_header:  # a newer .npy header: read the member plainly
+            with zipfile.ZipFile(path) as zf, zf.open(info) as member:
+                return np.lib.format.read_array(member, allow_pickle=False)
+        shape, fortran, dtype = read_header[version](f)
+        offset = f.tell()
+    if dtype.hasobject:
+        raise ValueError(f"{path}: {name} holds Python objects, not numbers")
+    return np.memmap(path, dtype, "r", offset, shape, order="F" if fortran else "C")
+
+
 def _guess_env(text: str) -> str | None:
     m = re.search(r"(point|ant)maze[-_/]?(umaze|medium|large|giant)", text.lower())
     return f"{m.group(1)}maze-{m.group(2)}" if m else None
@@ -148,7 +175,7 @@ def _load_npz(path: Path) -> Dataset:
                 meta.setdefault("format", "tdsg")
             else:
                 meta = {"format": "ogbench", "env": _guess_env(path.name), "source": str(path)}
-            images = z["images"] if "images" in keys else None
+            images = _mapped_member(path, "images") if "images" in keys else None
             return _check(Dataset(z["observations"], z["actions"], z["terminals"], meta, images), str(path))
     except (OSError, EOFError, zipfile.BadZipFile, zlib.error) as exc:
         # A truncated or damaged archive (a copy cut short, a full disk): BadZipFile / zlib.error

@@ -140,7 +140,7 @@ def convert(
             if topic not in listed:
                 raise _not_in_bag(bag_name, topic, listed)
     pairer = Pairer(tm, bag_name)
-    frames = FrameStore()
+    frames = FrameStore(out.parent)
     roles: dict[int, Role] = {}
     used = _read(source, scanner, tm, pairer, progress, roles, frames)
     _check_topics(bag_name, tm, scanner, source.metadata)

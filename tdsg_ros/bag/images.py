@@ -19,6 +19,8 @@ in CompressedImage. Anything else is a ConvertError naming the bag, topic and en
 from __future__ import annotations
 
 import io
+import tempfile
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -29,35 +31,53 @@ IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
 MAX_FRAMES = 2**24  # frame indices ride in a float32 column: exact below this
 _CHANNELS = {"rgb8": (3, (0, 1, 2)), "bgr8": (3, (2, 1, 0)), "rgba8": (4, (0, 1, 2)),
              "bgra8": (4, (2, 1, 0)), "mono8": (1, (0, 0, 0))}  # fmt: skip
-_BLOCK = 4096  # frames per storage block (bounded over-allocation)
+_BLOCK = 4096  # frames copied per piece when gathering rows (bounded memory)
 
 
 class FrameStore:
-    """Decoded frames, uint8 [H, W, 3] each, in blocks (no reallocation of what is stored)."""
+    """Decoded frames, uint8 [H, W, 3] each, appended to an anonymous temporary file on disk.
 
-    def __init__(self) -> None:
-        self.blocks: list[np.ndarray] = []
+    Memory stays bounded however many frames a bag holds (1M 64x64 frames are 12 GB): the file is
+    memory-mapped for `take`, and `np.savez` streams a mapped array out in 16 MiB pieces. The file
+    has no name (`tempfile.TemporaryFile`), so nothing is left behind, even by a killed process.
+    `directory`: where it lives (the dataset's directory: the space the dataset needs anyway)."""
+
+    def __init__(self, directory: str | Path | None = None) -> None:
+        self.directory = _existing(Path(directory)) if directory is not None else None
+        self._file: Any = None
         self.count = 0
         self.shape: tuple[int, int, int] | None = None
 
     def add(self, frame: np.ndarray) -> int:
         if self.shape is None:
             self.shape = tuple(frame.shape)  # type: ignore[assignment]
-        if self.count % _BLOCK == 0:
-            self.blocks.append(np.empty((_BLOCK, *frame.shape), np.uint8))
-        self.blocks[-1][self.count % _BLOCK] = frame
+            self._file = tempfile.TemporaryFile(dir=self.directory)
+        self._file.write(np.ascontiguousarray(frame, dtype=np.uint8).tobytes())
         self.count += 1
         return self.count - 1
 
     def take(self, index: np.ndarray) -> np.ndarray:
-        """Frames at `index` (int array) as one uint8 [len(index), H, W, 3] array."""
-        assert self.shape is not None
-        out = np.empty((len(index), *self.shape), np.uint8)
-        block, offset = np.divmod(index, _BLOCK)
-        for b in np.unique(block):
-            rows = block == b
-            out[rows] = self.blocks[int(b)][offset[rows]]
+        """Frames at `index` (int array), uint8 [len(index), H, W, 3], memory-mapped: the stored
+        frames themselves when every frame is used once in order (the usual case), else a second
+        anonymous file filled in blocks."""
+        assert self.shape is not None and self._file is not None
+        self._file.flush()
+        stored = np.memmap(self._file, np.uint8, "r", shape=(self.count, *self.shape))
+        if len(index) == self.count and np.array_equal(index, np.arange(self.count)):
+            return stored
+        out = np.memmap(
+            tempfile.TemporaryFile(dir=self.directory), np.uint8, "w+", shape=(len(index), *self.shape)
+        )
+        for start in range(0, len(index), _BLOCK):
+            out[start : start + _BLOCK] = stored[index[start : start + _BLOCK]]
         return out
+
+
+def _existing(path: Path) -> Path:
+    """`path` or its nearest ancestor that exists (the dataset's directory may not exist yet)."""
+    while not path.exists() and path != path.parent:
+        path = path.parent
+    return path
 
 
 class ImageDecoder:

@@ -147,3 +147,21 @@ def test_cli_bad_image_is_one_line_exit_2(tmp_path):
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "/cam" in lines[0] and "16UC1" in lines[0], proc.stderr
     assert not (tmp_path / "d.npz").exists()
+
+
+def test_images_load_memory_mapped_and_compressed_ones_in_memory(tmp_path):
+    rng = np.random.default_rng(2)
+    images = rng.integers(0, 256, size=(40, 8, 6, 3), dtype=np.uint8)
+    data = ds.Dataset(rng.normal(size=(40, 4)), rng.normal(size=(40, 2)), np.zeros(40), {}, images)
+    loaded = ds.load(ds.save(data, tmp_path / "d.npz"))
+    assert isinstance(loaded.images, np.memmap) and not loaded.images.flags.writeable
+    np.testing.assert_array_equal(loaded.images, images)
+    # Another writer's compressed archive: the same arrays, read into memory.
+    np.savez_compressed(tmp_path / "c.npz", observations=data.observations, actions=data.actions,
+                        terminals=data.terminals, images=images)  # fmt: skip
+    other = ds.load(tmp_path / "c.npz")
+    assert not isinstance(other.images, np.memmap)
+    np.testing.assert_array_equal(other.images, images)
+    with pytest.raises(ValueError, match="images must be uint8"):
+        short = ds.Dataset(data.observations, data.actions, data.terminals, {}, images[:39])
+        ds.save(short, tmp_path / "x.npz")
