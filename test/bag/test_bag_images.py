@@ -165,3 +165,16 @@ def test_images_load_memory_mapped_and_compressed_ones_in_memory(tmp_path):
     with pytest.raises(ValueError, match="images must be uint8"):
         short = ds.Dataset(data.observations, data.actions, data.terminals, {}, images[:39])
         ds.save(short, tmp_path / "x.npz")
+
+
+@pytest.mark.parametrize(
+    ("flags", "needle"),
+    [(["--camera-size", "4"], "camera width 4"), (["--camera-view", "side"], "invalid choice")],
+)
+def test_collect_camera_flags_are_checked_before_anything_is_written(tmp_path, flags, needle):
+    cmd = [sys.executable, "-P", "-m", "tdsg_ros.cli", "collect", "--camera", *flags, "--steps", "10"]
+    cmd += ["--out", str(tmp_path / "bag"), "--no-progress"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, timeout=300)
+    assert proc.returncode == 2, proc.stderr
+    assert needle in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
+    assert not (tmp_path / "bag").exists()
