@@ -126,10 +126,23 @@ def build(out: Path, stages: dict, size_name: str, env: str) -> Path:
     closed = closed_loop_summary(json.loads(closed_path.read_text())) if closed_path.exists() else None
     closed_data = dataset_summary(out / "closed_loop.npz") if (out / "closed_loop.npz").exists() else None
     curves = plots.learning_curves(run, out / "learning_curves.png")
-
-    anchors = run_stages.get("anchors", {})  # the trainer's one-shot record: count, fraction, delta, ...
     lines = [
         *header(size_name, env, config, run_stages),
+        *_dataset_section(out, data),
+        *_anchor_section(out, run_stages, offline),
+        *_success_section(out, offline, closed, closed_data, curves),
+        *_timing_section(stages, run_stages),
+    ]
+    markdown_text = "\n".join(lines)
+    md_path = out / "report.md"
+    atomic_write_text(md_path, markdown_text)
+    atomic_write_text(out / "report.html", _html(markdown_text, out))
+    return md_path
+
+
+def _dataset_section(out: Path, data: dict[str, Any]) -> list[str]:
+    """The collected bag and the dataset converted from it."""
+    return [
         "## Dataset",
         "",
         f"Collected as a rosbag2/MCAP bag (`{out / 'bag'}`), converted to `{out / 'dataset.npz'}`:"
@@ -140,9 +153,13 @@ def build(out: Path, stages: dict, size_name: str, env: str) -> Path:
         (out / "bag_info.txt").read_text().rstrip() if (out / "bag_info.txt").exists() else "(no bag info)",
         "```",
         "",
-        "## Anchor states",
-        "",
     ]
+
+
+def _anchor_section(out: Path, run_stages: dict[str, Any], offline: dict[str, Any]) -> list[str]:
+    """The anchors the trainer chose (when it did) and the offline evaluation's anchor figure."""
+    anchors = run_stages.get("anchors", {})  # the trainer's one-shot record: count, fraction, delta, ...
+    lines = ["## Anchor states", ""]
     if anchors:
         lines += [
             f"**{anchors.get('count', '–')} anchors** = "
@@ -153,7 +170,18 @@ def build(out: Path, stages: dict, size_name: str, env: str) -> Path:
         ]
     if offline.get("figure"):
         lines += [f"![anchors and one rollout]({os.path.relpath(offline['figure'], out)})", ""]
-    lines += [
+    return lines
+
+
+def _success_section(
+    out: Path,
+    offline: dict[str, Any],
+    closed: dict[str, Any] | None,
+    closed_data: dict[str, Any] | None,
+    curves: Path,
+) -> list[str]:
+    """Learning curves, offline and closed-loop success, the closed loop's rate and bag, rollouts."""
+    lines = [
         "## Learning curves",
         "",
         f"![learning curves]({os.path.relpath(curves, out)})",
@@ -188,7 +216,12 @@ def build(out: Path, stages: dict, size_name: str, env: str) -> Path:
             for tid, path in sorted(videos.items(), key=lambda kv: int(kv[0]))
         ]
         lines += [""]
-    lines += [
+    return lines
+
+
+def _timing_section(stages: dict[str, Any], run_stages: dict[str, Any]) -> list[str]:
+    """Wall-clock time of each demo stage, then of each training stage (from run/stages.json)."""
+    lines = [
         "## Stage wall-clock times",
         "",
         "| stage | command | wall (s) | this run |",
@@ -219,11 +252,7 @@ def build(out: Path, stages: dict, size_name: str, env: str) -> Path:
                 f"| {name} | {rec.get('wall_s', float('nan')):.1f} | {'' if sps is None else f'{sps:.0f}'} |"
             )
         lines += [""]
-    markdown_text = "\n".join(lines)
-    md_path = out / "report.md"
-    atomic_write_text(md_path, markdown_text)
-    atomic_write_text(out / "report.html", _html(markdown_text, out))
-    return md_path
+    return lines
 
 
 def _html(markdown_text: str, base: Path) -> str:
