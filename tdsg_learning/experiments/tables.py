@@ -1,4 +1,4 @@
-"""The bench's tables: mean ± std over seeds, per-distance and per-task breakdowns, table.md/csv/png."""
+"""The bench's tables: mean ± std over seeds, table.md/csv/png (pooled episodes and breakdowns: pooled.py)."""
 
 from __future__ import annotations
 
@@ -15,7 +15,8 @@ import numpy as np
 from tdsg_learning.envs.tasks import TASK_SETS
 from tdsg_learning.evaluation.stats import wilson_interval
 from tdsg_learning.experiments import protocol
-from tdsg_learning.experiments.config import BenchConfig, DatasetSpec, Job, jobs_of
+from tdsg_learning.experiments.config import BenchConfig, jobs_of
+from tdsg_learning.experiments.pooled import breakdown_lines, pooled_success
 from tdsg_learning.experiments.state import Paths
 from tdsg_learning.util import atomic
 from tdsg_learning.util.hardware import describe, hardware, numerics_lines, run_numerics
@@ -132,87 +133,6 @@ def _hardware_lines(cpus: dict[str, str]) -> list[str]:
     return lines
 
 
-# Bins of BFS cell distance for the random set's breakdown: [6, 10), [10, 15), [15, ∞). A stitch
-# trajectory spans 4 cells, so the farther bins are the pairs that need trajectories joined.
-DISTANCE_BINS: tuple[int, ...] = (6, 10, 15)
-
-
-def _bin_label(i: int) -> str:
-    lo = DISTANCE_BINS[i]
-    return f"{lo}-{DISTANCE_BINS[i + 1] - 1}" if i + 1 < len(DISTANCE_BINS) else f"≥{lo}"
-
-
-def _pooled_tasks(
-    cfg: BenchConfig, paths: Paths, results: list[dict[str, Any]], task_set: str, bucket_of
-) -> list[dict[str, Any]]:
-    """Episodes and successes per bucket for each (dataset, method label), pooled over the seeds and
-    the last `table_last` evaluations of `task_set`. `bucket_of(dataset, task_id, entry)` maps one task entry
-    of an evaluation report to a bucket index, or None to leave it out."""
-    rows = []
-    for d in cfg.datasets:
-        for m in cfg.methods:
-            wins: dict[int, int] = {}
-            counts: dict[int, int] = {}
-            for r in (r for r in results if r["dataset"] == d.name and r["label"] == m.label):
-                edir = paths.eval_dir(Job(d, m, r["seed"]))
-                for e in r.get("evaluations", {}).get(task_set, [])[-cfg.eval.table_last :]:
-                    rep = json.loads((edir / f"step{e['step']}-{task_set}.json").read_text())
-                    for task_id, t in rep["per_task"].items():
-                        b = bucket_of(d, task_id, t)
-                        if b is not None:
-                            wins[b] = wins.get(b, 0) + int(t["successes"])
-                            counts[b] = counts.get(b, 0) + int(t["episodes"])
-            if counts:
-                rows.append({"dataset": d.name, "method": m.label, "wins": wins, "episodes": counts})
-    return rows
-
-
-def success_by_distance(
-    cfg: BenchConfig, paths: Paths, results: list[dict[str, Any]]
-) -> list[dict[str, Any]]:
-    """Random-set success per BFS-distance bin (index into DISTANCE_BINS) for each (dataset, method)."""
-    from tdsg_learning.envs import parse_name
-    from tdsg_learning.envs.maze import geometry
-
-    mazes = {d.env: geometry(parse_name(d.env)[1]) for d in cfg.datasets}
-    dist_to: dict[tuple[str, tuple[int, int]], np.ndarray] = {}  # BFS distances per (env, goal cell)
-
-    def bin_of(d: DatasetSpec, task_id: str, t: dict[str, Any]) -> int | None:
-        key = (d.env, tuple(t["goal_cell"]))
-        if key not in dist_to:
-            dist_to[key] = mazes[d.env].bfs_distances(key[1])
-        b = int(np.searchsorted(DISTANCE_BINS, dist_to[key][tuple(t["start_cell"])], side="right")) - 1
-        return b if b >= 0 else None  # None: closer than the random set's 6-cell minimum
-
-    return _pooled_tasks(cfg, paths, results, "random", bin_of)
-
-
-def success_by_suite_task(
-    cfg: BenchConfig, paths: Paths, results: list[dict[str, Any]]
-) -> list[dict[str, Any]]:
-    """Suite success per task id (1..5) for each (dataset, method)."""
-    return _pooled_tasks(cfg, paths, results, "suite", lambda d, task_id, t: int(task_id))
-
-
-def _pooled_table(rows: list[dict[str, Any]], buckets: list[int], headers: list[str]) -> list[str]:
-    lines = ["| dataset | method | " + " | ".join(headers) + " |", "|---|---|" + "---|" * len(headers)]
-    for r in rows:
-        cells = []
-        for b in buckets:
-            n = r["episodes"].get(b, 0)
-            cells.append(f"{100 * r['wins'].get(b, 0) / n:.0f} ({n})" if n else "—")
-        lines.append(f"| {r['dataset']} | {r['method']} | " + " | ".join(cells) + " |")
-    return lines
-
-
-def pooled_success(
-    cfg: BenchConfig, paths: Paths, results: list[dict[str, Any]], task_set: str
-) -> dict[tuple[str, str], tuple[int, int]]:
-    """(successes, episodes) per (dataset, method label), pooled over seeds and the last evaluations."""
-    rows = _pooled_tasks(cfg, paths, results, task_set, lambda d, task_id, t: 0)
-    return {(r["dataset"], r["method"]): (r["wins"].get(0, 0), r["episodes"].get(0, 0)) for r in rows}
-
-
 def _wilson(lo: float, hi: float) -> str:
     return "" if math.isnan(lo) else f" [{100 * lo:.0f}–{100 * hi:.0f}]"
 
@@ -261,56 +181,99 @@ def write_tables(cfg: BenchConfig, paths: Paths, command: str) -> dict[str, Path
     state = json.loads(state_p.read_text()) if state_p.exists() else {"sessions": [], "jobs": {}}
     wanted = {j.job_id for j in jobs_of(cfg)}
     results = [r for jid, r in state["jobs"].items() if jid in wanted]
-    rows = aggregate(cfg, results)
     sets = [ts for ts in TASK_SETS if any(ts in r for r in results)] or ["suite", "random"]
+    rows = _rows_with_intervals(cfg, paths, results, sets)
+    out = {"csv": paths.root / "table.csv", "runs": paths.root / "runs.csv", "md": paths.root / "table.md"}
+    _write_csv(out["csv"], rows)
+    sessions = state.get("sessions", [])
+    cpus, numerics = _write_runs_csv(cfg, paths, out["runs"], results, sets, sessions)
+    elapsed, side_by_side = wall_clock(sessions, results)
+    lines = [
+        *_header_lines(cfg, command, sets, len(wanted), len(results), sessions, side_by_side),
+        *_hardware_lines(cpus),
+        *numerics_lines(numerics),
+        *_wall_clock_lines(elapsed, sessions, results),
+        *_success_table(rows, sets),
+        *protocol.paired_lines(rows, results, sets),
+        *protocol.trend_lines(results),
+        *work_lines(cfg, results),
+        *breakdown_lines(cfg, paths, results),
+        *_failed_lines(state, wanted),
+    ]
+    atomic.atomic_write_text(out["md"], "\n".join(lines) + "\n")
+    done_rows = [r for r in rows if r["seeds_done"]]
+    if done_rows:
+        from tdsg_learning.viz import plots
+
+        out["png"] = plots.bar_chart(done_rows, paths.root / "table.png", title=cfg.name)
+    return out
+
+
+def _rows_with_intervals(
+    cfg: BenchConfig, paths: Paths, results: list[dict[str, Any]], sets: list[str]
+) -> list[dict[str, Any]]:
+    """aggregate's rows, each with the Wilson interval of its episodes pooled over seeds per task set."""
+    rows = aggregate(cfg, results)
     pooled = {ts: pooled_success(cfg, paths, results, ts) for ts in sets}
     for r in rows:
         for ts in sets:
             wins, n = pooled[ts].get((r["dataset"], r["method"]), (0, 0))
             lo, hi = wilson_interval(wins, n) if n else (math.nan, math.nan)
             r[f"{ts}_pooled_episodes"], r[f"{ts}_wilson_lo"], r[f"{ts}_wilson_hi"] = n, lo, hi
-    out: dict[str, Path] = {}
+    return rows
+
+
+def _write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
+    """table.csv: the rows as they are, floats to 4 decimals."""
     buf = io.StringIO()
-    fields = list(rows[0].keys()) if rows else ["dataset", "method"]
-    w = csv.DictWriter(buf, fieldnames=fields)
+    w = csv.DictWriter(buf, fieldnames=list(rows[0].keys()) if rows else ["dataset", "method"])
     w.writeheader()
     for r in rows:
         w.writerow({k: (f"{v:.4f}" if isinstance(v, float) else v) for k, v in r.items()})
-    out["csv"] = paths.root / "table.csv"
-    atomic.atomic_write_text(out["csv"], buf.getvalue())
-    buf = io.StringIO()
-    rfields = [
-        "dataset",
-        "method",
-        "label",
-        "seed",
-        *sets,
-        "n_evaluations",
-        "train_s_total",
-        "eval_s_total",
-    ]
-    sessions = state.get("sessions", [])
+    atomic.atomic_write_text(path, buf.getvalue())
+
+
+def _write_runs_csv(
+    cfg: BenchConfig,
+    paths: Paths,
+    path: Path,
+    results: list[dict[str, Any]],
+    sets: list[str],
+    sessions: list[dict[str, Any]],
+) -> tuple[dict[str, str], dict[str, str]]:
+    """runs.csv, one row per finished job; returns each job's CPU and numerics for table.md's header."""
+    rfields = ["dataset", "method", "label", "seed", *sets, "n_evaluations", "train_s_total", "eval_s_total"]
     cpus = {r["job"]: job_cpu(sessions, r) for r in results}
     job_of = {j.job_id: j for j in jobs_of(cfg)}
     # From the run directories: gone in a checkout of committed results, then "not recorded".
     numerics = {r["job"]: describe(run_numerics(paths.run_dir(job_of[r["job"]]))) for r in results}
+    buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=[*rfields, "cpu", "numerics"], extrasaction="ignore")
     w.writeheader()
     for r in sorted(results, key=lambda r: r["job"]):
         w.writerow({**r, "cpu": cpus[r["job"]], "numerics": numerics[r["job"]]})
-    out["runs"] = paths.root / "runs.csv"
-    atomic.atomic_write_text(out["runs"], buf.getvalue())
+    atomic.atomic_write_text(path, buf.getvalue())
+    return cpus, numerics
 
-    elapsed, side_by_side = wall_clock(sessions, results)
-    job_s = sum(r.get("train_s_total", 0.0) + r.get("eval_s_total", 0.0) for r in results)
+
+def _header_lines(
+    cfg: BenchConfig,
+    command: str,
+    sets: list[str],
+    n_jobs: int,
+    n_finished: int,
+    sessions: list[dict[str, Any]],
+    side_by_side: int,
+) -> list[str]:
+    """table.md's title, command, config, protocol and hardware bullets."""
     hw = sessions[-1].get("hardware", hardware()) if sessions else hardware()
     ev = cfg.eval
-    lines = [
+    return [
         f"# {cfg.name}",
         "",
         *([cfg.description, ""] if cfg.description else []),
         f"- command: `{command}`",
-        f"- config: `{cfg.source}`; preset `{cfg.preset}`; {len(wanted)} jobs, {len(results)} finished",
+        f"- config: `{cfg.source}`; preset `{cfg.preset}`; {n_jobs} jobs, {n_finished} finished",
         f"- protocol: success = mean of each run's last {ev.table_last} of {ev.evaluations} snapshot "
         f"evaluations ({ev.snapshot_every or 'checkpoint_every'} steps apart); "
         f"suite = the env's 5 tasks × {ev.suite_episodes} episodes; random = {ev.random_pairs} held-out "
@@ -329,10 +292,23 @@ def write_tables(cfg: BenchConfig, paths: Paths, command: str) -> dict[str, Path
         f"cuda {hw.get('cuda', '?')}; {cfg.threads} thread(s) per job, "
         f"up to {side_by_side} jobs side by side; "
         f"load average at the last session start {hw.get('load_avg', '?')}",
-        *_hardware_lines(cpus),
-        *numerics_lines(numerics),
+    ]
+
+
+def _wall_clock_lines(
+    elapsed: float, sessions: list[dict[str, Any]], results: list[dict[str, Any]]
+) -> list[str]:
+    """The wall-clock bullet (elapsed: wall_clock's seconds), after the hardware and numerics bullets."""
+    job_s = sum(r.get("train_s_total", 0.0) + r.get("eval_s_total", 0.0) for r in results)
+    return [
         f"- wall clock: {elapsed / 3600:.2f} h from the first session's start to the last finish, over "
-        f"{len(sessions)} session(s); {job_s / 3600:.2f} h of job time (train + eval, summed over jobs)",
+        f"{len(sessions)} session(s); {job_s / 3600:.2f} h of job time (train + eval, summed over jobs)"
+    ]
+
+
+def _success_table(rows: list[dict[str, Any]], sets: list[str]) -> list[str]:
+    """The main table: success per task set, mean ± std [Wilson], per seed, and the suite swing."""
+    lines = [
         "",
         "| dataset | method | seeds | "
         + " | ".join(f"{ts} success (%)" for ts in sets)
@@ -353,42 +329,14 @@ def write_tables(cfg: BenchConfig, paths: Paths, command: str) -> dict[str, Path
             + " | ".join(r[f"{ts}_per_seed"] or "—" for ts in sets)
             + f" | {_points(r['suite_swing'])} |"
         )
-    lines += protocol.paired_lines(rows, results, sets)
-    lines += protocol.trend_lines(results)
-    lines += work_lines(cfg, results)
-    by_dist = success_by_distance(cfg, paths, results)
-    if by_dist:
-        lines += [
-            "",
-            "Random-set success by BFS cell distance of the pair, pooled over seeds and the last "
-            f"{ev.table_last} evaluations: % (episodes)",
-            "",
-            *_pooled_table(
-                by_dist,
-                list(range(len(DISTANCE_BINS))),
-                [f"{_bin_label(i)} cells" for i in range(len(DISTANCE_BINS))],
-            ),
-        ]
-    by_task = success_by_suite_task(cfg, paths, results)
-    if by_task:
-        ids = sorted({b for r in by_task for b in r["episodes"]})
-        lines += [
-            "",
-            f"Suite success per task, pooled over seeds and the last {ev.table_last} evaluations: "
-            "% (episodes)",
-            "",
-            *_pooled_table(by_task, ids, [f"task {i}" for i in ids]),
-        ]
-    failed = state.get("failed", {})
-    failed = {k: v for k, v in failed.items() if k in wanted and k not in state["jobs"]}
-    if failed:
-        lines += ["", "Failed jobs (last error):", ""]
-        lines += [f"- `{k}`: {v.splitlines()[0] if v else ''}" for k, v in sorted(failed.items())]
-    out["md"] = paths.root / "table.md"
-    atomic.atomic_write_text(out["md"], "\n".join(lines) + "\n")
-    done_rows = [r for r in rows if r["seeds_done"]]
-    if done_rows:
-        from tdsg_learning.viz import plots
+    return lines
 
-        out["png"] = plots.bar_chart(done_rows, paths.root / "table.png", title=cfg.name)
-    return out
+
+def _failed_lines(state: dict[str, Any], wanted: set[str]) -> list[str]:
+    """Jobs of this config that failed and never finished, with the first line of their last error."""
+    failed = {k: v for k, v in state.get("failed", {}).items() if k in wanted and k not in state["jobs"]}
+    if not failed:
+        return []
+    return ["", "Failed jobs (last error):", ""] + [
+        f"- `{k}`: {v.splitlines()[0] if v else ''}" for k, v in sorted(failed.items())
+    ]
