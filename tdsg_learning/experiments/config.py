@@ -113,77 +113,15 @@ def _require(d: dict, key: str, where: str) -> Any:
 
 def load_config(path: str | Path) -> BenchConfig:
     """Parse and check a bench YAML; errors name the file and the field."""
-    import yaml
-
     path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"bench config {path} does not exist")
-    try:
-        raw = yaml.safe_load(path.read_text())
-    except (OSError, UnicodeDecodeError, yaml.YAMLError) as exc:
-        raise ValueError(f"{path}: not a readable YAML file ({str(exc).splitlines()[0]})") from None
-    if not isinstance(raw, dict):
-        raise ValueError(f"{path}: expected a mapping at the top level")
+    raw = _read_yaml(path)
     where = str(path)
     # Every field of BenchConfig (whatever it has now) is a key, and `seeds`, the rows' default.
     schema.check_keys(raw, (set(BenchConfig.__dataclass_fields__) - {"source"}) | {"seeds"}, where)
     seeds_default = tuple(int(s) for s in schema.items(raw.get("seeds", [0]), f"{where}: seeds"))
     schema.check_unique(seeds_default, "seeds", f"{where}: seeds")
-    methods: list[MethodSpec] = []
-    for i, m in enumerate(schema.items(_require(raw, "methods", where), f"{where}: methods")):
-        if isinstance(m, str):
-            m = {"method": m}
-        mw = f"{where}: methods[{i}]"
-        schema.check_keys(schema.mapping(m, mw), MethodSpec.__dataclass_fields__, mw)
-        method = str(_require(m, "method", mw))
-        overrides = m.get("overrides") or {}
-        if not isinstance(overrides, dict):
-            raise ValueError(f"{mw}.overrides: expected a mapping key: value")
-        methods.append(
-            MethodSpec(
-                label=str(m.get("label", method)),
-                method=method,
-                seeds=tuple(int(s) for s in m.get("seeds", seeds_default)),
-                overrides=tuple(sorted(overrides.items())),
-                minutes=_minutes(m.get("minutes"), mw),
-            )
-        )
-    labels = [m.label for m in methods]
-    dup = {x for x in labels if labels.count(x) > 1}
-    if dup:
-        raise ValueError(f"{where}: methods: duplicate labels {sorted(dup)} (give each row a 'label')")
-    for i, m in enumerate(methods):
-        schema.check_component(m.label, "label", f"{where}: methods[{i}]")  # runs/<dataset>/<label>/
-        schema.check_unique(m.seeds, "seeds", f"{where}: methods[{i}].seeds")
-    datasets: list[DatasetSpec] = []
-    for i, d in enumerate(schema.items(_require(raw, "datasets", where), f"{where}: datasets")):
-        dw = f"{where}: datasets[{i}]"
-        schema.check_keys(schema.mapping(d, dw), DatasetSpec.__dataclass_fields__, dw)
-        only = tuple(str(x) for x in d.get("methods", []))
-        unknown = set(only) - set(labels)
-        if unknown:
-            raise ValueError(f"{dw}.methods: {sorted(unknown)} are not method labels of this config {labels}")
-        collect = d.get("collect", [])
-        if isinstance(collect, str):
-            collect = shlex.split(collect)
-        d_over = d.get("overrides") or {}
-        if not isinstance(d_over, dict) or not all(isinstance(v, dict) for v in d_over.values()):
-            raise ValueError(f"{dw}.overrides: expected a mapping method: {{key: value}}")
-        datasets.append(
-            DatasetSpec(
-                name=str(_require(d, "name", dw)),
-                env=str(_require(d, "env", dw)),
-                path=str(_require(d, "path", dw)),
-                collect=tuple(str(x) for x in collect),
-                methods=only,
-                overrides=tuple(sorted((str(m), tuple(sorted(o.items()))) for m, o in d_over.items())),
-                seeds=tuple(int(x) for x in d.get("seeds", [])),
-            )
-        )
-    for i, ds in enumerate(datasets):
-        schema.check_component(ds.name, "name", f"{where}: datasets[{i}]")  # runs/<dataset>/
-        schema.check_unique(ds.seeds, "seeds", f"{where}: datasets[{i}].seeds")
-    schema.check_unique([ds.name for ds in datasets], "dataset names", f"{where}: datasets")
+    methods = _methods(_require(raw, "methods", where), seeds_default, where)
+    datasets = _datasets(_require(raw, "datasets", where), [m.label for m in methods], where)
     ev = raw.get("eval", {}) or {}
     known = set(EvalSpec.__dataclass_fields__)
     bad = set(ev) - known
@@ -220,6 +158,86 @@ def load_config(path: str | Path) -> BenchConfig:
         gpus_per_job=_non_negative(raw.get("gpus_per_job", 0.0), "gpus_per_job", where),
         retries=int(_non_negative(raw.get("retries", 3), "retries", where)),
     )
+
+
+def _read_yaml(path: Path) -> dict[str, Any]:
+    """The file's top-level mapping; one-line errors for a missing, unreadable or non-mapping file."""
+    import yaml
+
+    if not path.exists():
+        raise FileNotFoundError(f"bench config {path} does not exist")
+    try:
+        raw = yaml.safe_load(path.read_text())
+    except (OSError, UnicodeDecodeError, yaml.YAMLError) as exc:
+        raise ValueError(f"{path}: not a readable YAML file ({str(exc).splitlines()[0]})") from None
+    if not isinstance(raw, dict):
+        raise ValueError(f"{path}: expected a mapping at the top level")
+    return raw
+
+
+def _methods(rows: Any, seeds_default: tuple[int, ...], where: str) -> list[MethodSpec]:
+    """The `methods` rows (a bare name is a row with only `method`); labels unique and path-safe."""
+    methods: list[MethodSpec] = []
+    for i, m in enumerate(schema.items(rows, f"{where}: methods")):
+        if isinstance(m, str):
+            m = {"method": m}
+        mw = f"{where}: methods[{i}]"
+        schema.check_keys(schema.mapping(m, mw), MethodSpec.__dataclass_fields__, mw)
+        method = str(_require(m, "method", mw))
+        overrides = m.get("overrides") or {}
+        if not isinstance(overrides, dict):
+            raise ValueError(f"{mw}.overrides: expected a mapping key: value")
+        methods.append(
+            MethodSpec(
+                label=str(m.get("label", method)),
+                method=method,
+                seeds=tuple(int(s) for s in m.get("seeds", seeds_default)),
+                overrides=tuple(sorted(overrides.items())),
+                minutes=_minutes(m.get("minutes"), mw),
+            )
+        )
+    labels = [m.label for m in methods]
+    dup = {x for x in labels if labels.count(x) > 1}
+    if dup:
+        raise ValueError(f"{where}: methods: duplicate labels {sorted(dup)} (give each row a 'label')")
+    for i, m in enumerate(methods):
+        schema.check_component(m.label, "label", f"{where}: methods[{i}]")  # runs/<dataset>/<label>/
+        schema.check_unique(m.seeds, "seeds", f"{where}: methods[{i}].seeds")
+    return methods
+
+
+def _datasets(rows: Any, labels: list[str], where: str) -> list[DatasetSpec]:
+    """The `datasets` rows, each naming only method labels of this config; names unique and path-safe."""
+    datasets: list[DatasetSpec] = []
+    for i, d in enumerate(schema.items(rows, f"{where}: datasets")):
+        dw = f"{where}: datasets[{i}]"
+        schema.check_keys(schema.mapping(d, dw), DatasetSpec.__dataclass_fields__, dw)
+        only = tuple(str(x) for x in d.get("methods", []))
+        unknown = set(only) - set(labels)
+        if unknown:
+            raise ValueError(f"{dw}.methods: {sorted(unknown)} are not method labels of this config {labels}")
+        collect = d.get("collect", [])
+        if isinstance(collect, str):
+            collect = shlex.split(collect)
+        d_over = d.get("overrides") or {}
+        if not isinstance(d_over, dict) or not all(isinstance(v, dict) for v in d_over.values()):
+            raise ValueError(f"{dw}.overrides: expected a mapping method: {{key: value}}")
+        datasets.append(
+            DatasetSpec(
+                name=str(_require(d, "name", dw)),
+                env=str(_require(d, "env", dw)),
+                path=str(_require(d, "path", dw)),
+                collect=tuple(str(x) for x in collect),
+                methods=only,
+                overrides=tuple(sorted((str(m), tuple(sorted(o.items()))) for m, o in d_over.items())),
+                seeds=tuple(int(x) for x in d.get("seeds", [])),
+            )
+        )
+    for i, ds in enumerate(datasets):
+        schema.check_component(ds.name, "name", f"{where}: datasets[{i}]")  # runs/<dataset>/
+        schema.check_unique(ds.seeds, "seeds", f"{where}: datasets[{i}].seeds")
+    schema.check_unique([ds.name for ds in datasets], "dataset names", f"{where}: datasets")
+    return datasets
 
 
 def _non_negative(value: Any, name: str, where: str) -> float:
