@@ -9,7 +9,7 @@ checkpoints), one JSON per checkpoint evaluation. The runner itself only orchest
 (the dataset commands its caller gives, then `python -m tdsg_learning.experiments.job` for training
 and evaluation): each job gets its own process and thread budget, and a crash in one job leaves
 the others running. Modules: `config` (the YAML schema), `state` (paths, state.json), `job` (one
-job's training/evaluation), `rates` (step budgets), `tables` (the summaries), this file.
+job's training/evaluation), `rates` (step budgets), `tables` and `pooled` (the summaries), this file.
 
 Independent jobs run side by side: with `parallel: auto` the runner starts one single-threaded job
 per CPU core (on 2 cores, two 1-thread trainings finish sooner than two 2-thread trainings one
@@ -51,10 +51,9 @@ from tdsg_learning.experiments.config import (
     parallel_jobs,
 )
 from tdsg_learning.experiments.job import DONE, finished_snapshots, train_done
-from tdsg_learning.experiments.state import Paths, paths_of, update_state
+from tdsg_learning.experiments.state import Paths, Session, paths_of, update_state
 from tdsg_learning.experiments.tables import write_tables
 from tdsg_learning.util import atomic, process
-from tdsg_learning.util.hardware import hardware
 
 
 def _child_env(threads: int) -> dict[str, str]:
@@ -138,51 +137,12 @@ def run_job(cfg: BenchConfig, paths: Paths, job: Job) -> dict[str, Any]:
     """Train (or resume) and evaluate one job; every completed step is skipped on the next call."""
     run_dir = paths.run_dir(job)
     t0 = time.monotonic()
-    timing = {"train_s": 0.0, "eval_s": 0.0}
-    if not train_done(run_dir):
-        ts = time.monotonic()
-        _run_logged(train_cmd(cfg, job, run_dir), paths.log(job, "train"), cfg.threads)
-        if not train_done(run_dir):
-            raise RuntimeError(f"{job.job_id}: training exited 0 but {run_dir / DONE} is missing")
-        timing["train_s"] = time.monotonic() - ts
+    timing = {"train_s": _train(cfg, paths, job, run_dir), "eval_s": 0.0}
     snaps = finished_snapshots(run_dir)
     sets = task_sets_of(cfg, job.dataset.env)
-    evals: dict[str, list[dict[str, Any]]] = {ts: [] for ts in sets}
-    edir = paths.eval_dir(job)
-    from tdsg_learning.envs import tasks
-
-    n_tasks = len(tasks.suite(job.dataset.env))
-    todo = []
-    for i, (step, target) in enumerate(snaps):
-        for task_set in sets:
-            out = edir / f"step{step}-{task_set}.json"
-            if not _eval_current(out, cfg.eval, task_set, n_tasks):
-                # Videos and the Figure-4 plot once, for the final snapshot's suite evaluation.
-                render = cfg.eval.render and task_set == "suite" and i == len(snaps) - 1
-                todo.append({"target": str(target), "tasks": task_set, "out": str(out), "render": render})
-    if todo:
-        # One process for all of a job's evaluations: interpreter + torch + MuJoCo start once.
-        ts = time.monotonic()
-        _run_logged(eval_job_cmd(cfg, job, todo), paths.log(job, "eval"), cfg.threads)
-        timing["eval_s"] += time.monotonic() - ts
-    for step, _ in snaps:
-        for task_set in sets:
-            rep = json.loads((edir / f"step{step}-{task_set}.json").read_text())
-            keep = {"success": float(rep["success"]), "ci95": rep["ci95"]}
-            keep |= {"successes": int(rep["successes"]), "episodes": int(rep["episodes"])}
-            evals[task_set].append({"step": step, **keep})
+    timing["eval_s"] += _evaluate(cfg, paths, job, snaps, sets)
+    evals = _read_evals(paths.eval_dir(job), snaps, sets)
     _write_evals_csv(run_dir, evals)
-    curve = None
-    try:
-        from tdsg_learning.viz import plots
-
-        curve = str(
-            plots.learning_curves(
-                run_dir, paths.root / "curves" / f"{job.job_id.replace('/', '__')}.png", title=job.job_id
-            )
-        )
-    except (FileNotFoundError, ValueError) as e:
-        curve = f"not drawn: {e}"
     value_metric = getattr(agent_module(job.method.method), "VALUE_METRIC", "")
     result = {
         "job": job.job_id,
@@ -199,7 +159,7 @@ def run_job(cfg: BenchConfig, paths: Paths, job: Job) -> dict[str, Any]:
         "stage_steps": rates.stage_steps_of(run_dir),  # the steps every gradient stage really got
         "value_trend": protocol.value_trend(run_dir, value_metric),
         **({"compute": rates.job_steps(cfg, job)} if cfg.compute is not None else {}),
-        "curve": curve,
+        "curve": _curve(paths, job, run_dir),
         "wall_s_this_session": round(time.monotonic() - t0, 1),
         # Epoch seconds: the table's wall clock and how many jobs really ran side by side.
         "started_at": round(time.time() - (time.monotonic() - t0), 1),
@@ -215,6 +175,70 @@ def run_job(cfg: BenchConfig, paths: Paths, job: Job) -> dict[str, Any]:
 
     update_state(paths.root, record)
     return result
+
+
+def _train(cfg: BenchConfig, paths: Paths, job: Job, run_dir: Path) -> float:
+    """Train (or resume) the job's run unless it is done; the seconds it took this session."""
+    if train_done(run_dir):
+        return 0.0
+    ts = time.monotonic()
+    _run_logged(train_cmd(cfg, job, run_dir), paths.log(job, "train"), cfg.threads)
+    if not train_done(run_dir):
+        raise RuntimeError(f"{job.job_id}: training exited 0 but {run_dir / DONE} is missing")
+    return time.monotonic() - ts
+
+
+def _evaluate(
+    cfg: BenchConfig, paths: Paths, job: Job, snaps: list[tuple[int, Path]], sets: list[str]
+) -> float:
+    """Evaluate every snapshot on every task set whose report is missing or from another protocol;
+    the seconds it took (0 when nothing was left)."""
+    from tdsg_learning.envs import tasks
+
+    edir = paths.eval_dir(job)
+    n_tasks = len(tasks.suite(job.dataset.env))
+    todo = []
+    for i, (step, target) in enumerate(snaps):
+        for task_set in sets:
+            out = edir / f"step{step}-{task_set}.json"
+            if not _eval_current(out, cfg.eval, task_set, n_tasks):
+                # Videos and the Figure-4 plot once, for the final snapshot's suite evaluation.
+                render = cfg.eval.render and task_set == "suite" and i == len(snaps) - 1
+                todo.append({"target": str(target), "tasks": task_set, "out": str(out), "render": render})
+    if not todo:
+        return 0.0
+    # One process for all of a job's evaluations: interpreter + torch + MuJoCo start once.
+    ts = time.monotonic()
+    _run_logged(eval_job_cmd(cfg, job, todo), paths.log(job, "eval"), cfg.threads)
+    return time.monotonic() - ts
+
+
+def _read_evals(
+    edir: Path, snaps: list[tuple[int, Path]], sets: list[str]
+) -> dict[str, list[dict[str, Any]]]:
+    """Per task set, each snapshot's step, success, ci95 and counts from its evaluation report."""
+    evals: dict[str, list[dict[str, Any]]] = {ts: [] for ts in sets}
+    for step, _ in snaps:
+        for task_set in sets:
+            rep = json.loads((edir / f"step{step}-{task_set}.json").read_text())
+            keep = {"success": float(rep["success"]), "ci95": rep["ci95"]}
+            keep |= {"successes": int(rep["successes"]), "episodes": int(rep["episodes"])}
+            evals[task_set].append({"step": step, **keep})
+    return evals
+
+
+def _curve(paths: Paths, job: Job, run_dir: Path) -> str:
+    """The job's learning-curve PNG, or why it was not drawn."""
+    try:
+        from tdsg_learning.viz import plots
+
+        return str(
+            plots.learning_curves(
+                run_dir, paths.root / "curves" / f"{job.job_id.replace('/', '__')}.png", title=job.job_id
+            )
+        )
+    except (FileNotFoundError, ValueError) as e:
+        return f"not drawn: {e}"
 
 
 def _eval_current(path: Path, ev: EvalSpec, task_set: str, n_tasks: int) -> bool:
@@ -331,87 +355,19 @@ def run(
         from tdsg_learning.experiments import ray_backend
 
         ray_backend.require_ray()  # before any session is recorded
-    from tdsg_learning.util import progress
-
     paths = paths_of(cfg)
     paths.root.mkdir(parents=True, exist_ok=True)
-    jobs = select_jobs(cfg, only)
-    kept = update_state(paths.root, lambda s: None)
-    recorded = [j for j in jobs if recorded_done(cfg, paths, j, kept)]
-    if recorded:
-        note = "finished in an earlier session (state.json + evals/): kept as they are"
-        print(f"{len(recorded)} job(s) {note}", file=sys.stderr)
-    jobs = [j for j in jobs if j not in recorded]
+    jobs = _not_recorded(cfg, paths, select_jobs(cfg, only))
     n_par = parallel_jobs(cfg, len(jobs))
-    started = time.time()
-    session = {
-        "id": f"{started:.3f}-{os.getpid()}",
-        "start": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(started)),
-        "parallel": n_par,
-        "backend": backend if address is None else f"{backend} ({address})",
-        "hardware": hardware(),
-        "command": command,
-    }
-    update_state(paths.root, lambda s: s["sessions"].append({**session, "wall_s": 0.0}))
-
-    def close_session(state: dict) -> None:
-        # This run's own entry: another `tdsg bench` of the same config may have appended since.
-        mine = [x for x in state["sessions"] if x.get("id") == session["id"]]
-        for x in mine or state["sessions"][-1:]:
-            x["wall_s"] = round(time.time() - started, 1)
-
-    errors: dict[str, str] = {}
+    session = Session.open(paths, n_par, backend, address, command)
+    errors: dict[str, str] = {}  # job id or "collect <dataset>": its error, kept in state.json
     try:
-        needed = {j.dataset.name: j.dataset for j in jobs}
-        with cf.ThreadPoolExecutor(max_workers=n_par) as ex:
-            futs = {
-                ex.submit(_ensure_dataset, d, paths, cfg.threads, dataset_cmds): name
-                for name, d in needed.items()
-            }
-            for f in cf.as_completed(futs):
-                try:
-                    f.result()
-                except Exception as e:  # noqa: BLE001 - reported per dataset, the others go on
-                    errors[f"collect {futs[f]}"] = str(e)
+        _collect(paths, cfg.threads, jobs, n_par, dataset_cmds, errors)
         jobs = [j for j in jobs if f"collect {j.dataset.name}" not in errors]
-        bar = progress.bar(total=len(jobs), desc=f"bench {cfg.name}", unit="job", enabled=show_progress)
-
-        def on_done(j: Job, r: dict[str, Any] | None, error: str | None) -> None:
-            if r is not None:
-                bar.set_postfix_str(
-                    f"{j.job_id}: suite {100 * r['suite']:.0f}% random {100 * r['random']:.0f}%"
-                )
-            else:  # one failed job must not stop the bench
-                errors[j.job_id] = error or "failed"
-                bar.write(f"FAILED {j.job_id}: {errors[j.job_id].splitlines()[0]}")
-            bar.update(1)
-            update_state(paths.root, close_session)  # a killed run still leaves its wall clock
-
-        if backend == "ray":
-            from tdsg_learning.experiments import ray_backend
-
-            ray_backend.run_jobs(run_job, cfg, paths, jobs, on_done, address, n_par)
-        else:
-            with cf.ThreadPoolExecutor(max_workers=n_par) as ex:
-                futs = {ex.submit(run_job, cfg, paths, j): j for j in jobs}
-                for f in cf.as_completed(futs):
-                    try:
-                        on_done(futs[f], f.result(), None)
-                    except Exception as e:  # noqa: BLE001 - reported as the job's failure
-                        on_done(futs[f], None, str(e))
-        bar.close()
+        _run_jobs(cfg, paths, jobs, n_par, backend, address, show_progress, session, errors)
     finally:
-
-        def finish(state: dict) -> None:
-            close_session(state)
-            fails = state.setdefault("failed", {})
-            for k, v in errors.items():
-                fails[k] = v
-            for j in jobs:
-                if j.job_id not in errors:
-                    fails.pop(j.job_id, None)
-
-        update_state(paths.root, finish)
+        # `jobs` as it stands when the run stops: the failures of jobs that ran replace earlier ones.
+        update_state(paths.root, lambda state: _finish(state, session, jobs, errors))
         tables = write_tables(cfg, paths, command)
     return {
         "root": str(paths.root),
@@ -419,3 +375,85 @@ def run(
         "errors": errors,
         "jobs": len(jobs),
     }
+
+
+def _not_recorded(cfg: BenchConfig, paths: Paths, jobs: list[Job]) -> list[Job]:
+    """The jobs left after those state.json records as finished (see recorded_done), said on stderr."""
+    kept = update_state(paths.root, lambda s: None)
+    recorded = [j for j in jobs if recorded_done(cfg, paths, j, kept)]
+    if recorded:
+        note = "finished in an earlier session (state.json + evals/): kept as they are"
+        print(f"{len(recorded)} job(s) {note}", file=sys.stderr)
+    return [j for j in jobs if j not in recorded]
+
+
+def _collect(
+    paths: Paths,
+    threads: int,
+    jobs: list[Job],
+    n_par: int,
+    dataset_cmds: DatasetCommands,
+    errors: dict[str, str],
+) -> None:
+    """Collect the jobs' missing datasets, `n_par` at a time; a failure goes to errors["collect <name>"]."""
+    needed = {j.dataset.name: j.dataset for j in jobs}
+    with cf.ThreadPoolExecutor(max_workers=n_par) as ex:
+        futs = {
+            ex.submit(_ensure_dataset, d, paths, threads, dataset_cmds): name for name, d in needed.items()
+        }
+        for f in cf.as_completed(futs):
+            try:
+                f.result()
+            except Exception as e:  # noqa: BLE001 - reported per dataset, the others go on
+                errors[f"collect {futs[f]}"] = str(e)
+
+
+def _run_jobs(
+    cfg: BenchConfig,
+    paths: Paths,
+    jobs: list[Job],
+    n_par: int,
+    backend: str,
+    address: str | None,
+    show_progress: bool,
+    session: Session,
+    errors: dict[str, str],
+) -> None:
+    """run_job for every job on the backend, with a progress bar; a failure goes to errors[job id]."""
+    from tdsg_learning.util import progress
+
+    bar = progress.bar(total=len(jobs), desc=f"bench {cfg.name}", unit="job", enabled=show_progress)
+
+    def on_done(j: Job, r: dict[str, Any] | None, error: str | None) -> None:
+        if r is not None:
+            bar.set_postfix_str(f"{j.job_id}: suite {100 * r['suite']:.0f}% random {100 * r['random']:.0f}%")
+        else:  # one failed job must not stop the bench
+            errors[j.job_id] = error or "failed"
+            bar.write(f"FAILED {j.job_id}: {errors[j.job_id].splitlines()[0]}")
+        bar.update(1)
+        update_state(paths.root, session.close)  # a killed run still leaves its wall clock
+
+    if backend == "ray":
+        from tdsg_learning.experiments import ray_backend
+
+        ray_backend.run_jobs(run_job, cfg, paths, jobs, on_done, address, n_par)
+    else:
+        with cf.ThreadPoolExecutor(max_workers=n_par) as ex:
+            futs = {ex.submit(run_job, cfg, paths, j): j for j in jobs}
+            for f in cf.as_completed(futs):
+                try:
+                    on_done(futs[f], f.result(), None)
+                except Exception as e:  # noqa: BLE001 - reported as the job's failure
+                    on_done(futs[f], None, str(e))
+    bar.close()
+
+
+def _finish(state: dict, session: Session, jobs: list[Job], errors: dict[str, str]) -> None:
+    """Close the session and record this run's failures; a job that ran and succeeded loses its old one."""
+    session.close(state)
+    fails = state.setdefault("failed", {})
+    for k, v in errors.items():
+        fails[k] = v
+    for j in jobs:
+        if j.job_id not in errors:
+            fails.pop(j.job_id, None)

@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import json
+import os
 import threading
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
 from tdsg_learning.experiments.config import BenchConfig, Job
 from tdsg_learning.util import atomic
+from tdsg_learning.util.hardware import hardware
 
 
 @dataclass
@@ -50,3 +53,33 @@ def update_state(root: Path, fn) -> dict:
         fn(state)
         atomic.atomic_write_text(p, json.dumps(state, indent=1))
         return state
+
+
+@dataclass(frozen=True)
+class Session:
+    """A `tdsg bench` run's entry in state.json's sessions, whose wall clock is updated after every job."""
+
+    id: str
+    started: float
+
+    @classmethod
+    def open(cls, paths: Paths, n_par: int, backend: str, address: str | None, command: str) -> Session:
+        """Append this run's session (machine, parallelism, backend, command) to state.json."""
+        started = time.time()
+        entry = {
+            "id": f"{started:.3f}-{os.getpid()}",
+            "start": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(started)),
+            "parallel": n_par,
+            "backend": backend if address is None else f"{backend} ({address})",
+            "hardware": hardware(),
+            "command": command,
+        }
+        update_state(paths.root, lambda s: s["sessions"].append({**entry, "wall_s": 0.0}))
+        return cls(entry["id"], started)
+
+    def close(self, state: dict) -> None:
+        """Set this session's wall_s to the time since it opened (a killed run still leaves it)."""
+        # This run's own entry: another `tdsg bench` of the same config may have appended since.
+        mine = [x for x in state["sessions"] if x.get("id") == self.id]
+        for x in mine or state["sessions"][-1:]:
+            x["wall_s"] = round(time.time() - self.started, 1)
