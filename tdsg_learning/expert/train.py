@@ -314,8 +314,52 @@ def train(
     steps of this call without the stop-time checkpoint, as a killed process would (for tests).
     `init_from`: warm-start a new run from that expert directory (module doc)."""
     out = Path(out)
+    tc, sc, has_ckpt, source = _write_record(
+        out, env, tc or TrainConfig(), sc or SACConfig(), resume, init_from
+    )
+    run = _Run(tc, sc, device)
+    if has_ckpt:
+        run.load_state_dict(rundir.load_checkpoint(out / CHECKPOINT, device))
+    elif source is not None:
+        run.warm_start(Path(init_from), source)
+    status = _read_status(out) if has_ckpt else {"calls": []}
+    metrics = Metrics(
+        out, run.step, (lambda r: int(r["global_step"]) <= run.step) if has_ckpt else None, tensorboard
+    )
+    call = _Call(clock0=budget.now() if budget else 0.0, wall0=time.perf_counter(), step0=run.step)
+    stopped = _loop(out, run, call, metrics, budget, progress, stop_after)
+    if stopped is None:
+        return out  # as if killed: no stop-time checkpoint, no weights
+    rundir.torch_save(out / CHECKPOINT, run.state_dict())
+    rundir.save_weights(out / rundir.WEIGHTS, {"actor": run.agent.actor, "critic": run.agent.critic})
+    wall = time.perf_counter() - call.wall0
+    status["calls"].append(
+        {
+            "from_step": call.step0,
+            "to_step": run.step,
+            "stopped": stopped,
+            "wall_s": round(wall, 2),
+            "cpu_s": round(time.process_time(), 2),
+            "steps_per_s": round((run.step - call.step0) / max(wall, 1e-9), 1),
+            "device": device,
+            "threads": torch.get_num_threads(),
+        }
+    )
+    status.update(
+        steps_done=run.step, steps_target=tc.steps, finished=run.step >= tc.steps, episodes=run.episodes
+    )
+    write_json(out / STATUS, status)
+    return out
+
+
+def _write_record(
+    out: Path, env: str, tc: TrainConfig, sc: SACConfig, resume: bool, init_from: str | Path | None
+) -> tuple[TrainConfig, SACConfig, bool, dict[str, Any] | None]:
+    """Check how the run starts (fresh, exact resume, warm start) and write its config.json.
+
+    Returns the configs it trains with (a resume's recorded ones with today's `steps`; a warm start's
+    SAC shapes and arena from the source), whether `out` holds a checkpoint, and the warm-start source."""
     body = check_env(env)
-    tc, sc = tc or TrainConfig(), sc or SACConfig()
     has_ckpt = check_out_dir(out, resume)
     source = None
     if init_from is not None and has_ckpt:
@@ -342,27 +386,46 @@ def train(
         sc = SACConfig(**record["sac"])
         init_record = record.get("init_from")
     else:
-        init_record = None if source is None else {
-            "path": str(init_from),
-            "steps": source["steps"],
-            "alpha": source["alpha"],
-            "weights_sha256": source["weights_sha256"],
-        }
+        init_record = (
+            None
+            if source is None
+            else {
+                "path": str(init_from),
+                "steps": source["steps"],
+                "alpha": source["alpha"],
+                "weights_sha256": source["weights_sha256"],
+            }
+        )
     record = _record(env, body, tc, sc)
     if init_record is not None:
         record["init_from"] = init_record
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / rundir.CONFIG, record)
-    run = _Run(tc, sc, device)
-    if has_ckpt:
-        run.load_state_dict(rundir.load_checkpoint(out / CHECKPOINT, device))
-    elif source is not None:
-        run.warm_start(Path(init_from), source)
-    status = _read_status(out) if has_ckpt else {"calls": []}
-    metrics = Metrics(
-        out, run.step, (lambda r: int(r["global_step"]) <= run.step) if has_ckpt else None, tensorboard
-    )
-    clock0, wall0, step0 = (budget.now() if budget else 0.0), time.perf_counter(), run.step
+    return tc, sc, has_ckpt, source
+
+
+@dataclass(frozen=True)
+class _Call:
+    """Where this call started: its budget clock, wall clock and step count."""
+
+    clock0: float
+    wall0: float
+    step0: int
+
+
+def _loop(
+    out: Path,
+    run: _Run,
+    call: _Call,
+    metrics: Metrics,
+    budget: Budget | None,
+    progress: bool,
+    stop_after: int | None,
+) -> str | None:
+    """Env steps and SAC updates until the run's steps, the budget or a signal; logs, periodic
+    checkpoints. Returns why it stopped ("steps", "budget", the signal), or None after `stop_after`
+    steps (as if killed). Closes `metrics`."""
+    tc, sc = run.tc, run.agent.cfg
     info: dict[str, torch.Tensor] | None = None
     stopped = "steps"
     from tdsg_learning.util import progress as progress_lib
@@ -373,7 +436,7 @@ def train(
     try:
         stop.install()
         while run.step < tc.steps:
-            if budget and budget.now() - clock0 >= budget.minutes * 60.0:
+            if budget and budget.now() - call.clock0 >= budget.minutes * 60.0:
                 stopped = "budget"
                 break
             if stop.signal is not None:
@@ -386,38 +449,19 @@ def train(
             bar.update(1)
             if run.step % tc.log_every == 0:
                 values = run.log_values(info)
-                values["steps_per_s"] = (run.step - step0) / max(time.perf_counter() - wall0, 1e-9)
+                values["steps_per_s"] = (run.step - call.step0) / max(time.perf_counter() - call.wall0, 1e-9)
                 metrics.log(STAGE, run.step, run.step, values)
                 bar.set_postfix(ret=f"{values.get('episode_return', float('nan')):.0f}",
                                 v=f"{values.get('speed_along', float('nan')):.2f}")  # fmt: skip
             if run.step % tc.checkpoint_every == 0 and run.step < tc.steps:
                 rundir.torch_save(out / CHECKPOINT, run.state_dict())
-            if stop_after is not None and run.step - step0 >= stop_after:
-                return out  # as if killed: no stop-time checkpoint, no weights
+            if stop_after is not None and run.step - call.step0 >= stop_after:
+                return None
     finally:
         stop.restore()
         bar.close()
         metrics.close()
-    rundir.torch_save(out / CHECKPOINT, run.state_dict())
-    rundir.save_weights(out / rundir.WEIGHTS, {"actor": run.agent.actor, "critic": run.agent.critic})
-    wall = time.perf_counter() - wall0
-    status["calls"].append(
-        {
-            "from_step": step0,
-            "to_step": run.step,
-            "stopped": stopped,
-            "wall_s": round(wall, 2),
-            "cpu_s": round(time.process_time(), 2),
-            "steps_per_s": round((run.step - step0) / max(wall, 1e-9), 1),
-            "device": device,
-            "threads": torch.get_num_threads(),
-        }
-    )
-    status.update(
-        steps_done=run.step, steps_target=tc.steps, finished=run.step >= tc.steps, episodes=run.episodes
-    )
-    write_json(out / STATUS, status)
-    return out
+    return stopped
 
 
 def _train_config(d: dict) -> TrainConfig:
