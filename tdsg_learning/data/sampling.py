@@ -195,71 +195,14 @@ class TDSubgoalSampler:
             raise ValueError(f"TD window needs d_min < d_max, got ({d_min}, {d_max})")
         self.data = data
         n = data.size
-        dev = data.device
-        ends = data.ends
-        idx_all = torch.arange(n, device=dev)
-        longest = int((ends - idx_all).max().item())
+        idx_all = torch.arange(n, device=data.device)
+        longest = int((data.ends - idx_all).max().item())
         if offsets is None:
             top = longest if max_offset is None else min(max_offset, longest)
             offset_list = list(range(1, top + 1))
         else:
             offset_list = sorted({int(o) for o in offsets if 0 < int(o) <= longest})
-        off_t = torch.tensor(offset_list, dtype=torch.int64, device=dev)
-        top_off = offset_list[-1] if offset_list else 0
-        contiguous = offset_list == list(range(1, top_off + 1))
-        dim = h.shape[1]
-        n_off = len(offset_list)
-        if chunk is None:
-            # [rows, dim, offsets] difference buffer of ~2M floats: big enough to amortise the
-            # per-block overhead, small enough to stay near the cache.
-            chunk = max(1, (1 << 21) // max(1, n_off * dim))
-        super_rows = max(chunk, SUPER_ROWS)
-        best_gap = torch.full((n,), float("inf"), device=dev)
-        best_off = torch.zeros(n, dtype=torch.int64, device=dev)
-        pair_states: list[torch.Tensor] = []
-        pair_offsets: list[torch.Tensor] = []
-        mid = 0.5 * (d_min + d_max)
-        half = 0.5 * (d_max - d_min)
-        # One difference buffer reused by every block, and in-window pairs kept only once per
-        # super-block: a big temporary per block next to small kept tensors fragments glibc's
-        # heap (a 1M-state run once held 16 GB that way).
-        # Laid out [rows, offsets, dim] like the unfolded view below, so the subtraction streams.
-        diff = torch.empty((min(chunk, n), n_off, dim), dtype=h.dtype, device=dev).permute(0, 2, 1)
-        for slo in range(0, n if n_off else 0, super_rows):
-            shi = min(slo + super_rows, n)
-            in_window = torch.zeros((shi - slo, n_off), dtype=torch.bool, device=dev)
-            for lo in range(slo, shi, chunk):
-                hi = min(lo + chunk, shi)
-                m = hi - lo
-                # The block's rows and the `top_off` rows after them, read once for all offsets
-                # (zero rows past the dataset end are masked out by `same` below).
-                hb = h[lo : min(hi + top_off, n)]
-                if hb.shape[0] < m + top_off:
-                    hb = torch.cat([hb, hb.new_zeros(m + top_off - hb.shape[0], dim)])
-                win = hb.unfold(0, top_off + 1, 1)  # [m, dim, top_off + 1]: win[i, :, o] = h[lo + i + o]
-                later = win[:, :, 1:] if contiguous else win[:, :, off_t]
-                torch.sub(later, hb[:m, :, None], out=diff[:m])
-                d = torch.linalg.vector_norm(diff[:m], dim=1)  # [m, offsets]
-                same = (idx_all[lo:hi, None] + off_t[None, :]) <= ends[lo:hi, None]
-                in_window[lo - slo : hi - slo] = same & (d > d_min) & (d < d_max)
-                gap = torch.where(same, ((d - mid).abs() - half).clamp(min=0), float("inf"))
-                # The first (smallest) offset nearest the window; none in the trajectory -> 0 (itself).
-                arg = torch.argmin(gap, dim=1)
-                nearest = gap.gather(1, arg[:, None]).squeeze(1)
-                found = torch.isfinite(nearest)
-                best_gap[lo:hi] = torch.where(found, nearest, best_gap[lo:hi])
-                best_off[lo:hi] = torch.where(found, off_t[arg], best_off[lo:hi])
-            rows, cols = torch.nonzero(in_window, as_tuple=True)  # row-major: states, then offsets
-            if rows.numel():
-                pair_states.append(rows + slo)
-                pair_offsets.append(off_t[cols].to(torch.int32))
-            del in_window, rows, cols
-        if pair_states:
-            states = torch.cat(pair_states)  # already sorted: blocks and rows go in dataset order
-            offs = torch.cat(pair_offsets)
-        else:
-            states = torch.zeros(0, dtype=torch.int64, device=dev)
-            offs = torch.zeros(0, dtype=torch.int32, device=dev)
+        states, offs, best_off = _window_table(h, data.ends, offset_list, d_min, d_max, chunk)
         counts = torch.bincount(states, minlength=n)
         self.counts = counts
         self.ptr = torch.cumsum(counts, 0) - counts  # start of each state's run in `offs`
@@ -285,3 +228,75 @@ class TDSubgoalSampler:
         else:
             in_window = self.fallback[idx]
         return torch.where(inside, in_window, self.fallback[idx]), inside
+
+
+def _window_table(
+    h: torch.Tensor,
+    ends: torch.Tensor,
+    offset_list: list[int],
+    d_min: float,
+    d_max: float,
+    chunk: int | None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """TDSubgoalSampler's scan: every (state, offset) pair of one trajectory with d_min < ‖h_{t+o} − h_t‖
+    < d_max, as (states int64, offsets int32) in dataset order, and each state's offset nearest the
+    window (0, the state itself, when its trajectory has no later state)."""
+    n, dev, dim = ends.shape[0], ends.device, h.shape[1]  # the dataset's size and device
+    idx_all = torch.arange(n, device=dev)
+    off_t = torch.tensor(offset_list, dtype=torch.int64, device=dev)
+    top_off = offset_list[-1] if offset_list else 0
+    contiguous = offset_list == list(range(1, top_off + 1))
+    n_off = len(offset_list)
+    if chunk is None:
+        # [rows, dim, offsets] difference buffer of ~2M floats: big enough to amortise the
+        # per-block overhead, small enough to stay near the cache.
+        chunk = max(1, (1 << 21) // max(1, n_off * dim))
+    super_rows = max(chunk, SUPER_ROWS)
+    best_gap = torch.full((n,), float("inf"), device=dev)
+    best_off = torch.zeros(n, dtype=torch.int64, device=dev)
+    pair_states: list[torch.Tensor] = []
+    pair_offsets: list[torch.Tensor] = []
+    mid = 0.5 * (d_min + d_max)
+    half = 0.5 * (d_max - d_min)
+    # One difference buffer reused by every block, and in-window pairs kept only once per
+    # super-block: a big temporary per block next to small kept tensors fragments glibc's
+    # heap (a 1M-state run once held 16 GB that way).
+    # Laid out [rows, offsets, dim] like the unfolded view below, so the subtraction streams.
+    diff = torch.empty((min(chunk, n), n_off, dim), dtype=h.dtype, device=dev).permute(0, 2, 1)
+    for slo in range(0, n if n_off else 0, super_rows):
+        shi = min(slo + super_rows, n)
+        in_window = torch.zeros((shi - slo, n_off), dtype=torch.bool, device=dev)
+        for lo in range(slo, shi, chunk):
+            hi = min(lo + chunk, shi)
+            m = hi - lo
+            # The block's rows and the `top_off` rows after them, read once for all offsets
+            # (zero rows past the dataset end are masked out by `same` below).
+            hb = h[lo : min(hi + top_off, n)]
+            if hb.shape[0] < m + top_off:
+                hb = torch.cat([hb, hb.new_zeros(m + top_off - hb.shape[0], dim)])
+            win = hb.unfold(0, top_off + 1, 1)  # [m, dim, top_off + 1]: win[i, :, o] = h[lo + i + o]
+            later = win[:, :, 1:] if contiguous else win[:, :, off_t]
+            torch.sub(later, hb[:m, :, None], out=diff[:m])
+            d = torch.linalg.vector_norm(diff[:m], dim=1)  # [m, offsets]
+            same = (idx_all[lo:hi, None] + off_t[None, :]) <= ends[lo:hi, None]
+            in_window[lo - slo : hi - slo] = same & (d > d_min) & (d < d_max)
+            gap = torch.where(same, ((d - mid).abs() - half).clamp(min=0), float("inf"))
+            # The first (smallest) offset nearest the window; none in the trajectory -> 0 (itself).
+            arg = torch.argmin(gap, dim=1)
+            nearest = gap.gather(1, arg[:, None]).squeeze(1)
+            found = torch.isfinite(nearest)
+            best_gap[lo:hi] = torch.where(found, nearest, best_gap[lo:hi])
+            best_off[lo:hi] = torch.where(found, off_t[arg], best_off[lo:hi])
+        rows, cols = torch.nonzero(in_window, as_tuple=True)  # row-major: states, then offsets
+        if rows.numel():
+            pair_states.append(rows + slo)
+            pair_offsets.append(off_t[cols].to(torch.int32))
+        del in_window, rows, cols
+    if not pair_states:
+        return (
+            torch.zeros(0, dtype=torch.int64, device=dev),
+            torch.zeros(0, dtype=torch.int32, device=dev),
+            best_off,
+        )
+    # Already sorted: blocks and rows go in dataset order.
+    return torch.cat(pair_states), torch.cat(pair_offsets), best_off
