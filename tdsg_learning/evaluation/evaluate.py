@@ -25,6 +25,8 @@ from tdsg_learning.envs.registry import label
 from tdsg_learning.evaluation.recording import record_rollouts
 from tdsg_learning.evaluation.rollouts import (
     DEFAULT_BATCH,
+    EpisodeSpec,
+    Policy,
     PolicyFactory,
     episode_specs,
     load_policy,
@@ -125,43 +127,58 @@ def evaluate(
         **summary,
         "episodes_detail": [asdict(r) for r in results],
     }
-    pol = None
     if render or figure:
-        pol = factory()
-        tag = "" if task_set == "suite" else f"-{task_set}"
-        name = label(env_name)  # a map env's full name is a path: not a file name
-        first = {}
-        for s in specs:
-            first.setdefault(s.task_id, s)
-        # Videos for every suite task; for random pairs only the first 5 (50 GIFs tell nothing more).
-        chosen = list(first.values()) if task_set == "suite" else list(first.values())[:5]
-        videos, fig_rollout = {}, None
-        for s, ro in zip(
-            chosen, record_rollouts(pol, env_name, chosen, render=render, max_steps=max_steps), strict=True
-        ):
-            if render:
-                vpath = run_dir / "videos" / f"{name}{tag}-task{s.task_id}.gif"
-                write_gif(ro.frames, vpath)
-                videos[str(s.task_id)] = str(vpath)
-            if fig_rollout is None:
-                fig_rollout = (s, ro)
-        report["videos"] = videos
-        if figure and fig_rollout is not None:
-            s, ro = fig_rollout
-            fpath = run_dir / "figures" / f"{name}{tag}-figure4.png"
-            anchors = getattr(pol, "anchor_observations", None)
-            figure4(
-                fpath,
-                env_name,
-                ro,
-                dataset_xy(run_dir),
-                None if anchors is None else np.asarray(anchors)[:, :2],
-                title=f"{getattr(pol, 'method', '')} {name} task {s.task_id}: "
-                f"{'success' if ro.success else 'failure'}",
-            )
-            report["figure"] = str(fpath)
+        report.update(_media(factory(), run_dir, env_name, task_set, specs, render, figure, max_steps))
     default = eval_filename(task_set, foreign_env(run_dir, env_name))  # per env for another maze
     out_path = Path(out) if out is not None else run_dir / default
     atomic.atomic_write_text(out_path, json.dumps(report, indent=1))
     report["path"] = str(out_path)
     return report
+
+
+def _media(
+    pol: Policy,
+    run_dir: Path,
+    env_name: str,
+    task_set: str,
+    specs: list[EpisodeSpec],
+    render: bool,
+    figure: bool,
+    max_steps: int | None,
+) -> dict[str, Any]:
+    """One rollout per chosen task, re-run in this process: the GIFs (`videos`) and the Figure-4 plot
+    of the first (`figure`), for the report."""
+    media: dict[str, Any] = {}
+    tag = "" if task_set == "suite" else f"-{task_set}"
+    name = label(env_name)  # a map env's full name is a path: not a file name
+    first = {}
+    for s in specs:
+        first.setdefault(s.task_id, s)
+    # Videos for every suite task; for random pairs only the first 5 (50 GIFs tell nothing more).
+    chosen = list(first.values()) if task_set == "suite" else list(first.values())[:5]
+    videos, fig_rollout = {}, None
+    for s, ro in zip(
+        chosen, record_rollouts(pol, env_name, chosen, render=render, max_steps=max_steps), strict=True
+    ):
+        if render:
+            vpath = run_dir / "videos" / f"{name}{tag}-task{s.task_id}.gif"
+            write_gif(ro.frames, vpath)
+            videos[str(s.task_id)] = str(vpath)
+        if fig_rollout is None:
+            fig_rollout = (s, ro)
+    media["videos"] = videos
+    if figure and fig_rollout is not None:
+        s, ro = fig_rollout
+        fpath = run_dir / "figures" / f"{name}{tag}-figure4.png"
+        anchors = getattr(pol, "anchor_observations", None)
+        figure4(
+            fpath,
+            env_name,
+            ro,
+            dataset_xy(run_dir),
+            None if anchors is None else np.asarray(anchors)[:, :2],
+            title=f"{getattr(pol, 'method', '')} {name} task {s.task_id}: "
+            f"{'success' if ro.success else 'failure'}",
+        )
+        media["figure"] = str(fpath)
+    return media
