@@ -137,90 +137,118 @@ def _exact_nearest(
     return rows, d, cols
 
 
+class _Anchors:
+    """The greedy anchors so far: float64 values and squared norms (arrays grown by doubling) and their
+    dataset indices."""
+
+    def __init__(self, dim: int) -> None:
+        self.values = np.empty((1024, dim), np.float64)
+        self.sq = np.empty(1024, np.float64)  # squared norms, for the pruning test
+        self.indices: list[int] = []
+
+    def add(self, x: np.ndarray, index: int) -> int:
+        """Append state `x` (dataset index `index`) as an anchor; returns its anchor number."""
+        k = len(self.indices)
+        if k == self.values.shape[0]:
+            self.values = np.concatenate([self.values, np.empty_like(self.values)])
+            self.sq = np.concatenate([self.sq, np.empty_like(self.sq)])
+        self.values[k] = x
+        self.sq[k] = x @ x
+        self.indices.append(index)
+        return k
+
+
 def _greedy_blocks(h: np.ndarray, delta: float, block_size: int) -> tuple[np.ndarray, np.ndarray]:
+    """greedy_pass in blocks: each block's states meet the earlier anchors in one product, and only a
+    block with a state that may be > δ from all of them walks its rows in order."""
     n_total, dim = h.shape
-    delta2 = delta * delta
-    cap = 1024
-    anchors64 = np.empty((cap, dim), np.float64)  # greedy anchors' float64 values, grown by doubling
-    anchors_sq = np.empty(cap, np.float64)  # their squared norms, for the pruning test
-    greedy: list[int] = []
+    anchors = _Anchors(dim)
     assignment = np.empty(n_total, np.int64)
     for b0 in range(0, n_total, block_size):
         xb = h[b0 : b0 + block_size].astype(np.float64)
-        n = xb.shape[0]
-        # Exact distance to the nearest anchor so far, or any value > δ when that is all we know.
-        best = np.full(n, np.inf)
-        arg = np.full(n, -1, np.int64)
-        n_anchors = len(greedy)
-        need_sequential = True
-        if n_anchors:
-            centre = xb.mean(axis=0)
-            xc = xb - centre
-            xn = row_norm(xc)
-            radius = float(xn.max())
-            # Prune: ‖a − c‖ > r + δ ⇒ a is > δ from every member. Squared distance by expansion in float64
-            # (its rounding, ~1e-16 of ‖a‖² + ‖c‖², is covered by the relative slack).
-            c_sq = float(centre @ centre)
-            ac_sq = anchors_sq[:n_anchors] + c_sq - 2.0 * (anchors64[:n_anchors] @ centre)
-            reach = radius + delta
-            slack = 1e-9 * (float(anchors_sq[:n_anchors].max()) + c_sq) + 1e-12 * reach * reach
-            cand = np.flatnonzero(ac_sq <= reach * reach + slack)
-            if cand.size:
-                ac = anchors64[cand] - centre
-                xt = xc.astype(np.float32)
-                at = ac.astype(np.float32)
-                sq = (
-                    np.einsum("ij,ij->i", xt, xt)[:, None] + np.einsum("ij,ij->i", at, at)[None, :]
-                ) - 2.0 * (xt @ at.T)
-                err = _err_bound((radius + float(row_norm(ac).max())) * (1.0 + 1e-6))
-                row_min = sq.min(axis=1)
-                in_set = sq <= (row_min + 2.0 * err)[:, None]  # surely holds each row's exact nearest anchor
-                surely_covered = row_min + err < delta2 * (1.0 - _REL64)
-                if surely_covered.all():
-                    # No state of the block can create an anchor: only the nearest anchor matters, and it
-                    # needs exact distances only where several candidates are close.
-                    need_sequential = False
-                    arg = cand[sq.argmin(axis=1)]
-                    multi = np.flatnonzero(in_set.sum(axis=1) > 1)
-                    if multi.size:
-                        pr, pc = np.nonzero(in_set[multi])
-                        r_, _, a_ = _exact_nearest(xb, anchors64, multi[pr], cand[pc])
-                        arg[r_] = a_
-                else:
-                    # Rows surely farther than δ from every anchor keep best = +inf; the rest get exact ones.
-                    maybe = np.flatnonzero((row_min - err) <= delta2 * (1.0 + _REL64))
-                    if maybe.size:
-                        pr, pc = np.nonzero(in_set[maybe])
-                        r_, d_, a_ = _exact_nearest(xb, anchors64, maybe[pr], cand[pc])
-                        best[r_] = d_
-                        arg[r_] = a_
-                    need_sequential = bool((best > delta).any())
-        # Sequential part: one iteration per anchor created in this block.
-        p = 0
-        while need_sequential and p < n:
-            over = np.flatnonzero(best[p:] > delta)
-            if over.size == 0:
-                break
-            q = p + int(over[0])
-            k = len(greedy)
-            if k == cap:
-                cap *= 2
-                anchors64 = np.concatenate([anchors64, np.empty_like(anchors64)])
-                anchors_sq = np.concatenate([anchors_sq, np.empty_like(anchors_sq)])
-            anchors64[k] = xb[q]
-            anchors_sq[k] = xb[q] @ xb[q]
-            greedy.append(b0 + q)
-            arg[q] = k
-            best[q] = 0.0
-            if q + 1 < n:
-                dn = row_norm(xb[q + 1 :] - xb[q])
-                tail_best = best[q + 1 :]
-                closer = dn < tail_best
-                tail_best[closer] = dn[closer]
-                arg[q + 1 :][closer] = k
-            p = q + 1
-        assignment[b0 : b0 + n] = arg
-    return np.asarray(greedy, np.int64), assignment
+        best, arg, need_sequential = _against_anchors(xb, anchors, delta)
+        if need_sequential:
+            _new_anchors(xb, b0, best, arg, anchors, delta)
+        assignment[b0 : b0 + xb.shape[0]] = arg
+    return np.asarray(anchors.indices, np.int64), assignment
+
+
+def _against_anchors(xb: np.ndarray, anchors: _Anchors, delta: float) -> tuple[np.ndarray, np.ndarray, bool]:
+    """A block's states against the anchors made before it: (exact distance to the nearest anchor, or
+    any value > δ when that is all we know; that anchor, -1 if none; whether any state may become an
+    anchor, so the block needs the sequential pass)."""
+    n = xb.shape[0]
+    delta2 = delta * delta
+    best = np.full(n, np.inf)
+    arg = np.full(n, -1, np.int64)
+    n_anchors = len(anchors.indices)
+    if not n_anchors:
+        return best, arg, True
+    anchors64, anchors_sq = anchors.values, anchors.sq
+    centre = xb.mean(axis=0)
+    xc = xb - centre
+    xn = row_norm(xc)
+    radius = float(xn.max())
+    # Prune: ‖a − c‖ > r + δ ⇒ a is > δ from every member. Squared distance by expansion in float64
+    # (its rounding, ~1e-16 of ‖a‖² + ‖c‖², is covered by the relative slack).
+    c_sq = float(centre @ centre)
+    ac_sq = anchors_sq[:n_anchors] + c_sq - 2.0 * (anchors64[:n_anchors] @ centre)
+    reach = radius + delta
+    slack = 1e-9 * (float(anchors_sq[:n_anchors].max()) + c_sq) + 1e-12 * reach * reach
+    cand = np.flatnonzero(ac_sq <= reach * reach + slack)
+    if not cand.size:
+        return best, arg, True
+    ac = anchors64[cand] - centre
+    xt = xc.astype(np.float32)
+    at = ac.astype(np.float32)
+    sq = (np.einsum("ij,ij->i", xt, xt)[:, None] + np.einsum("ij,ij->i", at, at)[None, :]) - 2.0 * (xt @ at.T)
+    err = _err_bound((radius + float(row_norm(ac).max())) * (1.0 + 1e-6))
+    row_min = sq.min(axis=1)
+    in_set = sq <= (row_min + 2.0 * err)[:, None]  # surely holds each row's exact nearest anchor
+    surely_covered = row_min + err < delta2 * (1.0 - _REL64)
+    if surely_covered.all():
+        # No state of the block can create an anchor: only the nearest anchor matters, and it
+        # needs exact distances only where several candidates are close.
+        arg = cand[sq.argmin(axis=1)]
+        multi = np.flatnonzero(in_set.sum(axis=1) > 1)
+        if multi.size:
+            pr, pc = np.nonzero(in_set[multi])
+            r_, _, a_ = _exact_nearest(xb, anchors64, multi[pr], cand[pc])
+            arg[r_] = a_
+        return best, arg, False
+    # Rows surely farther than δ from every anchor keep best = +inf; the rest get exact ones.
+    maybe = np.flatnonzero((row_min - err) <= delta2 * (1.0 + _REL64))
+    if maybe.size:
+        pr, pc = np.nonzero(in_set[maybe])
+        r_, d_, a_ = _exact_nearest(xb, anchors64, maybe[pr], cand[pc])
+        best[r_] = d_
+        arg[r_] = a_
+    return best, arg, bool((best > delta).any())
+
+
+def _new_anchors(
+    xb: np.ndarray, b0: int, best: np.ndarray, arg: np.ndarray, anchors: _Anchors, delta: float
+) -> None:
+    """The sequential pass over a block (first row b0): each state still > δ from every anchor becomes
+    one, in order, and the later states' best/arg take it in where it is nearer (one iteration per
+    anchor created)."""
+    n = xb.shape[0]
+    p = 0
+    while p < n:
+        over = np.flatnonzero(best[p:] > delta)
+        if over.size == 0:
+            break
+        q = p + int(over[0])
+        k = anchors.add(xb[q], b0 + q)
+        arg[q] = k
+        best[q] = 0.0
+        if q + 1 < n:
+            dn = row_norm(xb[q + 1 :] - xb[q])
+            tail_best = best[q + 1 :]
+            closer = dn < tail_best
+            tail_best[closer] = dn[closer]
+            arg[q + 1 :][closer] = k
+        p = q + 1
 
 
 def refine(h: np.ndarray, assignment: np.ndarray, n_clusters: int, chunk: int = 16384) -> np.ndarray:
