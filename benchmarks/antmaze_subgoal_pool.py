@@ -39,6 +39,39 @@ def ensure_bank(run: Path, dataset: Path) -> None:
             print(f"wrote {tdsg.add_subgoal_bank(run, z['observations'])}")
 
 
+def pick_distances(run: Path, dataset: Path, n: int = 4000) -> dict:
+    """How far from the body each pool's subgoal state lies, in TD units, against the training window
+    (d − w, d + w): dataset states s with goals 100-500 rows later, rows beyond d only (direct_goal
+    takes the goal itself within d)."""
+    import torch
+
+    from tdsg_learning import agents
+
+    pol = agents.load_policy(run, deploy={"ego_pool": "anchors"})
+    with np.load(dataset, allow_pickle=False) as z:
+        obs = z["observations"]
+    rng = np.random.default_rng(1)
+    idx = rng.choice(len(obs) - 600, n, replace=False)
+    s = torch.as_tensor(obs[idx], dtype=torch.float32)
+    g = torch.as_tensor(obs[idx + rng.integers(100, 500, size=n)], dtype=torch.float32)
+    cfg = pol.config
+    lo, hi = cfg.subgoal_distance - cfg.subgoal_window, cfg.subgoal_distance + cfg.subgoal_window
+    with torch.inference_mode():
+        h_t, h_hat, near = pol._subgoal_h(s, g)
+        far = ~near.squeeze(1)
+        picks = {"pi_h": h_hat, "anchors": pol._anchor_h[torch.cdist(h_hat, pol._anchor_h).argmin(1)]}
+        pol_w = agents.load_policy(run, deploy={"ego_pool": "window"})
+        w = pol_w._window_subgoal(h_t, h_hat)
+        picks["window"] = pol_w.psi(w)
+    out: dict = {"states": int(far.sum()), "train_window": [lo, hi]}
+    for name, h in picks.items():
+        d = (h - h_t).norm(dim=-1)[far].numpy()
+        inside = float(((d > lo) & (d < hi)).mean())
+        out[name] = {"median": float(np.median(d)), "below": float((d <= lo).mean()), "inside": inside,
+                     "above": float((d >= hi).mean())}  # fmt: skip
+    return out
+
+
 def evaluate(run: Path, pool: str, tasks: str, episodes: int, seed: int, out: Path) -> dict:
     if not out.exists():
         cmd = [sys.executable, "-m", "tdsg_ros.cli", "eval", str(run), "--tasks", tasks, "--episodes",
@@ -56,6 +89,8 @@ def main() -> int:
     p.add_argument("--pools", default=",".join(POOLS), help="comma-separated subset of anchors,window")
     p.add_argument("--tasks", default="suite,random", help="comma-separated subset of suite,random")
     p.add_argument("--table", default=None, help="table file name (default: table-seed<SEED>.md)")
+    p.add_argument("--distances", action="store_true",
+                   help="also write NAME-pick-distances.json: how far each pool's subgoal lies")  # fmt: skip
     p.add_argument("--out", default="docs/results/antmaze-subgoal-pool", help="where the JSON and table go")
     args = p.parse_args()
     out = Path(args.out).resolve()
@@ -71,6 +106,11 @@ def main() -> int:
             p.error(f"--run {spec!r}: expected NAME=RUN_DIR:DATASET")
         run, dataset = Path(run_s).resolve(), Path(data_s).resolve()
         ensure_bank(run, dataset)
+        if args.distances:
+            dist = pick_distances(run, dataset)
+            (out / f"{name}-pick-distances.json").write_text(json.dumps(dist, indent=1) + "\n")
+            shares = ", ".join(f"{k} {v['inside']:.2f}" for k, v in dist.items() if isinstance(v, dict))
+            print(f"{name}: share of subgoals at TD distance {dist['train_window']} from the body: {shares}")
         for pool in [x for x in POOLS if x in args.pools.split(",")]:
             cells, env = [], ""
             for tasks, n in TASKS:
