@@ -44,17 +44,43 @@ class Lifecycle:
         for client in [*self.change.values(), *self.get.values()]:
             assert client.wait_for_service(timeout_sec=60), client.srv_name
 
-    def _call(self, client, request):
+    # wait_for_service sees the request path matched; the reply path can still be matching, and a
+    # reply sent then is lost (seen once in a full suite at load 5). So a request that is not
+    # answered in TRY_S is sent again: get_state is idempotent, and a change_state whose reply was
+    # lost is recognised by the state it reached.
+    TRY_S, TRIES = 20.0, 3
+    GOAL = {Transition.TRANSITION_CONFIGURE: State.PRIMARY_STATE_INACTIVE,
+            Transition.TRANSITION_ACTIVATE: State.PRIMARY_STATE_ACTIVE,
+            Transition.TRANSITION_DEACTIVATE: State.PRIMARY_STATE_INACTIVE,
+            Transition.TRANSITION_CLEANUP: State.PRIMARY_STATE_UNCONFIGURED,
+            Transition.TRANSITION_INACTIVE_SHUTDOWN: State.PRIMARY_STATE_FINALIZED}  # fmt: skip
+
+    def _try(self, client, request):
         future = client.call_async(request)
-        wait_for(future.done, 60, f"{client.srv_name} to answer")
-        return future.result()
+        deadline = time.monotonic() + self.TRY_S
+        while time.monotonic() < deadline and not future.done():
+            time.sleep(0.01)
+        if future.done():
+            return future.result()
+        client.remove_pending_request(future)
+        return None
 
     def state(self, node: str) -> int:
-        return self._call(self.get[node], GetState.Request()).current_state.id
+        for _ in range(self.TRIES):
+            reply = self._try(self.get[node], GetState.Request())
+            if reply is not None:
+                return reply.current_state.id
+        raise AssertionError(f"{node}/get_state: no answer to {self.TRIES} requests")
 
     def set(self, node: str, transition: int) -> bool:
         request = ChangeState.Request(transition=Transition(id=transition))
-        return self._call(self.change[node], request).success
+        for _ in range(self.TRIES):
+            reply = self._try(self.change[node], request)
+            if reply is not None:
+                return reply.success
+            if self.state(node) == self.GOAL.get(transition):  # it ran; only the reply was lost
+                return True
+        raise AssertionError(f"{node}/change_state: no answer to {self.TRIES} requests")
 
 
 def _loop_once(probe: Probe, pubs, obs: np.ndarray, goal: np.ndarray, boxes, expect: bool) -> None:
