@@ -5,6 +5,7 @@ runs/NAME/
                         observation_fields, dataset fingerprint + path, format version
   weights.safetensors   every network of the agent, keys "<network>.<parameter>"
   anchors.npz           TDSG only: anchor dataset indices, observations and TD states
+  subgoal_bank.npz      TDSG ego_subgoal runs: dataset states and their TD states (ego_pool="window")
   metrics.csv           long format: stage,step,global_step,name,value,wall_s
   stages.json           per-stage summary (steps, wall time, steps/s, one-shot results)
   tb/                   TensorBoard event files (tags "<stage>/<name>")
