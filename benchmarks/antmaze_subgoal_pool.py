@@ -46,8 +46,9 @@ def pick_distances(run: Path, dataset: Path, n: int = 4000) -> dict:
     import torch
 
     from tdsg_learning import agents
+    from tdsg_learning.agents.tdsg_losses import nearest_rows
 
-    pol = agents.load_policy(run, deploy={"ego_pool": "anchors"})
+    pol = agents.load_policy(run)  # both pools are asked of one policy: neither reads ego_pool
     with np.load(dataset, allow_pickle=False) as z:
         obs = z["observations"]
     rng = np.random.default_rng(1)
@@ -59,10 +60,11 @@ def pick_distances(run: Path, dataset: Path, n: int = 4000) -> dict:
     with torch.inference_mode():
         h_t, h_hat, near = pol._subgoal_h(s, g)
         far = ~near.squeeze(1)
-        picks = {"pi_h": h_hat, "anchors": pol._anchor_h[torch.cdist(h_hat, pol._anchor_h).argmin(1)]}
-        pol_w = agents.load_policy(run, deploy={"ego_pool": "window"})
-        w = pol_w._window_subgoal(h_t, h_hat)
-        picks["window"] = pol_w.psi(w)
+        picks = {
+            "pi_h": h_hat,
+            "anchors": pol._anchor_h[nearest_rows(h_hat, pol._anchor_h)],
+            "window": pol.psi(pol._window_subgoal(h_t, h_hat)),
+        }
     out: dict = {"states": int(far.sum()), "train_window": [lo, hi]}
     for name, h in picks.items():
         d = (h - h_t).norm(dim=-1)[far].numpy()
