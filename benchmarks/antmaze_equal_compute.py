@@ -1,0 +1,188 @@
+"""TDSG against HIQL and GCBC on the ant at equal work: each snapshot's work in calibrated CPU-minutes,
+its suite (5 × 20) and 200 random pairs, and the mean of each job's last snapshots (issue 28).
+
+    .venv/bin/python benchmarks/antmaze_equal_compute.py \\
+        --job tdsg=runs/med-tdsg@125000,135000,145000 \\
+        --job hiql=runs/med-hiql@70362,78180,83126 \\
+        --out docs/results/antmaze-equal-compute
+
+A job is LABEL=RUN_DIR@STEP,STEP,... : a run trained with snapshots (`experiments.job train-job`) and
+the global steps of the snapshots to evaluate. The method, env and stage steps come from the run's
+config.json; a snapshot's work is `rates.equivalent_minutes` of the stage steps it had done (earlier
+stages complete, the last one up to the snapshot), so runs of different methods line up by work, not
+by wall clock. TDSG runs with a torso-frame low level are evaluated with ego_pool="window" (the
+default of runs recorded since it exists; older runs lack the field and would get "anchors").
+
+Every evaluation is `tdsg eval` on the snapshot, written as JSON under --out and kept: running the
+command again evaluates only what is missing. --reuse DIR also accepts an evaluation already written
+elsewhere when its recorded run, task set, episodes, seed and deployment settings are the same.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+TASKS = (("suite", 20), ("random", 200))  # (task set, episodes per task / pairs)
+
+
+@dataclass(frozen=True)
+class Snapshot:
+    label: str
+    method: str
+    env: str
+    step: int
+    path: Path
+    minutes: float  # calibrated CPU-minutes of work done at this snapshot
+    deploy: dict
+
+
+def stage_steps_at(method: str, config: Any, global_step: int) -> dict[str, int]:
+    """{stage: steps done} at a snapshot taken at `global_step` (stages run one after another)."""
+    from tdsg_learning.agents import agent_module
+    from tdsg_learning.experiments import rates
+
+    agent = agent_module(method)
+    left, done = global_step, {}
+    for stage in rates.gradient_stages(agent, config):
+        n = min(left, int(getattr(config, agent.STEP_FIELDS[stage])))
+        done[stage], left = n, left - n
+    if left:
+        raise ValueError(f"snapshot step {global_step} is past the run's {sum(done.values())} steps")
+    return done
+
+
+def snapshots_of(spec: str, rates_file: Path) -> list[Snapshot]:
+    from tdsg_learning import agents
+    from tdsg_learning.experiments import rates
+
+    label, _, rest = spec.partition("=")
+    run_s, _, steps_s = rest.rpartition("@")
+    if not label or not run_s or not steps_s:
+        raise SystemExit(f"--job {spec!r}: expected LABEL=RUN_DIR@STEP,STEP,...")
+    run = Path(run_s).resolve()
+    try:
+        rec = agents.read_record(run)
+    except (OSError, ValueError) as e:
+        raise SystemExit(f"--job {spec!r}: {e}") from None
+    method, env = rec["method"], rec["env"]
+    config = agents.agent_module(method).Config(**rec["config"])
+    ego = method == "tdsg" and getattr(config, "low_inputs", None) == "ego_subgoal"
+    deploy = {"ego_pool": "window"} if ego else {}
+    table_rates = rates.load(rates_file)
+    out = []
+    for s in steps_s.split(","):
+        step = int(s)
+        path = run / "snapshots" / f"step_{step}"
+        if not (path / "weights.safetensors").exists():
+            raise SystemExit(f"--job {label}: no snapshot {path}")
+        minutes = rates.equivalent_minutes(table_rates, method, stage_steps_at(method, config, step))
+        out.append(Snapshot(label, method, env, step, path, minutes, deploy))
+    return out
+
+
+def _matches(rec: dict, snap: Snapshot, tasks: str, episodes: int, seed: int) -> bool:
+    return (
+        Path(rec.get("run", "")).resolve() == snap.path
+        and rec.get("tasks") == tasks
+        and rec.get("episodes_per_task") == episodes
+        and rec.get("seed") == seed
+        and (rec.get("deploy") or {}) == snap.deploy
+    )
+
+
+def evaluate(snap: Snapshot, tasks: str, episodes: int, seed: int, out: Path, reuse: list[Path]) -> dict:
+    dest = out / f"{snap.label}-s{snap.step}-{tasks}-seed{seed}.json"
+    if dest.exists():
+        return json.loads(dest.read_text())
+    for d in reuse:
+        for f in sorted(d.glob("*.json")):
+            rec = json.loads(f.read_text())
+            if isinstance(rec, dict) and _matches(rec, snap, tasks, episodes, seed):
+                print(f"{snap.label} step {snap.step} {tasks}: reusing {f}")
+                dest.write_text(f.read_text())
+                return rec
+    cmd = [sys.executable, "-m", "tdsg_ros.cli", "eval", str(snap.path), "--tasks", tasks,
+           "--episodes", str(episodes), "--seed", str(seed), "--workers", "1", "--no-render",
+           "--no-figure", "--out", str(dest)]  # fmt: skip
+    for k, v in snap.deploy.items():
+        cmd += ["--set", f"{k}={json.dumps(v)}"]
+    subprocess.run(cmd, check=True, cwd=ROOT)
+    return json.loads(dest.read_text())
+
+
+def pct(x: float) -> str:
+    return f"{100 * x:.1f}"
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--job", action="append", required=True, metavar="LABEL=RUN_DIR@STEP,...",
+                   help="a trained run and the snapshot steps to evaluate (repeatable)")  # fmt: skip
+    p.add_argument("--rates", default=str(ROOT / "configs/rates/cpu-amd-epyc.json"),
+                   help="rates file: the unit of work")  # fmt: skip
+    p.add_argument("--seed", type=int, default=0, help="evaluation seed: reset noise and random pairs")
+    p.add_argument("--tasks", default="suite,random", help="comma-separated subset of suite,random")
+    p.add_argument("--reuse", action="append", default=[],
+                   help="a folder of earlier `tdsg eval` JSON to accept")  # fmt: skip
+    p.add_argument("--table", default="table.md", help="table file name under --out")
+    p.add_argument("--out", default="docs/results/antmaze-equal-compute", help="where the JSON and table go")
+    args = p.parse_args()
+    out = Path(args.out).resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    reuse = [Path(r).resolve() for r in args.reuse]
+    tasks = [(t, n) for t, n in TASKS if t in args.tasks.split(",")]
+    jobs = [snapshots_of(spec, Path(args.rates)) for spec in args.job]
+
+    rows = ["| env | job | method | snapshot step | CPU-min (calibrated) | "
+            + " | ".join(f"{t} % [95% CI] | falls" for t, _ in tasks) + " |",
+            "|---|---|---|---|---|" + "---|---|" * len(tasks)]  # fmt: skip
+    summary = ["| env | job | method | snapshots | CPU-min (last) | "
+               + " | ".join(f"{t} mean % | min-max" for t, _ in tasks) + " |",
+               "|---|---|---|---|---|" + "---|---|" * len(tasks)]  # fmt: skip
+    record = []
+    for snaps in jobs:
+        per_task: dict[str, list[float]] = {t: [] for t, _ in tasks}
+        for snap in snaps:
+            cells = []
+            for t, n in tasks:
+                r = evaluate(snap, t, n, args.seed, out, reuse)
+                lo, hi = r["ci95"]
+                per_task[t].append(r["success"])
+                cells += [f"{pct(r['success'])} [{100 * lo:.0f}-{100 * hi:.0f}]", str(r["falls"])]
+                record.append({"env": snap.env, "job": snap.label, "method": snap.method,
+                               "step": snap.step, "minutes": round(snap.minutes, 2), "tasks": t,
+                               "success": r["success"], "ci95": r["ci95"], "falls": r["falls"],
+                               "episodes": r["episodes"]})  # fmt: skip
+            rows.append(f"| {snap.env} | {snap.label} | {snap.method} | {snap.step} | {snap.minutes:.1f} | "
+                        + " | ".join(cells) + " |")  # fmt: skip
+        s0 = snaps[-1]
+        cells = []
+        for t, _ in tasks:
+            v = np.array(per_task[t])
+            cells += [pct(v.mean()), f"{pct(v.min())}-{pct(v.max())}"]
+        summary.append(f"| {s0.env} | {s0.label} | {s0.method} | {len(snaps)} | {s0.minutes:.1f} | "
+                       + " | ".join(cells) + " |")  # fmt: skip
+    text = (
+        f"Work unit: {Path(args.rates).name} (calibrated CPU-minutes; gradient steps only). Evaluation seed "
+        f"{args.seed}; suite = 5 tasks × 20 episodes, random = 200 pairs.\n\n"
+        "Mean over the evaluated snapshots:\n\n" + "\n".join(summary)
+        + "\n\nPer snapshot:\n\n" + "\n".join(rows) + "\n"
+    )  # fmt: skip
+    (out / args.table).write_text(text)
+    (out / (Path(args.table).stem + ".json")).write_text(json.dumps(record, indent=1) + "\n")
+    print(text)
+    print(f"wrote {out / args.table}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
