@@ -32,6 +32,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 TASKS = (("suite", 20), ("random", 200))  # (task set, episodes per task / pairs)
+DISTANCE_BINS = ((6, 7), (8, 9), (10, 11), (12, 14), (15, 99))  # BFS cells start-goal (random: >= 6)
 
 
 @dataclass(frozen=True)
@@ -119,6 +120,27 @@ def evaluate(snap: Snapshot, tasks: str, episodes: int, seed: int, out: Path, re
     return json.loads(dest.read_text())
 
 
+def by_distance(env_name: str, rec: dict) -> list[tuple[int, int]]:
+    """(successes, episodes) of an evaluation's episodes per DISTANCE_BINS of start-goal BFS cells."""
+    from tdsg_learning import envs
+
+    env = envs.make(env_name)
+    maze = env.maze
+    cells: dict[tuple[int, int], np.ndarray] = {}
+    out = [[0, 0] for _ in DISTANCE_BINS]
+    for ep in rec["episodes_detail"]:
+        start, goal = tuple(ep["start_cell"]), tuple(ep["goal_cell"])
+        if start not in cells:
+            cells[start] = maze.bfs_distances(start)
+        d = int(cells[start][goal])
+        for i, (lo, hi) in enumerate(DISTANCE_BINS):
+            if lo <= d <= hi:
+                out[i][0] += int(ep["success"])
+                out[i][1] += 1
+    env.close()
+    return [(a, b) for a, b in out]
+
+
 def pct(x: float) -> str:
     return f"{100 * x:.1f}"
 
@@ -148,6 +170,11 @@ def main() -> int:
     summary = ["| env | job | method | snapshots | CPU-min (last) | "
                + " | ".join(f"{t} mean % | min-max" for t, _ in tasks) + " |",
                "|---|---|---|---|---|" + "---|---|" * len(tasks)]  # fmt: skip
+    bins = " | ".join(f"{lo}-{hi if hi < 99 else '…'} cells" for lo, hi in DISTANCE_BINS)
+    distance = [
+        f"| env | job | method | snapshot step | {bins} |",
+        "|---|---|---|---|" + "---|" * len(DISTANCE_BINS),
+    ]
     record = []
     for snaps in jobs:
         per_task: dict[str, list[float]] = {t: [] for t, _ in tasks}
@@ -165,6 +192,13 @@ def main() -> int:
             rows.append(f"| {snap.env} | {snap.label} | {snap.method} | {snap.step} | {snap.minutes:.1f} | "
                         + " | ".join(cells) + " |")  # fmt: skip
         s0 = snaps[-1]
+        if "random" in per_task:  # success by start-goal distance, the job's last snapshot
+            last = evaluate(s0, "random", dict(TASKS)["random"], args.seed, out, reuse)
+            counts = by_distance(s0.env, last)
+            cells = [f"{pct(a / b) if b else '–'} ({a}/{b})" for a, b in counts]
+            distance.append(
+                f"| {s0.env} | {s0.label} | {s0.method} | {s0.step} | " + " | ".join(cells) + " |"
+            )
         cells = []
         for t, _ in tasks:
             v = np.array(per_task[t])
@@ -175,7 +209,9 @@ def main() -> int:
         f"Work unit: {Path(args.rates).name} (calibrated CPU-minutes; gradient steps only). Evaluation seed "
         f"{args.seed}; suite = 5 tasks × 20 episodes, random = 200 pairs.\n\n"
         "Mean over the evaluated snapshots:\n\n" + "\n".join(summary)
-        + "\n\nPer snapshot:\n\n" + "\n".join(rows) + "\n"
+        + "\n\nPer snapshot:\n\n" + "\n".join(rows)
+        + "\n\nRandom pairs by BFS distance from start to goal, each job's last snapshot (success % "
+        "(successes/episodes)):\n\n" + "\n".join(distance) + "\n"
     )  # fmt: skip
     (out / args.table).write_text(text)
     (out / (Path(args.table).stem + ".json")).write_text(json.dumps(record, indent=1) + "\n")
