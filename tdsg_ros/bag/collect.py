@@ -40,6 +40,7 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -176,51 +177,75 @@ class _Stop:
             signal.signal(signal.SIGTERM, self._old)
 
 
-def collect(
-    cfg: CollectConfig,
-    out: str | Path,
-    progress: bool = False,
-    on_step: Callable[[int, np.ndarray, np.ndarray], None] | None = None,
-) -> CollectResult:
-    """Record `cfg` into the new bag directory `out`.
+@dataclass
+class _Rollout:
+    """What one trajectory's recording needs: the env, its oracle and where messages go."""
 
-    `on_step(trajectory, obs, action)` sees every recorded (observation, command) pair,
-    e.g. for tests that compare the bag with the rollout.
-    """
-    from tdsg_learning import envs
-    from tdsg_learning.envs.oracle import WaypointOracle
+    cfg: CollectConfig
+    env: Any
+    oracle: Any
+    cell_rng: np.random.Generator
+    write: Callable[[str, Any, int], None]
+    camera: Callable[[int], list[tuple[str, dict]]] | None
+    on_step: Callable[[int, np.ndarray, np.ndarray], None] | None
+    loop: Any = None  # twist: the sim bridge's /cmd_vel law
+    recorded: int = 0  # steps written, all trajectories
+    partial: int = 0  # steps written of the trajectory under way (0 between trajectories)
 
-    cfg = cfg.resolved()
-    out = Path(out)
-    if out.exists():
-        raise FileExistsError(f"bag output {out} exists already; choose a new path or delete it")
+    def trajectory(self, e: int, length: int, stop: _Stop) -> tuple[int, bool]:
+        """Record trajectory `e` of up to `length` steps: (steps recorded, ended by a fall)."""
+        from tdsg_learning.envs.velocity import oracle_velocity
+
+        cfg, env, maze, write = self.cfg, self.env, self.env.maze, self.write
+        free = maze.free_cells()
+        start = free[int(self.cell_rng.integers(len(free)))]
+        goal = _goal_cell(maze, self.cell_rng, start, cfg.kind, cfg.stitch_distance)
+        obs = env.reset(start_cell=start, goal_cell=goal)
+        env.set_goal_xy(np.array(maze.cell_to_xy(*goal)))
+        t_ns = env.sim_time_ns
+        write(T.EPISODE.name, M.episode(e), t_ns)
+        write(T.GOAL_POSE.name, M.goal_pose(t_ns, env.goal_xy), t_ns)
+        fallen = self.oracle.fallen if cfg.expert else None  # legged bodies: the expert's fall rule
+        for k in range(length):
+            t_ns = env.sim_time_ns
+            if self.camera is not None:  # before the observation: a converted row holds this frame
+                for topic, content in self.camera(t_ns):
+                    write(topic, content, t_ns)
+            for topic, content in M.state_messages(env, t_ns):
+                write(topic, content, t_ns)
+            if self.loop is not None:  # the oracle's velocity on /cmd_vel; the base loop makes the force
+                v_des = self.loop.command(oracle_velocity(self.oracle, obs, self.oracle.rng, cfg.noise))
+                write(T.CMD_VEL.name, M.twist([v_des[0], v_des[1], 0.0]), t_ns)
+                action = self.loop.action(obs, v_des)
+            else:
+                action = self.oracle.action(obs)
+                write(T.COMMAND.name, M.command(action), t_ns)
+            if self.on_step is not None:
+                self.on_step(e, obs, action)
+            res = env.step(action)
+            obs = res.obs
+            self.recorded += 1
+            self.partial += 1
+            if res.success:
+                here = maze.xy_to_cell(*obs[:2])
+                origin = here if maze.is_free(here) else goal
+                goal = _goal_cell(maze, self.cell_rng, origin, cfg.kind, cfg.stitch_distance)
+                env.set_goal_xy(np.array(maze.cell_to_xy(*goal)))
+                t_goal = env.sim_time_ns
+                write(T.GOAL_POSE.name, M.goal_pose(t_goal, env.goal_xy), t_goal)
+            if stop.flag:
+                raise KeyboardInterrupt
+            if fallen is not None and fallen(obs) and length - k - 1 >= 2:
+                self.partial = 0
+                return k + 1, True
+        self.partial = 0
+        return length, False
+
+
+def _metadata(cfg: CollectConfig, env: Any, expert: Any, oracle: Any) -> tuple[dict, dict]:
+    """(the bag's custom metadata, the tdsg.json sidecar) of a collection."""
     from tdsg_learning.envs import map_runs, registry
-    from tdsg_learning.envs.velocity import VelocityLoop, oracle_velocity
 
-    cfg.env = registry.canonical(cfg.env)  # a map's path absolute, as datasets and runs record it
-    twist = cfg.command == "twist"
-    if twist and cfg.expert:
-        raise ValueError(f"--command twist drives the point mass only; {cfg.env} has a legged body")
-    expert = None
-    if cfg.expert:
-        from tdsg_learning.expert.model import Expert
-
-        expert = Expert(cfg.expert)  # errors name the directory; ExpertOracle checks the body
-    env = envs.make(cfg.env, seed=cfg.seed)
-    cell_seq, noise_seq = np.random.SeedSequence(cfg.seed).spawn(2)
-    cell_rng = np.random.default_rng(cell_seq)
-    assert cfg.noise is not None
-    if expert is not None:
-        from tdsg_learning.expert.oracle import ExpertOracle
-
-        oracle = ExpertOracle(env, expert, noise=cfg.noise, rng=np.random.default_rng(noise_seq))
-    else:
-        oracle = WaypointOracle(env, noise=cfg.noise, rng=np.random.default_rng(noise_seq))
-    maze = env.maze
-    loop = VelocityLoop()  # the sim bridge's /cmd_vel law (defaults of its max_speed, velocity_gain)
-    noise_rng = oracle.rng
-    topics = [t.spec for t in T.collected(legged=env.body != "point", twist=twist, camera=cfg.camera)]
-    camera = _camera(env, cfg) if cfg.camera else None
     custom = {
         "tdsg.env": cfg.env,
         "tdsg.collector": json.dumps(asdict(cfg), sort_keys=True),
@@ -243,24 +268,73 @@ def collect(
     if registry.is_map_env(cfg.env):  # which map file (and layout) the bag was recorded in
         sidecar["map"] = map_runs.describe(cfg.env)
         custom["tdsg.map_layout_sha256"] = sidecar["map"]["layout_sha256"]
-    assert cfg.steps is not None and cfg.episode_steps is not None
+    return custom, sidecar
+
+
+def _oracle(env: Any, expert: Any, noise: float, rng: np.random.Generator) -> Any:
+    """The waypoint driver: the trained expert for a legged body, the PD oracle for the point mass."""
+    if expert is not None:
+        from tdsg_learning.expert.oracle import ExpertOracle
+
+        return ExpertOracle(env, expert, noise=noise, rng=rng)
+    from tdsg_learning.envs.oracle import WaypointOracle
+
+    return WaypointOracle(env, noise=noise, rng=rng)
+
+
+def _write_sidecar(out: Path, sidecar: dict) -> None:
+    tmp = out / ".tdsg.json.tmp"
+    tmp.write_text(json.dumps(sidecar, indent=1, sort_keys=True))
+    tmp.replace(out / "tdsg.json")
+
+
+def collect(
+    cfg: CollectConfig,
+    out: str | Path,
+    progress: bool = False,
+    on_step: Callable[[int, np.ndarray, np.ndarray], None] | None = None,
+) -> CollectResult:
+    """Record `cfg` into the new bag directory `out`.
+
+    `on_step(trajectory, obs, action)` sees every recorded (observation, command) pair,
+    e.g. for tests that compare the bag with the rollout.
+    """
+    from tdsg_learning import envs
+    from tdsg_learning.envs import registry
+    from tdsg_learning.envs.velocity import VelocityLoop
+
+    cfg = cfg.resolved()
+    out = Path(out)
+    if out.exists():
+        raise FileExistsError(f"bag output {out} exists already; choose a new path or delete it")
+    cfg.env = registry.canonical(cfg.env)  # a map's path absolute, as datasets and runs record it
+    twist = cfg.command == "twist"
+    if twist and cfg.expert:
+        raise ValueError(f"--command twist drives the point mass only; {cfg.env} has a legged body")
+    expert = None
+    if cfg.expert:
+        from tdsg_learning.expert.model import Expert
+
+        expert = Expert(cfg.expert)  # errors name the directory; ExpertOracle checks the body
+    env = envs.make(cfg.env, seed=cfg.seed)
+    cell_seq, noise_seq = np.random.SeedSequence(cfg.seed).spawn(2)
+    assert cfg.noise is not None and cfg.steps is not None and cfg.episode_steps is not None
+    oracle = _oracle(env, expert, cfg.noise, np.random.default_rng(noise_seq))
+    topics = [t.spec for t in T.collected(legged=env.body != "point", twist=twist, camera=cfg.camera)]
+    custom, sidecar = _metadata(cfg, env, expert, oracle)
     lengths = [cfg.episode_steps] * (cfg.steps // cfg.episode_steps)
     if cfg.steps % cfg.episode_steps:
         lengths.append(cfg.steps % cfg.episode_steps)
-    fallen = oracle.fallen if expert is not None else None  # legged bodies: the expert's fall rule
-    falls = 0
 
-    bar = None
     t0 = time.perf_counter()
-    done_steps = 0
-    recorded = 0  # steps written
-    n_traj = 0
+    n_traj = falls = 0
     interrupted = False
+    bar = None
     with _Stop() as stop, BagWriter(out, topics, custom_data=custom) as bag:
-        tmp = out / ".tdsg.json.tmp"
-        tmp.write_text(json.dumps(sidecar, indent=1, sort_keys=True))
-        tmp.replace(out / "tdsg.json")
-        write = bag.write
+        _write_sidecar(out, sidecar)
+        rollout = _Rollout(cfg, env, oracle, np.random.default_rng(cell_seq), bag.write,
+                           _camera(env, cfg) if cfg.camera else None, on_step,
+                           VelocityLoop() if twist else None)  # fmt: skip
         if progress:
             from tdsg_learning.util import progress as progress_lib
 
@@ -270,69 +344,25 @@ def collect(
         try:
             e = 0
             while e < len(lengths):
-                length = lengths[e]
-                start = maze.free_cells()[int(cell_rng.integers(len(maze.free_cells())))]
-                goal = _goal_cell(maze, cell_rng, start, cfg.kind, cfg.stitch_distance)
-                obs = env.reset(start_cell=start, goal_cell=goal)
-                env.set_goal_xy(np.array(maze.cell_to_xy(*goal)))
-                t_ns = env.sim_time_ns
-                write(T.EPISODE.name, M.episode(e), t_ns)
-                write(T.GOAL_POSE.name, M.goal_pose(t_ns, env.goal_xy), t_ns)
-                for k in range(length):
-                    t_ns = env.sim_time_ns
-                    if camera is not None:  # before the observation: a converted row holds this frame
-                        for topic, content in camera(t_ns):
-                            write(topic, content, t_ns)
-                    for topic, content in M.state_messages(env, t_ns):
-                        write(topic, content, t_ns)
-                    if twist:  # the oracle's desired velocity on /cmd_vel; the base loop makes the force
-                        v_des = loop.command(oracle_velocity(oracle, obs, noise_rng, cfg.noise))
-                        write(T.CMD_VEL.name, M.twist([v_des[0], v_des[1], 0.0]), t_ns)
-                        action = loop.action(obs, v_des)
-                    else:
-                        action = oracle.action(obs)
-                        write(T.COMMAND.name, M.command(action), t_ns)
-                    if on_step is not None:
-                        on_step(e, obs, action)
-                    res = env.step(action)
-                    obs = res.obs
-                    recorded += 1
-                    if res.success:
-                        here = maze.xy_to_cell(*obs[:2])
-                        goal = _goal_cell(
-                            maze,
-                            cell_rng,
-                            here if maze.is_free(here) else goal,
-                            cfg.kind,
-                            cfg.stitch_distance,
-                        )
-                        env.set_goal_xy(np.array(maze.cell_to_xy(*goal)))
-                        t_goal = env.sim_time_ns
-                        write(T.GOAL_POSE.name, M.goal_pose(t_goal, env.goal_xy), t_goal)
-                    if stop.flag:
-                        raise KeyboardInterrupt
-                    left = length - k - 1
-                    if fallen is not None and fallen(obs) and left >= 2:
-                        falls += 1
-                        lengths[e] = length = k + 1
-                        lengths.insert(e + 1, left)  # the rest from a fresh start
-                        break
-                done_steps += length
+                steps, fell = rollout.trajectory(e, lengths[e], stop)
+                if fell:  # the steps it had left: a new trajectory from a fresh start
+                    falls += 1
+                    lengths[e : e + 1] = [steps, lengths[e] - steps]
                 n_traj += 1
                 e += 1
                 if bar is not None:
-                    bar.update(length)
+                    bar.update(steps)
         except KeyboardInterrupt:
             interrupted = True
         finally:
             if bar is not None:
                 bar.close()
-            if fallen is not None:  # the fall count goes into tdsg.json (and the dataset) once known
-                rate = round(1000 * falls / max(recorded, 1), 3)
+            if expert is not None:  # the fall count goes into tdsg.json (and the dataset) once known
+                rate = round(1000 * falls / max(rollout.recorded, 1), 3)
                 sidecar["collector"].update(falls=falls, falls_per_1000_steps=rate)
-                tmp.write_text(json.dumps(sidecar, indent=1, sort_keys=True))
-                tmp.replace(out / "tdsg.json")
+                _write_sidecar(out, sidecar)
     env.close()
     seconds = time.perf_counter() - t0
-    started = n_traj + (1 if recorded > done_steps else 0)
-    return CollectResult(out, recorded, started, sum(bag.counts.values()), seconds, interrupted, falls)
+    started = n_traj + (1 if rollout.partial else 0)  # a trajectory cut by Ctrl-C counts as started
+    messages = sum(bag.counts.values())
+    return CollectResult(out, rollout.recorded, started, messages, seconds, interrupted, falls)

@@ -176,6 +176,44 @@ class Recorder(Node):
             raise
 
     def _setup(self) -> None:
+        out, period, flush, window = self._read_parameters()
+        # Callback stamps are taken in write order already.
+        self._window_ns = 0 if self.stamp_source == "callback" else int(window * 1e9)
+        self._held: list[tuple[int, int, str, bytes, int]] = []  # heap of (key, seq, topic, cdr, stamp)
+        self._seq = itertools.count()
+        self._newest = 0  # the newest ordering key seen
+
+        self._lock = threading.Lock()  # guards the writer against rotate()/close() from other threads
+        self._writer: BagWriter | None = None
+        self.output = self._open(out, "output")
+        self.subscribed: dict[str, str] = {}  # topic -> type, once subscribed
+        self._subs: dict[str, Any] = {}
+        self._offered: dict[str, list[QoSProfile]] = {}  # the profiles the subscription was chosen for
+        self._skipped: dict[str, str] = {}  # topic -> why it is not recorded (warned once)
+        self.dropped = 0  # messages not stored (bad CDR, write failure, bag closed)
+        # Sim-time stamping: (ordering key, sim time) of every /clock sample, in arrival order.
+        # Created before any recorded topic's reader, so when both are ready the executor takes
+        # /clock first.
+        self._clock_key: list[int] = []
+        self._clock_sim: list[int] = []
+        self.clock_topic = expand_topic_name(T.CLOCK.node_name, self.get_name(), self.get_namespace())
+        if self.use_sim_time:
+            self.create_subscription(message_class("rosgraph_msgs/msg/Clock"), self.clock_topic,
+                                     self._callback(self._on_clock), _CLOCK_QOS, raw=True)
+        self._wall = Clock(clock_type=ClockType.STEADY_TIME)  # timers that run without /clock
+        self._discover()
+        self.create_timer(period, self._discover, clock=self._wall)
+        if flush > 0:
+            self.create_timer(flush, self._flush, clock=self._wall)
+        if self._window_ns:
+            self.create_timer(max(window / 2, 0.01), self._release_due, clock=self._wall)
+        what = "all topics" if self.all_topics else ", ".join(sorted(self.wanted))
+        stamps = "sim time (/clock)" if self.use_sim_time else "system time"
+        self.get_logger().info(
+            f"recorder: writing {self.output} ({what}; stamps: {self.stamp_source} time, {stamps})")
+
+    def _read_parameters(self) -> tuple[str, float, float, float]:
+        """Declare and check the parameters; (output, discovery_period, flush_period, reorder_window)."""
         out = declare(self, "output", "", "bag directory to write (must not exist)", read_only=True)
         try:
             self.declare_parameter(
@@ -223,40 +261,7 @@ class Recorder(Node):
             read_only=True))
         if not 0 <= window < 60:
             raise StartupError(f"recorder: parameter 'reorder_window' = {window}: must be in [0, 60) s")
-        # Callback stamps are taken in write order already.
-        self._window_ns = 0 if self.stamp_source == "callback" else int(window * 1e9)
-        self._held: list[tuple[int, int, str, bytes, int]] = []  # heap of (key, seq, topic, cdr, stamp)
-        self._seq = itertools.count()
-        self._newest = 0  # the newest ordering key seen
-
-        self._lock = threading.Lock()  # guards the writer against rotate()/close() from other threads
-        self._writer: BagWriter | None = None
-        self.output = self._open(out, "output")
-        self.subscribed: dict[str, str] = {}  # topic -> type, once subscribed
-        self._subs: dict[str, Any] = {}
-        self._offered: dict[str, list[QoSProfile]] = {}  # the profiles the subscription was chosen for
-        self._skipped: dict[str, str] = {}  # topic -> why it is not recorded (warned once)
-        self.dropped = 0  # messages not stored (bad CDR, write failure, bag closed)
-        # Sim-time stamping: (ordering key, sim time) of every /clock sample, in arrival order.
-        # Created before any recorded topic's reader, so when both are ready the executor takes
-        # /clock first.
-        self._clock_key: list[int] = []
-        self._clock_sim: list[int] = []
-        self.clock_topic = expand_topic_name(T.CLOCK.node_name, self.get_name(), self.get_namespace())
-        if self.use_sim_time:
-            self.create_subscription(message_class("rosgraph_msgs/msg/Clock"), self.clock_topic,
-                                     self._callback(self._on_clock), _CLOCK_QOS, raw=True)
-        self._wall = Clock(clock_type=ClockType.STEADY_TIME)  # timers that run without /clock
-        self._discover()
-        self.create_timer(period, self._discover, clock=self._wall)
-        if flush > 0:
-            self.create_timer(flush, self._flush, clock=self._wall)
-        if self._window_ns:
-            self.create_timer(max(window / 2, 0.01), self._release_due, clock=self._wall)
-        what = "all topics" if self.all_topics else ", ".join(sorted(self.wanted))
-        stamps = "sim time (/clock)" if self.use_sim_time else "system time"
-        self.get_logger().info(
-            f"recorder: writing {self.output} ({what}; stamps: {self.stamp_source} time, {stamps})")
+        return out, period, flush, window
 
     # -- bag -------------------------------------------------------------------------------------
     def _open(self, out: str, param: str) -> Path:

@@ -81,41 +81,46 @@ class SimBridge(Node):
 
     def __init__(self, **kwargs) -> None:
         super().__init__("sim_bridge", **kwargs)
+        env_name, map_file, max_steps, rate_hz = self._declare_parameters()
+        env_name = self._make_env(env_name, map_file)
+        self.max_steps = max_steps if max_steps > 0 else int(self.env.max_episode_steps)
+        self.add_on_set_parameters_callback(self._check_parameters)
+
+        self.episode = -1  # index of the current episode; -1 before the first reset
+        self._reset_offset = 0.0  # seconds added to the env's sim time: one dt per reset
+        self.steps = 0  # steps taken in the current episode
+        self.active = False  # lockstep: commands are stepped only while an episode runs
+        self.last_success = False
+        self._end_pending = False  # lockstep: the episode ended; /tdsg/episode_end awaits the final answer
+        self.zero = np.zeros(self.env.act_dim)
+        self._command = self.zero
+        self._command_t = -np.inf
+        self._velocity: np.ndarray | None = None  # realtime: the held /cmd_vel (None: a force is held)
+
+        self._open_interfaces()
+        self.world.publish_static(self.env.maze, self._now_ns())
+        if self.mode == "realtime":
+            self._reset()
+            period = 1.0 / rate_hz if rate_hz > 0 else self.env.dt
+            self.create_timer(period, self._on_tick)
+            self.get_logger().info(f"sim_bridge: {env_name} realtime at {1 / period:.1f} Hz")
+        else:
+            self.get_logger().info(f"sim_bridge: {env_name} lockstep; waiting for /sim_bridge/reset")
+
+    def _declare_parameters(self) -> tuple[str, str, int, float]:
+        """Declare and check the parameters; (env, map, max_steps, rate_hz) for the start-up."""
         env_name = declare(self, "env", "", "maze env to simulate, e.g. pointmaze-medium", read_only=True)
-        map_file = declare(
-            self,
-            "map",
-            "",
-            "a ROS map (.yaml + image, or text grid) as the maze; env then names the family",
-            read_only=True,
-        )
-        self.mode = declare(
-            self,
-            "mode",
-            "lockstep",
-            "lockstep (one step per command) or realtime (fixed-rate timer, sample-and-hold)",
-            read_only=True,
-        )
+        map_file = declare(self, "map", "", "a ROS map (.yaml + image, or text grid) as the maze; env then "
+                           "names the family", read_only=True)  # fmt: skip
+        self.mode = declare(self, "mode", "lockstep", "lockstep (one step per command) or realtime "
+                            "(fixed-rate timer, sample-and-hold)", read_only=True)  # fmt: skip
         declare(self, "seed", 0, "reset seed of the next episode; advanced by one after each reset")
         declare(self, "task_id", 0, "0: random start and goal cell; 1..5: the env's evaluation task")
         max_steps = int(declare(self, "max_steps", 0, "steps per episode (0: the env's evaluation limit)"))
-        rate_hz = float(
-            declare(
-                self,
-                "rate_hz",
-                0.0,
-                "realtime step rate (0: 1/dt, i.e. sim time = wall time)",
-                read_only=True,
-            )
-        )
-        self.command_timeout = float(
-            declare(
-                self,
-                "command_timeout",
-                0.2,
-                "realtime: seconds after which the last command is replaced by zero",
-            )
-        )
+        rate_hz = float(declare(self, "rate_hz", 0.0, "realtime step rate (0: 1/dt, i.e. sim time = wall "
+                                "time)", read_only=True))  # fmt: skip
+        self.command_timeout = float(declare(self, "command_timeout", 0.2, "realtime: seconds after which "
+                                             "the last command is replaced by zero"))  # fmt: skip
         prefix = declare_frame_prefix(self)
         self.wait_subscribers = int(
             declare(self, "wait_for_subscribers", 0, MATCH_HELP.format(what="observation of an episode"))
@@ -136,6 +141,10 @@ class SimBridge(Node):
                 0 < self.command_timeout < math.inf, "a finite time > 0 (seconds)")  # fmt: skip
         if not env_name:
             raise StartupError("sim_bridge: parameter 'env' is required, e.g. -p env:=pointmaze-medium")
+        return env_name, map_file, max_steps, rate_hz
+
+    def _make_env(self, env_name: str, map_file: str) -> str:
+        """The simulated maze (self.env) and its evaluation suite; returns the env's full name."""
         from tdsg_learning import envs
         from tdsg_learning.envs import maps, registry, tasks
 
@@ -150,20 +159,10 @@ class SimBridge(Node):
         task_id = self.get_parameter("task_id").value
         require("sim_bridge", "task_id", task_id, task_id == 0 or task_id in self.suite,
                 f"0 (random start and goal) or a task of {env_name}: {sorted(self.suite)}")  # fmt: skip
-        self.max_steps = max_steps if max_steps > 0 else int(self.env.max_episode_steps)
-        self.add_on_set_parameters_callback(self._check_parameters)
+        return env_name
 
-        self.episode = -1  # index of the current episode; -1 before the first reset
-        self._reset_offset = 0.0  # seconds added to the env's sim time: one dt per reset
-        self.steps = 0  # steps taken in the current episode
-        self.active = False  # lockstep: commands are stepped only while an episode runs
-        self.last_success = False
-        self._end_pending = False  # lockstep: the episode ended; /tdsg/episode_end awaits the final answer
-        self.zero = np.zeros(self.env.act_dim)
-        self._command = self.zero
-        self._command_t = -np.inf
-        self._velocity: np.ndarray | None = None  # realtime: the held /cmd_vel (None: a force is held)
-
+    def _open_interfaces(self) -> None:
+        """Publishers, subscriptions and the reset service (DESIGN §3)."""
         self.body = BodyPublisher(self, self.env, self.frames)  # /clock, /odom, /joint_states
         self.pub_obs = publisher(self, Float64MultiArray, T.OBSERVATION)
         self.pub_episode = publisher(self, UInt32, T.EPISODE)
@@ -179,15 +178,6 @@ class SimBridge(Node):
             self.create_subscription(Twist, T.CMD_VEL.node_name, self._on_cmd_vel, qos.CMD_VEL)
         self.create_subscription(PoseStamped, T.GOAL_POSE.node_name, self._on_goal_pose, qos.GOAL_POSE)
         self.create_service(Trigger, T.RESET_SERVICE, self._on_reset)
-
-        self.world.publish_static(self.env.maze, self._now_ns())
-        if self.mode == "realtime":
-            self._reset()
-            period = 1.0 / rate_hz if rate_hz > 0 else self.env.dt
-            self.create_timer(period, self._on_tick)
-            self.get_logger().info(f"sim_bridge: {env_name} realtime at {1 / period:.1f} Hz")
-        else:
-            self.get_logger().info(f"sim_bridge: {env_name} lockstep; waiting for /sim_bridge/reset")
 
     # -- parameters ------------------------------------------------------------------------------
     def _check_parameters(self, params: list[Parameter]) -> SetParametersResult:
