@@ -9,6 +9,11 @@ bridge publishes it on every reset). The latest of the two wins.
 The planner answers every observation with exactly one subgoal message; when
 it has no subgoal (bad observation, no goal yet, policy failure) the message
 is empty, so the controller can pair answers with observations in lockstep.
+An observation that arrives before any goal is held up to `goal_wait` seconds
+(wall time) and planned for as soon as a goal arrives: the bridge publishes a
+reset's goal before its first observation, but on two topics, and DDS may
+deliver them the other way round (without the wait, the first step of such an
+episode was a zero command).
 
 Markers (in `map`, the sim bridge's map -> odom shift applied): the run's anchors
 once (latched), and at `marker_rate_hz` (wall time, off the per-step callback, so a
@@ -103,8 +108,13 @@ class Planner(Node):
         self.wait_subscribers = int(
             declare(self, "wait_for_subscribers", 0, MATCH_HELP.format(what="subgoal"))
         )
+        wait_help = "seconds (wall time) an observation that comes before any goal waits for one (0: none)"
+        self.goal_wait = float(declare(self, "goal_wait", 0.5, wait_help))
+        require("planner", "goal_wait", self.goal_wait, 0 <= self.goal_wait < 60, "in [0, 60) seconds")
         self.latency = LatencyStats()
         self._inputs: list = []  # subscriptions and the marker timer: created on activation
+        self._held: np.ndarray | None = None  # an observation that came before any goal
+        self._hold_timer = None  # answers the held observation empty after goal_wait
 
     def _configure(self, policy=None) -> None:
         """Load the run (and its deployment settings) and the map; create the publishers."""
@@ -161,6 +171,9 @@ class Planner(Node):
         """Stop answering: the subscriptions and the marker timer go (the publishers stay)."""
         destroy_inputs(self, self._inputs)
         self._inputs = []
+        if self._hold_timer is not None:
+            self.destroy_timer(self._hold_timer)
+        self._held = self._hold_timer = None
 
     def _cleanup(self) -> None:
         """Drop the publishers, the policy and the env (the state after `_declare_parameters`)."""
@@ -225,6 +238,7 @@ class Planner(Node):
         self.env.set_goal_xy(dec.value)
         self.goal = self.env.goal_observation()
         self.get_logger().info(f"goal from /goal_pose: ({dec.value[0]:.2f}, {dec.value[1]:.2f})")
+        self._release_held()
 
     def _on_goal(self, msg: Float64MultiArray) -> None:
         dec = from_array(msg, self.obs_dim, T.GOAL.name)
@@ -232,6 +246,41 @@ class Planner(Node):
             self.get_logger().warn(f"/tdsg/goal rejected: {dec.error}", throttle_duration_sec=WARN_PERIOD_S)
             return
         self.goal = dec.value
+        self._release_held()
+
+    # -- an observation before any goal ------------------------------------------------------------
+    def _hold(self, obs: np.ndarray) -> None:
+        if self._held is not None:  # a newer observation (realtime): the older one gets its empty answer
+            self._answer_no_goal()
+        self._held = obs
+        if self._hold_timer is None:
+            from rclpy.clock import Clock, ClockType
+
+            steady = Clock(clock_type=ClockType.STEADY_TIME)  # sim time stands still in lockstep
+            self._hold_timer = self.create_timer(self.goal_wait, self._on_hold_timeout, clock=steady)
+        else:
+            self._hold_timer.reset()
+
+    def _on_hold_timeout(self) -> None:
+        self._hold_timer.cancel()
+        if self._held is not None:
+            self._held = None
+            self._answer_no_goal()
+
+    def _release_held(self) -> None:
+        """A goal arrived: plan for the observation that waited for it."""
+        if self._held is None:
+            return
+        obs, self._held = self._held, None
+        self._hold_timer.cancel()
+        with Timer(self.latency):
+            self._plan(obs)
+
+    def _answer_no_goal(self) -> None:
+        self.get_logger().warn(
+            "no goal yet (publish /goal_pose or /tdsg/goal)", throttle_duration_sec=WARN_PERIOD_S
+        )
+        self._answer(EMPTY)
 
     # -- per step --------------------------------------------------------------------------------
     def _answer(self, cond: np.ndarray) -> None:
@@ -254,29 +303,30 @@ class Planner(Node):
                 self._answer(EMPTY)
                 return
             if self.goal is None:
-                self.get_logger().warn(
-                    "no goal yet (publish /goal_pose or /tdsg/goal)", throttle_duration_sec=WARN_PERIOD_S
-                )
-                self._answer(EMPTY)
+                if self.goal_wait > 0:
+                    self._hold(dec.value)
+                else:
+                    self._answer_no_goal()
                 return
-            obs = dec.value
-            try:
-                cond = np.asarray(self.policy.subgoal(obs, self.goal), dtype=np.float64).ravel()
-                if cond.size != self.cond_dim or not np.all(np.isfinite(cond)):
-                    raise ValueError(f"policy returned {cond.size} values (expected {self.cond_dim}) or NaN")
-            except Exception as exc:  # a broken run must not take the loop down
-                self.get_logger().error(
-                    f"high-level policy failed: {exc}", throttle_duration_sec=WARN_PERIOD_S
-                )
-                self._answer(EMPTY)
-                return
-            self._answer(cond)
-            if not self.markers:
-                return
-            if self.marker_rate_hz > 0:
-                self._marker_obs = obs  # the timer publishes it: RViz needs ~10 Hz, not every step
-            elif self.marker_every > 0 and self.steps % self.marker_every == 0:
-                self._publish_subgoal_marker(obs)
+            self._plan(dec.value)
+
+    def _plan(self, obs: np.ndarray) -> None:
+        """Answer `obs` with the policy's subgoal for the current goal (empty if the policy fails)."""
+        try:
+            cond = np.asarray(self.policy.subgoal(obs, self.goal), dtype=np.float64).ravel()
+            if cond.size != self.cond_dim or not np.all(np.isfinite(cond)):
+                raise ValueError(f"policy returned {cond.size} values (expected {self.cond_dim}) or NaN")
+        except Exception as exc:  # a broken run must not take the loop down
+            self.get_logger().error(f"high-level policy failed: {exc}", throttle_duration_sec=WARN_PERIOD_S)
+            self._answer(EMPTY)
+            return
+        self._answer(cond)
+        if not self.markers:
+            return
+        if self.marker_rate_hz > 0:
+            self._marker_obs = obs  # the timer publishes it: RViz needs ~10 Hz, not every step
+        elif self.marker_every > 0 and self.steps % self.marker_every == 0:
+            self._publish_subgoal_marker(obs)
 
     def _on_marker_timer(self) -> None:
         obs, self._marker_obs = self._marker_obs, None

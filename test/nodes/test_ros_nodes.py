@@ -179,6 +179,28 @@ def test_bad_input_gives_zero_commands_and_the_nodes_keep_running(graph):
     assert controller.commands_sent == len(commands) == planner.steps
 
 
+def test_an_observation_before_the_first_goal_waits_for_it(graph):
+    """A reset's goal and first observation travel on two topics; the observation may come first.
+    It is planned for with the goal once that arrives (one answer, not an empty one)."""
+    from tdsg_ros.nodes.conversions import to_float64_array
+
+    policy, planner, _ = _nodes(graph)
+    probe, commands, subgoals, obs_pub, goal_pub, _ = _probe(graph)
+    maze = planner.env.maze
+    obs = np.array([*maze.cell_to_xy(1, 1), 0.0, 0.0])
+    goal = np.array([*maze.cell_to_xy(1, 6), 0.0, 0.0])
+    obs_pub.publish(to_float64_array(obs, "observation"))
+    wait_for(lambda: planner.steps == 1, 10, "the observation at the planner")
+    time.sleep(0.1)
+    assert len(commands) == 0 and len(subgoals) == 0  # held, not answered
+    goal_pub.publish(to_float64_array(goal, "goal"))
+    wait_for(lambda: len(commands) == 1, 10, "the command")
+    np.testing.assert_allclose(commands[0].data, policy.act(obs, goal.astype(np.float32)), atol=1e-6)
+    assert len(subgoals) == 1 and len(subgoals[0].data) > 0 and planner.empty_answers == 0
+    time.sleep(planner.goal_wait + 0.2)  # the wait's timer does not answer it a second time
+    assert len(commands) == 1 and len(subgoals) == 1
+
+
 def test_controller_watchdog_zero_command_without_a_planner(graph):
     """Sync: no subgoal in subgoal_timeout -> zero, its late subgoal dropped. Realtime: stale -> zero."""
     from rclpy.parameter import Parameter
