@@ -94,6 +94,15 @@ class BasePolicy:
         # obs_norm runs: observations and goals are normalised here, at the numpy boundary, before any
         # network sees them (data.normalization); None: the networks read raw observations.
         self.obs_stats = normalization.from_record(record, str(self.run_dir / rundir.CONFIG))
+        # Camera runs (a config with an image `encoder`, issue 32): the [H, W, C] of the uint8 frames the
+        # networks read beside the state vector; None: a state run. Their calls take the frames
+        # (`image=` of the state, `goal_image=` of the goal); a flat method's conditioning vector is
+        # then the goal frame, flattened (`_subgoal_image`).
+        cfg = record.get("config") or {}
+        shape = cfg.get("image_shape") if cfg.get("encoder", "none") != "none" else None
+        self.image_shape: tuple[int, ...] | None = tuple(int(v) for v in shape) if shape else None
+        if self.image_shape is not None:
+            self.cond_dim = int(np.prod(self.image_shape))
 
     # -- numpy boundary ----------------------------------------------------------------------------------
     def _tensor(self, x: np.ndarray, dim: int, what: str) -> tuple[torch.Tensor, bool]:
@@ -127,8 +136,37 @@ class BasePolicy:
         a = t.detach().to("cpu", torch.float32).numpy()
         return a[0] if single else a
 
-    def subgoal(self, obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
-        """The low level's conditioning vector for (obs, goal): [cond_dim] or [B, cond_dim]."""
+    def _frames(self, x: np.ndarray | None, what: str, batch: int) -> torch.Tensor:
+        """Camera frames uint8 [H, W, C] or [B, H, W, C] as a [batch, H, W, C] tensor (one frame is
+        repeated for a batch); ValueError naming `what` for a missing frame or another shape/dtype."""
+        if x is None:
+            shape = list(self.image_shape or ())
+            raise ValueError(f"{what}: this {self.method} run reads uint8 camera frames {shape}: none given")
+        a = np.asarray(x)
+        if a.ndim == 3:
+            a = a[None]
+        if a.dtype != np.uint8 or tuple(a.shape[1:]) != self.image_shape or a.shape[0] not in (1, batch):
+            raise ValueError(
+                f"{what}: expected uint8 {list(self.image_shape or ())} or [{batch}, "
+                f"{', '.join(map(str, self.image_shape or ()))}], got {a.dtype} {list(a.shape)}"
+            )
+        t = torch.from_numpy(np.ascontiguousarray(a)).to(self.device)
+        return t.expand(batch, *t.shape[1:]) if t.shape[0] != batch else t
+
+    def _no_frames(self, *frames: np.ndarray | None) -> None:
+        if any(f is not None for f in frames):
+            raise ValueError(f"image: this {self.method} run was trained on state vectors, not camera frames")
+
+    def subgoal(self, obs: np.ndarray, goal: np.ndarray, goal_image: np.ndarray | None = None) -> np.ndarray:
+        """The low level's conditioning vector for (obs, goal): [cond_dim] or [B, cond_dim]. A camera
+        run also reads the goal's frame `goal_image` (uint8 [H, W, C] or [B, H, W, C])."""
+        if self.image_shape is not None:
+            o, single = self._tensor(obs, self.obs_dim, "obs")
+            g, single_g = self._tensor(goal, self.obs_dim, "goal")
+            g = g.expand(o.shape[0], -1) if g.shape[0] == 1 else g
+            gf = self._frames(goal_image, "goal_image", o.shape[0])
+            return self._numpy(self._subgoal_image(o, g, gf), single and single_g)
+        self._no_frames(goal_image)
         if self.single_numpy and np.ndim(obs) == 1 and np.ndim(goal) == 1:
             return self._subgoal_one(self._row(obs, "obs"), self._row(goal, "goal"))[0]
         o, single = self._tensor(obs, self.obs_dim, "obs")
@@ -139,8 +177,16 @@ class BasePolicy:
             g = g.expand(o.shape[0], -1)
         return self._numpy(self._subgoal(o, g), single and single_g)
 
-    def act(self, obs: np.ndarray, cond: np.ndarray) -> np.ndarray:
-        """Deterministic action in [-1, 1] for (obs, conditioning vector)."""
+    def act(self, obs: np.ndarray, cond: np.ndarray, image: np.ndarray | None = None) -> np.ndarray:
+        """Deterministic action in [-1, 1] for (obs, conditioning vector); a camera run also reads the
+        state's frame `image` (uint8 [H, W, C] or [B, H, W, C])."""
+        if self.image_shape is not None:
+            o, single = self._tensor(obs, self.obs_dim, "obs")
+            c, _ = self._tensor(cond, self.cond_dim, "cond")
+            if c.shape[0] != o.shape[0]:
+                raise ValueError(f"cond batch {c.shape[0]} does not match obs batch {o.shape[0]}")
+            return self._numpy(self._act_image(o, c, self._frames(image, "image", o.shape[0])), single)
+        self._no_frames(image)
         if self.single_numpy and np.ndim(obs) == 1 and np.ndim(cond) == 1:
             return self._act_one(self._row(obs, "obs"), self._row(cond, "cond", self.cond_dim))[0]
         o, single = self._tensor(obs, self.obs_dim, "obs")
@@ -149,7 +195,15 @@ class BasePolicy:
             raise ValueError(f"cond batch {c.shape[0]} does not match obs batch {o.shape[0]}")
         return self._numpy(self._act(o, c), single)
 
-    def __call__(self, obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
+    def __call__(
+        self, obs: np.ndarray, goal: np.ndarray, image: np.ndarray | None = None,
+        goal_image: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """act(obs, subgoal(obs, goal)); a camera run with the state's and the goal's frames."""
+        if self.image_shape is not None:
+            with torch.inference_mode():
+                return self.act(obs, self.subgoal(obs, goal, goal_image), image)
+        self._no_frames(image, goal_image)
         if self.single_numpy and np.ndim(obs) == 1 and np.ndim(goal) == 1:
             o = self._row(obs, "obs")
             return self._act_one(o, self._subgoal_one(o, self._row(goal, "goal")))[0]
@@ -190,6 +244,17 @@ class BasePolicy:
 
     def _subgoal_observation(self, obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor | None:
         return None
+
+    def _subgoal_image(
+        self, obs: torch.Tensor, goal: torch.Tensor, goal_frames: torch.Tensor
+    ) -> torch.Tensor:
+        """A camera run's conditioning vector; by default a flat method's: the goal frame, flattened
+        (float32 pixel values 0-255, cond_dim = H * W * C)."""
+        return goal_frames.reshape(goal_frames.shape[0], -1).to(torch.float32)
+
+    def _act_image(self, obs: torch.Tensor, cond: torch.Tensor, frames: torch.Tensor) -> torch.Tensor:
+        """A camera run's action for obs [B, obs_dim], cond [B, cond_dim], uint8 frames [B, H, W, C]."""
+        raise NotImplementedError(f"{self.method} has no camera-image policy")
 
     def _subgoal_one(self, obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
         raise NotImplementedError

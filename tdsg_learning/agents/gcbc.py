@@ -9,6 +9,13 @@ Defaults follow OGBench's gcbc.py: lr 3e-4, batch 1024, 3×512 MLP,
 state-independent constant std (const_std: log σ = 0, only the mean is fit;
 the policy acts with the mean).
 
+Camera observations (issue 32, docs/cameras.md): `encoder: small|impala` trains the actor on the
+dataset's `images` instead of its state vectors: the state frame and the goal frame stacked on the
+channel axis, an image encoder with random-crop augmentation and the Gaussian head
+(`nn.cnn.ImageActor`, OGBench's visual GCBC encodes [observation, goal] the same way). `proprio`
+adds the state's features after x, y beside the image (the ant's 27, as the paper's visual-antmaze).
+The deployed policy then reads the camera frame and the goal's frame (`BasePolicy`'s `image=`).
+
 Deviations: the MLP is this project's Linear-GELU-LayerNorm block for every
 network (the TDSG paper §7.2 configures baselines with the same layers);
 OGBench's actor MLP has no LayerNorm. Sizes and step counts come from the
@@ -27,7 +34,7 @@ from torch import nn
 from tdsg_learning.agents import _baseline as bl
 from tdsg_learning.agents.base import Stage
 from tdsg_learning.data.sampling import GCDataset
-from tdsg_learning.nn import body_frame
+from tdsg_learning.nn import body_frame, cnn
 from tdsg_learning.nn.nets import GaussianHead, gaussian_log_prob
 from tdsg_learning.training import presets, schedules
 
@@ -57,18 +64,33 @@ class Config:
     actor_ema_start: float = 0.0  # the average begins this fraction of the way through training (0: step 0)
     lr_decay_last: float = 0.0  # > 0: the lr follows a cosine to lr_min over this last fraction of steps
     lr_min: float = 0.0  # where the cosine ends
+    # -- camera observations (issue 32; nn.cnn, docs/cameras.md) -------------------------------------------
+    encoder: str = "none"  # none: the actor reads state vectors; small (CPUs) | impala (OGBench's visual
+    # agents): it reads the dataset's camera frames through that image encoder (nn.cnn.ImageActor)
+    encoder_dim: int = 256  # image features the encoder hands the MLP head
+    crop_pad: int = 4  # random-crop augmentation in training: frames shift by up to this many pixels; 0: off
+    proprio: bool = False  # with an encoder: the head also reads the state's features after x, y (the ant's
+    # 27, envs.env.ANT_PROPRIO); False: the frame alone (the point, whose frame shows its whole state)
+    image_shape: tuple[int, ...] = ()  # [H, W, C] of the frames; set by the trainer from the dataset
 
     def __post_init__(self) -> None:
         self.hidden = tuple(self.hidden)
+        self.image_shape = tuple(self.image_shape)
         if self.ego_inputs and self.obs_norm:
             raise ValueError("ego_inputs and obs_norm exclude each other (the features are already scaled)")
+        cnn.check_encoder_fields(self)
 
 
 def config_for(preset: str, env: str, **overrides: Any) -> Config:
     # The ant: torso-frame inputs (the diagnosis' short-horizon GCBC: 0-7 of 40 one-cell waypoints
     # on raw inputs, 27-37 of 40 on these; docs/results/antmaze-diagnosis).
-    legged = presets.legged_defaults(preset, env) and not overrides.get("obs_norm")
-    return bl.resolve(Config, "gcbc", preset, env, overrides, **({"ego_inputs": True} if legged else {}))
+    # Camera runs: no torso-frame features (they need the quaternion; the ant keeps its proprioception).
+    visual = overrides.get("encoder", "none") != "none"
+    legged = presets.legged_defaults(preset, env) and not overrides.get("obs_norm") and not visual
+    env_fields: dict[str, Any] = {"ego_inputs": True} if legged else {}
+    if visual:
+        env_fields["proprio"] = env.split("-", 1)[0] == "antmaze"
+    return bl.resolve(Config, "gcbc", preset, env, overrides, **env_fields)
 
 
 def actor_input(cfg: Config, s: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
@@ -77,13 +99,20 @@ def actor_input(cfg: Config, s: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
 
 
 def build_networks(cfg: Config, obs_dim: int, act_dim: int) -> dict[str, nn.Module]:
-    in_dim = 2 * obs_dim
-    if cfg.ego_inputs:
-        body_frame.check_body(obs_dim, "gcbc ego_inputs")
-        in_dim = body_frame.STATE_DIM + body_frame.GOAL_DIM
-    actor = GaussianHead(in_dim, cfg.hidden, act_dim, state_dependent_std=False)
+    actor: GaussianHead | cnn.ImageActor
+    if cfg.encoder != "none":  # camera frames: an image encoder before the Gaussian head
+        actor = cnn.ImageActor(cnn.encoder_config(cfg), cnn.frame_shape(cfg), cfg.hidden, act_dim,
+                               cnn.proprio_dim(cfg, obs_dim))  # fmt: skip
+        log_std = actor.head.log_std
+    else:
+        in_dim = 2 * obs_dim
+        if cfg.ego_inputs:
+            body_frame.check_body(obs_dim, "gcbc ego_inputs")
+            in_dim = body_frame.STATE_DIM + body_frame.GOAL_DIM
+        actor = GaussianHead(in_dim, cfg.hidden, act_dim, state_dependent_std=False)
+        log_std = actor.log_std
     if cfg.const_std:
-        actor.log_std.requires_grad_(False)
+        log_std.requires_grad_(False)
     nets: dict[str, nn.Module] = {"actor": actor}
     schedules.add_averages(nets, ("actor",), cfg)  # "actor_ema" under actor_ema
     return nets
@@ -99,17 +128,44 @@ def actor_loss(
     return loss, {"actor_loss": loss.detach(), "mse": (mean.detach() - a).square().mean()}
 
 
+def image_actor_loss(
+    actor: cnn.ImageActor, b: dict[str, torch.Tensor]
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """−log π(a | frame, goal frame[, proprio]) on a camera batch (`image_sample`), frames cut at its
+    random-crop offsets."""
+    return cnn.image_bc_loss(actor, b["frames"], b["goal_frames"], b["a"], b.get("proprio"), b["crop"])
+
+
+def image_sample(cfg: Config, data: GCDataset, mix: Any) -> dict[str, torch.Tensor]:
+    """A camera batch: uint8 frames of the states and of their goals (read from the dataset's memory
+    map), the actions, the crop offsets and (proprio) the states' features after x, y."""
+    idx = data.sample_indices(cfg.batch_size)
+    goal = data.sample_goals(idx, mix, cfg.discount)
+    b = {"frames": data.frames(idx), "goal_frames": data.frames(goal), "a": data.actions[idx],
+         "crop": data.crop_offsets(idx.numel(), cfg.crop_pad)}  # fmt: skip
+    if cfg.proprio:
+        b["proprio"] = data.observations[idx, cnn.PROPRIO_FROM :]
+    return b
+
+
 def stages(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) -> list[Stage]:
     actor = nets["actor"]
     mix = bl.goal_mix(cfg.actor_p_current, cfg.actor_p_trajectory, cfg.actor_p_random, cfg.actor_geom_sample)
     obs, act = data.observations, data.actions
+    visual = cfg.encoder != "none"
+    if visual:
+        cnn.check_frames(cfg, data.image_shape, "gcbc")
 
     def sample() -> dict[str, torch.Tensor]:
+        if visual:
+            return image_sample(cfg, data, mix)
         idx = data.sample_indices(cfg.batch_size)
         goal = data.sample_goals(idx, mix, cfg.discount)
         return {"s": obs[idx], "a": act[idx], "g": obs[goal]}
 
     def loss(b: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        if visual:
+            return image_actor_loss(actor, b)  # type: ignore[arg-type]
         return actor_loss(actor, b["s"], b["a"], b["g"], cfg)  # type: ignore[arg-type]
 
     update, opt = bl.updater(cfg, loss, [actor])
@@ -129,3 +185,11 @@ class Policy(bl.FlatPolicy):
     @torch.inference_mode()
     def _act(self, obs: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         return self.actor.trunk(actor_input(self.config, obs, cond)).clamp(-1.0, 1.0)
+
+    @torch.inference_mode()
+    def _act_image(self, obs: torch.Tensor, cond: torch.Tensor, frames: torch.Tensor) -> torch.Tensor:
+        """The mean action for the frame and the goal frame (cond: the goal frame, flattened)."""
+        goals = cond.reshape(frames.shape).to(torch.uint8)
+        proprio = obs[:, cnn.PROPRIO_FROM :] if self.config.proprio else None
+        z = self.actor.features(frames, goals, proprio)
+        return self.actor.head.trunk(z).clamp(-1.0, 1.0)

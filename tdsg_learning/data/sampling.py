@@ -60,6 +60,7 @@ class GCDataset:
         terminals: np.ndarray,
         device: str | torch.device = "cpu",
         seed: int = 0,
+        images: np.ndarray | None = None,
     ) -> None:
         observations = np.asarray(observations, dtype=np.float32)
         actions = np.asarray(actions, dtype=np.float32)
@@ -72,8 +73,15 @@ class GCDataset:
             )
         if not np.isfinite(observations).all() or not np.isfinite(actions).all():
             raise ValueError("dataset has non-finite observations or actions")
+        if images is not None and (images.dtype != np.uint8 or images.ndim != 4 or images.shape[0] != n):
+            got = f"{images.dtype} {images.shape}"
+            raise ValueError(f"dataset images must be uint8 [N={n}, H, W, C], got {got}")
         self.device = torch.device(device)
         self.size = n
+        # Camera frames uint8 [N, H, W, C] as the dataset holds them (a read-only memory map of the .npz,
+        # dataset.load): never copied whole, onto the device or to float; `frames` gathers a batch.
+        self.images = images
+        self.image_shape: tuple[int, ...] | None = None if images is None else tuple(images.shape[1:])
         self.obs_dim = observations.shape[1]
         self.act_dim = actions.shape[1]
         ends = trajectory_ends(terminals)
@@ -143,6 +151,20 @@ class GCDataset:
         """Unit vectors uniform on the sphere S^{dim−1} (Table 4's "uniform" strategy)."""
         v = torch.randn(n, dim, generator=self.generator, device=self.device)
         return v / v.norm(dim=-1, keepdim=True).clamp(min=1e-12)
+
+    # -- camera frames (datasets with `images`) ---------------------------------------------------------
+    def frames(self, idx: torch.Tensor) -> torch.Tensor:
+        """The frames of dataset states idx: uint8 [B, H, W, C] on the training device (read from the
+        memory map per batch, so resident memory does not grow with the dataset)."""
+        if self.images is None:
+            raise ValueError("this dataset has no images (convert the bag with config/bag_map_camera.yaml)")
+        rows = idx.cpu().numpy()
+        return torch.from_numpy(np.ascontiguousarray(self.images[rows])).to(self.device)
+
+    def crop_offsets(self, n: int, pad: int) -> torch.Tensor:
+        """Random-crop offsets [n, 2] in [0, 2 * pad] for `nn.cnn.crop`, from this dataset's generator (a
+        resumed run replays the same crops)."""
+        return torch.randint(0, 2 * pad + 1, (n, 2), generator=self.generator, device=self.device)
 
     # -- checkpointing --------------------------------------------------------------------------------
     def rng_state(self) -> torch.Tensor:

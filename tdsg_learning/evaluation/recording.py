@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from tdsg_learning.evaluation.rollouts import EpisodeSpec, Policy, body_xy
+from tdsg_learning.evaluation.rollouts import EpisodeSpec, Policy, body_xy, frame_inputs, reads_frames
 from tdsg_learning.viz.media import ANT_FRAME_SIZE, FRAME_SIZE, MAX_FRAMES, Rollout
 
 # The ant's frames look straight down on the whole maze: gymnasium's Ant camera sits 4 m from the
@@ -57,6 +57,7 @@ def record_rollouts(
 
     limit = int(max_steps if max_steps is not None else tasks.max_steps(env_name))
     every = max(1, math.ceil(limit / MAX_FRAMES))
+    camera = reads_frames(policy, env_name)
     pool = [envs.make(env_name, render_mode="rgb_array" if render else None) for _ in specs]
     if render:
         for e in pool:
@@ -68,6 +69,7 @@ def record_rollouts(
         ]
     )
     goals = np.stack([e.goal_observation() for e in pool])
+    goal_frames = np.stack([e.goal_image() for e in pool]) if camera else None
     xy = [[body_xy(e)] for e in pool]
     sub: list[list[np.ndarray]] = [[] for _ in pool]
     frames: list[list[np.ndarray]] = [[] for _ in pool]
@@ -77,8 +79,12 @@ def record_rollouts(
         idx = np.flatnonzero(~done)
         if idx.size == 0:
             break
-        cond = policy.subgoal(obs[idx], goals[idx])
-        actions = np.asarray(policy.act(obs[idx], cond), dtype=np.float64).reshape(idx.size, -1)
+        seen = frame_inputs(pool, idx, goal_frames)  # a camera run: {"image": ..., "goal_image": ...}
+        goal_kw = {"goal_image": seen["goal_image"]} if seen else {}  # state policies take no frames
+        cond = policy.subgoal(obs[idx], goals[idx], **goal_kw)
+        state_kw = {"image": seen["image"]} if seen else {}
+        actions = np.asarray(policy.act(obs[idx], cond, **state_kw), dtype=np.float64)
+        actions = actions.reshape(idx.size, -1)
         s_obs = policy.subgoal_observation(obs[idx], goals[idx])
         for n, j in enumerate(idx):
             if render and t % every == 0:

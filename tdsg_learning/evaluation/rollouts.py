@@ -1,8 +1,9 @@
 """Rollouts of a policy on a maze: the episodes of a task set, run batched in worker processes.
 
 Protocol (DESIGN §4): deterministic policy, the goal given as the env's goal
-observation, an episode ends at the env's own success signal
-(gymnasium-robotics' distance ≤ 0.45) or at `tasks.max_steps(env)` steps.
+observation (a camera run, `Policy.image_shape` set: also the env's camera frame each step and
+the goal frame rendered at the goal state, on a `visual-*` env), an episode ends at the env's own
+success signal (gymnasium-robotics' distance ≤ 0.45) or at `tasks.max_steps(env)` steps.
 
 Episodes are spread over worker processes. Inside a worker the episodes run
 in lockstep on several env instances so the policy is called on a batch (one
@@ -31,10 +32,18 @@ class Policy(Protocol):
 
     method: str
     anchor_observations: np.ndarray | None
+    image_shape: tuple[int, ...] | None  # a camera run's [H, W, C]; None: state vectors only
 
-    def subgoal(self, obs: np.ndarray, goal: np.ndarray) -> np.ndarray: ...
+    def subgoal(
+        self, obs: np.ndarray, goal: np.ndarray, goal_image: np.ndarray | None = None
+    ) -> np.ndarray: ...
 
-    def act(self, obs: np.ndarray, cond: np.ndarray) -> np.ndarray: ...
+    def act(self, obs: np.ndarray, cond: np.ndarray, image: np.ndarray | None = None) -> np.ndarray: ...
+
+    def __call__(
+        self, obs: np.ndarray, goal: np.ndarray, image: np.ndarray | None = None,
+        goal_image: np.ndarray | None = None,
+    ) -> np.ndarray: ...
 
     def subgoal_observation(self, obs: np.ndarray, goal: np.ndarray) -> np.ndarray | None: ...
 
@@ -120,6 +129,33 @@ def fall_rule(env_name: str) -> Callable[[np.ndarray], bool] | None:
     return lambda obs: not is_healthy(np.asarray(obs[:15], dtype=np.float64), rule)
 
 
+def reads_frames(policy: Policy, env_name: str) -> bool:
+    """Does `policy` read camera frames? Then `env_name` must be a camera env with frames of its size
+    (ValueError naming both otherwise)."""
+    shape = getattr(policy, "image_shape", None)
+    if shape is None:
+        return False
+    from tdsg_learning.envs import registry
+    from tdsg_learning.envs.camera import CameraConfig
+
+    if not registry.is_visual(env_name):
+        names = ", ".join(registry.VISUAL_ENV_NAMES)
+        raise ValueError(f"{env_name}: this {policy.method} run reads camera frames; evaluate it on a "
+                         f"camera env ({names})")  # fmt: skip
+    cam = CameraConfig()
+    if tuple(shape) != (cam.height, cam.width, 3):
+        raise ValueError(f"{env_name}: the camera gives {[cam.height, cam.width, 3]} frames, "
+                         f"the run was trained on {list(shape)}")  # fmt: skip
+    return True
+
+
+def frame_inputs(envs_live: Sequence[Any], idx: np.ndarray, goal_frames: np.ndarray | None) -> dict[str, Any]:
+    """The camera keywords of a policy call for live episodes idx: their frames and goal frames."""
+    if goal_frames is None:
+        return {}
+    return {"image": np.stack([envs_live[j].image() for j in idx]), "goal_image": goal_frames[idx]}
+
+
 def body_xy(env: Any) -> np.ndarray:
     return np.asarray(env.body_pose()[0][:2], dtype=np.float64)
 
@@ -138,6 +174,7 @@ def run_episodes(
 
     limit = int(max_steps if max_steps is not None else tasks.max_steps(env_name))
     results: list[EpisodeResult] = []
+    camera = reads_frames(policy, env_name)
     pool = [envs.make(env_name) for _ in range(min(batch, len(specs)))]
     fallen = fall_rule(env_name)
     for lo in range(0, len(specs), len(pool)):
@@ -150,6 +187,7 @@ def run_episodes(
             ]
         )
         goals = np.stack([e.goal_observation() for e in live])
+        goal_frames = np.stack([e.goal_image() for e in live]) if camera else None
         done = np.zeros(len(chunk), dtype=bool)
         success = np.zeros(len(chunk), dtype=bool)
         steps = np.full(len(chunk), limit, dtype=np.int64)
@@ -158,7 +196,9 @@ def run_episodes(
             idx = np.flatnonzero(~done)
             if idx.size == 0:
                 break
-            actions = np.asarray(policy(obs[idx], goals[idx]), dtype=np.float64).reshape(idx.size, -1)
+            frames = frame_inputs(live, idx, goal_frames)
+            actions = np.asarray(policy(obs[idx], goals[idx], **frames), dtype=np.float64)
+            actions = actions.reshape(idx.size, -1)
             for j, a in zip(idx, actions, strict=True):
                 res = live[j].step(a)
                 obs[j] = res.obs

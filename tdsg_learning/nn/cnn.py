@@ -13,13 +13,15 @@ pixels and a policy learns positions that do not hinge on one exact pixel.
 
 `ImageActor` puts the pieces together for GCBC on pixels: the state frame and the goal frame stacked
 on the channel axis (early fusion, as OGBench's GCBC encodes [observation, goal]), one encoder, a
-Gaussian head. `image_bc_loss` is its behaviour-cloning loss. The trainer and the deployed policies
-do not use these yet; benchmarks/visual_gcbc.py measures their steps per CPU-second.
+Gaussian head. `image_bc_loss` is its behaviour-cloning loss. GCBC trains it through `tdsg train`
+(agents/gcbc.py, `encoder: small|impala`); benchmarks/visual_gcbc.py measures steps per CPU-second.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -43,23 +45,106 @@ class EncoderConfig:
             raise ValueError(f"encoder out_dim {self.out_dim} must be >= 1 and crop_pad {self.crop_pad} >= 0")
 
 
+# An agent config with camera fields (`encoder`, `encoder_dim`, `crop_pad`, `proprio`, `image_shape`;
+# agents/gcbc.py comments them) builds its encoder through these helpers.
+ENCODER_CHOICES = ("none", *KINDS)  # "none": the agent reads state vectors
+# Camera runs' state features beside the frame: the observation after x, y (envs.env.ANT_PROPRIO; the
+# ant's height, orientation, joints and velocities), which a top-down frame does not show.
+PROPRIO_FROM = 2
+
+
+def check_encoder_fields(cfg: Any) -> None:
+    """An agent config's camera fields: a known encoder, crop_pad >= 0, image_shape [H, W, C] or empty."""
+    if cfg.encoder not in ENCODER_CHOICES:
+        raise ValueError(f"encoder {cfg.encoder!r}: expected one of {', '.join(ENCODER_CHOICES)}")
+    if cfg.crop_pad < 0:
+        raise ValueError(f"crop_pad {cfg.crop_pad}: must be >= 0")
+    if cfg.image_shape and (len(cfg.image_shape) != 3 or min(cfg.image_shape) < 1):
+        raise ValueError(f"image_shape {list(cfg.image_shape)}: expected [height, width, channels]")
+    if cfg.encoder == "none" and cfg.proprio:
+        raise ValueError("proprio: only with an image encoder (a state run reads the whole state)")
+
+
+def encoder_config(cfg: Any) -> EncoderConfig:
+    return EncoderConfig(kind=cfg.encoder, out_dim=cfg.encoder_dim, crop_pad=cfg.crop_pad)
+
+
+def frame_shape(cfg: Any) -> tuple[int, int, int]:
+    """The config's [H, W, C]; ValueError when the trainer has not set it from a dataset's images."""
+    if len(cfg.image_shape) != 3:
+        raise ValueError(f"encoder {cfg.encoder}: image_shape is not set (a dataset with images sets it)")
+    h, w, c = (int(v) for v in cfg.image_shape)
+    return h, w, c
+
+
+def proprio_dim(cfg: Any, obs_dim: int) -> int:
+    """State features read beside the frame: obs_dim - PROPRIO_FROM with `proprio`, else 0."""
+    if cfg.proprio and obs_dim <= PROPRIO_FROM:
+        raise ValueError(f"proprio: observations have {obs_dim} columns, nothing after x, y")
+    return obs_dim - PROPRIO_FROM if cfg.proprio else 0
+
+
+def check_frames(cfg: Any, shape: tuple[int, ...] | None, method: str) -> None:
+    """The training data's frames against the config (`GCDataset.image_shape`)."""
+    if shape is None:
+        how = "convert a `tdsg collect --camera` bag with config/bag_map_camera.yaml"
+        raise ValueError(f"{method} encoder={cfg.encoder}: the dataset has no images ({how})")
+    if tuple(shape) != tuple(cfg.image_shape):
+        got = list(cfg.image_shape)
+        raise ValueError(f"{method}: image_shape {got} but the dataset's frames are {list(shape)}")
+
+
+def uses_images(config: Any) -> bool:
+    """Does the agent config read camera frames (an image `encoder`, issue 32; nn.cnn)?"""
+    return getattr(config, "encoder", "none") != "none"
+
+
+def with_image_shape(config: Any, dataset: Any, method: str) -> Any:
+    """A camera config with `image_shape` set from the dataset's `images` (which it must have); a
+    state config unchanged. ValueError naming the field for a dataset without frames or of another size."""
+    if not uses_images(config):
+        return config
+    images = getattr(dataset, "images", None)
+    if images is None:
+        how = "convert a `tdsg collect --camera` bag with config/bag_map_camera.yaml"
+        raise ValueError(f"{method} encoder={config.encoder}: the dataset has no images ({how})")
+    shape = tuple(int(v) for v in images.shape[1:])
+    if config.image_shape and tuple(config.image_shape) != shape:
+        got = list(config.image_shape)
+        raise ValueError(f"{method} image_shape {got}: the dataset's frames are {list(shape)}")
+    return dataclasses.replace(config, image_shape=shape)
+
+
 def to_float(images: torch.Tensor) -> torch.Tensor:
     """uint8 [B, H, W, C] -> float32 [B, C, H, W] in [0, 1] (converted per batch, never the dataset)."""
     return images.permute(0, 3, 1, 2).to(torch.float32).div_(255.0)
+
+
+def crop_offsets(n: int, pad: int, generator: torch.Generator | None = None,
+                 device: torch.device | str = "cpu") -> torch.Tensor:
+    """Random crop offsets int64 [n, 2] in [0, 2 * pad] (row, column) for `crop`."""
+    return torch.randint(0, 2 * pad + 1, (n, 2), generator=generator, device=device)
+
+
+def crop(x: torch.Tensor, pad: int, offsets: torch.Tensor) -> torch.Tensor:
+    """Each sample of x [B, C, H, W] cut at `offsets` [B, 2] from its frame padded by `pad` (edges
+    repeated): offset (pad, pad) is the frame itself."""
+    if pad == 0:
+        return x
+    b, _, h, w = x.shape
+    padded = F.pad(x, (pad, pad, pad, pad), mode="replicate")
+    rows = offsets[:, 0, None] + torch.arange(h, device=x.device)  # [B, H]
+    cols = offsets[:, 1, None] + torch.arange(w, device=x.device)  # [B, W]
+    batch = torch.arange(b, device=x.device)[:, None, None]
+    out = padded.permute(0, 2, 3, 1)[batch, rows[:, :, None], cols[:, None, :]]  # [B, H, W, C]
+    return out.permute(0, 3, 1, 2)
 
 
 def random_crop(x: torch.Tensor, pad: int, generator: torch.Generator | None = None) -> torch.Tensor:
     """Each sample of x [B, C, H, W] shifted by a random offset in [-pad, pad]^2, edges repeated."""
     if pad == 0:
         return x
-    b, _, h, w = x.shape
-    padded = F.pad(x, (pad, pad, pad, pad), mode="replicate")
-    off = torch.randint(0, 2 * pad + 1, (b, 2), generator=generator, device=x.device)
-    rows = off[:, 0, None] + torch.arange(h, device=x.device)  # [B, H]
-    cols = off[:, 1, None] + torch.arange(w, device=x.device)  # [B, W]
-    batch = torch.arange(b, device=x.device)[:, None, None]
-    out = padded.permute(0, 2, 3, 1)[batch, rows[:, :, None], cols[:, None, :]]  # [B, H, W, C]
-    return out.permute(0, 3, 1, 2)
+    return crop(x, pad, crop_offsets(x.shape[0], pad, generator, x.device))
 
 
 class _Residual(nn.Module):
@@ -103,31 +188,70 @@ class ImageEncoder(nn.Module):
 
 
 class ImageActor(nn.Module):
-    """π(a | frame, goal frame): both frames on the channel axis, one encoder, a Gaussian head."""
+    """π(a | frame, goal frame[, proprio]): both frames on the channel axis, one encoder, a Gaussian
+    head on the features (and, for a body whose image does not show everything, the proprioceptive
+    state features beside them: `proprio_dim` > 0)."""
 
     def __init__(
-        self, cfg: EncoderConfig, image_shape: tuple[int, int, int], hidden: tuple[int, ...], act_dim: int
+        self,
+        cfg: EncoderConfig,
+        image_shape: tuple[int, int, int],
+        hidden: tuple[int, ...],
+        act_dim: int,
+        proprio_dim: int = 0,
     ) -> None:
         super().__init__()
         h, w, c = image_shape
         self.cfg = cfg
+        self.proprio_dim = proprio_dim
         self.encoder = ImageEncoder(cfg, 2 * c, h, w)
-        self.head = GaussianHead(cfg.out_dim, hidden, act_dim, state_dependent_std=False)
+        self.head = GaussianHead(cfg.out_dim + proprio_dim, hidden, act_dim, state_dependent_std=False)
+
+    def features(
+        self,
+        frames: torch.Tensor,
+        goals: torch.Tensor,
+        proprio: torch.Tensor | None = None,
+        offsets: torch.Tensor | None = None,
+        generator: torch.Generator | None = None,
+    ) -> torch.Tensor:
+        """What the head reads: encoder features of the stacked frames [, proprio]. The frames are cut at
+        `offsets` ([B, 2], `crop_offsets`) when given, else at random offsets when training; one shift
+        for the pair, so the goal frame moves with its state frame."""
+        x = torch.cat([to_float(frames), to_float(goals)], 1)
+        if offsets is not None:
+            x = crop(x, self.cfg.crop_pad, offsets)
+        elif self.training:
+            x = random_crop(x, self.cfg.crop_pad, generator)
+        z = self.encoder(x)
+        if self.proprio_dim:
+            if proprio is None or proprio.shape[-1] != self.proprio_dim:
+                got = None if proprio is None else list(proprio.shape)
+                raise ValueError(f"ImageActor: expected proprio [B, {self.proprio_dim}], got {got}")
+            z = torch.cat([z, proprio], -1)
+        return z
 
     def forward(
-        self, frames: torch.Tensor, goals: torch.Tensor, generator: torch.Generator | None = None
+        self,
+        frames: torch.Tensor,
+        goals: torch.Tensor,
+        generator: torch.Generator | None = None,
+        proprio: torch.Tensor | None = None,
+        offsets: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """(mean, log_std) for uint8 frames and goal frames [B, H, W, C]; cropped when training."""
-        x = torch.cat([to_float(frames), to_float(goals)], 1)
-        if self.training:  # one shift for the pair: the goal frame moves with its state frame
-            x = random_crop(x, self.cfg.crop_pad, generator)
-        return self.head(self.encoder(x))
+        """(mean, log_std) for uint8 frames and goal frames [B, H, W, C] (see `features`)."""
+        return self.head(self.features(frames, goals, proprio, offsets, generator))
 
 
 def image_bc_loss(
-    actor: ImageActor, frames: torch.Tensor, goals: torch.Tensor, actions: torch.Tensor
+    actor: ImageActor,
+    frames: torch.Tensor,
+    goals: torch.Tensor,
+    actions: torch.Tensor,
+    proprio: torch.Tensor | None = None,
+    offsets: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """−log π(a | frame, goal frame) averaged over the batch (GCBC on pixels)."""
-    mean, log_std = actor(frames, goals)
+    """−log π(a | frame, goal frame[, proprio]) averaged over the batch (GCBC on pixels)."""
+    mean, log_std = actor(frames, goals, proprio=proprio, offsets=offsets)
     loss = -gaussian_log_prob(actions, mean, log_std).mean()
     return loss, {"actor_loss": loss.detach(), "mse": (mean.detach() - actions).square().mean()}

@@ -34,8 +34,13 @@ def check_dataset(data: Any, env_name: str, path: Any) -> None:
     recorded = meta.get("env")
     from tdsg_learning.envs import registry
 
-    if recorded and not registry.same_env(recorded, env_name):
+    # A camera env (visual-*) trains on data recorded on its state maze with the camera on.
+    camera_env = registry.is_visual(env_name) and bool(recorded) and registry.same_env(
+        recorded, registry.state_name(env_name))  # fmt: skip
+    if recorded and not registry.same_env(recorded, env_name) and not camera_env:
         raise ValueError(f"{path} was recorded on '{recorded}', not --env '{env_name}'")
+    if registry.is_visual(env_name):
+        check_frames(data, env_name, path)
     obs_dim = int(np.shape(data.observations)[1])
     if obs_dim != len(fields):
         raise ValueError(
@@ -51,6 +56,26 @@ def check_dataset(data: Any, env_name: str, path: Any) -> None:
     got_act = int(np.shape(data.actions)[1])
     if got_act != act_dim:
         raise ValueError(f"{path}: actions have {got_act} columns, but {env_name} takes {act_dim}")
+
+
+def check_frames(data: Any, env_name: str, path: Any) -> None:
+    """A camera env's dataset frames, where it has any, against the env's camera (envs.camera defaults:
+    64x64 follow view), so that a run is not trained on frames it will never see at evaluation."""
+    from tdsg_learning.envs.camera import CameraConfig
+
+    images = getattr(data, "images", None)
+    if images is None:
+        return  # a state method on the camera env's maze: it reads the state vectors
+    cam = CameraConfig()
+    want = (cam.height, cam.width, 3)
+    if tuple(images.shape[1:]) != want:
+        fix = f"convert with `resize: [{cam.height}, {cam.width}]` in the topic map"
+        got = list(images.shape[1:])
+        raise ValueError(f"{path}: images are {got}, but {env_name}'s camera gives {list(want)} ({fix})")
+    meta = dict(getattr(data, "metadata", None) or {})
+    view = (meta.get("collector") or {}).get("camera_view")
+    if view is not None and view != cam.view:
+        raise ValueError(f"{path}: frames recorded with camera_view {view!r}; {env_name} sees {cam.view!r}")
 
 
 # Every body's actuators take [-1, 1] (gymnasium-robotics' PointMaze force, the ant's torques); the

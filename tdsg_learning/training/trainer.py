@@ -46,6 +46,7 @@ from torch import nn
 
 from tdsg_learning.data.normalization import ObsStats
 from tdsg_learning.data.sampling import GCDataset
+from tdsg_learning.nn import cnn
 from tdsg_learning.training import checkpoint, config_check, distributed, rundir, runlock, schedules
 from tdsg_learning.training.distributed import DistContext
 from tdsg_learning.training.metrics import Metrics, NullMetrics, to_floats
@@ -120,6 +121,7 @@ def train(
     method: str = agent.Policy.method
     if not isinstance(config, agent.Config):
         raise ValueError(f"{method}: config is a {type(config).__name__}, not {method}'s Config")
+    config = cnn.with_image_shape(config, dataset, method)  # camera runs: the frames' [H, W, C] into config
     config_check.check_config(config, f"{method} config")  # type and range of every field, before any write
     schedules.check(config, budget is not None)  # lr decay / late averages need fixed step counts
     if dist and torch.device(device) != torch.device(dist.device):
@@ -138,7 +140,9 @@ def train(
     rank = dist.rank if dist else 0
     net_obs = stats.normalize(obs) if stats is not None else obs
     act, term = np.asarray(dataset.actions, dtype=np.float32), np.asarray(dataset.terminals)
-    data = GCDataset(net_obs, act, term, device=device, seed=distributed.sampler_seed(seed, rank))
+    images = dataset.images if cnn.uses_images(config) else None  # the memory map itself, never a copy
+    sampler_seed = distributed.sampler_seed(seed, rank)
+    data = GCDataset(net_obs, act, term, device=device, seed=sampler_seed, images=images)
     data.obs_stats = stats
     nets = {k: v.to(device) for k, v in agent.build_networks(config, data.obs_dim, data.act_dim).items()}
     stages = agent.stages(config, data, nets)
