@@ -150,7 +150,8 @@ class BasePolicy:
                 f"{what}: expected uint8 {list(self.image_shape or ())} or [{batch}, "
                 f"{', '.join(map(str, self.image_shape or ()))}], got {a.dtype} {list(a.shape)}"
             )
-        t = torch.from_numpy(np.ascontiguousarray(a)).to(self.device)
+        a = np.ascontiguousarray(a) if a.flags.writeable else a.copy()  # e.g. a decoded message's bytes
+        t = torch.from_numpy(a).to(self.device)
         return t.expand(batch, *t.shape[1:]) if t.shape[0] != batch else t
 
     def _no_frames(self, *frames: np.ndarray | None) -> None:

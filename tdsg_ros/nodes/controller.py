@@ -14,6 +14,10 @@ validates them and keeps the command stream alive:
 Bad input (observation or subgoal of the wrong length, NaN, an empty
 subgoal) gives a zero command and a throttled warning; the node keeps running.
 
+A camera run (trained with an image `encoder`) also reads camera/image_raw: each observation is
+paired with its state's frame (`camera_in`: the k-th frame in lockstep, the latest in real time); a
+frame of another size or encoding, or none within `subgoal_timeout`, gives a zero command.
+
 `command_interface`: `array` publishes the action on tdsg/command (Float64MultiArray, the
 force of the point / the ant's torques); `twist` publishes it on cmd_vel as
 geometry_msgs/Twist (linear.x, linear.y = the action's 2 values, a desired velocity), for
@@ -34,6 +38,7 @@ from std_msgs.msg import Float32MultiArray, Float64MultiArray
 
 from tdsg_ros import topics as T
 from tdsg_ros.nodes import qos
+from tdsg_ros.nodes.camera_in import CameraInput
 from tdsg_ros.nodes.common import (
     MATCH_HELP,
     LatencyStats,
@@ -118,6 +123,8 @@ class Controller(Node):
         self.obs_dim = int(self.policy.obs_dim)
         self.cond_dim = int(self.policy.cond_dim)
         self.zero = np.zeros(int(self.policy.act_dim))
+        shape = getattr(self.policy, "image_shape", None)  # a camera run: frames from camera/image_raw
+        self.camera = CameraInput(self, shape, self.sync, self.subgoal_timeout) if shape else None
         self.commands_sent = 0
         self.zero_commands = 0
 
@@ -150,7 +157,11 @@ class Controller(Node):
         self._pending.clear()
         self._early.clear()
         self._latest, self._latest_t = None, -np.inf
-        self._inputs = [
+        frames = []  # a camera run's frames: subscribed first, so a waiting frame is taken before its obs
+        if self.camera is not None:
+            self.camera.reset()
+            frames.append(self.camera.subscribe())
+        self._inputs = frames + [
             self.create_subscription(
                 Float64MultiArray, T.OBSERVATION.node_name, self._on_observation, qos.OBSERVATION
             ),
@@ -191,11 +202,26 @@ class Controller(Node):
             )
         return dec.value
 
-    def _command(self, obs: np.ndarray | None, cond: np.ndarray | None) -> None:
+    def _command_k(self, obs: np.ndarray | None, cond: np.ndarray | None, k: int | None) -> None:
+        """`_command` for observation k (None: real time); a camera run's command waits for its frame."""
+        if self.camera is None or obs is None or cond is None:
+            self._command(obs, cond)
+            return
+        arrived, image = self.camera.frame(k)
+        if not arrived and k is not None:
+            self.camera.defer(k, lambda f: self._command(obs, cond if f is not None else None, f))
+            return
+        self._command(obs, cond if image is not None else None, image)
+
+    def _command(
+        self, obs: np.ndarray | None, cond: np.ndarray | None, image: np.ndarray | None = None
+    ) -> None:
         action = self.zero
         if obs is not None and cond is not None:
             try:
-                action = np.asarray(self.policy.act(obs, cond), dtype=np.float64).reshape(self.zero.shape)
+                frame = {} if image is None else {"image": image}  # a camera run's frame of this state
+                action = np.asarray(self.policy.act(obs, cond, **frame), dtype=np.float64)
+                action = action.reshape(self.zero.shape)
                 if not np.all(np.isfinite(action)):
                     raise ValueError(f"policy returned a non-finite action {action}")
             except Exception as exc:  # a broken run must not take the command stream down
@@ -227,12 +253,12 @@ class Controller(Node):
                         f"subgoal older than subgoal_timeout={self.subgoal_timeout}s: zero command",
                         throttle_duration_sec=WARN_PERIOD_S,
                     )
-                self._command(obs, self._latest if fresh else None)
+                self._command_k(obs, self._latest if fresh else None, None)
                 return
             k = self._obs_seen
             self._obs_seen += 1
             if k in self._early:
-                self._command(obs, self._early.pop(k))
+                self._command_k(obs, self._early.pop(k), k)
             else:
                 self._pending.append((k, obs, time.monotonic()))
 
@@ -248,12 +274,14 @@ class Controller(Node):
                 self._pending.popleft()  # already answered by the watchdog
             if self._pending and self._pending[0][0] == k:
                 _, obs, _ = self._pending.popleft()
-                self._command(obs, cond)
+                self._command_k(obs, cond, k)
             elif k >= self._obs_seen:
                 self._early[k] = cond  # the planner was faster than our copy of the observation
             # else: the watchdog already answered observation k; its late subgoal is dropped.
 
     def _watchdog(self) -> None:
+        if self.camera is not None:
+            self.camera.expire()  # commands whose frame did not come: zero commands
         now = time.monotonic()
         while self._pending and now - self._pending[0][2] > self.subgoal_timeout:
             k, obs, _ = self._pending.popleft()

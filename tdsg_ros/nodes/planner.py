@@ -19,6 +19,11 @@ Markers (in `map`, the sim bridge's map -> odom shift applied): the run's anchor
 once (latched), and at `marker_rate_hz` (wall time, off the per-step callback, so a
 lockstep loop does not pay for RViz) the observation-space point that stands for the
 current subgoal. /goal_pose may be in `map` (RViz) or `odom`.
+
+A camera run (trained with an image `encoder`) plans with the goal's frame too: a camera on the
+planner's env (the visual envs' 64x64 follow view) renders it with the body standing at the goal, once
+per goal (`goal_frame`). The camera is made by a timer right after activation, on the executor's
+thread, because an EGL context is current in one thread only and making one takes ~1 s.
 """
 
 from __future__ import annotations
@@ -131,6 +136,8 @@ class Planner(Node):
         self.goal: np.ndarray | None = None
         self.steps = 0
         self.empty_answers = 0
+        self._goal_frame: tuple[bytes, np.ndarray] | None = None  # a camera run: (goal bytes, goal frame)
+        self._goal_camera = None  # its camera, made on first use
 
         self.pub = publisher(self, Float32MultiArray, T.SUBGOAL)
         # Two latched publishers on one topic: anchors once, the current subgoal each step, so a
@@ -157,6 +164,9 @@ class Planner(Node):
                 Float64MultiArray, T.OBSERVATION.node_name, self._on_observation, qos.OBSERVATION
             ),
         ]
+        if getattr(self.policy, "image_shape", None):  # a camera run: make its goal camera at once, on the
+            self._warm = self.create_timer(0.001, self._make_goal_camera)  # executor's thread (~1 s)
+            self._inputs.append(self._warm)
         if self.markers:
             self._publish_anchors()
             if self.marker_rate_hz > 0:
@@ -313,7 +323,8 @@ class Planner(Node):
     def _plan(self, obs: np.ndarray) -> None:
         """Answer `obs` with the policy's subgoal for the current goal (empty if the policy fails)."""
         try:
-            cond = np.asarray(self.policy.subgoal(obs, self.goal), dtype=np.float64).ravel()
+            frame = self.goal_frame()  # a camera run: {"goal_image": the goal's frame}
+            cond = np.asarray(self.policy.subgoal(obs, self.goal, **frame), dtype=np.float64).ravel()
             if cond.size != self.cond_dim or not np.all(np.isfinite(cond)):
                 raise ValueError(f"policy returned {cond.size} values (expected {self.cond_dim}) or NaN")
         except Exception as exc:  # a broken run must not take the loop down
@@ -327,6 +338,24 @@ class Planner(Node):
             self._marker_obs = obs  # the timer publishes it: RViz needs ~10 Hz, not every step
         elif self.marker_every > 0 and self.steps % self.marker_every == 0:
             self._publish_subgoal_marker(obs)
+
+    def _make_goal_camera(self) -> None:
+        from tdsg_learning.envs.camera import Camera
+
+        self._warm.cancel()
+        self._goal_camera = self._goal_camera or Camera(self.env)  # the visual envs' 64x64 follow view
+
+    def goal_frame(self) -> dict[str, np.ndarray]:
+        """A camera run's goal frame keyword (rendered at the current goal, once per goal); {} else."""
+        if not getattr(self.policy, "image_shape", None):
+            return {}
+        key = np.asarray(self.goal, dtype=np.float64).tobytes()
+        if self._goal_frame is None or self._goal_frame[0] != key:
+            if self._goal_camera is None:  # a goal before the camera timer ran
+                self._make_goal_camera()
+            self.env.set_goal_xy(np.asarray(self.goal)[:2])
+            self._goal_frame = (key, self._goal_camera.render_goal())
+        return {"goal_image": self._goal_frame[1]}
 
     def _on_marker_timer(self) -> None:
         obs, self._marker_obs = self._marker_obs, None

@@ -128,6 +128,7 @@ def node_params(cfg: BringupConfig) -> dict[str, dict[str, Any]]:
             "seed": cfg.seed,
             "task_id": cfg.task_id,
             "max_steps": cfg.max_steps,
+            **({"camera": True} if cfg.env.startswith("visual-") else {}),  # a camera env renders frames
         },
         # The planner checks the env against the run (a map-trained run refuses another maze).
         "planner": {"run": cfg.run, "report_latency": cfg.report_latency, "env": cfg.env},
