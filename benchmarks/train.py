@@ -3,6 +3,8 @@
     .venv/bin/python benchmarks/train.py                 # cpu and paper presets, TDSG, pointmaze-medium
     .venv/bin/python benchmarks/train.py --presets cpu --methods all --steps 200
     .venv/bin/python benchmarks/train.py --presets cpu --steps 200 --dataset data/pointmaze-medium.npz
+    .venv/bin/python benchmarks/train.py --presets cpu --methods gcbc --encoder small impala \
+        --dataset /tmp/cam.npz --env visual-pointmaze-medium      # camera frames (issue 32)
 
 For each preset and method: builds the agent twice on the same dataset and seed, once with the
 reference update (`fast=False`: eager zero_grad/backward/Adam.step, the path every agent used
@@ -15,6 +17,8 @@ old steps/s, new steps/s and their ratio (wall clock and per CPU-second of this 
 Networks are not trained to convergence: speed only. Then trains a run directory with the
 preset's sizes but a handful of steps and times `policy(obs, goal)` on one observation.
 Figures depend on the machine load: the script prints `uptime`'s load average next to them.
+`--encoder KIND ...` (a dataset with `images`, e.g. a converted `tdsg collect --camera` bag) times
+the methods that have the option with each image encoder (`--set encoder=KIND`), frames included.
 
     .venv/bin/python benchmarks/train.py --profile --methods all --presets cpu --out docs/performance/profile
     .venv/bin/python benchmarks/train.py --compare /tmp/base --methods all --presets cpu --rounds 6
@@ -76,13 +80,16 @@ def bench_stages(
     rounds: int = 5,
     compare: bool = True,
     also_fp32: bool = False,
+    overrides: dict | None = None,
 ) -> dict:
     """Per stage: one-shot seconds, or old/new steps per second of the gradient stage (see module doc)."""
     from tdsg_learning.agents import agent_module
     from tdsg_learning.data.sampling import GCDataset
+    from tdsg_learning.nn import cnn
 
     agent = agent_module(method)
-    new_cfg = agent.config_for(preset, env)
+    new_cfg = cnn.with_image_shape(agent.config_for(preset, env, **(overrides or {})), data_obj, method)
+    images = data_obj.images if cnn.uses_images(new_cfg) else None  # a camera config reads the frames
     cfgs = {"new": new_cfg}
     if compare:
         cfgs = {"old": dataclasses.replace(new_cfg, fast=False), **cfgs}
@@ -91,7 +98,8 @@ def bench_stages(
     built = {}
     for path, cfg in cfgs.items():
         torch.manual_seed(0)
-        data = GCDataset(data_obj.observations, data_obj.actions, data_obj.terminals, device=device, seed=0)
+        data = GCDataset(data_obj.observations, data_obj.actions, data_obj.terminals, device=device, seed=0,
+                         images=images)  # fmt: skip
         nets = {k: v.to(device) for k, v in agent.build_networks(cfg, data.obs_dim, data.act_dim).items()}
         built[path] = agent.stages(cfg, data, nets)
     out: dict[str, dict] = {}
@@ -150,12 +158,14 @@ def bench_stages(
     return out
 
 
-def bench_latency(method: str, preset: str, env: str, data_obj, repeats: int) -> dict:
+def bench_latency(
+    method: str, preset: str, env: str, data_obj, repeats: int, overrides: dict | None = None
+) -> dict:
     from tdsg_learning import agents
     from tdsg_learning.training import trainer
 
     agent = agents.agent_module(method)
-    cfg = agent.config_for(preset, env)
+    cfg = agent.config_for(preset, env, **(overrides or {}))
     short = {f: 5 for f in ("psi_steps", "vae_steps", "rl_steps", "steps") if hasattr(cfg, f)}
     # The update path does not matter for the policy's latency: no compiling for 5 steps.
     cfg = dataclasses.replace(cfg, fast=False, **short)
@@ -166,19 +176,22 @@ def bench_latency(method: str, preset: str, env: str, data_obj, repeats: int) ->
         pol = agents.load_policy(run)
         obs = data_obj.observations[0]
         goal = data_obj.observations[-1]
+        camera = getattr(pol, "image_shape", None) is not None  # a camera run: the frames too
+        one = {"image": data_obj.images[0], "goal_image": data_obj.images[-1]} if camera else {}
         for _ in range(20):
-            pol(obs, goal)
+            pol(obs, goal, **one)
         ts = []
         for _ in range(repeats):
             t0 = time.perf_counter()
-            pol(obs, goal)
+            pol(obs, goal, **one)
             ts.append(time.perf_counter() - t0)
         tb = []
         batch_o = data_obj.observations[:64]
         batch_g = data_obj.observations[-64:]
+        many = {"image": data_obj.images[:64], "goal_image": data_obj.images[-64:]} if camera else {}
         for _ in range(max(repeats // 10, 10)):
             t0 = time.perf_counter()
-            pol(batch_o, batch_g)
+            pol(batch_o, batch_g, **many)
             tb.append(time.perf_counter() - t0)
     ts_ms = 1000 * np.asarray(ts)
     return {
@@ -211,6 +224,8 @@ def main() -> int:
     ap.add_argument("--profile", action="store_true", help="per-step phase profile of every stage and path")
     ap.add_argument("--compare", metavar="TREE", help="this tree against the checkout TREE, per CPU-second")
     ap.add_argument("--out", help="--profile/--compare: write OUT.json (and OUT.md for --profile)")
+    ap.add_argument("--encoder", nargs="+", default=None, metavar="KIND",
+                    help="image encoders to time (small, impala; needs a --dataset with images)")  # fmt: skip
     args = ap.parse_args()
     methods = list(METHODS) if args.methods == ["all"] else args.methods
     torch.set_num_threads(args.threads)
@@ -234,8 +249,11 @@ def main() -> int:
     if args.profile or args.compare:
         return profile_or_compare(args, methods, data_obj, source)
     results: dict = {}
+    variants = [(m, k) for m in methods for k in (args.encoder or [None])]  # k: an image encoder
     for preset in args.presets:
-        for method in methods:
+        for method, encoder in variants:
+            overrides = {"encoder": encoder} if encoder else {}
+            label = f"{method}+{encoder}" if encoder else method
             load_before = load_average()
             stages = bench_stages(
                 method,
@@ -248,19 +266,20 @@ def main() -> int:
                 args.rounds,
                 compare=not args.no_compare,
                 also_fp32=args.also_fp32,
+                overrides=overrides,
             )
             lat = (
-                bench_latency(method, preset, args.env, data_obj, args.latency_repeats)
+                bench_latency(method, preset, args.env, data_obj, args.latency_repeats, overrides)
                 if args.device == "cpu" and not args.no_latency
                 else {}
             )
-            results.setdefault(preset, {})[method] = {
+            results.setdefault(preset, {})[label] = {
                 "stages": stages,
                 "latency": lat,
                 "load_before": load_before,
                 "load_after": load_average(),
             }
-            print(f"\n== {method} preset={preset}  (load avg before {load_before}, after {load_average()})")
+            print(f"\n== {label} preset={preset}  (load avg before {load_before}, after {load_average()})")
             for name, r in stages.items():
                 if "new_steps_per_s" not in r:
                     print(f"  {name:14s} one-shot {r['one_shot_s']:.2f} s")

@@ -90,6 +90,9 @@ def config_for(preset: str, env: str, **overrides: Any) -> Config:
     env_fields: dict[str, Any] = {"ego_inputs": True} if legged else {}
     if visual:
         env_fields["proprio"] = env.split("-", 1)[0] == "antmaze"
+        # The compiled update ran 0.84-0.90x the eager one on conv nets and compiled 12-39 s
+        # (benchmarks/train.py --encoder, docs/cameras.md): camera runs default to the eager path.
+        env_fields["fast"] = False
     return bl.resolve(Config, "gcbc", preset, env, overrides, **env_fields)
 
 
