@@ -17,6 +17,7 @@ from torch import nn
 
 from tdsg_learning.agents.base import BasePolicy, Info, LossFn
 from tdsg_learning.data.sampling import GCDataset, GoalMix
+from tdsg_learning.nn import cnn
 from tdsg_learning.training import presets, rundir, schedules, updates
 
 
@@ -102,6 +103,29 @@ def value_actor_sampler(data: GCDataset, cfg: Any) -> Callable[[], dict[str, tor
         }
 
     return sample
+
+
+def image_batch(
+    cfg: Any, data: GCDataset, rows: dict[str, torch.Tensor], rest: dict[str, torch.Tensor]
+) -> dict[str, torch.Tensor]:
+    """A camera batch (a config with an image `encoder`): each state key's frames (`<key>_f`, from the
+    dataset's memory map) and, with `proprio`, its features after x, y (`<key>_p`), one random crop
+    per sample for all of them (`crop`), beside the vectors in `rest` (actions, rewards, ...)."""
+    n = next(iter(rows.values())).numel()
+    b = {**rest, "crop": data.crop_offsets(n, cfg.crop_pad)}
+    for key, idx in rows.items():
+        b[f"{key}_f"] = data.frames(idx)
+        if cfg.proprio:
+            b[f"{key}_p"] = data.observations[idx, cnn.PROPRIO_FROM :]
+    return b
+
+
+def views(b: dict[str, torch.Tensor], keys: Sequence[str]) -> dict[str, Any]:
+    """`image_batch`'s batch as the losses read it: a `cnn.View` under each state key."""
+    out: dict[str, Any] = {k: v for k, v in b.items() if k != "crop" and not k.endswith(("_f", "_p"))}
+    for key in keys:
+        out[key] = cnn.View(b[f"{key}_f"], b.get(f"{key}_p"), b["crop"])
+    return out
 
 
 class FlatPolicy(BasePolicy):

@@ -101,7 +101,7 @@ class BasePolicy:
         cfg = record.get("config") or {}
         shape = cfg.get("image_shape") if cfg.get("encoder", "none") != "none" else None
         self.image_shape: tuple[int, ...] | None = tuple(int(v) for v in shape) if shape else None
-        if self.image_shape is not None:
+        if self.image_shape is not None:  # a flat method's cond (a hierarchical one sets its own)
             self.cond_dim = int(np.prod(self.image_shape))
 
     # -- numpy boundary ----------------------------------------------------------------------------------
@@ -158,16 +158,21 @@ class BasePolicy:
         if any(f is not None for f in frames):
             raise ValueError(f"image: this {self.method} run was trained on state vectors, not camera frames")
 
-    def subgoal(self, obs: np.ndarray, goal: np.ndarray, goal_image: np.ndarray | None = None) -> np.ndarray:
+    def subgoal(
+        self, obs: np.ndarray, goal: np.ndarray, goal_image: np.ndarray | None = None,
+        image: np.ndarray | None = None,
+    ) -> np.ndarray:
         """The low level's conditioning vector for (obs, goal): [cond_dim] or [B, cond_dim]. A camera
-        run also reads the goal's frame `goal_image` (uint8 [H, W, C] or [B, H, W, C])."""
+        run also reads the goal's frame `goal_image` (uint8 [H, W, C] or [B, H, W, C]) and, for a
+        hierarchical method, the state's frame `image` (a flat method's subgoal is the goal frame)."""
         if self.image_shape is not None:
             o, single = self._tensor(obs, self.obs_dim, "obs")
             g, single_g = self._tensor(goal, self.obs_dim, "goal")
             g = g.expand(o.shape[0], -1) if g.shape[0] == 1 else g
             gf = self._frames(goal_image, "goal_image", o.shape[0])
-            return self._numpy(self._subgoal_image(o, g, gf), single and single_g)
-        self._no_frames(goal_image)
+            f = None if image is None else self._frames(image, "image", o.shape[0])
+            return self._numpy(self._subgoal_image(o, g, gf, f), single and single_g)
+        self._no_frames(goal_image, image)
         if self.single_numpy and np.ndim(obs) == 1 and np.ndim(goal) == 1:
             return self._subgoal_one(self._row(obs, "obs"), self._row(goal, "goal"))[0]
         o, single = self._tensor(obs, self.obs_dim, "obs")
@@ -203,7 +208,7 @@ class BasePolicy:
         """act(obs, subgoal(obs, goal)); a camera run with the state's and the goal's frames."""
         if self.image_shape is not None:
             with torch.inference_mode():
-                return self.act(obs, self.subgoal(obs, goal, goal_image), image)
+                return self.act(obs, self.subgoal(obs, goal, goal_image, image), image)
         self._no_frames(image, goal_image)
         if self.single_numpy and np.ndim(obs) == 1 and np.ndim(goal) == 1:
             o = self._row(obs, "obs")
@@ -247,10 +252,11 @@ class BasePolicy:
         return None
 
     def _subgoal_image(
-        self, obs: torch.Tensor, goal: torch.Tensor, goal_frames: torch.Tensor
+        self, obs: torch.Tensor, goal: torch.Tensor, goal_frames: torch.Tensor,
+        frames: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """A camera run's conditioning vector; by default a flat method's: the goal frame, flattened
-        (float32 pixel values 0-255, cond_dim = H * W * C)."""
+        """A camera run's conditioning vector (frames: the state's, None when not given); by default a
+        flat method's: the goal frame, flattened (float32 pixel values 0-255, cond_dim = H * W * C)."""
         return goal_frames.reshape(goal_frames.shape[0], -1).to(torch.float32)
 
     def _act_image(self, obs: torch.Tensor, cond: torch.Tensor, frames: torch.Tensor) -> torch.Tensor:

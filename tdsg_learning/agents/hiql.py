@@ -26,6 +26,12 @@ s_{t+k} from s (metres) instead of φ(s, s_{t+k}), and the low actor reads the t
 of s and of that point (`nn.body_frame`), the view the ant's low levels need
 (docs/results/antmaze-diagnosis). The value and φ are unchanged.
 
+Camera observations (`encoder: small|impala`, issue 32; as OGBench's visual HIQL): φ encodes the
+state and goal frames stacked on the channel axis, the value reads its own encoding of the state
+frame beside φ, the high actor encodes [state frame, goal frame], the low actor its state frame
+beside z; one random crop per sample for all of its frames (`nn.cnn.View`, `FrameEncoder`).
+`proprio` (the ant) adds the state's features after x, y beside every state encoding.
+
 Deviations: LayerNorm in the actor MLPs too (TDSG paper §7.2: the same layers
 for every baseline); preset sizes and step counts. `subgoal_observation` is
 None: HIQL's subgoal is a point of φ-space, not an observation.
@@ -45,7 +51,7 @@ from torch import nn
 from tdsg_learning.agents import _baseline as bl
 from tdsg_learning.agents.base import BasePolicy, Stage
 from tdsg_learning.data.sampling import GCDataset
-from tdsg_learning.nn import body_frame
+from tdsg_learning.nn import body_frame, cnn
 from tdsg_learning.nn.losses import awr_weights
 from tdsg_learning.nn.nets import MLP, GaussianHead, gaussian_log_prob
 from tdsg_learning.nn.td_repr import ensemble_value_loss
@@ -87,9 +93,19 @@ class Config:
     actor_ema_start: float = 0.0  # the averages begin this fraction of the way through training (0: step 0)
     lr_decay_last: float = 0.0  # > 0: the lr follows a cosine to lr_min over this last fraction of steps
     lr_min: float = 0.0  # where the cosine ends
+    # -- camera observations (issue 32; nn.cnn, docs/cameras.md; the fields as agents/gcbc.py's) ----------
+    encoder: str = "none"  # none: state vectors; small (CPUs) | impala (OGBench): every network reads frames
+    encoder_dim: int = 256  # image features each encoder hands its MLP
+    crop_pad: int = 4  # random-crop augmentation in training: frames shift by up to this many pixels; 0: off
+    proprio: bool = False  # with an encoder: the state's features after x, y beside each state encoding
+    image_shape: tuple[int, ...] = ()  # [H, W, C] of the frames; set by the trainer from the dataset
 
     def __post_init__(self) -> None:
         self.hidden = tuple(self.hidden)
+        self.image_shape = tuple(self.image_shape)
+        cnn.check_encoder_fields(self)
+        if self.encoder != "none" and self.ego_low_level:
+            raise ValueError("ego_low_level: not with an image encoder (it needs world xy offsets)")
         if self.ego_low_level and self.obs_norm:
             raise ValueError("ego_low_level and obs_norm exclude each other (the torso-frame features read "
                              "raw observations)")  # fmt: skip
@@ -100,7 +116,10 @@ class Config:
 
 
 def config_for(preset: str, env: str, **overrides: Any) -> Config:
-    return bl.resolve(Config, "hiql", preset, env, overrides)
+    # Camera runs: the ant keeps its proprioception; eager updates (compiled conv nets were slower).
+    visual = overrides.get("encoder", "none") != "none"
+    camera = {"proprio": env.split("-", 1)[0] == "antmaze", "fast": False} if visual else {}
+    return bl.resolve(Config, "hiql", preset, env, overrides, **camera)
 
 
 class GoalRep(nn.Module):
@@ -131,6 +150,44 @@ class Value(nn.Module):
         return self.v(torch.cat([s, self.rep(s, g)], -1)).squeeze(-1)
 
 
+class ImageValue(nn.Module):
+    """The camera version of `Value`: V(s, g) = MLP([enc(s), φ(s, g)]), φ = MLP(enc([s, g])) scaled to
+    length √rep_dim, on `cnn.View`s; returns [2, B]; `rep` is φ."""
+
+    def __init__(self, cfg: Config, shape: tuple[int, int, int], proprio_dim: int) -> None:
+        super().__init__()
+        ecfg = cnn.encoder_config(cfg)
+        self.rep_enc = cnn.FrameEncoder(ecfg, shape, 2)
+        self.rep_net = MLP(self.rep_enc.out_dim, cfg.hidden, cfg.rep_dim)
+        self.state = cnn.FrameEncoder(ecfg, shape, 1, proprio_dim)
+        self.v = MLP(self.state.out_dim + cfg.rep_dim, cfg.hidden, 1, ensemble=2)
+        self.scale = math.sqrt(cfg.rep_dim)
+
+    def rep(self, s: cnn.View, g: cnn.View) -> torch.Tensor:
+        return length_normalize(self.rep_net(self.rep_enc(s, g)), self.scale)
+
+    def forward(self, s: cnn.View, g: cnn.View) -> torch.Tensor:
+        return self.v(torch.cat([self.state(s), self.rep(s, g)], -1)).squeeze(-1)
+
+
+def _image_networks(cfg: Config, obs_dim: int, act_dim: int) -> tuple[nn.Module, nn.Module, nn.Module]:
+    """(value, high actor, low actor) on camera frames."""
+    shape, pdim, ecfg = cnn.frame_shape(cfg), cnn.proprio_dim(cfg, obs_dim), cnn.encoder_config(cfg)
+    high = cnn.ImageHead(ecfg, shape, 2, pdim, 0, cfg.hidden, cfg.rep_dim)
+    low = cnn.ImageHead(ecfg, shape, 1, pdim, cfg.rep_dim, cfg.hidden, act_dim)
+    return ImageValue(cfg, shape, pdim), high, low
+
+
+def high_forward(high: nn.Module, s: Any, g: Any) -> tuple[torch.Tensor, torch.Tensor]:
+    """π^h(· | s, g): on [s, g] vectors, or on camera views."""
+    return high((s, g)) if isinstance(s, cnn.View) else high(torch.cat([s, g], -1))
+
+
+def low_forward(low: nn.Module, s: Any, cond: torch.Tensor, cfg: Config) -> tuple[torch.Tensor, torch.Tensor]:
+    """π^ℓ(· | s, cond): on `low_input`, or on the state's camera view beside cond."""
+    return low((s,), cond) if isinstance(s, cnn.View) else low(low_input(s, cond, cfg))
+
+
 XY = 2  # the ego subgoal: a world-frame xy offset
 
 
@@ -148,13 +205,18 @@ def low_input(s: torch.Tensor, cond: torch.Tensor, cfg: Config) -> torch.Tensor:
 def build_networks(cfg: Config, obs_dim: int, act_dim: int) -> dict[str, nn.Module]:
     if cfg.ego_low_level:
         body_frame.check_body(obs_dim, "hiql ego_low_level")
-    value = Value(obs_dim, cfg.hidden, cfg.rep_dim)
-    high = GaussianHead(2 * obs_dim, cfg.hidden, subgoal_dim(cfg), state_dependent_std=False)
-    low_in = obs_dim if cfg.ego_low_level else obs_dim + cfg.rep_dim  # body_frame: 26 + 3 = 29
-    low = GaussianHead(low_in, cfg.hidden, act_dim, state_dependent_std=False)
+    if cfg.encoder != "none":  # camera frames
+        value, high, low = _image_networks(cfg, obs_dim, act_dim)
+        stds = [high.head.log_std, low.head.log_std]
+    else:
+        value = Value(obs_dim, cfg.hidden, cfg.rep_dim)
+        high = GaussianHead(2 * obs_dim, cfg.hidden, subgoal_dim(cfg), state_dependent_std=False)
+        low_in = obs_dim if cfg.ego_low_level else obs_dim + cfg.rep_dim  # body_frame: 26 + 3 = 29
+        low = GaussianHead(low_in, cfg.hidden, act_dim, state_dependent_std=False)
+        stds = [high.log_std, low.log_std]
     if cfg.const_std:
-        high.log_std.requires_grad_(False)
-        low.log_std.requires_grad_(False)
+        for log_std in stds:
+            log_std.requires_grad_(False)
     nets: dict[str, nn.Module] = {
         "value": value,
         "value_target": bl.frozen(copy.deepcopy(value)),
@@ -187,7 +249,7 @@ def low_actor_loss(value: Value, low: GaussianHead, b: dict[str, torch.Tensor], 
         cond = value.rep(s, w)
         if not cfg.low_actor_rep_grad:
             cond = cond.detach()
-    mean, log_std = low(low_input(s, cond, cfg))
+    mean, log_std = low_forward(low, s, cond, cfg)
     loss = -(weight * gaussian_log_prob(b["a"], mean, log_std)).mean()
     return loss, {
         "low_actor_loss": loss.detach(),
@@ -202,7 +264,7 @@ def high_actor_loss(value: Value, high: GaussianHead, b: dict[str, torch.Tensor]
         adv = value(t, g).mean(0) - value(s, g).mean(0)
         weight = awr_weights(adv, cfg.high_alpha, cfg.awr_max_weight)
         target = t[:, :XY] - s[:, :XY] if cfg.ego_low_level else value.rep(s, t)
-    mean, log_std = high(torch.cat([s, g], -1))
+    mean, log_std = high_forward(high, s, g)
     loss = -(weight * gaussian_log_prob(target, mean, log_std)).mean()
     return loss, {
         "high_actor_loss": loss.detach(),
@@ -217,6 +279,9 @@ def stages(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) -> list[Sta
     traj_only = bl.goal_mix(0.0, 1.0, 0.0, cfg.actor_geom_sample)
     obs, act = data.observations, data.actions
     k = cfg.subgoal_steps
+    camera = cfg.encoder != "none"
+    if camera:
+        cnn.check_frames(cfg, data.image_shape, "hiql")
 
     def sample() -> dict[str, torch.Tensor]:
         n = cfg.batch_size
@@ -232,6 +297,9 @@ def stages(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) -> list[Sta
         pick_random = data._rand(n) < cfg.actor_p_random
         hg = torch.where(pick_random, rand_goal, traj_goal)
         ht = torch.where(pick_random, way, torch.minimum(idx + k, traj_goal))
+        if camera:
+            rows = dict(zip(IMAGE_KEYS, (idx, idx + 1, vg, way, hg, ht), strict=True))
+            return bl.image_batch(cfg, data, rows, {"a": act[idx], "reward": reward, "mask": mask})
         return {
             "s": obs[idx],
             "a": act[idx],
@@ -245,6 +313,7 @@ def stages(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) -> list[Sta
         }
 
     def loss(b: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        b = bl.views(b, IMAGE_KEYS) if camera else b  # camera batches: a cnn.View per state key
         lv, iv = value_loss(value, value_t, b, cfg)  # type: ignore[arg-type]
         ll, il = low_actor_loss(value, low, b, cfg)  # type: ignore[arg-type]
         lh, ih = high_actor_loss(value, high, b, cfg)  # type: ignore[arg-type]
@@ -253,6 +322,9 @@ def stages(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) -> list[Sta
     update, opt = bl.updater(cfg, loss, [value, high, low], targets=[(value_t, value)])
     schedule = schedules.for_stage(cfg, cfg.steps, [opt], nets, ACTORS)
     return [Stage("hiql", cfg.steps, sample, update, optimizers={"adam": opt}, schedule=schedule)]
+
+
+IMAGE_KEYS = ("s", "s_next", "vg", "w", "hg", "ht")  # the states of a batch, each a frame in camera runs
 
 
 class Policy(BasePolicy):
@@ -271,7 +343,7 @@ class Policy(BasePolicy):
         rundir.load_weights(self.run_dir / rundir.WEIGHTS, nets)
         self.high = nets[high].to(self.device).eval()
         self.low = nets[low].to(self.device).eval()
-        self.cond_dim = subgoal_dim(cfg)
+        self.cond_dim = subgoal_dim(cfg)  # a camera run too: z, not the goal frame
         self._scale = math.sqrt(cfg.rep_dim)
 
     @torch.inference_mode()
@@ -283,6 +355,21 @@ class Policy(BasePolicy):
     def _act(self, obs: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         return self.low.trunk(low_input(obs, cond, self.config)).clamp(-1.0, 1.0)
 
+    def _view(self, obs: torch.Tensor, frames: torch.Tensor) -> cnn.View:
+        return cnn.View(frames, obs[:, cnn.PROPRIO_FROM :] if self.config.proprio else None)
+
+    @torch.inference_mode()
+    def _subgoal_image(self, obs: torch.Tensor, goal: torch.Tensor, goal_frames: torch.Tensor,
+                       frames: torch.Tensor | None = None) -> torch.Tensor:  # fmt: skip
+        if frames is None:
+            raise ValueError("image: this hiql run's high level reads the state's camera frame too")
+        z = self.high.trunk((self._view(obs, frames), cnn.View(goal_frames)))
+        return length_normalize(z, self._scale)
+
+    @torch.inference_mode()
+    def _act_image(self, obs: torch.Tensor, cond: torch.Tensor, frames: torch.Tensor) -> torch.Tensor:
+        return self.low.trunk((self._view(obs, frames),), cond).clamp(-1.0, 1.0)
+
     def _value(self) -> Any:
         """The goal-conditioned value network (loaded on first use: deployment never needs it)."""
         if getattr(self, "_value_net", None) is None:
@@ -293,12 +380,16 @@ class Policy(BasePolicy):
 
     def subgoal_conditioner(self) -> Any:
         """φ(s, w): the low level's conditioning for an explicit waypoint state w (OGBench's HIQL);
-        ego_low_level: w's xy offset from s."""
+        ego_low_level: w's xy offset from s. None for camera runs (diagnosis reads state vectors)."""
+        if self.image_shape is not None:
+            return None
         if self.config.ego_low_level:
             return lambda s, w: w[:, :XY] - s[:, :XY]
         value, n = self._value(), self.normalize_tensor
         return lambda s, w: value.rep(n(s), n(w))
 
     def learned_distance(self) -> Any:
+        if self.image_shape is not None:
+            return None
         value, n = self._value(), self.normalize_tensor
         return lambda s, g: -value(n(s), n(g)).mean(0)

@@ -80,7 +80,7 @@ def record_rollouts(
         if idx.size == 0:
             break
         seen = frame_inputs(pool, idx, goal_frames)  # a camera run: {"image": ..., "goal_image": ...}
-        goal_kw = {"goal_image": seen["goal_image"]} if seen else {}  # state policies take no frames
+        goal_kw = {"goal_image": seen["goal_image"], "image": seen["image"]} if seen else {}  # state: none
         cond = policy.subgoal(obs[idx], goals[idx], **goal_kw)
         state_kw = {"image": seen["image"]} if seen else {}
         actions = np.asarray(policy.act(obs[idx], cond, **state_kw), dtype=np.float64)

@@ -35,7 +35,8 @@ class Policy(Protocol):
     image_shape: tuple[int, ...] | None  # a camera run's [H, W, C]; None: state vectors only
 
     def subgoal(
-        self, obs: np.ndarray, goal: np.ndarray, goal_image: np.ndarray | None = None
+        self, obs: np.ndarray, goal: np.ndarray, goal_image: np.ndarray | None = None,
+        image: np.ndarray | None = None,
     ) -> np.ndarray: ...
 
     def act(self, obs: np.ndarray, cond: np.ndarray, image: np.ndarray | None = None) -> np.ndarray: ...

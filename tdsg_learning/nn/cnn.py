@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -241,6 +241,60 @@ class ImageActor(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """(mean, log_std) for uint8 frames and goal frames [B, H, W, C] (see `features`)."""
         return self.head(self.features(frames, goals, proprio, offsets, generator))
+
+
+class View(NamedTuple):
+    """One batch of a camera observation as the image networks read it: uint8 frames [B, H, W, C], the
+    state features beside them (None: none) and the batch's crop offsets (None: no crop, deployment)."""
+
+    frames: torch.Tensor
+    proprio: torch.Tensor | None = None
+    crop: torch.Tensor | None = None
+
+
+class FrameEncoder(nn.Module):
+    """Views -> features: one `ImageEncoder` over `n_frames` frames stacked on the channel axis (early
+    fusion; all cut at the first view's crop offsets, so a pair shifts together), then the first
+    view's proprio concatenated (`proprio_dim` > 0). `out_dim` = the encoder's + proprio_dim."""
+
+    def __init__(self, cfg: EncoderConfig, shape: tuple[int, int, int], n_frames: int = 1,
+                 proprio_dim: int = 0) -> None:  # fmt: skip
+        super().__init__()
+        h, w, c = shape
+        self.cfg, self.n_frames, self.proprio_dim = cfg, n_frames, proprio_dim
+        self.encoder = ImageEncoder(cfg, n_frames * c, h, w)
+        self.out_dim = cfg.out_dim + proprio_dim
+
+    def forward(self, *views: View) -> torch.Tensor:
+        x = torch.cat([to_float(v.frames) for v in views], 1)
+        if views[0].crop is not None:
+            x = crop(x, self.cfg.crop_pad, views[0].crop)
+        z = self.encoder(x)
+        if self.proprio_dim:
+            z = torch.cat([z, views[0].proprio], -1)
+        return z
+
+
+class ImageHead(nn.Module):
+    """A Gaussian head on frame features (and `extra_dim` numbers beside them, e.g. a subgoal z)."""
+
+    def __init__(self, cfg: EncoderConfig, shape: tuple[int, int, int], n_frames: int, proprio_dim: int,
+                 extra_dim: int, hidden: tuple[int, ...], out_dim: int) -> None:  # fmt: skip
+        super().__init__()
+        self.enc = FrameEncoder(cfg, shape, n_frames, proprio_dim)
+        self.head = GaussianHead(self.enc.out_dim + extra_dim, hidden, out_dim, state_dependent_std=False)
+
+    def _input(self, views: tuple[View, ...], extra: torch.Tensor | None) -> torch.Tensor:
+        z = self.enc(*views)
+        return z if extra is None else torch.cat([z, extra], -1)
+
+    def forward(self, views: tuple[View, ...], extra: torch.Tensor | None = None):
+        """(mean, log_std) for the views (n_frames of them) [and extra]."""
+        return self.head(self._input(views, extra))
+
+    def trunk(self, views: tuple[View, ...], extra: torch.Tensor | None = None) -> torch.Tensor:
+        """The mean alone (what a deployed policy acts with)."""
+        return self.head.trunk(self._input(views, extra))
 
 
 def image_bc_loss(
