@@ -76,6 +76,9 @@ class BasePolicy:
     """Shape handling and attributes shared by every method's Policy."""
 
     method: str = ""
+    # A camera run's subgoal() reads the state's frame too (hierarchical methods: the planner then
+    # subscribes to the camera); False: the subgoal of a flat method, the goal frame itself.
+    subgoal_frames: bool = False
 
     def __init__(self, run_dir: str | Path, record: dict[str, Any], device: str = "cpu") -> None:
         self.run_dir = Path(run_dir)

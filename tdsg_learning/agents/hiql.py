@@ -332,6 +332,7 @@ class Policy(BasePolicy):
     act(obs, z) → π^ℓ mean."""
 
     method = "hiql"
+    subgoal_frames = True  # a camera run's high level reads the state's frame
 
     def __init__(self, run_dir: str | Path, record: dict[str, Any], device: str = "cpu") -> None:
         super().__init__(run_dir, record, device)

@@ -1,4 +1,5 @@
-"""Camera frames into a camera run's controller (issue 32 item 5): camera/image_raw -> checked frames.
+"""Camera frames into a camera run's nodes (issue 32 item 5): camera/image_raw -> checked frames, and the
+planner's goal frames.
 
 ROS glue only. A run trained with an image `encoder` (`Policy.image_shape` set) acts on the frame of
 each state beside its observation; this module decodes sensor_msgs/Image (rgb8 as the sim bridge
@@ -11,6 +12,10 @@ sends it, or bgr8), checks it against the run's [H, W, 3] and pairs it with an o
 
 A frame of another size or encoding is logged (throttled, naming what was expected) and its
 observation gets a zero command: `frame` answers (True, None) for it. The node never raises on one.
+
+`GoalFrames`: the planner renders a camera run's goal frame with the body standing at the goal (the
+visual envs' 64x64 follow view), once per goal. Its camera is made by a timer right after activation,
+on the executor's thread: an EGL context is current in one thread only, and making one takes ~1 s.
 """
 
 from __future__ import annotations
@@ -18,6 +23,7 @@ from __future__ import annotations
 import collections
 import time
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 from rclpy.node import Node
@@ -27,6 +33,8 @@ from tdsg_ros import topics as T
 from tdsg_ros.nodes import qos
 
 WARN_PERIOD_S = 2.0
+SYNC_HELP = "camera runs: pair the k-th camera frame with the k-th observation (lockstep); false: the latest"
+TIMEOUT_HELP = "camera runs: seconds (wall time) an observation waits for its frame, then a zero answer"
 ENCODINGS = ("rgb8", "bgr8")  # 3 channels, 8 bits: what a camera run reads (bgr8 reordered to rgb)
 KEEP = 100  # lockstep frames kept for observations that have not come yet (bounded)
 
@@ -60,6 +68,7 @@ class CameraInput:
     def reset(self) -> None:
         """Start pairing afresh (on activation)."""
         self._seen = 0  # lockstep: frames received
+        self._observed = 0  # observations paired (`observe`)
         self._frames: dict[int, np.ndarray | None] = {}  # lockstep: frame k (None: a bad one)
         self._waiting: collections.OrderedDict[int, tuple[Callable[[np.ndarray | None], None], float]] = (
             collections.OrderedDict()
@@ -72,6 +81,21 @@ class CameraInput:
         its observation are both waiting, the executor takes the frame first)."""
         return self.node.create_subscription(Image, T.CAMERA_IMAGE.node_name, self._on_image,
                                              qos.profile(T.CAMERA_IMAGE))  # fmt: skip
+
+    def inputs(self) -> list:
+        """Start afresh; the subscription and the timer that expires waiting observations (activation)."""
+        self.reset()
+        return [self.subscribe(), self.node.create_timer(0.05, self.expire)]
+
+    def observe(self, done: Callable[[np.ndarray | None], None]) -> None:
+        """The next observation: done(its frame) now or when the frame comes (None: bad / timed out)."""
+        k = self._observed
+        self._observed += 1
+        arrived, frame = self.frame(k if self.sync else None)
+        if arrived:
+            done(frame)
+        else:
+            self.defer(k, done)
 
     def _on_image(self, msg: Image) -> None:
         frame, why = decode_image(msg, self.shape)
@@ -120,3 +144,36 @@ class CameraInput:
             why = f"no {T.CAMERA_IMAGE.name} frame for observation {k} within {self.timeout}s: zero command"
             self.node.get_logger().warn(why, throttle_duration_sec=WARN_PERIOD_S)
             done(None)
+
+
+class GoalFrames:
+    """A camera run's goal frames on the planner's env (module docstring), cached per goal."""
+
+    def __init__(self, env: Any) -> None:
+        self.env = env
+        self.camera: Any = None
+        self._key: bytes | None = None
+        self._frame: np.ndarray | None = None
+
+    def start(self, node: Node) -> Any:
+        """A one-shot timer that makes the camera on the node's executor thread (for `_inputs`)."""
+        def make() -> None:
+            timer.cancel()
+            self.make()
+
+        timer = node.create_timer(0.001, make)
+        return timer
+
+    def make(self) -> None:
+        from tdsg_learning.envs.camera import Camera
+
+        self.camera = self.camera or Camera(self.env)  # the visual envs' 64x64 follow view
+
+    def frame(self, goal: np.ndarray) -> np.ndarray:
+        """The frame of the body standing at goal's x, y."""
+        key = np.asarray(goal, dtype=np.float64).tobytes()
+        if self._frame is None or key != self._key:
+            self.make()  # a no-op once the timer ran
+            self.env.set_goal_xy(np.asarray(goal)[:2])
+            self._key, self._frame = key, self.camera.render_goal()
+        return self._frame

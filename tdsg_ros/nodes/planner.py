@@ -20,10 +20,9 @@ once (latched), and at `marker_rate_hz` (wall time, off the per-step callback, s
 lockstep loop does not pay for RViz) the observation-space point that stands for the
 current subgoal. /goal_pose may be in `map` (RViz) or `odom`.
 
-A camera run (trained with an image `encoder`) plans with the goal's frame too: a camera on the
-planner's env (the visual envs' 64x64 follow view) renders it with the body standing at the goal, once
-per goal (`goal_frame`). The camera is made by a timer right after activation, on the executor's
-thread, because an EGL context is current in one thread only and making one takes ~1 s.
+A camera run (trained with an image `encoder`) plans with the goal's frame, rendered at the goal on
+the planner's env (`camera_in.GoalFrames`); a hierarchical one (`Policy.subgoal_frames`: HIQL) also
+with its state's camera/image_raw frame (`camera_in.CameraInput`; a bad or missing one: empty answer).
 """
 
 from __future__ import annotations
@@ -38,7 +37,7 @@ from visualization_msgs.msg import Marker, MarkerArray
 
 from tdsg_ros import topics as T
 from tdsg_ros.bag import messages
-from tdsg_ros.nodes import qos
+from tdsg_ros.nodes import camera_in, qos
 from tdsg_ros.nodes.common import (
     MATCH_HELP,
     LatencyStats,
@@ -116,6 +115,9 @@ class Planner(Node):
         wait_help = "seconds (wall time) an observation that comes before any goal waits for one (0: none)"
         self.goal_wait = float(declare(self, "goal_wait", 0.5, wait_help))
         require("planner", "goal_wait", self.goal_wait, 0 <= self.goal_wait < 60, "in [0, 60) seconds")
+        self.sync = bool(declare(self, "sync", True, camera_in.SYNC_HELP, read_only=True))
+        self.frame_timeout = float(declare(self, "frame_timeout", 0.5, camera_in.TIMEOUT_HELP))
+        require("planner", "frame_timeout", self.frame_timeout, 0 < self.frame_timeout < 60, "in (0, 60) s")
         self.latency = LatencyStats()
         self._inputs: list = []  # subscriptions and the marker timer: created on activation
         self._held: np.ndarray | None = None  # an observation that came before any goal
@@ -136,8 +138,11 @@ class Planner(Node):
         self.goal: np.ndarray | None = None
         self.steps = 0
         self.empty_answers = 0
-        self._goal_frame: tuple[bytes, np.ndarray] | None = None  # a camera run: (goal bytes, goal frame)
-        self._goal_camera = None  # its camera, made on first use
+        shape = getattr(self.policy, "image_shape", None)  # a camera run: goal frames, maybe state frames
+        self.goal_frames = camera_in.GoalFrames(self.env) if shape else None
+        reads = bool(shape) and getattr(self.policy, "subgoal_frames", False)
+        self.camera = camera_in.CameraInput(self, shape, self.sync, self.frame_timeout) if reads else None
+        self._frame = None  # a hierarchical camera run: the frame of the observation planned for
 
         self.pub = publisher(self, Float32MultiArray, T.SUBGOAL)
         # Two latched publishers on one topic: anchors once, the current subgoal each step, so a
@@ -154,7 +159,8 @@ class Planner(Node):
 
     def _activate(self) -> None:
         """Subscribe (from here on every observation is answered) and publish the markers."""
-        self._inputs = [
+        frames = [] if self.camera is None else self.camera.inputs()  # before the observation's subscription
+        self._inputs = frames + [
             self.create_subscription(PoseStamped, T.GOAL_POSE.node_name, self._on_goal_pose, qos.GOAL_POSE),
             self.create_subscription(Float64MultiArray, T.GOAL.node_name, self._on_goal, qos.GOAL),
             # Created after the goal subscriptions on purpose: when a reset's goal and first
@@ -164,9 +170,8 @@ class Planner(Node):
                 Float64MultiArray, T.OBSERVATION.node_name, self._on_observation, qos.OBSERVATION
             ),
         ]
-        if getattr(self.policy, "image_shape", None):  # a camera run: make its goal camera at once, on the
-            self._warm = self.create_timer(0.001, self._make_goal_camera)  # executor's thread (~1 s)
-            self._inputs.append(self._warm)
+        if self.goal_frames is not None:  # its camera made at once, on the executor's thread
+            self._inputs.append(self.goal_frames.start(self))
         if self.markers:
             self._publish_anchors()
             if self.marker_rate_hz > 0:
@@ -301,7 +306,10 @@ class Planner(Node):
             self.wait_subscribers = 0  # matched once, the controller stays matched
         self.pub.publish(to_float32_array(cond, SUBGOAL_LABEL))
 
-    def _on_observation(self, msg: Float64MultiArray) -> None:
+    def _on_observation(self, msg: Float64MultiArray, frame_ready: bool = False) -> None:
+        if self.camera is not None and not frame_ready:  # planned for once the state's frame is in
+            self.camera.observe(lambda f: self._with_frame(msg, f))
+            return
         with Timer(self.latency):
             self.steps += 1
             dec = from_array(msg, self.obs_dim, T.OBSERVATION.name)
@@ -320,10 +328,21 @@ class Planner(Node):
                 return
             self._plan(dec.value)
 
+    def _with_frame(self, msg: Float64MultiArray, frame: np.ndarray | None) -> None:
+        """An observation of a camera run with its state's frame (None: bad or missing, logged)."""
+        self._frame = frame
+        if frame is None:
+            self.steps += 1
+            self._answer(EMPTY)
+            return
+        self._on_observation(msg, frame_ready=True)
+
     def _plan(self, obs: np.ndarray) -> None:
         """Answer `obs` with the policy's subgoal for the current goal (empty if the policy fails)."""
         try:
-            frame = self.goal_frame()  # a camera run: {"goal_image": the goal's frame}
+            frame = {} if self.goal_frames is None else {"goal_image": self.goal_frames.frame(self.goal)}
+            if self.camera is not None:
+                frame["image"] = self._frame  # and, hierarchical, the state's
             cond = np.asarray(self.policy.subgoal(obs, self.goal, **frame), dtype=np.float64).ravel()
             if cond.size != self.cond_dim or not np.all(np.isfinite(cond)):
                 raise ValueError(f"policy returned {cond.size} values (expected {self.cond_dim}) or NaN")
@@ -338,24 +357,6 @@ class Planner(Node):
             self._marker_obs = obs  # the timer publishes it: RViz needs ~10 Hz, not every step
         elif self.marker_every > 0 and self.steps % self.marker_every == 0:
             self._publish_subgoal_marker(obs)
-
-    def _make_goal_camera(self) -> None:
-        from tdsg_learning.envs.camera import Camera
-
-        self._warm.cancel()
-        self._goal_camera = self._goal_camera or Camera(self.env)  # the visual envs' 64x64 follow view
-
-    def goal_frame(self) -> dict[str, np.ndarray]:
-        """A camera run's goal frame keyword (rendered at the current goal, once per goal); {} else."""
-        if not getattr(self.policy, "image_shape", None):
-            return {}
-        key = np.asarray(self.goal, dtype=np.float64).tobytes()
-        if self._goal_frame is None or self._goal_frame[0] != key:
-            if self._goal_camera is None:  # a goal before the camera timer ran
-                self._make_goal_camera()
-            self.env.set_goal_xy(np.asarray(self.goal)[:2])
-            self._goal_frame = (key, self._goal_camera.render_goal())
-        return {"goal_image": self._goal_frame[1]}
 
     def _on_marker_timer(self) -> None:
         obs, self._marker_obs = self._marker_obs, None

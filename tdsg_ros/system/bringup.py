@@ -130,8 +130,8 @@ def node_params(cfg: BringupConfig) -> dict[str, dict[str, Any]]:
             "max_steps": cfg.max_steps,
             **({"camera": True} if cfg.env.startswith("visual-") else {}),  # a camera env renders frames
         },
-        # The planner checks the env against the run (a map-trained run refuses another maze).
-        "planner": {"run": cfg.run, "report_latency": cfg.report_latency, "env": cfg.env},
+        "planner": {"run": cfg.run, "report_latency": cfg.report_latency, "env": cfg.env,  # env: checked
+                    "sync": cfg.mode == "lockstep"},  # against the run; sync: camera frame pairing
         "controller": {
             "run": cfg.run,
             "sync": cfg.mode == "lockstep",

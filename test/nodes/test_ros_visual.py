@@ -26,16 +26,13 @@ def graph():
 
 
 @pytest.fixture(scope="module")
-def visual_policy(tmp_path_factory):
-    """A tiny GCBC camera run trained on a converted `collect --camera` bag (~10 s), loaded."""
+def camera_data(tmp_path_factory):
+    """A converted `collect --camera` bag: 300 pointmaze-medium steps with their frames."""
     from pathlib import Path
 
     import torch
 
-    from tdsg_learning import agents
-    from tdsg_learning.agents import gcbc
     from tdsg_learning.data import dataset as ds
-    from tdsg_learning.training import trainer
     from tdsg_ros.bag.collect import CollectConfig, collect
     from tdsg_ros.bag.convert import convert
 
@@ -45,9 +42,19 @@ def visual_policy(tmp_path_factory):
             root / "bag")  # fmt: skip
     map_path = Path(__file__).resolve().parents[2] / "config" / "bag_map_camera.yaml"
     camera_map = yaml.safe_load(map_path.read_text())
-    data = ds.load(convert(root / "bag", root / "cam.npz", topic_map=camera_map).out)
-    cfg = gcbc.config_for("tiny", ENV, encoder="small", encoder_dim=32, steps=30)
-    run = trainer.train(root / "run", gcbc, cfg, data, ENV, "tiny",
+    return ds.load(convert(root / "bag", root / "cam.npz", topic_map=camera_map).out)
+
+
+@pytest.fixture(scope="module", params=["gcbc", "hiql"])
+def visual_policy(request, camera_data, tmp_path_factory):
+    """A tiny camera run of GCBC (flat: the planner renders the goal frame) or HIQL (hierarchical: the
+    planner reads the state's frames too), trained on the camera bag (~10 s), loaded."""
+    from tdsg_learning import agents
+    from tdsg_learning.training import trainer
+
+    agent = agents.agent_module(request.param)
+    cfg = agent.config_for("tiny", ENV, encoder="small", encoder_dim=32, steps=30)
+    run = trainer.train(tmp_path_factory.mktemp("runs") / request.param, agent, cfg, camera_data, ENV, "tiny",
                         options=trainer.TrainOptions(progress=False, tensorboard=False))  # fmt: skip
     return agents.load_policy(run)
 
@@ -101,7 +108,8 @@ def test_visual_closed_loop_over_dds_matches_the_in_process_rollout(graph, visua
         goal, goal_frame = env.goal_observation(), env.goal_image()
         ref, acts, stale, before = [o], [], [], env.image()
         for _ in range(steps):
-            cond, frame = pol.subgoal(o, goal, goal_image=goal_frame), env.image()
+            frame = env.image()
+            cond = pol.subgoal(o, goal, goal_image=goal_frame, image=frame)
             a = pol.act(o, cond, image=frame)
             acts.append(a)
             stale.append(pol.act(o, cond, image=before))  # paired with the previous state's frame
@@ -113,6 +121,8 @@ def test_visual_closed_loop_over_dds_matches_the_in_process_rollout(graph, visua
                 break
         env.close()
         assert controller.zero_commands == 0 and controller.camera.bad_frames == 0
+        assert planner.empty_answers == 0
+        assert (planner.camera is not None) == (pol.method == "hiql")  # a hierarchical run's state frames
         n = len(acts)
         # Float noise between the two forwards is ~1e-6; a frame paired with the wrong state is ~1e-2 off.
         np.testing.assert_allclose(commands[:n], np.array(acts), atol=1e-5)
