@@ -186,3 +186,30 @@ def test_wrong_frames_and_no_frames_give_zero_commands(graph, visual_policy):
     np.testing.assert_array_equal(step(None), [0.0, 0.0])
     assert time.monotonic() - t0 >= controller.subgoal_timeout * 0.9
     assert controller.commands_sent == len(commands) == 5 and controller.zero_commands == 3
+
+
+def test_tdsg_ros_eval_runs_a_camera_run_with_the_bridges_camera_on(visual_policy, tmp_path):
+    """`tdsg ros eval` of a visual-* run: bringup turns the bridge's camera on, so the recorded commands
+    are the policy's (without frames the controller sends only zeros)."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from tdsg_learning.data import dataset as ds
+    from tdsg_ros.bag.convert import convert
+
+    if visual_policy.method != "gcbc":
+        pytest.skip("one method suffices for the CLI path")
+    repo = Path(__file__).resolve().parents[2]
+    out, bag = tmp_path / "eval-ros.json", tmp_path / "bag"
+    cmd = [sys.executable, "-P", "-m", "tdsg_ros.cli", "ros", "eval", "--run", str(visual_policy.run_dir),
+           "--episodes", "1", "--max-steps", "8", "--record", str(bag), "--out", str(out)]  # fmt: skip
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=240, cwd=repo)
+    assert res.returncode == 0, res.stderr[-3000:]
+    report = json.loads(out.read_text())
+    assert report["env"] == ENV and report["steps"] == 5 * 8
+    data = ds.load(convert(bag, tmp_path / "rec.npz").out)
+    # Every step of the 5 episodes was commanded by the policy (an episode's last row may be paired
+    # with the command after the reset).
+    assert np.count_nonzero(np.abs(data.actions).max(1) > 0) >= 5 * 8, data.actions
