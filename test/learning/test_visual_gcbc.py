@@ -197,3 +197,30 @@ def test_frames_of_another_size_or_view_do_not_fit_the_visual_env():
     env_check.check_dataset(ds.Dataset(obs, act, term, meta, np.zeros((n, 64, 64, 3), np.uint8)), ENV, "d")
     with pytest.raises(ValueError, match="recorded on 'pointmaze-large'"):
         env_check.check_dataset(ds.Dataset(obs, act, term, {**meta, "env": "pointmaze-large"}), ENV, "d")
+
+
+@pytest.mark.parametrize("method", ["gcbc", "hiql"])
+def test_a_resumed_camera_run_equals_a_straight_one(method, tmp_path, one_torch_thread):
+    """A camera run stopped after a checkpoint and resumed (its config with the image_shape the trainer
+    set must match the stored one) replays the straight run's frames and crops, bit for bit."""
+    from safetensors.torch import load_file
+
+    from tdsg_learning.training import rundir
+
+    rng = np.random.default_rng(3)
+    frames, actions = _squares(rng, 256)
+    obs = rng.normal(size=(256, 4)).astype(np.float32)
+    term = np.zeros(256, np.float32)
+    term[63::64] = 1
+    data = ds.Dataset(obs, actions, term, {"observation_fields": ["x", "y", "vx", "vy"]}, frames)
+    agent = agents.agent_module(method)
+    cfg = agent.config_for("tiny", ENV, encoder="small", encoder_dim=16, hidden=[16], steps=24, batch_size=16)
+    opts = {"progress": False, "tensorboard": False, "checkpoint_every": 1000}
+    full, part = trainer.TrainOptions(**opts), trainer.TrainOptions(**opts, stop_after=11)
+    straight = trainer.train(tmp_path / "a", agent, cfg, data, ENV, "tiny", options=full)
+    trainer.train(tmp_path / "b", agent, cfg, data, ENV, "tiny", options=part)
+    resumed = trainer.train(tmp_path / "b", agent, cfg, data, ENV, "tiny", resume=True, options=full)
+    a, b = load_file(str(straight / rundir.WEIGHTS)), load_file(str(resumed / rundir.WEIGHTS))
+    assert a.keys() == b.keys() and any("encoder" in k for k in a)
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=0)
