@@ -27,6 +27,8 @@
     marker_rate_hz: 10.0      # subgoal marker rate (wall time, off the per-step callback)
     marker_every: 1           # with marker_rate_hz 0: subgoal marker every N steps
     goal_wait: 0.5            # s (wall) an observation that comes before any goal waits for one
+    sync: true                # camera runs reading state frames (HIQL): k-th frame with k-th observation
+    frame_timeout: 0.5        # camera runs: s (wall) an observation waits for its frame (then empty)
     # deploy:                 # deployment settings (unset: the run's), as `tdsg eval --set`, e.g.
     #   direct_goal: false    #   TDSG; give the controller the same (tdsg ros up --set sets both)
 /**/controller:
