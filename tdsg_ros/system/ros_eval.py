@@ -28,6 +28,24 @@ from typing import Any
 from tdsg_learning.util.atomic import write_json
 from tdsg_ros.system.bringup import BringupConfig, GraphOptions, graph_options
 
+COUNTING_DEPTH = 100_000  # commands the evaluator's reader holds: more than any episode has
+
+
+def counting_qos(topic: Any) -> Any:
+    """The evaluator's profile for counting a command topic: the topic's, with a history deep
+    enough to hold a whole episode. With the topic's depth (10) the DDS reader drops the oldest
+    commands whenever the evaluator is descheduled for more than 10 steps (a loaded machine), the
+    count never reaches the episode's steps, and the episode times out although nothing was lost
+    on the graph (`tdsg demo --fast` under load 5 on 2 cores: 994 of 1001)."""
+    from rclpy.qos import HistoryPolicy
+
+    from tdsg_ros.nodes import qos
+
+    profile = qos.profile(topic)
+    profile.history = HistoryPolicy.KEEP_LAST
+    profile.depth = COUNTING_DEPTH
+    return profile
+
 
 @dataclass(kw_only=True)
 class RosEvalConfig(GraphOptions):
@@ -142,17 +160,18 @@ class _Driver:
 
     def _count_commands(self) -> None:
         from tdsg_ros import topics as T
-        from tdsg_ros.nodes import qos
 
         if self.graph.command_interface == "twist":
             from geometry_msgs.msg import Twist
 
-            self.node.create_subscription(Twist, T.CMD_VEL.node_name, self._on_command, qos.CMD_VEL)
+            self.node.create_subscription(
+                Twist, T.CMD_VEL.node_name, self._on_command, counting_qos(T.CMD_VEL)
+            )
         else:
             from std_msgs.msg import Float64MultiArray
 
             self.node.create_subscription(
-                Float64MultiArray, T.COMMAND.node_name, self._on_command, qos.COMMAND
+                Float64MultiArray, T.COMMAND.node_name, self._on_command, counting_qos(T.COMMAND)
             )
 
     def wait_ready(self) -> None:

@@ -172,3 +172,53 @@ def test_ros_up_runs_the_loop_records_and_stops_cleanly(tiny_run, tmp_path, layo
     stopped = {"agent": "agent, sim_bridge", "separate": "controller, planner, sim_bridge"}
     if layout in stopped:
         assert f"stopped {stopped[layout]}, recorder" in out, out
+
+
+def test_the_evaluators_command_count_survives_a_reader_that_does_not_spin():
+    """`ros eval` counts an episode's commands to know its final answer is out. A reader with the
+    topic's depth (10) keeps only the last 10 commands while its process is descheduled; the
+    evaluator's profile (`ros_eval.counting_qos`) keeps a whole episode's."""
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from std_msgs.msg import Float64MultiArray
+
+    from tdsg_ros import topics as T
+    from tdsg_ros.system.ros_eval import counting_qos
+
+    rclpy.init()
+    try:
+        pub_node = rclpy.create_node("controller_stand_in")
+        sub_node = rclpy.create_node("evaluator_stand_in")  # not spun while the commands arrive
+        counts = {"counting": 0, "plain": 0}
+
+        def counter(key: str):
+            def on_msg(_msg) -> None:
+                counts[key] += 1
+
+            return on_msg
+
+        sub_node.create_subscription(
+            Float64MultiArray, "/tdsg/command", counter("counting"), counting_qos(T.COMMAND)
+        )
+        sub_node.create_subscription(Float64MultiArray, "/tdsg/command", counter("plain"), qos.COMMAND)
+        pub = pub_node.create_publisher(Float64MultiArray, "/tdsg/command", qos.COMMAND)
+        wait_for(lambda: pub.get_subscription_count() == 2, 20, "both readers matched")
+        n = 300
+        for k in range(n):  # a lockstep loop's pace, 200 steps/s
+            pub.publish(Float64MultiArray(data=[float(k), 0.0]))
+            time.sleep(0.005)
+        time.sleep(0.5)
+        executor = SingleThreadedExecutor()
+        executor.add_node(sub_node)
+        end = time.monotonic() + 10
+        while counts["counting"] < n and time.monotonic() < end:
+            executor.spin_once(timeout_sec=0.05)
+        for _ in range(20):  # whatever the plain reader still holds
+            executor.spin_once(timeout_sec=0.01)
+        assert counts["counting"] == n
+        assert counts["plain"] <= qos.COMMAND.depth < n  # what the evaluator saw before: the last 10
+        executor.shutdown()
+        pub_node.destroy_node()
+        sub_node.destroy_node()
+    finally:
+        rclpy.try_shutdown()
