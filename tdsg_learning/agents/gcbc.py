@@ -89,7 +89,7 @@ def config_for(preset: str, env: str, **overrides: Any) -> Config:
     legged = presets.legged_defaults(preset, env) and not overrides.get("obs_norm") and not visual
     env_fields: dict[str, Any] = {"ego_inputs": True} if legged else {}
     if visual:
-        env_fields["proprio"] = env.split("-", 1)[0] == "antmaze"
+        env_fields["proprio"] = presets.family(env) == "antmaze"
         # The compiled update ran 0.84-0.90x the eager one on conv nets and compiled 12-39 s
         # (benchmarks/train.py --encoder, docs/cameras.md): camera runs default to the eager path.
         env_fields["fast"] = False

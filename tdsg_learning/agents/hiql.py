@@ -55,7 +55,7 @@ from tdsg_learning.nn import body_frame, cnn
 from tdsg_learning.nn.losses import awr_weights
 from tdsg_learning.nn.nets import MLP, GaussianHead, gaussian_log_prob
 from tdsg_learning.nn.td_repr import ensemble_value_loss
-from tdsg_learning.training import rundir, schedules
+from tdsg_learning.training import presets, rundir, schedules
 
 # The config field that holds each gradient stage's step count (calibrated budgets set it).
 STEP_FIELDS = {"hiql": "steps"}
@@ -118,7 +118,7 @@ class Config:
 def config_for(preset: str, env: str, **overrides: Any) -> Config:
     # Camera runs: the ant keeps its proprioception; eager updates (compiled conv nets were slower).
     visual = overrides.get("encoder", "none") != "none"
-    camera = {"proprio": env.split("-", 1)[0] == "antmaze", "fast": False} if visual else {}
+    camera = {"proprio": presets.family(env) == "antmaze", "fast": False} if visual else {}
     return bl.resolve(Config, "hiql", preset, env, overrides, **camera)
 
 

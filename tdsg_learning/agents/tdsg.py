@@ -15,6 +15,12 @@ Ablations (Table 3), each with its fallback:
 Direction strategies for the low-level actor (Table 4): "policy" (Eq. 12/18, default),
 "dataset" (Eq. 17, the TD-aware sample), "uniform" (unit sphere).
 
+Camera observations (`encoder: small|impala`, issue 32): a batch's states are packed frames
+(`nn.cnn.pack`: the cropped frame flattened, then the proprio; one crop per sample for all its
+states), which ψ and the low-level Q, V and actor read through their own image encoders
+(`cnn.PackedMLP`); h = ψ(frame) is computed in chunks from the memory map, and everything in
+ψ-space (VAE, anchors, high level) is unchanged.
+
 The agent module (`tdsg_learning.agents.base.Agent`) in four files, read in this order: its config
 and networks (`tdsg_config`), one short loss function per equation (`tdsg_losses`), the stages that
 compose them (here), and the deployed Policy (`tdsg_policy`). This module re-exports what the
@@ -50,6 +56,7 @@ from tdsg_learning.agents.tdsg_losses import (
 )
 from tdsg_learning.agents.tdsg_policy import Policy, add_subgoal_bank, write_subgoal_bank
 from tdsg_learning.data.sampling import GCDataset, TDSubgoalSampler
+from tdsg_learning.nn import cnn
 from tdsg_learning.nn.td_repr import precompute
 from tdsg_learning.nn.vae import SubgoalVAE
 from tdsg_learning.training import rundir, schedules, updates
@@ -114,10 +121,37 @@ def _subgoals(
     return data.fixed_step_subgoals(idx, cfg.fixed_subgoal_steps), torch.ones_like(idx, dtype=torch.bool)
 
 
+def _rows(cfg: Config, data: GCDataset, rows: dict[str, torch.Tensor]) -> Batch:
+    """The states of a batch: observation rows, or (camera runs) packed frames with one crop per sample."""
+    if cfg.encoder == "none":
+        return {k: data.observations[idx] for k, idx in rows.items()}
+    n = next(iter(rows.values())).numel()
+    crop = data.crop_offsets(n, cfg.crop_pad)
+    pad = cfg.crop_pad
+    return {k: cnn.pack(data.frames(idx), _proprio(cfg, data, idx), pad, crop) for k, idx in rows.items()}
+
+
+def _proprio(cfg: Config, data: GCDataset, idx: torch.Tensor) -> torch.Tensor | None:
+    return data.observations[idx, cnn.PROPRIO_FROM :] if cfg.proprio else None
+
+
+@torch.inference_mode()
+def _precompute_frames(cfg: Config, data: GCDataset, psi: nn.Module, chunk: int = 1024) -> torch.Tensor:
+    """h = ψ_0(frame) for every dataset state, `chunk` frames at a time from the memory map."""
+    net = psi.member(0)
+    out = []
+    for lo in range(0, data.size, chunk):
+        idx = torch.arange(lo, min(lo + chunk, data.size), device=data.device)
+        out.append(net(cnn.pack(data.frames(idx), _proprio(cfg, data, idx))))
+    return torch.cat(out, 0).clone()
+
+
 def stages(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) -> list[Stage]:
     """The stages in the module docstring's order, each built by its own function below; the one-shot
     stages leave what later stages read in one shared `_State`."""
     st = _State()
+    if cfg.encoder != "none":
+        cnn.check_frames(cfg, data.image_shape, "tdsg")
     out = [_psi_stage(cfg, data, nets), _precompute_stage(cfg, data, nets), _subgoal_stage(cfg, data, st)]
     vae: SubgoalVAE | None = nets.get("vae")  # type: ignore[assignment]
     if vae is not None:
@@ -129,13 +163,14 @@ def stages(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) -> list[Sta
 
 def _psi_stage(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) -> Stage:
     """ψ by Eq. 4 with its target network."""
-    obs, B = data.observations, cfg.batch_size
+    B = cfg.batch_size
     psi, psi_t = nets["psi"], nets["psi_target"]
 
     def psi_sample() -> Batch:
         idx = data.sample_indices(B)
         goal = data.sample_goals(idx, cfg.psi_goals, cfg.discount)
-        return {"s": obs[idx], "s_next": obs[idx + 1], "g": obs[goal], "success": (idx == goal).float()}
+        states = _rows(cfg, data, {"s": idx, "s_next": idx + 1, "g": goal})
+        return {**states, "success": (idx == goal).float()}
 
     psi_update, psi_opt = _update(
         cfg,
@@ -153,7 +188,8 @@ def _precompute_stage(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) 
     obs, psi = data.observations, nets["psi"]
 
     def run_precompute() -> dict[str, Any]:
-        data.h = precompute(psi, obs, member=0)
+        camera = cfg.encoder != "none"
+        data.h = _precompute_frames(cfg, data, psi) if camera else precompute(psi, obs, member=0)
         step = (data.h[data.valid + 1] - data.h[data.valid]).norm(dim=-1)
         return {
             "states": data.size,
@@ -272,9 +308,8 @@ def _policies_stage(cfg: Config, data: GCDataset, nets: dict[str, nn.Module], st
             sub, sub_a = cap_at_goal(data, idx, goal, sub, sub_a)
         rnd = data.sample_random_states(B)
         b = {
-            "s": obs[idx],
+            **_rows(cfg, data, {"s": idx, "s_next": idx + 1}),
             "a": act[idx],
-            "s_next": obs[idx + 1],
             "h_t": h[idx],
             "h_next": h[idx + 1],
             "h_g": h[goal],

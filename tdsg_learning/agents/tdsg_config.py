@@ -14,7 +14,7 @@ from typing import Any
 from torch import nn
 
 from tdsg_learning.data.sampling import GoalMix
-from tdsg_learning.nn import body_frame
+from tdsg_learning.nn import body_frame, cnn
 from tdsg_learning.nn.nets import MLP, GaussianHead
 from tdsg_learning.nn.td_repr import EXPECTILE_SIGNS, build_psi
 from tdsg_learning.nn.vae import SubgoalVAE
@@ -114,9 +114,21 @@ class Config:
     # anchors lie δ apart, so it is often the one the body stands at (docs/results/antmaze-subgoal-pool).
     # Runs recorded before this field deploy "anchors", as they were evaluated.
     subgoal_bank: int = 16384  # ego_subgoal: random dataset states saved with the run for ego_pool="window"
+    # -- camera observations (issue 32; nn.cnn, docs/cameras.md; the fields as agents/gcbc.py's) ---------
+    encoder: str = "none"  # none: state vectors; small (CPUs) | impala (OGBench): ψ and the low-level critics
+    # and actor read the state's frame through their own image encoder (the high level and the VAE work
+    # in ψ-space as always)
+    encoder_dim: int = 256  # image features each encoder hands its MLP
+    crop_pad: int = 4  # random-crop augmentation in training: frames shift by up to this many pixels; 0: off
+    proprio: bool = False  # with an encoder: the state's features after x, y beside each frame's features
+    image_shape: tuple[int, ...] = ()  # [H, W, C] of the frames; set by the trainer from the dataset
 
     def __post_init__(self) -> None:
         self.hidden = tuple(self.hidden)
+        self.image_shape = tuple(self.image_shape)
+        cnn.check_encoder_fields(self)
+        if self.encoder != "none" and self.low_inputs != "direction":
+            raise ValueError("low_inputs: only 'direction' with an image encoder (ego_subgoal reads xy)")
         if self.subgoal_offsets is not None:
             self.subgoal_offsets = tuple(self.subgoal_offsets)
         if self.direction not in DIRECTIONS:
@@ -184,6 +196,9 @@ def config_for(preset: str, env: str, **overrides: Any) -> Config:
         # cpu-steps and demo keep the paper's recipe (the table1-quick and demo results used it).
         cfg = dataclasses.replace(cfg, direction_sample=False, low_beta=3.0)
     raw_inputs = not overrides.get("obs_norm") and overrides.get("use_anchors", True)
+    if overrides.get("encoder", "none") != "none":  # camera runs: the ant's proprio, eager updates
+        cfg = dataclasses.replace(cfg, proprio=presets.family(env) == "antmaze", fast=False)
+        raw_inputs = False  # no torso-frame low level on frames
     if presets.legged_defaults(preset, env) and raw_inputs:
         # The ant: a torso-frame low level on subgoal states and goal-capped high-level targets took
         # the antmaze-medium suite from 31% to 95% at the same steps (docs/results/antmaze-subgoal-pool).
@@ -210,12 +225,31 @@ def high_out_dim(cfg: Config) -> int:
     return cfg.z_dim if cfg.use_subgoal_vae else cfg.psi_dim
 
 
+def _camera_net(cfg: Config, obs_dim: int, act_dim: int, name: str) -> nn.Module:
+    """ψ, the low Q, V or actor of a camera run: on packed observations (`nn.cnn.pack`), each with its
+    own image encoder (`cnn.PackedMLP`)."""
+    d, ecfg, shape = cfg.psi_dim, cnn.encoder_config(cfg), cnn.frame_shape(cfg)
+    p = cnn.proprio_dim(cfg, obs_dim)
+    if name == "psi":
+        return cnn.PackedMLP(ecfg, shape, p, 0, cfg.hidden, d, ensemble=cfg.psi_ensemble)
+    if name == "low_q":
+        return cnn.PackedMLP(ecfg, shape, p, act_dim + d, cfg.hidden, 1, ensemble=cfg.low_q_ensemble)
+    if name == "low_v":
+        return cnn.PackedMLP(ecfg, shape, p, d, cfg.hidden, 1)
+    actor = GaussianHead(1, (1,), act_dim, state_dependent_std=False)
+    actor.trunk = cnn.PackedMLP(ecfg, shape, p, d, cfg.hidden, act_dim)  # its head on a packed state
+    return actor
+
+
 def build_networks(cfg: Config, obs_dim: int, act_dim: int) -> dict[str, nn.Module]:
     """Every network of TDSG, by name (the names key weights.safetensors)."""
     d = cfg.psi_dim
-    psi = build_psi(obs_dim, cfg.hidden, d, cfg.psi_ensemble)
+    cam = cfg.encoder != "none"  # camera runs: the state networks read packed frames (in the same order)
+    psi = _camera_net(cfg, obs_dim, act_dim, "psi") if cam else build_psi(
+        obs_dim, cfg.hidden, d, cfg.psi_ensemble)  # fmt: skip
     high_value = MLP(2 * d, cfg.hidden, 1, ensemble=cfg.high_value_ensemble)
-    low_q = MLP(obs_dim + act_dim + d, cfg.hidden, 1, ensemble=cfg.low_q_ensemble)
+    low_q = _camera_net(cfg, obs_dim, act_dim, "low_q") if cam else MLP(
+        obs_dim + act_dim + d, cfg.hidden, 1, ensemble=cfg.low_q_ensemble)  # fmt: skip
     nets: dict[str, nn.Module] = {
         "psi": psi,
         "psi_target": copy.deepcopy(psi),
@@ -224,8 +258,9 @@ def build_networks(cfg: Config, obs_dim: int, act_dim: int) -> dict[str, nn.Modu
         "high_actor": GaussianHead(2 * d, cfg.hidden, high_out_dim(cfg), state_dependent_std=False),
         "low_q": low_q,
         "low_q_target": copy.deepcopy(low_q),
-        "low_v": MLP(obs_dim + d, cfg.hidden, 1),
-        "low_actor": GaussianHead(low_in_dim(cfg, obs_dim), cfg.hidden, act_dim, state_dependent_std=False),
+        "low_v": _camera_net(cfg, obs_dim, act_dim, "low_v") if cam else MLP(obs_dim + d, cfg.hidden, 1),
+        "low_actor": _camera_net(cfg, obs_dim, act_dim, "low_actor") if cam else GaussianHead(
+            low_in_dim(cfg, obs_dim), cfg.hidden, act_dim, state_dependent_std=False),  # fmt: skip
     }
     if cfg.use_subgoal_vae:
         nets["vae"] = SubgoalVAE(d, cfg.z_dim, cfg.hidden)

@@ -17,7 +17,7 @@ from tdsg_learning.agents.base import BasePolicy
 from tdsg_learning.agents.tdsg_config import SUBGOAL_BANK, Config, build_networks
 from tdsg_learning.agents.tdsg_losses import nearest_rows
 from tdsg_learning.data.sampling import GCDataset
-from tdsg_learning.nn import body_frame
+from tdsg_learning.nn import body_frame, cnn
 from tdsg_learning.nn.inference import NumpyMLP
 from tdsg_learning.nn.losses import UNIT_EPS, unit
 from tdsg_learning.training import rundir
@@ -57,6 +57,7 @@ class Policy(BasePolicy):
     """A trained TDSG run: subgoal(obs, goal) → unit TD direction (Eq. 12/18, decoder mean), act → action."""
 
     method = "tdsg"
+    subgoal_frames = True  # a camera run's ψ(s) reads the state's frame
 
     def __init__(self, run_dir: str | Path, record: dict[str, Any], device: str = "cpu") -> None:
         super().__init__(run_dir, record, device)
@@ -85,7 +86,7 @@ class Policy(BasePolicy):
         # (obs, goal, h_t, h_hat) of the last call: the planner asks for the direction and then for
         # the subgoal's observation on the same input, which would otherwise run every net twice.
         self._last: tuple[torch.Tensor, ...] | None = None
-        if self.device.type == "cpu" and not cfg.ego:
+        if self.device.type == "cpu" and not cfg.ego and self.image_shape is None:
             self._init_single_numpy()
 
     def _init_single_numpy(self) -> None:
@@ -199,6 +200,21 @@ class Policy(BasePolicy):
         k = torch.where(inside.any(1), k, d_hat.argmin(1))
         return bank_obs[k]
 
+    # -- camera runs: the states packed with their frames (nn.cnn.pack), then as for state vectors -------
+    def _packed(self, obs: torch.Tensor, frames: torch.Tensor) -> torch.Tensor:
+        return cnn.pack(frames, obs[:, cnn.PROPRIO_FROM :] if self.config.proprio else None)
+
+    @torch.inference_mode()
+    def _subgoal_image(self, obs: torch.Tensor, goal: torch.Tensor, goal_frames: torch.Tensor,
+                       frames: torch.Tensor | None = None) -> torch.Tensor:  # fmt: skip
+        if frames is None:
+            raise ValueError("image: this tdsg run's ψ reads the state's camera frame too")
+        return self._subgoal(self._packed(obs, frames), self._packed(goal, goal_frames))
+
+    @torch.inference_mode()
+    def _act_image(self, obs: torch.Tensor, cond: torch.Tensor, frames: torch.Tensor) -> torch.Tensor:
+        return self._act(self._packed(obs, frames), cond)
+
     @torch.inference_mode()
     def _act(self, obs: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         x = body_frame.actor_input(obs, cond) if self.config.ego else torch.cat([obs, cond], -1)
@@ -209,10 +225,14 @@ class Policy(BasePolicy):
         low_inputs='ego_subgoal' the low level is conditioned on the subgoal state w itself."""
         if self.config.ego:
             return lambda s, w: w
+        if self.image_shape is not None:  # diagnosis reads state vectors
+            return None
         n = self.normalize_tensor
         return lambda s, w: unit(self.psi(n(w)) - self.psi(n(s)))
 
     def learned_distance(self) -> Any:
+        if self.image_shape is not None:
+            return None
         n = self.normalize_tensor
         return lambda s, g: (self.psi(n(s)) - self.psi(n(g))).norm(dim=-1)
 
@@ -220,6 +240,13 @@ class Policy(BasePolicy):
     def _subgoal_observation(self, obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor | None:
         if self._anchor_h is None or self.anchor_observations is None:
             return None
+        if self.image_shape is not None:  # camera runs: the last subgoal() call's subgoal, if for these rows
+            last = self._last
+            if last is None or last[3].shape[0] != obs.shape[0]:
+                return None
+            h_hat = last[3]
+            k = nearest_rows(h_hat, self._anchor_h)
+            return torch.as_tensor(self.anchor_observations, device=self.device)[k]
         _, h_hat, _ = self._subgoal_h(obs, goal)
         k = nearest_rows(h_hat, self._anchor_h)
         return torch.as_tensor(self.anchor_observations, device=self.device)[k]

@@ -19,6 +19,7 @@ Gaussian head. `image_bc_loss` is its behaviour-cloning loss. GCBC trains it thr
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 from dataclasses import dataclass
 from typing import Any, NamedTuple
@@ -295,6 +296,52 @@ class ImageHead(nn.Module):
     def trunk(self, views: tuple[View, ...], extra: torch.Tensor | None = None) -> torch.Tensor:
         """The mean alone (what a deployed policy acts with)."""
         return self.head.trunk(self._input(views, extra))
+
+
+# -- packed camera observations (TDSG: every network reads the state through torch.cat) ---------------
+# A packed observation is one float row per state: its (cropped) frame in [0, 1], flattened C*H*W,
+# then its proprio. Row and column concatenation of such rows work as for state vectors, so a method
+# whose losses concatenate states keeps its code; `PackedMLP` splits the row again.
+
+
+def pack(frames: torch.Tensor, proprio: torch.Tensor | None, pad: int = 0,
+         offsets: torch.Tensor | None = None) -> torch.Tensor:  # fmt: skip
+    """uint8 frames [B, H, W, C] (cut at `offsets` from the frame padded by `pad`) [+ proprio] ->
+    float [B, C*H*W (+ p)]."""
+    x = to_float(frames)
+    if offsets is not None:
+        x = crop(x, pad, offsets)
+    x = x.reshape(x.shape[0], -1)
+    return x if proprio is None else torch.cat([x, proprio.to(x.dtype)], -1)
+
+
+class PackedMLP(nn.Module):
+    """An MLP (`nets.MLP`, ensembles too) on [packed state, extra]: the state's frame through an
+    `ImageEncoder`, its proprio and the extra columns (actions, directions) beside the features."""
+
+    def __init__(self, cfg: EncoderConfig, shape: tuple[int, int, int], proprio_dim: int, extra_dim: int,
+                 hidden: tuple[int, ...], out_dim: int, ensemble: int | None = None,
+                 encoder: ImageEncoder | None = None) -> None:  # fmt: skip
+        super().__init__()
+        from tdsg_learning.nn.nets import MLP
+
+        h, w, c = shape
+        self.shape, self.pixels, self.proprio_dim = (c, h, w), c * h * w, proprio_dim
+        self.encoder = encoder if encoder is not None else ImageEncoder(cfg, c, h, w)
+        self.mlp = MLP(cfg.out_dim + proprio_dim + extra_dim, hidden, out_dim, ensemble=ensemble)
+        self.ensemble = ensemble
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        z = self.encoder(x[:, : self.pixels].reshape(x.shape[0], *self.shape))
+        return self.mlp(torch.cat([z, x[:, self.pixels :]], -1))
+
+    def member(self, i: int) -> PackedMLP:
+        """Member i of an ensemble (its MLP weights copied, the encoder shared), as `MLP.member`."""
+        net = copy.copy(self)
+        net._modules = dict(self._modules)
+        net._modules["mlp"] = self.mlp.member(i)
+        net.ensemble = None
+        return net
 
 
 def image_bc_loss(

@@ -142,12 +142,18 @@ _NAVIGATION = EnvHParams(0.9, 0.7, 0.9, 5.0, 10.0, 15.0, 20.0)
 _KITCHEN = EnvHParams(0.95, 0.7, 0.9, 5.0, 10.0, 40.0, 20.0)
 
 
+def family(env: str) -> str:
+    """'pointmaze-medium' -> 'pointmaze'; a camera env's maze family: 'visual-antmaze-large' -> 'antmaze'
+    (the prefix is envs.registry.VISUAL_PREFIX, not imported: that package builds MuJoCo models)."""
+    return env.removeprefix("visual-").split("-", 1)[0]
+
+
 def env_hparams(env: str) -> EnvHParams:
     """Hyperparameters for an environment name like 'pointmaze-medium' or 'antmaze-large'."""
-    family = env.split("-", 1)[0]
-    if family in ("pointmaze", "antmaze"):
+    name = family(env)
+    if name in ("pointmaze", "antmaze"):
         return _NAVIGATION
-    if family == "kitchen":
+    if name == "kitchen":
         return _KITCHEN
     raise ValueError(
         f"no hyperparameters for environment '{env}' (known families: pointmaze, antmaze, kitchen)"
@@ -158,7 +164,7 @@ def legged_defaults(preset: str, env: str) -> bool:
     """True where the agents default to torso-frame (nn.body_frame) inputs: the ant, on every preset
     but "paper", which stays the paper's recipe. On world-frame inputs the ant's low levels did not
     learn to walk (docs/results/antmaze-diagnosis)."""
-    return env.split("-", 1)[0] == "antmaze" and preset != "paper"
+    return family(env) == "antmaze" and preset != "paper"
 
 
 def scale(preset: str) -> Scale:
