@@ -45,15 +45,20 @@ def camera_data(tmp_path_factory):
     return ds.load(convert(root / "bag", root / "cam.npz", topic_map=camera_map).out)
 
 
-@pytest.fixture(scope="module", params=["gcbc", "hiql"])
+# Tiny step counts per method (TDSG has a step count per stage).
+STEPS = {"gcbc": {"steps": 30}, "hiql": {"steps": 30},
+         "tdsg": {"psi_steps": 30, "vae_steps": 20, "rl_steps": 30, "anchor_delta": 3.0}}  # fmt: skip
+
+
+@pytest.fixture(scope="module", params=list(STEPS))
 def visual_policy(request, camera_data, tmp_path_factory):
-    """A tiny camera run of GCBC (flat: the planner renders the goal frame) or HIQL (hierarchical: the
-    planner reads the state's frames too), trained on the camera bag (~10 s), loaded."""
+    """A tiny camera run of GCBC (flat: the planner renders the goal frame), HIQL or TDSG (hierarchical:
+    the planner reads the state's frames too), trained on the camera bag (~10 s), loaded."""
     from tdsg_learning import agents
     from tdsg_learning.training import trainer
 
     agent = agents.agent_module(request.param)
-    cfg = agent.config_for("tiny", ENV, encoder="small", encoder_dim=32, steps=30)
+    cfg = agent.config_for("tiny", ENV, encoder="small", encoder_dim=32, **STEPS[request.param])
     run = trainer.train(tmp_path_factory.mktemp("runs") / request.param, agent, cfg, camera_data, ENV, "tiny",
                         options=trainer.TrainOptions(progress=False, tensorboard=False))  # fmt: skip
     return agents.load_policy(run)
@@ -122,7 +127,7 @@ def test_visual_closed_loop_over_dds_matches_the_in_process_rollout(graph, visua
         env.close()
         assert controller.zero_commands == 0 and controller.camera.bad_frames == 0
         assert planner.empty_answers == 0
-        assert (planner.camera is not None) == (pol.method == "hiql")  # a hierarchical run's state frames
+        assert (planner.camera is not None) == (pol.method != "gcbc")  # a hierarchical run's state frames
         n = len(acts)
         # Float noise between the two forwards is ~1e-6; a frame paired with the wrong state is ~1e-2 off.
         np.testing.assert_allclose(commands[:n], np.array(acts), atol=1e-5)
