@@ -132,3 +132,13 @@ def test_bad_tdsg_camera_settings_are_one_line(camera_data, tmp_path):
     assert res.returncode == 2, res.stderr
     assert "low_inputs: only 'direction' with an image encoder" in res.stderr
     assert len(res.stderr.strip().splitlines()) == 1
+
+
+def test_pack_crops_uint8_frames_as_the_float_crop_does():
+    frames = torch.randint(0, 256, (6, 9, 7, 3), dtype=torch.uint8)
+    offsets, proprio = torch.randint(0, 7, (6, 2)), torch.randn(6, 2)
+    packed = cnn.pack(frames, proprio, 3, offsets)
+    ref = cnn.crop(cnn.to_float(frames), 3, offsets).permute(0, 2, 3, 1).reshape(6, -1)  # HWC order
+    torch.testing.assert_close(packed, torch.cat([ref, proprio], -1), rtol=0, atol=0)
+    assert torch.equal(cnn.pack(frames, None), cnn.to_float(frames).permute(0, 2, 3, 1).reshape(6, -1))
+    assert not torch.equal(packed[:, :-2], cnn.pack(frames, None))  # some sample moved
