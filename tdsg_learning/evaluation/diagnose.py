@@ -274,6 +274,9 @@ def diagnose(
     if unknown:
         raise ValueError(f"unknown mode(s) {unknown}; expected some of {list(MODES)}")
     probe = agents.load_policy(run_dir)
+    if getattr(probe, "image_shape", None) is not None:  # its waypoints would need rendered frames
+        raise ValueError(f"{run_dir}: a camera run ({probe.method} on frames): diagnosis reads state "
+                         "vectors only (evaluate it with tdsg eval)")  # fmt: skip
     if "low_level" in modes and subgoal_conditioner(probe) is None:
         modes = tuple(m for m in modes if m != "low_level")  # flat methods: `waypoint` is the same thing
     specs = rollouts.episode_specs(env_name, task_set, episodes, seed)

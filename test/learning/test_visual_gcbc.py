@@ -224,3 +224,9 @@ def test_a_resumed_camera_run_equals_a_straight_one(method, tmp_path, one_torch_
     assert a.keys() == b.keys() and any("encoder" in k for k in a)
     for k in a:
         torch.testing.assert_close(a[k], b[k], rtol=0, atol=0)
+
+
+def test_diagnose_refuses_a_camera_run_in_one_line(visual_run):
+    res = _tdsg("diagnose", str(visual_run), "--episodes", "1")
+    assert res.returncode == 2 and "a camera run (gcbc on frames)" in res.stderr, res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1
