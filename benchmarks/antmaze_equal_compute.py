@@ -94,7 +94,8 @@ def _matches(rec: dict, snap: Snapshot, tasks: str, episodes: int, seed: int) ->
     return (
         Path(rec.get("run", "")).resolve() == snap.path
         and rec.get("tasks") == tasks
-        and rec.get("episodes_per_task") == episodes
+        # random pairs record one episode per pair: their count is the episodes
+        and (rec.get("episodes") if tasks == "random" else rec.get("episodes_per_task")) == episodes
         and rec.get("seed") == seed
         and (rec.get("deploy") or {}) == snap.deploy
     )
