@@ -101,10 +101,16 @@ def _matches(rec: dict, snap: Snapshot, tasks: str, episodes: int, seed: int) ->
     )
 
 
-def evaluate(snap: Snapshot, tasks: str, episodes: int, seed: int, out: Path, reuse: list[Path]) -> dict:
+def evaluate(
+    snap: Snapshot, tasks: str, episodes: int, seed: int, out: Path, reuse: list[Path], run: bool = True
+) -> dict | None:
+    """The evaluation's record: kept, reused, or (`run`) computed now; None if missing and not `run`."""
     dest = out / f"{snap.label}-s{snap.step}-{tasks}-seed{seed}.json"
     if dest.exists():
-        return json.loads(dest.read_text())
+        rec = json.loads(dest.read_text())
+        if not _matches(rec, snap, tasks, episodes, seed):
+            raise SystemExit(f"{dest} holds another evaluation (run {rec.get('run')}): one label per job")
+        return rec
     for d in reuse:
         for f in sorted(d.glob("*.json")):
             rec = json.loads(f.read_text())
@@ -112,6 +118,8 @@ def evaluate(snap: Snapshot, tasks: str, episodes: int, seed: int, out: Path, re
                 print(f"{snap.label} step {snap.step} {tasks}: reusing {f}")
                 dest.write_text(f.read_text())
                 return rec
+    if not run:
+        return None
     cmd = [sys.executable, "-m", "tdsg_ros.cli", "eval", str(snap.path), "--tasks", tasks,
            "--episodes", str(episodes), "--seed", str(seed), "--workers", "1", "--no-render",
            "--no-figure", "--out", str(dest)]  # fmt: skip
@@ -156,6 +164,8 @@ def main() -> int:
     p.add_argument("--tasks", default="suite,random", help="comma-separated subset of suite,random")
     p.add_argument("--reuse", action="append", default=[],
                    help="a folder of earlier `tdsg eval` JSON to accept")  # fmt: skip
+    p.add_argument("--existing-only", action="store_true",
+                   help="table from the evaluations already there (missing ones: 'not run')")  # fmt: skip
     p.add_argument("--table", default="table.md", help="table file name under --out")
     p.add_argument("--out", default="docs/results/antmaze-equal-compute", help="where the JSON and table go")
     args = p.parse_args()
@@ -164,6 +174,9 @@ def main() -> int:
     reuse = [Path(r).resolve() for r in args.reuse]
     tasks = [(t, n) for t, n in TASKS if t in args.tasks.split(",")]
     jobs = [snapshots_of(spec, Path(args.rates)) for spec in args.job]
+    labels = [snaps[0].label for snaps in jobs]
+    if len(set(labels)) < len(labels):
+        p.error(f"--job labels must differ (they name the evaluation files): {labels}")
 
     rows = ["| env | job | method | snapshot step | CPU-min (calibrated) | "
             + " | ".join(f"{t} % [95% CI] | falls" for t, _ in tasks) + " |",
@@ -182,7 +195,10 @@ def main() -> int:
         for snap in snaps:
             cells = []
             for t, n in tasks:
-                r = evaluate(snap, t, n, args.seed, out, reuse)
+                r = evaluate(snap, t, n, args.seed, out, reuse, run=not args.existing_only)
+                if r is None:
+                    cells += ["not run", ""]
+                    continue
                 lo, hi = r["ci95"]
                 per_task[t].append(r["success"])
                 cells += [f"{pct(r['success'])} [{100 * lo:.0f}-{100 * hi:.0f}]", str(r["falls"])]
@@ -194,16 +210,20 @@ def main() -> int:
                         + " | ".join(cells) + " |")  # fmt: skip
         s0 = snaps[-1]
         if "random" in per_task:  # success by start-goal distance, the job's last snapshot
-            last = evaluate(s0, "random", dict(TASKS)["random"], args.seed, out, reuse)
-            counts = by_distance(s0.env, last)
-            cells = [f"{pct(a / b) if b else '–'} ({a}/{b})" for a, b in counts]
+            last = evaluate(s0, "random", dict(TASKS)["random"], args.seed, out, reuse, run=False)
+            counts = by_distance(s0.env, last) if last else []
+            cells = [f"{pct(a / b) if b else '–'} ({a}/{b})" for a, b in counts] or ["not run"]
             distance.append(
                 f"| {s0.env} | {s0.label} | {s0.method} | {s0.step} | " + " | ".join(cells) + " |"
             )
         cells = []
         for t, _ in tasks:
             v = np.array(per_task[t])
-            cells += [pct(v.mean()), f"{pct(v.min())}-{pct(v.max())}"]
+            if not len(v):
+                cells += ["not run", ""]
+                continue
+            partial = f" (of {len(v)})" if len(v) < len(snaps) else ""  # --existing-only: some missing
+            cells += [pct(v.mean()) + partial, f"{pct(v.min())}-{pct(v.max())}"]
         summary.append(f"| {s0.env} | {s0.label} | {s0.method} | {len(snaps)} | {s0.minutes:.1f} | "
                        + " | ".join(cells) + " |")  # fmt: skip
     text = (
