@@ -18,6 +18,7 @@ from torch import nn
 from tdsg_learning.agents.base import BasePolicy, Info, LossFn
 from tdsg_learning.data.sampling import GCDataset, GoalMix
 from tdsg_learning.nn import cnn
+from tdsg_learning.nn.nets import GaussianHead
 from tdsg_learning.training import presets, rundir, schedules, updates
 
 
@@ -85,24 +86,50 @@ def value_actor_sampler(data: GCDataset, cfg: Any) -> Callable[[], dict[str, tor
     (OGBench's value goal mix, geometric future) and one for the actor, with the sparse reward."""
     vmix = goal_mix(cfg.value_p_current, cfg.value_p_trajectory, cfg.value_p_random, True)
     amix = goal_mix(cfg.actor_p_current, cfg.actor_p_trajectory, cfg.actor_p_random, cfg.actor_geom_sample)
-    obs, act = data.observations, data.actions
+    act = data.actions
 
     def sample() -> dict[str, torch.Tensor]:
         idx = data.sample_indices(cfg.batch_size)
         vg = data.sample_goals(idx, vmix, cfg.discount)
         ag = data.sample_goals(idx, amix, cfg.discount)
         reward, mask = gc_reward(idx, vg)
-        return {
-            "s": obs[idx],
-            "a": act[idx],
-            "s_next": obs[idx + 1],
-            "vg": obs[vg],
-            "ag": obs[ag],
-            "reward": reward,
-            "mask": mask,
-        }
+        states = packed_rows(cfg, data, {"s": idx, "s_next": idx + 1, "vg": vg, "ag": ag})
+        return {**states, "a": act[idx], "reward": reward, "mask": mask}
 
     return sample
+
+
+def packed_rows(cfg: Any, data: GCDataset, rows: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """The states of a batch: observation rows, or (a config with an image `encoder`) packed frames
+    (`nn.cnn.pack`, with the proprio), one random crop per sample for all of its states."""
+    if getattr(cfg, "encoder", "none") == "none":
+        return {k: data.observations[idx] for k, idx in rows.items()}
+    n = next(iter(rows.values())).numel()
+    crop, pad = data.crop_offsets(n, cfg.crop_pad), cfg.crop_pad
+
+    def proprio(idx: torch.Tensor) -> torch.Tensor | None:
+        return data.observations[idx, cnn.PROPRIO_FROM :] if cfg.proprio else None
+
+    return {k: cnn.pack(data.frames(idx), proprio(idx), pad, crop) for k, idx in rows.items()}
+
+
+def packed_nets(cfg: Any, obs_dim: int, act_dim: int, value_layout: tuple[int | None, ...],
+                ensemble: int | None) -> tuple[nn.Module, GaussianHead]:  # fmt: skip
+    """A flat value method's camera networks: a value on packed [s, g] rows (`value_layout`: its
+    parts, e.g. GC-IQL's Q (s, a, g)) and the actor π(a | s, g), both `cnn.PackedMLP`s."""
+    ecfg, shape, p = cnn.encoder_config(cfg), cnn.frame_shape(cfg), cnn.proprio_dim(cfg, obs_dim)
+    value = cnn.PackedMLP(ecfg, shape, p, 0, cfg.hidden, 1, ensemble=ensemble, layout=value_layout)
+    actor = GaussianHead(1, (1,), act_dim, state_dependent_std=False)
+    actor.trunk = cnn.PackedMLP(ecfg, shape, p, 0, cfg.hidden, act_dim, layout=(None, None))
+    return value, actor
+
+
+def camera_defaults(env: str, overrides: dict[str, Any]) -> dict[str, Any]:
+    """Defaults of a camera config (an image `encoder` among the overrides): the ant keeps its
+    proprio; eager updates (the compiled path was slower on conv nets, docs/cameras.md)."""
+    if overrides.get("encoder", "none") == "none":
+        return {}
+    return {"proprio": presets.family(env) == "antmaze", "fast": False}
 
 
 def image_batch(
@@ -148,7 +175,17 @@ class FlatPolicy(BasePolicy):
         nets = {name: build_networks(cfg, self.obs_dim, self.act_dim)[name]}
         rundir.load_weights(self.run_dir / rundir.WEIGHTS, nets)
         self.actor = nets[name].to(self.device).eval()
+        self.config = cfg
 
     @torch.inference_mode()
     def _act(self, obs: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         return self.actor.trunk(torch.cat([obs, cond], -1)).clamp(-1.0, 1.0)
+
+    @torch.inference_mode()
+    def _act_image(self, obs: torch.Tensor, cond: torch.Tensor, frames: torch.Tensor) -> torch.Tensor:
+        """A camera run: the packed state and goal (cond: the goal frame, flattened) through the actor.
+        The goal's proprio columns are zeros: the networks read the first state's proprio only."""
+        goals = cond.reshape(frames.shape).to(torch.uint8)
+        p = obs[:, cnn.PROPRIO_FROM :] if getattr(self.config, "proprio", False) else None
+        pair = [cnn.pack(frames, p), cnn.pack(goals, None if p is None else torch.zeros_like(p))]
+        return self.actor.trunk(torch.cat(pair, -1)).clamp(-1.0, 1.0)

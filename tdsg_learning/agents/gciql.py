@@ -31,6 +31,7 @@ from torch import nn
 from tdsg_learning.agents import _baseline as bl
 from tdsg_learning.agents.base import Stage
 from tdsg_learning.data.sampling import GCDataset
+from tdsg_learning.nn import cnn
 from tdsg_learning.nn.losses import awr_weights, expectile_loss
 from tdsg_learning.nn.nets import MLP, GaussianHead, gaussian_log_prob
 
@@ -64,26 +65,40 @@ class Config:
     fast: bool = True  # compiled fused update (updates.make_update); False: the eager reference path
     bf16_matmul: bool = True  # fast path: float32 matmuls on bf16 units, float32 accumulation
     obs_norm: bool = False  # networks read (s − mean) / std from dataset statistics (data.normalization)
+    # -- camera observations (issue 32; nn.cnn, docs/cameras.md; the fields as agents/gcbc.py's) ----------
+    encoder: str = "none"  # none: state vectors; small (CPUs) | impala (OGBench): the value and the actor
+    # read packed [state, goal] frames stacked on the channel axis (nn.cnn.PackedMLP)
+    encoder_dim: int = 256  # image features each encoder hands its MLP
+    crop_pad: int = 4  # random-crop augmentation in training: frames shift by up to this many pixels; 0: off
+    proprio: bool = False  # with an encoder: the state's features after x, y beside the frames' features
+    image_shape: tuple[int, ...] = ()  # [H, W, C] of the frames; set by the trainer from the dataset
 
     def __post_init__(self) -> None:
         self.hidden = tuple(self.hidden)
+        self.image_shape = tuple(self.image_shape)
+        cnn.check_encoder_fields(self)
         if self.actor_loss not in ACTOR_LOSSES:
             raise ValueError(f"actor_loss must be one of {ACTOR_LOSSES}, got {self.actor_loss!r}")
 
 
 def config_for(preset: str, env: str, **overrides: Any) -> Config:
-    return bl.resolve(Config, "gciql", preset, env, overrides)
+    return bl.resolve(Config, "gciql", preset, env, overrides, **bl.camera_defaults(env, overrides))
 
 
 def build_networks(cfg: Config, obs_dim: int, act_dim: int) -> dict[str, nn.Module]:
-    q = MLP(2 * obs_dim + act_dim, cfg.hidden, 1, ensemble=2)
-    actor = GaussianHead(2 * obs_dim, cfg.hidden, act_dim, state_dependent_std=False)
+    if cfg.encoder != "none":  # camera frames: packed (s, a, g) / (s, g) rows (_baseline.packed_rows)
+        q, actor = bl.packed_nets(cfg, obs_dim, act_dim, (None, act_dim, None), 2)
+        v, _ = bl.packed_nets(cfg, obs_dim, act_dim, (None, None), None)
+    else:
+        q = MLP(2 * obs_dim + act_dim, cfg.hidden, 1, ensemble=2)
+        actor = GaussianHead(2 * obs_dim, cfg.hidden, act_dim, state_dependent_std=False)
+        v = MLP(2 * obs_dim, cfg.hidden, 1)
     if cfg.const_std:
         actor.log_std.requires_grad_(False)
     return {
         "q": q,
         "q_target": bl.frozen(copy.deepcopy(q)),
-        "v": MLP(2 * obs_dim, cfg.hidden, 1),
+        "v": v,
         "actor": actor,
     }
 
@@ -143,7 +158,9 @@ def _q_frozen(q: MLP, x: torch.Tensor) -> torch.Tensor:
 
 def stages(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) -> list[Stage]:
     q, q_t, v, actor = nets["q"], nets["q_target"], nets["v"], nets["actor"]
-    sample = bl.value_actor_sampler(data, cfg)
+    if cfg.encoder != "none":
+        cnn.check_frames(cfg, data.image_shape, "gciql")
+    sample = bl.value_actor_sampler(data, cfg)  # camera configs: packed frames
 
     def loss(b: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         lc, ic = critic_losses(q, q_t, v, b, cfg)  # type: ignore[arg-type]

@@ -322,24 +322,42 @@ def pack(frames: torch.Tensor, proprio: torch.Tensor | None, pad: int = 0,
 
 
 class PackedMLP(nn.Module):
-    """An MLP (`nets.MLP`, ensembles too) on [packed state, extra]: the state's frame through an
-    `ImageEncoder`, its proprio and the extra columns (actions, directions) beside the features."""
+    """An MLP (`nets.MLP`, ensembles too) on a row of packed states and plain columns: `layout` lists
+    the row's parts in order, None for a packed state (`pack`), n for n plain columns (actions,
+    directions); default [state, extra_dim columns]. The states' frames go through one
+    `ImageEncoder`, stacked on the channel axis (early fusion, as OGBench encodes [s, g]); the first
+    state's proprio and the plain columns are concatenated to its features."""
 
     def __init__(self, cfg: EncoderConfig, shape: tuple[int, int, int], proprio_dim: int, extra_dim: int,
                  hidden: tuple[int, ...], out_dim: int, ensemble: int | None = None,
-                 encoder: ImageEncoder | None = None) -> None:  # fmt: skip
+                 layout: tuple[int | None, ...] | None = None) -> None:  # fmt: skip
         super().__init__()
         from tdsg_learning.nn.nets import MLP
 
         h, w, c = shape
         self.shape, self.pixels, self.proprio_dim = (h, w, c), c * h * w, proprio_dim
-        self.encoder = encoder if encoder is not None else ImageEncoder(cfg, c, h, w)
-        self.mlp = MLP(cfg.out_dim + proprio_dim + extra_dim, hidden, out_dim, ensemble=ensemble)
+        self.layout = tuple(layout) if layout is not None else (None, extra_dim)
+        n_states = sum(part is None for part in self.layout)
+        plain = sum(part for part in self.layout if part is not None)
+        self.encoder = ImageEncoder(cfg, n_states * c, h, w)
+        self.mlp = MLP(cfg.out_dim + proprio_dim + plain, hidden, out_dim, ensemble=ensemble)
         self.ensemble = ensemble
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        z = self.encoder(x[:, : self.pixels].reshape(x.shape[0], *self.shape).permute(0, 3, 1, 2))
-        return self.mlp(torch.cat([z, x[:, self.pixels :]], -1))
+        b, at, width = x.shape[0], 0, self.pixels + self.proprio_dim
+        frames: list[torch.Tensor] = []
+        rest: list[torch.Tensor] = []
+        for part in self.layout:
+            if part is None:  # a packed state: its frame, and (the first state's) proprio
+                frames.append(x[:, at : at + self.pixels].reshape(b, *self.shape).permute(0, 3, 1, 2))
+                if len(frames) == 1 and self.proprio_dim:
+                    rest.append(x[:, at + self.pixels : at + width])
+                at += width
+            else:
+                rest.append(x[:, at : at + part])
+                at += part
+        z = self.encoder(torch.cat(frames, 1) if len(frames) > 1 else frames[0])
+        return self.mlp(torch.cat([z, *rest], -1))
 
     def member(self, i: int) -> PackedMLP:
         """Member i of an ensemble (its MLP weights copied, the encoder shared), as `MLP.member`."""

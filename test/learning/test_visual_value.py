@@ -1,0 +1,120 @@
+"""GC-IVL and GC-IQL on camera frames (issue 32 item 4): packed [state, goal] rows through one encoder
+with the two frames stacked (`nn.cnn.PackedMLP`), GC-IQL's Q reading the action between them, the
+trained actor reading an action only the frames show, the deployed policy reading the state and goal
+frames (not the state vector), and `tdsg eval` on the visual env with the env's frames."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import yaml
+
+from tdsg_learning import agents, envs
+from tdsg_learning.data import dataset as ds
+from tdsg_learning.evaluation import rollouts
+from tdsg_learning.evaluation.evaluate import evaluate
+from tdsg_learning.nn import cnn
+from tdsg_learning.training import trainer
+from tdsg_ros.bag.collect import CollectConfig, collect
+from tdsg_ros.bag.convert import convert
+
+REPO = Path(__file__).resolve().parents[2]
+ENV = "visual-pointmaze-medium"
+OPTS = trainer.TrainOptions(progress=False, tensorboard=False)
+METHODS = ["gcivl", "gciql"]
+
+
+@pytest.fixture(scope="module")
+def camera_data(tmp_path_factory) -> ds.Dataset:
+    root = tmp_path_factory.mktemp("visual_value")
+    collect(CollectConfig(env="pointmaze-medium", steps=300, episode_steps=150, seed=8, camera=True),
+            root / "bag")  # fmt: skip
+    camera_map = yaml.safe_load((REPO / "config" / "bag_map_camera.yaml").read_text())
+    return ds.load(convert(root / "bag", root / "cam.npz", topic_map=camera_map).out)
+
+
+@pytest.fixture(scope="module", params=METHODS)
+def run(request, camera_data, tmp_path_factory) -> Path:
+    torch.set_num_threads(1)
+    agent = agents.agent_module(request.param)
+    cfg = agent.config_for("tiny", ENV, encoder="small", encoder_dim=32, steps=30)
+    out = tmp_path_factory.mktemp("runs") / request.param
+    return trainer.train(out, agent, cfg, camera_data, ENV, "tiny", options=OPTS)
+
+
+def test_gciql_q_reads_the_action_between_the_two_frames():
+    from tdsg_learning.agents import gciql
+
+    torch.manual_seed(0)
+    cfg = gciql.config_for("tiny", ENV, encoder="small", encoder_dim=16, image_shape=[16, 16, 3],
+                           proprio=True)
+    q = gciql.build_networks(cfg, 6, 2)["q"]
+    frames = torch.randint(0, 256, (4, 16, 16, 3), dtype=torch.uint8)
+    s, g = cnn.pack(frames, torch.randn(4, 4)), cnn.pack(frames.flip(0), torch.randn(4, 4))
+    a = torch.rand(4, 2)
+    with torch.no_grad():
+        base = q(torch.cat([s, a, g], -1))
+        assert base.shape == (2, 4, 1)
+        assert not torch.allclose(q(torch.cat([s, -a, g], -1)), base)  # the action
+        assert not torch.allclose(q(torch.cat([s, a, s], -1)), base)  # the goal frame
+        g2 = g.clone()
+        g2[:, -4:] = 0.0  # the goal's proprio columns: not read (the state's are)
+        torch.testing.assert_close(q(torch.cat([s, a, g2], -1)), base)
+
+
+def test_deployed_policy_reads_the_state_and_goal_frames(run):
+    pol = agents.load_policy(run)
+    assert pol.image_shape == (64, 64, 3) and pol.cond_dim == 64 * 64 * 3
+    env = envs.make(ENV, seed=0)
+    obs = env.reset(start_cell=(1, 1), goal_cell=(6, 6), seed=0)
+    goal, frame, goal_frame = env.goal_observation(), env.image(), env.goal_image()
+    a = pol(obs, goal, image=frame, goal_image=goal_frame)
+    other = frame[::-1].copy()
+    assert not np.allclose(pol(obs, goal, image=frame, goal_image=other), a)
+    assert not np.allclose(pol(obs, goal, image=other, goal_image=goal_frame), a)
+    np.testing.assert_array_equal(pol(obs + 3.0, goal, image=frame, goal_image=goal_frame), a)
+    env.close()
+
+
+def test_eval_on_the_visual_env_replays_by_hand(run, tmp_path):
+    rep = evaluate(run, ENV, episodes=1, workers=1, max_steps=10, render=False, figure=False,
+                   show_progress=False, out=tmp_path / "eval.json")  # fmt: skip
+    spec = rollouts.episode_specs(ENV, "suite", 1)[4]
+    pol, env = agents.load_policy(run), envs.make(ENV)
+    obs = env.reset(start_cell=spec.start_cell, goal_cell=spec.goal_cell, seed=spec.seed)
+    goal, goal_frame = env.goal_observation(), env.goal_image()
+    for _ in range(10):
+        obs = env.step(pol(obs, goal, image=env.image(), goal_image=goal_frame)).obs
+    dist = float(np.linalg.norm(rollouts.body_xy(env) - np.asarray(env.goal_xy)[:2]))
+    assert rep["episodes_detail"][4]["final_distance"] == pytest.approx(dist, abs=2e-6)
+    env.close()
+
+
+def _squares(rng: np.random.Generator, n: int, size: int = 32) -> tuple[np.ndarray, np.ndarray]:
+    pos = rng.integers(0, size - 6, size=(n, 2))
+    frames = np.zeros((n, size, size, 3), np.uint8)
+    for k, (r, c) in enumerate(pos):
+        frames[k, r : r + 6, c : c + 6] = 255
+    return frames, ((pos + 3) / size * 2 - 1).astype(np.float32)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_the_actor_learns_an_action_only_the_frames_show(method, tmp_path, one_torch_thread):
+    rng = np.random.default_rng(4)
+    frames, actions = _squares(rng, 512)
+    obs = rng.normal(size=(512, 4)).astype(np.float32)  # noise: the action is in the frames only
+    term = np.zeros(512, np.float32)
+    term[63::64] = 1
+    data = ds.Dataset(obs, actions, term, {"observation_fields": ["x", "y", "vx", "vy"]}, frames)
+    agent = agents.agent_module(method)
+    extra = {"actor_loss": "awr"} if method == "gciql" else {}  # AWR with α = 0: behaviour cloning
+    cfg = agent.config_for("tiny", ENV, encoder="small", encoder_dim=64, hidden=[64], steps=250, lr=1e-3,
+                           crop_pad=1, alpha=0.0, **extra)  # fmt: skip
+    pol = agents.load_policy(trainer.train(tmp_path / "run", agent, cfg, data, ENV, "tiny", options=OPTS))
+    pred = pol(obs, obs, image=frames, goal_image=frames[::-1].copy())
+    mse = float(np.square(pred - actions).mean())
+    baseline = float(np.square(actions - actions.mean(0)).mean())
+    assert mse < 0.3 * baseline, (mse, baseline)
