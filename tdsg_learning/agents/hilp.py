@@ -15,6 +15,10 @@ Defaults = the authors' hilp_gcrl code: φ dim 32, expectile 0.95, skill
 expectile 0.9, skill temperature 10, γ = skill γ = 0.99, τ = 0.005, lr 3e-4,
 3×512 LayerNorm MLPs, learned state-independent actor std.
 
+Camera observations (`encoder: small|impala`, issue 32): a batch's states are packed frames
+(`nn.cnn.pack`, one crop per sample), which φ and the skill Q, V and actor read through their own
+image encoders (`cnn.PackedMLP`), as TDSG's ψ and low level do.
+
 Deviations: preset sizes and step counts; OGBench's γ = 0.995 on giant mazes
 is applied to φ (as to every baseline here) but not to the skill critics.
 """
@@ -32,6 +36,7 @@ from torch import nn
 from tdsg_learning.agents import _baseline as bl
 from tdsg_learning.agents.base import BasePolicy, Stage
 from tdsg_learning.data.sampling import GCDataset
+from tdsg_learning.nn import cnn
 from tdsg_learning.nn.losses import awr_weights, expectile_loss, intrinsic_reward, td_value, unit
 from tdsg_learning.nn.nets import MLP, GaussianHead, gaussian_log_prob
 from tdsg_learning.nn.td_repr import ensemble_value_loss
@@ -60,25 +65,54 @@ class Config:
     fast: bool = True  # compiled fused update (updates.make_update); False: the eager reference path
     bf16_matmul: bool = True  # fast path: float32 matmuls on bf16 units, float32 accumulation
     obs_norm: bool = False  # networks read (s − mean) / std from dataset statistics (data.normalization)
+    # -- camera observations (issue 32; nn.cnn, docs/cameras.md; the fields as agents/gcbc.py's) ----------
+    encoder: str = "none"  # none: state vectors; small (CPUs) | impala (OGBench): φ and the skill networks
+    # read the state's frame through their own image encoder (nn.cnn.PackedMLP)
+    encoder_dim: int = 256  # image features each encoder hands its MLP
+    crop_pad: int = 4  # random-crop augmentation in training: frames shift by up to this many pixels; 0: off
+    proprio: bool = False  # with an encoder: the state's features after x, y beside the frame's features
+    image_shape: tuple[int, ...] = ()  # [H, W, C] of the frames; set by the trainer from the dataset
 
     def __post_init__(self) -> None:
         self.hidden = tuple(self.hidden)
+        self.image_shape = tuple(self.image_shape)
+        cnn.check_encoder_fields(self)
 
 
 def config_for(preset: str, env: str, **overrides: Any) -> Config:
-    return bl.resolve(Config, "hilp", preset, env, overrides)
+    return bl.resolve(Config, "hilp", preset, env, overrides, **bl.camera_defaults(env, overrides))
+
+
+def _camera_net(cfg: Config, obs_dim: int, act_dim: int, name: str) -> nn.Module:
+    """φ, the skill Q, V or actor of a camera run, on packed states (`cnn.PackedMLP`)."""
+    ecfg, shape, d = cnn.encoder_config(cfg), cnn.frame_shape(cfg), cfg.phi_dim
+    p = cnn.proprio_dim(cfg, obs_dim)
+    if name == "phi":
+        return cnn.PackedMLP(ecfg, shape, p, 0, cfg.hidden, d, ensemble=2)
+    if name == "q":
+        return cnn.PackedMLP(ecfg, shape, p, act_dim + d, cfg.hidden, 1, ensemble=2)
+    if name == "v":
+        return cnn.PackedMLP(ecfg, shape, p, d, cfg.hidden, 1)
+    actor = GaussianHead(1, (1,), act_dim, state_dependent_std=False)
+    actor.trunk = cnn.PackedMLP(ecfg, shape, p, d, cfg.hidden, act_dim)
+    return actor
 
 
 def build_networks(cfg: Config, obs_dim: int, act_dim: int) -> dict[str, nn.Module]:
-    phi = MLP(obs_dim, cfg.hidden, cfg.phi_dim, ensemble=2)
-    q = MLP(obs_dim + act_dim + cfg.phi_dim, cfg.hidden, 1, ensemble=2)
+    cam = cfg.encoder != "none"  # camera runs: the same networks on packed frames, built in the same order
+    phi = _camera_net(cfg, obs_dim, act_dim, "phi") if cam else MLP(
+        obs_dim, cfg.hidden, cfg.phi_dim, ensemble=2)  # fmt: skip
+    q = _camera_net(cfg, obs_dim, act_dim, "q") if cam else MLP(
+        obs_dim + act_dim + cfg.phi_dim, cfg.hidden, 1, ensemble=2)  # fmt: skip
     return {
         "phi": phi,
         "phi_target": bl.frozen(copy.deepcopy(phi)),
         "skill_q": q,
         "skill_q_target": bl.frozen(copy.deepcopy(q)),
-        "skill_v": MLP(obs_dim + cfg.phi_dim, cfg.hidden, 1),
-        "skill_actor": GaussianHead(obs_dim + cfg.phi_dim, cfg.hidden, act_dim, state_dependent_std=False),
+        "skill_v": _camera_net(cfg, obs_dim, act_dim, "v") if cam else MLP(
+            obs_dim + cfg.phi_dim, cfg.hidden, 1),  # fmt: skip
+        "skill_actor": _camera_net(cfg, obs_dim, act_dim, "actor") if cam else GaussianHead(
+            obs_dim + cfg.phi_dim, cfg.hidden, act_dim, state_dependent_std=False),  # fmt: skip
     }
 
 
@@ -134,22 +168,18 @@ def skill_losses(nets: dict[str, nn.Module], b: dict[str, torch.Tensor], cfg: Co
 def stages(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) -> list[Stage]:
     train_nets = [nets[k] for k in ("phi", "skill_q", "skill_v", "skill_actor")]
     mix = bl.goal_mix(0.0, cfg.p_trajectory, cfg.p_random, True)
-    obs, act = data.observations, data.actions
+    act = data.actions
+    if cfg.encoder != "none":
+        cnn.check_frames(cfg, data.image_shape, "hilp")
 
     def sample() -> dict[str, torch.Tensor]:
         n = cfg.batch_size
         idx = data.sample_indices(n)
         goal = data.sample_goals(idx, mix, cfg.discount)
         reward, mask = bl.gc_reward(idx, goal)
-        return {
-            "s": obs[idx],
-            "a": act[idx],
-            "s_next": obs[idx + 1],
-            "g": obs[goal],
-            "reward": reward,
-            "mask": mask,
-            "z": data.uniform_directions(n, cfg.phi_dim),
-        }
+        states = bl.packed_rows(cfg, data, {"s": idx, "s_next": idx + 1, "g": goal})  # camera: packed frames
+        return {**states, "a": act[idx], "reward": reward, "mask": mask,
+                "z": data.uniform_directions(n, cfg.phi_dim)}  # fmt: skip
 
     def loss(b: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         lp, ip = phi_loss(nets["phi"], nets["phi_target"], b, cfg)  # type: ignore[arg-type]
@@ -165,6 +195,7 @@ class Policy(BasePolicy):
     """subgoal(obs, goal) → unit latent direction φ(g) − φ(s); act(obs, z) → π mean."""
 
     method = "hilp"
+    subgoal_frames = True  # a camera run's φ(s) reads the state's frame
 
     def __init__(self, run_dir: str | Path, record: dict[str, Any], device: str = "cpu") -> None:
         super().__init__(run_dir, record, device)
@@ -186,3 +217,18 @@ class Policy(BasePolicy):
     @torch.inference_mode()
     def _act(self, obs: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         return self.actor.trunk(torch.cat([obs, cond], -1)).clamp(-1.0, 1.0)
+
+    # -- camera runs: the states packed with their frames (nn.cnn.pack), then as for state vectors -------
+    def _packed(self, obs: torch.Tensor, frames: torch.Tensor) -> torch.Tensor:
+        return cnn.pack(frames, obs[:, cnn.PROPRIO_FROM :] if self.config.proprio else None)
+
+    @torch.inference_mode()
+    def _subgoal_image(self, obs: torch.Tensor, goal: torch.Tensor, goal_frames: torch.Tensor,
+                       frames: torch.Tensor | None = None) -> torch.Tensor:  # fmt: skip
+        if frames is None:
+            raise ValueError(f"image: this {self.method} run's φ reads the state's camera frame too")
+        return self._subgoal(self._packed(obs, frames), self._packed(goal, goal_frames))
+
+    @torch.inference_mode()
+    def _act_image(self, obs: torch.Tensor, cond: torch.Tensor, frames: torch.Tensor) -> torch.Tensor:
+        return self._act(self._packed(obs, frames), cond)

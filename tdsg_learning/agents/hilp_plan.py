@@ -44,6 +44,11 @@ class Config(hilp.Config):
     planning_num_knns: int = 50  # candidates averaged per refinement
     planning_seed: int = 0  # seed of the candidate draw
 
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.encoder != "none":  # its waypoint candidates are state vectors the run stores
+            raise ValueError("encoder: hilp_plan has no camera option (its planning states are vectors)")
+
 
 def config_for(preset: str, env: str, **overrides: Any) -> Config:
     return bl.resolve(Config, "hilp_plan", preset, env, overrides)
