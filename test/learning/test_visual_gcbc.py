@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-import yaml
+from visual_fixtures import camera_dataset, squares
 
 from tdsg_learning import agents, envs
 from tdsg_learning.agents import gcbc
@@ -23,7 +23,6 @@ from tdsg_learning.data.sampling import GCDataset
 from tdsg_learning.evaluation import rollouts
 from tdsg_learning.evaluation.evaluate import evaluate
 from tdsg_learning.training import env_check, trainer
-from tdsg_ros.bag.collect import CollectConfig, collect
 from tdsg_ros.bag.convert import convert
 
 REPO = Path(__file__).resolve().parents[2]
@@ -39,10 +38,7 @@ def _tdsg(*args: str) -> subprocess.CompletedProcess:
 @pytest.fixture(scope="module")
 def camera_data(tmp_path_factory) -> Path:
     """A converted `collect --camera` bag: 600 pointmaze-medium steps with their 64x64 frames."""
-    root = tmp_path_factory.mktemp("visual")
-    cfg = CollectConfig(env="pointmaze-medium", steps=600, episode_steps=200, seed=5, camera=True)
-    collect(cfg, root / "bag")
-    return convert(root / "bag", root / "cam.npz", topic_map=yaml.safe_load(CAMERA_MAP.read_text())).out
+    return camera_dataset(tmp_path_factory.mktemp("visual"), seed=5, steps=600)
 
 
 @pytest.fixture(scope="module")
@@ -124,20 +120,11 @@ def test_wrong_frames_are_refused_naming_the_input(visual_run):
         pol.subgoal(obs, obs)
 
 
-def _squares(rng: np.random.Generator, n: int, size: int = 32) -> tuple[np.ndarray, np.ndarray]:
-    """Frames with one bright 6x6 square at a random place, and the square's centre in [-1, 1]."""
-    pos = rng.integers(0, size - 6, size=(n, 2))
-    frames = np.zeros((n, size, size, 3), np.uint8)
-    for k, (r, c) in enumerate(pos):
-        frames[k, r : r + 6, c : c + 6] = 255
-    return frames, ((pos + 3) / size * 2 - 1).astype(np.float32)
-
-
 def test_trainer_learns_an_action_only_the_frames_show(tmp_path, one_torch_thread):
     """Actions = where the square is in the state frame; the state vectors are noise. Trained through
     trainer.train and loaded as a Policy, GCBC with an encoder predicts them from the frames."""
     rng = np.random.default_rng(0)
-    frames, actions = _squares(rng, 512)
+    frames, actions = squares(rng, 512)
     obs = rng.normal(size=(512, 4)).astype(np.float32)
     term = np.zeros(512, np.float32)
     term[63::64] = 1
@@ -208,7 +195,7 @@ def test_a_resumed_camera_run_equals_a_straight_one(method, tmp_path, one_torch_
     from tdsg_learning.training import rundir
 
     rng = np.random.default_rng(3)
-    frames, actions = _squares(rng, 256)
+    frames, actions = squares(rng, 256)
     obs = rng.normal(size=(256, 4)).astype(np.float32)
     term = np.zeros(256, np.float32)
     term[63::64] = 1

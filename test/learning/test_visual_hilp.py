@@ -12,16 +12,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-import yaml
+from visual_fixtures import assert_eval_replays_by_hand, camera_dataset
 
 from tdsg_learning import agents, envs
 from tdsg_learning.agents import hilp
 from tdsg_learning.data import dataset as ds
-from tdsg_learning.evaluation import rollouts
-from tdsg_learning.evaluation.evaluate import evaluate
 from tdsg_learning.training import trainer
-from tdsg_ros.bag.collect import CollectConfig, collect
-from tdsg_ros.bag.convert import convert
 
 REPO = Path(__file__).resolve().parents[2]
 ENV = "visual-pointmaze-medium"
@@ -30,11 +26,7 @@ OPTS = trainer.TrainOptions(progress=False, tensorboard=False)
 
 @pytest.fixture(scope="module")
 def camera_data(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("visual_hilp")
-    collect(CollectConfig(env="pointmaze-medium", steps=300, episode_steps=150, seed=9, camera=True),
-            root / "bag")  # fmt: skip
-    camera_map = yaml.safe_load((REPO / "config" / "bag_map_camera.yaml").read_text())
-    return convert(root / "bag", root / "cam.npz", topic_map=camera_map).out
+    return camera_dataset(tmp_path_factory.mktemp("visual_hilp"), seed=9, steps=300, episode_steps=150)
 
 
 @pytest.fixture(scope="module")
@@ -63,17 +55,7 @@ def test_deployed_hilp_reads_the_state_and_goal_frames(hilp_run):
 
 
 def test_eval_on_the_visual_env_replays_by_hand(hilp_run, tmp_path):
-    rep = evaluate(hilp_run, ENV, episodes=1, workers=1, max_steps=10, render=False, figure=False,
-                   show_progress=False, out=tmp_path / "eval.json")  # fmt: skip
-    spec = rollouts.episode_specs(ENV, "suite", 1)[0]
-    pol, env = agents.load_policy(hilp_run), envs.make(ENV)
-    obs = env.reset(start_cell=spec.start_cell, goal_cell=spec.goal_cell, seed=spec.seed)
-    goal, goal_frame = env.goal_observation(), env.goal_image()
-    for _ in range(10):
-        obs = env.step(pol(obs, goal, image=env.image(), goal_image=goal_frame)).obs
-    dist = float(np.linalg.norm(rollouts.body_xy(env) - np.asarray(env.goal_xy)[:2]))
-    assert rep["episodes_detail"][0]["final_distance"] == pytest.approx(dist, abs=2e-6)
-    env.close()
+    assert_eval_replays_by_hand(hilp_run, 0, tmp_path)
 
 
 def test_the_skill_actor_learns_an_action_only_the_frames_show(tmp_path, one_torch_thread):
@@ -87,8 +69,17 @@ def test_the_skill_actor_learns_an_action_only_the_frames_show(tmp_path, one_tor
     term = np.zeros(512, np.float32)
     term[63::64] = 1
     data = ds.Dataset(obs, actions, term, {"observation_fields": ["x", "y", "vx", "vy"]}, frames)
-    cfg = hilp.config_for("tiny", ENV, encoder="small", encoder_dim=64, hidden=[64], steps=250, lr=1e-3,
-                          crop_pad=1, skill_temperature=0.0)  # AWR with β = 0: behaviour cloning
+    cfg = hilp.config_for(
+        "tiny",
+        ENV,
+        encoder="small",
+        encoder_dim=64,
+        hidden=[64],
+        steps=250,
+        lr=1e-3,
+        crop_pad=1,
+        skill_temperature=0.0,
+    )  # AWR with β = 0: behaviour cloning
     pol = agents.load_policy(trainer.train(tmp_path / "run", hilp, cfg, data, ENV, "tiny", options=OPTS))
     z = pol.subgoal(obs, obs, goal_image=frames[::-1].copy(), image=frames)
     mse = float(np.square(pol.act(obs, z, image=frames) - actions).mean())

@@ -12,19 +12,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-import yaml
+from visual_fixtures import assert_eval_replays_by_hand, camera_dataset, squares
 
 from tdsg_learning import agents, envs
 from tdsg_learning.agents import tdsg
 from tdsg_learning.agents.tdsg import _precompute_frames
 from tdsg_learning.data import dataset as ds
 from tdsg_learning.data.sampling import GCDataset
-from tdsg_learning.evaluation import rollouts
-from tdsg_learning.evaluation.evaluate import evaluate
 from tdsg_learning.nn import cnn
 from tdsg_learning.training import trainer
-from tdsg_ros.bag.collect import CollectConfig, collect
-from tdsg_ros.bag.convert import convert
 
 REPO = Path(__file__).resolve().parents[2]
 ENV = "visual-pointmaze-medium"
@@ -35,11 +31,7 @@ TINY = {"encoder": "small", "encoder_dim": 32, "psi_steps": 30, "vae_steps": 20,
 
 @pytest.fixture(scope="module")
 def camera_data(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("visual_tdsg")
-    cfg = CollectConfig(env="pointmaze-medium", steps=400, episode_steps=200, seed=7, camera=True)
-    collect(cfg, root / "bag")
-    camera_map = yaml.safe_load((REPO / "config" / "bag_map_camera.yaml").read_text())
-    return convert(root / "bag", root / "cam.npz", topic_map=camera_map).out
+    return camera_dataset(tmp_path_factory.mktemp("visual_tdsg"), seed=7)
 
 
 @pytest.fixture(scope="module")
@@ -87,30 +79,12 @@ def test_deployed_tdsg_reads_the_state_and_goal_frames(tdsg_run):
 
 
 def test_eval_on_the_visual_env_replays_by_hand(tdsg_run, tmp_path):
-    rep = evaluate(tdsg_run, ENV, episodes=1, workers=1, max_steps=10, render=False, figure=False,
-                   show_progress=False, out=tmp_path / "eval.json")  # fmt: skip
-    spec = rollouts.episode_specs(ENV, "suite", 1)[3]
-    pol, env = agents.load_policy(tdsg_run), envs.make(ENV)
-    obs = env.reset(start_cell=spec.start_cell, goal_cell=spec.goal_cell, seed=spec.seed)
-    goal, goal_frame = env.goal_observation(), env.goal_image()
-    for _ in range(10):
-        obs = env.step(pol(obs, goal, image=env.image(), goal_image=goal_frame)).obs
-    dist = float(np.linalg.norm(rollouts.body_xy(env) - np.asarray(env.goal_xy)[:2]))
-    assert rep["episodes_detail"][3]["final_distance"] == pytest.approx(dist, abs=2e-6)
-    env.close()
-
-
-def _squares(rng: np.random.Generator, n: int, size: int = 32) -> tuple[np.ndarray, np.ndarray]:
-    pos = rng.integers(0, size - 6, size=(n, 2))
-    frames = np.zeros((n, size, size, 3), np.uint8)
-    for k, (r, c) in enumerate(pos):
-        frames[k, r : r + 6, c : c + 6] = 255
-    return frames, ((pos + 3) / size * 2 - 1).astype(np.float32)
+    assert_eval_replays_by_hand(tdsg_run, 3, tmp_path)
 
 
 def test_the_low_actor_learns_an_action_only_the_frames_show(tmp_path, one_torch_thread):
     rng = np.random.default_rng(2)
-    frames, actions = _squares(rng, 512)
+    frames, actions = squares(rng, 512)
     obs = rng.normal(size=(512, 4)).astype(np.float32)  # noise: the action is in the frames only
     term = np.zeros(512, np.float32)
     term[63::64] = 1

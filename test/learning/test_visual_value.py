@@ -10,16 +10,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-import yaml
+from visual_fixtures import assert_eval_replays_by_hand, camera_dataset, squares
 
 from tdsg_learning import agents, envs
 from tdsg_learning.data import dataset as ds
-from tdsg_learning.evaluation import rollouts
-from tdsg_learning.evaluation.evaluate import evaluate
 from tdsg_learning.nn import cnn
 from tdsg_learning.training import trainer
-from tdsg_ros.bag.collect import CollectConfig, collect
-from tdsg_ros.bag.convert import convert
 
 REPO = Path(__file__).resolve().parents[2]
 ENV = "visual-pointmaze-medium"
@@ -29,11 +25,9 @@ METHODS = ["gcivl", "gciql"]
 
 @pytest.fixture(scope="module")
 def camera_data(tmp_path_factory) -> ds.Dataset:
-    root = tmp_path_factory.mktemp("visual_value")
-    collect(CollectConfig(env="pointmaze-medium", steps=300, episode_steps=150, seed=8, camera=True),
-            root / "bag")  # fmt: skip
-    camera_map = yaml.safe_load((REPO / "config" / "bag_map_camera.yaml").read_text())
-    return ds.load(convert(root / "bag", root / "cam.npz", topic_map=camera_map).out)
+    return ds.load(
+        camera_dataset(tmp_path_factory.mktemp("visual_value"), seed=8, steps=300, episode_steps=150)
+    )
 
 
 @pytest.fixture(scope="module", params=METHODS)
@@ -49,8 +43,9 @@ def test_gciql_q_reads_the_action_between_the_two_frames():
     from tdsg_learning.agents import gciql
 
     torch.manual_seed(0)
-    cfg = gciql.config_for("tiny", ENV, encoder="small", encoder_dim=16, image_shape=[16, 16, 3],
-                           proprio=True)
+    cfg = gciql.config_for(
+        "tiny", ENV, encoder="small", encoder_dim=16, image_shape=[16, 16, 3], proprio=True
+    )
     q = gciql.build_networks(cfg, 6, 2)["q"]
     frames = torch.randint(0, 256, (4, 16, 16, 3), dtype=torch.uint8)
     s, g = cnn.pack(frames, torch.randn(4, 4)), cnn.pack(frames.flip(0), torch.randn(4, 4))
@@ -80,31 +75,13 @@ def test_deployed_policy_reads_the_state_and_goal_frames(run):
 
 
 def test_eval_on_the_visual_env_replays_by_hand(run, tmp_path):
-    rep = evaluate(run, ENV, episodes=1, workers=1, max_steps=10, render=False, figure=False,
-                   show_progress=False, out=tmp_path / "eval.json")  # fmt: skip
-    spec = rollouts.episode_specs(ENV, "suite", 1)[4]
-    pol, env = agents.load_policy(run), envs.make(ENV)
-    obs = env.reset(start_cell=spec.start_cell, goal_cell=spec.goal_cell, seed=spec.seed)
-    goal, goal_frame = env.goal_observation(), env.goal_image()
-    for _ in range(10):
-        obs = env.step(pol(obs, goal, image=env.image(), goal_image=goal_frame)).obs
-    dist = float(np.linalg.norm(rollouts.body_xy(env) - np.asarray(env.goal_xy)[:2]))
-    assert rep["episodes_detail"][4]["final_distance"] == pytest.approx(dist, abs=2e-6)
-    env.close()
-
-
-def _squares(rng: np.random.Generator, n: int, size: int = 32) -> tuple[np.ndarray, np.ndarray]:
-    pos = rng.integers(0, size - 6, size=(n, 2))
-    frames = np.zeros((n, size, size, 3), np.uint8)
-    for k, (r, c) in enumerate(pos):
-        frames[k, r : r + 6, c : c + 6] = 255
-    return frames, ((pos + 3) / size * 2 - 1).astype(np.float32)
+    assert_eval_replays_by_hand(run, 4, tmp_path)
 
 
 @pytest.mark.parametrize("method", METHODS)
 def test_the_actor_learns_an_action_only_the_frames_show(method, tmp_path, one_torch_thread):
     rng = np.random.default_rng(4)
-    frames, actions = _squares(rng, 512)
+    frames, actions = squares(rng, 512)
     obs = rng.normal(size=(512, 4)).astype(np.float32)  # noise: the action is in the frames only
     term = np.zeros(512, np.float32)
     term[63::64] = 1
