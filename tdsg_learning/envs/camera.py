@@ -151,7 +151,9 @@ class Camera:
             cam.lookat[:] = (0.0, 0.0, 0.0)  # the maze is centred on the world origin
         cam.distance = self._distance
         self._renderer.update_scene(self.data, camera=cam)
-        return np.ascontiguousarray(self._renderer.render(), dtype=np.uint8)
+        frame = np.ascontiguousarray(self._renderer.render(), dtype=np.uint8)
+        release_gl_context()
+        return frame
 
     def intrinsics(self) -> tuple[float, float, float, float]:
         """(fx, fy, cx, cy) in pixels of the pinhole the renderer uses (square pixels, vertical fovy)."""
@@ -162,6 +164,24 @@ class Camera:
         self._renderer.close()
 
 
+def release_gl_context() -> None:
+    """Leave no EGL context current on this thread (MuJoCo's renderer leaves its own current).
+
+    An EGL context current on one thread cannot be made current on another (EGL_BAD_ACCESS), and
+    `mujoco.Renderer` makes its context current to free it. A renderer used on a node's executor
+    thread and closed, or garbage-collected, on another thread then raised inside `__del__`; in a
+    test session that exception, raised by the collector in the middle of an unrelated
+    `ast.parse`, corrupted CPython 3.11's parser state ("AST constructor recursion depth
+    mismatch"). Each render makes the context current again itself."""
+    if os.environ.get("MUJOCO_GL") != "egl":
+        return
+    from mujoco import egl
+
+    if egl.EGL_DISPLAY is not None:
+        egl.EGL.eglMakeCurrent(egl.EGL_DISPLAY, egl.EGL.EGL_NO_SURFACE, egl.EGL.EGL_NO_SURFACE,
+                               egl.EGL.EGL_NO_CONTEXT)  # fmt: skip
+
+
 def make_renderer(model: Any, height: int, width: int) -> Any:
     """A `mujoco.Renderer`; RuntimeError naming MUJOCO_GL and the fix when no GL context can be made.
 
@@ -170,7 +190,9 @@ def make_renderer(model: Any, height: int, width: int) -> Any:
     import mujoco
 
     try:
-        return mujoco.Renderer(model, height, width)
+        renderer = mujoco.Renderer(model, height, width)
+        release_gl_context()
+        return renderer
     except Exception as exc:  # noqa: BLE001 - GL errors come as several types (FatalError, GLError)
         gl = os.environ.get("MUJOCO_GL", "(unset)")
         other = "osmesa" if gl == "egl" else "egl"

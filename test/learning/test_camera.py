@@ -95,3 +95,28 @@ def test_ant_frames():
 def test_bad_settings_name_the_field(kwargs, field):
     with pytest.raises(ValueError, match=field):
         CameraConfig(**kwargs).check()
+
+
+def test_a_camera_used_on_one_thread_closes_and_renders_on_another(env):
+    """Nodes render on their executor's thread and are destroyed (or collected) on another. The
+    camera leaves no context current, so that other thread can render and free it; with MuJoCo's
+    renderer left as it is, `close` there raised EGL_BAD_ACCESS (inside `__del__`, an exception
+    that broke an unrelated `ast.parse` of a later test)."""
+    import threading
+
+    out: dict = {}
+
+    def use() -> None:
+        out["cam"] = Camera(env, CameraConfig(32, 32, "follow"))
+        out["frame"] = out["cam"].render()
+
+    t = threading.Thread(target=use)
+    t.start()
+    t.join()
+    cam = out["cam"]
+    np.testing.assert_array_equal(cam.render(), out["frame"])  # the same state, now on this thread
+    other = threading.Thread(target=lambda: out.setdefault("again", cam.render()))
+    other.start()
+    other.join()
+    np.testing.assert_array_equal(out["again"], out["frame"])
+    cam.close()  # on a thread that did not create it
