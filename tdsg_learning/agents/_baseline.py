@@ -186,6 +186,6 @@ class FlatPolicy(BasePolicy):
         """A camera run: the packed state and goal (cond: the goal frame, flattened) through the actor.
         The goal's proprio columns are zeros: the networks read the first state's proprio only."""
         goals = cond.reshape(frames.shape).to(torch.uint8)
-        p = obs[:, cnn.PROPRIO_FROM :] if getattr(self.config, "proprio", False) else None
+        p = cnn.proprio_of(obs, getattr(self.config, "proprio", False))
         pair = [cnn.pack(frames, p), cnn.pack(goals, None if p is None else torch.zeros_like(p))]
         return self.actor.trunk(torch.cat(pair, -1)).clamp(-1.0, 1.0)

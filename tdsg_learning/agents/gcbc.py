@@ -193,6 +193,6 @@ class Policy(bl.FlatPolicy):
     def _act_image(self, obs: torch.Tensor, cond: torch.Tensor, frames: torch.Tensor) -> torch.Tensor:
         """The mean action for the frame and the goal frame (cond: the goal frame, flattened)."""
         goals = cond.reshape(frames.shape).to(torch.uint8)
-        proprio = obs[:, cnn.PROPRIO_FROM :] if self.config.proprio else None
+        proprio = cnn.proprio_of(obs, self.config.proprio)
         z = self.actor.features(frames, goals, proprio)
         return self.actor.head.trunk(z).clamp(-1.0, 1.0)

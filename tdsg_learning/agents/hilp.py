@@ -220,7 +220,7 @@ class Policy(BasePolicy):
 
     # -- camera runs: the states packed with their frames (nn.cnn.pack), then as for state vectors -------
     def _packed(self, obs: torch.Tensor, frames: torch.Tensor) -> torch.Tensor:
-        return cnn.pack(frames, obs[:, cnn.PROPRIO_FROM :] if self.config.proprio else None)
+        return cnn.pack(frames, cnn.proprio_of(obs, self.config.proprio))
 
     @torch.inference_mode()
     def _subgoal_image(self, obs: torch.Tensor, goal: torch.Tensor, goal_frames: torch.Tensor,

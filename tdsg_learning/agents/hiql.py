@@ -357,7 +357,7 @@ class Policy(BasePolicy):
         return self.low.trunk(low_input(obs, cond, self.config)).clamp(-1.0, 1.0)
 
     def _view(self, obs: torch.Tensor, frames: torch.Tensor) -> cnn.View:
-        return cnn.View(frames, obs[:, cnn.PROPRIO_FROM :] if self.config.proprio else None)
+        return cnn.View(frames, cnn.proprio_of(obs, self.config.proprio))
 
     @torch.inference_mode()
     def _subgoal_image(self, obs: torch.Tensor, goal: torch.Tensor, goal_frames: torch.Tensor,

@@ -54,6 +54,11 @@ ENCODER_CHOICES = ("none", *KINDS)  # "none": the agent reads state vectors
 PROPRIO_FROM = 2
 
 
+def proprio_of(obs: torch.Tensor, proprio: bool) -> torch.Tensor | None:
+    """The state features a camera run reads beside its frames (`proprio`: the ant's joints), or None."""
+    return obs[:, PROPRIO_FROM:] if proprio else None
+
+
 def check_encoder_fields(cfg: Any) -> None:
     """An agent config's camera fields: a known encoder, crop_pad >= 0, image_shape [H, W, C] or empty."""
     if cfg.encoder not in ENCODER_CHOICES:
