@@ -29,6 +29,7 @@ SINGLE_WRITER: tuple[T.Topic, ...] = (T.OBSERVATION, T.COMMAND, T.CMD_VEL)
 # How long a fresh participant listens for the graph before it is judged free: a busy lockstep loop on
 # the loaded 2-core VM answered a newcomer's discovery only after 2 s in 1 of 4 trials.
 DISCOVERY_S = 3.0
+UNNAMED = "a node not yet named"  # a publisher whose participant's node name has not arrived
 
 
 class GraphBusy(ValueError):
@@ -117,11 +118,16 @@ def foreign(node: Any, topics: tuple[T.Topic, ...] = OWN_TOPICS, limit: int = 0)
             who = sorted(
                 {T.resolve(p.node_name, p.node_namespace) for p in pubs if "_UNKNOWN_" not in p.node_name}
             )
-            found.append(f"{name} (published by {', '.join(who) or 'a node not yet named'})")
+            found.append(f"{name} (published by {', '.join(who) or UNNAMED})")
     if limit == 0:
         there = {T.resolve(n, s) for n, s in node.get_node_names_and_namespaces()}
         found += [f"{T.resolve(n, ns)} (node)" for n in NODE_NAMES if T.resolve(n, ns) in there]
     return found
+
+
+def _unnamed(found: list[str]) -> bool:
+    """Whether a publisher in `foreign`'s findings still waits for its node's name."""
+    return any(UNNAMED in f for f in found)
 
 
 def check_graph_free(node: Any, executor: Any, window_s: float = DISCOVERY_S) -> None:
@@ -142,9 +148,10 @@ def check_graph_free(node: Any, executor: Any, window_s: float = DISCOVERY_S) ->
     if not found:
         return
     # Discovery arrives piecemeal (a participant, then its endpoints, then node names): report once
-    # nothing new came for half a second, or after 3 s.
+    # nothing new came for half a second and every publisher found has its node name, or after 3 s
+    # (under load a name can trail its endpoints by more than half a second).
     last, quiet, give_up = found, time.monotonic() + 0.5, time.monotonic() + 3.0
-    while time.monotonic() < min(quiet, give_up):
+    while time.monotonic() < give_up and (time.monotonic() < quiet or _unnamed(found)):
         executor.spin_once(timeout_sec=0.1)
         found = foreign(node) or found
         if found != last:
