@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import subprocess
 import sys
 from dataclasses import dataclass
@@ -61,7 +62,28 @@ def stage_steps_at(method: str, config: Any, global_step: int) -> dict[str, int]
     return done
 
 
-def snapshots_of(spec: str, rates_file: Path) -> list[Snapshot]:
+def recorded_snapshots(label: str, run: Path, steps: list[int], out: Path) -> list[Snapshot]:
+    """A job whose run directory is gone from this machine (runs stay out of git): its snapshots'
+    env, method and work as `table.json` under `out` recorded them, and its deployment settings
+    from the evaluation files there, which must name this run."""
+    table = out / "table.json"
+    rows = json.loads(table.read_text()) if table.exists() else []
+    snaps = []
+    for step in steps:
+        row = next((r for r in rows if r["job"] == label and r["step"] == step), None)
+        evals = sorted(out.glob(f"{label}-s{step}-*.json"))
+        if row is None or not evals:
+            raise SystemExit(f"--job {label}: no run {run} and no record of step {step} in {table}")
+        rec = json.loads(evals[0].read_text())
+        path = run / "snapshots" / f"step_{step}"
+        if Path(rec["run"]).resolve() != path:
+            raise SystemExit(f"--job {label}: {evals[0]} evaluated {rec['run']}, not {path}")
+        snaps.append(Snapshot(label, row["method"], row["env"], step, path, row["minutes"], rec["deploy"]))
+    print(f"{label}: {run} is not on this machine; using its recorded snapshots in {out}")
+    return snaps
+
+
+def snapshots_of(spec: str, rates_file: Path, out: Path) -> list[Snapshot]:
     from tdsg_learning import agents
     from tdsg_learning.experiments import rates
 
@@ -70,6 +92,8 @@ def snapshots_of(spec: str, rates_file: Path) -> list[Snapshot]:
     if not label or not run_s or not steps_s:
         raise SystemExit(f"--job {spec!r}: expected LABEL=RUN_DIR@STEP,STEP,...")
     run = Path(run_s).resolve()
+    if not run.exists():
+        return recorded_snapshots(label, run, [int(s) for s in steps_s.split(",")], out)
     try:
         rec = agents.read_record(run)
     except (OSError, ValueError) as e:
@@ -150,6 +174,27 @@ def by_distance(env_name: str, rec: dict) -> list[tuple[int, int]]:
     return [(a, b) for a, b in out]
 
 
+def group_of(label: str) -> str:
+    """The job a label is a training seed of: `medium-tdsg-seed1` and `medium-tdsg` are one job."""
+    return re.sub(r"-seed\d+$", "", label)
+
+
+def seed_means(job_means: dict[tuple[str, str, str], list[tuple[str, str, float]]], tasks: list[str]) -> str:
+    """Markdown: per job, the mean over its training seeds of each seed's mean over snapshots
+    (only jobs with every snapshot evaluated), and each seed's figure."""
+    head = "| env | job | method | seeds | " + " | ".join(f"{t} mean % | per seed" for t in tasks) + " |"
+    lines = [head, "|---|---|---|---|" + "---|---|" * len(tasks)]
+    for (env, group, method), vals in job_means.items():
+        seeds = sorted({lab for lab, _, _ in vals})
+        cells = []
+        for t in tasks:
+            v = [m for lab, task, m in vals if task == t]
+            cells += [pct(float(np.mean(v))) if len(v) == len(seeds) else "not run",
+                      " / ".join(pct(m) for m in v)]  # fmt: skip
+        lines.append(f"| {env} | {group} | {method} | {len(seeds)} | " + " | ".join(cells) + " |")
+    return "Mean over training seeds (each seed: the mean of its snapshots):\n\n" + "\n".join(lines) + "\n\n"
+
+
 def pct(x: float) -> str:
     return f"{100 * x:.1f}"
 
@@ -173,7 +218,7 @@ def main() -> int:
     out.mkdir(parents=True, exist_ok=True)
     reuse = [Path(r).resolve() for r in args.reuse]
     tasks = [(t, n) for t, n in TASKS if t in args.tasks.split(",")]
-    jobs = [snapshots_of(spec, Path(args.rates)) for spec in args.job]
+    jobs = [snapshots_of(spec, Path(args.rates), out) for spec in args.job]
     labels = [snaps[0].label for snaps in jobs]
     if len(set(labels)) < len(labels):
         p.error(f"--job labels must differ (they name the evaluation files): {labels}")
@@ -190,6 +235,7 @@ def main() -> int:
         "|---|---|---|---|" + "---|" * len(DISTANCE_BINS),
     ]
     record = []
+    job_means: dict[tuple[str, str, str], list[tuple[str, str, float]]] = {}
     for snaps in jobs:
         per_task: dict[str, list[float]] = {t: [] for t, _ in tasks}
         for snap in snaps:
@@ -224,12 +270,16 @@ def main() -> int:
                 continue
             partial = f" (of {len(v)})" if len(v) < len(snaps) else ""  # --existing-only: some missing
             cells += [pct(v.mean()) + partial, f"{pct(v.min())}-{pct(v.max())}"]
+            if not partial:
+                job_means.setdefault((s0.env, group_of(s0.label), s0.method), []).append(
+                    (s0.label, t, float(v.mean())))
         summary.append(f"| {s0.env} | {s0.label} | {s0.method} | {len(snaps)} | {s0.minutes:.1f} | "
                        + " | ".join(cells) + " |")  # fmt: skip
     text = (
         f"Work unit: {Path(args.rates).name} (calibrated CPU-minutes; gradient steps only). Evaluation seed "
         f"{args.seed}; suite = 5 tasks × 20 episodes, random = 200 pairs.\n\n"
-        "Mean over the evaluated snapshots:\n\n" + "\n".join(summary)
+        + seed_means(job_means, [t for t, _ in tasks])
+        + "Mean over the evaluated snapshots:\n\n" + "\n".join(summary)
         + "\n\nPer snapshot:\n\n" + "\n".join(rows)
         + "\n\nRandom pairs by BFS distance from start to goal, each job's last snapshot (success % "
         "(successes/episodes)):\n\n" + "\n".join(distance) + "\n"
