@@ -199,9 +199,10 @@ def collected(legged: bool, twist: bool = False, camera: bool = False) -> list[T
     return out + ([CAMERA_IMAGE, CAMERA_INFO] if camera else [])
 
 
-def recorded_by_default() -> list[Topic]:
-    """The recorder's default topics: what the sim bridge publishes plus the loop's subgoal/command."""
-    return [t for t in TABLE if t.record]
+def recorded_by_default(camera: bool = False) -> list[Topic]:
+    """The recorder's default topics: what the sim bridge publishes plus the loop's subgoal/command;
+    `camera` (a loop whose bridge renders frames): camera/image_raw and camera_info too."""
+    return [t for t in TABLE if t.record] + ([CAMERA_IMAGE, CAMERA_INFO] if camera else [])
 
 
 def label_of(name: str) -> str:

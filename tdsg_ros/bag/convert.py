@@ -177,28 +177,31 @@ def _not_in_bag(bag_name: str, topic: str, topics: Iterable[str]) -> ConvertErro
 
 
 def _resolve(
-    bag: str | Path, topic_map: TopicMap | dict | None, namespace: str | None
+    bag: str | Path, topic_map: TopicMap | dict | None, namespace: str | None, camera: bool = False
 ) -> tuple[Any, TopicMap]:
-    """The bag's files and metadata, and the topic map (the default one under the bag's namespace)."""
+    """The bag's files and metadata, and the topic map (the default one under the bag's namespace,
+    with the camera's frames if `camera`)."""
     try:
         source = resolve(bag)
     except BagError as exc:
         raise ConvertError(str(exc)) from None
     if topic_map is None:
-        topic_map = default_map(namespace if namespace is not None else detect_namespace(source))
+        ns = namespace if namespace is not None else detect_namespace(source)
+        topic_map = default_map(ns, camera=camera)
     return source, topic_map if isinstance(topic_map, TopicMap) else parse_map(topic_map)
 
 
-def product_map(bag: str | Path, namespace: str | None = None) -> TopicMap:
-    """The default topic map (our own bags') under `namespace`, or under the bag's own (None).
+def product_map(bag: str | Path, namespace: str | None = None, camera: bool = False) -> TopicMap:
+    """The default topic map (our own bags') under `namespace`, or under the bag's own (None);
+    `camera`: camera/image_raw as the dataset's frames too (a `collect --camera` or camera-run bag).
 
     ConvertError for a bad namespace, or a bag holding several loops and no namespace given."""
     if namespace is not None:
         try:
-            return parse_map(default_map(normalize_namespace(namespace)))
+            return parse_map(default_map(normalize_namespace(namespace), camera=camera))
         except ValueError as exc:
             raise ConvertError(f"--namespace: {exc}") from None
-    return _resolve(bag, None, None)[1]
+    return _resolve(bag, None, None, camera)[1]
 
 
 Role = tuple[str, int, FieldDecoder | ImageDecoder | None]  # (role, observation source index, decoder)

@@ -23,11 +23,14 @@ from tdsg_ros import topics as T
 from tdsg_ros.bag.read import Channel
 
 
-def default_map(namespace: str = "/") -> dict[str, Any]:
-    """The topic map of our own bags; `namespace` for a graph recorded under `-r __ns:=/robot1`."""
+def default_map(namespace: str = "/", camera: bool = False) -> dict[str, Any]:
+    """The topic map of our own bags; `namespace` for a graph recorded under `-r __ns:=/robot1`;
+    `camera`: with the sim camera's camera/image_raw as the image source (config/bag_map_camera.yaml)."""
+    image = [{"topic": T.CAMERA_IMAGE.resolve(namespace), "type": T.CAMERA_IMAGE.msgtype}] if camera else []
     return {
         "observation": [
-            {"topic": T.OBSERVATION.resolve(namespace), "type": T.OBSERVATION.msgtype, "fields": ["data"]}
+            {"topic": T.OBSERVATION.resolve(namespace), "type": T.OBSERVATION.msgtype, "fields": ["data"]},
+            *image,
         ],
         "action": {"topic": T.COMMAND.resolve(namespace), "type": T.COMMAND.msgtype, "fields": ["data"]},
         "episode": T.EPISODE.resolve(namespace),

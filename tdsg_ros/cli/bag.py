@@ -45,6 +45,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="without --map: the namespace the loop was recorded under, e.g. /robot1 (default: the "
         "bag's own, found from its topics; needed when the bag holds several robots' loops)",
     )  # fmt: skip
+    pc.add_argument("--camera", action="store_true",
+                    help="without --map: also the sim camera's frames (camera/image_raw) as the dataset's "
+                    "images, for a `tdsg collect --camera` bag or a camera run's `tdsg ros eval` bag")
     pc.add_argument("--env", default=None, help="environment name to record in the metadata (a bag that "
                     "records another env is refused unless --force-env)")
     pc.add_argument("--force-env", action="store_true",
@@ -85,11 +88,12 @@ def run_convert(args: argparse.Namespace) -> int:
                 parse_name(args.env)
             except ValueError as exc:
                 raise ConvertError(f"--env: {exc}") from None
-        if args.map and args.namespace is not None:
-            raise ConvertError("--namespace applies to the default topic map; a --map names its own topics")
+        if args.map and (args.namespace is not None or args.camera):
+            flag = "--namespace" if args.namespace is not None else "--camera"
+            raise ConvertError(f"{flag} applies to the default topic map; a --map names its own topics")
         # The default map under the bag's own namespace: a product bag recorded under /robot1 holds
         # /robot1/tdsg/observation, which the root map would report as missing.
-        tm = load_map(args.map) if args.map else product_map(args.bag, args.namespace)
+        tm = load_map(args.map) if args.map else product_map(args.bag, args.namespace, args.camera)
         if args.staleness is not None:
             if not 0 <= args.staleness < float("inf"):
                 raise ConvertError(f"--staleness {args.staleness}: must be a finite number >= 0 (seconds)")

@@ -119,6 +119,19 @@ def _value(v: Any) -> str:
     return str(v)
 
 
+def camera_on(cfg: BringupConfig) -> bool:
+    """Does this graph's sim bridge render camera frames (a camera env)?"""
+    return cfg.env.startswith("visual-")
+
+
+def recorded_topics(cfg: BringupConfig) -> list[str] | None:
+    """The recorder's topics: `record_topics`, else for a camera env the default ones plus the camera's
+    (so its bag converts back into frames: `tdsg bag convert --camera`), else None (its default)."""
+    if cfg.record_topics:
+        return list(cfg.record_topics)
+    return [t.node_name for t in T.recorded_by_default(camera=True)] if camera_on(cfg) else None
+
+
 def node_params(cfg: BringupConfig) -> dict[str, dict[str, Any]]:
     """The -p parameters of each node for this configuration."""
     params: dict[str, dict[str, Any]] = {
@@ -128,7 +141,7 @@ def node_params(cfg: BringupConfig) -> dict[str, dict[str, Any]]:
             "seed": cfg.seed,
             "task_id": cfg.task_id,
             "max_steps": cfg.max_steps,
-            **({"camera": True} if cfg.env.startswith("visual-") else {}),  # a camera env renders frames
+            **({"camera": True} if camera_on(cfg) else {}),  # a camera env renders frames
         },
         "planner": {"run": cfg.run, "report_latency": cfg.report_latency, "env": cfg.env,  # env: checked
                     "sync": cfg.mode == "lockstep"},  # against the run; sync: camera frame pairing
@@ -150,8 +163,9 @@ def node_params(cfg: BringupConfig) -> dict[str, dict[str, Any]]:
         # Sim-time stamps are not used: /clock for step k+1 and command k are sent by different
         # processes, and sim time cannot order a command within its step.
         params["recorder"] = {"output": cfg.record, "use_sim_time": False}
-        if cfg.record_topics:
-            params["recorder"]["topics"] = list(cfg.record_topics)
+        topics = recorded_topics(cfg)
+        if topics:
+            params["recorder"]["topics"] = topics
     for key, value in (cfg.deploy or {}).items():  # both levels load the policy with them
         for node in ("planner", "controller"):
             params[node][f"deploy.{key}"] = value
@@ -191,7 +205,7 @@ def with_wait_counts(params: dict[str, dict[str, Any]], cfg: BringupConfig, reco
     """`params` plus each lockstep publisher's `wait_for_subscribers` (the recorder's reader counted
     only if `recorder`: in one executor it cannot be waited for)."""
     record = cfg.record if recorder else None
-    counts = subscriber_counts(cfg.mode, record, cfg.record_topics, _interface(cfg) == "twist")
+    counts = subscriber_counts(cfg.mode, record, recorded_topics(cfg), _interface(cfg) == "twist")
     for name, count in counts.items():
         params[name].setdefault("wait_for_subscribers", count)
     return params
@@ -355,9 +369,8 @@ def up_in_process(cfg: BringupConfig, until: Callable[[], bool] | None = None) -
 
             sim_time = Parameter("use_sim_time", value=bool(params["recorder"]["use_sim_time"]))
             built.append(
-                Recorder(
-                    output=cfg.record, topics=cfg.record_topics, parameter_overrides=[sim_time], namespace=ns
-                )
+                Recorder(output=cfg.record, topics=recorded_topics(cfg), parameter_overrides=[sim_time],
+                         namespace=ns)  # fmt: skip
             )
         for n in built:
             executor.add_node(n)

@@ -55,9 +55,33 @@ def resolve_env(run: str, env: str | None = None, map_path: str | None = None) -
     if env:
         env_check.check_env(env)
         check_fields(run, record, env)
+        check_camera(run, record, env)
         map_runs.check_run_env(run, trained, env)
         return registry.canonical(env)
     return map_runs.env_for_run(run, trained)
+
+
+def check_camera(run: str, record: dict[str, Any], env: str) -> None:
+    """ValueError unless a camera run (one trained with an image encoder) gets a camera env whose
+    frames have its size: on a state env no frame would come and every command would be a zero
+    one after a timeout (1 step/s), on another size every frame would be refused."""
+    from tdsg_learning.envs import registry
+    from tdsg_learning.envs.camera import CameraConfig
+
+    shape = (record.get("config") or {}).get("image_shape")
+    if not shape:
+        return
+    if not registry.is_visual(env):
+        raise ValueError(
+            f"run {run} reads camera frames ({record.get('method')}, frames {list(shape)}); run it on a "
+            f"camera env ({', '.join(registry.VISUAL_ENV_NAMES)}), not {env!r}"
+        )
+    cam = CameraConfig()
+    if tuple(shape) != (cam.height, cam.width, 3):
+        raise ValueError(
+            f"run {run} was trained on {list(shape)} frames, but {env}'s camera gives "
+            f"{[cam.height, cam.width, 3]}"
+        )
 
 
 def check_fields(run: str, record: dict[str, Any], env: str) -> None:
