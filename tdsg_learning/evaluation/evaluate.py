@@ -4,8 +4,9 @@ Rollouts are in `rollouts`, statistics (95% Wilson score intervals, per task
 and overall) in `stats`, videos and figures in `tdsg_learning.viz`.
 
 Outputs, in the run directory unless told otherwise: `eval.json` (or
-`eval-<tasks>.json` for the other task sets), one GIF per task under `videos/`,
-and a figure in the style of the paper's Figure 4 (maze, dataset states,
+`eval-<tasks>.json` for the other task sets), one GIF per task under `videos/`
+(beside it, on a camera env or when asked, a PNG strip of the sim camera's frames along the same
+rollout and the goal's frame), and a figure in the style of the paper's Figure 4 (maze, dataset states,
 anchors, one rollout with its subgoals) under `figures/`.
 """
 
@@ -21,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from tdsg_learning.envs import tasks
-from tdsg_learning.envs.registry import label
+from tdsg_learning.envs.registry import is_visual, label
 from tdsg_learning.evaluation.recording import record_rollouts
 from tdsg_learning.evaluation.rollouts import (
     DEFAULT_BATCH,
@@ -35,7 +36,9 @@ from tdsg_learning.evaluation.rollouts import (
 from tdsg_learning.evaluation.stats import summarize
 from tdsg_learning.util import atomic
 from tdsg_learning.viz.figure4 import figure4
-from tdsg_learning.viz.media import write_gif
+from tdsg_learning.viz.media import Rollout, evenly, write_frame_strip, write_gif
+
+CAMERA_STRIP_FRAMES = 6  # camera frames per strip on a camera env (the first and last state included)
 
 
 def eval_filename(task_set: str, env_name: str | None = None) -> str:
@@ -98,13 +101,19 @@ def evaluate(
     show_progress: bool = True,
     min_bfs: int | None = None,
     deploy: dict[str, Any] | None = None,
+    camera_frames: int | None = None,
 ) -> dict[str, Any]:
     """Evaluate the run in `run_dir` and write eval.json (+ videos and the Figure-4 plot).
 
     `policy_factory` (picklable, no arguments) replaces `policy.load(run_dir)`,
     e.g. for scripted reference policies. `out` overrides the JSON path. `deploy`: deployment
     settings over the run's config (`policy.load`'s); recorded in the report either way.
+    `camera_frames`: frames per camera strip beside each GIF (None: CAMERA_STRIP_FRAMES on a camera
+    env, none on a state env, where the sim camera renders them for the strip alone; 0: none).
     """
+    strip = (CAMERA_STRIP_FRAMES if is_visual(env_name) else 0) if camera_frames is None else camera_frames
+    if strip < 0:
+        raise ValueError(f"camera_frames {camera_frames}: must be >= 0")
     run_dir = Path(run_dir)
     factory = policy_factory or functools.partial(load_policy, str(run_dir), "cpu", deploy)
     specs = episode_specs(env_name, task_set, episodes, seed, min_bfs)
@@ -128,7 +137,8 @@ def evaluate(
         "episodes_detail": [asdict(r) for r in results],
     }
     if render or figure:
-        report.update(_media(factory(), run_dir, env_name, task_set, specs, render, figure, max_steps))
+        media = _media(factory(), run_dir, env_name, task_set, specs, render, figure, max_steps, strip)
+        report.update(media)
     default = eval_filename(task_set, foreign_env(run_dir, env_name))  # per env for another maze
     out_path = Path(out) if out is not None else run_dir / default
     atomic.atomic_write_text(out_path, json.dumps(report, indent=1))
@@ -145,9 +155,11 @@ def _media(
     render: bool,
     figure: bool,
     max_steps: int | None,
+    strip: int = 0,
 ) -> dict[str, Any]:
-    """One rollout per chosen task, re-run in this process: the GIFs (`videos`) and the Figure-4 plot
-    of the first (`figure`), for the report."""
+    """One rollout per chosen task, re-run in this process: the GIFs (`videos`), with `strip` > 0 a
+    strip of that many camera frames beside each (`camera_frames`: path, steps), and the Figure-4
+    plot of the first (`figure`), for the report."""
     media: dict[str, Any] = {}
     tag = "" if task_set == "suite" else f"-{task_set}"
     name = label(env_name)  # a map env's full name is a path: not a file name
@@ -156,17 +168,23 @@ def _media(
         first.setdefault(s.task_id, s)
     # Videos for every suite task; for random pairs only the first 5 (50 GIFs tell nothing more).
     chosen = list(first.values()) if task_set == "suite" else list(first.values())[:5]
-    videos, fig_rollout = {}, None
-    for s, ro in zip(
-        chosen, record_rollouts(pol, env_name, chosen, render=render, max_steps=max_steps), strict=True
-    ):
+    videos, strips, fig_rollout = {}, {}, None
+    recorded = record_rollouts(
+        pol, env_name, chosen, render=render, max_steps=max_steps, camera_frames=render and strip > 0
+    )
+    for s, ro in zip(chosen, recorded, strict=True):
         if render:
             vpath = run_dir / "videos" / f"{name}{tag}-task{s.task_id}.gif"
             write_gif(ro.frames, vpath)
             videos[str(s.task_id)] = str(vpath)
+        if ro.camera:
+            cpath = run_dir / "videos" / f"{name}{tag}-task{s.task_id}-camera.png"
+            strips[str(s.task_id)] = _camera_strip(ro, cpath, strip)
         if fig_rollout is None:
             fig_rollout = (s, ro)
     media["videos"] = videos
+    if strips:
+        media["camera_frames"] = strips
     if figure and fig_rollout is not None:
         s, ro = fig_rollout
         fpath = run_dir / "figures" / f"{name}{tag}-figure4.png"
@@ -182,3 +200,11 @@ def _media(
         )
         media["figure"] = str(fpath)
     return media
+
+
+def _camera_strip(ro: Rollout, path: Path, count: int) -> dict[str, Any]:
+    """Write `count` of the rollout's camera frames (evenly spaced) and its goal frame as one PNG;
+    returns its record for eval.json: the path and the step of each frame."""
+    pick = evenly(len(ro.camera), count)
+    write_frame_strip([ro.camera[k] for k in pick], path, goal=ro.camera_goal)
+    return {"path": str(path), "steps": [int(ro.camera_steps[k]) for k in pick]}

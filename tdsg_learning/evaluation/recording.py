@@ -8,7 +8,7 @@ evaluation while evaluation draws through viz.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -44,14 +44,45 @@ def _set_up_renderer(env: Any, size: int) -> None:
         }
 
 
+class CameraFrames:
+    """The sim camera's frames of a pool of envs: a camera env's own camera, else a `Camera` made for
+    the state env (the frames a camera on the body would see; its renderer is closed by `close`)."""
+
+    def __init__(self, pool: Sequence[Any]) -> None:
+        from tdsg_learning.envs.camera import Camera
+
+        self._made = [None if hasattr(e, "image") else Camera(e) for e in pool]
+        self._render: list[Callable[[], np.ndarray]] = [
+            e.image if cam is None else cam.render for e, cam in zip(pool, self._made, strict=True)
+        ]
+        self._goal: list[Callable[[], np.ndarray]] = [
+            e.goal_image if cam is None else cam.render_goal for e, cam in zip(pool, self._made, strict=True)
+        ]
+
+    def frame(self, j: int) -> np.ndarray:
+        return self._render[j]()
+
+    def goal(self, j: int) -> np.ndarray:
+        return self._goal[j]()
+
+    def close(self) -> None:
+        for cam in self._made:
+            if cam is not None:
+                cam.close()
+
+
 def record_rollouts(
     policy: Policy,
     env_name: str,
     specs: Sequence[EpisodeSpec],
     render: bool = False,
     max_steps: int | None = None,
+    camera_frames: bool = False,
 ) -> list[Rollout]:
-    """Run episodes in lockstep (batched policy calls), recording positions, subgoals and frames."""
+    """Run episodes in lockstep (batched policy calls), recording positions, subgoals and frames.
+
+    `camera_frames`: also the sim camera's frames (`Rollout.camera`) at the GIF's steps and the last
+    state, and the goal's frame; a camera run's are the frames its policy was given."""
     from tdsg_learning import envs
     from tdsg_learning.envs import tasks
 
@@ -73,6 +104,9 @@ def record_rollouts(
     xy = [[body_xy(e)] for e in pool]
     sub: list[list[np.ndarray]] = [[] for _ in pool]
     frames: list[list[np.ndarray]] = [[] for _ in pool]
+    cameras = CameraFrames(pool) if camera_frames else None
+    seen_frames: list[list[np.ndarray]] = [[] for _ in pool]
+    seen_steps: list[list[int]] = [[] for _ in pool]
     done = np.zeros(len(pool), dtype=bool)
     success = np.zeros(len(pool), dtype=bool)
     for t in range(limit):
@@ -89,6 +123,9 @@ def record_rollouts(
         for n, j in enumerate(idx):
             if render and t % every == 0:
                 frames[j].append(np.asarray(pool[j].render()))
+            if cameras is not None and t % every == 0:  # a camera run's own frame: not rendered twice
+                seen_frames[j].append(seen["image"][n] if seen else cameras.frame(j))
+                seen_steps[j].append(t)
             sub[j].append(
                 np.asarray(s_obs[n], dtype=np.float64)[:2] if s_obs is not None else np.full(2, np.nan)
             )
@@ -102,11 +139,17 @@ def record_rollouts(
         if render:
             frames[j].append(np.asarray(e.render()))
         goal_xy = np.asarray(e.goal_xy, dtype=np.float64)[:2]
-        out.append(
-            Rollout(
-                np.asarray(xy[j]), np.asarray(sub[j]).reshape(-1, 2), goal_xy, bool(success[j]), frames[j]
-            )
+        ro = Rollout(
+            np.asarray(xy[j]), np.asarray(sub[j]).reshape(-1, 2), goal_xy, bool(success[j]), frames[j]
         )
+        if cameras is not None:
+            ro.camera = [*seen_frames[j], cameras.frame(j)]  # and the state the episode ended in
+            ro.camera_steps = [*seen_steps[j], len(xy[j]) - 1]
+            ro.camera_goal = cameras.goal(j)
+        out.append(ro)
+    if cameras is not None:
+        cameras.close()  # before the envs: a camera env's close closes its own camera
+    for e in pool:
         close = getattr(e, "close", None)
         if close is not None:
             close()

@@ -8,7 +8,7 @@ from __future__ import annotations
 import math
 import os
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +23,11 @@ class Rollout:
     goal_xy: np.ndarray  # [2]
     success: bool  # env success signal fired
     frames: list[np.ndarray]  # RGB frames (at most MAX_FRAMES, evenly spaced), empty unless rendered
+    # The sim camera's frames (what a camera env's policy sees), at the GIF's steps and the last one;
+    # empty unless recorded. `camera_goal`: the camera frame of the body standing at the goal.
+    camera: list[np.ndarray] = field(default_factory=list)
+    camera_steps: list[int] = field(default_factory=list)
+    camera_goal: np.ndarray | None = None
 
 
 # Rendered frame size: MuJoCo's offscreen readback is ~60 ms per 480² frame on these CPUs, 4x less at 240².
@@ -51,4 +56,38 @@ def write_gif(
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}{path.suffix}")
     imageio.mimsave(tmp, small, format="GIF", duration=1.0 / fps, loop=0)
+    os.replace(tmp, path)
+
+
+def evenly(n: int, count: int) -> list[int]:
+    """`count` indices into n items, evenly spaced, the first and the last included (all if n <= count)."""
+    if n <= count:
+        return list(range(n))
+    if count <= 1:
+        return [n - 1][:count]  # one frame: the last state
+    return sorted({round(k * (n - 1) / (count - 1)) for k in range(count)})
+
+
+def write_frame_strip(
+    frames: Sequence[np.ndarray], path: Path, goal: np.ndarray | None = None, scale: int = 2
+) -> None:
+    """Frames side by side as one PNG (upscaled `scale`x, nearest, so a 64x64 frame's pixels stay visible),
+    the goal frame last behind a wider gap; gaps are white."""
+    from PIL import Image
+
+    if not frames:
+        raise ValueError(f"no frames to write to {path}")
+    h, w = frames[0].shape[:2]
+    gap, goal_gap = 4, 16
+    tiles = [np.asarray(f[..., :3], np.uint8) for f in frames]
+    width = len(tiles) * w + (len(tiles) - 1) * gap + (goal_gap + w if goal is not None else 0)
+    sheet = np.full((h, width, 3), 255, np.uint8)
+    for k, tile in enumerate(tiles):
+        sheet[:, k * (w + gap) : k * (w + gap) + w] = tile
+    if goal is not None:
+        sheet[:, width - w :] = np.asarray(goal[..., :3], np.uint8)
+    sheet = sheet.repeat(scale, axis=0).repeat(scale, axis=1)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}{path.suffix}")
+    Image.fromarray(sheet).save(tmp, format="PNG")
     os.replace(tmp, path)

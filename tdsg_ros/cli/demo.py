@@ -26,7 +26,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--out", default=None, help="output directory (default: runs/demo, or runs/demo-fast)")
     p.add_argument("--seed", type=int, default=0, help="seed of collection, training and evaluation (0)")
-    p.add_argument("--env", default="pointmaze-medium", help="maze env (default); with --map: the family")
+    p.add_argument("--env", default="pointmaze-medium",
+                   help="maze env (default); with --map: the family; a camera env (visual-pointmaze-medium, "
+                   "...) trains TDSG on the sim camera's frames (with --fast only)")  # fmt: skip
     p.add_argument("--map", default=None, help=MAP_HELP)
     p.add_argument("--expert", default=None,
                    help="antmaze: the locomotion expert that walks the ant while collecting "

@@ -38,6 +38,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", default=None, help="JSON path (default: RUN/eval.json or RUN/eval-random.json)")
     p.add_argument("--no-render", action="store_true", help="skip the per-task GIFs")
     p.add_argument("--no-figure", action="store_true", help="skip the Figure-4-style plot")
+    p.add_argument("--camera-frames", type=int, default=None, metavar="N",
+                   help="a PNG strip of N sim camera frames along each GIF's rollout, and the goal's "
+                   "frame (default: 6 on a camera env, none on a state env; 0: none)")  # fmt: skip
     p.add_argument("--device", default="cpu", help="torch device for the policy (cpu)")
     p.add_argument(
         "--oracle",
@@ -72,7 +75,8 @@ def _main(args: argparse.Namespace) -> int:
     try:
         errors.check_min(("--episodes", args.episodes, 1), ("--workers", args.workers, 1),
                          ("--max-steps", args.max_steps, 1), ("--seed", args.seed, 0),
-                         ("--min-bfs", args.min_bfs, 1))  # fmt: skip
+                         ("--min-bfs", args.min_bfs, 1),
+                         ("--camera-frames", args.camera_frames, 0))  # fmt: skip
         if args.min_bfs is not None and args.tasks == "suite":
             return errors.fail("tdsg eval", "--min-bfs applies to --tasks random|far")
         if args.oracle:
@@ -107,6 +111,7 @@ def _main(args: argparse.Namespace) -> int:
             max_steps=args.max_steps,
             min_bfs=args.min_bfs,
             deploy=deploy,
+            camera_frames=args.camera_frames,
         )
     except (ValueError, KeyError, OSError) as e:
         return errors.fail("tdsg eval", e)

@@ -25,6 +25,7 @@ from tdsg_learning.util.atomic import atomic_write_text, write_json
 from tdsg_learning.util.process import python_module
 
 ENV = "pointmaze-medium"
+CAMERA_FRAMES = 6  # camera frames beside each rollout GIF in the report (`tdsg eval --camera-frames`)
 
 
 @dataclass(frozen=True)
@@ -154,10 +155,21 @@ def pipeline(
 
     `env` may be a map env (`pointmaze@maps/office.yaml`): its files are inputs of the collect stage.
     A legged env (antmaze-*) needs `expert`, the locomotion expert that walks the ant during
-    collection (`tdsg expert train`); its weights are an input of the collect stage."""
+    collection (`tdsg expert train`); its weights are an input of the collect stage.
+    A camera env (visual-*) collects its state maze with the camera, converts the frames and trains
+    TDSG on them (`encoder=small`); the `tiny` size only, since on frames the demo preset would train
+    for hours on CPUs. Every variant's report shows camera frames beside the rollout GIFs."""
     from tdsg_learning.envs import maps, registry
 
     env = registry.canonical(env)
+    visual = registry.is_visual(env)
+    if visual and size.preset != "tiny":
+        raise ValueError(
+            f"the {env} demo runs with --fast only: TDSG's `{size.preset}` preset on camera frames "
+            "trains for hours on CPUs (docs/cameras.md)"
+        )
+    collected = registry.state_name(env)  # the maze the bag records (a camera env's frames beside it)
+    camera = ["--camera"] if visual else []
     map_files = list(maps.load(registry.parse_name(env)[1]).files) if registry.is_map_env(env) else []
     legged = registry.parse_name(env)[0] != "point"
     if legged and not expert:
@@ -176,20 +188,25 @@ def pipeline(
     steps = size.trajectories * size.episode_steps
     threads = ["--threads", str(size.train_threads)]
     seed_arg = ["--seed", str(seed)]
+    encoder = ["--set", "encoder=small"] if visual else []
+    # A state run's strip is rendered by the sim camera for the report alone (a camera env's by default).
+    strip = [] if visual else ["--camera-frames", str(CAMERA_FRAMES)]
     return [
         Stage("collect",
-              ["collect", "--env", env, "--kind", "navigate", "--steps", str(steps),
-               "--episode-steps", str(size.episode_steps), *seed_arg, *expert_args, "--out", str(bag)],
+              ["collect", "--env", collected, "--kind", "navigate", "--steps", str(steps),
+               "--episode-steps", str(size.episode_steps), *seed_arg, *expert_args, *camera,
+               "--out", str(bag)],
               inputs=map_files + expert_files, outputs=[bag / "metadata.yaml"], clean=[bag]),
         Stage("bag_info", ["bag", "info", str(bag)], inputs=[bag], outputs=[out / "bag_info.txt"],
               stdout_to=out / "bag_info.txt"),
-        Stage("convert", ["bag", "convert", str(bag), "--env", env, "--out", str(dataset)],
+        Stage("convert", ["bag", "convert", str(bag), *camera, "--env", collected, "--out", str(dataset)],
               inputs=[bag], outputs=[dataset]),
         Stage("train",
-              ["train", "--dataset", str(dataset), "--env", env, "--preset", size.preset, *seed_arg,
-               *threads, "--out", str(run)],
+              ["train", "--dataset", str(dataset), "--env", env, "--preset", size.preset, *encoder,
+               *seed_arg, *threads, "--out", str(run)],
               inputs=[dataset], outputs=weights, clean=[run]),
-        Stage("eval", ["eval", str(run), "--env", env, "--episodes", str(size.eval_episodes), *seed_arg],
+        Stage("eval", ["eval", str(run), "--env", env, "--episodes", str(size.eval_episodes), *seed_arg,
+                       *strip],
               inputs=weights, outputs=[run / "eval.json"]),
         Stage("closed_loop",
               ["ros", "eval", "--run", str(run), "--env", env, "--episodes", str(size.closed_loop_episodes),
@@ -199,6 +216,7 @@ def pipeline(
         # Lockstep: a command answers its observation whenever the busy machine gets to it, so the
         # real-robot staleness limit (0.1 s) would drop rows that are in fact paired correctly.
         Stage("closed_loop_convert",
-              ["bag", "convert", str(closed_bag), "--env", env, "--staleness", "5", "--out", str(closed_npz)],
+              ["bag", "convert", str(closed_bag), *camera, "--env", collected, "--staleness", "5",
+               "--out", str(closed_npz)],
               inputs=[closed_bag], outputs=[closed_npz]),
     ]  # fmt: skip

@@ -36,7 +36,14 @@ def dataset_summary(path: Path) -> dict[str, Any]:
         "trajectories": int(np.count_nonzero(ds.terminals)),
         "obs_dim": ds.obs_dim,
         "act_dim": ds.act_dim,
+        "images": None if ds.images is None else list(ds.images.shape),  # a camera dataset's frames
     }
+
+
+def _frames_text(data: dict[str, Any]) -> str:
+    """', with N uint8 camera frames of HxWx3' for a camera dataset, else ''."""
+    shape = data.get("images")
+    return "" if not shape else f", with {shape[0]:,} uint8 camera frames of {'x'.join(map(str, shape[1:]))}"
 
 
 def closed_loop_summary(ros_eval: dict[str, Any]) -> dict[str, Any]:
@@ -147,7 +154,7 @@ def _dataset_section(out: Path, data: dict[str, Any]) -> list[str]:
         "",
         f"Collected as a rosbag2/MCAP bag (`{out / 'bag'}`), converted to `{out / 'dataset.npz'}`:"
         f" **{data['transitions']:,} transitions** in **{data['trajectories']} trajectories**,"
-        f" observation dim {data['obs_dim']}, action dim {data['act_dim']}.",
+        f" observation dim {data['obs_dim']}, action dim {data['act_dim']}{_frames_text(data)}.",
         "",
         "```",
         (out / "bag_info.txt").read_text().rstrip() if (out / "bag_info.txt").exists() else "(no bag info)",
@@ -205,18 +212,43 @@ def _success_section(
         lines += [
             f"The closed-loop bag (`{out / 'closed_loop_bag'}`) converts back into "
             f"`{out / 'closed_loop.npz'}`: {closed_data['transitions']:,} transitions in "
-            f"{closed_data['trajectories']} trajectories.",
+            f"{closed_data['trajectories']} trajectories{_frames_text(closed_data)}.",
             "",
         ]
-    videos = offline.get("videos", {})
-    if videos:
-        lines += ["## Rollouts", ""]
-        lines += [
-            f"Task {tid}: ![rollout task {tid}]({os.path.relpath(path, out)})"
-            for tid, path in sorted(videos.items(), key=lambda kv: int(kv[0]))
-        ]
-        lines += [""]
+    lines += _rollout_section(out, offline)
     return lines
+
+
+def _rollout_section(out: Path, offline: dict[str, Any]) -> list[str]:
+    """Each task's rollout GIF, and in the next column the camera frames along the same rollout."""
+    videos = offline.get("videos", {})
+    if not videos:
+        return []
+    strips = offline.get("camera_frames", {})
+    tasks = sorted(videos, key=int)
+    if not strips:
+        return ["## Rollouts", "", *(f"Task {t}: ![rollout task {t}]({os.path.relpath(videos[t], out)})"
+                                     for t in tasks), ""]  # fmt: skip
+    reads = str(offline.get("env", "")).startswith("visual-")
+    lines = [
+        "## Rollouts",
+        "",
+        "Beside each GIF: the sim camera's frames along the same rollout (64x64, the follow view looking "
+        "down on the body) at the steps named, and last the goal's frame. "
+        + ("They are the frames the policy acted on." if reads else
+           "This state run does not read them: they show what a camera run would see."),
+        "",
+        "| task | rollout | camera frames |",
+        "|---|---|---|",
+    ]  # fmt: skip
+    for t in tasks:
+        strip = strips.get(t)
+        cell = "–"
+        if strip:
+            rel = os.path.relpath(strip["path"], out)
+            cell = f"![camera frames task {t}]({rel})<br>steps {', '.join(map(str, strip['steps']))}, goal"
+        lines.append(f"| {t} | ![rollout task {t}]({os.path.relpath(videos[t], out)}) | {cell} |")
+    return lines + [""]
 
 
 def _timing_section(stages: dict[str, Any], run_stages: dict[str, Any]) -> list[str]:

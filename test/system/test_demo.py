@@ -99,6 +99,11 @@ def test_report_images_decode_and_html_inlines_them(demo_out: Path):
     images = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", text)
     assert any(p.endswith(".gif") for p in images) and any(p.endswith("figure4.png") for p in images)
     assert "learning_curves.png" in images
+    # Issue 32 item 5: beside each task's GIF the sim camera's frames along the same rollout.
+    strips = [p for p in images if p.endswith("-camera.png")]
+    offline = json.loads((demo_out / "run" / "eval.json").read_text())
+    written = [str(Path(v["path"]).relative_to(demo_out)) for v in offline["camera_frames"].values()]
+    assert sorted(strips) == sorted(written) and len(strips) == 5
     for rel in images:
         _image_ok(demo_out / rel, min_frames=2 if rel.endswith(".gif") else 1)
     html = (demo_out / "report.html").read_text()
