@@ -126,6 +126,7 @@ class Camera:
         across = cells * maze.scale  # metres the frame spans
         self._distance = (across / 2) / math.tan(half_fov)
         self._mj = mujoco
+        self._cull = _ViewCull(self.model, half_fov, self.cfg.width / self.cfg.height, self._distance)
 
     @property
     def shape(self) -> tuple[int, int, int]:
@@ -147,6 +148,7 @@ class Camera:
         cam = self._cam
         if self.cfg.view == "follow":
             cam.lookat[:] = (float(qpos[0]), float(qpos[1]), 0.0)
+            self._cull.hide_outside(self.data, float(qpos[0]), float(qpos[1]))
         else:
             cam.lookat[:] = (0.0, 0.0, 0.0)  # the maze is centred on the world origin
         cam.distance = self._distance
@@ -162,6 +164,38 @@ class Camera:
 
     def close(self) -> None:
         self._renderer.close()
+
+
+class _ViewCull:
+    """Leaves the geoms wholly outside a top-down view out of the scene, by moving them to a geom
+    group the renderer does not draw; the frame is the same to the bit (measured on thousands of
+    states), since such a geom has no fragment in it (no shadows, no reflections here). Why: the
+    renderer's cost grows with the geoms drawn, and a follow view sees ~20 of a maze's 66-110.
+
+    A geom is kept unless its bounding sphere lies outside the view's rectangle at the sphere's
+    lowest point (the frustum is widest there, looking down); planes (rbound 0) are always kept."""
+
+    def __init__(self, model: Any, half_fov: float, aspect: float, distance: float) -> None:
+        import mujoco
+
+        default = mujoco.MjvOption().geomgroup  # the groups `Renderer.update_scene` draws
+        hidden = [g for g in range(len(default)) if not default[g]]
+        self.model = model
+        self.groups = model.geom_group.copy()
+        self.hidden = hidden[-1] if hidden else None  # None: every group drawn, nothing can be culled
+        self.always = model.geom_rbound <= 0
+        self.tan_y, self.aspect, self.distance = math.tan(half_fov), aspect, distance
+
+    def hide_outside(self, data: Any, x: float, y: float) -> None:
+        """Set the geom groups for a view looking down onto (x, y) (after kinematics)."""
+        if self.hidden is None:
+            return
+        centre, radius = data.geom_xpos, self.model.geom_rbound
+        half_y = (self.distance - np.minimum(centre[:, 2] - radius, 0.0)) * self.tan_y
+        inside = (np.abs(centre[:, 0] - x) - radius < half_y * self.aspect) & (
+            np.abs(centre[:, 1] - y) - radius < half_y
+        )
+        self.model.geom_group[:] = np.where(inside | self.always, self.groups, self.hidden)
 
 
 def release_gl_context() -> None:
