@@ -4,7 +4,9 @@
 
 Answers, on the machine at hand, whether an ensemble's members run faster as one batched product
 (`bmm`, what nets.MLP does), as separate GEMMs, or (for a shared input) as one wider product, and
-what a Linear-GELU-LayerNorm block's non-GEMM work costs next to its GEMM. Times are CPU seconds
+what a Linear-GELU-LayerNorm block's non-GEMM work costs next to its GEMM, and how a layer with few
+outputs (value heads, φ, action means) runs in each operand layout (nets.skinny_matmul's choice,
+forward and both gradients). Times are CPU seconds
 of this process with one torch thread (other jobs on the cores slow the wall clock, not this);
 the load average is printed beside them.
 """
@@ -42,6 +44,8 @@ def main() -> int:
     print(torch.backends.cpu.get_cpu_capability(), "| hidden", h, "| ensemble", e)
     for b in args.batches:
         one_batch(b, h, e, args.reps)
+    for b in args.batches:
+        skinny(b, h, e, args.reps)
     print(f"\nload average after {os.getloadavg()}")
     return 0
 
@@ -78,6 +82,31 @@ def one_batch(b: int, h: int, e: int, reps: int) -> None:
     for name, fn in ops.items():
         us = cpu_us(fn, reps)
         print(f"  {name:38s} {us:8.1f} us  ({us / mm_us:.2f}x the [b,h]x[h,h] GEMM)")
+
+
+def skinny(b: int, h: int, e: int, reps: int) -> None:
+    """[b, h] x [h, n] for few outputs n: the row-major weight as stored, its transpose contiguous,
+    and (wᵀ yᵀ)ᵀ; one network and an E-member ensemble; forward, weight and input gradients."""
+    print(f"\nbatch {b}, few outputs (us: forward / weight gradient / input gradient)")
+    for n in (1, 2, 10, 16, 32):
+        print(f"  n={n:3d}: " + "; ".join(skinny_forms(b, h, e, n, reps)))
+
+
+def skinny_forms(b: int, h: int, e: int, n: int, reps: int) -> list[str]:
+    x, w, g = torch.randn(b, h), torch.randn(h, n), torch.randn(b, n)
+    xe, we, ge = torch.randn(e, b, h), torch.randn(e, h, n), torch.randn(e, b, n)
+    wc, wt, xt = w.t().contiguous().t(), we.transpose(1, 2), xe.transpose(1, 2)
+    forms = {
+        "y @ w (as stored)": (lambda: x @ w, lambda: x.t() @ g, lambda: g @ w.t()),
+        "y @ (w^T contiguous)^T": (lambda: x @ wc, lambda: (g.t() @ x).t(), lambda: g @ wc.t()),
+        f"ensemble E={e} bmm": (lambda: xe @ we, lambda: xt @ ge, lambda: ge @ wt),
+        f"ensemble E={e} (w^T y^T)^T": (
+            lambda: (wt @ xt).transpose(1, 2),
+            lambda: (ge.transpose(1, 2) @ xe).transpose(1, 2),
+            lambda: ge @ wt,
+        ),
+    }
+    return [f"{name} {' / '.join(f'{cpu_us(f, reps):.0f}' for f in fns)}" for name, fns in forms.items()]
 
 
 if __name__ == "__main__":

@@ -54,6 +54,8 @@ class Config:
     actor_p_trajectory: float = 1.0  # goal = a later state of the same trajectory
     actor_p_random: float = 0.0  # goal = a random dataset state
     actor_geom_sample: bool = False  # False: uniform over the rest of the trajectory; True: Geom(1 − γ)
+    actor_layer_norm: bool = True  # LayerNorm in the actor MLPs (TDSG paper §7.2: every baseline's
+    # layers alike); False: OGBench's actors, which have none (issue 29's architecture-parity switch)
     fast: bool = True  # compiled fused update (updates.make_update); False: the eager reference path
     bf16_matmul: bool = True  # fast path: float32 matmuls on bf16 units, float32 accumulation
     obs_norm: bool = False  # networks read (s − mean) / std from dataset statistics (data.normalization)
@@ -112,7 +114,7 @@ def build_networks(cfg: Config, obs_dim: int, act_dim: int) -> dict[str, nn.Modu
         if cfg.ego_inputs:
             body_frame.check_body(obs_dim, "gcbc ego_inputs")
             in_dim = body_frame.STATE_DIM + body_frame.GOAL_DIM
-        actor = GaussianHead(in_dim, cfg.hidden, act_dim, state_dependent_std=False)
+        actor = GaussianHead(in_dim, cfg.hidden, act_dim, False, layer_norm=cfg.actor_layer_norm)
         log_std = actor.log_std
     if cfg.const_std:
         log_std.requires_grad_(False)

@@ -58,6 +58,8 @@ class Config:
     actor_p_trajectory: float = 1.0  # actor goals: later state of the trajectory (stitch: 0.5)
     actor_p_random: float = 0.0  # actor goals: random state (stitch: 0.5)
     actor_geom_sample: bool = False  # actor goals uniform over the rest of the trajectory
+    actor_layer_norm: bool = True  # LayerNorm in the actor MLPs (TDSG paper §7.2: every baseline's
+    # layers alike); False: OGBench's actors, which have none (issue 29's architecture-parity switch)
     fast: bool = True  # compiled fused update (updates.make_update); False: the eager reference path
     bf16_matmul: bool = True  # fast path: float32 matmuls on bf16 units, float32 accumulation
     obs_norm: bool = False  # networks read (s − mean) / std from dataset statistics (data.normalization)
@@ -84,7 +86,7 @@ def build_networks(cfg: Config, obs_dim: int, act_dim: int) -> dict[str, nn.Modu
         value, actor = bl.packed_nets(cfg, obs_dim, act_dim, (None, None), 2)
     else:
         value = MLP(2 * obs_dim, cfg.hidden, 1, ensemble=2)
-        actor = GaussianHead(2 * obs_dim, cfg.hidden, act_dim, state_dependent_std=False)
+        actor = GaussianHead(2 * obs_dim, cfg.hidden, act_dim, False, layer_norm=cfg.actor_layer_norm)
     if cfg.const_std:
         actor.log_std.requires_grad_(False)
     return {"value": value, "value_target": bl.frozen(copy.deepcopy(value)), "actor": actor}

@@ -62,6 +62,8 @@ class Config:
     skill_temperature: float = 10.0  # skill actor AWR inverse temperature
     skill_discount: float = 0.99  # γ of the skill critics
     awr_max_weight: float = 100.0  # clip of exp(β·A)
+    actor_layer_norm: bool = True  # LayerNorm in the actor MLPs (TDSG paper §7.2: every baseline's
+    # layers alike); False: OGBench's actors, which have none (issue 29's architecture-parity switch)
     fast: bool = True  # compiled fused update (updates.make_update); False: the eager reference path
     bf16_matmul: bool = True  # fast path: float32 matmuls on bf16 units, float32 accumulation
     obs_norm: bool = False  # networks read (s − mean) / std from dataset statistics (data.normalization)
@@ -112,7 +114,7 @@ def build_networks(cfg: Config, obs_dim: int, act_dim: int) -> dict[str, nn.Modu
         "skill_v": _camera_net(cfg, obs_dim, act_dim, "v") if cam else MLP(
             obs_dim + cfg.phi_dim, cfg.hidden, 1),  # fmt: skip
         "skill_actor": _camera_net(cfg, obs_dim, act_dim, "actor") if cam else GaussianHead(
-            obs_dim + cfg.phi_dim, cfg.hidden, act_dim, state_dependent_std=False),  # fmt: skip
+            obs_dim + cfg.phi_dim, cfg.hidden, act_dim, False, layer_norm=cfg.actor_layer_norm),  # fmt: skip
     }
 
 

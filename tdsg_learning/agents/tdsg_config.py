@@ -36,6 +36,8 @@ class Config:
     discount: float = 0.99  # γ for ψ, the high-level value and the low-level critics
     target_tau: float = 0.005  # soft target update coefficient (Table 5)
     compile: bool = False  # reference path only: wrap the losses (not the step) in torch.compile
+    actor_layer_norm: bool = True  # LayerNorm in both actor MLPs (paper §7.2); False: none, as OGBench's
+    # actors (issue 29's architecture-parity switch; state-vector actors only)
     fast: bool = True  # compiled fused update (updates.make_update); False: the eager reference path
     bf16_matmul: bool = True  # fast path: float32 matmuls on bf16 units, float32 accumulation
     obs_norm: bool = False  # networks read (s − mean) / std from dataset statistics (data.normalization)
@@ -248,6 +250,7 @@ def build_networks(cfg: Config, obs_dim: int, act_dim: int) -> dict[str, nn.Modu
     psi = _camera_net(cfg, obs_dim, act_dim, "psi") if cam else build_psi(
         obs_dim, cfg.hidden, d, cfg.psi_ensemble)  # fmt: skip
     high_value = MLP(2 * d, cfg.hidden, 1, ensemble=cfg.high_value_ensemble)
+    ln = cfg.actor_layer_norm
     low_q = _camera_net(cfg, obs_dim, act_dim, "low_q") if cam else MLP(
         obs_dim + act_dim + d, cfg.hidden, 1, ensemble=cfg.low_q_ensemble)  # fmt: skip
     nets: dict[str, nn.Module] = {
@@ -255,12 +258,12 @@ def build_networks(cfg: Config, obs_dim: int, act_dim: int) -> dict[str, nn.Modu
         "psi_target": copy.deepcopy(psi),
         "high_value": high_value,
         "high_value_target": copy.deepcopy(high_value),
-        "high_actor": GaussianHead(2 * d, cfg.hidden, high_out_dim(cfg), state_dependent_std=False),
+        "high_actor": GaussianHead(2 * d, cfg.hidden, high_out_dim(cfg), False, layer_norm=ln),
         "low_q": low_q,
         "low_q_target": copy.deepcopy(low_q),
         "low_v": _camera_net(cfg, obs_dim, act_dim, "low_v") if cam else MLP(obs_dim + d, cfg.hidden, 1),
         "low_actor": _camera_net(cfg, obs_dim, act_dim, "low_actor") if cam else GaussianHead(
-            low_in_dim(cfg, obs_dim), cfg.hidden, act_dim, state_dependent_std=False),  # fmt: skip
+            low_in_dim(cfg, obs_dim), cfg.hidden, act_dim, False, layer_norm=ln),  # fmt: skip
     }
     if cfg.use_subgoal_vae:
         nets["vae"] = SubgoalVAE(d, cfg.z_dim, cfg.hidden)

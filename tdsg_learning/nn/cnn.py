@@ -69,6 +69,8 @@ def check_encoder_fields(cfg: Any) -> None:
         raise ValueError(f"image_shape {list(cfg.image_shape)}: expected [height, width, channels]")
     if cfg.encoder == "none" and cfg.proprio:
         raise ValueError("proprio: only with an image encoder (a state run reads the whole state)")
+    if cfg.encoder != "none" and not getattr(cfg, "actor_layer_norm", True):
+        raise ValueError("actor_layer_norm false: state-vector actors only (the image heads keep LayerNorm)")
 
 
 def encoder_config(cfg: Any) -> EncoderConfig:

@@ -182,3 +182,37 @@ def test_soft_update():
     soft_update(a, b, 0.25)
     for p0, pa, pb in zip(before, a.parameters(), b.parameters(), strict=True):
         assert torch.allclose(pa, 0.75 * p0 + 0.25 * pb)
+
+
+@pytest.mark.parametrize("compiled", [False, True])
+def test_skinny_layers_equal_the_plain_product_and_its_gradients(compiled):
+    """nets.skinny_matmul (layers with few outputs, in MKL's fast operand layouts; issue 29) computes
+    y @ w and both gradients as the plain product does, eager and compiled, one network and ensemble."""
+    from tdsg_learning.nn.nets import skinny_matmul
+
+    torch.manual_seed(0)
+    fn = torch.compile(skinny_matmul, dynamic=False) if compiled else skinny_matmul
+    for y_shape, w_shape in (((64, 32), (32, 10)), ((2, 64, 32), (2, 32, 1)), ((2, 64, 32), (2, 32, 3))):
+        y = torch.randn(*y_shape, requires_grad=True)
+        w = torch.randn(*w_shape, requires_grad=True)
+        g = torch.randn(*y_shape[:-1], w_shape[-1])
+        want = torch.matmul(y, w)
+        want_grads = torch.autograd.grad(want, (y, w), g)
+        got = fn(y, w)
+        torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+        for a, b in zip(torch.autograd.grad(got, (y, w), g), want_grads, strict=True):
+            torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+
+
+def test_actor_layer_norm_switch_drops_only_the_actor_layernorm():
+    """GaussianHead(layer_norm=False): a trunk without LayerNorm parameters (OGBench's actors)."""
+    with_ln = GaussianHead(4, (8, 8), 2, state_dependent_std=False)
+    without = GaussianHead(4, (8, 8), 2, state_dependent_std=False, layer_norm=False)
+    assert len(with_ln.trunk.ln_weights) == 2 and len(without.trunk.ln_weights) == 0
+    from tdsg_learning.agents import gcbc
+
+    assert gcbc.config_for("tiny", "pointmaze-umaze").actor_layer_norm  # the default is unchanged
+    nets = gcbc.build_networks(gcbc.config_for("tiny", "pointmaze-umaze", actor_layer_norm=False), 4, 2)
+    assert len(nets["actor"].trunk.ln_weights) == 0
+    with pytest.raises(ValueError, match="actor_layer_norm"):
+        gcbc.config_for("tiny", "visual-pointmaze-umaze", encoder="small", actor_layer_norm=False)
