@@ -192,7 +192,42 @@ def seed_means(job_means: dict[tuple[str, str, str], list[tuple[str, str, float]
             cells += [pct(float(np.mean(v))) if len(v) == len(seeds) else "not run",
                       " / ".join(pct(m) for m in v)]  # fmt: skip
         lines.append(f"| {env} | {group} | {method} | {len(seeds)} | " + " | ".join(cells) + " |")
-    return "Mean over training seeds (each seed: the mean of its snapshots):\n\n" + "\n".join(lines) + "\n\n"
+    return (
+        "Mean over training seeds (each seed: the mean of its snapshots):\n\n" + "\n".join(lines) + "\n\n"
+        + margins(job_means, tasks)
+    )
+
+
+def seed_of(label: str) -> int:
+    match = re.search(r"-seed(\d+)$", label)
+    return int(match.group(1)) if match else 0
+
+
+def margins(job_means: dict[tuple[str, str, str], list[tuple[str, str, float]]], tasks: list[str]) -> str:
+    """Markdown: per env, TDSG's mean over seeds minus the best other method's, and per training
+    seed TDSG minus the best other method of that seed (where both have it)."""
+    lines = ["| env | " + " | ".join(f"{t}: TDSG − best other (mean) | per seed" for t in tasks) + " |",
+             "|---|" + "---|---|" * len(tasks)]  # fmt: skip
+    for env in sorted({e for e, _, _ in job_means}):
+        per = {(m, seed_of(lab), t): v for (e, _, m), vals in job_means.items() if e == env
+               for lab, t, v in vals}  # fmt: skip
+        if not any(m == "tdsg" for m, _, _ in per) or len({m for m, _, _ in per}) < 2:
+            continue
+        cells = []
+        for t in tasks:
+            mean = {m: np.mean([v for (mm, _, tt), v in per.items() if mm == m and tt == t])
+                    for m in {m for m, _, _ in per}}  # fmt: skip
+            others = [v for m, v in mean.items() if m != "tdsg"]
+            seeds = sorted({sd for m, sd, tt in per if m == "tdsg" and tt == t})
+            paired = []
+            for sd in seeds:
+                rest = [v for (m, s2, tt), v in per.items() if m != "tdsg" and s2 == sd and tt == t]
+                if rest:
+                    paired.append(f"seed {sd}: {100 * (per[('tdsg', sd, t)] - max(rest)):+.1f}")
+            cells += [f"{100 * (mean['tdsg'] - max(others)):+.1f}", ", ".join(paired)]
+        lines.append(f"| {env} | " + " | ".join(cells) + " |")
+    head = "Margins in points (best other: the other method with the highest figure):\n\n"
+    return head + "\n".join(lines) + "\n\n"
 
 
 def pct(x: float) -> str:
