@@ -77,6 +77,16 @@ def gc_reward(idx: torch.Tensor, goal: torch.Tensor) -> tuple[torch.Tensor, torc
     return success - 1.0, 1.0 - success
 
 
+def cat_rows(*parts: Any) -> Any:
+    """Batches of states stacked along the batch axis: tensors, or camera `cnn.View`s (frames, proprio
+    and crop offsets alike), so one network call evaluates them all."""
+    if not isinstance(parts[0], cnn.View):
+        return torch.cat(parts, 0)
+    proprio = None if parts[0].proprio is None else torch.cat([p.proprio for p in parts], 0)
+    crop = None if parts[0].crop is None else torch.cat([p.crop for p in parts], 0)
+    return cnn.View(torch.cat([p.frames for p in parts], 0), proprio, crop)
+
+
 def goal_mix(p_current: float, p_trajectory: float, p_random: float, geometric: bool) -> GoalMix:
     return GoalMix(p_current, p_trajectory, p_random, geometric=geometric)
 

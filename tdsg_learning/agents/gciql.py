@@ -62,6 +62,8 @@ class Config:
     actor_p_trajectory: float = 1.0  # actor goals: later state of the trajectory (stitch: 0.5)
     actor_p_random: float = 0.0  # actor goals: random state (stitch: 0.5)
     actor_geom_sample: bool = False  # actor goals uniform over the rest of the trajectory
+    actor_layer_norm: bool = True  # LayerNorm in the actor MLPs (TDSG paper §7.2: every baseline's
+    # layers alike); False: OGBench's actors, which have none (issue 29's architecture-parity switch)
     fast: bool = True  # compiled fused update (updates.make_update); False: the eager reference path
     bf16_matmul: bool = True  # fast path: float32 matmuls on bf16 units, float32 accumulation
     obs_norm: bool = False  # networks read (s − mean) / std from dataset statistics (data.normalization)
@@ -91,7 +93,7 @@ def build_networks(cfg: Config, obs_dim: int, act_dim: int) -> dict[str, nn.Modu
         v, _ = bl.packed_nets(cfg, obs_dim, act_dim, (None, None), None)
     else:
         q = MLP(2 * obs_dim + act_dim, cfg.hidden, 1, ensemble=2)
-        actor = GaussianHead(2 * obs_dim, cfg.hidden, act_dim, state_dependent_std=False)
+        actor = GaussianHead(2 * obs_dim, cfg.hidden, act_dim, False, layer_norm=cfg.actor_layer_norm)
         v = MLP(2 * obs_dim, cfg.hidden, 1)
     if cfg.const_std:
         actor.log_std.requires_grad_(False)
@@ -103,18 +105,32 @@ def build_networks(cfg: Config, obs_dim: int, act_dim: int) -> dict[str, nn.Modu
     }
 
 
+@torch.no_grad()
+def no_grad_values(q_t: MLP, v: MLP, b: dict[str, torch.Tensor], cfg: Config) -> dict[str, torch.Tensor]:
+    """The step's outputs without a gradient, one call per network with the rows stacked on the batch
+    axis: min Q̄ at (s, a, vg) and, for AWR, (s, a, ag); V at (s′, vg) and, for AWR, (s, ag). The
+    same values as separate calls, up to float reassociation in the products."""
+    s, a, n = b["s"], b["a"], b["s"].shape[0]
+    awr = cfg.actor_loss != "ddpgbc"
+    q_rows = [torch.cat([s, a, b["vg"]], -1)] + ([torch.cat([s, a, b["ag"]], -1)] if awr else [])
+    v_rows = [torch.cat([b["s_next"], b["vg"]], -1)] + ([torch.cat([s, b["ag"]], -1)] if awr else [])
+    q_min = q_t(torch.cat(q_rows, 0)).squeeze(-1).min(0).values
+    vs = v(torch.cat(v_rows, 0)).squeeze(-1)
+    out = {"q_min_t": q_min[:n], "next_v": vs[:n]}
+    if awr:
+        out["adv"] = q_min[n:] - vs[n:]
+    return out
+
+
 def critic_losses(
-    q: MLP, q_t: MLP, v: MLP, b: dict[str, torch.Tensor], cfg: Config
+    q: MLP, v: MLP, b: dict[str, torch.Tensor], cfg: Config, pre: dict[str, torch.Tensor]
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """IQL: V ← expectile of min Q̄; Q ← r + γ·mask·V(s′, g)."""
-    s, a, s_next, g = b["s"], b["a"], b["s_next"], b["vg"]
-    sag = torch.cat([s, a, g], -1)
-    with torch.no_grad():
-        q_min_t = q_t(sag).squeeze(-1).min(0).values
-        target = b["reward"] + cfg.discount * b["mask"] * v(torch.cat([s_next, g], -1)).squeeze(-1)
+    """IQL: V ← expectile of min Q̄; Q ← r + γ·mask·V(s′, g). `pre`: `no_grad_values`."""
+    s, a, g = b["s"], b["a"], b["vg"]
+    target = b["reward"] + cfg.discount * b["mask"] * pre["next_v"]
     v_s = v(torch.cat([s, g], -1)).squeeze(-1)
-    loss_v = expectile_loss(q_min_t - v_s, cfg.expectile).mean()
-    qs = q(sag).squeeze(-1)
+    loss_v = expectile_loss(pre["q_min_t"] - v_s, cfg.expectile).mean()
+    qs = q(torch.cat([s, a, g], -1)).squeeze(-1)
     loss_q = (qs - target).square().mean(-1).sum()
     return loss_v + loss_q, {
         "v_loss": loss_v.detach(),
@@ -125,8 +141,9 @@ def critic_losses(
 
 
 def actor_loss(
-    q: MLP, q_t: MLP, v: MLP, actor: GaussianHead, b: dict[str, torch.Tensor], cfg: Config
+    q: MLP, actor: GaussianHead, b: dict[str, torch.Tensor], cfg: Config, pre: dict[str, torch.Tensor]
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """AWR with `pre`'s advantage (`no_grad_values`), or DDPG+BC through a frozen Q."""
     s, a, g = b["s"], b["a"], b["ag"]
     mean, log_std = actor(torch.cat([s, g], -1))
     log_prob = gaussian_log_prob(a, mean, log_std)
@@ -140,11 +157,8 @@ def actor_loss(
         loss = q_term + bc
         info = {"actor_q_loss": q_term.detach(), "actor_bc_loss": bc.detach()}
     else:
-        with torch.no_grad():
-            adv = q_t(torch.cat([s, a, g], -1)).squeeze(-1).min(0).values - v(torch.cat([s, g], -1)).squeeze(
-                -1
-            )
-            w = awr_weights(adv, cfg.alpha, cfg.awr_max_weight)
+        adv = pre["adv"]
+        w = awr_weights(adv, cfg.alpha, cfg.awr_max_weight)
         loss = -(w * log_prob).mean()
         info = {"adv": adv.mean()}
     return loss, {"actor_loss": loss.detach(), "mse": (mean.detach() - a).square().mean(), **info}
@@ -163,8 +177,9 @@ def stages(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) -> list[Sta
     sample = bl.value_actor_sampler(data, cfg)  # camera configs: packed frames
 
     def loss(b: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        lc, ic = critic_losses(q, q_t, v, b, cfg)  # type: ignore[arg-type]
-        la, ia = actor_loss(q, q_t, v, actor, b, cfg)  # type: ignore[arg-type]
+        pre = no_grad_values(q_t, v, b, cfg)  # type: ignore[arg-type]
+        lc, ic = critic_losses(q, v, b, cfg, pre)  # type: ignore[arg-type]
+        la, ia = actor_loss(q, actor, b, cfg, pre)  # type: ignore[arg-type]
         return lc + la, {**ic, **ia}
 
     update, opt = bl.updater(cfg, loss, [q, v, actor], targets=[(q_t, q)])

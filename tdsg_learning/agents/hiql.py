@@ -50,11 +50,20 @@ from torch import nn
 
 from tdsg_learning.agents import _baseline as bl
 from tdsg_learning.agents.base import BasePolicy, Stage
+from tdsg_learning.agents.hiql_losses import (  # noqa: F401 (the losses are part of this module's API)
+    XY,
+    high_actor_loss,
+    high_forward,
+    low_actor_loss,
+    low_forward,
+    low_input,
+    no_grad_values,
+    subgoal_dim,
+    value_loss,
+)
 from tdsg_learning.data.sampling import GCDataset
 from tdsg_learning.nn import body_frame, cnn
-from tdsg_learning.nn.losses import awr_weights
-from tdsg_learning.nn.nets import MLP, GaussianHead, gaussian_log_prob
-from tdsg_learning.nn.td_repr import ensemble_value_loss
+from tdsg_learning.nn.nets import MLP, GaussianHead
 from tdsg_learning.training import presets, rundir, schedules
 
 # The config field that holds each gradient stage's step count (calibrated budgets set it).
@@ -84,6 +93,8 @@ class Config:
     actor_p_trajectory: float = 1.0  # high-level goals: later state of the trajectory (stitch: 0.5)
     actor_p_random: float = 0.0  # high-level goals: random state (stitch: 0.5)
     actor_geom_sample: bool = False  # trajectory goals uniform over the rest of the trajectory
+    actor_layer_norm: bool = True  # LayerNorm in the actor MLPs (TDSG paper §7.2: every baseline's
+    # layers alike); False: OGBench's actors, which have none (issue 29's architecture-parity switch)
     fast: bool = True  # compiled fused update (trainer.make_update); False: the eager reference path
     bf16_matmul: bool = True  # fast path: float32 matmuls on bf16 units, float32 accumulation
     obs_norm: bool = False  # networks read (s − mean) / std from dataset statistics (data.normalization)
@@ -147,7 +158,11 @@ class Value(nn.Module):
         self.v = MLP(obs_dim + rep_dim, hidden, 1, ensemble=2)
 
     def forward(self, s: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
-        return self.v(torch.cat([s, self.rep(s, g)], -1)).squeeze(-1)
+        return self.from_rep(s, self.rep(s, g))
+
+    def from_rep(self, s: torch.Tensor, rep: torch.Tensor) -> torch.Tensor:
+        """V(s, g) from φ(s, g) already computed (`no_grad_values` shares one φ call)."""
+        return self.v(torch.cat([s, rep], -1)).squeeze(-1)
 
 
 class ImageValue(nn.Module):
@@ -167,7 +182,10 @@ class ImageValue(nn.Module):
         return length_normalize(self.rep_net(self.rep_enc(s, g)), self.scale)
 
     def forward(self, s: cnn.View, g: cnn.View) -> torch.Tensor:
-        return self.v(torch.cat([self.state(s), self.rep(s, g)], -1)).squeeze(-1)
+        return self.from_rep(s, self.rep(s, g))
+
+    def from_rep(self, s: cnn.View, rep: torch.Tensor) -> torch.Tensor:
+        return self.v(torch.cat([self.state(s), rep], -1)).squeeze(-1)
 
 
 def _image_networks(cfg: Config, obs_dim: int, act_dim: int) -> tuple[nn.Module, nn.Module, nn.Module]:
@@ -178,30 +196,6 @@ def _image_networks(cfg: Config, obs_dim: int, act_dim: int) -> tuple[nn.Module,
     return ImageValue(cfg, shape, pdim), high, low
 
 
-def high_forward(high: nn.Module, s: Any, g: Any) -> tuple[torch.Tensor, torch.Tensor]:
-    """π^h(· | s, g): on [s, g] vectors, or on camera views."""
-    return high((s, g)) if isinstance(s, cnn.View) else high(torch.cat([s, g], -1))
-
-
-def low_forward(low: nn.Module, s: Any, cond: torch.Tensor, cfg: Config) -> tuple[torch.Tensor, torch.Tensor]:
-    """π^ℓ(· | s, cond): on `low_input`, or on the state's camera view beside cond."""
-    return low((s,), cond) if isinstance(s, cnn.View) else low(low_input(s, cond, cfg))
-
-
-XY = 2  # the ego subgoal: a world-frame xy offset
-
-
-def subgoal_dim(cfg: Config) -> int:
-    return XY if cfg.ego_low_level else cfg.rep_dim
-
-
-def low_input(s: torch.Tensor, cond: torch.Tensor, cfg: Config) -> torch.Tensor:
-    """The low actor's input: [s, φ(s, w)], or (ego) torso-frame features of s and of s's xy + offset."""
-    if not cfg.ego_low_level:
-        return torch.cat([s, cond], -1)
-    return body_frame.actor_input(s, torch.cat([s[:, :XY] + cond, s[:, XY:]], -1))
-
-
 def build_networks(cfg: Config, obs_dim: int, act_dim: int) -> dict[str, nn.Module]:
     if cfg.ego_low_level:
         body_frame.check_body(obs_dim, "hiql ego_low_level")
@@ -210,9 +204,9 @@ def build_networks(cfg: Config, obs_dim: int, act_dim: int) -> dict[str, nn.Modu
         stds = [high.head.log_std, low.head.log_std]
     else:
         value = Value(obs_dim, cfg.hidden, cfg.rep_dim)
-        high = GaussianHead(2 * obs_dim, cfg.hidden, subgoal_dim(cfg), state_dependent_std=False)
+        high = GaussianHead(2 * obs_dim, cfg.hidden, subgoal_dim(cfg), False, layer_norm=cfg.actor_layer_norm)
         low_in = obs_dim if cfg.ego_low_level else obs_dim + cfg.rep_dim  # body_frame: 26 + 3 = 29
-        low = GaussianHead(low_in, cfg.hidden, act_dim, state_dependent_std=False)
+        low = GaussianHead(low_in, cfg.hidden, act_dim, False, layer_norm=cfg.actor_layer_norm)
         stds = [high.log_std, low.log_std]
     if cfg.const_std:
         for log_std in stds:
@@ -225,52 +219,6 @@ def build_networks(cfg: Config, obs_dim: int, act_dim: int) -> dict[str, nn.Modu
     }
     schedules.add_averages(nets, ACTORS, cfg)  # "<actor>_ema" under actor_ema
     return nets
-
-
-def value_loss(value: Value, value_t: Value, b: dict[str, torch.Tensor], cfg: Config):
-    with torch.no_grad():
-        nv_t = value_t(b["s_next"], b["vg"])
-        v_t = value_t(b["s"], b["vg"])
-    v = value(b["s"], b["vg"])
-    loss = ensemble_value_loss(
-        v, nv_t, v_t, b["reward"], b["mask"], cfg.discount, cfg.expectile, "target_advantage"
-    )
-    return loss, {"value_loss": loss.detach(), "v_mean": v.detach().mean(), "v_min": v.detach().min()}
-
-
-def low_actor_loss(value: Value, low: GaussianHead, b: dict[str, torch.Tensor], cfg: Config):
-    s, w = b["s"], b["w"]
-    with torch.no_grad():
-        adv = value(b["s_next"], w).mean(0) - value(s, w).mean(0)
-        weight = awr_weights(adv, cfg.low_alpha, cfg.awr_max_weight)
-    if cfg.ego_low_level:
-        cond = w[:, :XY] - s[:, :XY]
-    else:
-        cond = value.rep(s, w)
-        if not cfg.low_actor_rep_grad:
-            cond = cond.detach()
-    mean, log_std = low_forward(low, s, cond, cfg)
-    loss = -(weight * gaussian_log_prob(b["a"], mean, log_std)).mean()
-    return loss, {
-        "low_actor_loss": loss.detach(),
-        "low_adv": adv.mean(),
-        "mse": (mean.detach() - b["a"]).square().mean(),
-    }
-
-
-def high_actor_loss(value: Value, high: GaussianHead, b: dict[str, torch.Tensor], cfg: Config):
-    s, g, t = b["s"], b["hg"], b["ht"]
-    with torch.no_grad():
-        adv = value(t, g).mean(0) - value(s, g).mean(0)
-        weight = awr_weights(adv, cfg.high_alpha, cfg.awr_max_weight)
-        target = t[:, :XY] - s[:, :XY] if cfg.ego_low_level else value.rep(s, t)
-    mean, log_std = high_forward(high, s, g)
-    loss = -(weight * gaussian_log_prob(target, mean, log_std)).mean()
-    return loss, {
-        "high_actor_loss": loss.detach(),
-        "high_adv": adv.mean(),
-        "high_mse": (mean.detach() - target).square().mean(),
-    }
 
 
 def stages(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) -> list[Stage]:
@@ -314,9 +262,10 @@ def stages(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) -> list[Sta
 
     def loss(b: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         b = bl.views(b, IMAGE_KEYS) if camera else b  # camera batches: a cnn.View per state key
-        lv, iv = value_loss(value, value_t, b, cfg)  # type: ignore[arg-type]
-        ll, il = low_actor_loss(value, low, b, cfg)  # type: ignore[arg-type]
-        lh, ih = high_actor_loss(value, high, b, cfg)  # type: ignore[arg-type]
+        pre = no_grad_values(value, value_t, b, cfg)  # type: ignore[arg-type]
+        lv, iv = value_loss(value, b, cfg, pre)  # type: ignore[arg-type]
+        ll, il = low_actor_loss(value, low, b, cfg, pre)  # type: ignore[arg-type]
+        lh, ih = high_actor_loss(value, high, b, cfg, pre)  # type: ignore[arg-type]
         return lv + ll + lh, {**iv, **il, **ih}
 
     update, opt = bl.updater(cfg, loss, [value, high, low], targets=[(value_t, value)])

@@ -10,7 +10,6 @@ instead of two Python-level module calls.
 from __future__ import annotations
 
 import math
-from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -19,42 +18,23 @@ from torch import nn
 # Layers with fewer outputs than this (value heads, φ, action means) take `skinny_matmul`: MKL's
 # single-thread sgemm on a row-major [in, out] weight with out < 16 runs at ~10 GFLOP/s, 3-6× slower
 # than the same product with the weight's transpose contiguous (256×256 → 10: 114 → 36 µs forward;
-# a 2-member ensemble → 1: 171 → 28 µs; benchmarks/gemm_shapes.py prints the table).
+# a 2-member ensemble → 1: 171 → 28 µs; benchmarks/gemm_shapes.py prints the table). Eager path only:
+# inside the compiled update it measured slower, not faster (TDSG policies 0.94× [0.89-0.99] per
+# CPU-second vs a46f55f, docs/performance/README.md), so compiled graphs keep the plain product.
 SKINNY_OUT = 16
 
 
 def skinny_matmul(y: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
     """y @ w for a weight with few outputs, in the operand layouts MKL runs fast (same products).
 
-    One network ([B, in] @ [in, out]): eager, the weight's transpose made contiguous, so the forward
-    reads it column-major and autograd's weight gradient comes out as gradᵀ @ y (the fast shape);
-    compiled, `_SkinnyMM` states both gradients' layouts (inductor folded the contiguous copy away
-    and fused the bias into an addmm on the slow layout).
+    One network ([B, in] @ [in, out]): the weight's transpose made contiguous, so the forward reads
+    it column-major and autograd's weight gradient comes out as gradᵀ @ y (the fast shape).
     Ensemble ([E, B, in] @ [E, in, out]): (wᵀ @ yᵀ)ᵀ, whose forward and both gradients are bmms
     with a wide output; the contiguous-transpose form is slow there (batched products ignore it).
     """
     if w.dim() == 2:
-        if torch.compiler.is_compiling():
-            return _SkinnyMM.apply(y, w)
         return torch.matmul(y, w.t().contiguous().t())
     return torch.matmul(w.transpose(-1, -2), y.transpose(-1, -2)).transpose(-1, -2)
-
-
-class _SkinnyMM(torch.autograd.Function):
-    @staticmethod
-    def forward(y: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
-        return torch.mm(w.t(), y.t()).t()
-
-    @staticmethod
-    def setup_context(ctx: Any, inputs: tuple[torch.Tensor, torch.Tensor], output: torch.Tensor) -> None:
-        ctx.save_for_backward(*inputs)
-
-    @staticmethod
-    def backward(ctx: Any, g: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor | None]:
-        y, w = ctx.saved_tensors
-        gy = torch.mm(g, w.t()) if ctx.needs_input_grad[0] else None
-        gw = torch.mm(g.t(), y).t() if ctx.needs_input_grad[1] else None
-        return gy, gw
 
 
 class MLP(nn.Module):
@@ -116,14 +96,15 @@ class MLP(nn.Module):
         return i < self.n_layers - 1 or self.activate_final
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        compiling = torch.compiler.is_compiling()
         if self.ensemble is None:
             lead = x.shape[:-1]
             y = x.reshape(-1, x.shape[-1])
             for i in range(self.n_layers):
                 w = self.weights[i][0]
-                if 1 < w.shape[-1] < SKINNY_OUT:  # one output: the plain product is as fast
+                if 1 < w.shape[-1] < SKINNY_OUT and not compiling:  # one output: plain is as fast
                     y = skinny_matmul(y, w) + self.biases[i][0]
-                elif torch.compiler.is_compiling():  # see the ensemble branch below
+                elif compiling:  # see the ensemble branch below
                     y = torch.mm(y, w) + self.biases[i][0]
                 else:
                     y = torch.addmm(self.biases[i][0], y, w)
@@ -137,9 +118,9 @@ class MLP(nn.Module):
         if y.shape[0] != e:
             raise ValueError(f"ensemble input has {y.shape[0]} members, expected {e}")
         for i in range(self.n_layers):
-            if self.weights[i].shape[-1] < SKINNY_OUT:
+            if self.weights[i].shape[-1] < SKINNY_OUT and not compiling:
                 y = skinny_matmul(y, self.weights[i]) + self.biases[i]
-            elif torch.compiler.is_compiling():
+            elif compiling:
                 # Compiled (trainer's fast update): the bias is its own add, which inductor fuses
                 # with its neighbours; baddbmm/addmm first copy the broadcast bias into the output
                 # (~4% of a compiled GC-IQL step). Same values up to rounding.
