@@ -1,5 +1,8 @@
 """Bag -> dataset `.npz` (OGBench layout + metadata), streaming, with a report of what was dropped.
 
+Long module: a quarter of it is this topic-map reference, which users read here; the code is one
+streaming pass (resolve, filter channels, decode, pair, report) that shares the bag's scan state.
+
 The topic map (YAML, or the default for bags of `tdsg collect` / the sim bridge):
 
 ```yaml

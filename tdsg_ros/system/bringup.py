@@ -8,6 +8,10 @@ then stays inside that process: `tdsg_ros.nodes.agent`), waits until the graph i
 wired (every subscription the lockstep loop needs has its publisher), kicks the
 first episode in lockstep mode, and stops everything with SIGINT (then
 SIGTERM, then SIGKILL for a process that hangs).
+
+Long module: the config, the node parameters it becomes (camera and recorded topics included) and
+the two ways up (processes, one executor) all read the same BringupConfig fields, so they change
+together.
 """
 
 from __future__ import annotations
