@@ -41,8 +41,9 @@ def test_shares_split_the_budget_and_the_run_ends_on_time(data, tmp_path):
     used = 0.0
     for name in ("psi", "vae", "policies"):
         s = st[name]
-        # Each stage ran for its allotment (one step over at most) and its steps were recorded.
-        assert s["allot_s"] <= s["clock_s"] < s["allot_s"] + 0.25, name
+        # Each stage ran for its allotment (one step over at most, plus the checkpoint written as it
+        # ends: 0.34 s of CPU for the policies' at load ~4 in one CI run) and its steps were recorded.
+        assert s["allot_s"] <= s["clock_s"] < s["allot_s"] + 0.5, name
         assert s["steps"] > 0
     # ψ's allotment is its share of the whole budget (nothing ran before it).
     assert st["psi"]["allot_s"] == pytest.approx(total * tdsg.TIME_SHARES["psi"], rel=1e-6)
