@@ -5,6 +5,7 @@ and writes, and imports nothing of evaluation (test_layout: no loop between sub-
 
 from __future__ import annotations
 
+import io
 import math
 import os
 from collections.abc import Sequence
@@ -12,6 +13,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from tdsg_learning.util import atomic
 
 
 @dataclass
@@ -87,7 +90,6 @@ def write_frame_strip(
     if goal is not None:
         sheet[:, width - w :] = np.asarray(goal[..., :3], np.uint8)
     sheet = sheet.repeat(scale, axis=0).repeat(scale, axis=1)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}{path.suffix}")
-    Image.fromarray(sheet).save(tmp, format="PNG")
-    os.replace(tmp, path)
+    png = io.BytesIO()
+    Image.fromarray(sheet).save(png, format="PNG")
+    atomic.atomic_write_bytes(path, png.getvalue())
