@@ -62,7 +62,12 @@ def stage_steps_at(method: str, config: Any, global_step: int) -> dict[str, int]
     return done
 
 
-def recorded_snapshots(label: str, run: Path, steps: list[int], out: Path) -> list[Snapshot]:
+def eval_file(out: Path, label: str, step: int, tasks: str, seed: int) -> Path:
+    """Where a snapshot's evaluation on a task set is kept (one label per job)."""
+    return out / f"{label}-s{step}-{tasks}-seed{seed}.json"
+
+
+def recorded_snapshots(label: str, run: Path, steps: list[int], out: Path, seed: int) -> list[Snapshot]:
     """A job whose run directory is gone from this machine (runs stay out of git): its snapshots'
     env, method and work as `table.json` under `out` recorded them, and its deployment settings
     from the evaluation files there, which must name this run."""
@@ -71,7 +76,7 @@ def recorded_snapshots(label: str, run: Path, steps: list[int], out: Path) -> li
     snaps = []
     for step in steps:
         row = next((r for r in rows if r["job"] == label and r["step"] == step), None)
-        evals = sorted(out.glob(f"{label}-s{step}-*.json"))
+        evals = [f for t, _ in TASKS if (f := eval_file(out, label, step, t, seed)).exists()]
         if row is None or not evals:
             raise SystemExit(f"--job {label}: no run {run} and no record of step {step} in {table}")
         rec = json.loads(evals[0].read_text())
@@ -83,7 +88,7 @@ def recorded_snapshots(label: str, run: Path, steps: list[int], out: Path) -> li
     return snaps
 
 
-def snapshots_of(spec: str, rates_file: Path, out: Path) -> list[Snapshot]:
+def snapshots_of(spec: str, rates_file: Path, out: Path, seed: int) -> list[Snapshot]:
     from tdsg_learning import agents
     from tdsg_learning.experiments import rates
 
@@ -93,7 +98,7 @@ def snapshots_of(spec: str, rates_file: Path, out: Path) -> list[Snapshot]:
         raise SystemExit(f"--job {spec!r}: expected LABEL=RUN_DIR@STEP,STEP,...")
     run = Path(run_s).resolve()
     if not run.exists():
-        return recorded_snapshots(label, run, [int(s) for s in steps_s.split(",")], out)
+        return recorded_snapshots(label, run, [int(s) for s in steps_s.split(",")], out, seed)
     try:
         rec = agents.read_record(run)
     except (OSError, ValueError) as e:
@@ -129,7 +134,7 @@ def evaluate(
     snap: Snapshot, tasks: str, episodes: int, seed: int, out: Path, reuse: list[Path], run: bool = True
 ) -> dict | None:
     """The evaluation's record: kept, reused, or (`run`) computed now; None if missing and not `run`."""
-    dest = out / f"{snap.label}-s{snap.step}-{tasks}-seed{seed}.json"
+    dest = eval_file(out, snap.label, snap.step, tasks, seed)
     if dest.exists():
         rec = json.loads(dest.read_text())
         if not _matches(rec, snap, tasks, episodes, seed):
@@ -174,9 +179,17 @@ def by_distance(env_name: str, rec: dict) -> list[tuple[int, int]]:
     return [(a, b) for a, b in out]
 
 
+SEED_SUFFIX = re.compile(r"-seed(\d+)$")  # a job label's training seed (none: seed 0)
+
+
 def group_of(label: str) -> str:
     """The job a label is a training seed of: `medium-tdsg-seed1` and `medium-tdsg` are one job."""
-    return re.sub(r"-seed\d+$", "", label)
+    return SEED_SUFFIX.sub("", label)
+
+
+def seed_of(label: str) -> int:
+    match = SEED_SUFFIX.search(label)
+    return int(match.group(1)) if match else 0
 
 
 def seed_means(job_means: dict[tuple[str, str, str], list[tuple[str, str, float]]], tasks: list[str]) -> str:
@@ -192,15 +205,7 @@ def seed_means(job_means: dict[tuple[str, str, str], list[tuple[str, str, float]
             cells += [pct(float(np.mean(v))) if len(v) == len(seeds) else "not run",
                       " / ".join(pct(m) for m in v)]  # fmt: skip
         lines.append(f"| {env} | {group} | {method} | {len(seeds)} | " + " | ".join(cells) + " |")
-    return (
-        "Mean over training seeds (each seed: the mean of its snapshots):\n\n" + "\n".join(lines) + "\n\n"
-        + margins(job_means, tasks)
-    )
-
-
-def seed_of(label: str) -> int:
-    match = re.search(r"-seed(\d+)$", label)
-    return int(match.group(1)) if match else 0
+    return "Mean over training seeds (each seed: the mean of its snapshots):\n\n" + "\n".join(lines) + "\n\n"
 
 
 def margins(job_means: dict[tuple[str, str, str], list[tuple[str, str, float]]], tasks: list[str]) -> str:
@@ -253,7 +258,7 @@ def main() -> int:
     out.mkdir(parents=True, exist_ok=True)
     reuse = [Path(r).resolve() for r in args.reuse]
     tasks = [(t, n) for t, n in TASKS if t in args.tasks.split(",")]
-    jobs = [snapshots_of(spec, Path(args.rates), out) for spec in args.job]
+    jobs = [snapshots_of(spec, Path(args.rates), out, args.seed) for spec in args.job]
     labels = [snaps[0].label for snaps in jobs]
     if len(set(labels)) < len(labels):
         p.error(f"--job labels must differ (they name the evaluation files): {labels}")
@@ -314,6 +319,7 @@ def main() -> int:
         f"Work unit: {Path(args.rates).name} (calibrated CPU-minutes; gradient steps only). Evaluation seed "
         f"{args.seed}; suite = 5 tasks × 20 episodes, random = 200 pairs.\n\n"
         + seed_means(job_means, [t for t, _ in tasks])
+        + margins(job_means, [t for t, _ in tasks])
         + "Mean over the evaluated snapshots:\n\n" + "\n".join(summary)
         + "\n\nPer snapshot:\n\n" + "\n".join(rows)
         + "\n\nRandom pairs by BFS distance from start to goal, each job's last snapshot (success % "
