@@ -71,6 +71,33 @@ class CameraFrames:
                 cam.close()
 
 
+def _open_pool(env_name: str, specs: Sequence[EpisodeSpec], render: bool) -> tuple[list[Any], np.ndarray]:
+    """One env per episode, its renderer set up before the first frame, reset to the episode's start:
+    the envs and their first observations."""
+    from tdsg_learning import envs
+
+    pool = [envs.make(env_name, render_mode="rgb_array" if render else None) for _ in specs]
+    if render:
+        for e in pool:
+            _set_up_renderer(e, ANT_FRAME_SIZE if e.body == "ant" else FRAME_SIZE)
+    obs = np.stack(
+        [
+            e.reset(start_cell=s.start_cell, goal_cell=s.goal_cell, seed=s.seed)
+            for e, s in zip(pool, specs, strict=True)
+        ]
+    )
+    return pool, obs
+
+
+def _close_pool(pool: Sequence[Any], cameras: CameraFrames | None) -> None:
+    if cameras is not None:
+        cameras.close()  # before the envs: a camera env's close closes its own camera
+    for e in pool:
+        close = getattr(e, "close", None)
+        if close is not None:
+            close()
+
+
 def record_rollouts(
     policy: Policy,
     env_name: str,
@@ -83,22 +110,12 @@ def record_rollouts(
 
     `camera_frames`: also the sim camera's frames (`Rollout.camera`) at the GIF's steps and the last
     state, and the goal's frame; a camera run's are the frames its policy was given."""
-    from tdsg_learning import envs
     from tdsg_learning.envs import tasks
 
     limit = int(max_steps if max_steps is not None else tasks.max_steps(env_name))
     every = max(1, math.ceil(limit / MAX_FRAMES))
     camera = reads_frames(policy, env_name)
-    pool = [envs.make(env_name, render_mode="rgb_array" if render else None) for _ in specs]
-    if render:
-        for e in pool:
-            _set_up_renderer(e, ANT_FRAME_SIZE if e.body == "ant" else FRAME_SIZE)
-    obs = np.stack(
-        [
-            e.reset(start_cell=s.start_cell, goal_cell=s.goal_cell, seed=s.seed)
-            for e, s in zip(pool, specs, strict=True)
-        ]
-    )
+    pool, obs = _open_pool(env_name, specs, render)
     goals = np.stack([e.goal_observation() for e in pool])
     goal_frames = np.stack([e.goal_image() for e in pool]) if camera else None
     xy = [[body_xy(e)] for e in pool]
@@ -147,12 +164,7 @@ def record_rollouts(
             ro.camera_steps = [*seen_steps[j], len(xy[j]) - 1]
             ro.camera_goal = cameras.goal(j)
         out.append(ro)
-    if cameras is not None:
-        cameras.close()  # before the envs: a camera env's close closes its own camera
-    for e in pool:
-        close = getattr(e, "close", None)
-        if close is not None:
-            close()
+    _close_pool(pool, cameras)
     return out
 
 

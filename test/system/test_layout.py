@@ -15,6 +15,8 @@ REPO = Path(__file__).resolve().parents[2]
 PACKAGES = ("tdsg_learning", "tdsg_ros")
 # A module longer than this says why at the top of its docstring ("Long module: ...").
 MAX_LINES = 400
+# A function longer than this is split along its stages (issue 26: readable in one sitting).
+MAX_FUNCTION_LINES = 80
 
 
 def _modules() -> dict[str, Path]:
@@ -125,6 +127,32 @@ def test_long_modules_say_why():
         if n > MAX_LINES and "Long module:" not in doc:
             long.append(f"{name} ({n} lines)")
     assert not long, "modules over 400 lines without a 'Long module:' reason: " + ", ".join(long)
+
+
+def _long_functions(source: str, limit: int) -> list[str]:
+    return [
+        f"{node.name} (line {node.lineno}, {node.end_lineno - node.lineno + 1} lines)"
+        for node in ast.walk(ast.parse(source))
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef))
+        and node.end_lineno - node.lineno + 1 > limit
+    ]
+
+
+def test_long_function_finder_finds_one():
+    body = "".join(f"    x{i} = {i}\n" for i in range(MAX_FUNCTION_LINES))
+    assert _long_functions(f"def long():\n{body}", MAX_FUNCTION_LINES) == [
+        f"long (line 1, {MAX_FUNCTION_LINES + 1} lines)"
+    ]
+    assert _long_functions("def short():\n    return 1\n", MAX_FUNCTION_LINES) == []
+
+
+def test_no_function_over_80_lines():
+    long = [
+        f"{name}.{fn}"
+        for name, path in _modules().items()
+        for fn in _long_functions(path.read_text(), MAX_FUNCTION_LINES)
+    ]
+    assert not long, f"functions over {MAX_FUNCTION_LINES} lines: " + ", ".join(long)
 
 
 # Sub-packages (tdsg_learning.agents, tdsg_ros.bag, ...; a top-level module is its own) must not
