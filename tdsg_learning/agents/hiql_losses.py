@@ -23,6 +23,7 @@ from tdsg_learning.nn.td_repr import ensemble_value_loss
 # this module, and the package layout has no import cycles).
 Config = Any
 
+
 def high_forward(high: nn.Module, s: Any, g: Any) -> tuple[torch.Tensor, torch.Tensor]:
     """π^h(· | s, g): on [s, g] vectors, or on camera views."""
     return high((s, g)) if isinstance(s, cnn.View) else high(torch.cat([s, g], -1))
@@ -103,13 +104,9 @@ def low_actor_loss(value: nn.Module, low: GaussianHead, b: dict[str, torch.Tenso
 
 
 def high_actor_loss(value: nn.Module, high: GaussianHead, b: dict[str, torch.Tensor], cfg: Config,
-                    pre: dict[str, torch.Tensor] | None = None):  # fmt: skip
-    """`pre`: `no_grad_values` (None: computed here from the value, for `b`'s high-level keys only)."""
-    s, g, t = b["s"], b["hg"], b["ht"]
-    if pre is None:
-        with torch.no_grad():
-            target = t[:, :XY] - s[:, :XY] if cfg.ego_low_level else value.rep(s, t)
-            pre = {"high_adv": value(t, g).mean(0) - value(s, g).mean(0), "high_target": target}
+                    pre: dict[str, torch.Tensor]):  # fmt: skip
+    """`pre`: `no_grad_values` (the advantage and the regression target)."""
+    s, g = b["s"], b["hg"]
     adv, target = pre["high_adv"], pre["high_target"]
     weight = awr_weights(adv, cfg.high_alpha, cfg.awr_max_weight)
     mean, log_std = high_forward(high, s, g)

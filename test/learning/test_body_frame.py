@@ -148,8 +148,10 @@ def test_hiql_ego_low_level_targets_xy_offsets_and_acts_blind_to_heading(tmp_pat
     # The high level's regression target is the subgoal's world xy offset, not φ.
     nets = hiql.build_networks(cfg, 29, 8)
     s, t = torch.as_tensor(obs[:6]), torch.as_tensor(obs[10:16])
-    b = {"s": s, "hg": t, "ht": t}
-    _, info = hiql.high_actor_loss(nets["value"], nets["high_actor"], b, cfg)
+    b = {"s": s, "s_next": s, "a": torch.zeros(6, 8), "vg": t, "w": t, "hg": t, "ht": t}
+    pre = hiql.no_grad_values(nets["value"], nets["value_target"], b, cfg)
+    np.testing.assert_array_equal(pre["high_target"], t[:, :2] - s[:, :2])
+    _, info = hiql.high_actor_loss(nets["value"], nets["high_actor"], b, cfg, pre)
     with torch.no_grad():
         mean = nets["high_actor"].trunk(torch.cat([s, t], -1))
     want = (mean - (t[:, :2] - s[:, :2])).square().mean()
