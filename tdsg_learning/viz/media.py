@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import io
 import math
-import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -56,10 +55,9 @@ def write_gif(
     h, w = frames[0].shape[:2]
     stride = max(1, math.ceil(max(h, w) / max_side))
     small = [np.ascontiguousarray(f[::stride, ::stride, :3]).astype(np.uint8) for f in frames]
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}{path.suffix}")
-    imageio.mimsave(tmp, small, format="GIF", duration=1.0 / fps, loop=0)
-    os.replace(tmp, path)
+    gif = io.BytesIO()
+    imageio.mimsave(gif, small, format="GIF", duration=1.0 / fps, loop=0)
+    atomic.atomic_write_bytes(path, gif.getvalue())
 
 
 def evenly(n: int, count: int) -> list[int]:
