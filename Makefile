@@ -58,7 +58,8 @@ demo-fast: setup
 	$(VENV)/bin/tdsg demo --fast
 
 # Every benchmark that runs on its own; benchmarks/direct_goal.py evaluates trained runs given to it
-# (see its docstring), and benchmarks/ros_loop_all.sh takes a run and an older tree.
+# (see its docstring), benchmarks/ros_loop_all.sh takes a run and an older tree, and
+# benchmarks/frame_memory.py a state dataset and 24 GB of disk.
 BENCHES = anchors bag_order data expert psi_quality ros_loop subgoals train visual_gcbc
 bench: setup
 	for b in $(BENCHES); do echo "== benchmarks/$$b.py"; $(PY) benchmarks/$$b.py || exit 1; done
