@@ -162,8 +162,10 @@ def measure(
     trials: int = MIN_TRIALS,
     warmup: int = 20,
     seed: int = 0,
+    overrides: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """Steps per CPU-second of each gradient stage of `method` on `dataset`, in this process.
+    """Steps per CPU-second of each gradient stage of `method` on `dataset`, in this process
+    (`overrides`: config fields changed, checked as `tdsg train --set` checks them).
 
     The stages run in their training order (later stages need the earlier ones' networks); each
     gradient stage does `warmup` untimed updates (the compiled path compiles on the first) and then
@@ -179,8 +181,11 @@ def measure(
         raise ValueError(f"--trials must be >= {MIN_TRIALS} (the rate is their median), got {trials}")
     if steps < 1 or warmup < 1:
         raise ValueError(f"--steps and --warmup must be >= 1, got {steps} and {warmup}")
+    from tdsg_learning.agents import resolve_config
+    from tdsg_learning.envs import registry
+
     agent = agent_module(method)
-    config = agent.config_for(preset, env)
+    config = resolve_config(method, preset, registry.hparams_name(env), dict(overrides or {}))
     torch.manual_seed(seed)
     obs = np.asarray(dataset.observations, dtype=np.float32)
     data = GCDataset(obs, dataset.actions, dataset.terminals, seed=seed)
@@ -242,8 +247,12 @@ def calibrate(
     trials: int = MIN_TRIALS,
     warmup: int = 20,
     max_transitions: int = 200_000,
+    overrides: dict[str, Any] | None = None,
 ) -> Path:
-    """Measure every method's stages (one torch thread) and write the rates file `out` atomically."""
+    """Measure every method's stages (one torch thread) and write the rates file `out` atomically.
+
+    `overrides` (config fields, e.g. {"actor_layer_norm": False}) are recorded in the file: the rates
+    of a config variant, for comparing it at equal CPU time."""
     import torch
 
     from tdsg_learning.data import dataset as dataset_lib
@@ -267,9 +276,11 @@ def calibrate(
         "methods": {},
         "one_shot_cpu_s": {},
     }
+    if overrides:
+        record["overrides"] = dict(overrides)
     record["machine"] = machine_record(1)
     for m in methods:
-        res = measure(m, preset, env, sub, steps=steps, trials=trials, warmup=warmup)
+        res = measure(m, preset, env, sub, steps=steps, trials=trials, warmup=warmup, overrides=overrides)
         record["methods"][m] = res["stages"]
         if res["one_shot_cpu_s"]:
             record["one_shot_cpu_s"][m] = res["one_shot_cpu_s"]

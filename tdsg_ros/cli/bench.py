@@ -9,6 +9,7 @@ from typing import TYPE_CHECKING
 
 from tdsg_learning.experiments.config import BACKENDS
 from tdsg_ros.cli import errors
+from tdsg_ros.cli.train import add_set_argument
 
 if TYPE_CHECKING:
     from tdsg_learning.experiments.config import BenchConfig, DatasetSpec
@@ -39,6 +40,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     c.add_argument("--trials", type=int, default=3, help="timed rounds per stage; the rate is their median")
     c.add_argument("--steps", type=int, default=200, help="updates per timed round")
     c.add_argument("--max-transitions", type=int, default=200_000, help="transitions of the dataset used")
+    add_set_argument(c, "a config field of every calibrated method (JSON value), e.g. actor_layer_norm=false")
     p.add_argument(
         "--only",
         default=None,
@@ -179,6 +181,7 @@ def _calibrate(args: argparse.Namespace) -> int:
         out = rates.calibrate(
             args.calibrate, methods, args.preset or "cpu", env, args.dataset,
             steps=args.steps, trials=args.trials, max_transitions=args.max_transitions,
+            overrides=dict(args.overrides),
         )  # fmt: skip
     except (OSError, ValueError) as e:
         return errors.fail("tdsg bench", e)

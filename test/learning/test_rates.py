@@ -99,11 +99,11 @@ def test_compute_gives_each_job_fixed_steps_and_no_time_budget(tmp_path):
         runner.train_cmd(ccfg, jobs_of(ccfg)[0], tmp_path / "run")
 
 
-def _calibrate(tmp_path: Path, methods: str) -> tuple[Path, list[str]]:
+def _calibrate(tmp_path: Path, methods: str, *extra: str) -> tuple[Path, list[str]]:
     data = saved_maze_dataset(tmp_path / "u.npz", ENV, trajectories=4, steps=60)
     out = tmp_path / "rates.json"
     cmd = [sys.executable, "-m", "tdsg_ros.cli", "bench", "--calibrate", str(out), "--methods", methods,
-           "--preset", "tiny", "--dataset", str(data), "--steps", "5", "--trials", "3"]  # fmt: skip
+           "--preset", "tiny", *extra, "--dataset", str(data), "--steps", "5", "--trials", "3"]  # fmt: skip
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stderr[-2000:]
     assert f"rates written to {out}" in res.stdout
@@ -119,6 +119,15 @@ def test_calibrate_writes_a_rates_file_the_budget_reads(tmp_path):
     bad = subprocess.run([*cmd[:6], "--methods", "nope", "--dataset", cmd[-5]], capture_output=True,
                          text=True)  # fmt: skip
     assert bad.returncode == 2 and "--methods: unknown ['nope']" in bad.stderr
+
+
+def test_calibrate_a_config_variant_records_it_and_checks_its_fields(tmp_path):
+    out, cmd = _calibrate(tmp_path, "gcbc", "--set", "actor_layer_norm=false")
+    raw = json.loads(out.read_text())
+    assert raw["overrides"] == {"actor_layer_norm": False} and raw["methods"]["gcbc"]["actor"]["trials"]
+    bad = [*cmd[:cmd.index("--set") + 1], "actor_layer_norm=3", *cmd[cmd.index("--set") + 2:]]
+    res = subprocess.run(bad, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 2 and "actor_layer_norm" in res.stderr, res.stderr
 
 
 @pytest.mark.slow
