@@ -15,7 +15,6 @@ Exit 0 when every array, the weights and every episode's success and steps are e
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import sys
 from pathlib import Path
@@ -39,10 +38,6 @@ def _arrays(a: Path, b: Path) -> tuple[bool, list[str]]:
             same = False
             notes.append(f"{a.name}: {key} differs")
     return same, notes
-
-
-def _sha(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 def _episodes(a: Path, b: Path, key: str) -> tuple[bool, str]:
@@ -69,7 +64,7 @@ def main() -> int:
         checks.append((same, f"{rel}: every array {'equal' if same else 'NOT equal'}"))
         checks += [(True, "  " + n) for n in notes]
     weights = "run/weights.safetensors"
-    same = _sha(a.first / weights) == _sha(a.second / weights)
+    same = (a.first / weights).read_bytes() == (a.second / weights).read_bytes()
     checks.append((same, f"{weights}: {'byte-identical' if same else 'DIFFERENT'}"))
     checks.append(_episodes(a.first / "run/eval.json", a.second / "run/eval.json", "episodes_detail"))
     checks.append(_episodes(a.first / "closed_loop.json", a.second / "closed_loop.json", "episodes"))

@@ -160,7 +160,8 @@ def main() -> int:
         "encoder": a.encoder,
         "train": train,
         "peak_gib": {k: round(v, 3) for k, v in gib.items()},
-        "within_16_gib": gib["VmRSS"] <= 16.0,
+        # the kernel's maxrss sees the peak between two samples
+        "within_16_gib": max(gib["VmRSS"], train["children_maxrss_kib"] / 2**20) <= 16.0,
         "hardware": hardware.hardware(),
     }
     print(
