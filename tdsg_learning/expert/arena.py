@@ -57,6 +57,12 @@ class ArenaConfig:
     # 220k-step expert flipped that way in its maze suite failures and was never penalised for it.
     # None: the height rule only (what runs written before this field trained with).
     healthy_up_min: float | None = 0.0
+    # Gaussian noise on the torques the arena applies (the policy's action is what the buffer
+    # keeps: the noise is part of the world), in the collector's unit (`--noise`, a fraction of
+    # OGBench's ant torque range, `oracle.REFERENCE_GEAR`). The collector adds such noise, and an
+    # expert trained without it fell 0.84 times per 1000 collection steps at the default 0.2
+    # against ~0.6 noise-free. 0: none (what runs written before this field trained with).
+    torque_noise: float = 0.0
 
 
 def ant_xml_path() -> str:

@@ -48,6 +48,7 @@ import torch
 from tdsg_learning.envs.registry import parse_name
 from tdsg_learning.expert.arena import AntArena, ArenaConfig
 from tdsg_learning.expert.features import FEATURE_DIM, FEATURES_VERSION, OBS_DIM, features
+from tdsg_learning.expert.oracle import action_noise_std
 from tdsg_learning.expert.replay import ReplayBuffer
 from tdsg_learning.expert.sac import SAC, SACConfig
 from tdsg_learning.training import rundir
@@ -209,6 +210,8 @@ class _Run:
         self.buffer = ReplayBuffer(sc.replay_capacity, FEATURE_DIM, ACT_DIM)
         self.arena = AntArena(tc.arena)
         self.env_rng = np.random.default_rng([tc.seed, 1])
+        gear = float(self.arena.model.actuator_gear[0, 0])
+        self.torque_std = action_noise_std(tc.arena.torque_noise, gear)  # in action units
         self.replay_rng = np.random.default_rng([tc.seed, 2])
         self.step = 0
         self.episodes = 0
@@ -269,8 +272,11 @@ class _Run:
             action = self.env_rng.uniform(-1.0, 1.0, size=ACT_DIM)
         else:
             action = self.agent.act(feat)
+        applied = action
+        if self.torque_std > 0:  # drawn only then, so runs without noise replay their stream
+            applied = action + self.torque_std * self.env_rng.standard_normal(ACT_DIM)
         xy0 = arena.data.qpos[:2].copy()
-        next_obs, r, terminal, time_limit = arena.step(action)
+        next_obs, r, terminal, time_limit = arena.step(applied)
         along = float(np.dot(next_obs[:2] - xy0, direction)) / arena.dt
         self.buffer.add(feat, action, r, features(next_obs, direction), terminal)
         self.step += 1
@@ -309,13 +315,15 @@ def train(
     tensorboard: bool = True,
     stop_after: int | None = None,
     init_from: str | Path | None = None,
+    arena_changes: dict[str, Any] | None = None,
 ) -> Path:
     """Train (or continue) the expert in `out`; returns `out`. `stop_after=k` stops after k env
     steps of this call without the stop-time checkpoint, as a killed process would (for tests).
-    `init_from`: warm-start a new run from that expert directory (module doc)."""
+    `init_from`: warm-start a new run from that expert directory (module doc). `arena_changes`:
+    ArenaConfig fields set on top of `tc.arena` (a warm start: on top of the source's arena)."""
     out = Path(out)
     tc, sc, has_ckpt, source = _write_record(
-        out, env, tc or TrainConfig(), sc or SACConfig(), resume, init_from
+        out, env, tc or TrainConfig(), sc or SACConfig(), resume, init_from, arena_changes or {}
     )
     run = _Run(tc, sc, device)
     if has_ckpt:
@@ -353,7 +361,13 @@ def train(
 
 
 def _write_record(
-    out: Path, env: str, tc: TrainConfig, sc: SACConfig, resume: bool, init_from: str | Path | None
+    out: Path,
+    env: str,
+    tc: TrainConfig,
+    sc: SACConfig,
+    resume: bool,
+    init_from: str | Path | None,
+    arena_changes: dict[str, Any],
 ) -> tuple[TrainConfig, SACConfig, bool, dict[str, Any] | None]:
     """Check how the run starts (fresh, exact resume, warm start) and write its config.json.
 
@@ -375,7 +389,10 @@ def _write_record(
         # defaults (healthy_up_min, speed_reward_cap, direction_every_min), and config.json
         # records the arena this run uses.
         tc.arena = ArenaConfig(**source["record"]["train"]["arena"])
-    elif resume and not has_ckpt:
+    if has_ckpt and arena_changes:
+        raise ValueError("--arena: a run's arena is fixed when it starts; --resume continues it unchanged")
+    tc.arena = arena_with(tc.arena, arena_changes)
+    if init_from is None and resume and not has_ckpt:
         print(f"{out}: no checkpoint to resume; starting from scratch", file=sys.stderr)
     if has_ckpt:
         record = rundir.read_json(out / rundir.CONFIG)
@@ -402,6 +419,24 @@ def _write_record(
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / rundir.CONFIG, record)
     return tc, sc, has_ckpt, source
+
+
+def arena_with(arena: ArenaConfig, changes: dict[str, Any]) -> ArenaConfig:
+    """`arena` with `changes` applied; ValueError naming --arena for an unknown field or bad value."""
+    import dataclasses
+
+    names = {f.name for f in dataclasses.fields(ArenaConfig)}
+    for key, value in changes.items():
+        if key not in names:
+            raise ValueError(f"--arena {key}: no such arena field (fields: {', '.join(sorted(names))})")
+        number = isinstance(value, (int, float)) and not isinstance(value, bool)
+        if not (isinstance(value, bool) if key == "random_yaw" else value is None or number):
+            want = "true or false" if key == "random_yaw" else "a number"
+            raise ValueError(f"--arena {key}={value!r}: expected {want}")
+    new = dataclasses.replace(arena, **changes)
+    if not (np.isfinite(new.torque_noise) and new.torque_noise >= 0):
+        raise ValueError(f"--arena torque_noise={new.torque_noise}: must be a finite value >= 0")
+    return new
 
 
 @dataclass(frozen=True)

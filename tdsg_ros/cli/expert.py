@@ -5,6 +5,13 @@ from __future__ import annotations
 import argparse
 
 from tdsg_ros.cli import errors
+from tdsg_ros.cli.train import parse_override
+
+
+def parse_arena(text: str) -> tuple[str, object]:
+    if "=" not in text:
+        raise argparse.ArgumentTypeError(f"--arena expects KEY=VALUE, got {text!r}")
+    return parse_override(text)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -37,6 +44,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     pt.add_argument("--init-from", default=None, metavar="EXPERT",
                     help="start a new run in OUT from EXPERT's weights and step count, an empty "
                     "replay buffer (resumes a run whose checkpoint is gone; not bit-exact)")  # fmt: skip
+    pt.add_argument("--arena", action="append", default=[], type=parse_arena, metavar="KEY=VALUE",
+                    help="set an arena field for a new or warm-started run (repeatable; e.g. "
+                    "torque_noise=0.5: torque noise in --noise units of `tdsg collect`, "
+                    "healthy_reward=2.0); fields: tdsg_learning/expert/arena.py ArenaConfig")  # fmt: skip
     pt.add_argument("--device", default="cpu", help="cpu or cuda (the networks and updates)")
     pt.add_argument("--seed", type=int, default=None, help="seed (default 0; a resume keeps the run's)")
     pt.add_argument(
@@ -97,7 +108,8 @@ def run_train(args: argparse.Namespace) -> int:
         elif args.resume and T.is_expert_dir(out):
             tc.seed = int(T.rundir.read_json(out / T.rundir.CONFIG)["train"]["seed"])
         T.train(out, args.env, tc, device=args.device, resume=args.resume, budget=budget,
-                progress=not args.no_progress, init_from=args.init_from)  # fmt: skip
+                progress=not args.no_progress, init_from=args.init_from,
+                arena_changes=dict(args.arena))  # fmt: skip
         status = T.rundir.read_json(out / T.STATUS)
     except (ValueError, KeyError, OSError) as exc:
         return errors.fail(prog, exc)

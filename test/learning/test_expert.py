@@ -394,6 +394,52 @@ def test_warm_start_takes_weights_temperature_and_steps_then_trains_on(tmp_path)
         train(tmp_path / "c", "antmaze-medium", tiny_train(300), TINY_SAC, init_from=tmp_path, **kw)
 
 
+def test_torque_noise_perturbs_the_world_not_the_stored_actions(tmp_path):
+    """`torque_noise` adds N(0, σ²) to the applied torques only (σ in the collector's unit), and a
+    noisy run still resumes bit-identically; `arena_changes` sets it on a warm start."""
+    from tdsg_learning.expert import train as T
+
+    def run(noise: float, steps: int) -> tuple[T._Run, np.ndarray]:
+        tc = tiny_train(steps)
+        tc.arena = replace(tc.arena, torque_noise=noise)
+        r = T._Run(tc, TINY_SAC, "cpu")
+        applied, step = [], r.arena.step
+        r.arena.step = lambda a: (applied.append(np.array(a)), step(a))[1]
+        for _ in range(steps):
+            r.env_step()
+        return r, np.array(applied)
+
+    n = 280  # < the buffer's 300 rows: row i is step i
+    (quiet, quiet_applied), (noisy, noisy_applied) = run(0.0, n), run(0.5, n)
+    assert noisy.torque_std == pytest.approx(0.5 * 30 / 150) and quiet.torque_std == 0.0
+    # The buffer keeps the chosen action; the arena got it plus N(0, 0.1²) per motor.
+    assert np.array_equal(quiet.buffer.action[:n], quiet_applied.astype(np.float32))  # stored as float32
+    diff = noisy_applied - noisy.buffer.action[:n]
+    assert abs(diff.std() - 0.1) < 0.01 and abs(diff.mean()) < 0.01
+    assert not np.array_equal(quiet.buffer.next_obs[0], noisy.buffer.next_obs[0])
+    kw = {"progress": False, "tensorboard": False}
+    a = train(tmp_path / "a", "antmaze-medium", tiny_train(200), TINY_SAC, **kw)
+    b = train(tmp_path / "b", "antmaze-medium", tiny_train(400), TINY_SAC, init_from=a,
+              arena_changes={"torque_noise": 0.5, "healthy_reward": 2.0}, **kw)  # fmt: skip
+    c = train(tmp_path / "c", "antmaze-medium", tiny_train(400), TINY_SAC, init_from=a,
+              arena_changes={"torque_noise": 0.5, "healthy_reward": 2.0}, stop_after=120, **kw)  # fmt: skip
+    train(c, "antmaze-medium", tiny_train(400), TINY_SAC, resume=True, **kw)
+    wb, wc = _weights(b), _weights(c)
+    assert all(torch.equal(wb[k], wc[k]) for k in wb)
+    import json
+
+    arena = json.loads((b / "config.json").read_text())["train"]["arena"]
+    assert arena["torque_noise"] == 0.5 and arena["healthy_reward"] == 2.0 and arena["episode_steps"] == 150
+    with pytest.raises(ValueError, match="--arena: a run's arena is fixed"):
+        train(c, "antmaze-medium", tiny_train(500), TINY_SAC, resume=True,
+              arena_changes={"torque_noise": 0.1}, **kw)  # fmt: skip
+    for changes, pattern in (({"speed": 1.0}, "--arena speed: no such arena field"),
+                             ({"torque_noise": -1.0}, "torque_noise=-1.0: must be"),
+                             ({"ctrl_cost": "x"}, "ctrl_cost='x': expected a number")):  # fmt: skip
+        with pytest.raises(ValueError, match=pattern):
+            train(tmp_path / "d", "antmaze-medium", tiny_train(400), TINY_SAC, arena_changes=changes, **kw)
+
+
 @pytest.mark.slow
 def test_fast_path_resume_is_bit_identical_too(tmp_path):
     """The compiled update (the default) resumes exactly as well (~1-2 min: two compilations)."""
@@ -449,6 +495,10 @@ def test_cli_bad_input_is_one_line_exit_2(tmp_path):
         (
             ["train", "--env", "antmaze-medium", "--out", str(tmp_path / "x"), "--init-from", str(other)],
             r"--init-from .*not an expert directory",
+        ),
+        (
+            ["train", "--env", "antmaze-medium", "--out", str(tmp_path / "x"), "--arena", "gear=30"],
+            r"--arena gear: no such arena field",
         ),
         (["eval", "--expert", str(tmp_path / "none"), "--env", "antmaze-medium"], r"--expert .*none"),
         (["eval", "--expert", str(other), "--env", "pointmaze-large"], r"--env pointmaze-large"),
