@@ -13,6 +13,10 @@ Defaults = the authors' code: 3 recursions, 50 000 candidate states, 50
 nearest. Deviation: the candidates are drawn once at training time with a
 seeded generator (the authors sample them when evaluating), so a run
 directory acts the same every time it is loaded.
+
+Camera runs (`encoder: small|impala`): φ reads a state's frame, so planning.npz
+also holds the candidates' frames, deflate-compressed (~1 KB a 64x64 frame,
+~50 MB for 50 000), and the policy computes their φ when it loads.
 """
 
 from __future__ import annotations
@@ -44,10 +48,6 @@ class Config(hilp.Config):
     planning_num_knns: int = 50  # candidates averaged per refinement
     planning_seed: int = 0  # seed of the candidate draw
 
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        if self.encoder != "none":  # its waypoint candidates are state vectors the run stores
-            raise ValueError("encoder: hilp_plan has no camera option (its planning states are vectors)")
 
 
 def config_for(preset: str, env: str, **overrides: Any) -> Config:
@@ -69,7 +69,10 @@ def stages(cfg: Config, data: GCDataset, nets: dict[str, nn.Module]) -> list[Sta
 
     def save(run_dir: Path) -> None:
         idx = picked["idx"]
-        rundir.save_npz(run_dir / PLANNING, indices=idx, observations=data.raw_observations(idx))
+        arrays = {"indices": idx, "observations": data.raw_observations(idx)}
+        if cfg.encoder != "none":  # sorted rows: one pass through the memory-mapped frames
+            arrays["frames"] = np.asarray(data.images[idx])
+        rundir.save_npz(run_dir / PLANNING, compressed=cfg.encoder != "none", **arrays)
 
     return [Stage("planning_states", run=run_pick, artifacts=save), *hilp.stages(cfg, data, nets)]
 
@@ -90,11 +93,24 @@ class Policy(hilp.Policy):
         path = self.run_dir / PLANNING
         if not path.exists():
             raise FileNotFoundError(f"{path}: no planning states (was this run trained with hilp_plan?)")
-        z = rundir.read_npz(path, ("observations",))  # errors name the file
+        camera = self.image_shape is not None
+        keys = ("observations", "frames") if camera else ("observations",)
+        z = rundir.read_npz(path, keys)  # errors name the file
+        n = len(z["observations"])
+        if camera and z["frames"].shape != (n, *self.image_shape):
+            got, want = list(z["frames"].shape), [n, *self.image_shape]
+            raise ValueError(f"{path}: candidate frames {got}, expected {want}")
         self._ex_obs = torch.as_tensor(z["observations"], dtype=torch.float32, device=self.device)
         with torch.inference_mode():  # the file holds raw observations; phi reads normalised ones
             net_obs = self.normalize_tensor(self._ex_obs)
-            self._ex_phi = torch.cat([self.phi(c) for c in net_obs.split(65536)], 0)
+            if camera:
+                frames = torch.from_numpy(z["frames"]).to(self.device)
+                chunks = zip(net_obs.split(1024), frames.split(1024), strict=True)
+                rows = [self._packed(o, f) for o, f in chunks]
+            else:
+                rows = list(net_obs.split(65536))
+            self._ex_phi = torch.cat([self.phi(r) for r in rows], 0)
+        self._last: tuple[int, torch.Tensor] | None = None  # rows and φ(waypoint) of the last plan
 
     def _plan(self, obs: torch.Tensor, goal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         n = obs.shape[0]
@@ -105,6 +121,7 @@ class Policy(hilp.Policy):
             d = torch.maximum(torch.cdist(p_s, self._ex_phi), torch.cdist(p_g, self._ex_phi))
             near = d.topk(k, dim=-1, largest=False).indices
             p_g = self._ex_phi[near].mean(1)
+        self._last = (n, p_g)
         return p_s, p_g
 
     @torch.inference_mode()
@@ -114,5 +131,10 @@ class Policy(hilp.Policy):
 
     @torch.inference_mode()
     def _subgoal_observation(self, obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor | None:
-        _, p_w = self._plan(obs, goal)
+        if self.image_shape is not None:  # φ needs frames: the waypoint of the last subgoal() call
+            if self._last is None or self._last[0] != obs.shape[0]:
+                return None
+            p_w = self._last[1]
+        else:
+            _, p_w = self._plan(obs, goal)
         return self._ex_obs[torch.cdist(p_w, self._ex_phi).argmin(-1)]

@@ -185,13 +185,14 @@ def dataset_metadata(run_dir: str | Path) -> dict[str, Any] | None:
         return json.loads(str(z["metadata_json"])) if "metadata_json" in z.files else {}
 
 
-def save_npz(path: Path, **arrays: np.ndarray) -> None:
+def save_npz(path: Path, *, compressed: bool = False, **arrays: np.ndarray) -> None:
+    """`arrays` into `path` atomically (temp file + rename); `compressed`: deflate (np.savez_compressed)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = _tmp_beside(path)
     try:
         with open(tmp, "wb") as f:
-            np.savez(f, **arrays)
+            (np.savez_compressed if compressed else np.savez)(f, **arrays)
         _replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)

@@ -1,12 +1,10 @@
 """HILP on camera frames (issue 32 item 4): φ and the skill networks read packed frames, the trained
 skill actor reads an action only the frames show, the deployed policy reads the state and goal
 frames (not the state vector), `tdsg eval` rolls it out on the visual env with the env's frames, and
-HILP-Plan, whose planning states are vectors, refuses an encoder in one line."""
+HILP-Plan plans among waypoint candidates whose frames its run stores."""
 
 from __future__ import annotations
 
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -87,10 +85,40 @@ def test_the_skill_actor_learns_an_action_only_the_frames_show(tmp_path, one_tor
     assert mse < 0.3 * baseline, (mse, baseline)
 
 
-def test_hilp_plan_refuses_an_encoder_in_one_line(camera_data, tmp_path):
-    cmd = [sys.executable, "-P", "-m", "tdsg_ros.cli", "train", "--dataset", str(camera_data), "--env", ENV,
-           "--method", "hilp_plan", "--preset", "tiny", "--out", str(tmp_path / "never"), "--no-progress",
-           "--set", "encoder=small"]  # fmt: skip
-    res = subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=REPO)
-    assert res.returncode == 2 and "hilp_plan has no camera option" in res.stderr, res.stderr
-    assert len(res.stderr.strip().splitlines()) == 1
+def test_hilp_plan_on_frames_plans_among_its_stored_candidates(camera_data, tmp_path):
+    """planning.npz holds the candidates' dataset frames; the loaded policy's φ of each candidate is
+    φ of its packed frame, its subgoal is the hand-computed midpoint plan, and the subgoal state it
+    shows is the candidate nearest that plan's waypoint. `tdsg eval` rolls it out."""
+    from tdsg_learning.agents import hilp_plan
+    from tdsg_learning.nn import cnn
+    from tdsg_learning.nn.losses import unit
+
+    torch.set_num_threads(1)
+    cfg = hilp_plan.config_for("tiny", ENV, encoder="small", encoder_dim=32, steps=20,
+                               planning_num_states=120, planning_num_knns=5)  # fmt: skip
+    data = ds.load(camera_data)
+    run = trainer.train(tmp_path / "vplan", hilp_plan, cfg, data, ENV, "tiny", options=OPTS)
+    z = np.load(run / hilp_plan.PLANNING)
+    idx = z["indices"]
+    assert len(idx) == 120 and np.array_equal(z["frames"], data.images[idx])
+    np.testing.assert_array_equal(z["observations"], data.observations[idx])
+    pol = agents.load_policy(run)
+    with torch.inference_mode():
+        phi_c = pol.phi(cnn.pack(torch.from_numpy(z["frames"]), None))
+        torch.testing.assert_close(pol._ex_phi, phi_c, rtol=1e-5, atol=1e-5)
+    env = envs.make(ENV, seed=0)
+    obs = env.reset(start_cell=(1, 1), goal_cell=(6, 6), seed=0)
+    goal, frame, goal_frame = env.goal_observation(), env.image(), env.goal_image()
+    assert pol.subgoal_observation(obs, goal) is None  # no plan yet: φ needs the frames
+    cond = pol.subgoal(obs, goal, goal_image=goal_frame, image=frame)
+    with torch.inference_mode():  # the plan by hand: 3 recursions over the 5 nearest midpoints
+        p_s = pol.phi(cnn.pack(torch.from_numpy(frame[None]), None))
+        p_g = pol.phi(cnn.pack(torch.from_numpy(goal_frame[None]), None))
+        for _ in range(3):
+            d = torch.maximum(torch.cdist(p_s, phi_c), torch.cdist(p_g, phi_c))
+            p_g = phi_c[d.topk(5, largest=False).indices[0]].mean(0, keepdim=True)
+        np.testing.assert_allclose(cond, unit(p_g - p_s)[0].numpy(), rtol=1e-4, atol=1e-5)
+        nearest = int(torch.cdist(p_g, phi_c).argmin())
+    np.testing.assert_array_equal(pol.subgoal_observation(obs, goal), z["observations"][nearest])
+    env.close()
+    assert_eval_replays_by_hand(run, 1, tmp_path)
