@@ -14,6 +14,12 @@
   steps, success = the env's own <= 0.45 m), the expert driven by BFS waypoints: the centre of
   the neighbouring cell one step closer to the goal cell, the goal itself once in its cell (the
   point oracle's waypoint rule, `envs.oracle`), noise-free.
+- Falls (what `tdsg collect` cuts trajectories at): the collector's driving, `oracle.ExpertOracle`
+  with its torque noise, a new random goal cell on each success, 1001-step episodes, for
+  `fall_steps` steps. Each fall is counted by the rule that fired (torso above `healthy_z_max`:
+  `high`, below `healthy_z_min`: `low`, rolled past horizontal: `roll`), and the episode then goes
+  on for up to 100 steps: `recovered` counts the falls after which the ant stood upright again
+  (in range, up axis z > 0.5) and stayed so for 20 steps. A new episode follows every fall.
 """
 
 from __future__ import annotations
@@ -150,6 +156,65 @@ def suite(expert: Expert, env_name: str, episodes_per_task: int, seed: int = 0) 
     }
 
 
+FALL_KINDS = ("high", "low", "roll")
+
+
+def fall_kind(obs: np.ndarray, rule: ArenaConfig) -> str:
+    """Which of the fall rules a fallen state breaks (the height rule first, as is_healthy reads it)."""
+    z = float(obs[2])
+    return "high" if z > rule.healthy_z_max else "low" if z < rule.healthy_z_min else "roll"
+
+
+def falls(expert: Expert, env_name: str, steps: int, noise: float, seed: int = 0) -> dict[str, Any]:
+    from tdsg_learning import envs
+    from tdsg_learning.expert.arena import up_z
+    from tdsg_learning.expert.oracle import ExpertOracle
+
+    env = envs.make(env_name)
+    oracle = ExpertOracle(env, expert, noise=noise, rng=np.random.default_rng([seed, 13]))
+    rng, cells, rule = np.random.default_rng([seed, 14]), env.maze.free_cells(), ArenaConfig()
+    count = dict.fromkeys(FALL_KINDS, 0)
+    recovered = dict.fromkeys(FALL_KINDS, 0)
+
+    def cell() -> tuple[int, int]:
+        return cells[int(rng.integers(len(cells)))]
+
+    def upright(o: np.ndarray) -> bool:
+        return not oracle.fallen(o) and up_z(o[3:7]) > 0.5
+
+    done = 0
+    while done < steps:
+        obs = env.reset(start_cell=cell(), goal_cell=cell(), seed=int(rng.integers(1 << 31)))
+        for _ in range(min(1001, steps - done)):
+            step = env.step(oracle.action(obs))
+            obs, done = step.obs, done + 1
+            if step.success:
+                env.set_goal_xy(np.array(env.maze.cell_to_xy(*cell())))
+            if oracle.fallen(obs):
+                kind = fall_kind(obs, rule)
+                count[kind] += 1
+                for _ in range(100):
+                    obs = env.step(oracle.action(obs)).obs
+                    if upright(obs):
+                        stayed = True
+                        for _ in range(20):
+                            obs = env.step(oracle.action(obs)).obs
+                            stayed = stayed and upright(obs)
+                        recovered[kind] += int(stayed)
+                        break
+                break
+    env.close()
+    total = sum(count.values())
+    return {
+        "steps": steps,
+        "noise": noise,
+        "falls": total,
+        "falls_per_1000_steps": 1000.0 * total / max(steps, 1),
+        "by_rule": count,
+        "recovered": recovered,
+    }
+
+
 def evaluate(
     expert: Expert | str | Path,
     env_name: str,
@@ -158,8 +223,11 @@ def evaluate(
     suite_episodes: int = 2,
     seed: int = 0,
     out: str | Path | None = None,
+    fall_steps: int = 0,
+    noise: float | None = None,
 ) -> dict[str, Any]:
-    """Speed, waypoints and (suite_episodes > 0) the suite, written to `out` (default EXPERT/eval.json)."""
+    """Speed, waypoints, (suite_episodes > 0) the suite and (fall_steps > 0) falls at collection
+    noise `noise` (default the collector's), written to `out` (default EXPERT/eval.json)."""
     expert = expert if isinstance(expert, Expert) else Expert(expert)
     expert.check_body(env_name)
     t0 = time.perf_counter()
@@ -172,6 +240,10 @@ def evaluate(
     }
     if suite_episodes > 0:
         report["suite"] = suite(expert, env_name, suite_episodes, seed=seed)
+    if fall_steps > 0:
+        from tdsg_learning.expert.oracle import DEFAULT_NOISE
+
+        report["falls"] = falls(expert, env_name, fall_steps, DEFAULT_NOISE if noise is None else noise, seed)
     report["seconds"] = round(time.perf_counter() - t0, 2)
     write_json(Path(out) if out else expert.path / EVAL, report)
     return report

@@ -78,6 +78,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=2,
         help="episodes per suite task, the expert driven by BFS waypoints (default 2; 0: skip)",
     )
+    pe.add_argument(
+        "--fall-steps", type=int, default=0,
+        help="steps of the collector's driving (BFS waypoints, torque noise, a new goal on each success) "
+        "to count falls per 1000 steps by rule, and how many the ant recovers from (default 0: skip)",
+    )  # fmt: skip
+    pe.add_argument("--noise", type=float, default=None,
+                    help="torque noise of --fall-steps, in `tdsg collect --noise` units (0.2)")  # fmt: skip
     pe.add_argument("--seed", type=int, default=0, help="seed of cells, directions and resets")
     pe.add_argument("--out", default=None, help="report file (default EXPERT/eval.json)")
     pe.set_defaults(func=run_eval)
@@ -124,6 +131,7 @@ def run_train(args: argparse.Namespace) -> int:
 
 
 def run_eval(args: argparse.Namespace) -> int:
+    import math
     from pathlib import Path
 
     from tdsg_learning.expert import evaluate as E
@@ -136,15 +144,17 @@ def run_eval(args: argparse.Namespace) -> int:
             ("--speed-episodes", args.speed_episodes, 1),
             ("--suite-episodes", args.suite_episodes, 0),
             ("--seed", args.seed, 0),
+            ("--fall-steps", args.fall_steps, 0),
         )
         T.check_env(args.env)
+        if args.noise is not None and not (math.isfinite(args.noise) and args.noise >= 0):
+            raise ValueError(f"--noise {args.noise}: must be a finite value >= 0")
         try:
             expert = E.Expert(args.expert)
         except (ValueError, OSError) as exc:
             raise ValueError(f"--expert {errors.message(exc)}") from None
-        report = E.evaluate(
-            expert, args.env, args.episodes, args.speed_episodes, args.suite_episodes, args.seed, args.out
-        )
+        report = E.evaluate(expert, args.env, args.episodes, args.speed_episodes, args.suite_episodes,
+                            args.seed, args.out, args.fall_steps, args.noise)  # fmt: skip
     except (ValueError, KeyError, OSError) as exc:
         return errors.fail(prog, exc)
     s, w = report["speed"], report["waypoints"]
@@ -164,6 +174,13 @@ def run_eval(args: argparse.Namespace) -> int:
         print(
             f"suite of {args.env}, BFS waypoints driving the expert: {100 * u['success']:.0f}% of "
             f"{u['episodes']} (95% CI {100 * u['ci95'][0]:.0f}-{100 * u['ci95'][1]:.0f}%; per task {tasks})"
+        )
+    if "falls" in report:
+        f = report["falls"]
+        rules = ", ".join(f"{k} {n} ({f['recovered'][k]} recovered)" for k, n in f["by_rule"].items())
+        print(
+            f"falls in {f['steps']} steps of collection driving at noise {f['noise']:g}: "
+            f"{f['falls_per_1000_steps']:.2f} per 1000 steps ({rules})"
         )
     print(f"report: {Path(args.out) if args.out else Path(args.expert) / E.EVAL}")
     return 0

@@ -452,6 +452,33 @@ def test_fast_path_resume_is_bit_identical_too(tmp_path):
     assert all(torch.equal(wa[k], wb[k]) for k in wa)
 
 
+def test_falls_are_counted_by_rule_as_the_collector_drives():
+    """`evaluate.falls`: an ant given no torque never falls; one kicked with full random torques
+    falls, each fall under exactly one rule, recoveries no more than falls; the rules by hand."""
+    from tdsg_learning.expert import evaluate as E
+
+    class Torques:  # the part of Expert the collector's oracle uses
+        def __init__(self, scale: float) -> None:
+            self.scale, self.rng = scale, np.random.default_rng(0)
+
+        def check_body(self, env: str) -> None:
+            pass
+
+        def act_toward(self, obs: np.ndarray, xy: np.ndarray) -> np.ndarray:
+            return self.scale * np.sign(self.rng.uniform(-1, 1, 8))
+
+    still = E.falls(Torques(0.0), "antmaze-medium", 400, noise=0.0)
+    assert still["falls"] == 0 and still["falls_per_1000_steps"] == 0.0
+    wild = E.falls(Torques(1.0), "antmaze-medium", 1500, noise=0.2, seed=1)
+    assert wild["falls"] > 0 and wild["falls"] == sum(wild["by_rule"].values())
+    assert all(wild["recovered"][k] <= wild["by_rule"][k] for k in E.FALL_KINDS)
+    assert wild["falls_per_1000_steps"] == pytest.approx(1000 * wild["falls"] / 1500)
+    rule, up = ArenaConfig(), np.array([1.0, 0.0, 0.0, 0.0])
+    assert E.fall_kind(np.r_[0, 0, 1.2, up], rule) == "high"
+    assert E.fall_kind(np.r_[0, 0, 0.1, up], rule) == "low"
+    assert E.fall_kind(np.r_[0, 0, 0.5, 0.0, 1.0, 0.0, 0.0], rule) == "roll"  # on its back
+
+
 # -- the CLI --------------------------------------------------------------------------------------
 def test_cli_train_and_eval_end_to_end(tmp_path):
     out = tmp_path / "ant"
@@ -468,7 +495,7 @@ def test_cli_train_and_eval_end_to_end(tmp_path):
     assert p.returncode == 0, p.stderr
     assert "400 / 400 steps, finished" in p.stdout
     p = run_cli("expert", "eval", "--expert", str(out), "--env", "antmaze-medium", "--episodes", "2",
-                "--speed-episodes", "1", "--suite-episodes", "1")  # fmt: skip
+                "--speed-episodes", "1", "--suite-episodes", "1", "--fall-steps", "200")  # fmt: skip
     assert p.returncode == 0, p.stderr
     assert "m/s" in p.stdout and "one-cell waypoints in antmaze-medium" in p.stdout
     import json
@@ -477,6 +504,8 @@ def test_cli_train_and_eval_end_to_end(tmp_path):
     assert report["waypoints"]["episodes"] == 2 and "speed_along" in report["speed"]
     assert report["suite"]["episodes"] == 5 and set(report["suite"]["per_task"]) == {"1", "2", "3", "4", "5"}
     assert "suite of antmaze-medium" in p.stdout
+    assert "falls in 200 steps of collection driving at noise 0.2" in p.stdout
+    assert report["falls"]["steps"] == 200 and report["falls"]["noise"] == 0.2
 
 
 def test_cli_bad_input_is_one_line_exit_2(tmp_path):
@@ -501,6 +530,11 @@ def test_cli_bad_input_is_one_line_exit_2(tmp_path):
             r"--arena gear: no such arena field",
         ),
         (["eval", "--expert", str(tmp_path / "none"), "--env", "antmaze-medium"], r"--expert .*none"),
+        (["eval", "--expert", "experts/ant", "--env", "antmaze-medium", "--noise", "-1"], r"--noise -1.0"),
+        (
+            ["eval", "--expert", "experts/ant", "--env", "antmaze-medium", "--fall-steps", "-5"],
+            r"--fall-steps -5",
+        ),
         (["eval", "--expert", str(other), "--env", "pointmaze-large"], r"--env pointmaze-large"),
     ]
     for args, pattern in cases:
