@@ -116,17 +116,15 @@ def episode_specs(
 
 
 def fall_rule(env_name: str) -> Callable[[np.ndarray], bool] | None:
-    """fallen(obs) for a legged body (the collector's rule without its upper height bound, which a
-    hop crosses for a moment), or None for the point mass."""
+    """fallen(obs) for a legged body (the collector's rule, `expert.arena.maze_fall_rule`), or None
+    for the point mass."""
     from tdsg_learning.envs.registry import parse_name
 
     if parse_name(env_name)[0] == "point":
         return None
-    import dataclasses
+    from tdsg_learning.expert.arena import is_healthy, maze_fall_rule
 
-    from tdsg_learning.expert.arena import ArenaConfig, is_healthy
-
-    rule = dataclasses.replace(ArenaConfig(), healthy_z_max=float("inf"))
+    rule = maze_fall_rule()
     return lambda obs: not is_healthy(np.asarray(obs[:15], dtype=np.float64), rule)
 
 

@@ -65,6 +65,14 @@ class ArenaConfig:
     torque_noise: float = 0.0
 
 
+def maze_fall_rule() -> ArenaConfig:
+    """What counts as fallen in a maze: the collector's cuts and the evaluation's falls. The arena's
+    rule without its upper height bound: a hop crosses that for a moment and lands (experts/ant,
+    30,000 steps of collection driving at the default noise: 11 of 24 crossings stood up again),
+    and a hop that does not land upright rolls over, which the up-axis rule catches."""
+    return ArenaConfig(healthy_z_max=math.inf)
+
+
 def ant_xml_path() -> str:
     """gymnasium's ant.xml, the file gymnasium-robotics' AntMaze builds its body from."""
     from gymnasium.envs.mujoco import ant_v4

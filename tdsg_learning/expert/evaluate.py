@@ -16,10 +16,12 @@
   point oracle's waypoint rule, `envs.oracle`), noise-free.
 - Falls (what `tdsg collect` cuts trajectories at): the collector's driving, `oracle.ExpertOracle`
   with its torque noise, a new random goal cell on each success, 1001-step episodes, for
-  `fall_steps` steps. Each fall is counted by the rule that fired (torso above `healthy_z_max`:
-  `high`, below `healthy_z_min`: `low`, rolled past horizontal: `roll`), and the episode then goes
-  on for up to 100 steps: `recovered` counts the falls after which the ant stood upright again
-  (in range, up axis z > 0.5) and stayed so for 20 steps. A new episode follows every fall.
+  `fall_steps` steps. A fall is the collector's (`arena.maze_fall_rule`), counted by the rule that
+  fired (torso below `healthy_z_min`: `low`, rolled past horizontal: `roll`); the episode then goes
+  on for up to 100 steps, and `recovered` counts the falls after which the ant stood upright again
+  (up axis z > 0.5) and stayed so for 20 steps. A new episode follows every fall. `hops`: the times
+  the torso rose above the training arena's `healthy_z_max` (1 m; a fall in the arena, not in
+  the maze), and `hops_then_fell`: those followed by a fall within 100 steps.
 """
 
 from __future__ import annotations
@@ -156,28 +158,32 @@ def suite(expert: Expert, env_name: str, episodes_per_task: int, seed: int = 0) 
     }
 
 
-FALL_KINDS = ("high", "low", "roll")
+FALL_KINDS = ("low", "roll")
 
 
 def fall_kind(obs: np.ndarray, rule: ArenaConfig) -> str:
     """Which of the fall rules a fallen state breaks (the height rule first, as is_healthy reads it)."""
-    z = float(obs[2])
-    return "high" if z > rule.healthy_z_max else "low" if z < rule.healthy_z_min else "roll"
+    return "low" if float(obs[2]) < rule.healthy_z_min else "roll"
 
 
 def falls(expert: Expert, env_name: str, steps: int, noise: float, seed: int = 0) -> dict[str, Any]:
     from tdsg_learning import envs
-    from tdsg_learning.expert.arena import up_z
+    from tdsg_learning.expert.arena import maze_fall_rule, up_z
     from tdsg_learning.expert.oracle import ExpertOracle
 
     env = envs.make(env_name)
     oracle = ExpertOracle(env, expert, noise=noise, rng=np.random.default_rng([seed, 13]))
-    rng, cells, rule = np.random.default_rng([seed, 14]), env.maze.free_cells(), ArenaConfig()
-    count = dict.fromkeys(FALL_KINDS, 0)
-    recovered = dict.fromkeys(FALL_KINDS, 0)
+    rng, cells, rule = np.random.default_rng([seed, 14]), env.maze.free_cells(), maze_fall_rule()
+    hop_z = ArenaConfig().healthy_z_max
+    count, recovered = dict.fromkeys(FALL_KINDS, 0), dict.fromkeys(FALL_KINDS, 0)
+    hops: list[int] = []  # the step of each crossing of hop_z
+    fell_at: list[int] = []
 
     def cell() -> tuple[int, int]:
         return cells[int(rng.integers(len(cells)))]
+
+    def go(o: np.ndarray) -> np.ndarray:
+        return env.step(oracle.action(o)).obs
 
     def upright(o: np.ndarray) -> bool:
         return not oracle.fallen(o) and up_z(o[3:7]) > 0.5
@@ -186,19 +192,23 @@ def falls(expert: Expert, env_name: str, steps: int, noise: float, seed: int = 0
     while done < steps:
         obs = env.reset(start_cell=cell(), goal_cell=cell(), seed=int(rng.integers(1 << 31)))
         for _ in range(min(1001, steps - done)):
+            high = obs[2] > hop_z
             step = env.step(oracle.action(obs))
             obs, done = step.obs, done + 1
+            if obs[2] > hop_z and not high:
+                hops.append(done)
             if step.success:
                 env.set_goal_xy(np.array(env.maze.cell_to_xy(*cell())))
             if oracle.fallen(obs):
                 kind = fall_kind(obs, rule)
                 count[kind] += 1
+                fell_at.append(done)
                 for _ in range(100):
-                    obs = env.step(oracle.action(obs)).obs
+                    obs = go(obs)
                     if upright(obs):
                         stayed = True
                         for _ in range(20):
-                            obs = env.step(oracle.action(obs)).obs
+                            obs = go(obs)
                             stayed = stayed and upright(obs)
                         recovered[kind] += int(stayed)
                         break
@@ -212,6 +222,8 @@ def falls(expert: Expert, env_name: str, steps: int, noise: float, seed: int = 0
         "falls_per_1000_steps": 1000.0 * total / max(steps, 1),
         "by_rule": count,
         "recovered": recovered,
+        "hops": len(hops),
+        "hops_then_fell": sum(any(0 <= f - h <= 100 for f in fell_at) for h in hops),
     }
 
 

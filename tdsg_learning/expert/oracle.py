@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from tdsg_learning.expert.arena import ArenaConfig, is_healthy
+from tdsg_learning.expert.arena import is_healthy, maze_fall_rule
 from tdsg_learning.expert.evaluate import bfs_waypoint
 from tdsg_learning.expert.model import Expert
 
@@ -55,7 +55,7 @@ class ExpertOracle:
         self.action_std = action_noise_std(self.noise, env.actuator_gear)
         self.rng = rng if rng is not None else np.random.default_rng()
         self._tables: dict[Cell, dict[Cell, np.ndarray]] = {}  # goal cell -> cell -> waypoint
-        self._fall_rule = ArenaConfig()  # today's rule, whatever the expert was trained with
+        self._fall_rule = maze_fall_rule()  # today's rule, whatever the expert was trained with
 
     def waypoint(self, xy: np.ndarray) -> np.ndarray:
         """The point the expert walks toward from world position `xy` (cached per goal and cell)."""
@@ -74,7 +74,7 @@ class ExpertOracle:
         return w
 
     def fallen(self, obs: np.ndarray) -> bool:
-        """The ant has fallen by the training arena's rule (height out of range or rolled over)."""
+        """The ant has fallen (`arena.maze_fall_rule`: torso too low or rolled past horizontal)."""
         return not is_healthy(np.asarray(obs[:15], dtype=np.float64), self._fall_rule)
 
     def clean_action(self, obs: np.ndarray) -> np.ndarray:

@@ -22,8 +22,8 @@ with config/bag_map_cmd_vel.yaml (/odom + /cmd_vel).
 Recipe (DESIGN §4, OGBench): "navigate" starts each trajectory in a random
 free cell with a random goal cell and picks a new random goal cell on
 arrival; "stitch" uses goals `stitch_distance` BFS steps away. Deterministic
-for a seed. A legged body that falls (the expert arena's rule: torso height out of range or
-rolled past horizontal) ends its trajectory there, and the steps it had left become a new
+for a seed. A legged body that falls (`expert.arena.maze_fall_rule`: torso below the healthy
+height or rolled past horizontal; a hop above it is not a fall) ends its trajectory there, and the steps it had left become a new
 trajectory from a fresh start: an ant on its back cannot get up, and its flailing is not data
 a goal-reaching policy should learn from. The total number of steps stays the same. Messages
 stream to disk chunk by chunk (bounded memory).

@@ -180,7 +180,8 @@ def run_eval(args: argparse.Namespace) -> int:
         rules = ", ".join(f"{k} {n} ({f['recovered'][k]} recovered)" for k, n in f["by_rule"].items())
         print(
             f"falls in {f['steps']} steps of collection driving at noise {f['noise']:g}: "
-            f"{f['falls_per_1000_steps']:.2f} per 1000 steps ({rules})"
+            f"{f['falls_per_1000_steps']:.2f} per 1000 steps ({rules}); the torso rose above 1 m "
+            f"{f['hops']} times, {f['hops_then_fell']} of them followed by a fall"
         )
     print(f"report: {Path(args.out) if args.out else Path(args.expert) / E.EVAL}")
     return 0

@@ -83,7 +83,8 @@ def test_a_fall_ends_the_trajectory_and_its_steps_start_afresh(
     from tdsg_learning.envs import make
     from tdsg_learning.expert.oracle import ExpertOracle
 
-    # The rule itself, on the env's real observation: upright at reset, fallen on its back.
+    # The rule itself, on the env's real observation: upright at reset, fallen on its back or lying
+    # flat; a hop above the training arena's 1 m bound is not a fall (arena.maze_fall_rule).
     env = make(ENV)
     oracle = ExpertOracle(env, Expert(expert_dir))
     obs = env.reset(seed=0)
@@ -91,6 +92,9 @@ def test_a_fall_ends_the_trajectory_and_its_steps_start_afresh(
     on_back = obs.copy()
     on_back[3:7] = [0.0, 1.0, 0.0, 0.0]  # rolled 180 degrees about x, height unchanged
     assert oracle.fallen(on_back)
+    hop, flat = obs.copy(), obs.copy()
+    hop[2], flat[2] = 1.3, 0.1
+    assert not oracle.fallen(hop) and oracle.fallen(flat)
     env.close()
 
     # Bookkeeping: the ant "falls" on every 40th step the collector takes (120, 160 in the second).

@@ -474,8 +474,8 @@ def test_falls_are_counted_by_rule_as_the_collector_drives():
     assert all(wild["recovered"][k] <= wild["by_rule"][k] for k in E.FALL_KINDS)
     assert wild["falls_per_1000_steps"] == pytest.approx(1000 * wild["falls"] / 1500)
     rule, up = ArenaConfig(), np.array([1.0, 0.0, 0.0, 0.0])
-    assert E.fall_kind(np.r_[0, 0, 1.2, up], rule) == "high"
     assert E.fall_kind(np.r_[0, 0, 0.1, up], rule) == "low"
+    assert wild["hops_then_fell"] <= wild["hops"]
     assert E.fall_kind(np.r_[0, 0, 0.5, 0.0, 1.0, 0.0, 0.0], rule) == "roll"  # on its back
 
 
