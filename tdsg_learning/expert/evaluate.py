@@ -34,6 +34,7 @@ import numpy as np
 
 from tdsg_learning.expert.arena import AntArena, ArenaConfig
 from tdsg_learning.expert.model import Expert
+from tdsg_learning.expert.oracle import DEFAULT_NOISE, ExpertOracle, bfs_waypoint
 from tdsg_learning.util.atomic import write_json
 from tdsg_learning.util.intervals import wilson_interval
 
@@ -111,19 +112,6 @@ def waypoints(
     }
 
 
-def bfs_waypoint(maze, xy: np.ndarray, goal_xy: np.ndarray) -> np.ndarray:
-    """The next BFS cell's centre on the way to `goal_xy` (the goal itself in the goal cell)."""
-    goal_cell = maze.xy_to_cell(goal_xy[0], goal_xy[1])
-    dist = maze.bfs_distances(goal_cell)
-    cell = maze.xy_to_cell(xy[0], xy[1])
-    if not maze.is_free(cell) or dist[cell] < 0:
-        cell = maze.nearest_free_cell(xy, dist)  # pushed into a wall cell's square: back out
-    if cell == goal_cell:
-        return np.asarray(goal_xy, dtype=np.float64)
-    nxt = min((n for n in maze.neighbours(cell) if dist[n] >= 0), key=lambda n: dist[n], default=cell)
-    return np.array(maze.cell_to_xy(*nxt))
-
-
 def suite(expert: Expert, env_name: str, episodes_per_task: int, seed: int = 0) -> dict[str, Any]:
     from tdsg_learning import envs
     from tdsg_learning.envs import tasks
@@ -169,7 +157,6 @@ def fall_kind(obs: np.ndarray, rule: ArenaConfig) -> str:
 def falls(expert: Expert, env_name: str, steps: int, noise: float, seed: int = 0) -> dict[str, Any]:
     from tdsg_learning import envs
     from tdsg_learning.expert.arena import maze_fall_rule, up_z
-    from tdsg_learning.expert.oracle import ExpertOracle
 
     env = envs.make(env_name)
     oracle = ExpertOracle(env, expert, noise=noise, rng=np.random.default_rng([seed, 13]))
@@ -253,8 +240,6 @@ def evaluate(
     if suite_episodes > 0:
         report["suite"] = suite(expert, env_name, suite_episodes, seed=seed)
     if fall_steps > 0:
-        from tdsg_learning.expert.oracle import DEFAULT_NOISE
-
         report["falls"] = falls(expert, env_name, fall_steps, DEFAULT_NOISE if noise is None else noise, seed)
     report["seconds"] = round(time.perf_counter() - t0, 2)
     write_json(Path(out) if out else expert.path / EVAL, report)

@@ -13,7 +13,6 @@ from __future__ import annotations
 import numpy as np
 
 from tdsg_learning.expert.arena import is_healthy, maze_fall_rule
-from tdsg_learning.expert.evaluate import bfs_waypoint
 from tdsg_learning.expert.model import Expert
 
 # Collection noise is stated relative to the actuators of OGBench's ant (ogbench/locomaze/assets/ant.xml,
@@ -41,6 +40,19 @@ def action_noise_std(noise: float, gear: float) -> float:
     return std
 
 Cell = tuple[int, int]
+
+
+def bfs_waypoint(maze, xy: np.ndarray, goal_xy: np.ndarray) -> np.ndarray:
+    """The next BFS cell's centre on the way to `goal_xy` (the goal itself in the goal cell)."""
+    goal_cell = maze.xy_to_cell(goal_xy[0], goal_xy[1])
+    dist = maze.bfs_distances(goal_cell)
+    cell = maze.xy_to_cell(xy[0], xy[1])
+    if not maze.is_free(cell) or dist[cell] < 0:
+        cell = maze.nearest_free_cell(xy, dist)  # pushed into a wall cell's square: back out
+    if cell == goal_cell:
+        return np.asarray(goal_xy, dtype=np.float64)
+    nxt = min((n for n in maze.neighbours(cell) if dist[n] >= 0), key=lambda n: dist[n], default=cell)
+    return np.array(maze.cell_to_xy(*nxt))
 
 
 class ExpertOracle:

@@ -179,7 +179,7 @@ def test_reward_caps_the_speed_it_pays_for():
 
 def test_bfs_waypoint_is_the_next_cell_centre_then_the_goal():
     from tdsg_learning.envs.maze import geometry
-    from tdsg_learning.expert.evaluate import bfs_waypoint
+    from tdsg_learning.expert.oracle import bfs_waypoint
 
     maze = geometry("medium", scale=4.0)
     goal = np.array(maze.cell_to_xy(6, 6)) + 0.3
