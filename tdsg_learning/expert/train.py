@@ -316,14 +316,17 @@ def train(
     stop_after: int | None = None,
     init_from: str | Path | None = None,
     arena_changes: dict[str, Any] | None = None,
+    sac_changes: dict[str, Any] | None = None,
 ) -> Path:
     """Train (or continue) the expert in `out`; returns `out`. `stop_after=k` stops after k env
     steps of this call without the stop-time checkpoint, as a killed process would (for tests).
     `init_from`: warm-start a new run from that expert directory (module doc). `arena_changes`:
-    ArenaConfig fields set on top of `tc.arena` (a warm start: on top of the source's arena)."""
+    ArenaConfig fields set on top of `tc.arena` (a warm start: on top of the source's arena);
+    `sac_changes` likewise for SACConfig (a warm start keeps the source's network shapes)."""
     out = Path(out)
     tc, sc, has_ckpt, source = _write_record(
-        out, env, tc or TrainConfig(), sc or SACConfig(), resume, init_from, arena_changes or {}
+        out, env, tc or TrainConfig(), sc or SACConfig(), resume, init_from, arena_changes or {},
+        sac_changes or {},
     )
     run = _Run(tc, sc, device)
     if has_ckpt:
@@ -368,6 +371,7 @@ def _write_record(
     resume: bool,
     init_from: str | Path | None,
     arena_changes: dict[str, Any],
+    sac_changes: dict[str, Any],
 ) -> tuple[TrainConfig, SACConfig, bool, dict[str, Any] | None]:
     """Check how the run starts (fresh, exact resume, warm start) and write its config.json.
 
@@ -389,9 +393,11 @@ def _write_record(
         # defaults (healthy_up_min, speed_reward_cap, direction_every_min), and config.json
         # records the arena this run uses.
         tc.arena = ArenaConfig(**source["record"]["train"]["arena"])
-    if has_ckpt and arena_changes:
-        raise ValueError("--arena: a run's arena is fixed when it starts; --resume continues it unchanged")
+    for flag, changes in (("--arena", arena_changes), ("--sac", sac_changes)):
+        if has_ckpt and changes:
+            raise ValueError(f"{flag}: a run's settings are fixed when it starts; --resume continues as is")
     tc.arena = arena_with(tc.arena, arena_changes)
+    sc = sac_with(sc, sac_changes, warm=source is not None)
     if init_from is None and resume and not has_ckpt:
         print(f"{out}: no checkpoint to resume; starting from scratch", file=sys.stderr)
     if has_ckpt:
@@ -437,6 +443,26 @@ def arena_with(arena: ArenaConfig, changes: dict[str, Any]) -> ArenaConfig:
     if not (np.isfinite(new.torque_noise) and new.torque_noise >= 0):
         raise ValueError(f"--arena torque_noise={new.torque_noise}: must be a finite value >= 0")
     return new
+
+
+SAC_SHAPES = ("hidden", "critic_layer_norm", "actor_layer_norm")  # what a warm start's weights fix
+
+
+def sac_with(sc: SACConfig, changes: dict[str, Any], warm: bool) -> SACConfig:
+    """`sc` with `changes` applied; ValueError naming --sac for an unknown field, a bad value, or
+    (`warm`) a network shape the source's weights fix."""
+    import dataclasses
+
+    names = {f.name for f in dataclasses.fields(SACConfig)}
+    for key in changes:
+        if key not in names:
+            raise ValueError(f"--sac {key}: no such SAC field (fields: {', '.join(sorted(names))})")
+        if warm and key in SAC_SHAPES:
+            raise ValueError(f"--sac {key}: a warm start keeps the shapes of --init-from's networks")
+    try:
+        return SACConfig(**{**sc.to_json(), **changes})
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"--sac: {exc}") from None
 
 
 @dataclass(frozen=True)

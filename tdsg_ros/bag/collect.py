@@ -23,10 +23,10 @@ Recipe (DESIGN §4, OGBench): "navigate" starts each trajectory in a random
 free cell with a random goal cell and picks a new random goal cell on
 arrival; "stitch" uses goals `stitch_distance` BFS steps away. Deterministic
 for a seed. A legged body that falls (`expert.arena.maze_fall_rule`: torso below the healthy
-height or rolled past horizontal; a hop above it is not a fall) ends its trajectory there, and the steps it had left become a new
-trajectory from a fresh start: an ant on its back cannot get up, and its flailing is not data
-a goal-reaching policy should learn from. The total number of steps stays the same. Messages
-stream to disk chunk by chunk (bounded memory).
+height or rolled past horizontal; a hop above it is not a fall) ends its trajectory there, and
+the steps it had left become a new trajectory from a fresh start: an ant on its back cannot get
+up, and its flailing is not data a goal-reaching policy should learn from. The total number of
+steps stays the same. Messages stream to disk chunk by chunk (bounded memory).
 
 Next to metadata.yaml the bag directory gets `tdsg.json` (written first, so it
 survives a killed run): env, observation fields, dt and these settings.

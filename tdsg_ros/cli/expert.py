@@ -10,7 +10,7 @@ from tdsg_ros.cli.train import parse_override
 
 def parse_arena(text: str) -> tuple[str, object]:
     if "=" not in text:
-        raise argparse.ArgumentTypeError(f"--arena expects KEY=VALUE, got {text!r}")
+        raise argparse.ArgumentTypeError(f"expects KEY=VALUE, got {text!r}")
     return parse_override(text)
 
 
@@ -48,6 +48,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                     help="set an arena field for a new or warm-started run (repeatable; e.g. "
                     "torque_noise=0.5: torque noise in --noise units of `tdsg collect`, "
                     "healthy_reward=2.0); fields: tdsg_learning/expert/arena.py ArenaConfig")  # fmt: skip
+    pt.add_argument("--sac", action="append", default=[], type=parse_arena, metavar="KEY=VALUE",
+                    help="set a SACConfig field for a new or warm-started run (repeatable; e.g. "
+                    "actor_lr=1e-4; a warm start keeps the network shapes)")  # fmt: skip
+    pt.add_argument("--update-after", type=int, default=None,
+                    help="env steps in the buffer before updates start (default 5000; a warm start "
+                    "acts with the source's policy until then)")  # fmt: skip
     pt.add_argument("--device", default="cpu", help="cpu or cuda (the networks and updates)")
     pt.add_argument("--seed", type=int, default=None, help="seed (default 0; a resume keeps the run's)")
     pt.add_argument(
@@ -99,7 +105,8 @@ def run_train(args: argparse.Namespace) -> int:
 
     prog = "tdsg expert train"
     try:
-        errors.check_min(("--steps", args.steps, 1), ("--threads", args.threads, 1), ("--seed", args.seed, 0))
+        errors.check_min(("--steps", args.steps, 1), ("--threads", args.threads, 1), ("--seed", args.seed, 0),
+                         ("--update-after", args.update_after, 1))  # fmt: skip
         T.check_env(args.env)
         if args.device.startswith("cuda") and not torch.cuda.is_available():
             raise ValueError(f"--device {args.device}: no CUDA device available to torch")
@@ -110,13 +117,15 @@ def run_train(args: argparse.Namespace) -> int:
         tc = T.TrainConfig()
         if args.steps is not None:
             tc.steps = args.steps
+        if args.update_after is not None:
+            tc.update_after = args.update_after
         if args.seed is not None:
             tc.seed = args.seed
         elif args.resume and T.is_expert_dir(out):
             tc.seed = int(T.rundir.read_json(out / T.rundir.CONFIG)["train"]["seed"])
         T.train(out, args.env, tc, device=args.device, resume=args.resume, budget=budget,
                 progress=not args.no_progress, init_from=args.init_from,
-                arena_changes=dict(args.arena))  # fmt: skip
+                arena_changes=dict(args.arena), sac_changes=dict(args.sac))  # fmt: skip
         status = T.rundir.read_json(out / T.STATUS)
     except (ValueError, KeyError, OSError) as exc:
         return errors.fail(prog, exc)

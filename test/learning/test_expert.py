@@ -430,9 +430,21 @@ def test_torque_noise_perturbs_the_world_not_the_stored_actions(tmp_path):
 
     arena = json.loads((b / "config.json").read_text())["train"]["arena"]
     assert arena["torque_noise"] == 0.5 and arena["healthy_reward"] == 2.0 and arena["episode_steps"] == 150
-    with pytest.raises(ValueError, match="--arena: a run's arena is fixed"):
+    with pytest.raises(ValueError, match="--arena: a run's settings are fixed"):
         train(c, "antmaze-medium", tiny_train(500), TINY_SAC, resume=True,
               arena_changes={"torque_noise": 0.1}, **kw)  # fmt: skip
+    # SAC settings on a warm start: rates and sizes may change, the weights' shapes may not.
+    e = train(tmp_path / "e", "antmaze-medium", tiny_train(250), TINY_SAC, init_from=a,
+              sac_changes={"actor_lr": 1e-4}, **kw)  # fmt: skip
+    assert json.loads((e / "config.json").read_text())["sac"]["actor_lr"] == 1e-4
+    ckpt = torch.load(e / CHECKPOINT, weights_only=True)
+    assert ckpt["agent"]["opt_actor"]["param_groups"][0]["lr"] == 1e-4
+    assert ckpt["agent"]["opt_critic"]["param_groups"][0]["lr"] == TINY_SAC.critic_lr
+    with pytest.raises(ValueError, match="--sac hidden: a warm start keeps the shapes"):
+        train(tmp_path / "f", "antmaze-medium", tiny_train(250), TINY_SAC, init_from=a,
+              sac_changes={"hidden": [16, 16]}, **kw)  # fmt: skip
+    with pytest.raises(ValueError, match="--sac: a run's settings are fixed"):
+        train(e, "antmaze-medium", tiny_train(300), TINY_SAC, resume=True, sac_changes={"tau": 0.01}, **kw)
     for changes, pattern in (({"speed": 1.0}, "--arena speed: no such arena field"),
                              ({"torque_noise": -1.0}, "torque_noise=-1.0: must be"),
                              ({"ctrl_cost": "x"}, "ctrl_cost='x': expected a number")):  # fmt: skip
