@@ -43,7 +43,7 @@ build: install/.built
 
 test: setup setup-cluster
 	$(VENV)/bin/ruff check .
-	$(PY) -m pytest -q -m "not slow" test
+	$(PY) -m pytest -q -m "not slow" --durations=15 test
 
 test-all: setup setup-cluster
 	$(PY) -m pytest -q test
