@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/expert_snapshots.py docs/results/antmaze-expert/robust/*/eval.json \
         --out docs/results/antmaze-expert/robust/table.md
 
-One row per file, in the order given: the expert directory it evaluated, its training steps
+One row per file, in the order given: the expert directory it evaluated, the env, its training steps
 (status.json beside the evaluated weights, when there), the arena's torque noise and healthy reward
 and SAC's actor learning rate (its config.json), the suite with BFS waypoints, and the falls of
 collection driving (per 1000 steps, the hops above 1 m and those followed by a fall). Prints the
@@ -34,6 +34,7 @@ def row(eval_json: Path) -> str:
     suite, falls = rep.get("suite"), rep.get("falls")
     cells = [
         f"`{rep['expert']}`",
+        rep.get("env", "?"),
         str(status.get("steps_done", "?")),
         f"{arena.get('torque_noise', 0.0):g}",
         f"{arena.get('healthy_reward', 1.0):g}",
@@ -44,7 +45,8 @@ def row(eval_json: Path) -> str:
         cells += ["-", "-", "-"]
     else:
         cells += [
-            f"{falls['falls_per_1000_steps']:.2f} ({falls['falls']} in {falls['steps']})",
+            f"{falls['falls_per_1000_steps']:.2f} ({falls['falls']} in {falls['steps']}, "
+            f"noise {falls['noise']:g})",
             str(falls["hops"]),
             str(falls["hops_then_fell"]),
         ]
@@ -57,9 +59,9 @@ def main() -> int:
     p.add_argument("--out", type=Path, default=None, help="markdown file to write the table to")
     args = p.parse_args()
     head = (
-        "| expert | steps | torque noise | healthy reward | actor lr | suite (BFS waypoints) "
+        "| expert | env | steps | arena torque noise | healthy reward | actor lr | suite (BFS waypoints) "
         "| falls / 1000 steps | hops > 1 m | hops then a fall |\n"
-        "|---|---|---|---|---|---|---|---|---|"
+        "|---|---|---|---|---|---|---|---|---|---|"
     )
     table = "\n".join([head, *(row(f) for f in args.evals)]) + "\n"
     print(table, end="")
