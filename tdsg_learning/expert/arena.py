@@ -59,9 +59,10 @@ class ArenaConfig:
     healthy_up_min: float | None = 0.0
     # Gaussian noise on the torques the arena applies (the policy's action is what the buffer
     # keeps: the noise is part of the world), in the collector's unit (`--noise`, a fraction of
-    # OGBench's ant torque range, `oracle.REFERENCE_GEAR`). The collector adds such noise, and an
-    # expert trained without it fell 0.84 times per 1000 collection steps at the default 0.2
-    # against ~0.6 noise-free. 0: none (what runs written before this field trained with).
+    # OGBench's ant torque range, `oracle.REFERENCE_GEAR`). The collector adds such noise;
+    # experts/ant, trained without it, falls 0.59 / 0.90 times per 1000 collection steps at
+    # --noise 0.2 / 1.0, experts/ant-robust (torque_noise 0.5) 0.39 / 0.70
+    # (docs/results/antmaze-expert/robust). 0: none (what runs before this field trained with).
     torque_noise: float = 0.0
 
 

@@ -118,6 +118,9 @@ def run_train(args: argparse.Namespace) -> int:
         if args.steps is not None:
             tc.steps = args.steps
         if args.update_after is not None:
+            if args.resume and (out / T.CHECKPOINT).exists():
+                raise ValueError("--update-after: a run's settings are fixed when it starts; "
+                                 "--resume continues as is")  # fmt: skip
             tc.update_after = args.update_after
         if args.seed is not None:
             tc.seed = args.seed

@@ -503,6 +503,9 @@ def test_cli_train_and_eval_end_to_end(tmp_path):
         assert (out / name).exists(), name
     assert any((out / "tb").iterdir())
     p = run_cli("expert", "train", "--env", "antmaze-medium", "--out", str(out), "--steps", "400", "--resume",
+                "--update-after", "10", "--no-progress")  # fmt: skip
+    error_line(p, 2, r"--update-after: a run's settings are fixed")
+    p = run_cli("expert", "train", "--env", "antmaze-medium", "--out", str(out), "--steps", "400", "--resume",
                 "--no-progress")  # fmt: skip
     assert p.returncode == 0, p.stderr
     assert "400 / 400 steps, finished" in p.stdout
