@@ -121,7 +121,7 @@ def test_a_second_loop_on_the_domain_is_refused_before_recording(tiny_run, tmp_p
         # What it names first depends on how far discovery got; some of the running graph it names.
         busy = (
             r"namespace / on ROS_DOMAIN_ID \d+ already has tdsg topics or nodes: "
-            r"/\S+ .*/(sim_bridge|planner)\b"
+            r"/\S+ .*/(sim_bridge|planner|recorder)\b"
         )
         t0 = time.monotonic()
         res = run_cli("ros", "up", "--run", str(tiny_run), "--record", str(second), timeout=120)
